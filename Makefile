@@ -1,0 +1,47 @@
+# cfgdp_jax: every target depends on the environment (.venv), so a fresh clone needs only
+# `make demos` (the main job for now) and `make test`.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+CFGDP := $(VENV)/bin/cfgdp
+
+POLICY ?= cfgdp
+CONFIG ?= cpu
+DATA ?= data/screw
+SEED ?= 0
+SEEDS ?= 1
+RUN ?= runs/$(POLICY)-$(CONFIG)-seed$(SEED)
+ARGS ?=
+
+# MJX on the CPU is ~30x faster without XLA's fusion emitters (DESIGN section 2).
+export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
+export MUJOCO_GL ?= egl
+
+.PHONY: setup test demos bench-sim train clean-venv help
+
+help:
+	@echo "make setup | test | demos | bench-sim | train   (see README.md)"
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install -q --upgrade pip
+	$(VENV)/bin/pip install -q -e '.[dev]'
+	touch $@
+
+setup: $(VENV)/.installed
+
+test: setup
+	$(PY) -m pytest -q tests
+
+demos: setup
+	$(CFGDP) demos --config $(CONFIG) --data $(DATA) $(ARGS)
+
+bench-sim: setup
+	$(PY) experiments/bench_sim.py --config $(CONFIG) $(ARGS)
+
+train: setup
+	$(CFGDP) train --policy $(POLICY) --config $(CONFIG) --data $(DATA) --run $(RUN) --seed $(SEED) $(ARGS)
+
+clean-venv:
+	rm -rf $(VENV)

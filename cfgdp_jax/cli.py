@@ -1,0 +1,58 @@
+"""`cfgdp` command line: one subcommand per make target.
+
+    cfgdp demos  --config cpu --data data/screw [key=value ...]
+    cfgdp train  --policy cfgdp --config cpu --data data/screw --run runs/NAME --seed 0 [key=value ...]
+
+Every subcommand builds its config with `get_config(--config, key=value ...)`; a bad setting
+prints one line naming the field and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+# Set before jax / mujoco are imported anywhere: the CPU fast path for MJX (DESIGN section 2)
+# and headless rendering (EGL; Mesa's software rasteriser on a machine without a GPU).
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+# subcommand -> (module, help). The module has `add_arguments(parser)` and `run(args) -> int`.
+COMMANDS = {
+    "demos": ("cfgdp_jax.data.demos", "simulate the scripted demonstrator and write MCAP episodes"),
+    "train": ("cfgdp_jax.training.train", "train a policy into a run directory (resumes)"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="cfgdp", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    for name, (module, help_) in COMMANDS.items():
+        sp = sub.add_parser(name, help=help_)
+        sp.add_argument("--config", default="cpu", help="preset: tiny, cpu (default), paper")
+        sp.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+        mod = importlib.import_module(module)
+        mod.add_arguments(sp)
+        sp.set_defaults(_module=mod)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from cfgdp_jax.config import ConfigError
+    from cfgdp_jax.data.episode import EpisodeError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args._module.run(args) or 0)
+    except (ConfigError, EpisodeError) as e:
+        print(f"cfgdp {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"cfgdp {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

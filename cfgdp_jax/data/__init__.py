@@ -1,0 +1,1 @@
+"""Episodes on disk: MCAP writer and reader, dataset loading and caching, demo generation."""

@@ -1,0 +1,83 @@
+"""The in-memory episode: the one structure the simulator, the MCAP files, training and
+evaluation exchange.
+
+An episode is a plain dict of numpy arrays, one row per control step (10 Hz), plus a `meta`
+dict. Frame t holds the observation at step t (images, joint positions and velocities, S_t,
+task state) and the action commanded at step t (the 7 absolute joint targets sent after
+observing frame t). `timestep[t] == t` always: S_t counts control steps from the episode start.
+
+    head, wrist   uint8  [T, H, W, 3]   RGB camera images
+    qpos          float32 [T, 7]       joint positions (JOINT_NAMES order)
+    qvel          float32 [T, 7]       joint velocities
+    action        float32 [T, 7]       commanded joint targets
+    timestep      int32  [T]           S_t = 0, 1, 2, ...
+    cycles        int32  [T]           screwing cycles counted so far
+    bolt_angle    float32 [T]          bolt rotation (rad, tightening positive)
+    grasped       bool   [T]
+    in_end_zone   bool   [T]
+    phase         int32  [T]           index into spec.PHASES
+    meta          dict: seed, workpiece_pose {x, y, yaw}, required_cycles, length, success,
+                        split ("train" / "val"), source ("scripted", "rollout:<policy>", "rosbag")
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from cfgdp_jax.sim.spec import NUM_JOINTS
+
+ARRAY_FIELDS: dict[str, Any] = {
+    "head": np.uint8,
+    "wrist": np.uint8,
+    "qpos": np.float32,
+    "qvel": np.float32,
+    "action": np.float32,
+    "timestep": np.int32,
+    "cycles": np.int32,
+    "bolt_angle": np.float32,
+    "grasped": np.bool_,
+    "in_end_zone": np.bool_,
+    "phase": np.int32,
+}
+TASK_FIELDS = ("cycles", "bolt_angle", "grasped", "in_end_zone", "phase")
+META_FIELDS = ("seed", "workpiece_pose", "required_cycles", "length", "success", "split", "source")
+
+
+class EpisodeError(ValueError):
+    """An episode that breaks the contract above; the message names the field (and file)."""
+
+
+def validate_episode(ep: dict, where: str = "episode") -> dict:
+    """Check shapes, dtypes and S_t; return `ep` with arrays cast to the contract's dtypes."""
+    missing = [k for k in ARRAY_FIELDS if k not in ep]
+    if missing:
+        raise EpisodeError(f"{where}: missing field(s) {', '.join(missing)}")
+    if "meta" not in ep:
+        raise EpisodeError(f"{where}: missing field meta")
+    out = dict(ep)
+    T = len(ep["timestep"])
+    if T == 0:
+        raise EpisodeError(f"{where}: empty episode")
+    for k, dt in ARRAY_FIELDS.items():
+        a = np.asarray(ep[k])
+        if a.shape[:1] != (T,):
+            raise EpisodeError(f"{where}: field {k} has {a.shape[:1]} rows, expected {T}")
+        out[k] = a.astype(dt, copy=False)
+    for k in ("head", "wrist"):
+        if out[k].ndim != 4 or out[k].shape[-1] != 3:
+            raise EpisodeError(f"{where}: field {k} has shape {out[k].shape}, expected [T, H, W, 3]")
+    for k in ("qpos", "qvel", "action"):
+        if out[k].shape != (T, NUM_JOINTS):
+            raise EpisodeError(f"{where}: field {k} has shape {out[k].shape}, expected [{T}, {NUM_JOINTS}]")
+    if not np.array_equal(out["timestep"], np.arange(T, dtype=np.int32)):
+        raise EpisodeError(f"{where}: timestep must count 0, 1, ..., {T - 1} without gaps")
+    missing_meta = [k for k in META_FIELDS if k not in ep["meta"]]
+    if missing_meta:
+        raise EpisodeError(f"{where}: meta lacks {', '.join(missing_meta)}")
+    return out
+
+
+def episode_length(ep: dict) -> int:
+    return int(len(ep["timestep"]))

@@ -1,0 +1,1 @@
+"""The MuJoCo/MJX humanoid ratchet-screwing task: scene, functional env, renderer, demonstrator."""
