@@ -18,7 +18,7 @@ ARGS ?=
 export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test demos bench-sim train clean-venv help
+.PHONY: setup test demos bench-sim train clean-venv help eval ablate-lambda entropy paper
 
 help:
 	@echo "make setup | test | demos | bench-sim | train   (see README.md)"
@@ -45,3 +45,17 @@ train: setup
 
 clean-venv:
 	rm -rf $(VENV)
+
+EPISODES ?= 100
+eval: setup
+	$(CFGDP) eval --run $(RUN) --episodes $(EPISODES) $(ARGS)
+
+ablate-lambda: setup
+	$(CFGDP) ablate-lambda --run $(RUN) --data $(DATA) $(ARGS)
+
+ENTROPY_RUNS ?= runs/cfgdp-nocfg-$(CONFIG)-seed$(SEED) runs/cfgdp-nostep-$(CONFIG)-seed$(SEED) runs/cfgdp-$(CONFIG)-seed$(SEED)
+entropy: setup
+	$(CFGDP) entropy --runs $(ENTROPY_RUNS) --data $(DATA) --out runs/entropy-$(CONFIG)-seed$(SEED) $(ARGS)
+
+paper: setup
+	$(CFGDP) paper --config $(CONFIG) --seeds $(SEEDS) --data $(DATA) --episodes $(EPISODES) $(ARGS)

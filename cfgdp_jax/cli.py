@@ -23,6 +23,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 COMMANDS = {
     "demos": ("cfgdp_jax.data.demos", "simulate the scripted demonstrator and write MCAP episodes"),
     "train": ("cfgdp_jax.training.train", "train a policy into a run directory (resumes)"),
+    "eval": ("cfgdp_jax.evaluation.evaluate", "closed-loop evaluation of a run (metrics, table, MCAP, MP4)"),
+    "ablate-lambda": ("cfgdp_jax.evaluation.ablate_lambda", "validation MSE against lambda_max (Fig. 6)"),
+    "entropy": ("cfgdp_jax.evaluation.entropy", "conditional entropy H(A_t|O_t) over time (Fig. 5)"),
+    "paper": ("cfgdp_jax.evaluation.paper", "train, evaluate and ablate everything; write reports/<config>/REPORT.md"),
 }
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import types
 import typing
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from typing import Any, Iterable, Mapping
@@ -60,7 +61,7 @@ class DataConfig:
 
     num_episodes: int = 200
     val_fraction: float = 0.2  # 80/20 train/validation split by episode
-    seed: int = 0  # episode i is generated from PRNGKey(seed) folded with i
+    seed: int = 0  # episode i is simulated with the integer seed seed * 100000 + i
     split_seed: int = 0  # fixed seed of the train/validation permutation
     image_format: str = "jpeg"  # jpeg or png
     jpeg_quality: int = 90
@@ -77,16 +78,201 @@ class DataConfig:
 
 
 @dataclass(frozen=True)
+class PolicyConfig:
+    """The policy (DESIGN section 4; docs/policies.md says why each default is what it is).
+
+    Image sizes are pixels, horizons are control steps (10 Hz), S_t values are control steps.
+    """
+
+    name: str = "cfgdp"  # dp | cfgdp | cfgdp-nocfg | cfgdp-nostep | act
+    obs_horizon: int = 2  # T_o, observed frames
+    horizon: int = 16  # predicted actions
+    action_horizon: int = 8  # T_a, executed actions (starting at the current frame)
+    encoder: str = "small_cnn"  # small_cnn | resnet18_gn (one encoder per camera)
+    encoder_dim: int = 32  # small_cnn feature width (resnet18_gn gives 512)
+    encoder_channels: tuple[int, ...] = (16, 32, 64)  # small_cnn conv widths (stride 2 each)
+    encoder_pool: str = "spatial_softmax"  # spatial_softmax | avgpool (resnet18_gn: avgpool)
+    crop_height: int = 56  # random crop (training) / centre crop (inference); 0 = no crop
+    crop_width: int = 56
+    down_dims: tuple[int, ...] = (32, 64, 128)  # conditional U-Net widths (paper 512/1024/2048)
+    kernel_size: int = 3  # paper preset: 5
+    n_groups: int = 8
+    diffusion_step_embed_dim: int = 64  # sinusoidal embedding of the denoising step k (paper 128)
+    cond_predict_scale: bool = True  # FiLM scale and bias (else bias only)
+    step_embed_dim: int = 32  # width of the S_t embedding (cfgdp variants)
+    p_uncond: float = 0.1  # condition dropout probability (cfgdp, cfgdp-nostep)
+    lambda_max: float = 1.1
+    lambda_mode: str = "sigmoid"  # sigmoid: lambda_max * sigmoid((S_t - S_t0) / tau); constant
+    s_t0: typing.Optional[float] = None  # steps; None = s_t0_fraction * mean train episode length
+    s_t0_fraction: float = 1.0
+    tau: float = 1.0  # steps; the paper's formula has tau = 1
+    num_train_timesteps: int = 100  # DDPM steps K
+    beta_schedule: str = "squaredcos_cap_v2"
+    num_inference_steps: int = 10
+    sampler: str = "ddim"  # ddim | ddpm
+    clip_sample: bool = True
+
+    def validate(self) -> None:
+        _positive(self, "obs_horizon", "horizon", "action_horizon", "encoder_dim", "kernel_size",
+                  "n_groups", "diffusion_step_embed_dim", "step_embed_dim",
+                  "num_train_timesteps", "num_inference_steps", "tau")
+        if self.name not in POLICY_NAMES:
+            raise ConfigError(f"policy.name={self.name!r}: unknown policy "
+                              f"(choose from {', '.join(POLICY_NAMES)})")
+        if self.action_horizon > self.horizon:
+            raise ConfigError(f"policy.action_horizon={self.action_horizon}: must be <= "
+                              f"policy.horizon={self.horizon}")
+        if self.obs_horizon - 1 + self.action_horizon > self.horizon:
+            raise ConfigError(f"policy.action_horizon={self.action_horizon}: obs_horizon - 1 + "
+                              f"action_horizon must be <= policy.horizon={self.horizon}")
+        if self.encoder not in ("small_cnn", "resnet18_gn"):
+            raise ConfigError(f"policy.encoder={self.encoder!r}: must be small_cnn or resnet18_gn")
+        if self.encoder_pool not in ("spatial_softmax", "avgpool"):
+            raise ConfigError(f"policy.encoder_pool={self.encoder_pool!r}: must be spatial_softmax or avgpool")
+        if not self.encoder_channels or any(c <= 0 for c in self.encoder_channels):
+            raise ConfigError(f"policy.encoder_channels={self.encoder_channels}: need positive widths")
+        if self.diffusion_step_embed_dim % 2 or self.diffusion_step_embed_dim < 4:
+            raise ConfigError(f"policy.diffusion_step_embed_dim={self.diffusion_step_embed_dim}: "
+                              "must be even and >= 4")
+        if self.down_dims and self.down_dims[0] % 8:
+            raise ConfigError(f"policy.down_dims={self.down_dims}: the first width must be a "
+                              "multiple of 8 (the U-Net's final GroupNorm has 8 groups)")
+        if self.crop_height < 0 or self.crop_width < 0:
+            raise ConfigError("policy.crop_height / policy.crop_width: must be >= 0")
+        if not self.down_dims or any(d <= 0 or d % self.n_groups for d in self.down_dims):
+            raise ConfigError(f"policy.down_dims={self.down_dims}: need positive widths divisible "
+                              f"by policy.n_groups={self.n_groups}")
+        if self.kernel_size % 2 == 0:
+            raise ConfigError(f"policy.kernel_size={self.kernel_size}: must be odd")
+        if not 0.0 <= self.p_uncond < 1.0:
+            raise ConfigError(f"policy.p_uncond={self.p_uncond}: must be in [0, 1)")
+        if self.lambda_max < 0:
+            raise ConfigError(f"policy.lambda_max={self.lambda_max}: must be >= 0")
+        if self.lambda_mode not in ("sigmoid", "constant"):
+            raise ConfigError(f"policy.lambda_mode={self.lambda_mode!r}: must be sigmoid or constant")
+        if self.s_t0 is not None and self.s_t0 < 0:
+            raise ConfigError(f"policy.s_t0={self.s_t0}: must be >= 0 (or None)")
+        if self.s_t0_fraction <= 0:
+            raise ConfigError(f"policy.s_t0_fraction={self.s_t0_fraction}: must be > 0")
+        if self.beta_schedule not in ("squaredcos_cap_v2", "linear"):
+            raise ConfigError(f"policy.beta_schedule={self.beta_schedule!r}: must be "
+                              "squaredcos_cap_v2 or linear")
+        if self.sampler not in ("ddim", "ddpm"):
+            raise ConfigError(f"policy.sampler={self.sampler!r}: must be ddim or ddpm")
+        if self.sampler == "ddim" and self.num_inference_steps > self.num_train_timesteps:
+            raise ConfigError(f"policy.num_inference_steps={self.num_inference_steps}: must be <= "
+                              f"policy.num_train_timesteps={self.num_train_timesteps}")
+
+
+POLICY_NAMES = ("dp", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep", "act")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation and bookkeeping of `cfgdp train` (steps are optimiser steps)."""
+
+    batch_size: int = 64
+    num_steps: int = 3000
+    lr: float = 1e-4
+    betas: tuple[float, ...] = (0.95, 0.999)
+    adam_eps: float = 1e-8
+    weight_decay: float = 1e-6
+    warmup_steps: int = 500
+    lr_schedule: str = "cosine"  # cosine (warmup, then cosine to 0) | constant (after warmup)
+    grad_clip: float = 1.0  # global-norm clip; 0 = off
+    use_ema: bool = True
+    ema_power: float = 0.75
+    ema_max: float = 0.9999
+    seed: int = 0  # `cfgdp train --seed K` sets it
+    log_every: int = 50  # metrics.jsonl rows
+    val_every: int = 500  # validation loss (0 = only at the end)
+    val_batches: int = 4  # fixed validation batches of batch_size windows
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 3  # the newest N are kept
+
+    def validate(self) -> None:
+        _positive(self, "batch_size", "num_steps", "lr", "adam_eps", "log_every",
+                  "val_batches", "checkpoint_every", "keep_checkpoints")
+        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ConfigError(f"train.betas={self.betas}: need two values in [0, 1)")
+        if self.weight_decay < 0:
+            raise ConfigError(f"train.weight_decay={self.weight_decay}: must be >= 0")
+        if self.warmup_steps < 0:
+            raise ConfigError(f"train.warmup_steps={self.warmup_steps}: must be >= 0")
+        if self.lr_schedule not in ("cosine", "constant"):
+            raise ConfigError(f"train.lr_schedule={self.lr_schedule!r}: must be cosine or constant")
+        if self.grad_clip < 0:
+            raise ConfigError(f"train.grad_clip={self.grad_clip}: must be >= 0")
+        if self.ema_power <= 0 or not 0.0 < self.ema_max < 1.0:
+            raise ConfigError("train.ema_power / train.ema_max: need power > 0, 0 < max < 1")
+        if self.val_every < 0:
+            raise ConfigError(f"train.val_every={self.val_every}: must be >= 0")
+
+
+@dataclass(frozen=True)
+class ActConfig:
+    """ACT, the Action Chunking Transformer baseline (policy.name=act; docs/act.md).
+
+    ACT sees the current frame only (T_o = 1) and predicts a chunk of policy.horizon actions
+    (10 Hz) starting at the current frame. The image encoder is policy.encoder (shared by
+    both cameras) read as a spatial feature map; widths are channels.
+    """
+
+    hidden_dim: int = 64  # transformer width (paper 512)
+    num_heads: int = 4  # paper 8
+    dim_feedforward: int = 256  # paper 3200
+    enc_layers: int = 2  # transformer encoder over image/state/latent tokens (paper 4)
+    dec_layers: int = 1  # decoder layers; the reference built 7 but read only the first
+    cvae_layers: int = 2  # CVAE (posterior) encoder layers (paper 4)
+    latent_dim: int = 32  # style variable z
+    kl_weight: float = 10.0
+    dropout: float = 0.1
+    pre_norm: bool = False  # post-norm as DETR / ACT
+    temporal_ensemble: bool = True  # query every step, exp(-k i) ensembling; else chunks of T_a
+    ensemble_k: float = 0.01
+
+    def validate(self) -> None:
+        _positive(self, "hidden_dim", "num_heads", "dim_feedforward", "enc_layers",
+                  "dec_layers", "cvae_layers", "latent_dim")
+        if self.hidden_dim % self.num_heads:
+            raise ConfigError(f"act.hidden_dim={self.hidden_dim}: must be divisible by "
+                              f"act.num_heads={self.num_heads}")
+        if self.hidden_dim % 2:
+            raise ConfigError(f"act.hidden_dim={self.hidden_dim}: must be even (2-D sine embedding)")
+        if self.kl_weight < 0:
+            raise ConfigError(f"act.kl_weight={self.kl_weight}: must be >= 0")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"act.dropout={self.dropout}: must be in [0, 1)")
+        if self.ensemble_k < 0:
+            raise ConfigError(f"act.ensemble_k={self.ensemble_k}: must be >= 0")
+
+
+@dataclass(frozen=True)
 class Config:
     name: str = "cpu"
     sim: SimConfig = field(default_factory=SimConfig)
     data: DataConfig = field(default_factory=DataConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    act: ActConfig = field(default_factory=ActConfig)
 
     def validate(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
             if is_dataclass(v) and hasattr(v, "validate"):
                 v.validate()
+        _validate_policy_vs_sim(self)
+
+
+def _validate_policy_vs_sim(cfg: "Config") -> None:
+    """Cross-section checks: the crop must fit the camera image."""
+    p, sim = cfg.policy, cfg.sim
+    if p.crop_height > sim.image_height or p.crop_width > sim.image_width:
+        raise ConfigError(f"policy.crop_height x policy.crop_width = {p.crop_height}x{p.crop_width}: "
+                          f"larger than the image sim.image_height x sim.image_width = "
+                          f"{sim.image_height}x{sim.image_width}")
+    if p.s_t0 is not None and p.s_t0 > sim.max_steps:
+        raise ConfigError(f"policy.s_t0={p.s_t0}: beyond the episode timeout sim.max_steps={sim.max_steps}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -95,27 +281,78 @@ class Config:
 
 
 def _preset_cpu() -> Config:
-    return Config(name="cpu")
+    # Sized for `make train` <= 15 min on a 2-core CPU (docs/policies.md, "CPU preset").
+    return Config(name="cpu", policy=PolicyConfig(),
+                  train=TrainConfig(batch_size=32, num_steps=6000, lr=3e-4, warmup_steps=200,
+                                    val_every=500, checkpoint_every=500))
 
 
 def _preset_tiny() -> Config:
     # Same task and image size as `cpu`, so `tiny` trains on the default demos; only models and
     # training lengths shrink (in their sections).
-    return Config(name="tiny")
+    return Config(
+        name="tiny",
+        policy=PolicyConfig(encoder_dim=16, encoder_channels=(16, 16, 32), down_dims=(16, 32), n_groups=4,
+                            diffusion_step_embed_dim=16, step_embed_dim=8),
+        train=TrainConfig(batch_size=16, num_steps=200, lr=1e-3, warmup_steps=20, log_every=10,
+                          val_every=100, val_batches=2, checkpoint_every=50),
+        act=ActConfig(hidden_dim=32, num_heads=4, dim_feedforward=64, enc_layers=1, dec_layers=1,
+                      cvae_layers=1, latent_dim=8),
+    )
 
 
 def _preset_paper() -> Config:
-    return Config(name="paper", sim=SimConfig(image_height=240, image_width=320))
+    return Config(
+        name="paper",
+        sim=SimConfig(image_height=240, image_width=320),
+        policy=PolicyConfig(encoder="resnet18_gn", encoder_dim=512, encoder_pool="avgpool",
+                            crop_height=216, crop_width=288,
+                            down_dims=(512, 1024, 2048), kernel_size=5, n_groups=8,
+                            diffusion_step_embed_dim=128, step_embed_dim=64),
+        train=TrainConfig(batch_size=64, num_steps=100_000, lr=1e-4, warmup_steps=500,
+                          val_every=5000, checkpoint_every=5000, log_every=100),
+        act=ActConfig(hidden_dim=512, num_heads=8, dim_feedforward=3200, enc_layers=4, dec_layers=1,
+                      cvae_layers=4, latent_dim=32),
+    )
 
 
 PRESETS = {"tiny": _preset_tiny, "cpu": _preset_cpu, "paper": _preset_paper}
 
 
+def _act_policy_preset(base: Config) -> dict[str, Any]:
+    """What `policy.name=act` changes in a preset (before the user's overrides; docs/act.md):
+    ACT observes the current frame only (T_o = 1), and trains with its own optimiser settings
+    (paper: AdamW lr 1e-5, weight decay 1e-4; cpu: a shorter, smaller-batch run that fits
+    15 minutes on a 2-core CPU)."""
+    out: dict[str, Any] = {"policy.obs_horizon": 1, "train.weight_decay": 1e-4}
+    if base.name == "paper":
+        out.update({"train.lr": 1e-5})
+    elif base.name == "cpu":
+        out.update({"train.batch_size": 32, "train.num_steps": 2000, "train.lr": 2e-4,
+                    "train.warmup_steps": 100})
+    return out
+
+
+# Per-policy preset adjustments: policy name -> (preset) -> overrides applied before the user's.
+POLICY_PRESETS = {"act": _act_policy_preset}
+
+
 def get_config(name: str = "cpu", overrides: Iterable[str] | Mapping[str, Any] = ()) -> Config:
-    """The preset `name` with `key=value` overrides applied, validated."""
+    """The preset `name` with `key=value` overrides applied, validated.
+
+    If the (overridden) policy.name has an entry in POLICY_PRESETS, its adjustments of the
+    preset (e.g. act: policy.obs_horizon=1 and ACT's train settings) come first and the
+    user's overrides are applied on top of them, so an explicit override always wins.
+    """
     if name not in PRESETS:
         raise ConfigError(f"config {name!r}: unknown preset (choose from {', '.join(PRESETS)})")
-    cfg = apply_overrides(PRESETS[name](), overrides)
+    base = PRESETS[name]()
+    if not isinstance(overrides, Mapping):
+        overrides = list(overrides)
+    cfg = apply_overrides(base, overrides)
+    policy_preset = POLICY_PRESETS.get(cfg.policy.name)
+    if policy_preset is not None:  # per-policy settings, then the user's overrides on top
+        cfg = apply_overrides(apply_overrides(base, policy_preset(base)), overrides)
     cfg.validate()
     return cfg
 
@@ -133,7 +370,8 @@ def _positive(obj: Any, *names: str) -> None:
             raise ConfigError(f"{section}.{n}={v}: must be > 0")
 
 
-_SECTION_NAMES = {"SimConfig": "sim", "DataConfig": "data"}
+_SECTION_NAMES = {"SimConfig": "sim", "DataConfig": "data", "PolicyConfig": "policy",
+                  "TrainConfig": "train", "ActConfig": "act"}
 
 
 def register_section_name(cls_name: str, section: str) -> None:
@@ -172,7 +410,7 @@ def _parse(path: str, typ: Any, raw: Any) -> Any:
             return float(raw)
         if typ is str:
             return raw
-        if origin is typing.Union or str(origin) == "types.UnionType":
+        if origin is typing.Union or origin is types.UnionType:
             args = [a for a in typing.get_args(typ) if a is not type(None)]
             if raw.strip().lower() in ("none", "null", ""):
                 return None

@@ -18,6 +18,10 @@ observing frame t). `timestep[t] == t` always: S_t counts control steps from the
     phase         int32  [T]           index into spec.PHASES
     meta          dict: seed, workpiece_pose {x, y, yaw}, required_cycles, length, success,
                         split ("train" / "val"), source ("scripted", "rollout:<policy>", "rosbag")
+                        (extra JSON-serialisable keys are allowed and kept by the MCAP files)
+    policy        optional dict, rollouts only (the `/policy` topic):
+                        lambda      float32 [T]  CFG guidance factor used at step t
+                        latency_ms  float32 [T]  policy inference latency at step t (ms)
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ ARRAY_FIELDS: dict[str, Any] = {
     "phase": np.int32,
 }
 TASK_FIELDS = ("cycles", "bolt_angle", "grasped", "in_end_zone", "phase")
+POLICY_FIELDS = ("lambda", "latency_ms")  # optional ep["policy"] arrays, float32 [T]
 META_FIELDS = ("seed", "workpiece_pose", "required_cycles", "length", "success", "split", "source")
 
 
@@ -73,6 +78,17 @@ def validate_episode(ep: dict, where: str = "episode") -> dict:
             raise EpisodeError(f"{where}: field {k} has shape {out[k].shape}, expected [{T}, {NUM_JOINTS}]")
     if not np.array_equal(out["timestep"], np.arange(T, dtype=np.int32)):
         raise EpisodeError(f"{where}: timestep must count 0, 1, ..., {T - 1} without gaps")
+    if ep.get("policy") is not None:
+        pol = ep["policy"]
+        missing_pol = [k for k in POLICY_FIELDS if k not in pol]
+        if missing_pol:
+            raise EpisodeError(f"{where}: policy lacks {', '.join(missing_pol)}")
+        out["policy"] = {}
+        for k in POLICY_FIELDS:
+            a = np.asarray(pol[k], dtype=np.float32)
+            if a.shape != (T,):
+                raise EpisodeError(f"{where}: policy.{k} has shape {a.shape}, expected [{T}]")
+            out["policy"][k] = a
     missing_meta = [k for k in META_FIELDS if k not in ep["meta"]]
     if missing_meta:
         raise EpisodeError(f"{where}: meta lacks {', '.join(missing_meta)}")

@@ -1,0 +1,337 @@
+"""A dataset of episodes as concatenated numpy arrays (like diffusion_policy's replay buffer).
+
+    ds = load_dataset("data/screw")               # reads data/screw/episode_*.mcap (cached)
+    ds = dataset_from_episodes([ep0, ep1, ...])   # from in-memory episode dicts (tests, sim)
+    for e in ds.train_episodes(): frames = ds.episode_slice(e)   # a slice into the N frames
+
+Frames of all episodes are concatenated along axis 0 (N frames in total); episode e occupies
+rows `episode_starts[e]:episode_ends[e]` (`episode_ends` is cumulative, int64 [E]). Loading
+decodes every file once and caches the arrays as an `.npz` (no pickle) under
+`<directory>/.cache/`, keyed by a hash of the episode files' names, sizes and mtimes; a stale or
+corrupt cache is rebuilt. Bad files are skipped with one warning line each (`on_error="skip"`),
+or raise (`on_error="raise"`). See docs/data.md.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import hashlib
+import json
+import multiprocessing
+import os
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from cfgdp_jax.data.episode import ARRAY_FIELDS, EpisodeError, validate_episode
+
+# Bump when the cache layout or the decoding changes: old caches are then ignored and rebuilt.
+CACHE_VERSION = 1
+CACHE_DIRNAME = ".cache"
+EPISODE_GLOB = "episode_*.mcap"
+SPLITS = ("train", "val")
+
+
+@dataclass(frozen=True, eq=False)
+class Dataset:
+    """Episodes concatenated over frames. N = total frames, E = episodes, H x W = image size.
+
+    head, wrist   uint8   [N, H, W, 3]  RGB
+    qpos, qvel    float32 [N, 7]        joint positions (rad; hand in its own units) / velocities
+    action        float32 [N, 7]        commanded joint targets at each frame
+    timestep      int32   [N]           S_t, restarting at 0 in every episode
+    cycles        int32   [N]; bolt_angle float32 [N] (rad); grasped, in_end_zone bool [N];
+    phase         int32   [N]           index into sim.spec.PHASES
+    episode_ends  int64   [E]           cumulative frame counts (episode e ends at row ends[e])
+    split         <U5     [E]           "train" or "val" per episode
+    meta          tuple of E dicts      each episode's metadata (seed, workpiece_pose, ...)
+    files         tuple of E str        source file per episode ("" for in-memory episodes)
+    """
+
+    head: np.ndarray
+    wrist: np.ndarray
+    qpos: np.ndarray
+    qvel: np.ndarray
+    action: np.ndarray
+    timestep: np.ndarray
+    cycles: np.ndarray
+    bolt_angle: np.ndarray
+    grasped: np.ndarray
+    in_end_zone: np.ndarray
+    phase: np.ndarray
+    episode_ends: np.ndarray
+    split: np.ndarray
+    meta: tuple = ()
+    files: tuple = ()
+    skipped: tuple = ()  # (file, reason) of each bad file left out by load_dataset
+
+    # -- sizes -------------------------------------------------------------------------------
+    @property
+    def num_episodes(self) -> int:
+        return int(len(self.episode_ends))
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.episode_ends[-1]) if len(self.episode_ends) else 0
+
+    @property
+    def episode_starts(self) -> np.ndarray:
+        """int64 [E]: first row of each episode."""
+        return np.concatenate([[0], self.episode_ends[:-1]]).astype(np.int64)
+
+    @property
+    def episode_lengths(self) -> np.ndarray:
+        """int64 [E]: frames per episode."""
+        return np.diff(np.concatenate([[0], self.episode_ends])).astype(np.int64)
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        """(H, W) of the camera images."""
+        return tuple(int(s) for s in self.head.shape[1:3])
+
+    @property
+    def success(self) -> np.ndarray:
+        """bool [E]: each episode's recorded outcome (meta["success"])."""
+        return np.array([bool(m.get("success", False)) for m in self.meta], dtype=bool)
+
+    # -- episodes ----------------------------------------------------------------------------
+    def episode_slice(self, e: int) -> slice:
+        """Rows of episode `e` in the frame arrays."""
+        if not 0 <= e < self.num_episodes:
+            raise IndexError(f"episode {e} out of range (dataset has {self.num_episodes})")
+        start = 0 if e == 0 else int(self.episode_ends[e - 1])
+        return slice(start, int(self.episode_ends[e]))
+
+    def episodes_in(self, split: str) -> np.ndarray:
+        """int64 [k]: indices of the episodes in `split` ("train" or "val"), ascending."""
+        if split not in SPLITS:
+            raise ValueError(f"split {split!r}: must be one of {SPLITS}")
+        return np.flatnonzero(self.split == split).astype(np.int64)
+
+    def train_episodes(self) -> np.ndarray:
+        return self.episodes_in("train")
+
+    def val_episodes(self) -> np.ndarray:
+        return self.episodes_in("val")
+
+    def episode(self, e: int) -> dict:
+        """Episode `e` as an episode dict (views into the frame arrays, plus its meta)."""
+        s = self.episode_slice(e)
+        ep = {k: getattr(self, k)[s] for k in ARRAY_FIELDS}
+        ep["meta"] = dict(self.meta[e]) if self.meta else {}
+        return ep
+
+    def select(self, episodes: Iterable[int]) -> "Dataset":
+        """A new Dataset holding only `episodes` (in the given order); copies the frames."""
+        idx = [int(e) for e in episodes]
+        if not idx:
+            raise EpisodeError("Dataset.select: no episodes selected")
+        rows = np.concatenate([np.arange(self.episode_slice(e).start, self.episode_slice(e).stop)
+                               for e in idx])
+        lengths = self.episode_lengths[idx]
+        kw = {k: getattr(self, k)[rows] for k in ARRAY_FIELDS}
+        return Dataset(**kw, episode_ends=np.cumsum(lengths).astype(np.int64),
+                       split=self.split[idx].copy(),
+                       meta=tuple(self.meta[e] for e in idx) if self.meta else (),
+                       files=tuple(self.files[e] for e in idx) if self.files else (),
+                       skipped=self.skipped)
+
+
+def dataset_from_episodes(episodes: Sequence[dict], files: Sequence[str] | None = None) -> Dataset:
+    """Concatenate episode dicts (the contract in data/episode.py) into a Dataset.
+
+    Each episode is validated; all must share the image size. The split of episode e is
+    `ep["meta"]["split"]` ("train" / "val"). `files` optionally names the source of each episode.
+    """
+    if len(episodes) == 0:
+        raise EpisodeError("dataset_from_episodes: no episodes")
+    eps = []
+    for i, ep in enumerate(episodes):
+        where = files[i] if files else f"episode {i}"
+        ep = validate_episode(ep, where=where)
+        split = ep["meta"].get("split")
+        if split not in SPLITS:
+            raise EpisodeError(f"{where}: meta.split={split!r}, expected 'train' or 'val'")
+        eps.append(ep)
+    shape0 = eps[0]["head"].shape[1:]
+    for i, ep in enumerate(eps):
+        for cam in ("head", "wrist"):
+            if ep[cam].shape[1:] != shape0:
+                where = files[i] if files else f"episode {i}"
+                raise EpisodeError(f"{where}: {cam} images are {ep[cam].shape[1:3]}, "
+                                   f"other episodes have {shape0[:2]}")
+    kw = {k: np.concatenate([ep[k] for ep in eps]).astype(dt, copy=False)
+          for k, dt in ARRAY_FIELDS.items()}
+    lengths = np.array([len(ep["timestep"]) for ep in eps], dtype=np.int64)
+    return Dataset(**kw, episode_ends=np.cumsum(lengths),
+                   split=np.array([ep["meta"]["split"] for ep in eps], dtype="<U5"),
+                   meta=tuple(_jsonable(ep["meta"]) for ep in eps),
+                   files=tuple(files) if files else ("",) * len(eps))
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading from a directory of MCAP files, with an .npz cache
+# ----------------------------------------------------------------------------------------------
+
+
+def episode_files(directory: str | os.PathLike) -> list[Path]:
+    """The `episode_*.mcap` files in `directory`, sorted by name."""
+    return sorted(Path(directory).glob(EPISODE_GLOB))
+
+
+def _cache_key(files: Sequence[Path]) -> str:
+    h = hashlib.sha256(f"cfgdp-dataset-cache-v{CACHE_VERSION}\n".encode())
+    for f in files:
+        st = f.stat()
+        h.update(f"{f.name}\t{st.st_size}\t{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:20]
+
+
+def _read_one(path: str) -> tuple[str, dict | None, str | None]:
+    """Worker: (path, episode or None, error message or None). Top-level for process pools."""
+    from cfgdp_jax.data.mcap_io import read_episode
+
+    try:
+        return path, read_episode(path, decode_images=True), None
+    except EpisodeError as e:
+        return path, None, str(e)
+
+
+def _read_all(paths: list[str], workers: int) -> list[tuple[str, dict | None, str | None]]:
+    if workers <= 1 or len(paths) < 8:
+        return [_read_one(p) for p in paths]
+    # spawn, not fork: the parent may hold jax / XLA threads, which fork does not survive.
+    ctx = multiprocessing.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        return list(pool.map(_read_one, paths, chunksize=max(1, len(paths) // (4 * workers))))
+
+
+def _save_cache(path: Path, ds: Dataset, skipped: list[tuple[str, str]]) -> None:
+    """Write the cache atomically (temp file in the same directory, then os.replace)."""
+    from cfgdp_jax.data.mcap_io import default_file_mode
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {k: getattr(ds, k) for k in ARRAY_FIELDS}
+    arrays["episode_ends"] = ds.episode_ends
+    arrays["split"] = ds.split
+    side = {"version": CACHE_VERSION, "meta": list(ds.meta), "files": list(ds.files),
+            "skipped": skipped}
+    arrays["json"] = np.array(json.dumps(side))
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+            os.fchmod(f.fileno(), default_file_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    for old in path.parent.glob("dataset-*.npz"):  # drop caches of earlier directory states
+        if old != path:
+            try:
+                old.unlink()
+            except OSError:
+                pass
+
+
+def _load_cache(path: Path) -> tuple[Dataset, list[tuple[str, str]]] | None:
+    """The cached Dataset and skipped list, or None if missing / corrupt / another version."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            side = json.loads(str(z["json"][()]))
+            if side.get("version") != CACHE_VERSION:
+                return None
+            kw = {k: z[k] for k in ARRAY_FIELDS}
+            ds = Dataset(**kw, episode_ends=z["episode_ends"].astype(np.int64),
+                         split=z["split"].astype("<U5"), meta=tuple(side["meta"]),
+                         files=tuple(side["files"]))
+        if len(ds.meta) != ds.num_episodes or ds.num_frames != len(ds.timestep):
+            return None
+        return ds, [tuple(s) for s in side["skipped"]]
+    except Exception:  # a truncated / corrupt cache is simply rebuilt
+        return None
+
+
+def load_dataset(directory: str | os.PathLike, *, split: str | None = None,
+                 on_error: str = "skip", cache: bool = True, workers: int = 1,
+                 verbose: bool = True) -> Dataset:
+    """Load every `episode_*.mcap` in `directory` into one Dataset.
+
+    split: None (all episodes) or "train" / "val" (only those episodes).
+    on_error: "skip" (a bad file is left out with one warning line naming it and the reason;
+        the other episodes still load) or "raise" (the first bad file raises EpisodeError).
+    cache: read / write the decoded arrays under `<directory>/.cache/dataset-<key>.npz`.
+    workers: processes decoding files. 1 (default): in-process. > 1: a `spawn` process pool
+        (for >= 8 files), which re-imports the `__main__` module in each worker, so a script
+        calling this must guard its top level with `if __name__ == "__main__":` (the `cfgdp`
+        command and pytest do). Decoding happens once per directory state (then cached).
+    Raises EpisodeError naming the directory when it holds no (loadable) episodes.
+    """
+    if on_error not in ("skip", "raise"):
+        raise ValueError(f"on_error={on_error!r}: must be 'skip' or 'raise'")
+    if split is not None and split not in SPLITS:
+        raise ValueError(f"split={split!r}: must be None, 'train' or 'val'")
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise EpisodeError(f"{directory}: not a directory")
+    files = episode_files(directory)
+    if not files:
+        raise EpisodeError(f"{directory}: no {EPISODE_GLOB} files")
+    cache_path = directory / CACHE_DIRNAME / f"dataset-{_cache_key(files)}.npz"
+    loaded = _load_cache(cache_path) if cache else None
+    if loaded is None:
+        results = _read_all([str(f) for f in files], workers)
+        good = [(p, ep) for p, ep, err in results if err is None]
+        skipped = [(p, err) for p, ep, err in results if err is not None]
+        if skipped and on_error == "raise":
+            raise EpisodeError(skipped[0][1])
+        if not good:
+            raise EpisodeError(f"{directory}: no loadable episodes ({len(skipped)} bad files)")
+        ds = dataset_from_episodes([ep for _, ep in good], files=[Path(p).name for p, _ in good])
+        if cache:
+            try:
+                _save_cache(cache_path, ds, skipped)
+            except OSError as e:  # a read-only dataset still loads, just uncached
+                print(f"load_dataset: could not write cache {cache_path}: {e}", file=sys.stderr)
+    else:
+        ds, skipped = loaded
+        if skipped and on_error == "raise":
+            raise EpisodeError(skipped[0][1])
+    if verbose:
+        for _, err in skipped:  # one line per bad file; err starts with the file's path
+            print(f"warning: load_dataset skipped {err}", file=sys.stderr)
+    ds = dataclasses.replace(ds, skipped=tuple((str(p), str(e)) for p, e in skipped))
+    if split is not None:
+        idx = ds.episodes_in(split)
+        if len(idx) == 0:
+            raise EpisodeError(f"{directory}: no episodes in split {split!r}")
+        ds = ds.select(idx)
+    return ds
+
+
+def _jsonable(x):
+    """meta values as plain JSON types (numpy scalars / arrays -> Python numbers / lists)."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.bool_):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.floating):
+        return float(x)
+    return x
+
+
+__all__ = ["Dataset", "dataset_from_episodes", "load_dataset", "episode_files"]

@@ -1,0 +1,313 @@
+"""`cfgdp demos`: simulate the scripted demonstrator and write one MCAP file per episode.
+
+    cfgdp demos --config cpu --data data/screw [data.num_episodes=200 ...] [--force]
+
+Episode i (0 <= i < data.num_episodes) is simulated from seed `data.seed * 100_000 + i` and
+written to `<data>/episode_{i:04d}.mcap`. The train/val split is by episode: a permutation of
+range(n) drawn with numpy's default_rng(data.split_seed); its first round(n * val_fraction)
+entries are "val", the rest "train"; each episode's metadata records its split. Episodes are
+simulated data.batch_envs at a time (vmapped) by `sim.rollout.generate_episodes`. A rerun
+skips episodes whose file exists and reads back fine, and redoes missing or corrupt ones;
+`--force` redoes all. `<data>/dataset.json` records the settings (written first, with
+"status": "incomplete") and, at the end, the summary (counts, split, success rate, S_t at
+which each cycle ends, per-stage times). A directory holding a dataset made with other
+settings (image size, K, seeds, ...) is refused (exit 2) and left as it is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+# As in cli.py: effective if this module is imported before jax / mujoco (library use, tests).
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from cfgdp_jax.config import Config, ConfigError, get_config, to_dict
+from cfgdp_jax.data.episode import EpisodeError
+from cfgdp_jax.data.mcap_io import default_file_mode, read_episode, read_metadata, write_episode
+from cfgdp_jax.data.stats import cycle_end_summary, describe_lengths
+
+SEED_STRIDE = 100_000  # episode i of dataset seed s uses simulator seed s * SEED_STRIDE + i
+SUMMARY_NAME = "dataset.json"
+SUMMARY_VERSION = 1
+# data.* settings that change what the episodes are (seeds, split); sim.* all do.
+_DATA_FINGERPRINT = ("num_episodes", "seed", "split_seed", "val_fraction")
+
+# generate(sim_cfg, seeds, render=True, batch_size=B) -> [episode dict], like
+# sim.rollout.generate_episodes (B: the fixed vmapped width, data.batch_envs).
+GenerateFn = Callable[..., list]
+
+
+def episode_path(directory: str | os.PathLike, i: int) -> Path:
+    return Path(directory) / f"episode_{i:04d}.mcap"
+
+
+def episode_seeds(cfg: Config) -> np.ndarray:
+    """int64 [n]: the simulator seed of each episode."""
+    return cfg.data.seed * SEED_STRIDE + np.arange(cfg.data.num_episodes, dtype=np.int64)
+
+
+def split_assignment(num_episodes: int, val_fraction: float, split_seed: int) -> np.ndarray:
+    """<U5 [n]: "train" / "val" per episode, from a fixed permutation (see the module doc)."""
+    perm = np.random.default_rng(split_seed).permutation(num_episodes)
+    n_val = int(round(num_episodes * val_fraction))
+    split = np.full(num_episodes, "train", dtype="<U5")
+    split[perm[:n_val]] = "val"
+    return split
+
+
+def _fingerprint(cfg: Config) -> dict:
+    return {"sim": to_dict(cfg.sim), "data": {k: getattr(cfg.data, k) for k in _DATA_FINGERPRINT}}
+
+
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=2, sort_keys=True)
+            f.write("\n")
+            os.fchmod(f.fileno(), default_file_mode())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def check_compatible(cfg: Config, directory: Path) -> None:
+    """Raise ConfigError (naming the fields) if `directory` holds a dataset made with other
+    settings. Uses dataset.json, or, without it, the metadata of an existing episode file."""
+    summary_path = directory / SUMMARY_NAME
+    want = _fingerprint(cfg)
+    diffs: list[str] = []
+    if summary_path.exists():
+        try:
+            have = json.loads(summary_path.read_text())["fingerprint"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ConfigError(f"{summary_path}: unreadable dataset summary ({e}); move it away "
+                              f"or pass --force to regenerate the dataset") from None
+        for section in ("sim", "data"):
+            h, w = have.get(section, {}), want[section]
+            for k in sorted(set(h) & set(w)):
+                if h[k] != w[k]:
+                    diffs.append(f"{section}.{k}={h[k]!r} there, {w[k]!r} now")
+    else:
+        files = sorted(directory.glob("episode_*.mcap"))
+        for f in files:
+            try:
+                md = read_metadata(f)
+                c, e = md["cfgdp"], md["episode"]
+            except (EpisodeError, KeyError):
+                continue  # a bad file is redone anyway; look at the next one
+            checks = [("sim.image_height", c.get("image_height"), cfg.sim.image_height),
+                      ("sim.image_width", c.get("image_width"), cfg.sim.image_width),
+                      ("sim.cycles", e.get("required_cycles"), cfg.sim.cycles)]
+            diffs = [f"{n}={h!r} there, {w!r} now" for n, h, w in checks if h != w]
+            break
+    if diffs:
+        raise ConfigError(f"{directory} holds a dataset made with other settings "
+                          f"({'; '.join(diffs)}): use another --data directory, or --force to "
+                          f"regenerate it (nothing was changed)")
+
+
+def _existing_ok(path: Path, seed: int, split: str, cfg: Config) -> tuple[dict | None, str | None]:
+    """(episode, None) if `path` reads back fine and is the right episode, else (None, why)."""
+    if not path.exists():
+        return None, None
+    try:
+        ep = read_episode(path)
+    except EpisodeError as e:
+        return None, str(e)
+    m = ep["meta"]
+    if int(m["seed"]) != int(seed) or m["split"] != split:
+        return None, f"{path}: seed/split {m['seed']}/{m['split']}, expected {seed}/{split}"
+    if ep["head"].shape[1:3] != (cfg.sim.image_height, cfg.sim.image_width):
+        return None, f"{path}: images are {ep['head'].shape[1:3]}, expected " \
+                     f"{(cfg.sim.image_height, cfg.sim.image_width)}"
+    return ep, None
+
+
+def _light(ep: dict) -> dict:
+    """What the summary needs of an episode (drop the images to keep memory flat)."""
+    return {"cycles": np.asarray(ep["cycles"]), "meta": ep["meta"]}
+
+
+def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False,
+               generate: GenerateFn | None = None, progress: bool = True,
+               log: Callable[[str], None] | None = None) -> dict:
+    """Generate (or complete) the dataset in `directory`; return the summary (dataset.json).
+
+    generate: generate(sim_cfg, seeds, render=True, batch_size=B) -> list of episode dicts;
+        default: sim.rollout's rollout and render stages, timed separately.
+    Raises ConfigError for a directory holding a dataset made with other settings (unless
+    force); a bad existing episode file is regenerated (atomic overwrite), a good one kept.
+    """
+    directory = Path(directory)
+    log = log or (lambda s: print(s, file=sys.stderr))
+    if directory.exists() and not directory.is_dir():
+        raise ConfigError(f"--data {directory}: exists and is not a directory")
+    directory.mkdir(parents=True, exist_ok=True)
+    if not force:
+        check_compatible(cfg, directory)
+    sim_timing: dict[str, float] = {}
+    if generate is None:
+        generate = _timed_simulator(sim_timing)
+    n = cfg.data.num_episodes
+    if force:  # files of a larger earlier dataset would otherwise be loaded with this one
+        for f in sorted(directory.glob("episode_*.mcap")):
+            stem = f.stem.split("_", 1)[1]
+            if stem.isdigit() and int(stem) >= n:
+                log(f"--force: removing {f} (beyond data.num_episodes={n})")
+                f.unlink()
+    seeds = episode_seeds(cfg)
+    split = split_assignment(n, cfg.data.val_fraction, cfg.data.split_seed)
+    base = {"version": SUMMARY_VERSION, "fingerprint": _fingerprint(cfg),
+            "config": {"name": cfg.name, "sim": to_dict(cfg.sim), "data": to_dict(cfg.data)},
+            "seed_rule": f"episode i uses simulator seed data.seed * {SEED_STRIDE} + i",
+            "split_rule": "numpy default_rng(data.split_seed).permutation(n); first "
+                          "round(n * val_fraction) are val"}
+    _write_json_atomic(directory / SUMMARY_NAME, {**base, "status": "incomplete"})
+
+    t_check = time.perf_counter()
+    done: dict[int, dict] = {}
+    todo: list[int] = []
+    for i in range(n):
+        if force:
+            todo.append(i)
+            continue
+        ep, why = _existing_ok(episode_path(directory, i), int(seeds[i]), str(split[i]), cfg)
+        if ep is not None:
+            done[i] = _light(ep)
+        else:
+            if why:
+                log(f"warning: redoing {why}")
+            todo.append(i)
+    t_check = time.perf_counter() - t_check
+    if done:
+        log(f"{len(done)} of {n} episodes already in {directory}; generating {len(todo)}")
+
+    timing = {"check_existing_s": t_check, "simulate_render_s": 0.0, "encode_write_s": 0.0}
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+        bar = tqdm(total=len(todo), desc="demos", unit="ep", file=sys.stderr)
+    t_all = time.perf_counter()
+    B = cfg.data.batch_envs
+    try:
+        for b in range(0, len(todo), B):
+            idx = todo[b:b + B]
+            t0 = time.perf_counter()
+            eps = generate(cfg.sim, [int(seeds[i]) for i in idx], render=True, batch_size=B)
+            timing["simulate_render_s"] += time.perf_counter() - t0
+            if len(eps) != len(idx):
+                raise EpisodeError(f"generate_episodes returned {len(eps)} episodes for "
+                                   f"{len(idx)} seeds")
+            t0 = time.perf_counter()
+            for i, ep in zip(idx, eps):
+                meta = dict(ep.get("meta", {}))
+                meta.update(seed=int(seeds[i]), split=str(split[i]),
+                            required_cycles=int(meta.get("required_cycles", cfg.sim.cycles)),
+                            length=int(len(ep["timestep"])))
+                meta.setdefault("source", "scripted")
+                ep = {**ep, "meta": meta}
+                write_episode(episode_path(directory, i), ep, cfg.data.image_format,
+                              cfg.data.jpeg_quality, overwrite=True)
+                done[i] = _light(ep)
+                if bar is not None:
+                    bar.update(1)
+            timing["encode_write_s"] += time.perf_counter() - t0
+            del eps
+    finally:
+        if bar is not None:
+            bar.close()
+    timing["generate_total_s"] = time.perf_counter() - t_all
+    timing.update(sim_timing)
+
+    summary = summarize(cfg, [done[i] for i in range(n)], split)
+    summary.update(base)
+    summary.update(status="complete", generated=len(todo), reused=n - len(todo), timing=timing,
+                   files=[episode_path(directory, i).name for i in range(n)])
+    _write_json_atomic(directory / SUMMARY_NAME, summary)
+    if summary["success_rate"] < 1.0:
+        log(f"warning: {summary['num_failed']} of {n} scripted demos failed "
+            f"(episodes {', '.join(map(str, summary['failed_episodes'][:10]))}"
+            f"{', ...' if summary['num_failed'] > 10 else ''})")
+    return summary
+
+
+def _timed_simulator(timing: dict[str, float]) -> GenerateFn:
+    """sim.rollout.generate_episodes, in its two stages, adding their wall times (s) to
+    timing["simulate_s"] (jitted vmapped rollout, compile included) and timing["render_s"]
+    (cutting episodes + MuJoCo rendering of both cameras)."""
+    from cfgdp_jax.sim import rollout
+
+    def generate(sim_cfg, seeds, render=True, batch_size=None):
+        env = rollout.cached_env(sim_cfg)
+        t0 = time.perf_counter()
+        traj = rollout.scripted_rollout(env, rollout.episode_keys(seeds), batch_size=batch_size)
+        t1 = time.perf_counter()
+        eps = rollout.episodes_from_rollout(traj, seeds, sim_cfg, env, render=render)
+        t2 = time.perf_counter()
+        timing["simulate_s"] = timing.get("simulate_s", 0.0) + (t1 - t0)
+        timing["render_s"] = timing.get("render_s", 0.0) + (t2 - t1)
+        return eps
+
+    return generate
+
+
+def summarize(cfg: Config, episodes: Sequence[dict], split: Sequence[str]) -> dict:
+    """Counts, split, success rate, lengths and cycle-end S_t of `episodes` (JSON-ready)."""
+    split = [str(s) for s in split]
+    success = np.array([bool(ep["meta"]["success"]) for ep in episodes])
+    lengths = np.array([len(ep["cycles"]) for ep in episodes])
+    return {
+        "num_episodes": len(episodes),
+        "num_train": split.count("train"),
+        "num_val": split.count("val"),
+        "split": {"train": [i for i, s in enumerate(split) if s == "train"],
+                  "val": [i for i, s in enumerate(split) if s == "val"]},
+        "success_rate": float(success.mean()) if len(success) else 0.0,
+        "num_failed": int((~success).sum()),
+        "failed_episodes": [int(i) for i in np.flatnonzero(~success)],
+        "length_steps": describe_lengths(lengths),
+        "cycle_end_steps": cycle_end_summary([ep["cycles"] for ep in episodes], cfg.sim.cycles),
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI
+# ----------------------------------------------------------------------------------------------
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", default="data/screw", help="dataset directory (default data/screw)")
+    p.add_argument("-n", "--num-episodes", type=int, default=None,
+                   help="episodes to write (same as data.num_episodes=N; default 200)")
+    p.add_argument("--force", action="store_true",
+                   help="regenerate every episode, even over a dataset made with other settings")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    overrides = list(args.overrides)
+    if args.num_episodes is not None:
+        overrides.append(f"data.num_episodes={args.num_episodes}")
+    cfg = get_config(args.config, overrides)
+    t0 = time.perf_counter()
+    s = make_demos(cfg, args.data, force=args.force, progress=not args.no_progress)
+    wall = time.perf_counter() - t0
+    ce = s["cycle_end_steps"]["per_cycle"]
+    ends = ", ".join(f"cycle {k}: {v['mean']:.1f} [{v['min']}, {v['max']}]"
+                     for k, v in ce.items() if v["n"])
+    print(f"{args.data}: {s['num_episodes']} episodes ({s['num_train']} train, {s['num_val']} "
+          f"val; {s['generated']} generated, {s['reused']} reused) in {wall:.1f} s; success "
+          f"{100 * s['success_rate']:.1f}%; cycle ends at S_t {ends}")
+    return 0

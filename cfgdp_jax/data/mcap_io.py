@@ -1,0 +1,412 @@
+"""One episode <-> one MCAP file (DESIGN section 3; the layout is described in docs/data.md).
+
+    write_episode("data/screw/episode_0000.mcap", ep)          # atomic; refuses to overwrite
+    ep = read_episode("data/screw/episode_0000.mcap")          # validated episode dict
+
+Messages are JSON (message encoding `json`) with JSON-Schema schemas (`jsonschema`), in zstd
+chunks. Frame t is logged at log time = publish time = t * 100_000_000 ns (10 Hz simulated
+time), on the topics of `schemas.TOPICS` (+ `/policy` for rollouts). Joint values are written
+as the float64 value of each float32 (`float(np.float32(x))`, whose repr parses back to the same
+float32), so joint data round-trip exactly. Images are JPEG (lossy) or PNG (exact), encoded
+with OpenCV from RGB. The episode's `meta` goes into a metadata record named `episode` whose
+values are JSON-encoded strings; a record named `cfgdp` holds the file format version, the
+joint names, the image size and format.
+
+Errors: anything wrong with a file (truncated, corrupt, not MCAP, missing topic, wrong schema,
+bad JSON, a gap in S_t, ...) raises EpisodeError whose message starts with the file's path
+and names the topic.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from cfgdp_jax.data import schemas as S
+from cfgdp_jax.data.episode import META_FIELDS, POLICY_FIELDS, EpisodeError, validate_episode
+from cfgdp_jax.sim.spec import JOINT_NAMES, NUM_JOINTS, PHASES
+
+FORMAT_VERSION = 1
+NS_PER_STEP = 100_000_000  # 10 Hz control: log time of frame t is t * NS_PER_STEP
+_NS_PER_SEC = 1_000_000_000
+LIBRARY = "cfgdp_jax"
+
+
+def default_file_mode() -> int:
+    """0o666 minus the process umask: what open() would give (mkstemp files are 0o600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+class EpisodeExistsError(EpisodeError, FileExistsError):
+    """write_episode would overwrite an existing file (pass overwrite=True to allow it)."""
+
+
+def _stamp(t: int) -> dict:
+    ns = t * NS_PER_STEP
+    return {"sec": ns // _NS_PER_SEC, "nsec": ns % _NS_PER_SEC}
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.bool_):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.floating):
+        return float(x)
+    return x
+
+
+def encode_image(rgb: np.ndarray, image_format: str = "jpeg", jpeg_quality: int = 90) -> bytes:
+    """uint8 RGB [H, W, 3] -> JPEG or PNG bytes (OpenCV, which expects BGR)."""
+    bgr = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)
+    if image_format == "jpeg":
+        # 4:4:4 (no chroma subsampling): at 64x64 the default 4:2:0 blurs thin coloured parts
+        # (handle, end-zone edge); measured on the renders at q90: mean error 4.6 -> 3.2 grey
+        # levels for +30 % bytes.
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality),
+                                             cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                                             cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444])
+    elif image_format == "png":
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    else:
+        raise EpisodeError(f"image_format={image_format!r}: must be 'jpeg' or 'png'")
+    if not ok:
+        raise EpisodeError(f"OpenCV could not encode a {rgb.shape} image as {image_format}")
+    return buf.tobytes()
+
+
+def decode_image(data: bytes) -> np.ndarray | None:
+    """JPEG / PNG bytes -> uint8 RGB [H, W, 3], or None if OpenCV cannot decode them."""
+    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        return None
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+# ----------------------------------------------------------------------------------------------
+# Writing
+# ----------------------------------------------------------------------------------------------
+
+
+def write_episode(path: str | os.PathLike, ep: dict, image_format: str = "jpeg",
+                  jpeg_quality: int = 90, *, overwrite: bool = False) -> Path:
+    """Write episode dict `ep` (data/episode.py) to the MCAP file `path`, atomically.
+
+    The file is built as a hidden temp file in the same directory and moved into place only
+    when complete, so a crash or an exception never leaves a partial `path` nor a temp file.
+    Raises EpisodeExistsError if `path` exists and not `overwrite`; EpisodeError for an episode
+    that breaks the contract (non-finite joint values included). Returns `path`.
+    """
+    path = Path(path)
+    if image_format not in ("jpeg", "png"):
+        raise EpisodeError(f"{path}: image_format={image_format!r}: must be 'jpeg' or 'png'")
+    if not 1 <= int(jpeg_quality) <= 100:
+        raise EpisodeError(f"{path}: jpeg_quality={jpeg_quality}: must be in [1, 100]")
+    if path.exists() and not overwrite:
+        raise EpisodeExistsError(f"{path}: exists; refusing to overwrite it")
+    ep = validate_episode(ep, where=str(path))
+    for k in ("qpos", "qvel", "action", "bolt_angle"):
+        if not np.all(np.isfinite(ep[k])):
+            raise EpisodeError(f"{path}: field {k} has non-finite values")
+    if ep.get("policy") is not None:
+        for k in POLICY_FIELDS:
+            if not np.all(np.isfinite(ep["policy"][k])):
+                raise EpisodeError(f"{path}: field policy.{k} has non-finite values")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            _write_stream(f, ep, image_format, jpeg_quality)
+            f.flush()
+            os.fchmod(f.fileno(), default_file_mode())
+            os.fsync(f.fileno())
+        if overwrite:
+            os.replace(tmp, path)
+        else:
+            try:  # link() fails if `path` appeared meanwhile: never clobber another writer's file
+                os.link(tmp, path)
+            except FileExistsError:
+                raise EpisodeExistsError(f"{path}: exists; refusing to overwrite it") from None
+            except OSError:  # filesystems without hard links
+                os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
+    T = len(ep["timestep"])
+    H, W = ep["head"].shape[1:3]
+    w = Writer(f, compression=CompressionType.ZSTD)
+    w.start(profile="", library=LIBRARY)
+    schema_ids = {}
+    policy = ep.get("policy")
+    topics = dict(S.TOPICS)
+    if policy is not None:
+        topics.update(S.OPTIONAL_TOPICS)
+    for name in sorted(set(topics.values())):
+        schema_ids[name] = w.register_schema(name=name, encoding=S.SCHEMA_ENCODING,
+                                             data=S.SCHEMAS[name])
+    chan = {topic: w.register_channel(topic=topic, message_encoding=S.MESSAGE_ENCODING,
+                                      schema_id=schema_ids[name])
+            for topic, name in topics.items()}
+    # Metadata first: a truncated file then still says how long it should be.
+    meta = _jsonable(ep["meta"])
+    meta = {**meta, "length": T}
+    w.add_metadata("episode", {k: json.dumps(v) for k, v in meta.items()})
+    w.add_metadata("cfgdp", {
+        "format_version": json.dumps(FORMAT_VERSION),
+        "joint_names": json.dumps(list(JOINT_NAMES)),
+        "phases": json.dumps(list(PHASES)),
+        "image_height": json.dumps(int(H)),
+        "image_width": json.dumps(int(W)),
+        "image_format": json.dumps(image_format),
+    })
+    # float32 -> exact float64 -> Python float; repr of it parses back to the same float32.
+    qpos = ep["qpos"].astype(np.float64).tolist()
+    qvel = ep["qvel"].astype(np.float64).tolist()
+    act = ep["action"].astype(np.float64).tolist()
+    bolt = ep["bolt_angle"].astype(np.float64).tolist()
+    cycles = ep["cycles"].tolist()
+    grasped = ep["grasped"].tolist()
+    inzone = ep["in_end_zone"].tolist()
+    phase = ep["phase"].tolist()
+    if policy is not None:
+        lam = policy["lambda"].astype(np.float64).tolist()
+        lat = policy["latency_ms"].astype(np.float64).tolist()
+
+    def put(topic: str, t: int, msg: dict) -> None:
+        ns = t * NS_PER_STEP
+        w.add_message(channel_id=chan[topic], log_time=ns, publish_time=ns, sequence=t,
+                      data=json.dumps(msg, allow_nan=False, separators=(",", ":")).encode())
+
+    for t in range(T):
+        stamp = _stamp(t)
+        for cam, topic in S.CAMERA_TOPICS.items():
+            data = encode_image(ep[cam][t], image_format, jpeg_quality)
+            put(topic, t, {"timestamp": stamp, "frame_id": cam, "format": image_format,
+                           "data": base64.b64encode(data).decode("ascii")})
+        put("/joint_states", t, {"timestamp": stamp, "joints": [
+            {"name": n, "position": qpos[t][j], "velocity": qvel[t][j]}
+            for j, n in enumerate(JOINT_NAMES)]})
+        put("/action", t, {"timestamp": stamp, "joints": [
+            {"name": n, "position": act[t][j]} for j, n in enumerate(JOINT_NAMES)]})
+        put("/timestep", t, {"timestamp": stamp, "count": t})
+        put("/task", t, {"timestamp": stamp, "cycles": cycles[t], "bolt_angle": bolt[t],
+                         "grasped": grasped[t], "in_end_zone": inzone[t], "phase": phase[t]})
+        if policy is not None:
+            put("/policy", t, {"timestamp": stamp, "lambda": lam[t], "latency_ms": lat[t]})
+    w.finish()
+
+
+# ----------------------------------------------------------------------------------------------
+# Reading
+# ----------------------------------------------------------------------------------------------
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, dict]:
+    """All metadata records of `path`, {record name: {key: JSON-decoded value}} (cheap: no
+    messages are read)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f, validate_crcs=True)
+            records = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
+    except EpisodeError:
+        raise
+    except Exception as e:
+        raise EpisodeError(f"{path}: not a readable MCAP file ({type(e).__name__}: {e})") from None
+    out = {}
+    for name, kv in records:
+        try:
+            out[name] = {k: json.loads(v) for k, v in kv.items()}
+        except json.JSONDecodeError as e:
+            raise EpisodeError(f"{path}: metadata record {name!r} holds bad JSON ({e})") from None
+    return out
+
+
+def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
+    """Read and validate the MCAP episode `path` -> episode dict (data/episode.py).
+
+    With decode_images=False, `head` and `wrist` are lists of the encoded JPEG/PNG bytes (one per
+    frame) instead of arrays, and images are not checked. Rollout files also give `policy`.
+    Raises EpisodeError (message starting with the path, naming the topic) on any defect.
+    """
+    path = Path(path)
+    wanted = {**S.TOPICS, **S.OPTIONAL_TOPICS}
+    raw: dict[str, list[tuple[int, bytes]]] = {}
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f, validate_crcs=True)
+            metas = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
+            # File order (the writer's order; log times are checked below): the log-time
+            # merge of the mcap reader costs ~40% of the read time.
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                topic = channel.topic
+                if topic not in wanted:
+                    continue
+                if topic not in raw:
+                    name = schema.name if schema is not None else None
+                    if name != wanted[topic]:
+                        raise EpisodeError(f"{path}: topic {topic} has schema {name!r}, "
+                                           f"expected {wanted[topic]!r}")
+                    if channel.message_encoding != S.MESSAGE_ENCODING:
+                        raise EpisodeError(f"{path}: topic {topic} has message encoding "
+                                           f"{channel.message_encoding!r}, expected 'json'")
+                    raw[topic] = []
+                raw[topic].append((message.log_time, message.data))
+    except EpisodeError:
+        raise
+    except FileNotFoundError:
+        raise EpisodeError(f"{path}: no such file") from None
+    except Exception as e:  # mcap raises many types for truncated / corrupt files
+        raise EpisodeError(f"{path}: not a readable MCAP file, truncated or corrupt "
+                           f"({type(e).__name__}: {e})") from None
+
+    meta_rec = dict(metas).get("episode")
+    if meta_rec is None:
+        raise EpisodeError(f"{path}: no metadata record 'episode'")
+    try:
+        meta = {k: json.loads(v) for k, v in meta_rec.items()}
+    except json.JSONDecodeError as e:
+        raise EpisodeError(f"{path}: metadata record 'episode' holds bad JSON ({e})") from None
+    missing = [k for k in META_FIELDS if k not in meta]
+    if missing:
+        raise EpisodeError(f"{path}: metadata record 'episode' lacks {', '.join(missing)}")
+    for topic in S.TOPICS:
+        if topic not in raw:
+            raise EpisodeError(f"{path}: missing topic {topic}")
+
+    def parse(topic: str) -> list[dict]:
+        out = []
+        for i, (_, data) in enumerate(raw[topic]):
+            try:
+                msg = json.loads(data)
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise EpisodeError(f"{path}: topic {topic}: message {i} is not valid JSON "
+                                   f"({e})") from None
+            if not isinstance(msg, dict):
+                raise EpisodeError(f"{path}: topic {topic}: message {i} is not a JSON object")
+            out.append(msg)
+        return out
+
+    def field(topic: str, msgs: list[dict], key: str) -> list:
+        try:
+            return [m[key] for m in msgs]
+        except KeyError:
+            raise EpisodeError(f"{path}: topic {topic}: a message lacks field {key!r}") from None
+
+    # S_t: 0, 1, 2, ... without gaps, logged at t * 100 ms.
+    ts_msgs = parse("/timestep")
+    counts = np.asarray(field("/timestep", ts_msgs, "count"))
+    T = len(counts)
+    if T == 0 or counts.dtype.kind not in "iu" or not np.array_equal(counts, np.arange(T)):
+        bad = next((i for i in range(T) if counts.dtype.kind not in "iu" or counts[i] != i), T)
+        raise EpisodeError(f"{path}: topic /timestep: S_t must count 0, 1, 2, ... without gaps "
+                           f"(message {bad} has count {counts[bad] if bad < T else None})")
+    if int(meta["length"]) != T:
+        raise EpisodeError(f"{path}: metadata says length {meta['length']} but topic /timestep "
+                           f"has {T} messages (truncated file?)")
+    expect_ns = np.arange(T, dtype=np.int64) * NS_PER_STEP
+    present = [t for t in wanted if t in raw]
+    for topic in present:
+        times = np.array([lt for lt, _ in raw[topic]], dtype=np.int64)
+        if len(times) != T:
+            raise EpisodeError(f"{path}: topic {topic} has {len(times)} messages, "
+                               f"expected {T} (one per S_t)")
+        if not np.array_equal(times, expect_ns):
+            raise EpisodeError(f"{path}: topic {topic}: log times are not t * 100 ms")
+
+    ep: dict[str, Any] = {"timestep": np.arange(T, dtype=np.int32)}
+
+    def joints(topic: str, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+        msgs = parse(topic)
+        out = {k: np.empty((T, NUM_JOINTS), dtype=np.float64) for k in keys}
+        for i, m in enumerate(msgs):
+            js = m.get("joints")
+            if not isinstance(js, list) or [j.get("name") for j in js] != list(JOINT_NAMES):
+                raise EpisodeError(f"{path}: topic {topic}: message {i} must list the joints "
+                                   f"{', '.join(JOINT_NAMES)} in order")
+            for k in keys:
+                try:
+                    out[k][i] = [j[k] for j in js]
+                except (KeyError, TypeError, ValueError):
+                    raise EpisodeError(f"{path}: topic {topic}: message {i} lacks a numeric "
+                                       f"joint {k}") from None
+        return {k: v.astype(np.float32) for k, v in out.items()}
+
+    js = joints("/joint_states", ("position", "velocity"))
+    ep["qpos"], ep["qvel"] = js["position"], js["velocity"]
+    ep["action"] = joints("/action", ("position",))["position"]
+
+    task = parse("/task")
+    try:
+        ep["cycles"] = np.asarray(field("/task", task, "cycles"), dtype=np.int32)
+        ep["bolt_angle"] = np.asarray(field("/task", task, "bolt_angle"), dtype=np.float64
+                                      ).astype(np.float32)
+        ep["grasped"] = np.asarray(field("/task", task, "grasped"), dtype=np.bool_)
+        ep["in_end_zone"] = np.asarray(field("/task", task, "in_end_zone"), dtype=np.bool_)
+        ep["phase"] = np.asarray(field("/task", task, "phase"), dtype=np.int32)
+    except (TypeError, ValueError) as e:
+        raise EpisodeError(f"{path}: topic /task: a field has the wrong type ({e})") from None
+
+    for cam, topic in S.CAMERA_TOPICS.items():
+        msgs = parse(topic)
+        blobs = []
+        for i, m in enumerate(msgs):
+            if m.get("frame_id") != cam or m.get("format") not in ("jpeg", "png"):
+                raise EpisodeError(f"{path}: topic {topic}: message {i} needs frame_id {cam!r} "
+                                   f"and format 'jpeg' or 'png'")
+            try:
+                blobs.append(base64.b64decode(m["data"], validate=True))
+            except (KeyError, TypeError, ValueError):
+                raise EpisodeError(f"{path}: topic {topic}: message {i} has no base64 "
+                                   f"image data") from None
+        if not decode_images:
+            ep[cam] = blobs
+            continue
+        frames = []
+        for i, b in enumerate(blobs):
+            img = decode_image(b)
+            if img is None:
+                raise EpisodeError(f"{path}: topic {topic}: message {i}: OpenCV cannot decode "
+                                   f"the image")
+            if frames and img.shape != frames[0].shape:
+                raise EpisodeError(f"{path}: topic {topic}: message {i} is {img.shape[:2]}, "
+                                   f"earlier ones {frames[0].shape[:2]}")
+            frames.append(img)
+        ep[cam] = np.stack(frames)
+
+    if "/policy" in raw:
+        pol = parse("/policy")
+        try:
+            ep["policy"] = {k: np.asarray(field("/policy", pol, k), dtype=np.float64
+                                          ).astype(np.float32) for k in POLICY_FIELDS}
+        except (TypeError, ValueError) as e:
+            raise EpisodeError(f"{path}: topic /policy: a field has the wrong type ({e})") from None
+    ep["meta"] = meta
+    if not decode_images:
+        return ep
+    return validate_episode(ep, where=str(path))
+
+
+__all__ = ["write_episode", "read_episode", "read_metadata", "encode_image", "decode_image",
+           "EpisodeExistsError", "FORMAT_VERSION", "NS_PER_STEP"]

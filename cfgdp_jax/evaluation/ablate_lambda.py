@@ -1,0 +1,233 @@
+"""`cfgdp ablate-lambda`: validation-set MSE of the predicted action chunk against lambda_max
+(paper Fig. 6), optionally with closed-loop success at a few lambda_max values.
+
+    cfgdp ablate-lambda --run runs/cfgdp-cpu-seed0 --data data/screw [--trials 10]
+                        [--windows 256] [--closed-loop 0,1.1,3 --closed-loop-episodes 20]
+
+lambda_max runs over linspace(0, 5, 21) plus 1.1 (22 values); at each value the policy's own
+schedule gives lambda(S_t) = lambda_max * sigmoid((S_t - S_t0) / tau) (or the constant).
+For each value and each of `--trials` sampling keys (the SAME keys at every lambda_max: common
+random numbers, so the curve's shape is not sampling noise), the policy samples the chunks of
+up to `--windows` validation windows (evenly spaced over the validation episodes' windows, as
+the training windows pad them). MSE is in normalised action units ([-1, 1]), over the T_a
+executed actions (chunk[T_o-1 : T_o-1+T_a], what the robot runs; the primary curve) and over
+the whole horizon (also reported). One jitted function: lax.map over groups of
+(lambda_max, trial) pairs, each group vmapped (group size bounded by --vmap-budget windows).
+Writes RUN/ablate_lambda/ (or --out): ablate_lambda.json, ablate_lambda.png.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cfgdp_jax.config import ConfigError
+from cfgdp_jax.evaluation import evaluate as E
+
+ABLATE_VERSION = 1
+
+
+def lambda_grid() -> np.ndarray:
+    """float64 [22]: linspace(0, 5, 21) plus the paper's optimum 1.1, ascending."""
+    return np.unique(np.concatenate([np.linspace(0.0, 5.0, 21), [1.1]]))
+
+
+def validation_windows(run, dataset, *, max_windows: int = 256) -> tuple[dict, np.ndarray]:
+    """(normalised Obs batch [M, ...], target actions float32 [M, horizon, 7] normalised) of up to
+    max_windows validation windows, evenly spaced (deterministic)."""
+    from cfgdp_jax.policies.api import check_dataset
+    from cfgdp_jax.training.train import normalize_batch
+    from cfgdp_jax.training.windows import build_window_index, gather_windows
+
+    check_dataset(run, dataset)
+    val = dataset.val_episodes()
+    if len(val) == 0:
+        raise ConfigError("dataset: has no validation episodes (data.val_fraction?)")
+    ds = dataset.select(val)
+    pol = run.policy
+    index = build_window_index(ds.episode_ends, np.ones(ds.num_episodes, bool), horizon=pol.horizon,
+                               pad_before=pol.obs_horizon - 1, pad_after=pol.action_horizon - 1)
+    if len(index) == 0:
+        raise ConfigError("dataset: validation episodes are shorter than one window")
+    pick = np.unique(np.linspace(0, len(index) - 1, min(int(max_windows), len(index))).round().astype(int))
+    data = {k: jnp.asarray(getattr(ds, k)) for k in ("head", "wrist", "qpos", "action", "timestep")}
+    raw = gather_windows(data, jnp.asarray(index[pick]), obs_horizon=pol.obs_horizon, horizon=pol.horizon)
+    batch = normalize_batch(run.normalizer, raw)
+    target = np.asarray(batch.pop("action"), np.float32)
+    batch.pop("action_is_pad", None)
+    return batch, target
+
+
+def make_lambda_sampler(run, num_pairs: int, group: int):
+    """Jitted fn(params, obs [M], keys [P, 2], lmax [P]) -> chunks [P, M, horizon, 7] (normalised)
+    for P = num_pairs (lambda_max, key) pairs: lax.map over groups of `group` vmapped pairs."""
+    from cfgdp_jax.diffusion.guidance import guidance_lambda
+
+    pol, pc, spec = run.policy, run.cfg.policy, run.spec
+    if pol.sample_lambda is None:
+        raise ConfigError(f"policy.name={pol.name!r}: has no guidance factor (lambda_max) to ablate")
+    n_groups = -(-num_pairs // group)
+
+    def one(params, obs, key, lm):
+        lam = guidance_lambda(obs["timestep"][:, -1], lambda_max=lm, s_t0=spec.s_t0, tau=pc.tau,
+                              mode=pc.lambda_mode)
+        return pol.sample_lambda(params, obs, key, lam)
+
+    @jax.jit
+    def fn(params, obs, keys, lmax):
+        pad = n_groups * group - num_pairs
+        keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, 0)]).reshape(n_groups, group, 2)
+        lmax = jnp.concatenate([lmax, jnp.repeat(lmax[-1:], pad, 0)]).reshape(n_groups, group)
+        out = jax.lax.map(lambda kl: jax.vmap(lambda k, l: one(params, obs, k, l))(kl[0], kl[1]),
+                          (keys, lmax))
+        return out.reshape((n_groups * group,) + out.shape[2:])[:num_pairs]
+
+    return fn
+
+
+def ablate(run, dataset, *, trials: int = 10, max_windows: int = 256, lambdas: Sequence[float] | None = None,
+           seed: int = 0, vmap_budget: int = 512) -> dict:
+    """MSE against lambda_max. Returns a dict with lambda_max [L], mse_exec / mse_horizon
+    [L, trials] (per-trial means over windows), their means and stds, and the argmin."""
+    if trials < 1:
+        raise ConfigError(f"--trials={trials}: must be >= 1")
+    lams = np.asarray(lambda_grid() if lambdas is None else lambdas, np.float64)
+    obs, target = validation_windows(run, dataset, max_windows=max_windows)
+    M = target.shape[0]
+    L = len(lams)
+    P = L * trials
+    group = int(max(1, min(P, vmap_budget // max(1, M))))
+    fn = make_lambda_sampler(run, P, group)
+    tkeys = jax.random.split(jax.random.PRNGKey(seed), trials)  # the same keys at every lambda_max
+    keys = jnp.tile(tkeys, (L, 1))
+    lmax = jnp.repeat(jnp.asarray(lams, jnp.float32), trials)
+    t0 = time.perf_counter()
+    chunks = np.asarray(fn(run.params, obs, keys, lmax)).reshape(L, trials, M, *target.shape[1:])
+    wall = time.perf_counter() - t0
+    pol = run.policy
+    s0, s1 = pol.obs_horizon - 1, pol.obs_horizon - 1 + pol.action_horizon
+    err = (chunks.astype(np.float64) - target[None, None].astype(np.float64)) ** 2
+    mse_exec = err[:, :, :, s0:s1].mean(axis=(2, 3, 4))  # [L, trials]
+    mse_hor = err.mean(axis=(2, 3, 4))
+    best = int(np.argmin(mse_exec.mean(1)))
+    return {"lambda_max": lams, "mse_exec": mse_exec, "mse_horizon": mse_hor,
+            "mse_exec_mean": mse_exec.mean(1), "mse_exec_std": mse_exec.std(1),
+            "mse_horizon_mean": mse_hor.mean(1), "mse_horizon_std": mse_hor.std(1),
+            "argmin_lambda_max": float(lams[best]), "argmin_mse_exec": float(mse_exec.mean(1)[best]),
+            "argmin_lambda_max_horizon": float(lams[int(np.argmin(mse_hor.mean(1)))]),
+            "windows": int(M), "trials": int(trials), "vmap_group": group, "wall_s": wall}
+
+
+def plot(path, res: dict, closed: dict | None = None, title: str = "") -> None:
+    """Fig. 6: MSE (mean +- std over trials) against lambda_max; success rate on a twin axis."""
+    plt = E.pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    lm = np.asarray(res["lambda_max"])
+    ax.errorbar(lm, res["mse_exec_mean"], yerr=res["mse_exec_std"], fmt="o-", ms=3, capsize=2,
+                label="MSE, executed T_a actions")
+    ax.plot(lm, res["mse_horizon_mean"], "s--", ms=2, alpha=0.6, label="MSE, whole horizon")
+    ax.axvline(res["argmin_lambda_max"], color="g", ls=":", lw=1,
+               label=f"argmin {res['argmin_lambda_max']:.2f}")
+    ax.set_xlabel("lambda_max")
+    ax.set_ylabel("validation MSE (normalised units)")
+    ax.grid(alpha=0.3)
+    handles, labels = ax.get_legend_handles_labels()
+    if closed:
+        ax2 = ax.twinx()
+        xs = sorted(closed)
+        v = np.array([closed[x]["value"] for x in xs])
+        lo = np.array([closed[x]["lo"] for x in xs])
+        hi = np.array([closed[x]["hi"] for x in xs])
+        ax2.errorbar(xs, 100 * v, yerr=[100 * (v - lo), 100 * (hi - v)], fmt="D-", color="C3", ms=4,
+                     capsize=3, label="closed-loop success (%)")
+        ax2.set_ylabel("success rate (%)")
+        ax2.set_ylim(-5, 105)
+        h2, l2 = ax2.get_legend_handles_labels()
+        handles, labels = handles + h2, labels + l2
+    ax.legend(handles, labels, fontsize=8)
+    ax.set_title(title or "lambda_max ablation")
+    fig.tight_layout()
+    E.save_figure_atomic(fig, path)
+    plt.close(fig)
+
+
+def run_ablation(run, dataset, out_dir, *, trials: int = 10, max_windows: int = 256, seed: int = 0,
+                 closed_loop: Sequence[float] = (), closed_loop_episodes: int = 20,
+                 vmap_budget: int = 512, force: bool = False, progress: bool = True, log=print) -> dict:
+    out_dir = Path(out_dir)
+    settings = {"version": ABLATE_VERSION, "checkpoint": run.path.name, "step": int(run.step),
+                "trials": int(trials), "max_windows": int(max_windows), "seed": int(seed),
+                "closed_loop": [float(x) for x in closed_loop],
+                "closed_loop_episodes": int(closed_loop_episodes), "files": list(dataset.files)[:3]}
+    jpath = out_dir / "ablate_lambda.json"
+    if jpath.exists() and not force:
+        try:
+            old = json.loads(jpath.read_text())
+            if old.get("settings") == settings and (out_dir / "ablate_lambda.png").exists():
+                log(f"{out_dir}: ablation complete with these settings; skipping (--force to redo)")
+                return old
+        except json.JSONDecodeError:
+            pass
+    res = ablate(run, dataset, trials=trials, max_windows=max_windows, seed=seed, vmap_budget=vmap_budget)
+    closed = {}
+    for lm in closed_loop:
+        sub = E.load_run_with_overrides(run.path.parent.parent, [f"policy.lambda_max={lm}"])
+        ev = E.evaluate(sub, out_dir / "closed_loop" / f"lambda_{lm:g}", episodes=closed_loop_episodes,
+                        record=0, force=force, overrides=[f"policy.lambda_max={lm}"], progress=progress,
+                        log=log)
+        closed[float(lm)] = ev["summary"]["success_rate"]
+    out = {"settings": settings, **res, "closed_loop_success": {f"{k:g}": v for k, v in closed.items()}}
+    E.write_json_atomic(jpath, out)
+    plot(out_dir / "ablate_lambda.png", res, closed or None,
+         title=f"{run.policy.name}: lambda_max ablation ({res['windows']} val windows, {trials} trials)")
+    log(f"lambda_max argmin (executed actions): {res['argmin_lambda_max']:.2f} "
+        f"(MSE {res['argmin_mse_exec']:.4f}); whole horizon: {res['argmin_lambda_max_horizon']:.2f}; "
+        f"{res['wall_s']:.1f} s -> {out_dir}")
+    return json.loads(json.dumps(out, default=E._jsonable))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", required=True, help="run directory of a CFG policy (cfgdp, cfgdp-nostep)")
+    p.add_argument("--data", default="data/screw", help="dataset directory (its validation split is used)")
+    p.add_argument("--out", default=None, help="output directory (default RUN/ablate_lambda)")
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--windows", type=int, default=256, help="validation windows (at most)")
+    p.add_argument("--seed", type=int, default=0, help="sampling seed of the trials")
+    p.add_argument("--vmap-budget", type=int, default=512, help="windows per vmapped group")
+    p.add_argument("--closed-loop", default="", help="comma-separated lambda_max values to also "
+                   "evaluate in closed loop (e.g. 0,1.1,3)")
+    p.add_argument("--closed-loop-episodes", type=int, default=20)
+    p.add_argument("--force", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _floats(s: str, name: str) -> list[float]:
+    try:
+        return [float(x) for x in s.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError(f"{name}={s!r}: expected comma-separated numbers") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    from cfgdp_jax.data.dataset import load_dataset
+
+    run_ = E.load_run_with_overrides(args.run, args.overrides)
+    dataset = load_dataset(args.data)
+    out = Path(args.out) if args.out else Path(args.run) / "ablate_lambda"
+    run_ablation(run_, dataset, out, trials=args.trials, max_windows=args.windows, seed=args.seed,
+                 closed_loop=_floats(args.closed_loop, "--closed-loop"),
+                 closed_loop_episodes=args.closed_loop_episodes, vmap_budget=args.vmap_budget,
+                 force=args.force, progress=not args.no_progress)
+    return 0

@@ -1,0 +1,195 @@
+"""`cfgdp entropy`: conditional entropy H(A_t | O_t) over time (paper Fig. 5).
+
+    cfgdp entropy --runs runs/cfgdp-nocfg-cpu-seed0 runs/cfgdp-nostep-cpu-seed0 runs/cfgdp-cpu-seed0
+                  --data data/screw [--episodes 4] [--samples 100] [--out runs/entropy]
+
+For every observation window along the first `--episodes` validation episodes (one window per
+frame t, padded at the start as in training), the policy draws `--samples` Monte-Carlo samples
+of its first action a_t (chunk index T_o - 1, normalised units). Each of the 7 dimensions is
+binned into 100 equal bins over [-1, 1] (metrics.histogram_entropy, nats); the per-dimension
+entropies and their sum are reported. The sum bounds the entropy of the joint (binned) 7-D
+distribution from above (subadditivity); with 100 samples a 100^7-bin joint histogram would be
+meaningless, which is why the sum of marginals is the estimator. Samples are vmapped (one key
+per sample) over a block of timesteps per call (the timesteps are the batch); one jitted
+function per run. Time is aligned on each episode's termination step (t - T_end, T_end = the
+episode's last frame) and averaged over episodes.
+Writes OUT/entropy.csv (run, policy, episode, t, t_rel, H_dim0..6, H_sum) and OUT/entropy.png.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse
+import io
+import time
+from pathlib import Path
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cfgdp_jax.config import ConfigError
+from cfgdp_jax.evaluation import evaluate as E
+from cfgdp_jax.evaluation.metrics import histogram_entropy
+from cfgdp_jax.sim.spec import JOINT_NAMES
+
+
+def make_entropy_fn(run, samples: int, bins: int = 100):
+    """Jitted fn(params, obs [B] normalised, key) -> (entropy [B, 7] nats, first actions
+    [samples, B, 7]) with `samples` Monte-Carlo samples per observation window."""
+    pol = run.policy
+    i0 = pol.obs_horizon - 1
+
+    @jax.jit
+    def fn(params, obs, key):
+        keys = jax.random.split(key, samples)
+        first = jax.vmap(lambda k: pol.sample(params, obs, k)[:, i0])(keys)  # [S, B, 7]
+        h = histogram_entropy(jnp.swapaxes(first, 0, 1), bins=bins, low=-1.0, high=1.0)  # [B, 7]
+        return h, first
+
+    return fn
+
+
+def episode_windows(run, dataset, e: int) -> dict:
+    """Normalised observation windows of every frame of episode e (padded at the start)."""
+    from cfgdp_jax.training.train import normalize_batch
+    from cfgdp_jax.training.windows import gather_windows
+
+    sl = dataset.episode_slice(e)
+    T = sl.stop - sl.start
+    T_o = run.policy.obs_horizon
+    rows = np.stack([np.full(T, sl.start), np.full(T, sl.stop - 1), np.arange(T) + sl.start - (T_o - 1)], 1)
+    data = {k: jnp.asarray(getattr(dataset, k)[sl.start:sl.stop]) for k in ("head", "wrist", "qpos", "action", "timestep")}
+    rows = rows - sl.start
+    raw = gather_windows(data, jnp.asarray(rows, jnp.int32), obs_horizon=T_o, horizon=T_o)
+    b = normalize_batch(run.normalizer, raw)
+    b.pop("action", None)
+    b.pop("action_is_pad", None)
+    return b
+
+
+def conditional_entropy(run, dataset, episodes: Sequence[int], *, samples: int = 100, block: int = 16,
+                        seed: int = 0, bins: int = 100) -> list[dict]:
+    """Per episode: {"episode", "t" [T], "t_rel" [T], "H" [T, 7]} (nats)."""
+    from cfgdp_jax.policies.api import check_dataset
+
+    check_dataset(run, dataset)
+    fn = make_entropy_fn(run, samples, bins)
+    key = jax.random.PRNGKey(seed)
+    out = []
+    for e in episodes:
+        obs = episode_windows(run, dataset, int(e))
+        T = int(obs["qpos"].shape[0])
+        hs = []
+        for b0 in range(0, T, block):
+            sub = {k: v[b0:b0 + block] for k, v in obs.items()}
+            n = int(sub["qpos"].shape[0])
+            if n < block:  # pad to the block size: one compiled shape
+                sub = {k: jnp.concatenate([v, jnp.repeat(v[-1:], block - n, 0)]) for k, v in sub.items()}
+            h, _ = fn(run.params, sub, jax.random.fold_in(jax.random.fold_in(key, int(e)), b0))
+            hs.append(np.asarray(h)[:n])
+        H = np.concatenate(hs).astype(np.float64)
+        t = np.arange(T)
+        out.append({"episode": int(e), "t": t, "t_rel": t - (T - 1), "H": H})
+    return out
+
+
+def aligned_mean(per_episode: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t_rel [L] ascending, mean summed entropy [L], number of episodes [L]) over episodes,
+    aligned on their termination step."""
+    lo = min(int(p["t_rel"][0]) for p in per_episode)
+    L = -lo + 1
+    acc, cnt = np.zeros(L), np.zeros(L)
+    for p in per_episode:
+        idx = p["t_rel"] - lo
+        acc[idx] += p["H"].sum(1)
+        cnt[idx] += 1
+    with np.errstate(invalid="ignore"):
+        return np.arange(lo, 1), acc / np.where(cnt > 0, cnt, np.nan), cnt
+
+
+def write_csv(path, rows: list[tuple[str, str, dict]]) -> None:
+    buf = io.StringIO()
+    dims = [f"H_{n}" for n in JOINT_NAMES]
+    buf.write(",".join(["run", "policy", "episode", "t", "t_rel", *dims, "H_sum"]) + "\n")
+    for label, policy, p in rows:
+        for i in range(len(p["t"])):
+            h = p["H"][i]
+            buf.write(",".join([label, policy, str(p["episode"]), str(int(p["t"][i])), str(int(p["t_rel"][i])),
+                                *(f"{x:.5f}" for x in h), f"{h.sum():.5f}"]) + "\n")
+    E.write_text_atomic(path, buf.getvalue())
+
+
+def plot(path, curves: dict, title: str = "") -> None:
+    """curves: label -> (t_rel, mean H_sum). Fig. 5 style."""
+    plt = E.pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for label, (t, h) in curves.items():
+        ax.plot(t, h, lw=1.3, label=label)
+    ax.axvline(0, color="k", ls="--", lw=1, label="termination step")
+    ax.set_xlabel("control steps relative to the episode's termination")
+    ax.set_ylabel("sum over 7 dims of H(a_t,d | O_t) (nats)")
+    ax.set_title(title or "conditional entropy of the first action (100 bins per dimension)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    E.save_figure_atomic(fig, path)
+    plt.close(fig)
+
+
+def run_entropy(runs: Sequence, dataset, out_dir, *, episodes: int = 4, samples: int = 100,
+                block: int = 16, seed: int = 0, labels: Sequence[str] | None = None, log=print) -> dict:
+    """Entropy curves of every LoadedRun in `runs` on the same validation episodes."""
+    if samples < 2:
+        raise ConfigError(f"--samples={samples}: must be >= 2")
+    if episodes < 1:
+        raise ConfigError(f"--episodes={episodes}: must be >= 1")
+    val = dataset.val_episodes()
+    if len(val) == 0:
+        raise ConfigError("dataset: has no validation episodes (data.val_fraction?)")
+    eps = [int(e) for e in val[:episodes]]
+    labels = list(labels) if labels else [r.path.parent.parent.name for r in runs]
+    out_dir = Path(out_dir)
+    rows, curves, summary = [], {}, {}
+    for label, r in zip(labels, runs):
+        t0 = time.perf_counter()
+        per = conditional_entropy(r, dataset, eps, samples=samples, block=block, seed=seed)
+        t_rel, mean_h, cnt = aligned_mean(per)
+        curves[f"{label} ({r.policy.name})"] = (t_rel, mean_h)
+        rows += [(label, r.policy.name, p) for p in per]
+        last = mean_h[-10:]
+        summary[label] = {"policy": r.policy.name, "mean_H_sum": float(np.nanmean(mean_h)),
+                          "mean_H_sum_last10": float(np.nanmean(last)), "wall_s": time.perf_counter() - t0}
+        log(f"{label}: mean summed entropy {summary[label]['mean_H_sum']:.3f} nats "
+            f"(last 10 steps {summary[label]['mean_H_sum_last10']:.3f}); {summary[label]['wall_s']:.1f} s")
+    write_csv(out_dir / "entropy.csv", rows)
+    plot(out_dir / "entropy.png", curves)
+    res = {"episodes": eps, "samples": samples, "bins": 100, "runs": summary}
+    E.write_json_atomic(out_dir / "entropy.json", res)
+    return res
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--runs", nargs="+", required=True, help="run directories (e.g. cfgdp-nocfg, "
+                   "cfgdp-nostep, cfgdp runs)")
+    p.add_argument("--data", default="data/screw", help="dataset directory (validation split)")
+    p.add_argument("--out", default="runs/entropy", help="output directory (default runs/entropy)")
+    p.add_argument("--episodes", type=int, default=4, help="validation episodes (the first N)")
+    p.add_argument("--samples", type=int, default=100, help="Monte-Carlo samples per observation")
+    p.add_argument("--block", type=int, default=16, help="timesteps per batched call")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def run(args: argparse.Namespace) -> int:
+    from cfgdp_jax.data.dataset import load_dataset
+
+    runs = [E.load_run_with_overrides(r, args.overrides) for r in args.runs]
+    dataset = load_dataset(args.data)
+    run_entropy(runs, dataset, args.out, episodes=args.episodes, samples=args.samples, block=args.block,
+                seed=args.seed)
+    return 0

@@ -1,0 +1,159 @@
+"""Closed-loop metrics of the paper (DESIGN section 5), interval estimates and the entropy
+estimator of Fig. 5.
+
+All per-rollout metrics are pure functions of a rollout's task trace, so they are tested on
+hand-built traces and applied unchanged to simulator rollouts:
+
+- success: the episode ended by resting in the end-zone (not by timeout), released, with
+  exactly K counted cycles;
+- repetitive actions: max(0, cycles - K), the redundant screwing cycles (paper, Table I);
+- premature stop: the hand retracted (released and reached the end-zone) with fewer than K
+  cycles;
+- termination step: the control step at which the episode ended (done), or max_steps on
+  timeout (the paper's Fig. 4 distribution);
+- completion time: termination step / control rate, in seconds (averaged over successful
+  rollouts in the tables; over all rollouts it is the termination step in seconds).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cfgdp_jax.sim.spec import PHASE_INDEX
+
+
+class RolloutMetrics(NamedTuple):
+    cycles: np.ndarray  # int [N] cycles counted at the end
+    success: np.ndarray  # bool [N]
+    repetitive: np.ndarray  # int [N] max(0, cycles - K)
+    premature_stop: np.ndarray  # bool [N]
+    timeout: np.ndarray  # bool [N]
+    termination_step: np.ndarray  # int [N]
+    completion_time_s: np.ndarray  # float [N]
+
+
+def rollout_metrics(
+    cycles: np.ndarray,
+    done: np.ndarray,
+    grasped: np.ndarray,
+    in_end_zone: np.ndarray,
+    phase: np.ndarray,
+    *,
+    required_cycles: int,
+    max_steps: int,
+    control_hz: float = 10.0,
+) -> RolloutMetrics:
+    """Metrics of N rollouts from their task traces, each an array [N, T] (or [T] for one).
+
+    `done[n, t]` is True from the step the episode ended (by resting in the end-zone); a rollout
+    whose `done` never turns True timed out. Traces may be longer than the episode: values after
+    the end are ignored.
+    """
+    cycles, done, grasped, in_end_zone, phase = (
+        np.atleast_2d(np.asarray(a)) for a in (cycles, done, grasped, in_end_zone, phase)
+    )
+    n, t = cycles.shape
+    ended = done.any(axis=1)
+    end = np.where(ended, done.argmax(axis=1), t - 1)
+    rows = np.arange(n)
+    final_cycles = cycles[rows, end].astype(np.int64)
+    released_in_zone = (~grasped[rows, end]) & in_end_zone[rows, end]
+    rested = ended & (phase[rows, end] == PHASE_INDEX["done"])
+    success = rested & released_in_zone & (final_cycles == required_cycles)
+    # Premature stop: retracted into the end-zone (at any time) with fewer than K cycles.
+    reached_zone = ((~grasped) & in_end_zone & (np.arange(t)[None, :] <= end[:, None])).any(axis=1)
+    premature = reached_zone & (final_cycles < required_cycles)
+    termination = np.where(ended, end, max_steps).astype(np.int64)
+    return RolloutMetrics(
+        cycles=final_cycles,
+        success=success,
+        repetitive=np.maximum(0, final_cycles - required_cycles),
+        premature_stop=premature,
+        timeout=~ended,
+        termination_step=termination,
+        completion_time_s=termination / float(control_hz),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Intervals
+# ----------------------------------------------------------------------------------------------
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (95 % for the default z)."""
+    if n <= 0:
+        raise ValueError("wilson_interval: n must be > 0")
+    if not 0 <= successes <= n:
+        raise ValueError(f"wilson_interval: successes={successes} not in [0, {n}]")
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def bootstrap_interval(
+    values: np.ndarray, *, num_resamples: int = 10_000, alpha: float = 0.05, seed: int = 0
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean (1 - alpha)."""
+    x = np.asarray(values, dtype=np.float64).ravel()
+    if x.size == 0:
+        raise ValueError("bootstrap_interval: no values")
+    if np.all(x == x[0]):
+        return float(x[0]), float(x[0])
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, x.size, size=(num_resamples, x.size))
+    means = x[idx].mean(axis=1)
+    lo, hi = np.quantile(means, [alpha / 2, 1 - alpha / 2])
+    return float(lo), float(hi)
+
+
+def summarize(m: RolloutMetrics, *, seed: int = 0) -> dict:
+    """Table-ready means with 95 % intervals (Wilson for rates, bootstrap for means)."""
+    n = len(m.success)
+
+    def rate(x: np.ndarray) -> dict:
+        k = int(np.sum(x))
+        lo, hi = wilson_interval(k, n)
+        return {"value": k / n, "lo": lo, "hi": hi, "count": k, "n": n}
+
+    def mean(x: np.ndarray) -> dict:
+        x = np.asarray(x, dtype=np.float64)
+        if x.size == 0:
+            return {"value": None, "lo": None, "hi": None, "n": 0}
+        lo, hi = bootstrap_interval(x, seed=seed)
+        return {"value": float(x.mean()), "lo": lo, "hi": hi, "n": int(x.size)}
+
+    return {
+        "success_rate": rate(m.success),
+        "repetitive_actions": mean(m.repetitive),
+        "premature_stop_rate": rate(m.premature_stop),
+        "timeout_rate": rate(m.timeout),
+        "completion_time_s": mean(m.completion_time_s[m.success]),
+        "termination_step": mean(m.termination_step),
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# Entropy (Fig. 5)
+# ----------------------------------------------------------------------------------------------
+
+
+def histogram_entropy(samples: jax.Array, *, bins: int = 100, low: float = -1.0, high: float = 1.0) -> jax.Array:
+    """Plug-in entropy (nats) of each dimension of `samples` [..., S, D] binned into `bins`
+    equal bins over [low, high] (values outside are clipped into the edge bins).
+
+    Returns [..., D]. Summing over D gives an upper bound on the entropy of the joint discretised
+    distribution (subadditivity: H(X_1..X_D) <= sum_d H(X_d)). Pure and vmappable.
+    """
+    x = jnp.asarray(samples)
+    idx = jnp.clip(jnp.floor((x - low) / (high - low) * bins), 0, bins - 1).astype(jnp.int32)
+    onehot = jax.nn.one_hot(idx, bins, dtype=jnp.float32)  # [..., S, D, bins]
+    p = onehot.mean(axis=-3)  # [..., D, bins]
+    return -jnp.sum(jnp.where(p > 0, p * jnp.log(jnp.where(p > 0, p, 1.0)), 0.0), axis=-1)
+

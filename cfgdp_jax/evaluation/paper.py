@@ -1,0 +1,217 @@
+"""`cfgdp paper`: everything of the paper's experiment section, then reports/<config>/REPORT.md.
+
+    cfgdp paper --config tiny --seeds 1 [--data data/screw] [--episodes 100]
+
+For each seed k < --seeds and each policy of POLICIES it trains runs/<policy>-<config>-seed<k>
+(training/train.train_run: resumes, so a finished run is reused), evaluates dp, act and cfgdp
+in closed loop (`cfgdp eval`, reused when complete), runs the lambda_max ablation on the cfgdp
+run of seed 0 and the conditional entropy of cfgdp-nocfg, cfgdp-nostep and cfgdp (seed 0),
+draws Fig. 3 (wrist joint trajectories of closed-loop rollouts from the first validation
+episodes' initial conditions, DP vs ACT vs CFG-DP, the demonstration overlaid) and Fig. 4 (the
+termination-step histograms together), and writes REPORT.md with Table I: per metric the mean
+over seeds and a 95 % interval over all rollouts of all seeds pooled (Wilson / bootstrap), plus
+the range over seeds when there are several.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cfgdp_jax import config as C
+from cfgdp_jax.evaluation import evaluate as E
+from cfgdp_jax.evaluation import metrics as M
+
+POLICIES = ("dp", "act", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep")
+TABLE_POLICIES = ("dp", "act", "cfgdp")
+ENTROPY_POLICIES = ("cfgdp-nocfg", "cfgdp-nostep", "cfgdp")
+WRIST = (4, 5)  # wrist_pitch, wrist_roll (spec.JOINT_NAMES)
+
+
+def run_dir(runs_root: Path, policy: str, config: str, seed: int) -> Path:
+    return runs_root / f"{policy}-{config}-seed{seed}"
+
+
+def pooled_table(evals: dict) -> dict:
+    """policy -> {metric: {mean over seeds, lo, hi (pooled rollouts), seed_min, seed_max}}."""
+    out = {}
+    for pol, per_seed in evals.items():
+        pr = [e["per_rollout"] for e in per_seed]
+        pooled = M.RolloutMetrics(*[np.concatenate([np.asarray(p[k]) for p in pr]) for k in
+                                    ("cycles", "success", "repetitive", "premature_stop", "timeout",
+                                     "termination_step", "completion_time_s")])
+        pooled = pooled._replace(success=pooled.success.astype(bool), premature_stop=pooled.premature_stop.astype(bool),
+                                 timeout=pooled.timeout.astype(bool))
+        s = M.summarize(pooled)
+        row = {}
+        for k, v in s.items():
+            vals = [e["summary"][k]["value"] for e in per_seed if e["summary"][k]["value"] is not None]
+            row[k] = {"value": float(np.mean(vals)) if vals else None, "lo": v["lo"], "hi": v["hi"],
+                      "seed_min": min(vals) if vals else None, "seed_max": max(vals) if vals else None,
+                      "n": v["n"]}
+        out[pol] = row
+    return out
+
+
+def table_md(table: dict, seeds: int) -> str:
+    cols = [("success_rate", "success rate", True), ("repetitive_actions", "repetitive actions", False),
+            ("completion_time_s", "completion time (s)", False), ("premature_stop_rate", "premature stops", True),
+            ("timeout_rate", "timeouts", True)]
+    lines = ["| policy | " + " | ".join(c[1] for c in cols) + " |", "| --- |" + " --- |" * len(cols)]
+    for pol, row in table.items():
+        cells = []
+        for k, _, pct in cols:
+            v = row[k]
+            if v["value"] is None:
+                cells.append("n/a")
+                continue
+            f = (lambda x: f"{100 * x:.1f} %") if pct else (lambda x: f"{x:.2f}")
+            c = f"{f(v['value'])} [{f(v['lo'])}, {f(v['hi'])}]"
+            if seeds > 1:
+                c += f" (seeds {f(v['seed_min'])}-{f(v['seed_max'])})"
+            cells.append(c)
+        lines.append(f"| {pol} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int | None = None) -> dict:
+    """Closed-loop rollouts of each run from the first n_init validation episodes' initial
+    conditions (their seeds: the same workpiece pose), wrist joints against time, the demo
+    overlaid. Returns {policy: {"seeds", "cycles", "length"}}."""
+    from cfgdp_jax.evaluation import rollout as R
+    from cfgdp_jax.sim.rollout import cached_env
+
+    val = dataset.val_episodes()[:n_init]
+    seeds = [int(dataset.meta[e]["seed"]) for e in val]
+    plt = E.pyplot()
+    fig, axes = plt.subplots(len(WRIST), len(runs), figsize=(4 * len(runs), 5), squeeze=False, sharey="row")
+    info = {}
+    for j, (pol, run) in enumerate(runs.items()):
+        env = cached_env(run.cfg.sim)
+        res = R.closed_loop(env, R.policy_controller(run), seeds, max_steps=max_steps)
+        info[pol] = {"seeds": seeds, "cycles": res.traces["cycles"][:, -1].tolist(),
+                     "length": [R.episode_end(res, i) for i in range(len(seeds))]}
+        for r, d in enumerate(WRIST):
+            ax = axes[r][j]
+            for i, e in enumerate(val):
+                T = R.episode_end(res, i)
+                demo = dataset.qpos[dataset.episode_slice(int(e)), d]
+                ax.plot(np.arange(len(demo)), demo, color=f"C{i}", ls=":", lw=1)
+                ax.plot(np.arange(T), res.traces["qpos"][i, :T, d], color=f"C{i}", lw=1.2,
+                        label=f"seed {seeds[i]}: {int(res.traces['cycles'][i, T - 1])} cycles")
+            if r == 0:
+                ax.set_title(pol)
+                ax.legend(fontsize=7)
+            ax.set_xlabel("control step")
+            if j == 0:
+                from cfgdp_jax.sim.spec import JOINT_NAMES
+                ax.set_ylabel(f"{JOINT_NAMES[d]} (rad)")
+            ax.grid(alpha=0.3)
+    fig.suptitle("Fig. 3: wrist joints, closed loop (solid) vs demonstration (dotted)")
+    fig.tight_layout()
+    E.save_figure_atomic(fig, path)
+    plt.close(fig)
+    return info
+
+
+def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_root: str = "runs",
+              reports_root: str = "reports", overrides=(), progress: bool = True, log=print) -> Path:
+    from cfgdp_jax.data.dataset import load_dataset
+    from cfgdp_jax.evaluation import ablate_lambda as AL
+    from cfgdp_jax.evaluation import entropy as EN
+    from cfgdp_jax.policies.api import load_run
+    from cfgdp_jax.training import checkpoint as ck
+    from cfgdp_jax.training.train import train_run
+
+    t_start = time.time()
+    root = Path(runs_root)
+    dataset = load_dataset(data)
+    cmds = []
+    for k in range(seeds):
+        for pol in POLICIES:
+            cfg = C.get_config(config, list(overrides) + [f"policy.name={pol}", f"train.seed={k}"])
+            rd = run_dir(root, pol, config, k)
+            cmds.append(f"cfgdp train --policy {pol} --config {config} --data {data} --run {rd} --seed {k}")
+            done = ck.list_checkpoints(rd / "checkpoints") if (rd / "checkpoints").is_dir() else []
+            if done and done[-1][0] >= cfg.train.num_steps:
+                log(f"{rd}: trained ({done[-1][0]} steps); reused")
+                continue
+            code = train_run(cfg, dataset, rd, progress=progress, log=log)
+            if code != 0:
+                raise SystemExit(code)
+    evals: dict = {p: [] for p in TABLE_POLICIES}
+    for k in range(seeds):
+        for pol in TABLE_POLICIES:
+            rd = run_dir(root, pol, config, k)
+            cmds.append(f"cfgdp eval --run {rd} --episodes {episodes}")
+            evals[pol].append(E.evaluate(load_run(rd), rd / "eval", episodes=episodes, progress=progress, log=log))
+    rep = Path(reports_root) / config
+    rep.mkdir(parents=True, exist_ok=True)
+    table = pooled_table(evals)
+    E.write_json_atomic(rep / "table1.json", table)
+    max_steps = load_run(run_dir(root, "cfgdp", config, 0)).cfg.sim.max_steps
+    E.plot_termination_hist(rep / "fig4_termination.png",
+                            {p: np.concatenate([e["per_rollout"]["termination_step"] for e in evals[p]])
+                             for p in TABLE_POLICIES}, max_steps=max_steps,
+                            expected=load_run(run_dir(root, "cfgdp", config, 0)).spec.s_t0,
+                            title="Fig. 4: termination steps")
+    runs0 = {p: load_run(run_dir(root, p, config, 0)) for p in TABLE_POLICIES}
+    fig3 = figure3(rep / "fig3_wrist.png", runs0, dataset)
+    cfg_run = run_dir(root, "cfgdp", config, 0)
+    cmds.append(f"cfgdp ablate-lambda --run {cfg_run} --data {data}")
+    abl = AL.run_ablation(load_run(cfg_run), dataset, cfg_run / "ablate_lambda", progress=progress, log=log)
+    ent_runs = [run_dir(root, p, config, 0) for p in ENTROPY_POLICIES]
+    cmds.append(f"cfgdp entropy --runs {' '.join(map(str, ent_runs))} --data {data} --out {rep / 'entropy'}")
+    ent = EN.run_entropy([load_run(r) for r in ent_runs], dataset, rep / "entropy",
+                         labels=list(ENTROPY_POLICIES), log=log)
+    for src, dst in ((cfg_run / "ablate_lambda" / "ablate_lambda.png", rep / "fig6_lambda_max.png"),
+                     (rep / "entropy" / "entropy.png", rep / "fig5_entropy.png")):
+        dst.write_bytes(src.read_bytes())
+    text = [f"# CFG-DP reproduction: config `{config}`, {seeds} seed(s)", "",
+            f"Data: `{data}` ({dataset.num_episodes} episodes, {len(dataset.val_episodes())} validation). "
+            f"Closed loop: {episodes} rollouts per run from held-out initial conditions "
+            "(PRNGKey(10_000_000 + i)). Intervals: 95 %, over all rollouts of all seeds pooled "
+            "(Wilson for rates, bootstrap for means); the value is the mean over seeds.", "",
+            "## Table I", "", table_md(table, seeds),
+            "## Fig. 3: wrist joint trajectories (closed loop from validation initial conditions)", "",
+            "![fig3](fig3_wrist.png)", "", "```", json.dumps(fig3), "```", "",
+            "## Fig. 4: termination-step distribution", "", "![fig4](fig4_termination.png)", "",
+            "## Fig. 5: conditional entropy H(A_t | O_t) (sum over the 7 dimensions)", "",
+            "![fig5](fig5_entropy.png)", "", "| run | mean H_sum (nats) | last 10 steps |", "| --- | --- | --- |"]
+    text += [f"| {k} | {v['mean_H_sum']:.3f} | {v['mean_H_sum_last10']:.3f} |" for k, v in ent["runs"].items()]
+    text += ["", "## Fig. 6: validation MSE against lambda_max", "", "![fig6](fig6_lambda_max.png)", "",
+             f"argmin lambda_max (executed actions): {abl['argmin_lambda_max']:.2f} "
+             f"(MSE {abl['argmin_mse_exec']:.4f}); whole horizon: {abl['argmin_lambda_max_horizon']:.2f}.", "",
+             "## Commands", "", "```", *cmds, "```", "",
+             f"Total wall time of this `cfgdp paper` call: {time.time() - t_start:.0f} s.", ""]
+    E.write_text_atomic(rep / "REPORT.md", "\n".join(text))
+    log(f"report -> {rep / 'REPORT.md'}")
+    return rep / "REPORT.md"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seeds", type=int, default=1, help="training seeds per policy")
+    p.add_argument("--data", default="data/screw")
+    p.add_argument("--episodes", type=int, default=100, help="closed-loop rollouts per run")
+    p.add_argument("--runs-root", default="runs")
+    p.add_argument("--reports-root", default="reports")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cfgdp_jax.config import ConfigError
+
+    if args.seeds < 1:
+        raise ConfigError(f"--seeds={args.seeds}: must be >= 1")
+    run_paper(args.config, args.seeds, args.data, episodes=args.episodes, runs_root=args.runs_root,
+              reports_root=args.reports_root, overrides=args.overrides, progress=not args.no_progress)
+    return 0

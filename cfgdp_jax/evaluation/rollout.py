@@ -1,0 +1,370 @@
+"""Closed-loop rollouts of a controller (a trained policy or the scripted demonstrator) in the
+MJX task, vmapped over N environments (docs/evaluation.md).
+
+    ctrl = policy_controller(load_run("runs/cfgdp-cpu-seed0"))       # or scripted_controller(env)
+    res = closed_loop(env, ctrl, eval_seeds(100), record=(0, 1, 2))
+    eps = rollout_episodes(res, env.sim_cfg, source="rollout:cfgdp")  # episode dicts of `record`
+
+The loop, per policy call (every `exec_steps` control steps: T_a for chunk execution, 1 for
+ACT's temporal ensembling):
+  1. the observation window of every environment (the last T_o frames; at the start the first
+     frame is repeated, as the training windows and PolicyRunner pad) goes to the controller
+     in ONE batched call -> actions [N, n, 7] (joint units) and lambda [N];
+  2. one jitted function runs the n control steps of all N environments (lax.scan over steps,
+     vmap over environments) and returns every step's observation and render inputs;
+  3. the host renders (BatchRenderer, EGL) the frames the next window needs, for the
+     environments that are not done, plus every frame of the `record`ed environments.
+It stops once every environment is done (rest in the end-zone, or timeout) or at max_steps.
+
+Initial conditions: rollout i starts from PRNGKey(seed_i), split exactly as the scripted demos
+split theirs (sim/rollout.init_episode: pose key, demonstrator key). Evaluation seeds are
+EVAL_SEED_BASE + i, disjoint from the demos' data.seed * 100000 + i for data.seed < 100.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import sys
+import time
+from typing import Any, Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cfgdp_jax.sim.env import Env
+
+EVAL_SEED_BASE = 10_000_000  # rollout i of an evaluation starts from PRNGKey(EVAL_SEED_BASE + i)
+
+# Per-frame traces kept for every environment (frame t = the observation at S_t = t).
+TRACE_FIELDS = ("qpos", "qvel", "timestep", "cycles", "bolt_angle", "grasped", "in_end_zone",
+                "phase", "done", "success", "rested")
+
+
+def eval_seeds(n: int, offset: int = EVAL_SEED_BASE) -> list[int]:
+    """The integer seeds of n held-out initial conditions: offset, offset + 1, ..."""
+    return [int(offset) + i for i in range(int(n))]
+
+
+class Controller(NamedTuple):
+    """What closed_loop drives. `act` is a host-side callable (it may call jitted functions):
+
+    act(ctrl_state, window, t, key) -> (ctrl_state, actions float32 [N, n, 7] joint units,
+                                        lam float32 [N])
+    window: head, wrist uint8 [N, T_o, H, W, 3] (None if needs_images is False); qpos float32
+    [N, T_o, 7]; timestep float32 [N, T_o]. t: the current control step (int). init(N, keys)
+    -> ctrl_state, with keys the rollouts' PRNG keys [N, 2].
+    """
+
+    name: str
+    obs_horizon: int
+    exec_steps: int
+    needs_images: bool
+    init: Callable[[int, jax.Array], Any]
+    act: Callable[..., tuple]
+
+
+class RolloutResult(NamedTuple):
+    """Traces of N closed-loop rollouts over S frames (frame t: the observation at S_t = t).
+
+    traces: TRACE_FIELDS arrays [N, S, ...] plus action float32 [N, S, 7] (commanded after
+    observing frame t), lam float32 [N, S] (guidance factor that produced that action) and
+    latency_ms float32 [N, S] (batched policy-call wall time at the steps it was called, else
+    0). Values after an environment is done repeat its frozen final state.
+    images: {i: {"head": uint8 [S, H, W, 3], "wrist": ...}} for the recorded rollouts.
+    """
+
+    seeds: np.ndarray  # int64 [N]
+    pose: np.ndarray  # float32 [N, 3] workpiece x (m), y (m), yaw (rad)
+    traces: dict
+    images: dict
+    timing: dict  # wall seconds: policy_s, physics_s, render_s, total_s; calls
+
+
+# ----------------------------------------------------------------------------------------------
+# Jitted environment functions (cached per Env and chunk length)
+# ----------------------------------------------------------------------------------------------
+
+_JIT: dict = {}
+
+
+def _snapshot(env: Env, state) -> dict:
+    obs = env.observe(state)
+    obs = {k: obs[k] for k in TRACE_FIELDS if k in obs}
+    obs["rested"] = state.task.rest_count >= state.params.rest_steps
+    return {**obs, **{"render_" + k: v for k, v in env.render_inputs(state).items()}}
+
+
+def _env_fns(env: Env, n: int):
+    """(init(keys [N, 2]) -> (state, snap), run(state, actions [N, n, 7]) -> (state, steps, snap))."""
+    key = (id(env), int(n))
+    hit = _JIT.get(key)
+    if hit is not None and hit[0] is env:
+        return hit[1]
+
+    def init_one(k):
+        k_pose, _ = jax.random.split(k)  # as sim/rollout.init_episode
+        s = env.reset(k_pose)
+        return s, _snapshot(env, s)
+
+    def run(state, actions):
+        def body(s, a):  # s: batched state, a: [N, 7]
+            s2 = jax.vmap(env.step)(s, a)
+            return s2, jax.vmap(lambda x: _snapshot(env, x))(s2)
+
+        state, snaps = jax.lax.scan(body, state, jnp.swapaxes(actions, 0, 1))
+        return state, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), snaps)  # [N, n, ...]
+
+    fns = (jax.jit(jax.vmap(init_one)), jax.jit(run))
+    _JIT[key] = (env, fns)  # keeps env alive so its id is not reused
+    return fns
+
+
+# ----------------------------------------------------------------------------------------------
+# Controllers
+# ----------------------------------------------------------------------------------------------
+
+
+def policy_controller(run, *, lam_fn: Callable | None = None) -> Controller:
+    """A trained policy (policies/api.LoadedRun) as a Controller.
+
+    Chunk execution: make_batched_act every T_a steps; temporal ensembling (ACT): the batched
+    ensemble step of policies/ensembling.py every step. lambda per call is the policy's
+    configured guidance(S_t) (0 for policies without guidance: DP and ACT are unconditional).
+    """
+    from cfgdp_jax.policies import api
+
+    pol = run.policy
+    guidance = jax.jit(pol.guidance) if pol.guidance is not None else None
+
+    def lam_of(window):
+        if guidance is None:
+            return np.zeros(window["qpos"].shape[0], np.float32)
+        return np.asarray(guidance({"timestep": jnp.asarray(window["timestep"], jnp.float32)}))
+
+    if pol.execution == "temporal_ensemble":
+        from cfgdp_jax.policies import ensembling
+
+        init_fn, step_fn = ensembling.make_batched_ensemble_step(run)
+
+        def act(ens, window, t, key):
+            ens, a = step_fn(run.params, window, ens, key)
+            return ens, np.asarray(a)[:, None, :], lam_of(window)
+
+        return Controller(pol.name, pol.obs_horizon, 1, True, lambda n, keys: init_fn(n), act)
+    if pol.execution != "chunk":
+        raise ValueError(f"policy {pol.name!r}: execution mode {pol.execution!r} not supported "
+                         "by closed_loop")
+    fn = api.make_batched_act(run)
+
+    def act_chunk(state, window, t, key):
+        return state, np.asarray(fn(run.params, window, key)), lam_of(window)
+
+    return Controller(pol.name, pol.obs_horizon, pol.action_horizon, True, lambda n, keys: None,
+                      act_chunk)
+
+
+def scripted_controller(env: Env, exec_steps: int = 8, obs_horizon: int = 2) -> Controller:
+    """The scripted demonstrator replayed inside the closed loop (validates the loop: from the
+    same PRNGKey it must reproduce the scripted demo and succeed). Its plan comes from the
+    rollout key exactly as sim/rollout.init_episode draws it; it ignores the images."""
+    from cfgdp_jax.sim import demonstrator
+
+    demo = demonstrator.make_demo(env.sim_cfg)
+
+    @jax.jit
+    def plans(keys):
+        def one(k):
+            k_pose, k_demo = jax.random.split(k)
+            return demo.plan(env.sample_pose(k_pose), k_demo)
+
+        return jax.vmap(one)(keys)
+
+    @jax.jit
+    def actions(plan, t0):
+        ts = t0 + jnp.arange(exec_steps)
+        return jax.vmap(lambda p: jax.vmap(lambda t: demo.action(p, t))(ts))(plan)
+
+    def act(plan, window, t, key):
+        a = np.asarray(actions(plan, jnp.int32(t)))
+        return plan, a, np.zeros(a.shape[0], np.float32)
+
+    return Controller("scripted", obs_horizon, exec_steps, False, lambda n, keys: plans(keys), act)
+
+
+# ----------------------------------------------------------------------------------------------
+# The loop
+# ----------------------------------------------------------------------------------------------
+
+
+def _render(renderer, snap: dict, rows: np.ndarray) -> dict:
+    inputs = {k: np.asarray(snap["render_" + k])[rows] for k in ("qpos", "mocap_pos", "mocap_quat")}
+    return renderer.render(inputs)
+
+
+def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: int | None = None,
+                record: Sequence[int] = (), key: jax.Array | None = None,
+                progress: bool = False, desc: str = "rollout") -> RolloutResult:
+    """Roll `ctrl` out from the initial conditions PRNGKey(seed) for `seeds` (N rollouts, all
+    vmapped together). Returns a RolloutResult over S = min(max_steps, last done step) + 1
+    frames. `record`: rollout indices whose every frame is rendered (for MCAP / MP4).
+    `key`: sampling key of the policy (call c uses fold_in(key, c))."""
+    from cfgdp_jax.sim.render import get_renderer
+
+    seeds = np.asarray([int(s) for s in seeds], np.int64)
+    N = len(seeds)
+    if N == 0:
+        raise ValueError("closed_loop: no seeds")
+    max_steps = int(max_steps or env.sim_cfg.max_steps)
+    n, T_o = int(ctrl.exec_steps), int(ctrl.obs_horizon)
+    if n < 1 or T_o < 1:
+        raise ValueError(f"controller {ctrl.name}: exec_steps={n}, obs_horizon={T_o} must be >= 1")
+    record = sorted({int(i) for i in record if 0 <= int(i) < N})
+    key = jax.random.PRNGKey(0) if key is None else key
+    init, run = _env_fns(env, n)
+    H, W = env.sim_cfg.image_height, env.sim_cfg.image_width
+    renderer = get_renderer(env.mj_model, H, W) if (ctrl.needs_images or record) else None
+    keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+    timing = {"policy_s": 0.0, "physics_s": 0.0, "render_s": 0.0, "calls": 0}
+    t_start = time.perf_counter()
+
+    state, snap0 = init(keys)
+    snap0 = jax.device_get(snap0)
+    frames = [{k: np.asarray(snap0[k]) for k in TRACE_FIELDS}]  # one dict [N, ...] per frame
+    render_in = [{k: np.asarray(snap0["render_" + k]) for k in ("qpos", "mocap_pos", "mocap_quat")}]
+    actions_l, lam_l, lat_l = [], [], []
+    # images of the last T_o frames (all envs), and every frame of the recorded envs
+    hist: list[dict] = []
+    rec_imgs = {i: {"head": [], "wrist": []} for i in record}
+    all_rows = np.arange(N)
+
+    def render_frame(fi: int, prev: dict | None, live: np.ndarray) -> dict | None:
+        rows = all_rows[live]
+        if renderer is None:
+            return None
+        t0 = time.perf_counter()
+        img = ({c: np.zeros((N, H, W, 3), np.uint8) for c in ("head", "wrist")} if prev is None
+               else {c: prev[c].copy() for c in prev})
+        need = rows if ctrl.needs_images else np.asarray([r for r in rows if r in rec_imgs], np.int64)
+        need = np.union1d(need, np.asarray(record, np.int64)).astype(np.int64)
+        if need.size:
+            out = renderer.render({k: v[need] for k, v in render_in[fi].items()})
+            for c in ("head", "wrist"):
+                img[c][need] = out[c]
+        for i in record:
+            for c in ("head", "wrist"):
+                rec_imgs[i][c].append(img[c][i].copy())
+        timing["render_s"] += time.perf_counter() - t0
+        return img
+
+    cur = render_frame(0, None, np.ones(N, bool))
+    hist = [cur] * T_o
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=max_steps, desc=desc, file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
+    ctrl_state = ctrl.init(N, keys)
+    t = 0
+    calls = 0
+    while t < max_steps:
+        done_now = np.asarray(frames[t]["done"], bool)
+        if done_now.all():
+            break
+        # 1. the observation window: frames t - T_o + 1 .. t (clipped at 0)
+        idx = [max(0, t - T_o + 1 + j) for j in range(T_o)]
+        window = {"qpos": np.stack([frames[i]["qpos"] for i in idx], 1).astype(np.float32),
+                  "timestep": np.stack([frames[i]["timestep"] for i in idx], 1).astype(np.float32)}
+        if ctrl.needs_images:
+            for c in ("head", "wrist"):
+                window[c] = np.stack([h[c] for h in hist], 1)
+        t0 = time.perf_counter()
+        ctrl_state, acts, lam = ctrl.act(ctrl_state, window, t, jax.random.fold_in(key, calls))
+        acts = np.asarray(acts, np.float32)
+        lat = (time.perf_counter() - t0) * 1e3
+        timing["policy_s"] += lat / 1e3
+        calls += 1
+        if acts.shape != (N, n, acts.shape[-1]):
+            raise ValueError(f"controller {ctrl.name}: returned actions {acts.shape}, expected [{N}, {n}, 7]")
+        # 2. n control steps of all environments
+        t0 = time.perf_counter()
+        state, snaps = run(state, jnp.asarray(acts))
+        snaps = jax.device_get(snaps)
+        timing["physics_s"] += time.perf_counter() - t0
+        for j in range(n):
+            actions_l.append(acts[:, j])
+            lam_l.append(np.asarray(lam, np.float32))
+            lat_l.append(np.full(N, lat if j == 0 else 0.0, np.float32))
+            frames.append({k: np.asarray(snaps[k][:, j]) for k in TRACE_FIELDS})
+            render_in.append({k: np.asarray(snaps["render_" + k][:, j])
+                              for k in ("qpos", "mocap_pos", "mocap_quat")})
+        # 3. render what the next window needs (live envs) and the recorded envs' frames
+        for j in range(n):
+            fi = t + 1 + j
+            if fi > t + n - T_o and ctrl.needs_images:
+                live = ~np.asarray(frames[fi - 1]["done"], bool)  # done envs keep their last image
+                cur = render_frame(fi, cur, live)
+                hist = (hist + [cur])[-T_o:]
+            elif record:
+                render_frame(fi, cur, np.zeros(N, bool))
+        t += n
+        if bar is not None:
+            bar.update(min(n, max_steps - bar.n))
+            bar.set_postfix(done=f"{int(np.sum(frames[t]['done']))}/{N}")
+    if bar is not None:
+        bar.close()
+    S = min(t, max_steps) + 1
+    frames = frames[:S]
+    traces = {k: np.stack([f[k] for f in frames], 1) for k in TRACE_FIELDS}
+    pad = S - len(actions_l)
+    last = actions_l[-1] if actions_l else np.zeros((N, 7), np.float32)
+    # the final frame has no action of its own: it repeats the last command (hold)
+    traces["action"] = np.stack((actions_l + [last] * pad)[:S], 1).astype(np.float32)
+    zeros = np.zeros(N, np.float32)
+    traces["lam"] = np.stack((lam_l + [lam_l[-1] if lam_l else zeros] * pad)[:S], 1).astype(np.float32)
+    traces["latency_ms"] = np.stack((lat_l + [zeros] * pad)[:S], 1).astype(np.float32)
+    images = {i: {c: np.stack(v[c][:S]) for c in v} for i, v in rec_imgs.items()}
+    pose = np.asarray(jax.device_get(state.pose), np.float32)
+    timing["calls"] = calls
+    timing["total_s"] = time.perf_counter() - t_start
+    return RolloutResult(seeds, pose, traces, images, timing)
+
+
+def rollout_metrics_of(res: RolloutResult, sim_cfg, max_steps: int | None = None):
+    """metrics.rollout_metrics of a RolloutResult: an episode ends when it rested in the end-zone
+    (the env's `done` also turns True on timeout, which the metrics count as no end)."""
+    from cfgdp_jax.evaluation.metrics import rollout_metrics
+
+    tr = res.traces
+    return rollout_metrics(tr["cycles"], tr["rested"], tr["grasped"], tr["in_end_zone"], tr["phase"],
+                           required_cycles=int(sim_cfg.cycles),
+                           max_steps=int(max_steps or sim_cfg.max_steps),
+                           control_hz=float(sim_cfg.control_hz))
+
+
+def episode_end(res: RolloutResult, i: int) -> int:
+    """Number of frames of rollout i: up to and including the first `done` frame."""
+    d = res.traces["done"][i]
+    return int(np.argmax(d)) + 1 if d.any() else int(d.shape[0])
+
+
+def rollout_episodes(res: RolloutResult, sim_cfg, *, source: str, split: str = "eval") -> list[dict]:
+    """Episode dicts (data/episode.py, with `policy`) of the recorded rollouts, cut after the
+    first done frame like the scripted demos."""
+    eps = []
+    tr = res.traces
+    for i, imgs in res.images.items():
+        T = episode_end(res, i)
+        ep = {k: tr[k][i, :T] for k in ("qpos", "qvel", "action", "timestep", "cycles", "bolt_angle",
+                                        "grasped", "in_end_zone", "phase")}
+        ep["head"], ep["wrist"] = imgs["head"][:T], imgs["wrist"][:T]
+        x, y, yaw = (float(v) for v in res.pose[i])
+        ep["meta"] = {"seed": int(res.seeds[i]), "workpiece_pose": {"x": x, "y": y, "yaw": yaw},
+                      "required_cycles": int(sim_cfg.cycles), "length": T,
+                      "success": bool(tr["success"][i, T - 1]), "split": split, "source": source}
+        ep["policy"] = {"lambda": tr["lam"][i, :T], "latency_ms": tr["latency_ms"][i, :T]}
+        eps.append(ep)
+    return eps

@@ -1,0 +1,274 @@
+"""ACT: Action Chunking with Transformers (Zhao et al. 2023), the `act` policy, in pure JAX.
+
+Architecture (matching tonyzhaozh/act `detr/models/detr_vae.py`; docs/act.md lists choices):
+
+CVAE encoder (training only), tokens [CLS, joint state, action_1..action_K] (K = chunk length)
+    = [cls_embed, dense(qpos), dense(a_k)] + fixed 1-D sinusoidal positions; a post-norm
+    transformer encoder (`cvae_layers`); dense(CLS output) -> (mu, logvar) of a `latent_dim`-D z.
+    Padded chunk steps (optional `action_is_pad`) are masked as keys. z = mu + exp(logvar/2) eps.
+Observation: the CURRENT frame only (T_o = 1): both cameras through ONE shared image encoder
+    trunk (policy.encoder, read as a spatial feature map [h, w, C]), a 1x1 projection to the
+    width D, 2-D sine position embeddings (DETR, normalised; the same embedding for both cameras,
+    as the reference concatenates the per-camera maps along width); the joint state by dense.
+Transformer encoder over [dense(z), dense(qpos), head tokens, wrist tokens] with positions
+    [learned, learned, sine 2-D, sine 2-D] (`enc_layers`).
+Decoder: K learned queries (query_embed, zero targets) attend the memory (`dec_layers`, final
+    layer norm); dense -> K actions of 7 (normalised joint targets).
+Loss: masked L1 between predicted and demonstrated chunk + kl_weight * KL(q(z|.) || N(0, I)),
+    KL summed over latent dims, averaged over the batch (as the reference). Inference: z = 0.
+
+All functions are pure; `make_act_policy(cfg, spec)` closes over the config and returns the
+`Policy` (base.py) with obs_horizon 1 and execution "temporal_ensemble" (ensembling.py) or
+"chunk" when act.temporal_ensemble is off.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from cfgdp_jax.config import ActConfig, Config, ConfigError, PolicyConfig
+from cfgdp_jax.nn import encoders as enc
+from cfgdp_jax.nn import transformer as tf
+from cfgdp_jax.nn.layers import conv2d_apply, dense_apply, max_pool2d, relu
+from cfgdp_jax.policies import observation as ob
+from cfgdp_jax.policies.base import DataSpec, Policy
+from cfgdp_jax.sim.spec import CAMERA_NAMES
+
+Array = jax.Array
+Params = dict[str, Any]
+
+# ----------------------------------------------------------------------------------------------
+# The image trunk as a spatial feature map (encoders.py returns pooled vectors only)
+# ----------------------------------------------------------------------------------------------
+
+
+def backbone_init(key: Array, pcfg: PolicyConfig) -> tuple[Params, int]:
+    """Parameters of the shared image trunk and its output channels C.
+
+    small_cnn: encoders.small_cnn_init's conv stack (channels = policy.encoder_channels);
+    resnet18_gn: encoders.resnet18_gn_init (C = 512). Pooling heads are not created.
+    """
+    if pcfg.encoder == "resnet18_gn":
+        return enc.resnet18_gn_init(key, 3, feature="avgpool"), 512
+    p = enc.small_cnn_init(key, 3, channels=pcfg.encoder_channels, pool="avgpool", feature_dim=1)
+    p = {k: v for k, v in p.items() if k.startswith("conv")}  # drop the dense head
+    return p, int(pcfg.encoder_channels[-1])
+
+
+def backbone_apply(p: Params, x: Array, fpg: int = 16) -> Array:
+    """Images [N, H, W, 3] -> feature map [N, h, w, C] (the trunk of the pooled encoders)."""
+    gn = lambda q, h: enc._gn(q, h, fpg)  # noqa: E731  (GroupNorm(C // fpg, C))
+    if "stem" in p:  # ResNet-18 with GroupNorm: layer4 output, stride 32
+        h = conv2d_apply(p["stem"]["conv"], x, stride=2, padding=3)
+        h = max_pool2d(relu(gn(p["stem"]["norm"], h)), window=3, stride=2, padding=1)
+        for s, (_, stride) in enumerate(enc._RESNET18_STAGES):
+            for b in range(2):
+                h = enc._basic_block(p[f"layer{s + 1}_{b}"], h, stride if b == 0 else 1, fpg)
+        return h
+    h = x
+    for i in range(sum(1 for k in p if k.startswith("conv"))):
+        lp = p[f"conv{i}"]
+        pad = lp["conv"]["w"].shape[0] // 2
+        h = relu(gn(lp["norm"], conv2d_apply(lp["conv"], h, stride=2, padding=pad)))
+    return h
+
+
+def feature_map_shape(pcfg: PolicyConfig, spec: DataSpec) -> tuple[int, int, int]:
+    """(h, w, C) of one camera's feature map for the configured crop (computed by tracing)."""
+    ch, cw = ob.crop_shape(pcfg, spec)
+    p, _ = jax.eval_shape(lambda k: backbone_init(k, pcfg), jax.random.PRNGKey(0))
+    out = jax.eval_shape(backbone_apply, p, jax.ShapeDtypeStruct((1, ch, cw, 3), jnp.float32))
+    return tuple(int(s) for s in out.shape[1:])  # type: ignore[return-value]
+
+
+# ----------------------------------------------------------------------------------------------
+# Model
+# ----------------------------------------------------------------------------------------------
+
+
+def act_init(key: Array, acfg: ActConfig, pcfg: PolicyConfig, spec: DataSpec, chunk: int) -> Params:
+    """All ACT parameters for chunk length `chunk` (control steps)."""
+    d, ff, lat = acfg.hidden_dim, acfg.dim_feedforward, acfg.latent_dim
+    k = iter(jax.random.split(key, 16))
+    backbone, c = backbone_init(next(k), pcfg)
+    return {
+        "backbone": backbone,
+        "input_proj": tf.linear_init(next(k), c, d),  # 1x1 conv of the feature map
+        "qpos_proj": tf.linear_init(next(k), spec.qpos_dim, d),
+        "latent_out_proj": tf.linear_init(next(k), lat, d),
+        "additional_pos": tf.learned_position_init(next(k), 2, d),  # latent, proprio tokens
+        "query_embed": tf.learned_position_init(next(k), chunk, d),
+        "encoder": tf.encoder_init(next(k), acfg.enc_layers, d, ff, final_norm=acfg.pre_norm),
+        "decoder": tf.decoder_init(next(k), acfg.dec_layers, d, ff),
+        "action_head": tf.linear_init(next(k), d, spec.action_dim),
+        "cvae": {
+            "cls": tf.learned_position_init(next(k), 1, d),
+            "action_proj": tf.linear_init(next(k), spec.action_dim, d),
+            "joint_proj": tf.linear_init(next(k), spec.qpos_dim, d),
+            "encoder": tf.encoder_init(next(k), acfg.cvae_layers, d, ff, final_norm=acfg.pre_norm),
+            "latent_proj": tf.linear_init(next(k), d, 2 * lat),
+        },
+    }
+
+
+def posterior(params: Params, qpos: Array, actions: Array, acfg: ActConfig,
+              is_pad: Array | None = None, rng: Array | None = None) -> tuple[Array, Array]:
+    """CVAE encoder q(z | qpos, chunk): qpos [B, 7], actions [B, K, 7] (normalised), optional
+    is_pad bool [B, K] -> (mu, logvar), each [B, latent_dim]."""
+    p = params["cvae"]
+    b, kk, _ = actions.shape
+    d = acfg.hidden_dim
+    tokens = jnp.concatenate([
+        jnp.broadcast_to(p["cls"]["embedding"][None], (b, 1, d)),
+        dense_apply(p["joint_proj"], qpos)[:, None],
+        dense_apply(p["action_proj"], actions),
+    ], axis=1)  # [B, K + 2, D]
+    pos = jnp.asarray(tf.sinusoidal_position_1d(kk + 2, d))[None]
+    mask = None
+    if is_pad is not None:
+        mask = jnp.concatenate([jnp.zeros((b, 2), bool), is_pad.astype(bool)], axis=1)
+    h = tf.encoder_apply(p["encoder"], tokens, pos, num_heads=acfg.num_heads,
+                         pre_norm=acfg.pre_norm, key_padding_mask=mask,
+                         dropout_rate=acfg.dropout, rng=rng)
+    stats = dense_apply(p["latent_proj"], h[:, 0])
+    return stats[:, :acfg.latent_dim], stats[:, acfg.latent_dim:]
+
+
+def decode(params: Params, images: Array, qpos: Array, z: Array, acfg: ActConfig,
+           rng: Array | None = None) -> Array:
+    """The CVAE decoder (the policy): images [B, n_cams, h, w, 3] (cropped, [-1, 1]),
+    qpos [B, 7], z [B, latent_dim] -> normalised action chunk [B, K, 7]."""
+    b, n_cams = images.shape[:2]
+    d = acfg.hidden_dim
+    fmap = backbone_apply(params["backbone"], images.reshape((b * n_cams,) + images.shape[2:]))
+    _, fh, fw, _ = fmap.shape
+    feats = dense_apply(params["input_proj"], fmap).reshape(b, n_cams * fh * fw, d)
+    img_pos = jnp.asarray(tf.sine_position_2d(fh, fw, d)).reshape(fh * fw, d)
+    pos = jnp.concatenate([params["additional_pos"]["embedding"]]
+                          + [img_pos] * n_cams, axis=0)[None]  # [1, 2 + n_cams h w, D]
+    src = jnp.concatenate([dense_apply(params["latent_out_proj"], z)[:, None],
+                           dense_apply(params["qpos_proj"], qpos)[:, None], feats], axis=1)
+    r_enc, r_dec = (None, None) if rng is None else tuple(jax.random.split(rng))
+    memory = tf.encoder_apply(params["encoder"], src, pos, num_heads=acfg.num_heads,
+                              pre_norm=acfg.pre_norm, dropout_rate=acfg.dropout, rng=r_enc)
+    queries = params["query_embed"]["embedding"][None]  # [1, K, D]
+    tgt = jnp.zeros((b,) + queries.shape[1:], memory.dtype)
+    hs = tf.decoder_apply(params["decoder"], tgt, memory, query_pos=queries, memory_pos=pos,
+                          num_heads=acfg.num_heads, pre_norm=acfg.pre_norm,
+                          dropout_rate=acfg.dropout, rng=r_dec)
+    return dense_apply(params["action_head"], hs)
+
+
+def kl_divergence(mu: Array, logvar: Array) -> Array:
+    """KL(N(mu, exp(logvar)) || N(0, I)) summed over the latent dims, averaged over the batch:
+    mean_b sum_j -0.5 (1 + logvar - mu^2 - exp(logvar)). mu, logvar [B, L] -> scalar."""
+    return jnp.mean(jnp.sum(-0.5 * (1.0 + logvar - mu ** 2 - jnp.exp(logvar)), axis=-1))
+
+
+def masked_l1(pred: Array, target: Array, is_pad: Array | None = None) -> Array:
+    """Mean |pred - target| over the non-padded chunk steps (all steps if is_pad is None).
+    pred, target [B, K, A]; is_pad bool [B, K]."""
+    err = jnp.abs(pred - target)
+    if is_pad is None:
+        return jnp.mean(err)
+    w = (~is_pad.astype(bool)).astype(err.dtype)[..., None]
+    return jnp.sum(err * w) / jnp.maximum(jnp.sum(w) * err.shape[-1], 1.0)
+
+
+def current_images(obs: dict, pcfg: PolicyConfig, spec: DataSpec, key: Array | None) -> Array:
+    """The last observed frame of both cameras, cropped: [B, n_cams, ch, cw, 3].
+    key given: random crop (one offset per sample and camera); None: centre crop."""
+    ch, cw = ob.crop_shape(pcfg, spec)
+    keys = [None] * len(CAMERA_NAMES) if key is None else list(jax.random.split(key, len(CAMERA_NAMES)))
+    out = []
+    for cam, k in zip(CAMERA_NAMES, keys):
+        img = obs[cam]
+        if img.shape[-3:-1] != (spec.image_height, spec.image_width):
+            raise ValueError(f"act: {cam} images are {img.shape[-3:-1]}, the policy expects "
+                             f"{(spec.image_height, spec.image_width)}")
+        img = img[:, -1:]  # [B, 1, H, W, 3]
+        img = ob.random_crop(k, img, ch, cw) if k is not None else ob.center_crop(img, ch, cw)
+        out.append(img[:, 0])
+    return jnp.stack(out, axis=1).astype(jnp.float32)
+
+
+def act_loss(params: Params, batch: dict, key: Array, acfg: ActConfig, pcfg: PolicyConfig,
+             spec: DataSpec, *, train: bool = True) -> tuple[Array, dict]:
+    """L1 + kl_weight * KL on a normalised batch (base.py), chunk = batch['action'] [B, K, 7];
+    optional batch['action_is_pad'] bool [B, K]. train=False: no crop noise, no dropout,
+    z = mu (the loss then measures the reconstruction of the mean latent)."""
+    k_crop, k_cvae, k_z, k_dec = jax.random.split(key, 4)
+    actions = batch["action"].astype(jnp.float32)
+    is_pad = batch.get("action_is_pad")
+    qpos = batch["qpos"][:, -1].astype(jnp.float32)
+    images = current_images(batch, pcfg, spec, k_crop if train else None)
+    mu, logvar = posterior(params, qpos, actions, acfg, is_pad, k_cvae if train else None)
+    z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(k_z, mu.shape) if train else mu
+    pred = decode(params, images, qpos, z, acfg, k_dec if train else None)
+    l1 = masked_l1(pred, actions, is_pad)
+    kl = kl_divergence(mu, logvar)
+    loss = l1 + acfg.kl_weight * kl
+    return loss, {"l1": l1, "kl": kl, "loss": loss}
+
+
+def act_sample(params: Params, obs: dict, acfg: ActConfig, pcfg: PolicyConfig,
+               spec: DataSpec) -> Array:
+    """Inference: z = 0 (the prior mean), centre crop, no dropout -> chunk [B, K, 7]."""
+    qpos = obs["qpos"][:, -1].astype(jnp.float32)
+    images = current_images(obs, pcfg, spec, None)
+    z = jnp.zeros((qpos.shape[0], acfg.latent_dim), jnp.float32)
+    return decode(params, images, qpos, z, acfg)
+
+
+# ----------------------------------------------------------------------------------------------
+# Policy
+# ----------------------------------------------------------------------------------------------
+
+
+def init_key(key: Array) -> Array:
+    """A typed RBG key derived (deterministically) from a threefry key [2] uint32.
+
+    Initialisation makes ~50 independent draws; XLA compiles each threefry draw separately
+    (~0.2-0.5 s apiece on a 2-core CPU), while RngBitGenerator draws compile almost for free.
+    The parameters are a pure function of `key` on a given backend, as with threefry.
+    """
+    kd = jax.random.key_data(key).reshape(-1)[:2].astype(jnp.uint32)
+    return jax.random.wrap_key_data(jnp.concatenate([kd, kd ^ jnp.uint32(0x9E3779B9)]), impl="rbg")
+
+
+def make_act_policy(cfg: Config, spec: DataSpec) -> Policy:
+    """The `act` Policy: obs_horizon 1, horizon policy.horizon, execution temporal_ensemble
+    (every step) or chunk (every policy.action_horizon steps)."""
+    pc, ac = cfg.policy, cfg.act
+    if pc.name != "act":
+        raise ConfigError(f"policy.name={pc.name!r}: make_act_policy builds 'act' only")
+    chunk = pc.horizon
+    if pc.obs_horizon != 1:
+        raise ConfigError(f"policy.obs_horizon={pc.obs_horizon}: act observes the current frame "
+                          "only and needs policy.obs_horizon=1 (the act preset sets it)")
+    if ac.hidden_dim % 2 or ac.hidden_dim % ac.num_heads:
+        raise ConfigError(f"act.hidden_dim={ac.hidden_dim}: must be even and divisible by "
+                          f"act.num_heads={ac.num_heads}")
+
+    # jitted, and drawn from an RBG key: ~50 threefry draws take ~20 s to compile on this CPU
+    init = jax.jit(lambda key: act_init(init_key(key), ac, pc, spec, chunk))
+
+    def loss(params: Params, batch: dict, key: Array) -> tuple[Array, dict]:
+        # crop offsets, dropout masks and z noise from an RBG key: cheaper to compile and to run
+        return act_loss(params, batch, init_key(key), ac, pc, spec, train=True)
+
+    def sample(params: Params, obs: dict, key: Array) -> Array:
+        del key  # deterministic: z = 0
+        return act_sample(params, obs, ac, pc, spec)
+
+    return Policy(name="act", init=init, loss=loss, sample=sample, obs_horizon=1,
+                  horizon=chunk, action_horizon=pc.action_horizon,
+                  execution="temporal_ensemble" if ac.temporal_ensemble else "chunk")
+
+
+__all__: list[str] = ["make_act_policy", "act_init", "posterior", "decode", "kl_divergence",
+                      "masked_l1", "act_loss", "act_sample", "backbone_init", "backbone_apply",
+                      "feature_map_shape", "current_images", "init_key"]

@@ -1,0 +1,62 @@
+"""The policy interface shared by diffusion policies and ACT (docs/CONTRACTS.md, "Policies").
+
+Batch (all normalised, see normalizer.py), B = batch, T_o = obs_horizon:
+    head, wrist  float32 [B, T_o, H, W, 3] in [-1, 1]
+    qpos         float32 [B, T_o, 7] in [-1, 1]
+    timestep     float32 [B, T_o]  raw S_t (control steps since the episode start)
+    action       float32 [B, horizon, 7] in [-1, 1]  (training only; absent in `Obs`)
+Action index T_o - 1 of a predicted chunk is the action at the current (last observed) frame;
+the executed actions are chunk[T_o - 1 : T_o - 1 + T_a].
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+
+Params = Any
+Batch = dict
+Obs = dict
+PRNGKey = jax.Array
+
+# How a runner turns predictions into executed actions (api.py keeps a registry of executors):
+#   "chunk": call the policy every T_a steps, execute chunk[T_o-1 : T_o-1+T_a] (Diffusion Policy)
+#   "temporal_ensemble": call it every step and average the overlapping predictions (ACT)
+EXECUTION_MODES = ("chunk", "temporal_ensemble")
+
+
+class DataSpec(NamedTuple):
+    """What a policy needs to know about the data (sizes in pixels, S_t in control steps)."""
+
+    image_height: int
+    image_width: int
+    action_dim: int = 7
+    qpos_dim: int = 7
+    s_t0: float = 0.0  # resolved S_t0 (steps) of the guidance schedule
+    s_scale: float = 600.0  # S_t is fed to the step embedding as S_t / s_scale (sim.max_steps)
+
+
+class Policy(NamedTuple):
+    """A policy as pure functions (all closing over config and DataSpec).
+
+    init(key) -> params
+    loss(params, batch, key) -> (scalar loss, dict of scalar metrics)
+    sample(params, obs, key) -> normalised action chunk [B, horizon, action_dim]
+    Optional extras (None when a policy has no such notion):
+    sample_lambda(params, obs, key, lam [B]) -> chunk: CFG sampling with an explicit lambda
+    guidance(obs) -> lam [B]: the configured lambda(S_t) at the last observed frame
+    sample_branch(params, obs, key, cond: bool) -> chunk: one branch only (tests, analysis)
+    """
+
+    name: str
+    init: Callable[[PRNGKey], Params]
+    loss: Callable[[Params, Batch, PRNGKey], tuple[jax.Array, dict]]
+    sample: Callable[[Params, Obs, PRNGKey], jax.Array]
+    obs_horizon: int = 2
+    horizon: int = 16
+    action_horizon: int = 8
+    execution: str = "chunk"
+    sample_lambda: Optional[Callable[..., jax.Array]] = None
+    guidance: Optional[Callable[[Obs], jax.Array]] = None
+    sample_branch: Optional[Callable[..., jax.Array]] = None

@@ -1,0 +1,105 @@
+"""Normalisation of policy inputs and outputs (fitted on the TRAIN split only).
+
+Joint positions (`qpos`) and actions are mapped by a per-dimension affine map from their
+train-split [min, max] to [-1, 1] (the reference Diffusion Policy's "limits" mode). A dimension
+whose range is below `range_eps` (e.g. a joint that never moves) is centred on 0 with unit
+scale, so it cannot blow up. Images go from uint8 [0, 255] to float32 [-1, 1]. The fitted
+statistics are a JSON-able dict stored with every checkpoint.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from cfgdp_jax.config import ConfigError
+
+RANGE_EPS = 1e-4  # joint units (rad); smaller ranges are treated as constant
+
+
+class Normalizer(NamedTuple):
+    """Per-dimension affine maps x_n = x * scale + offset for `qpos` and `action` ([7] each)."""
+
+    qpos_scale: np.ndarray
+    qpos_offset: np.ndarray
+    action_scale: np.ndarray
+    action_offset: np.ndarray
+    image_height: int
+    image_width: int
+
+
+def _affine(lo: np.ndarray, hi: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+    lo = lo.astype(np.float64)
+    hi = hi.astype(np.float64)
+    rng = hi - lo
+    const = rng < eps
+    scale = np.where(const, 1.0, 2.0 / np.where(const, 1.0, rng))
+    offset = np.where(const, -(hi + lo) / 2.0, -1.0 - scale * lo)
+    return scale.astype(np.float32), offset.astype(np.float32)
+
+
+def fit_normalizer(qpos: np.ndarray, action: np.ndarray, image_hw: tuple[int, int],
+                   *, range_eps: float = RANGE_EPS) -> Normalizer:
+    """Fit on train-split rows: qpos, action float [N, D] (joint units); image_hw = (H, W) px."""
+    qpos = np.asarray(qpos)
+    action = np.asarray(action)
+    if qpos.ndim != 2 or action.ndim != 2 or len(qpos) == 0 or len(action) == 0:
+        raise ValueError(f"fit_normalizer: need non-empty [N, D] arrays, got {qpos.shape}, {action.shape}")
+    qs, qo = _affine(qpos.min(0), qpos.max(0), range_eps)
+    as_, ao = _affine(action.min(0), action.max(0), range_eps)
+    return Normalizer(qs, qo, as_, ao, int(image_hw[0]), int(image_hw[1]))
+
+
+def normalize_qpos(n: Normalizer, q):
+    """q [..., 7] joint units -> [..., 7] in [-1, 1] over the train range."""
+    return q * jnp.asarray(n.qpos_scale) + jnp.asarray(n.qpos_offset)
+
+
+def normalize_action(n: Normalizer, a):
+    """a [..., 7] joint units -> [..., 7] in [-1, 1] over the train range."""
+    return a * jnp.asarray(n.action_scale) + jnp.asarray(n.action_offset)
+
+
+def unnormalize_action(n: Normalizer, a):
+    """Inverse of `normalize_action`: [..., 7] normalised -> joint units."""
+    return (a - jnp.asarray(n.action_offset)) / jnp.asarray(n.action_scale)
+
+
+def normalize_image(img):
+    """uint8 [..., H, W, 3] -> float32 in [-1, 1]."""
+    return img.astype(jnp.float32) * (2.0 / 255.0) - 1.0
+
+
+def to_dict(n: Normalizer) -> dict[str, Any]:
+    return {
+        "qpos_scale": [float(x) for x in n.qpos_scale],
+        "qpos_offset": [float(x) for x in n.qpos_offset],
+        "action_scale": [float(x) for x in n.action_scale],
+        "action_offset": [float(x) for x in n.action_offset],
+        "image_height": int(n.image_height),
+        "image_width": int(n.image_width),
+    }
+
+
+def from_dict(d: Mapping[str, Any], where: str = "normalizer") -> Normalizer:
+    try:
+        vec = {k: np.asarray(d[k], dtype=np.float32) for k in
+               ("qpos_scale", "qpos_offset", "action_scale", "action_offset")}
+        h, w = int(d["image_height"]), int(d["image_width"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: malformed normaliser ({e!r})") from None
+    for k, v in vec.items():
+        if v.ndim != 1 or not np.all(np.isfinite(v)):
+            raise ConfigError(f"{where}: field {k} must be a finite vector")
+    return Normalizer(vec["qpos_scale"], vec["qpos_offset"], vec["action_scale"],
+                      vec["action_offset"], h, w)
+
+
+def check_image_size(n: Normalizer, shape: tuple[int, ...], where: str) -> None:
+    """Raise ConfigError naming the field when an image [.., H, W, 3] is not the trained size."""
+    if tuple(shape[-3:-1]) != (n.image_height, n.image_width) or shape[-1] != 3:
+        raise ConfigError(
+            f"{where}: image is {shape[-3]}x{shape[-2]}x{shape[-1]} but the policy was trained on "
+            f"sim.image_height x sim.image_width = {n.image_height}x{n.image_width} (RGB)")

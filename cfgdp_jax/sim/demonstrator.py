@@ -1,0 +1,170 @@
+"""The scripted expert in JAX: a per-episode plan of timed segments -> 7-D joint targets.
+
+`plan_demo(sim_cfg, pose, key)` draws the episode's randomness (speed factor f ~ U[1-s, 1+s],
+pauses of 0..max_pause_steps control steps after reach, descend, close, open and lift, and an
+end position inside the end-zone) and lays out the segments (nominal durations in control
+steps, each multiplied by f):
+
+    reach    joint-space move from HOME to 8 cm above the handle, hand aligned   REACH
+    descend  straight down onto the handle                                       DESCEND
+    close    close the grip                                                      CLOSE
+    K x      tighten: wrench 0 -> +STROKE along the handle's arc                 STROKE
+             return:  wrench +STROKE -> 0                                        STROKE
+    open     open the grip                                                       OPEN
+    lift     straight up 10 cm                                                   LIFT
+    move     joint-space move to the end position (4 cm above the end-zone)       MOVE
+    rest     hold (until the env reports done)
+
+Inside a segment the progress is smoothed with (1 - cos(pi s)) / 2, so every segment starts
+and ends at rest. Cartesian targets go through the analytic IK (sim/ik.py) with
+upper_arm_roll held at 0; the hand axis points down and its z axis along the handle towards
+the bolt. `demo_action(plan, t)` gives the 7 absolute joint targets at control step t; both
+are pure and vmap over episodes.
+
+Timing (DESIGN section 2): the reach phase A = (REACH + DESCEND + CLOSE) f + three pauses
+= 31 f + 0..9 steps and a cycle C = 2 STROKE f = 28 f steps, so A < 3.5 C holds at +-10 %
+speed spread (the cycle-end distributions stay apart) while A ~ C at +-20 % (they may touch:
+the setting that measures how much timing variance CFG-DP tolerates).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from cfgdp_jax.sim import scene
+from cfgdp_jax.sim.ik import arm_ik
+
+REACH, DESCEND, CLOSE, STROKE, OPEN, LIFT, MOVE = 18.0, 8.0, 5.0, 14.0, 4.0, 7.0, 18.0
+STROKE_ANGLE = math.radians(62.0)  # commanded stroke (a little over 60 deg: tracking lag)
+PRE_GRASP_HEIGHT = 0.08  # m above the handle before descending
+LIFT_HEIGHT = 0.10  # m
+END_HEIGHT = 0.04  # m above the table for the grip site at rest
+END_MARGIN = 0.02  # m, end positions are drawn this far inside the end-zone's edges
+NUM_PAUSES = 5
+
+MODE_JOINT, MODE_LINE, MODE_ARC = 0, 1, 2
+
+
+class DemoPlan(NamedTuple):
+    """Segments of one demo (leading axis NSEG = 10 + 2K); all float32 unless noted."""
+
+    seg_end: jax.Array  # [NSEG] cumulative end time (control steps)
+    seg_dur: jax.Array  # [NSEG] duration (control steps, may be 0 for pauses)
+    mode: jax.Array  # [NSEG] int32: MODE_JOINT / MODE_LINE / MODE_ARC
+    qa: jax.Array  # [NSEG, 6] joint targets (MODE_JOINT) from ...
+    qb: jax.Array  # [NSEG, 6] ... to
+    pa: jax.Array  # [NSEG, 3] grip site position (MODE_LINE) from ...
+    pb: jax.Array  # [NSEG, 3] ... to
+    yaw: jax.Array  # [NSEG] hand yaw (MODE_LINE)
+    wa: jax.Array  # [NSEG] wrench angle (MODE_ARC) from ...
+    wb: jax.Array  # [NSEG] ... to
+    ha: jax.Array  # [NSEG] hand joint from ...
+    hb: jax.Array  # [NSEG] ... to
+    pose: jax.Array  # [3] workpiece x, y, yaw
+    speed: jax.Array  # [] speed factor f
+
+
+def handle_grip_pose(pose, wrench_angle):
+    """World position [..., 3] of the handle grip site and the hand yaw (towards the bolt)."""
+    phi = pose[..., 2] + scene.HANDLE_PHI0 - wrench_angle  # handle direction (world yaw)
+    x = pose[..., 0] + scene.HANDLE_RADIUS * jnp.cos(phi)
+    y = pose[..., 1] + scene.HANDLE_RADIUS * jnp.sin(phi)
+    z = jnp.full_like(x, scene.WORKPIECE_Z + scene.HANDLE_Z)
+    return jnp.stack([x, y, z], -1), phi + jnp.pi
+
+
+def plan_demo(sim_cfg, pose, key) -> DemoPlan:
+    """The plan for workpiece `pose` (f32[3]) from `key`; K = sim_cfg.cycles (static)."""
+    K = int(sim_cfg.cycles)
+    k_speed, k_pause, k_end = jax.random.split(key, 3)
+    s = float(sim_cfg.speed_spread)
+    f = jax.random.uniform(k_speed, (), jnp.float32, 1.0 - s, 1.0 + s)
+    pauses = jax.random.randint(k_pause, (NUM_PAUSES,), 0, sim_cfg.max_pause_steps + 1).astype(jnp.float32)
+    u = jax.random.uniform(k_end, (2,), jnp.float32, -1.0, 1.0)
+    end = jnp.stack([scene.END_ZONE_CENTER[0] + u[0] * (scene.END_ZONE_HALF[0] - END_MARGIN),
+                     scene.END_ZONE_CENTER[1] + u[1] * (scene.END_ZONE_HALF[1] - END_MARGIN),
+                     jnp.float32(scene.TABLE_Z + END_HEIGHT)])
+
+    home = jnp.asarray(scene.HOME_QPOS[:6], jnp.float32)
+    grasp, gyaw = handle_grip_pose(pose, jnp.float32(0.0))
+    up = jnp.asarray([0.0, 0.0, 1.0], jnp.float32)
+    pre = grasp + PRE_GRASP_HEIGHT * up
+    lift = grasp + LIFT_HEIGHT * up
+    q_pre = arm_ik(pre, gyaw)
+    q_lift = arm_ik(lift, gyaw)
+    q_end = arm_ik(end, gyaw)
+    z3, z6 = jnp.zeros(3, jnp.float32), jnp.zeros(6, jnp.float32)
+    hc, ho = jnp.float32(scene.HAND_CLOSED), jnp.float32(scene.HAND_OPEN)
+    w1 = jnp.float32(STROKE_ANGLE)
+    w0 = jnp.float32(0.0)
+
+    # (duration, mode, qa, qb, pa, pb, wa, wb, ha, hb)
+    segs = [
+        (REACH * f, MODE_JOINT, home, q_pre, z3, z3, w0, w0, ho, ho),
+        (pauses[0], MODE_JOINT, q_pre, q_pre, z3, z3, w0, w0, ho, ho),
+        (DESCEND * f, MODE_LINE, z6, z6, pre, grasp, w0, w0, ho, ho),
+        (pauses[1], MODE_LINE, z6, z6, grasp, grasp, w0, w0, ho, ho),
+        (CLOSE * f, MODE_LINE, z6, z6, grasp, grasp, w0, w0, ho, hc),
+    ]
+    for k in range(K):
+        if k == 0:
+            segs.append((pauses[2], MODE_ARC, z6, z6, z3, z3, w0, w0, hc, hc))
+        segs.append((STROKE * f, MODE_ARC, z6, z6, z3, z3, w0, w1, hc, hc))
+        segs.append((STROKE * f, MODE_ARC, z6, z6, z3, z3, w1, w0, hc, hc))
+    segs += [
+        (OPEN * f, MODE_LINE, z6, z6, grasp, grasp, w0, w0, hc, ho),
+        (pauses[3], MODE_LINE, z6, z6, grasp, grasp, w0, w0, ho, ho),
+        (LIFT * f, MODE_LINE, z6, z6, grasp, lift, w0, w0, ho, ho),
+        (pauses[4], MODE_JOINT, q_lift, q_lift, z3, z3, w0, w0, ho, ho),
+        (MOVE * f, MODE_JOINT, q_lift, q_end, z3, z3, w0, w0, ho, ho),
+        (jnp.float32(1e6), MODE_JOINT, q_end, q_end, z3, z3, w0, w0, ho, ho),  # rest
+    ]
+    col = lambda i, dt=jnp.float32: jnp.stack([jnp.asarray(sg[i], dt) for sg in segs])  # noqa: E731
+    dur = col(0)
+    return DemoPlan(seg_end=jnp.cumsum(dur), seg_dur=dur, mode=col(1, jnp.int32), qa=col(2), qb=col(3),
+                    pa=col(4), pb=col(5), yaw=jnp.full((len(segs),), gyaw, jnp.float32), wa=col(6),
+                    wb=col(7), ha=col(8), hb=col(9), pose=jnp.asarray(pose, jnp.float32), speed=f)
+
+
+def demo_action(plan: DemoPlan, t) -> jax.Array:
+    """The 7 absolute joint targets float32[7] at control step `t` (int or float)."""
+    t = jnp.asarray(t, jnp.float32)
+    i = jnp.minimum(jnp.searchsorted(plan.seg_end, t, side="right"), plan.seg_end.shape[0] - 1)
+    dur = plan.seg_dur[i]
+    start = plan.seg_end[i] - dur
+    s = jnp.clip((t - start) / jnp.maximum(dur, 1e-6), 0.0, 1.0)
+    u = 0.5 - 0.5 * jnp.cos(jnp.pi * s)
+    q_joint = plan.qa[i] + u * (plan.qb[i] - plan.qa[i])
+    q_line = arm_ik(plan.pa[i] + u * (plan.pb[i] - plan.pa[i]), plan.yaw[i])
+    p_arc, yaw_arc = handle_grip_pose(plan.pose, plan.wa[i] + u * (plan.wb[i] - plan.wa[i]))
+    q_arc = arm_ik(p_arc, yaw_arc)
+    mode = plan.mode[i]
+    q = jnp.where(mode == MODE_JOINT, q_joint, jnp.where(mode == MODE_LINE, q_line, q_arc))
+    hand = plan.ha[i] + u * (plan.hb[i] - plan.ha[i])
+    return jnp.concatenate([q, hand[None]]).astype(jnp.float32)
+
+
+def max_demo_steps(sim_cfg) -> int:
+    """An upper bound on a scripted episode's length (control steps) at the slowest speed."""
+    K = int(sim_cfg.cycles)
+    nominal = REACH + DESCEND + CLOSE + 2 * STROKE * K + OPEN + LIFT + MOVE
+    return int(math.ceil(nominal * (1 + sim_cfg.speed_spread) + NUM_PAUSES * sim_cfg.max_pause_steps
+                         + sim_cfg.rest_steps + 15))
+
+
+class Demo(NamedTuple):
+    """The demonstrator as a pair of pure functions (what sim/rollout.py runs)."""
+
+    plan: Callable[[jax.Array, jax.Array], DemoPlan]  # (pose f32[3], key) -> DemoPlan
+    action: Callable[[DemoPlan, jax.Array], jax.Array]  # (plan, S_t) -> f32[7] joint targets
+
+
+@functools.lru_cache(maxsize=16)
+def make_demo(sim_cfg) -> Demo:
+    """The scripted expert for `sim_cfg` (cached, so compiled rollouts are reused)."""
+    return Demo(plan=functools.partial(plan_demo, sim_cfg), action=demo_action)

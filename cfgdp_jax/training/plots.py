@@ -1,0 +1,60 @@
+"""The loss curve of a run (matplotlib, Agg backend, written atomically)."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+
+def read_metrics(path: str | os.PathLike) -> list[dict]:
+    """Rows of a metrics.jsonl (lines that do not parse, e.g. cut by a kill, are skipped)."""
+    rows = []
+    p = Path(path)
+    if p.exists():
+        for line in p.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                pass
+    return rows
+
+
+def plot_loss_curve(metrics_path: str | os.PathLike, out_png: str | os.PathLike) -> None:
+    """Training loss (log_every means) and validation loss against step, log-scale y."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_metrics(metrics_path)
+    tr = [(r["step"], r["loss"]) for r in rows if "loss" in r]
+    va = [(r["step"], r["val_loss"]) for r in rows if "val_loss" in r]
+    am = [(r["step"], r["val_action_mse"]) for r in rows if "val_action_mse" in r]
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    if tr:
+        ax.plot(*zip(*tr), label="train loss (eps MSE)", lw=1)
+    if va:
+        ax.plot(*zip(*va), "o-", label="val loss (eps MSE, EMA)", ms=3)
+    if am:
+        ax.plot(*zip(*am), "s--", label="val action MSE (DDIM, EMA)", ms=3)
+    ax.set_xlabel("step")
+    ax.set_ylabel("MSE (normalised units)")
+    if tr or va:
+        ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    if tr or va or am:
+        ax.legend()
+    ax.set_title(Path(out_png).parent.name)
+    fig.tight_layout()
+    out = Path(out_png)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".png", dir=out.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format="png")
+        os.replace(tmp, out)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)

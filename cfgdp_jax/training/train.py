@@ -1,0 +1,450 @@
+"""Training: `make_train(cfg, dataset)` (pure, jitted) and the `cfgdp train` command.
+
+    cfgdp train --policy cfgdp --config cpu --data data/screw --run runs/NAME --seed 0 [key=value ...]
+
+A run directory holds:
+    config.json        the resolved config (S_t0 filled in from the train split)
+    normalizer.json    the fitted normaliser (also inside every checkpoint)
+    checkpoints/       ckpt_<step>.npz: params, EMA params, optimiser state, PRNG key + JSON meta
+    metrics.jsonl      one row per log / validation: step, loss, lr, grad_norm, val_loss, time
+    loss_curve.png     training and validation loss against step
+Running the same command again resumes from the newest checkpoint. The data order and every
+random draw are pure functions of (seed, step): step s uses fold_in(PRNGKey(seed), s), so an
+interrupted and resumed run ends with the same parameters as an uninterrupted one.
+
+Exit codes: 0 done; 2 bad setting or data (ConfigError / EpisodeError, raised to the CLI);
+3 non-finite loss or parameters (training stops, the last good checkpoint is kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cfgdp_jax import config as C
+from cfgdp_jax.config import Config, ConfigError
+from cfgdp_jax.optim.adamw import adamw
+from cfgdp_jax.optim.ema import ema_decay, ema_init, ema_update
+from cfgdp_jax.optim.schedules import warmup_cosine
+from cfgdp_jax.policies import make_policy
+from cfgdp_jax.policies import normalizer as nz
+from cfgdp_jax.policies.base import DataSpec, Policy
+from cfgdp_jax.training import checkpoint as ck
+from cfgdp_jax.training.windows import build_window_index, gather_windows, sample_rows
+
+EXIT_OK = 0
+EXIT_NONFINITE = 3
+
+# Test hooks (environment variables, read once): slow every step down (so a test can kill a run
+# between checkpoints) / pretend the loss became NaN from the given step on.
+_HOOK_DELAY_S = float(os.environ.get("CFGDP_TEST_STEP_DELAY_S", "0") or 0)
+_HOOK_NAN_AT = int(os.environ.get("CFGDP_TEST_NAN_AT_STEP", "0") or 0)
+
+# Settings that may differ between the saved run and a resumed command (bookkeeping only).
+RESUMABLE_CHANGES = ("train.num_steps", "train.log_every", "train.val_every",
+                     "train.checkpoint_every", "train.keep_checkpoints")
+
+
+class TrainFns(NamedTuple):
+    """What make_train returns.
+
+    init_state() -> state {'params', 'ema', 'opt', 'step' int32, 'key' uint32[2]}
+    train_step(state, data) -> (state, metrics {'loss', 'lr', 'grad_norm'}); jitted, donates state
+    eval_fn(params, data) -> {'val_loss', 'val_action_mse'} on fixed validation windows; jitted
+    data: device-resident arrays (frames, normalised qpos / action, window index tables)
+    """
+
+    init_state: Callable[[], dict]
+    train_step: Callable[[dict, dict], tuple[dict, dict]]
+    eval_fn: Callable[[Any, dict], dict] | None
+    data: dict
+    policy: Policy
+    spec: DataSpec
+    normalizer: nz.Normalizer
+    cfg: Config
+
+
+# ----------------------------------------------------------------------------------------------
+# Resolving a config against a dataset
+# ----------------------------------------------------------------------------------------------
+
+
+def check_image_size(cfg: Config, dataset, where: str = "dataset") -> None:
+    h, w = dataset.image_shape
+    if (h, w) != (cfg.sim.image_height, cfg.sim.image_width):
+        raise ConfigError(f"sim.image_height x sim.image_width = {cfg.sim.image_height}x"
+                          f"{cfg.sim.image_width}, but {where} has {h}x{w} images (set "
+                          f"image_height={h} image_width={w}, or use matching data)")
+
+
+def resolve_config(cfg: Config, dataset) -> Config:
+    """Fill policy.s_t0 from the train split (s_t0_fraction x mean train episode length)."""
+    check_image_size(cfg, dataset)
+    if cfg.policy.s_t0 is None:
+        tr = dataset.train_episodes()
+        if len(tr) == 0:
+            raise ConfigError("dataset has no train episodes (data.val_fraction too large?)")
+        mean_len = float(np.mean(dataset.episode_lengths[tr]))
+        cfg = C.apply_overrides(cfg, {"policy.s_t0": cfg.policy.s_t0_fraction * mean_len})
+    cfg.validate()
+    return cfg
+
+
+def data_spec(cfg: Config) -> DataSpec:
+    """DataSpec of a resolved config."""
+    if cfg.policy.s_t0 is None:
+        raise ConfigError("policy.s_t0: unresolved (call resolve_config with the dataset)")
+    return DataSpec(image_height=cfg.sim.image_height, image_width=cfg.sim.image_width,
+                    s_t0=float(cfg.policy.s_t0), s_scale=float(cfg.sim.max_steps))
+
+
+def fit_dataset_normalizer(dataset) -> nz.Normalizer:
+    rows = np.concatenate([np.arange(dataset.episode_slice(e).start, dataset.episode_slice(e).stop)
+                           for e in dataset.train_episodes()])
+    return nz.fit_normalizer(dataset.qpos[rows], dataset.action[rows], dataset.image_shape)
+
+
+# ----------------------------------------------------------------------------------------------
+# The pure training functions
+# ----------------------------------------------------------------------------------------------
+
+
+def normalize_batch(n: nz.Normalizer, raw: dict) -> dict:
+    """Raw gathered windows (uint8 images, joint units) -> a policy Batch (base.py)."""
+    out = {"head": nz.normalize_image(raw["head"]), "wrist": nz.normalize_image(raw["wrist"]),
+           "qpos": nz.normalize_qpos(n, raw["qpos"]), "timestep": raw["timestep"].astype(jnp.float32)}
+    if "action" in raw:
+        out["action"] = nz.normalize_action(n, raw["action"])
+    if "action_is_pad" in raw:
+        out["action_is_pad"] = raw["action_is_pad"]
+    return out
+
+
+def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
+               normalizer: nz.Normalizer | None = None) -> TrainFns:
+    """Build the jitted training functions for a resolved config (resolve_config) and a Dataset."""
+    check_image_size(cfg, dataset)
+    pc, tc = cfg.policy, cfg.train
+    spec = data_spec(cfg)
+    if policy is None:
+        # one Policy (and so one set of compiled functions) per config, reused by later calls
+        if len(_POLICIES) > 2 * _CACHE_SIZE:
+            _POLICIES.clear()
+        policy = _POLICIES.get(C.to_json(cfg)) or make_policy(cfg, spec)
+        _POLICIES[C.to_json(cfg)] = policy
+    norm = normalizer or fit_dataset_normalizer(dataset)
+    pad_before, pad_after = pc.obs_horizon - 1, pc.action_horizon - 1
+    idx = {s: build_window_index(dataset.episode_ends, dataset.split == s, horizon=pc.horizon,
+                                 pad_before=pad_before, pad_after=pad_after) for s in ("train", "val")}
+    if len(idx["train"]) == 0:
+        raise ConfigError(f"policy.horizon={pc.horizon}: no training windows (episodes too short?)")
+    data = {
+        "head": jnp.asarray(dataset.head), "wrist": jnp.asarray(dataset.wrist),
+        "qpos": jnp.asarray(dataset.qpos), "action": jnp.asarray(dataset.action),
+        "timestep": jnp.asarray(dataset.timestep), "train_index": jnp.asarray(idx["train"]),
+    }
+    n_val = len(idx["val"])
+    if n_val:
+        # fixed validation windows: spread over the whole val split, same every evaluation
+        m = min(n_val, tc.val_batches * tc.batch_size)
+        pick = np.linspace(0, n_val - 1, m).round().astype(np.int64)
+        data["val_rows"] = jnp.asarray(idx["val"][pick])
+
+    cache_key = json.dumps([C.to_dict(cfg), nz.to_dict(norm), n_val and int(data["val_rows"].shape[0]),
+                            policy.name], sort_keys=True)
+    if cache_key in _COMPILED and policy is _COMPILED[cache_key][0]:
+        _, init_j, step_j, eval_j = _COMPILED[cache_key]
+        return TrainFns(init_j, step_j, eval_j, data, policy, spec, norm, cfg)
+
+    schedule = (warmup_cosine(tc.lr, min(tc.warmup_steps, tc.num_steps), tc.num_steps)
+                if tc.lr_schedule == "cosine" else
+                (lambda s: jnp.where(s < tc.warmup_steps, tc.lr * s / max(1, tc.warmup_steps), tc.lr)))
+    opt = adamw(schedule, b1=tc.betas[0], b2=tc.betas[1], eps=tc.adam_eps,
+                weight_decay=tc.weight_decay, clip_norm=tc.grad_clip or None)
+    gather = lambda d, rows: normalize_batch(  # noqa: E731
+        norm, gather_windows(d, rows, obs_horizon=pc.obs_horizon, horizon=pc.horizon))
+
+    def init_state() -> dict:
+        root = jax.random.PRNGKey(tc.seed)
+        params = policy.init(jax.random.fold_in(root, 0x1A17))
+        return {"params": params, "ema": ema_init(params), "opt": opt.init(params),
+                "step": jnp.zeros((), jnp.int32), "key": jax.random.fold_in(root, 0x7EA1)}
+
+    def train_step(state: dict, d: dict) -> tuple[dict, dict]:
+        step = state["step"]
+        k_batch, k_loss = jax.random.split(jax.random.fold_in(state["key"], step))
+        batch = gather(d, sample_rows(d["train_index"], k_batch, tc.batch_size))
+        (loss, aux), grads = jax.value_and_grad(policy.loss, has_aux=True)(state["params"], batch, k_loss)
+        params, opt_state, stats = opt.update(grads, state["opt"], state["params"])
+        ema = (ema_update(state["ema"], params, ema_decay(step, power=tc.ema_power, max_value=tc.ema_max))
+               if tc.use_ema else params)
+        new = {"params": params, "ema": ema, "opt": opt_state, "step": step + 1, "key": state["key"]}
+        return new, {"loss": loss, "lr": stats["lr"], "grad_norm": stats["grad_norm"]}
+
+    eval_fn = None
+    if n_val:
+        n_rows = int(data["val_rows"].shape[0])
+        nb = max(1, n_rows // tc.batch_size)
+        bsz = n_rows // nb
+
+        def eval_fn(params, d: dict) -> dict:
+            rows = d["val_rows"][: nb * bsz].reshape(nb, bsz, 3)
+            ekey = jax.random.PRNGKey(0xE7A1)
+
+            def one(i):
+                b = gather(d, rows[i])
+                loss, _ = policy.loss(params, b, jax.random.fold_in(ekey, i))
+                return loss
+
+            losses = jax.lax.map(one, jnp.arange(nb))
+            b0 = gather(d, rows[0])
+            obs = {k: v for k, v in b0.items() if k != "action"}
+            pred = policy.sample(params, obs, jax.random.fold_in(ekey, 0x5A))
+            t0 = pc.obs_horizon - 1
+            sl = slice(t0, t0 + pc.action_horizon)
+            mse = jnp.mean(jnp.square(pred[:, sl] - b0["action"][:, sl]))
+            return {"val_loss": jnp.mean(losses), "val_action_mse": mse}
+
+        eval_fn = jax.jit(eval_fn)
+
+    init_j, step_j = jax.jit(init_state), jax.jit(train_step, donate_argnums=0)
+    while len(_COMPILED) >= _CACHE_SIZE:
+        _COMPILED.pop(next(iter(_COMPILED)))
+    _COMPILED[cache_key] = (policy, init_j, step_j, eval_fn)
+    return TrainFns(init_state=init_j, train_step=step_j, eval_fn=eval_fn, data=data, policy=policy,
+                    spec=spec, normalizer=norm, cfg=cfg)
+
+
+# Compiled training functions of recent (config, normaliser) pairs: a resumed or repeated run in
+# the same process (tests, sweeps) does not compile again. Data arrays are arguments, not
+# constants, so only their shapes matter (part of the key).
+_CACHE_SIZE = 4
+_COMPILED: dict[str, tuple] = {}
+_POLICIES: dict[str, Policy] = {}
+
+
+def all_finite(tree) -> bool:
+    leaves = [x for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
+    return bool(jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])))
+
+
+# ----------------------------------------------------------------------------------------------
+# Run directories
+# ----------------------------------------------------------------------------------------------
+
+
+def state_template(fns: TrainFns):
+    """ShapeDtypeStructs of the training state (no computation)."""
+    return jax.eval_shape(fns.init_state)
+
+
+def checkpoint_meta(fns: TrainFns, elapsed: float) -> dict:
+    return {"config": C.to_dict(fns.cfg), "normalizer": nz.to_dict(fns.normalizer),
+            "spec": fns.spec._asdict(), "policy": fns.cfg.policy.name, "elapsed_s": float(elapsed)}
+
+
+def restore_state(fns: TrainFns, path: Path) -> tuple[dict, dict]:
+    arrays, meta = ck.read_checkpoint(path)
+    state = ck.unflatten_into(state_template(fns), arrays, prefix="", where=str(path))
+    # may_alias=False: fresh device-owned buffers. The step donates the state, and a buffer that
+    # aliases numpy memory (CPU zero-copy) must never be handed to XLA for reuse.
+    return jax.device_put(state, may_alias=False), meta
+
+
+def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += _config_diff(va, vb, f"{prefix}{k}.")
+        elif (list(va) if isinstance(va, (list, tuple)) else va) != \
+                (list(vb) if isinstance(vb, (list, tuple)) else vb):
+            out.append(f"{prefix}{k}")
+    return out
+
+
+def _read_metrics(path: Path, max_step: int) -> list[dict]:
+    rows = []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut short by a kill
+            if r.get("step", 0) <= max_step:
+                rows.append(r)
+    return rows
+
+
+def _rewrite_metrics(path: Path, rows: list[dict]) -> None:
+    tmp = path.with_name(".tmp_" + path.name)
+    with open(tmp, "w") as f:
+        for r in rows:
+            f.write(json.dumps(r) + "\n")
+    os.replace(tmp, path)
+
+
+def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: bool = True,
+              log=print) -> int:
+    """Train `cfg` on `dataset` into `run_dir` (resuming). Returns an exit code (module doc)."""
+    run_dir = Path(run_dir)
+    cfg = resolve_config(cfg, dataset)
+    ckpt_dir = run_dir / "checkpoints"
+    latest = ck.latest_checkpoint(ckpt_dir)
+    saved_cfg_path = run_dir / "config.json"
+    if latest is not None and saved_cfg_path.exists():
+        saved = json.loads(saved_cfg_path.read_text())
+        ignore = ("data.",) + (("act.",) if cfg.policy.name != "act" else ())  # not used here
+        diff = [d for d in _config_diff(saved, C.to_dict(cfg))
+                if d not in RESUMABLE_CHANGES and not d.startswith(ignore)]
+        if diff:
+            raise ConfigError(f"{run_dir}: the run was started with different settings "
+                              f"({', '.join(diff)}); resume with the same settings or use a new --run")
+    norm = None
+    if latest is not None:
+        _, meta0 = ck.read_checkpoint(latest)
+        norm = nz.from_dict(meta0["normalizer"], where=f"{latest}: normalizer")
+    fns = make_train(cfg, dataset, normalizer=norm)
+    tc = cfg.train
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ck.write_json_atomic(saved_cfg_path, C.to_dict(cfg))
+    ck.write_json_atomic(run_dir / "normalizer.json", nz.to_dict(fns.normalizer))
+    metrics_path = run_dir / "metrics.jsonl"
+
+    for stale in ckpt_dir.glob(".tmp_ckpt_*") if ckpt_dir.is_dir() else []:
+        stale.unlink()  # left by a run killed while writing a checkpoint
+    elapsed0 = 0.0
+    if latest is not None:
+        state, meta = restore_state(fns, latest)
+        elapsed0 = float(meta.get("elapsed_s", 0.0))
+        log(f"resuming {run_dir} from {latest.name} (step {int(state['step'])})")
+    else:
+        state = fns.init_state()
+    step = int(state["step"])
+    _rewrite_metrics(metrics_path, _read_metrics(metrics_path, step))
+
+    t_start = time.time()
+    elapsed = lambda: elapsed0 + time.time() - t_start  # noqa: E731
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=tc.num_steps, initial=step, desc=run_dir.name, file=sys.stderr,
+                   dynamic_ncols=True, mininterval=1.0)
+    window: list[tuple[float, float, float]] = []
+    last_good = latest
+    code = EXIT_OK
+    try:
+        with open(metrics_path, "a") as mf:
+            def emit(row: dict) -> None:
+                mf.write(json.dumps(row) + "\n")
+                mf.flush()
+
+            def save() -> bool:
+                nonlocal last_good
+                if not all_finite(state["params"]):
+                    return False
+                last_good = ck.save_checkpoint(ckpt_dir, step, state, checkpoint_meta(fns, elapsed()),
+                                               keep=tc.keep_checkpoints)
+                return True
+
+            while step < tc.num_steps:
+                state, m = fns.train_step(state, fns.data)
+                loss = float(m["loss"])
+                step += 1
+                if _HOOK_DELAY_S:
+                    time.sleep(_HOOK_DELAY_S)
+                if _HOOK_NAN_AT and step >= _HOOK_NAN_AT:
+                    loss = float("nan")
+                if not math.isfinite(loss):
+                    emit({"step": step, "error": "non-finite loss", "time": elapsed()})
+                    log(f"cfgdp train: error: non-finite loss ({loss}) at step {step}; training "
+                        f"stopped, last good checkpoint kept: {last_good or 'none'} "
+                        f"(lower train.lr, or check the data)", file=sys.stderr)
+                    code = EXIT_NONFINITE
+                    break
+                window.append((loss, float(m["lr"]), float(m["grad_norm"])))
+                if bar is not None:
+                    bar.update(1)
+                if step % tc.log_every == 0 or step == tc.num_steps:
+                    w = np.asarray(window)
+                    emit({"step": step, "loss": float(w[:, 0].mean()), "lr": float(w[-1, 1]),
+                          "grad_norm": float(w[:, 2].mean()), "time": round(elapsed(), 3)})
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{w[:, 0].mean():.4f}")
+                    window = []
+                do_val = fns.eval_fn is not None and (
+                    (tc.val_every and step % tc.val_every == 0) or step == tc.num_steps)
+                if do_val:
+                    v = fns.eval_fn(state["ema"], fns.data)
+                    row = {"step": step, "val_loss": float(v["val_loss"]),
+                           "val_action_mse": float(v["val_action_mse"]), "time": round(elapsed(), 3)}
+                    emit(row)
+                    if bar is not None:
+                        bar.write(f"step {step}: val_loss {row['val_loss']:.4f} "
+                                  f"val_action_mse {row['val_action_mse']:.4f}")
+                if step % tc.checkpoint_every == 0 or step == tc.num_steps:
+                    if not save():
+                        emit({"step": step, "error": "non-finite parameters", "time": elapsed()})
+                        log(f"cfgdp train: error: non-finite parameters at step {step}; training "
+                            f"stopped, last good checkpoint kept: {last_good or 'none'}",
+                            file=sys.stderr)
+                        code = EXIT_NONFINITE
+                        break
+                    _plot(run_dir)
+    finally:
+        if bar is not None:
+            bar.close()
+    _plot(run_dir)
+    if code == EXIT_OK:
+        log(f"trained {run_dir} to step {step} in {elapsed():.1f} s")
+    return code
+
+
+def _plot(run_dir: Path) -> None:
+    try:
+        from cfgdp_jax.training.plots import plot_loss_curve
+        plot_loss_curve(run_dir / "metrics.jsonl", run_dir / "loss_curve.png")
+    except Exception as e:  # a figure must never kill a training run
+        print(f"cfgdp train: warning: loss curve not drawn ({e})", file=sys.stderr)
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line
+# ----------------------------------------------------------------------------------------------
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", default=None, help="dp, cfgdp, cfgdp-nocfg, cfgdp-nostep, act "
+                   "(default: the config's policy.name)")
+    p.add_argument("--data", default="data/screw", help="directory of episode_*.mcap files")
+    p.add_argument("--run", default=None, help="run directory (default runs/<policy>-<config>-seed<k>)")
+    p.add_argument("--seed", type=int, default=None, help="training seed (train.seed)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    overrides = list(getattr(args, "overrides", []) or [])
+    if args.policy is not None:
+        overrides.append(f"policy.name={args.policy}")
+    if args.seed is not None:
+        overrides.append(f"train.seed={args.seed}")
+    return C.get_config(args.config, overrides)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    from cfgdp_jax.data.dataset import load_dataset
+    dataset = load_dataset(args.data)
+    run_dir = args.run or f"runs/{cfg.policy.name}-{cfg.name}-seed{cfg.train.seed}"
+    return train_run(cfg, dataset, run_dir, progress=not args.no_progress,
+                     log=lambda *a, **k: print(*a, **k))

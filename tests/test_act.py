@@ -1,0 +1,326 @@
+"""ACT (policies/act.py) and temporal ensembling (policies/ensembling.py), tiny sizes."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cfgdp_jax.config import ConfigError, get_config
+from cfgdp_jax.optim.adamw import adamw
+from cfgdp_jax.policies import act as A
+from cfgdp_jax.policies import ensembling as E
+from cfgdp_jax.policies import make_policy
+from cfgdp_jax.policies.base import DataSpec
+
+IMG = 16
+K = 6  # chunk length in these tests
+OVERRIDES = [f"sim.image_height={IMG}", f"sim.image_width={IMG}", "policy.crop_height=0",
+             "policy.crop_width=0", "policy.encoder_channels=16,16", f"policy.horizon={K}",
+             "policy.action_horizon=3", "act.hidden_dim=32", "act.num_heads=4",
+             "act.dim_feedforward=64", "act.enc_layers=1", "act.cvae_layers=1",
+             "act.dec_layers=1", "act.latent_dim=4"]
+
+
+def tiny_cfg(*extra):
+    return get_config("tiny", ["policy.name=act", *OVERRIDES, *extra])
+
+
+SPEC = DataSpec(image_height=IMG, image_width=IMG)
+
+
+def make_batch(b=4, seed=0):
+    rng = np.random.default_rng(seed)
+    return {
+        "head": jnp.asarray(rng.uniform(-1, 1, (b, 1, IMG, IMG, 3)), jnp.float32),
+        "wrist": jnp.asarray(rng.uniform(-1, 1, (b, 1, IMG, IMG, 3)), jnp.float32),
+        "qpos": jnp.asarray(rng.uniform(-1, 1, (b, 1, 7)), jnp.float32),
+        "timestep": jnp.asarray(rng.integers(0, 100, (b, 1)), jnp.float32),
+        "action": jnp.asarray(rng.uniform(-1, 1, (b, K, 7)), jnp.float32),
+    }
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = tiny_cfg("act.dropout=0.0")
+    policy = make_policy(cfg, SPEC)  # through the registry
+    params = policy.init(jax.random.PRNGKey(0))
+    return cfg, policy, params
+
+
+# ----------------------------------------------------------------------------------------------
+# Loss pieces
+# ----------------------------------------------------------------------------------------------
+
+
+def test_kl_matches_closed_form_and_monte_carlo():
+    rng = np.random.default_rng(1)
+    mu = rng.normal(0, 1, (3, 4))
+    logvar = rng.normal(0, 0.7, (3, 4))
+    got = float(A.kl_divergence(jnp.asarray(mu, jnp.float32), jnp.asarray(logvar, jnp.float32)))
+    var = np.exp(logvar)
+    closed = np.mean(np.sum(0.5 * (var + mu ** 2 - 1.0 - logvar), axis=1))
+    assert abs(got - closed) < 1e-5 * max(1.0, abs(closed))
+    # Monte Carlo: E_q[log q(z) - log p(z)] per row, summed over dims, mean over rows
+    n = 200_000
+    z = mu[None] + np.sqrt(var)[None] * rng.normal(size=(n,) + mu.shape)
+    log_q = -0.5 * (np.log(2 * np.pi) + logvar[None] + (z - mu[None]) ** 2 / var[None])
+    log_p = -0.5 * (np.log(2 * np.pi) + z ** 2)
+    mc = np.mean(np.sum(log_q - log_p, axis=2))
+    assert abs(mc - closed) < 0.03 * max(1.0, abs(closed))
+    # zero exactly at the prior
+    assert float(A.kl_divergence(jnp.zeros((2, 4)), jnp.zeros((2, 4)))) == 0.0
+
+
+def test_masked_l1_matches_numpy():
+    rng = np.random.default_rng(2)
+    p, t = rng.normal(size=(3, K, 7)), rng.normal(size=(3, K, 7))
+    pad = np.zeros((3, K), bool)
+    pad[1, 4:] = True
+    pad[2, 2:] = True
+    got = float(A.masked_l1(jnp.asarray(p), jnp.asarray(t), jnp.asarray(pad)))
+    want = np.abs(p - t)[~pad].mean()
+    assert abs(got - want) < 1e-5
+    assert abs(float(A.masked_l1(jnp.asarray(p), jnp.asarray(t))) - np.abs(p - t).mean()) < 1e-5
+
+
+# ----------------------------------------------------------------------------------------------
+# The model
+# ----------------------------------------------------------------------------------------------
+
+
+def test_policy_shapes_and_contract(setup):
+    cfg, policy, params = setup
+    assert policy.name == "act" and policy.obs_horizon == 1 and policy.horizon == K
+    assert policy.execution == "temporal_ensemble"
+    batch = make_batch()
+    obs = {k: v for k, v in batch.items() if k != "action"}
+    a1 = policy.sample(params, obs, jax.random.PRNGKey(1))
+    a2 = policy.sample(params, obs, jax.random.PRNGKey(2))
+    assert a1.shape == (4, K, 7)
+    np.testing.assert_array_equal(np.asarray(a1), np.asarray(a2))  # z = 0: deterministic
+    # sample is decode at z = 0
+    imgs = A.current_images(obs, cfg.policy, SPEC, None)
+    dz = A.decode(params, imgs, obs["qpos"][:, -1], jnp.zeros((4, cfg.act.latent_dim)), cfg.act)
+    np.testing.assert_allclose(np.asarray(dz), np.asarray(a1), atol=1e-6)
+    # z matters to the decoder (the CVAE is wired in)
+    d1 = A.decode(params, imgs, obs["qpos"][:, -1], jnp.ones((4, cfg.act.latent_dim)), cfg.act)
+    assert np.abs(np.asarray(d1) - np.asarray(dz)).max() > 1e-4
+    loss, m = policy.loss(params, batch, jax.random.PRNGKey(3))
+    assert np.isfinite(float(loss))
+    assert abs(float(loss) - (float(m["l1"]) + cfg.act.kl_weight * float(m["kl"]))) < 1e-4
+    # only the current (last) frame is used: an older frame in the window changes nothing
+    b2 = {k: (jnp.concatenate([v[:, :1] * 0 + 0.5, v], axis=1) if k != "action" else v)
+          for k, v in batch.items()}
+    obs2 = {k: v for k, v in b2.items() if k != "action"}
+    np.testing.assert_allclose(np.asarray(policy.sample(params, obs2, None)), np.asarray(a1),
+                               atol=1e-6)
+
+
+def test_posterior_ignores_padded_steps(setup):
+    cfg, _, params = setup
+    batch = make_batch(seed=3)
+    q, a = batch["qpos"][:, -1], batch["action"]
+    pad = np.zeros((4, K), bool)
+    pad[:, 4:] = True
+    mu, lv = A.posterior(params, q, a, cfg.act, jnp.asarray(pad))
+    a2 = np.asarray(a).copy()
+    a2[:, 4:] = 7.0
+    mu2, lv2 = A.posterior(params, q, jnp.asarray(a2), cfg.act, jnp.asarray(pad))
+    np.testing.assert_allclose(np.asarray(mu2), np.asarray(mu), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(lv2), np.asarray(lv), atol=1e-5)
+    mu3, _ = A.posterior(params, q, jnp.asarray(a2), cfg.act, None)
+    assert np.abs(np.asarray(mu3) - np.asarray(mu)).max() > 1e-4
+
+
+@pytest.fixture(scope="module")
+def overfit(setup):
+    """400 AdamW steps on one batch of 4 (one compiled step); the first step's gradients."""
+    _, policy, params = setup
+    batch = make_batch(b=4, seed=5)
+    opt = adamw(1e-3, weight_decay=0.0)
+
+    @jax.jit
+    def step(p, s, k):
+        (_, m), g = jax.value_and_grad(policy.loss, has_aux=True)(p, batch, k)
+        p, s, _ = opt.update(g, s, p)
+        return p, s, m["l1"], g
+
+    p, s = params, opt.init(params)
+    l1s, first_grads = [], None
+    for i, k in enumerate(jax.random.split(jax.random.PRNGKey(6), 400)):
+        p, s, l1, g = step(p, s, k)
+        l1s.append(float(l1))
+        if i == 0:
+            first_grads = g
+    return batch, p, np.asarray(l1s), first_grads
+
+
+def test_gradients_reach_every_part(overfit):
+    grads = overfit[3]
+    for part in ("backbone", "input_proj", "qpos_proj", "latent_out_proj", "query_embed",
+                 "encoder", "decoder", "action_head", "cvae"):
+        g = max(float(jnp.abs(x).max()) for x in jax.tree_util.tree_leaves(grads[part]))
+        assert g > 0.0, part
+
+
+def test_feature_map_shape_and_obs_horizon_check():
+    cfg = get_config("cpu", ["policy.name=act"])
+    assert cfg.policy.obs_horizon == 1  # the act preset
+    assert (cfg.train.batch_size, cfg.train.num_steps) == (32, 2000)
+    assert get_config("cpu").policy.obs_horizon == 2  # other policies keep the preset
+    user = get_config("cpu", ["policy.name=act", "train.num_steps=7", "batch_size=5"])
+    assert (user.train.num_steps, user.train.batch_size) == (7, 5)  # the user's overrides win
+    assert get_config("paper", ["policy.name=act"]).train.lr == 1e-5
+    h, w, c = A.feature_map_shape(cfg.policy, DataSpec(64, 64))
+    assert (h, w, c) == (7, 7, cfg.policy.encoder_channels[-1])  # 56 px crop, three stride-2 convs
+    with pytest.raises(ConfigError, match="policy.obs_horizon"):
+        A.make_act_policy(get_config("cpu", ["policy.name=act", "policy.obs_horizon=2"]),
+                          DataSpec(64, 64))
+    with pytest.raises(ConfigError, match="act.hidden_dim"):
+        get_config("cpu", ["policy.name=act", "act.num_heads=5"])
+
+
+def test_overfits_one_batch(setup, overfit):
+    _, policy, _ = setup
+    batch, p, l1s, _ = overfit
+    obs = {k: v for k, v in batch.items() if k != "action"}
+    l1_test = float(jnp.mean(jnp.abs(policy.sample(p, obs, None) - batch["action"])))
+    assert l1s[0] > 0.3  # random targets in [-1, 1]: the untrained error is large
+    assert l1_test < 0.05, (l1s[0], l1s[-1], l1_test)
+
+
+# ----------------------------------------------------------------------------------------------
+# Temporal ensembling
+# ----------------------------------------------------------------------------------------------
+
+H3 = 3
+
+
+def hand_chunks(n):
+    """Chunk predicted at step t: its entry j (for step t + j) is 10 t + j. [n, H3, 1]."""
+    return np.array([[[10.0 * t + j] for j in range(H3)] for t in range(n)], np.float32)
+
+
+def test_ensemble_weights():
+    w = E.weights(4, 0.01)
+    np.testing.assert_allclose(w, np.exp(-0.01 * np.arange(4)) / np.exp(-0.01 * np.arange(4)).sum())
+    assert abs(w.sum() - 1.0) < 1e-12 and w[0] > w[1] > w[2] > w[3]  # the oldest weighs most
+
+
+@pytest.mark.parametrize("k", [0.01, 1.0])
+def test_ensemble_on_hand_made_chunks(k):
+    chunks = hand_chunks(5)
+    e = lambda i: math.exp(-k * i)  # noqa: E731
+    # predictions for step t, oldest first: chunk t' = t-2 .. t gives 10 t' + (t - t')
+    expected = [
+        0.0,
+        (1 * e(0) + 10 * e(1)) / (e(0) + e(1)),
+        (2 * e(0) + 11 * e(1) + 20 * e(2)) / (e(0) + e(1) + e(2)),
+        (12 * e(0) + 21 * e(1) + 30 * e(2)) / (e(0) + e(1) + e(2)),
+        (22 * e(0) + 31 * e(1) + 40 * e(2)) / (e(0) + e(1) + e(2)),
+    ]
+    step = jax.jit(lambda s, c: E.step(s, c, enabled=True, k=k))
+    s = E.init(H3, 1)
+    got = []
+    for t in range(5):
+        s, a = step(s, jnp.asarray(chunks[t]))
+        got.append(float(a[0]))
+    np.testing.assert_allclose(got, expected, rtol=1e-5)
+    # vmapped over two environments and scanned over time: same numbers, second env offset
+    both = jnp.asarray(np.stack([chunks, chunks + 100.0], axis=1))  # [T, 2, H3, 1]
+    s0 = jax.vmap(lambda _: E.init(H3, 1))(jnp.arange(2))
+
+    def body(st, c):
+        st, a = jax.vmap(lambda x, y: E.step(x, y, enabled=True, k=k))(st, c)
+        return st, a
+
+    _, acts = jax.jit(lambda s0, cs: jax.lax.scan(body, s0, cs))(s0, both)
+    np.testing.assert_allclose(np.asarray(acts)[:, 0, 0], expected, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(acts)[:, 1, 0], np.array(expected) + 100.0, rtol=1e-5)
+
+
+def test_ensembling_off_plays_chunks_open_loop():
+    chunks = hand_chunks(6)
+    s = E.init(H3, 1)
+    got, queried = [], []
+    for t in range(6):
+        queried.append(bool(E.needs_query(s, enabled=False, exec_horizon=2)))
+        s, a = E.step(s, jnp.asarray(chunks[t]), enabled=False, exec_horizon=2)
+        got.append(float(a[0]))
+    # chunks adopted at t = 0, 2, 4; entries 0 and 1 of each are played
+    assert got == [0.0, 1.0, 20.0, 21.0, 40.0, 41.0]
+    assert queried == [True, False, True, False, True, False]
+    with pytest.raises(ValueError):
+        E.step(E.init(H3, 1), jnp.asarray(chunks[0]), enabled=False, exec_horizon=4)
+
+
+# ----------------------------------------------------------------------------------------------
+# Through the generic machinery: train_run (train, validate, checkpoint) and the api runner
+# ----------------------------------------------------------------------------------------------
+
+
+def synthetic_episode(T, seed, split):
+    """A contract episode (data/episode.py) whose actions follow the joint state smoothly."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(T, dtype=np.float64)
+    phase = rng.uniform(0, 2 * np.pi)
+    q = 0.5 * np.sin(0.15 * t[:, None] + phase + np.arange(7)[None]).astype(np.float32)
+    img = np.zeros((T, IMG, IMG, 3), np.uint8)
+    x = ((np.sin(0.15 * t + phase) + 1) / 2 * (IMG - 4)).astype(int)
+    for i in range(T):
+        img[i, 4:8, x[i]:x[i] + 4] = 255
+    return dict(head=img, wrist=img[:, ::-1].copy(), qpos=q, qvel=np.gradient(q, axis=0),
+                action=np.roll(q, -1, axis=0), timestep=np.arange(T, dtype=np.int32),
+                cycles=np.zeros(T, np.int32), bolt_angle=np.zeros(T, np.float32),
+                grasped=np.zeros(T, bool), in_end_zone=np.zeros(T, bool),
+                phase=np.zeros(T, np.int32),
+                meta=dict(seed=seed, workpiece_pose=dict(x=0.0, y=0.0, yaw=0.0), required_cycles=2,
+                          length=T, success=True, split=split, source="scripted"))
+
+
+def test_trains_and_runs_through_generic_loop_and_api(tmp_path):
+    from cfgdp_jax.data.dataset import dataset_from_episodes
+    from cfgdp_jax.policies import api
+    from cfgdp_jax.policies import normalizer as nz
+    from cfgdp_jax.training.train import train_run
+
+    ds = dataset_from_episodes([synthetic_episode(24, s, "val" if s == 3 else "train")
+                                for s in range(4)])
+    run = tmp_path / "act-run"
+    train = ["train.batch_size=4", "train.val_batches=1", "train.log_every=2",
+             "train.val_every=2", "train.checkpoint_every=2", "train.warmup_steps=1"]
+    logs = []
+    log = lambda *a, **k: logs.append(" ".join(map(str, a)))  # noqa: E731
+    assert train_run(tiny_cfg(*train, "train.num_steps=4"), ds, run, progress=False, log=log) == 0
+    assert (run / "checkpoints" / "ckpt_00000004.npz").exists()
+    import json
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if "val_loss" in r] == [2, 4]
+    assert all(np.isfinite(r["val_loss"]) for r in rows if "val_loss" in r)
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["policy"]["name"] == "act" and saved["policy"]["obs_horizon"] == 1
+
+    loaded = api.load_run(run)
+    assert loaded.step == 4 and loaded.policy.execution == "temporal_ensemble"
+    runner = api.load_policy(run)
+    runner.reset()
+    obs = [{"head": ds.head[i], "wrist": ds.wrist[i], "qpos": ds.qpos[i], "timestep": i}
+           for i in range(3)]
+    acts = [runner.act(o) for o in obs]
+    assert all(a.shape == (1, 7) for a in acts)
+    # by hand: chunks c_t in joint units; step 2 mixes c0[2], c1[1], c2[0] (oldest heaviest)
+    chunks = []
+    for o in obs:
+        w = {k: np.asarray(v)[None, None] for k, v in o.items()}
+        c = loaded.policy.sample(loaded.params, api._normalize_obs(loaded, w), None)
+        chunks.append(np.asarray(nz.unnormalize_action(loaded.normalizer, c))[0])
+    w = E.weights(3, loaded.cfg.act.ensemble_k)
+    want = w[0] * chunks[0][2] + w[1] * chunks[1][1] + w[2] * chunks[2][0]
+    np.testing.assert_allclose(acts[2][0], want, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(acts[0][0], chunks[0][0], rtol=1e-4, atol=1e-5)
+    runner.reset()  # a reset empties the buffer: the first action is again c0[0]
+    np.testing.assert_allclose(runner.act(obs[0])[0], chunks[0][0], rtol=1e-4, atol=1e-5)

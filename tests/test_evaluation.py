@@ -1,0 +1,218 @@
+"""Closed-loop evaluation (`cfgdp eval`), the lambda_max ablation and the conditional entropy.
+
+One tiny cfgdp run is trained per module on the session's scripted episodes (sim_small, 32x40);
+every closed loop here runs 4 environments with T_a = 4 so the jitted physics chunk compiles once.
+The scripted demonstrator replayed inside the same loop must reproduce its demos and succeed
+(this validates the loop); a controller that holds still must fail (timeouts)."""
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import json
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cfgdp_jax import cli
+from cfgdp_jax.config import get_config
+from cfgdp_jax.data.dataset import dataset_from_episodes
+from cfgdp_jax.data.mcap_io import read_episode
+from cfgdp_jax.evaluation import ablate_lambda as AL
+from cfgdp_jax.evaluation import entropy as EN
+from cfgdp_jax.evaluation import rollout as R
+from cfgdp_jax.evaluation.video import read_video_frames
+from cfgdp_jax.policies.api import load_run
+from cfgdp_jax.sim.rollout import cached_env
+
+TINY = ["image_height=32", "image_width=40", "crop_height=28", "crop_width=36", "encoder_channels=8,8",
+        "encoder_dim=8", "down_dims=16", "n_groups=4", "diffusion_step_embed_dim=8", "step_embed_dim=4",
+        "horizon=8", "action_horizon=4", "batch_size=8", "num_steps=20", "checkpoint_every=20",
+        "val_every=0", "log_every=10", "warmup_steps=5", "val_batches=1", "lr=1e-3", "num_inference_steps=4"]
+N_ENVS = 4  # every closed loop below: 4 envs, 4 steps per chunk (one compile)
+MAX_STEPS = 24
+
+
+@pytest.fixture(scope="module")
+def dataset(sim_small):
+    eps = []
+    for i, ep in enumerate(sim_small[2]):
+        ep = dict(ep)
+        ep["meta"] = {**ep["meta"], "split": "val" if i == 2 else "train"}
+        eps.append(ep)
+    return dataset_from_episodes(eps)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, dataset):
+    from cfgdp_jax.training.train import train_run
+
+    run_dir = tmp_path_factory.mktemp("evalrun") / "cfgdp-tiny"
+    cfg = get_config("tiny", TINY + ["policy.name=cfgdp"])
+    assert train_run(cfg, dataset, run_dir, progress=False, log=lambda *a, **k: None) == 0
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def env(sim_cfg2):
+    return cached_env(sim_cfg2)
+
+
+def test_scripted_demonstrator_in_the_loop_reproduces_demos_and_succeeds(env, sim_small, sim_cfg2):
+    demos = sim_small[2]  # seeds 0, 1, 2
+    seeds = [0, 1, 2, R.EVAL_SEED_BASE]  # the last one is a held-out initial condition
+    res = R.closed_loop(env, R.scripted_controller(env, exec_steps=4), seeds, record=(0,))
+    m = R.rollout_metrics_of(res, sim_cfg2)
+    assert m.success.all() and not m.timeout.any() and (m.repetitive == 0).all()
+    assert (m.cycles == 2).all()
+    for i, demo in enumerate(demos):
+        T = len(demo["timestep"])
+        assert R.episode_end(res, i) == T
+        assert m.termination_step[i] == T - 1
+        np.testing.assert_allclose(res.traces["qpos"][i, :T], demo["qpos"], atol=1e-4)
+        np.testing.assert_allclose(res.traces["action"][i, :T], demo["action"], atol=1e-5)
+        np.testing.assert_array_equal(res.traces["cycles"][i, :T], demo["cycles"])
+    T0 = len(demos[0]["timestep"])
+    diff = np.abs(res.images[0]["head"][:T0].astype(int) - demos[0]["head"].astype(int))
+    assert diff.mean() < 1.0  # same frames (up to an ulp of physics)
+    ep = R.rollout_episodes(res, sim_cfg2, source="rollout:scripted")[0]
+    assert ep["meta"]["success"] and ep["meta"]["length"] == T0
+
+
+def test_a_controller_that_holds_still_times_out(env, sim_cfg2):
+    def hold(state, window, t, key):
+        q = np.repeat(window["qpos"][:, -1:], 4, axis=1)
+        return state, q, np.zeros(q.shape[0], np.float32)
+
+    ctrl = R.Controller("hold", 2, 4, False, lambda n, keys: None, hold)
+    res = R.closed_loop(env, ctrl, R.eval_seeds(N_ENVS), max_steps=MAX_STEPS)
+    m = R.rollout_metrics_of(res, sim_cfg2, MAX_STEPS)
+    assert not m.success.any() and m.timeout.all()
+    assert (m.termination_step == MAX_STEPS).all() and (m.cycles == 0).all()
+    assert res.traces["qpos"].shape == (N_ENVS, MAX_STEPS + 1, 7)
+
+
+@pytest.fixture(scope="module")
+def evaluated(tiny_run):
+    out = tiny_run / "eval"
+    code = cli.main(["eval", "--run", str(tiny_run), "--episodes", str(N_ENVS), "--record", "2",
+                     "--max-steps", str(MAX_STEPS), "--no-progress"])
+    assert code == 0
+    return out
+
+
+def test_eval_writes_metrics_table_figure_mcap_and_mp4(evaluated, tiny_run):
+    m = json.loads((evaluated / "metrics.json").read_text())
+    pr = m["per_rollout"]
+    assert len(pr["seed"]) == N_ENVS and pr["seed"][0] == R.EVAL_SEED_BASE
+    assert m["summary"]["success_rate"]["n"] == N_ENVS
+    # a 20-step policy cannot finish in 24 steps: every rollout times out, with consistent metrics
+    assert pr["timeout"] == [True] * N_ENVS and pr["termination_step"] == [MAX_STEPS] * N_ENVS
+    assert m["summary"]["success_rate"]["value"] == 0.0
+    assert "| success rate | 0.0 % |" in (evaluated / "table.md").read_text()
+    img = cv2.imread(str(evaluated / "termination_hist.png"))
+    assert img is not None and img.shape[0] > 100
+    tr = np.load(evaluated / "traces.npz", allow_pickle=False)
+    assert tr["qpos"].shape == (N_ENVS, MAX_STEPS + 1, 7)
+    run = load_run(tiny_run)
+    s_t0, lam_max, T_a = run.spec.s_t0, run.cfg.policy.lambda_max, run.policy.action_horizon
+    for i in range(2):
+        ep = read_episode(evaluated / f"rollout_{i:03d}.mcap")
+        T = len(ep["timestep"])
+        assert T == MAX_STEPS + 1 and ep["meta"]["source"] == "rollout:cfgdp"
+        assert ep["meta"]["seed"] == R.EVAL_SEED_BASE + i
+        # lambda at frame t: the paper's sigmoid at the S_t of the call that produced its action
+        q = (np.arange(T) // T_a) * T_a
+        q[-1] = q[-2]  # the last frame holds the last command
+        ref = lam_max / (1.0 + np.exp(-(q.astype(np.float64) - s_t0)))
+        np.testing.assert_allclose(ep["policy"]["lambda"], ref, rtol=1e-5, atol=1e-7)
+        lat = ep["policy"]["latency_ms"]
+        assert (lat[q == np.arange(T)][:-1] > 0).all() and (lat[q != np.arange(T)] == 0).all()
+        np.testing.assert_allclose(ep["qpos"], tr["qpos"][i], atol=1e-6)
+        assert ep["head"].shape == (T, 32, 40, 3) and ep["head"].std() > 1.0
+        n, hw = read_video_frames(evaluated / f"rollout_{i:03d}.mp4")
+        assert n == T and hw[1] == 2 * hw[0] * 40 // 32
+
+
+def test_eval_rerun_skips_and_other_settings_need_force(evaluated, tiny_run, capsys):
+    mtime = (evaluated / "metrics.json").stat().st_mtime_ns
+    args = ["eval", "--run", str(tiny_run), "--record", "2", "--max-steps", str(MAX_STEPS), "--no-progress"]
+    assert cli.main(args + ["--episodes", str(N_ENVS)]) == 0
+    assert (evaluated / "metrics.json").stat().st_mtime_ns == mtime
+    assert cli.main(args + ["--episodes", "3"]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert cli.main(args + ["--episodes", "3", "policy.down_dims=32"]) == 2  # not an inference setting
+    assert (evaluated / "metrics.json").stat().st_mtime_ns == mtime
+
+
+def test_ablate_lambda_shapes_and_lambda_zero_is_the_unconditional_branch(tiny_run, dataset, tmp_path):
+    run = load_run(tiny_run)
+    res = AL.run_ablation(run, dataset, tmp_path, trials=2, max_windows=6, vmap_budget=30, progress=False,
+                          log=lambda *a, **k: None)
+    lams = np.asarray(res["lambda_max"])
+    assert len(lams) == 22 and np.isclose(lams, 1.1).sum() == 1 and lams[0] == 0 and lams[-1] == 5
+    assert np.asarray(res["mse_exec"]).shape == (22, 2) and res["vmap_group"] == 5
+    assert res["argmin_lambda_max"] in lams
+    assert (tmp_path / "ablate_lambda.png").exists() and (tmp_path / "ablate_lambda.json").exists()
+    # reference: lambda_max = 0 is the unconditional branch with the trial's key (float64 MSE)
+    obs, target = AL.validation_windows(run, dataset, max_windows=6)
+    key0 = jax.random.split(jax.random.PRNGKey(0), 2)[1]
+    chunk = np.asarray(run.policy.sample_branch(run.params, obs, key0, cond=False), np.float64)
+    s0 = run.policy.obs_horizon - 1
+    ref = np.mean((chunk[:, s0:s0 + run.policy.action_horizon] - target[:, s0:s0 + run.policy.action_horizon]) ** 2)
+    np.testing.assert_allclose(res["mse_exec"][0][1], ref, rtol=1e-4)
+    assert np.std(np.asarray(res["mse_exec"])[:, 0]) > 0  # lambda_max changes the samples
+
+
+def test_entropy_shapes_bounds_and_numpy_reference(tiny_run, dataset, tmp_path):
+    run = load_run(tiny_run)
+    S = 8
+    res = EN.run_entropy([run, run], dataset, tmp_path, episodes=1, samples=S, block=16,
+                         labels=["a", "b"], log=lambda *a, **k: None)
+    T = int(dataset.episode_lengths[dataset.val_episodes()[0]])
+    lines = (tmp_path / "entropy.csv").read_text().strip().splitlines()
+    assert len(lines) == 1 + 2 * T and lines[0].endswith("H_sum")
+    H = np.array([[float(x) for x in ln.split(",")[5:12]] for ln in lines[1:]])
+    assert (H >= -1e-6).all() and (H <= np.log(S) + 1e-5).all() and H.max() > 0
+    assert (tmp_path / "entropy.png").exists() and res["runs"]["a"]["policy"] == "cfgdp"
+    # float64 numpy reference of the binned entropy on the same samples
+    fn = EN.make_entropy_fn(run, S)
+    obs = {k: v[:16] for k, v in EN.episode_windows(run, dataset, int(dataset.val_episodes()[0])).items()}
+    h, first = fn(run.params, obs, jax.random.PRNGKey(3))
+    x = np.asarray(first, np.float64)  # [S, B, 7]
+    idx = np.clip(np.floor((x + 1.0) / 2.0 * 100), 0, 99).astype(int)
+    ref = np.zeros(x.shape[1:])
+    for b in range(x.shape[1]):
+        for d in range(7):
+            p = np.bincount(idx[:, b, d], minlength=100) / S
+            p = p[p > 0]
+            ref[b, d] = -(p * np.log(p)).sum()
+    np.testing.assert_allclose(np.asarray(h), ref, atol=1e-5)
+
+
+def test_act_runs_in_the_loop_with_temporal_ensembling(tmp_path, dataset, env, sim_cfg2):
+    from cfgdp_jax.policies import api
+    from cfgdp_jax.policies import normalizer as nz
+    from cfgdp_jax.training.train import train_run
+
+    cfg = get_config("tiny", TINY + ["policy.name=act", "num_steps=5", "checkpoint_every=5"])
+    assert train_run(cfg, dataset, tmp_path / "act", progress=False, log=lambda *a, **k: None) == 0
+    run = load_run(tmp_path / "act")
+    assert run.policy.execution == "temporal_ensemble" and run.policy.obs_horizon == 1
+    steps = 5
+    res = R.closed_loop(env, R.policy_controller(run), R.eval_seeds(N_ENVS), max_steps=steps,
+                        record=range(N_ENVS))
+    assert res.timing["calls"] == steps  # queried every control step
+    assert (res.traces["latency_ms"][:, :steps] > 0).all() and (res.traces["lam"] == 0).all()
+    # step 0: one chunk in the buffer, so the executed action is that chunk's first action
+    w = {"head": np.stack([res.images[i]["head"][:1] for i in range(N_ENVS)]),
+         "wrist": np.stack([res.images[i]["wrist"][:1] for i in range(N_ENVS)]),
+         "qpos": res.traces["qpos"][:, :1], "timestep": res.traces["timestep"][:, :1].astype(np.float32)}
+    chunk = run.policy.sample(run.params, api._normalize_obs(run, w), jax.random.fold_in(jax.random.PRNGKey(0), 0))
+    ref = np.asarray(nz.unnormalize_action(run.normalizer, chunk[:, 0]))
+    np.testing.assert_allclose(res.traces["action"][:, 0], ref, atol=1e-5)
+    assert not np.allclose(res.traces["action"][:, 1], res.traces["action"][:, 0])

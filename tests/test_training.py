@@ -1,0 +1,261 @@
+"""Training: windows, checkpoints, `cfgdp train` (resume after SIGKILL, non-finite loss, bad
+settings), and the policy API on a trained run. Micro models on 32x32 synthetic episodes
+written as MCAP (PNG, lossless), so the CLI path is the real one."""
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cfgdp_jax import cli
+from cfgdp_jax.config import ConfigError, get_config
+from cfgdp_jax.data.dataset import load_dataset
+from cfgdp_jax.data.mcap_io import write_episode
+from cfgdp_jax.policies.api import load_policy, load_run, make_batched_act
+from cfgdp_jax.training import checkpoint as ck
+from cfgdp_jax.training import train as tr
+from cfgdp_jax.training.windows import build_window_index, gather_windows
+
+MICRO = ["image_height=32", "image_width=32", "crop_height=28", "crop_width=28",
+         "encoder_channels=8", "encoder_dim=8", "down_dims=16", "n_groups=4",
+         "diffusion_step_embed_dim=8", "step_embed_dim=4", "horizon=8", "action_horizon=4",
+         "batch_size=8", "num_steps=30", "checkpoint_every=10", "val_every=0", "log_every=5",
+         "warmup_steps=5", "val_batches=1", "lr=1e-3"]
+
+
+def synth_episode(i: int, length: int, split: str) -> dict:
+    """A smooth joint trajectory; the head camera shows a square placed by two joints."""
+    rng = np.random.default_rng(i)
+    t = np.arange(length)
+    qpos = np.stack([np.sin(2 * np.pi * t / 20 + j + rng.uniform()) * (0.3 + 0.1 * j)
+                     for j in range(7)], 1).astype(np.float32)
+    action = np.concatenate([qpos[1:], qpos[-1:]]).astype(np.float32)
+    head = np.zeros((length, 32, 32, 3), np.uint8)
+    wrist = np.full((length, 32, 32, 3), 40, np.uint8)
+    ys = ((qpos[:, 0] / 0.3 + 1) / 2 * 24).astype(int)
+    xs = ((qpos[:, 1] / 0.4 + 1) / 2 * 24).astype(int)
+    for k in range(length):
+        head[k, ys[k]:ys[k] + 6, xs[k]:xs[k] + 6] = 250
+        wrist[k, :, xs[k]:xs[k] + 4, 1] = 200
+    z = np.zeros(length)
+    return {"head": head, "wrist": wrist, "qpos": qpos, "qvel": np.zeros_like(qpos),
+            "action": action, "timestep": t.astype(np.int32), "cycles": z.astype(np.int32),
+            "bolt_angle": z.astype(np.float32), "grasped": z.astype(bool),
+            "in_end_zone": z.astype(bool), "phase": z.astype(np.int32),
+            "meta": {"seed": i, "workpiece_pose": {"x": 0.0, "y": 0.0, "yaw": 0.0},
+                     "required_cycles": 2, "length": length, "success": True, "split": split,
+                     "source": "scripted"}}
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("screw")
+    for i in range(6):
+        write_episode(d / f"episode_{i:04d}.mcap", synth_episode(i, 30 + 4 * i, "val" if i == 2 else "train"),
+                      image_format="png")
+    return d
+
+
+@pytest.fixture(scope="module")
+def dataset(data_dir):
+    return load_dataset(data_dir, verbose=False)
+
+
+class Ref(NamedTuple):
+    run: Path
+    code: int
+
+
+@pytest.fixture(scope="module")
+def ref_run(dataset, tmp_path_factory):
+    """An uninterrupted micro cfgdp run of 30 steps (checkpoints at 10, 20, 30)."""
+    run = tmp_path_factory.mktemp("runs") / "ref"
+    code = tr.train_run(get_config("tiny", MICRO + ["policy.name=cfgdp"]), dataset, run, progress=False,
+                        log=lambda *a, **k: None)
+    return Ref(run, code)
+
+
+# ----------------------------------------------------------------------------------------------
+# Windows
+# ----------------------------------------------------------------------------------------------
+
+
+def test_window_padding_at_both_episode_edges():
+    # two episodes of 3 and 5 frames; T_o = 2 (pad_before 1), T_a = 3 (pad_after 2), horizon 4
+    idx = build_window_index(np.array([3, 8]), np.array([True, True]), horizon=4, pad_before=1, pad_after=2)
+    data = {"head": jnp.arange(8)[:, None, None, None] * jnp.ones((1, 2, 2, 3), jnp.int32),
+            "wrist": jnp.zeros((8, 2, 2, 3)), "qpos": jnp.arange(8.0)[:, None] * jnp.ones(7),
+            "action": 100 + jnp.arange(8.0)[:, None] * jnp.ones(7), "timestep": jnp.array([0, 1, 2, 0, 1, 2, 3, 4])}
+    b = gather_windows(data, jnp.asarray(idx), obs_horizon=2, horizon=4)
+    frames = np.asarray(b["action"][:, :, 0] - 100).astype(int).tolist()
+    assert frames == [[0, 0, 1, 2], [0, 1, 2, 2], [1, 2, 2, 2],                       # episode 0
+                      [3, 3, 4, 5], [3, 4, 5, 6], [4, 5, 6, 7], [5, 6, 7, 7], [6, 7, 7, 7]]  # episode 1
+    assert np.asarray(b["head"][:, :, 0, 0, 0]).tolist() == [f[:2] for f in frames]
+    assert np.asarray(b["timestep"]).tolist() == [[0, 0], [0, 1], [1, 2], [0, 0], [0, 1], [1, 2], [2, 3], [3, 4]]
+    pad = np.asarray(b["action_is_pad"]).astype(int).tolist()
+    assert pad[2] == [0, 0, 1, 1] and pad[7] == [0, 0, 1, 1] and pad[0] == [0, 0, 0, 0]
+    only_second = build_window_index(np.array([3, 8]), np.array([False, True]), horizon=4,
+                                     pad_before=1, pad_after=2)
+    np.testing.assert_array_equal(only_second, idx[3:])
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoints
+# ----------------------------------------------------------------------------------------------
+
+
+class NT(NamedTuple):
+    a: jax.Array
+    b: tuple
+
+
+def test_checkpoint_round_trip_atomic_keep_and_no_pickle(tmp_path):
+    tree = {"p": {"w": jnp.arange(6.0).reshape(2, 3), "i": jnp.int32(4)},
+            "o": NT(jnp.ones(2, jnp.bfloat16), (jnp.zeros(1), jnp.array([1, 2], jnp.uint32)))}
+    for s in (1, 2, 3, 4):
+        ck.save_checkpoint(tmp_path, s, tree, {"note": "x"}, keep=2)
+    assert [s for s, _ in ck.list_checkpoints(tmp_path)] == [3, 4]
+    assert not list(tmp_path.glob(".tmp*"))
+    arrays, meta = ck.read_checkpoint(ck.latest_checkpoint(tmp_path))
+    assert meta == {"note": "x", "step": 4}
+    back = ck.unflatten_into(jax.eval_shape(lambda: tree), arrays)
+    for x, y in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(tree)):
+        assert x.dtype == y.dtype and np.array_equal(np.asarray(x, np.float64), np.asarray(y, np.float64))
+    with pytest.raises(ConfigError, match="p/w"):
+        ck.unflatten_into({"p": {"w": jnp.zeros((3, 3))}}, arrays)
+    with pytest.raises(ValueError, match="object"):
+        ck.save_checkpoint(tmp_path, 9, {"bad": np.array([{}], dtype=object)}, {})
+    bad = tmp_path / "ckpt_00000099.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(ConfigError, match="ckpt_00000099"):
+        ck.read_checkpoint(bad)
+
+
+# ----------------------------------------------------------------------------------------------
+# cfgdp train
+# ----------------------------------------------------------------------------------------------
+
+
+def test_train_writes_run_and_loss_falls(ref_run):
+    assert ref_run.code == 0
+    r = ref_run.run
+    assert [s for s, _ in ck.list_checkpoints(r / "checkpoints")] == [10, 20, 30]
+    cfg = json.loads((r / "config.json").read_text())
+    assert cfg["policy"]["name"] == "cfgdp" and cfg["policy"]["s_t0"] == pytest.approx(
+        np.mean([30 + 4 * i for i in range(6) if i != 2]))
+    rows = [json.loads(line) for line in (r / "metrics.jsonl").read_text().splitlines()]
+    losses = [x["loss"] for x in rows if "loss" in x]
+    assert len(losses) == 6 and losses[-1] < losses[0]
+    assert any("val_loss" in x and np.isfinite(x["val_loss"]) for x in rows)
+    assert all({"step", "lr", "grad_norm", "time"} <= set(x) for x in rows if "loss" in x)
+    assert (r / "loss_curve.png").stat().st_size > 1000
+
+
+def test_resume_after_sigkill_matches_uninterrupted(ref_run, data_dir, dataset, tmp_path):
+    run = tmp_path / "killed"
+    env = dict(os.environ, CFGDP_TEST_STEP_DELAY_S="0.25")
+    cmd = [sys.executable, "-m", "cfgdp_jax.cli", "train", "--policy", "cfgdp", "--config", "tiny",
+           "--data", str(data_dir), "--run", str(run), "--seed", "0", "--no-progress", *MICRO]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.time() + 240
+        while not ck.list_checkpoints(run / "checkpoints"):
+            assert proc.poll() is None, proc.stdout.read().decode()
+            assert time.time() < deadline, "no checkpoint within 240 s"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait()
+    steps = [s for s, _ in ck.list_checkpoints(run / "checkpoints")]
+    assert steps and max(steps) < 30, steps  # really killed mid-run
+    code = tr.train_run(get_config("tiny", MICRO + ["policy.name=cfgdp"]), dataset, run, progress=False,
+                        log=lambda *a, **k: None)
+    assert code == 0
+    a, _ = ck.read_checkpoint(ck.checkpoint_path(run / "checkpoints", 30))
+    b, _ = ck.read_checkpoint(ck.checkpoint_path(ref_run.run / "checkpoints", 30))
+    assert a.keys() == b.keys()
+    bad = [k for k in a if not np.array_equal(a[k], b[k])]
+    assert not bad, f"resumed from {steps}: {len(bad)} arrays differ, e.g. {bad[:4]}"
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    logged = [x["step"] for x in rows if "loss" in x]
+    assert logged == sorted(set(logged)) == [5, 10, 15, 20, 25, 30]  # no duplicated rows
+
+
+def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(ref_run, dataset, tmp_path, monkeypatch, capsys):
+    cfg = get_config("tiny", MICRO + ["policy.name=dp", "lr=1e30"])
+    code = tr.train_run(cfg, dataset, tmp_path / "blowup", progress=False)
+    assert code == tr.EXIT_NONFINITE == 3
+    assert "non-finite loss" in capsys.readouterr().err
+    assert ck.list_checkpoints(tmp_path / "blowup" / "checkpoints") == []  # nothing bad saved
+    monkeypatch.setattr(tr, "_HOOK_NAN_AT", 15)
+    code = tr.train_run(get_config("tiny", MICRO + ["policy.name=cfgdp"]), dataset, tmp_path / "nan",
+                        progress=False)  # the reference run's config: its compiled step is reused
+    assert code == 3
+    err = capsys.readouterr().err
+    assert "step 15" in err and "ckpt_00000010.npz" in err
+    assert [s for s, _ in ck.list_checkpoints(tmp_path / "nan" / "checkpoints")] == [10]
+
+
+@pytest.mark.parametrize("override, field", [
+    ("bogus_key=1", "bogus_key"),
+    ("action_horizon=12", "policy.action_horizon"),
+    ("lambda_max=-1", "policy.lambda_max"),
+    ("obs_horizon=0", "policy.obs_horizon"),
+    ("crop_height=40", "policy.crop_height"),
+    ("image_height=48", "sim.image_height"),  # the dataset has 32x32 images
+])
+def test_cli_refuses_bad_settings_with_exit_code_2(data_dir, tmp_path, capsys, override, field):
+    args = ["train", "--config", "tiny", "--data", str(data_dir), "--run", str(tmp_path / "r"),
+            "--no-progress", *MICRO, override]
+    assert cli.main(args) == 2
+    assert field in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_resume_with_other_settings_is_refused(ref_run, dataset):
+    with pytest.raises(ConfigError, match="policy.lambda_max"):
+        tr.train_run(get_config("tiny", MICRO + ["policy.name=cfgdp", "lambda_max=2"]), dataset,
+                     ref_run.run, progress=False)
+
+
+# ----------------------------------------------------------------------------------------------
+# Policy API
+# ----------------------------------------------------------------------------------------------
+
+
+def test_policy_runner_and_batched_act(ref_run, dataset):
+    runner = load_policy(ref_run.run, key=jax.random.PRNGKey(1))
+    runner.reset()
+    ep = dataset.episode(0)
+    lo, hi = dataset.action.min(0), dataset.action.max(0)  # all train actions span the range
+    for t in (0, 1, 2):
+        a = runner.act({"head": ep["head"][t], "wrist": ep["wrist"][t], "qpos": ep["qpos"][t], "timestep": t})
+        assert a.shape == (4, 7)
+        assert np.all(a >= lo - 1e-4) and np.all(a <= hi + 1e-4)  # clipped samples stay in range
+    assert 0 <= runner.info["lambda"] < 1.1 and runner.info["latency_ms"] > 0
+    # the first call's window repeats the first observation (training padding)
+    run = load_run(ref_run.run)
+    act = make_batched_act(run)
+    w = {"head": np.stack([ep["head"][0]] * 2)[None], "wrist": np.stack([ep["wrist"][0]] * 2)[None],
+         "qpos": np.stack([ep["qpos"][0]] * 2)[None], "timestep": np.zeros((1, 2), np.float32)}
+    runner.reset()
+    first = runner.act({"head": ep["head"][0], "wrist": ep["wrist"][0], "qpos": ep["qpos"][0], "timestep": 0})
+    np.testing.assert_allclose(np.asarray(act(run.params, w, jax.random.fold_in(jax.random.PRNGKey(1), 0)))[0],
+                               first, atol=1e-5)
+    wb = {k: np.concatenate([v, v, v]) for k, v in w.items()}
+    assert act(run.params, wb, jax.random.PRNGKey(0)).shape == (3, 4, 7)
+    with pytest.raises(ConfigError, match="sim.image_height"):
+        runner.act({"head": np.zeros((64, 64, 3), np.uint8), "wrist": ep["wrist"][0],
+                    "qpos": ep["qpos"][0], "timestep": 3})
