@@ -18,10 +18,10 @@ ARGS ?=
 export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test demos bench-sim train clean-venv help eval ablate-lambda entropy paper
+.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda entropy paper
 
 help:
-	@echo "make setup | test | demos | bench-sim | train   (see README.md)"
+	@echo "make setup | test | demos | train | eval | ablate-lambda | entropy | paper | bench | bench-sim  (see README.md)"
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,7 +38,12 @@ demos: setup
 	$(CFGDP) demos --config $(CONFIG) --data $(DATA) $(ARGS)
 
 bench-sim: setup
-	$(PY) experiments/bench_sim.py --config $(CONFIG) $(ARGS)
+	$(PY) experiments/bench_sim.py --config $(CONFIG) --envs 256 $(ARGS)
+
+# CPU benchmarks of this machine (warm-up, repeats, p50/p99); JSON under runs/bench/.
+bench: setup bench-sim
+	$(PY) experiments/bench_policy.py --config $(CONFIG) --policy cfgdp --out runs/bench/bench_policy_$(CONFIG).json
+	$(PY) experiments/bench_act.py --config $(CONFIG) --out runs/bench/bench_act_$(CONFIG).json
 
 train: setup
 	$(CFGDP) train --policy $(POLICY) --config $(CONFIG) --data $(DATA) --run $(RUN) --seed $(SEED) $(ARGS)

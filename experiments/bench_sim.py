@@ -18,6 +18,8 @@ import sys
 import time
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+# Physics only: no OpenGL needed (a GPU machine may have no EGL library for MuJoCo's renderer).
+os.environ.setdefault("MUJOCO_GL", "disable")
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import jax  # noqa: E402

@@ -1,7 +1,7 @@
 """Closed-loop evaluation (`cfgdp eval`), the lambda_max ablation and the conditional entropy.
 
 One tiny cfgdp run is trained per module on the session's scripted episodes (sim_small, 32x40);
-every closed loop here runs 4 environments with T_a = 4 so the jitted physics chunk compiles once.
+every closed loop here runs 4 environments, so the jitted control step compiles once.
 The scripted demonstrator replayed inside the same loop must reproduce its demos and succeed
 (this validates the loop); a controller that holds still must fail (timeouts)."""
 
@@ -33,7 +33,7 @@ TINY = ["image_height=32", "image_width=40", "crop_height=28", "crop_width=36", 
         "encoder_dim=8", "down_dims=16", "n_groups=4", "diffusion_step_embed_dim=8", "step_embed_dim=4",
         "horizon=8", "action_horizon=4", "batch_size=8", "num_steps=20", "checkpoint_every=20",
         "val_every=0", "log_every=10", "warmup_steps=5", "val_batches=1", "lr=1e-3", "num_inference_steps=4"]
-N_ENVS = 4  # every closed loop below: 4 envs, 4 steps per chunk (one compile)
+N_ENVS = 4  # every closed loop below: 4 envs (one compile of the control step)
 MAX_STEPS = 24
 
 

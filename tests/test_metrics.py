@@ -66,6 +66,12 @@ def test_timeout():
     assert m.repetitive[0] == 3 and not m.premature_stop[0]
 
 
+def test_wandering_through_the_end_zone_then_timeout_is_not_a_premature_stop():
+    # One cycle, release, into the end-zone, but never rests there long enough: timeout.
+    m = _metrics(_trace(1, True, None))
+    assert m.timeout[0] and not m.premature_stop[0] and not m.success[0]
+
+
 def test_batch_and_summary():
     m = _metrics(_trace(2, True, 45), _trace(3, True, 55), _trace(1, True, 35), _trace(2, True, 46))
     assert m.success.tolist() == [True, False, False, True]

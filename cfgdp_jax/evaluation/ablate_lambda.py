@@ -165,12 +165,16 @@ def plot(path, res: dict, closed: dict | None = None, title: str = "") -> None:
 
 def run_ablation(run, dataset, out_dir, *, trials: int = 10, max_windows: int = 256, seed: int = 0,
                  closed_loop: Sequence[float] = (), closed_loop_episodes: int = 20,
-                 vmap_budget: int = 512, force: bool = False, progress: bool = True, log=print) -> dict:
+                 vmap_budget: int = 512, force: bool = False, progress: bool = True, log=print,
+                 overrides: Sequence[str] = ()) -> dict:
+    """ablate() into out_dir (JSON + PNG), plus closed-loop success at the `closed_loop` values
+    (the run reloaded with `overrides` and policy.lambda_max=v). Skips when complete."""
     out_dir = Path(out_dir)
     settings = {"version": ABLATE_VERSION, "checkpoint": run.path.name, "step": int(run.step),
                 "trials": int(trials), "max_windows": int(max_windows), "seed": int(seed),
                 "closed_loop": [float(x) for x in closed_loop],
-                "closed_loop_episodes": int(closed_loop_episodes), "files": list(dataset.files)[:3]}
+                "closed_loop_episodes": int(closed_loop_episodes), "files": list(dataset.files)[:3],
+                "overrides": list(overrides)}
     jpath = out_dir / "ablate_lambda.json"
     if jpath.exists() and not force:
         try:
@@ -183,9 +187,10 @@ def run_ablation(run, dataset, out_dir, *, trials: int = 10, max_windows: int = 
     res = ablate(run, dataset, trials=trials, max_windows=max_windows, seed=seed, vmap_budget=vmap_budget)
     closed = {}
     for lm in closed_loop:
-        sub = E.load_run_with_overrides(run.path.parent.parent, [f"policy.lambda_max={lm}"])
+        ov = list(overrides) + [f"policy.lambda_max={lm}"]
+        sub = E.load_run_with_overrides(run.path.parent.parent, ov)
         ev = E.evaluate(sub, out_dir / "closed_loop" / f"lambda_{lm:g}", episodes=closed_loop_episodes,
-                        record=0, force=force, overrides=[f"policy.lambda_max={lm}"], progress=progress,
+                        record=0, force=force, overrides=ov, progress=progress,
                         log=log)
         closed[float(lm)] = ev["summary"]["success_rate"]
     out = {"settings": settings, **res, "closed_loop_success": {f"{k:g}": v for k, v in closed.items()}}
@@ -229,5 +234,5 @@ def run(args: argparse.Namespace) -> int:
     run_ablation(run_, dataset, out, trials=args.trials, max_windows=args.windows, seed=args.seed,
                  closed_loop=_floats(args.closed_loop, "--closed-loop"),
                  closed_loop_episodes=args.closed_loop_episodes, vmap_budget=args.vmap_budget,
-                 force=args.force, progress=not args.no_progress)
+                 force=args.force, progress=not args.no_progress, overrides=args.overrides)
     return 0

@@ -7,8 +7,9 @@ hand-built traces and applied unchanged to simulator rollouts:
 - success: the episode ended by resting in the end-zone (not by timeout), released, with
   exactly K counted cycles;
 - repetitive actions: max(0, cycles - K), the redundant screwing cycles (paper, Table I);
-- premature stop: the hand retracted (released and reached the end-zone) with fewer than K
-  cycles;
+- premature stop: the episode ended by resting in the end-zone (the policy retracted and
+  stopped) with fewer than K cycles; a rollout that only wanders through the end-zone and
+  times out is a timeout, not a premature stop;
 - termination step: the control step at which the episode ended (done), or max_steps on
   timeout (the paper's Fig. 4 distribution);
 - completion time: termination step / control rate, in seconds (averaged over successful
@@ -64,9 +65,8 @@ def rollout_metrics(
     released_in_zone = (~grasped[rows, end]) & in_end_zone[rows, end]
     rested = ended & (phase[rows, end] == PHASE_INDEX["done"])
     success = rested & released_in_zone & (final_cycles == required_cycles)
-    # Premature stop: retracted into the end-zone (at any time) with fewer than K cycles.
-    reached_zone = ((~grasped) & in_end_zone & (np.arange(t)[None, :] <= end[:, None])).any(axis=1)
-    premature = reached_zone & (final_cycles < required_cycles)
+    # Premature stop: ended by resting in the end-zone (released) with fewer than K cycles.
+    premature = rested & released_in_zone & (final_cycles < required_cycles)
     termination = np.where(ended, end, max_steps).astype(np.int64)
     return RolloutMetrics(
         cycles=final_cycles,

@@ -10,8 +10,8 @@ ACT's temporal ensembling):
   1. the observation window of every environment (the last T_o frames; at the start the first
      frame is repeated, as the training windows and PolicyRunner pad) goes to the controller
      in ONE batched call -> actions [N, n, 7] (joint units) and lambda [N];
-  2. one jitted function runs the n control steps of all N environments (lax.scan over steps,
-     vmap over environments) and returns every step's observation and render inputs;
+  2. one jitted control step (vmapped over environments; MJX substeps in lax.fori_loop)
+     runs n times and returns every step's observation and render inputs;
   3. the host renders (BatchRenderer, EGL) the frames the next window needs, for the
      environments that are not done, plus every frame of the `record`ed environments.
 It stops once every environment is done (rest in the end-zone, or timeout) or at max_steps.
@@ -99,10 +99,12 @@ def _snapshot(env: Env, state) -> dict:
     return {**obs, **{"render_" + k: v for k, v in env.render_inputs(state).items()}}
 
 
-def _env_fns(env: Env, n: int):
-    """(init(keys [N, 2]) -> (state, snap), run(state, actions [N, n, 7]) -> (state, steps, snap))."""
-    key = (id(env), int(n))
-    hit = _JIT.get(key)
+def _env_fns(env: Env):
+    """(init(keys [N, 2]) -> (state, snap), step(state, actions [N, 7]) -> (state, snap)), jitted.
+
+    One compiled control step serves every controller (chunks of T_a steps are T_a calls: the
+    dispatch costs far less than the physics), so DP, CFG-DP and ACT share one compile."""
+    hit = _JIT.get(id(env))
     if hit is not None and hit[0] is env:
         return hit[1]
 
@@ -111,16 +113,12 @@ def _env_fns(env: Env, n: int):
         s = env.reset(k_pose)
         return s, _snapshot(env, s)
 
-    def run(state, actions):
-        def body(s, a):  # s: batched state, a: [N, 7]
-            s2 = jax.vmap(env.step)(s, a)
-            return s2, jax.vmap(lambda x: _snapshot(env, x))(s2)
+    def step(state, actions):
+        s2 = jax.vmap(env.step)(state, actions)
+        return s2, jax.vmap(lambda x: _snapshot(env, x))(s2)
 
-        state, snaps = jax.lax.scan(body, state, jnp.swapaxes(actions, 0, 1))
-        return state, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), snaps)  # [N, n, ...]
-
-    fns = (jax.jit(jax.vmap(init_one)), jax.jit(run))
-    _JIT[key] = (env, fns)  # keeps env alive so its id is not reused
+    fns = (jax.jit(jax.vmap(init_one)), jax.jit(step))
+    _JIT[id(env)] = (env, fns)  # keeps env alive so its id is not reused
     return fns
 
 
@@ -225,7 +223,7 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
         raise ValueError(f"controller {ctrl.name}: exec_steps={n}, obs_horizon={T_o} must be >= 1")
     record = sorted({int(i) for i in record if 0 <= int(i) < N})
     key = jax.random.PRNGKey(0) if key is None else key
-    init, run = _env_fns(env, n)
+    init, step = _env_fns(env)
     H, W = env.sim_cfg.image_height, env.sim_cfg.image_width
     renderer = get_renderer(env.mj_model, H, W) if (ctrl.needs_images or record) else None
     keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
@@ -291,16 +289,15 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
             raise ValueError(f"controller {ctrl.name}: returned actions {acts.shape}, expected [{N}, {n}, 7]")
         # 2. n control steps of all environments
         t0 = time.perf_counter()
-        state, snaps = run(state, jnp.asarray(acts))
-        snaps = jax.device_get(snaps)
-        timing["physics_s"] += time.perf_counter() - t0
         for j in range(n):
+            state, snap = step(state, jnp.asarray(acts[:, j]))
+            snap = jax.device_get(snap)
             actions_l.append(acts[:, j])
             lam_l.append(np.asarray(lam, np.float32))
             lat_l.append(np.full(N, lat if j == 0 else 0.0, np.float32))
-            frames.append({k: np.asarray(snaps[k][:, j]) for k in TRACE_FIELDS})
-            render_in.append({k: np.asarray(snaps["render_" + k][:, j])
-                              for k in ("qpos", "mocap_pos", "mocap_quat")})
+            frames.append({k: np.asarray(snap[k]) for k in TRACE_FIELDS})
+            render_in.append({k: np.asarray(snap["render_" + k]) for k in ("qpos", "mocap_pos", "mocap_quat")})
+        timing["physics_s"] += time.perf_counter() - t0
         # 3. render what the next window needs (live envs) and the recorded envs' frames
         for j in range(n):
             fi = t + 1 + j

@@ -110,15 +110,22 @@ def _basic_block(p: Params, x: Array, stride: int, fpg: int) -> Array:
     return relu(out + x)
 
 
-def resnet18_gn_apply(p: Params, x: Array, *, features_per_group: int = 16) -> Array:
-    """Images `[..., H, W, C]` -> features `[..., D]` (D = 512 or 2 * num_kp); x's dtype."""
-    x4, lead = _flatten_images(x, "resnet18_gn_apply")
+def resnet18_gn_features(p: Params, x: Array, *, features_per_group: int = 16) -> Array:
+    """The trunk: images `[N, H, W, C]` -> layer-4 feature map `[N, ceil(H/32), ceil(W/32), 512]`
+    (no pooling head; ACT turns it into tokens)."""
     fpg = features_per_group
-    h = conv2d_apply(p["stem"]["conv"], x4, stride=2, padding=3)
+    h = conv2d_apply(p["stem"]["conv"], x, stride=2, padding=3)
     h = max_pool2d(relu(_gn(p["stem"]["norm"], h, fpg)), window=3, stride=2, padding=1)
     for s, (_, stride) in enumerate(_RESNET18_STAGES):
         for b in range(2):
             h = _basic_block(p[f"layer{s + 1}_{b}"], h, stride if b == 0 else 1, fpg)
+    return h
+
+
+def resnet18_gn_apply(p: Params, x: Array, *, features_per_group: int = 16) -> Array:
+    """Images `[..., H, W, C]` -> features `[..., D]` (D = 512 or 2 * num_kp); x's dtype."""
+    x4, lead = _flatten_images(x, "resnet18_gn_apply")
+    h = resnet18_gn_features(p, x4, features_per_group=features_per_group)
     if "spatial_softmax" in p:
         f = spatial_softmax_apply(p["spatial_softmax"], h)
     else:
@@ -161,16 +168,21 @@ def small_cnn_init(key: Array, in_ch: int = 3, *, channels: Sequence[int] = (32,
     return init_from_spec(key, p)
 
 
-def small_cnn_apply(p: Params, x: Array, *, features_per_group: int = 16) -> Array:
-    """Images `[..., H, W, C]` -> features `[..., feature_dim]` in x's dtype."""
-    x4, lead = _flatten_images(x, "small_cnn_apply")
-    h = x4
-    n = sum(1 for k in p if k.startswith("conv"))
-    for i in range(n):
+def small_cnn_features(p: Params, x: Array, *, features_per_group: int = 16) -> Array:
+    """The conv stack: images `[N, H, W, C]` -> feature map `[N, h, w, channels[-1]]` (no head)."""
+    h = x
+    for i in range(sum(1 for k in p if k.startswith("conv"))):
         lp = p[f"conv{i}"]
         pad = lp["conv"]["w"].shape[0] // 2
         h = relu(_gn(lp["norm"], conv2d_apply(lp["conv"], h, stride=2, padding=pad),
                      features_per_group))
+    return h
+
+
+def small_cnn_apply(p: Params, x: Array, *, features_per_group: int = 16) -> Array:
+    """Images `[..., H, W, C]` -> features `[..., feature_dim]` in x's dtype."""
+    x4, lead = _flatten_images(x, "small_cnn_apply")
+    h = small_cnn_features(p, x4, features_per_group=features_per_group)
     if "spatial_softmax" in p:
         f = spatial_softmax_apply(p["spatial_softmax"], h)
     else:

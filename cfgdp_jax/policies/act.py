@@ -32,7 +32,7 @@ import jax.numpy as jnp
 from cfgdp_jax.config import ActConfig, Config, ConfigError, PolicyConfig
 from cfgdp_jax.nn import encoders as enc
 from cfgdp_jax.nn import transformer as tf
-from cfgdp_jax.nn.layers import conv2d_apply, dense_apply, max_pool2d, relu
+from cfgdp_jax.nn.layers import dense_apply
 from cfgdp_jax.policies import observation as ob
 from cfgdp_jax.policies.base import DataSpec, Policy
 from cfgdp_jax.sim.spec import CAMERA_NAMES
@@ -41,7 +41,7 @@ Array = jax.Array
 Params = dict[str, Any]
 
 # ----------------------------------------------------------------------------------------------
-# The image trunk as a spatial feature map (encoders.py returns pooled vectors only)
+# The image trunk as a spatial feature map (the encoders' trunks without their pooling heads)
 # ----------------------------------------------------------------------------------------------
 
 
@@ -60,20 +60,9 @@ def backbone_init(key: Array, pcfg: PolicyConfig) -> tuple[Params, int]:
 
 def backbone_apply(p: Params, x: Array, fpg: int = 16) -> Array:
     """Images [N, H, W, 3] -> feature map [N, h, w, C] (the trunk of the pooled encoders)."""
-    gn = lambda q, h: enc._gn(q, h, fpg)  # noqa: E731  (GroupNorm(C // fpg, C))
     if "stem" in p:  # ResNet-18 with GroupNorm: layer4 output, stride 32
-        h = conv2d_apply(p["stem"]["conv"], x, stride=2, padding=3)
-        h = max_pool2d(relu(gn(p["stem"]["norm"], h)), window=3, stride=2, padding=1)
-        for s, (_, stride) in enumerate(enc._RESNET18_STAGES):
-            for b in range(2):
-                h = enc._basic_block(p[f"layer{s + 1}_{b}"], h, stride if b == 0 else 1, fpg)
-        return h
-    h = x
-    for i in range(sum(1 for k in p if k.startswith("conv"))):
-        lp = p[f"conv{i}"]
-        pad = lp["conv"]["w"].shape[0] // 2
-        h = relu(gn(lp["norm"], conv2d_apply(lp["conv"], h, stride=2, padding=pad)))
-    return h
+        return enc.resnet18_gn_features(p, x, features_per_group=fpg)
+    return enc.small_cnn_features(p, x, features_per_group=fpg)
 
 
 def feature_map_shape(pcfg: PolicyConfig, spec: DataSpec) -> tuple[int, int, int]:
