@@ -14,7 +14,6 @@ import json
 
 import cv2
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

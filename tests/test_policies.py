@@ -76,6 +76,28 @@ def test_normalizer_matches_float64_reference_and_round_trips():
     np.testing.assert_allclose(np.asarray(nz.normalize_image(img)), [[-1, 1, 128 / 127.5 - 1]], atol=1e-6)
 
 
+def test_constant_action_dimension_unnormalises_to_its_constant():
+    """A joint the demonstrations never move (upper_arm_roll) gets exactly its constant back,
+    whatever the network predicts there; the other dimensions are untouched."""
+    rng = np.random.default_rng(2)
+    a = rng.uniform(-1, 1, size=(100, 7)).astype(np.float32)
+    a[:, 2] = 0.0
+    n = nz.fit_normalizer(a, a, (64, 64))
+    assert n.action_fixed.tolist() == [False, False, True, False, False, False, False]
+    pred = jnp.asarray(rng.uniform(-1.3, 1.3, size=(5, 16, 7)).astype(np.float32))
+    out = np.asarray(nz.unnormalize_action(n, pred))
+    np.testing.assert_array_equal(out[..., 2], 0.0)
+    lo, hi = a.min(0), a.max(0)
+    ref = (np.asarray(pred) + 1) / 2 * (hi - lo) + lo
+    np.testing.assert_allclose(np.delete(out, 2, -1), np.delete(ref, 2, -1), atol=1e-5)
+    n2 = nz.from_dict(nz.to_dict(n))
+    np.testing.assert_array_equal(n2.action_fixed, n.action_fixed)
+    # Normalisers saved before the field existed load as "nothing fixed".
+    d = nz.to_dict(n)
+    del d["action_fixed"]
+    assert not nz.from_dict(d).action_fixed.any()
+
+
 def test_normalizer_refuses_wrong_image_size_and_bad_dict():
     n = nz.fit_normalizer(np.zeros((2, 7)), np.zeros((2, 7)), (64, 64))
     with pytest.raises(ConfigError, match="sim.image_height"):

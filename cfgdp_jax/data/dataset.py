@@ -28,6 +28,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from cfgdp_jax.fileio import to_jsonable
 from cfgdp_jax.data.episode import ARRAY_FIELDS, EpisodeError, validate_episode
 
 # Bump when the cache layout or the decoding changes: old caches are then ignored and rebuilt.
@@ -170,7 +171,7 @@ def dataset_from_episodes(episodes: Sequence[dict], files: Sequence[str] | None 
     lengths = np.array([len(ep["timestep"]) for ep in eps], dtype=np.int64)
     return Dataset(**kw, episode_ends=np.cumsum(lengths),
                    split=np.array([ep["meta"]["split"] for ep in eps], dtype="<U5"),
-                   meta=tuple(_jsonable(ep["meta"]) for ep in eps),
+                   meta=tuple(to_jsonable(ep["meta"]) for ep in eps),
                    files=tuple(files) if files else ("",) * len(eps))
 
 
@@ -317,21 +318,6 @@ def load_dataset(directory: str | os.PathLike, *, split: str | None = None,
     return ds
 
 
-def _jsonable(x):
-    """meta values as plain JSON types (numpy scalars / arrays -> Python numbers / lists)."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.bool_):
-        return bool(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.floating):
-        return float(x)
-    return x
 
 
 __all__ = ["Dataset", "dataset_from_episodes", "load_dataset", "episode_files"]

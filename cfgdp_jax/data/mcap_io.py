@@ -32,6 +32,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from cfgdp_jax.data import schemas as S
+from cfgdp_jax.fileio import to_jsonable
 from cfgdp_jax.data.episode import META_FIELDS, POLICY_FIELDS, EpisodeError, validate_episode
 from cfgdp_jax.sim.spec import JOINT_NAMES, NUM_JOINTS, PHASES
 
@@ -57,20 +58,6 @@ def _stamp(t: int) -> dict:
     return {"sec": ns // _NS_PER_SEC, "nsec": ns % _NS_PER_SEC}
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.bool_):
-        return bool(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.floating):
-        return float(x)
-    return x
 
 
 def encode_image(rgb: np.ndarray, image_format: str = "jpeg", jpeg_quality: int = 90) -> bytes:
@@ -169,7 +156,7 @@ def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
                                       schema_id=schema_ids[name])
             for topic, name in topics.items()}
     # Metadata first: a truncated file then still says how long it should be.
-    meta = _jsonable(ep["meta"])
+    meta = to_jsonable(ep["meta"])
     meta = {**meta, "length": T}
     w.add_metadata("episode", {k: json.dumps(v) for k, v in meta.items()})
     w.add_metadata("cfgdp", {

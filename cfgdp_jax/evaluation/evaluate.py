@@ -27,8 +27,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse
 import json
-import sys
-import tempfile
 from pathlib import Path
 from typing import Sequence
 
@@ -39,68 +37,10 @@ from cfgdp_jax import config as C
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.evaluation import metrics as M
 from cfgdp_jax.evaluation import rollout as R
+# Atomic writers; ablate_lambda, entropy and paper reach them through this module too.
+from cfgdp_jax.fileio import save_figure_atomic, savez_atomic, to_jsonable, write_json_atomic, write_text_atomic  # noqa: F401
 
 EVAL_VERSION = 1
-
-
-# ----------------------------------------------------------------------------------------------
-# Small atomic writers (shared by ablate_lambda / entropy)
-# ----------------------------------------------------------------------------------------------
-
-
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, p)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def write_json_atomic(path: str | os.PathLike, obj) -> None:
-    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True, default=_jsonable) + "\n")
-
-
-def _jsonable(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.floating,)):
-        return None if not np.isfinite(x) else float(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    raise TypeError(f"not JSON serialisable: {type(x)}")
-
-
-def save_figure_atomic(fig, path: str | os.PathLike, dpi: int = 110) -> None:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=".png", dir=p.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=dpi, format="png")
-        os.replace(tmp, p)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def savez_atomic(path: str | os.PathLike, **arrays) -> None:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=".npz", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.replace(tmp, p)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def pyplot():
@@ -284,7 +224,7 @@ def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offse
     log(f"{run.policy.name}: success {100 * sr['value']:.1f} % [{100 * sr['lo']:.1f}, {100 * sr['hi']:.1f}] "
         f"over {episodes} rollouts; {res.timing['total_s']:.1f} s (policy {res.timing['policy_s']:.1f} s, "
         f"physics {res.timing['physics_s']:.1f} s, render {res.timing['render_s']:.1f} s) -> {out_dir}")
-    return json.loads(json.dumps(out, default=_jsonable))
+    return json.loads(json.dumps(to_jsonable(out)))
 
 
 # ----------------------------------------------------------------------------------------------

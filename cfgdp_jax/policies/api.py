@@ -18,7 +18,6 @@ Execution modes (base.Policy.execution) pick an executor from EXECUTORS:
 
 from __future__ import annotations
 
-import json
 import time
 from collections import deque
 from pathlib import Path

@@ -2,8 +2,11 @@
 
 Joint positions (`qpos`) and actions are mapped by a per-dimension affine map from their
 train-split [min, max] to [-1, 1] (the reference Diffusion Policy's "limits" mode). A dimension
-whose range is below `range_eps` (e.g. a joint that never moves) is centred on 0 with unit
-scale, so it cannot blow up. Images go from uint8 [0, 255] to float32 [-1, 1]. The fitted
+whose range is below `range_eps` (e.g. `upper_arm_roll`, which the demonstrator holds at 0) is
+centred on 0 with unit scale, so it cannot blow up, and un-normalising an action returns that
+dimension's constant whatever the network predicts: the sampler's residual noise in a
+dimension the demonstrations never move must not reach the robot (with the unit scale it would
+be +-0.1-0.3 rad of upper-arm roll, several centimetres at the hand). Images go from uint8 [0, 255] to float32 [-1, 1]. The fitted
 statistics are a JSON-able dict stored with every checkpoint.
 """
 
@@ -28,6 +31,7 @@ class Normalizer(NamedTuple):
     action_offset: np.ndarray
     image_height: int
     image_width: int
+    action_fixed: np.ndarray | None = None  # bool [7]: constant in the train split (None: none)
 
 
 def _affine(lo: np.ndarray, hi: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -49,7 +53,8 @@ def fit_normalizer(qpos: np.ndarray, action: np.ndarray, image_hw: tuple[int, in
         raise ValueError(f"fit_normalizer: need non-empty [N, D] arrays, got {qpos.shape}, {action.shape}")
     qs, qo = _affine(qpos.min(0), qpos.max(0), range_eps)
     as_, ao = _affine(action.min(0), action.max(0), range_eps)
-    return Normalizer(qs, qo, as_, ao, int(image_hw[0]), int(image_hw[1]))
+    fixed = (action.max(0).astype(np.float64) - action.min(0)) < range_eps
+    return Normalizer(qs, qo, as_, ao, int(image_hw[0]), int(image_hw[1]), fixed)
 
 
 def normalize_qpos(n: Normalizer, q):
@@ -63,8 +68,13 @@ def normalize_action(n: Normalizer, a):
 
 
 def unnormalize_action(n: Normalizer, a):
-    """Inverse of `normalize_action`: [..., 7] normalised -> joint units."""
-    return (a - jnp.asarray(n.action_offset)) / jnp.asarray(n.action_scale)
+    """Inverse of `normalize_action`: [..., 7] normalised -> joint units (dimensions constant in
+    the train split return their constant)."""
+    out = (a - jnp.asarray(n.action_offset)) / jnp.asarray(n.action_scale)
+    if n.action_fixed is not None and np.any(n.action_fixed):
+        const = -np.asarray(n.action_offset) / np.asarray(n.action_scale)
+        out = jnp.where(jnp.asarray(n.action_fixed), jnp.asarray(const, out.dtype), out)
+    return out
 
 
 def normalize_image(img):
@@ -80,6 +90,8 @@ def to_dict(n: Normalizer) -> dict[str, Any]:
         "action_offset": [float(x) for x in n.action_offset],
         "image_height": int(n.image_height),
         "image_width": int(n.image_width),
+        "action_fixed": [bool(x) for x in (n.action_fixed if n.action_fixed is not None
+                                           else np.zeros(len(n.action_scale), bool))],
     }
 
 
@@ -88,13 +100,16 @@ def from_dict(d: Mapping[str, Any], where: str = "normalizer") -> Normalizer:
         vec = {k: np.asarray(d[k], dtype=np.float32) for k in
                ("qpos_scale", "qpos_offset", "action_scale", "action_offset")}
         h, w = int(d["image_height"]), int(d["image_width"])
+        fixed = np.asarray(d.get("action_fixed", [False] * len(vec["action_scale"])), dtype=bool)
     except (KeyError, TypeError, ValueError) as e:
         raise ConfigError(f"{where}: malformed normaliser ({e!r})") from None
     for k, v in vec.items():
         if v.ndim != 1 or not np.all(np.isfinite(v)):
             raise ConfigError(f"{where}: field {k} must be a finite vector")
+    if fixed.shape != vec["action_scale"].shape:
+        raise ConfigError(f"{where}: field action_fixed must have one entry per action dimension")
     return Normalizer(vec["qpos_scale"], vec["qpos_offset"], vec["action_scale"],
-                      vec["action_offset"], h, w)
+                      vec["action_offset"], h, w, fixed)
 
 
 def check_image_size(n: Normalizer, shape: tuple[int, ...], where: str) -> None:

@@ -22,6 +22,7 @@ import jax
 import numpy as np
 
 from cfgdp_jax.config import ConfigError
+from cfgdp_jax.fileio import write_json_atomic  # noqa: F401  (train.py uses ck.write_json_atomic)
 
 META_KEY = "__meta__"
 _NAME = re.compile(r"^ckpt_(\d{8})\.npz$")
@@ -143,17 +144,3 @@ def latest_checkpoint(directory: str | os.PathLike) -> Path | None:
     return ck[-1][1] if ck else None
 
 
-def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
-    """json.dump to a temp file beside `path`, then os.replace."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=p.suffix, dir=p.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, sort_keys=True)
-            f.write("\n")
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
