@@ -34,6 +34,13 @@ def to_jsonable(x: Any) -> Any:
     return x
 
 
+def default_file_mode() -> int:
+    """0o666 minus the process umask: what open() would give (mkstemp files are 0o600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temp path beside `path`; on success move it onto `path`, on error remove it."""
@@ -43,6 +50,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     os.close(fd)
     try:
         yield Path(tmp)
+        os.chmod(tmp, default_file_mode())
         os.replace(tmp, p)
     finally:
         if os.path.exists(tmp):

@@ -28,7 +28,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from cfgdp_jax.fileio import to_jsonable
+from cfgdp_jax.fileio import default_file_mode, to_jsonable
 from cfgdp_jax.data.episode import ARRAY_FIELDS, EpisodeError, validate_episode
 
 # Bump when the cache layout or the decoding changes: old caches are then ignored and rebuilt.
@@ -214,7 +214,6 @@ def _read_all(paths: list[str], workers: int) -> list[tuple[str, dict | None, st
 
 def _save_cache(path: Path, ds: Dataset, skipped: list[tuple[str, str]]) -> None:
     """Write the cache atomically (temp file in the same directory, then os.replace)."""
-    from cfgdp_jax.data.mcap_io import default_file_mode
 
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {k: getattr(ds, k) for k in ARRAY_FIELDS}

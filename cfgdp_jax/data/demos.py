@@ -20,10 +20,9 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -33,7 +32,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from cfgdp_jax.config import Config, ConfigError, get_config, to_dict
 from cfgdp_jax.data.episode import EpisodeError
-from cfgdp_jax.data.mcap_io import default_file_mode, read_episode, read_metadata, write_episode
+from cfgdp_jax import fileio
+from cfgdp_jax.data.mcap_io import read_episode, read_metadata, write_episode
 from cfgdp_jax.data.stats import cycle_end_summary, describe_lengths
 
 SEED_STRIDE = 100_000  # episode i of dataset seed s uses simulator seed s * SEED_STRIDE + i
@@ -67,19 +67,6 @@ def split_assignment(num_episodes: int, val_fraction: float, split_seed: int) ->
 
 def _fingerprint(cfg: Config) -> dict:
     return {"sim": to_dict(cfg.sim), "data": {k: getattr(cfg.data, k) for k in _DATA_FINGERPRINT}}
-
-
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, sort_keys=True)
-            f.write("\n")
-            os.fchmod(f.fileno(), default_file_mode())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def check_compatible(cfg: Config, directory: Path) -> None:
@@ -174,7 +161,7 @@ def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False
             "seed_rule": f"episode i uses simulator seed data.seed * {SEED_STRIDE} + i",
             "split_rule": "numpy default_rng(data.split_seed).permutation(n); first "
                           "round(n * val_fraction) are val"}
-    _write_json_atomic(directory / SUMMARY_NAME, {**base, "status": "incomplete"})
+    fileio.write_json_atomic(directory / SUMMARY_NAME, {**base, "status": "incomplete"})
 
     t_check = time.perf_counter()
     done: dict[int, dict] = {}
@@ -235,7 +222,7 @@ def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False
     summary.update(base)
     summary.update(status="complete", generated=len(todo), reused=n - len(todo), timing=timing,
                    files=[episode_path(directory, i).name for i in range(n)])
-    _write_json_atomic(directory / SUMMARY_NAME, summary)
+    fileio.write_json_atomic(directory / SUMMARY_NAME, summary)
     if summary["success_rate"] < 1.0:
         log(f"warning: {summary['num_failed']} of {n} scripted demos failed "
             f"(episodes {', '.join(map(str, summary['failed_episodes'][:10]))}"

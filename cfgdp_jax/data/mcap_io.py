@@ -32,7 +32,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from cfgdp_jax.data import schemas as S
-from cfgdp_jax.fileio import to_jsonable
+from cfgdp_jax.fileio import default_file_mode, to_jsonable
 from cfgdp_jax.data.episode import META_FIELDS, POLICY_FIELDS, EpisodeError, validate_episode
 from cfgdp_jax.sim.spec import JOINT_NAMES, NUM_JOINTS, PHASES
 
@@ -40,13 +40,6 @@ FORMAT_VERSION = 1
 NS_PER_STEP = 100_000_000  # 10 Hz control: log time of frame t is t * NS_PER_STEP
 _NS_PER_SEC = 1_000_000_000
 LIBRARY = "cfgdp_jax"
-
-
-def default_file_mode() -> int:
-    """0o666 minus the process umask: what open() would give (mkstemp files are 0o600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
 
 
 class EpisodeExistsError(EpisodeError, FileExistsError):

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.evaluation import evaluate as E
 
@@ -159,7 +160,7 @@ def plot(path, res: dict, closed: dict | None = None, title: str = "") -> None:
     ax.legend(handles, labels, fontsize=8)
     ax.set_title(title or "lambda_max ablation")
     fig.tight_layout()
-    E.save_figure_atomic(fig, path)
+    fileio.save_figure_atomic(fig, path)
     plt.close(fig)
 
 
@@ -194,13 +195,13 @@ def run_ablation(run, dataset, out_dir, *, trials: int = 10, max_windows: int = 
                         log=log)
         closed[float(lm)] = ev["summary"]["success_rate"]
     out = {"settings": settings, **res, "closed_loop_success": {f"{k:g}": v for k, v in closed.items()}}
-    E.write_json_atomic(jpath, out)
+    fileio.write_json_atomic(jpath, out)
     plot(out_dir / "ablate_lambda.png", res, closed or None,
          title=f"{run.policy.name}: lambda_max ablation ({res['windows']} val windows, {trials} trials)")
     log(f"lambda_max argmin (executed actions): {res['argmin_lambda_max']:.2f} "
         f"(MSE {res['argmin_mse_exec']:.4f}); whole horizon: {res['argmin_lambda_max_horizon']:.2f}; "
         f"{res['wall_s']:.1f} s -> {out_dir}")
-    return json.loads(json.dumps(out, default=E._jsonable))
+    return json.loads(json.dumps(fileio.to_jsonable(out)))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.evaluation import evaluate as E
 from cfgdp_jax.evaluation.metrics import histogram_entropy
@@ -122,7 +123,7 @@ def write_csv(path, rows: list[tuple[str, str, dict]]) -> None:
             h = p["H"][i]
             buf.write(",".join([label, policy, str(p["episode"]), str(int(p["t"][i])), str(int(p["t_rel"][i])),
                                 *(f"{x:.5f}" for x in h), f"{h.sum():.5f}"]) + "\n")
-    E.write_text_atomic(path, buf.getvalue())
+    fileio.write_text_atomic(path, buf.getvalue())
 
 
 def plot(path, curves: dict, title: str = "") -> None:
@@ -138,7 +139,7 @@ def plot(path, curves: dict, title: str = "") -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    E.save_figure_atomic(fig, path)
+    fileio.save_figure_atomic(fig, path)
     plt.close(fig)
 
 
@@ -170,7 +171,7 @@ def run_entropy(runs: Sequence, dataset, out_dir, *, episodes: int = 4, samples:
     write_csv(out_dir / "entropy.csv", rows)
     plot(out_dir / "entropy.png", curves)
     res = {"episodes": eps, "samples": samples, "bins": 100, "runs": summary}
-    E.write_json_atomic(out_dir / "entropy.json", res)
+    fileio.write_json_atomic(out_dir / "entropy.json", res)
     return res
 
 

@@ -37,8 +37,7 @@ from cfgdp_jax import config as C
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.evaluation import metrics as M
 from cfgdp_jax.evaluation import rollout as R
-# Atomic writers; ablate_lambda, entropy and paper reach them through this module too.
-from cfgdp_jax.fileio import save_figure_atomic, savez_atomic, to_jsonable, write_json_atomic, write_text_atomic  # noqa: F401
+from cfgdp_jax.fileio import save_figure_atomic, savez_atomic, to_jsonable, write_json_atomic, write_text_atomic
 
 EVAL_VERSION = 1
 

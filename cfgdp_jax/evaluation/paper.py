@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cfgdp_jax import fileio
 from cfgdp_jax import config as C
 from cfgdp_jax.evaluation import evaluate as E
 from cfgdp_jax.evaluation import metrics as M
@@ -118,7 +119,7 @@ def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int 
             ax.grid(alpha=0.3)
     fig.suptitle("Fig. 3: wrist joints, closed loop (solid) vs demonstration (dotted)")
     fig.tight_layout()
-    E.save_figure_atomic(fig, path)
+    fileio.save_figure_atomic(fig, path)
     plt.close(fig)
     return info
 
@@ -157,7 +158,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_r
     rep = Path(reports_root) / config
     rep.mkdir(parents=True, exist_ok=True)
     table = pooled_table(evals)
-    E.write_json_atomic(rep / "table1.json", table)
+    fileio.write_json_atomic(rep / "table1.json", table)
     max_steps = load_run(run_dir(root, "cfgdp", config, 0)).cfg.sim.max_steps
     E.plot_termination_hist(rep / "fig4_termination.png",
                             {p: np.concatenate([e["per_rollout"]["termination_step"] for e in evals[p]])
@@ -193,7 +194,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_r
              f"(MSE {abl['argmin_mse_exec']:.4f}); whole horizon: {abl['argmin_lambda_max_horizon']:.2f}.", "",
              "## Commands", "", "```", *cmds, "```", "",
              f"Total wall time of this `cfgdp paper` call: {time.time() - t_start:.0f} s.", ""]
-    E.write_text_atomic(rep / "REPORT.md", "\n".join(text))
+    fileio.write_text_atomic(rep / "REPORT.md", "\n".join(text))
     log(f"report -> {rep / 'REPORT.md'}")
     return rep / "REPORT.md"
 

@@ -22,7 +22,6 @@ import jax
 import numpy as np
 
 from cfgdp_jax.config import ConfigError
-from cfgdp_jax.fileio import write_json_atomic  # noqa: F401  (train.py uses ck.write_json_atomic)
 
 META_KEY = "__meta__"
 _NAME = re.compile(r"^ckpt_(\d{8})\.npz$")

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cfgdp_jax import fileio
 from cfgdp_jax import config as C
 from cfgdp_jax.config import Config, ConfigError
 from cfgdp_jax.optim.adamw import adamw
@@ -317,8 +318,8 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
     fns = make_train(cfg, dataset, normalizer=norm)
     tc = cfg.train
     run_dir.mkdir(parents=True, exist_ok=True)
-    ck.write_json_atomic(saved_cfg_path, C.to_dict(cfg))
-    ck.write_json_atomic(run_dir / "normalizer.json", nz.to_dict(fns.normalizer))
+    fileio.write_json_atomic(saved_cfg_path, C.to_dict(cfg))
+    fileio.write_json_atomic(run_dir / "normalizer.json", nz.to_dict(fns.normalizer))
     metrics_path = run_dir / "metrics.jsonl"
 
     for stale in ckpt_dir.glob(".tmp_ckpt_*") if ckpt_dir.is_dir() else []:
