@@ -98,6 +98,28 @@ def test_constant_action_dimension_unnormalises_to_its_constant():
     assert not nz.from_dict(d).action_fixed.any()
 
 
+def test_qpos_of_a_constant_command_joint_is_not_amplified():
+    """upper_arm_roll is commanded 0 in every demo, so its qpos only shows tracking jitter
+    (+-0.0025 rad on data/screw). Min-max scaling made that a x400 full-range input which the
+    network read (0.0025 rad moved predicted shoulder-yaw targets by 0.17 rad) and which
+    closed-loop drift (0.01-0.1 rad) pushed to +-4..40; it must get unit scale, centred."""
+    rng = np.random.default_rng(3)
+    a = rng.uniform(-1, 1, size=(100, 7)).astype(np.float32)
+    a[:, 2] = 0.0
+    q = a + rng.normal(0, 0.01, size=a.shape).astype(np.float32)
+    q[:, 2] = rng.uniform(-0.0025, 0.0025, size=100).astype(np.float32)
+    n = nz.fit_normalizer(q, a, (64, 64))
+    assert float(n.qpos_scale[2]) == 1.0
+    mid = (q[:, 2].astype(np.float64).min() + q[:, 2].max()) / 2
+    drift = np.zeros((1, 7), np.float32)
+    drift[0, 2] = 0.1
+    got = np.asarray(nz.normalize_qpos(n, jnp.asarray(drift)))[0, 2]
+    np.testing.assert_allclose(got, 0.1 - mid, atol=1e-6)
+    # the joints that move keep their min-max scaling
+    lo, hi = q.min(0), q.max(0)
+    np.testing.assert_allclose(np.delete(n.qpos_scale, 2), np.delete(2 / (hi - lo), 2), rtol=1e-5)
+
+
 def test_normalizer_refuses_wrong_image_size_and_bad_dict():
     n = nz.fit_normalizer(np.zeros((2, 7)), np.zeros((2, 7)), (64, 64))
     with pytest.raises(ConfigError, match="sim.image_height"):

@@ -6,7 +6,9 @@ whose range is below `range_eps` (e.g. `upper_arm_roll`, which the demonstrator 
 centred on 0 with unit scale, so it cannot blow up, and un-normalising an action returns that
 dimension's constant whatever the network predicts: the sampler's residual noise in a
 dimension the demonstrations never move must not reach the robot (with the unit scale it would
-be +-0.1-0.3 rad of upper-arm roll, several centimetres at the hand). Images go from uint8 [0, 255] to float32 [-1, 1]. The fitted
+be +-0.1-0.3 rad of upper-arm roll, several centimetres at the hand). The qpos of such a joint gets the same
+centred unit scale: its train range is only tracking jitter, and min-max scaling it (x400)
+made the policy hypersensitive to it and out of distribution in closed loop. Images go from uint8 [0, 255] to float32 [-1, 1]. The fitted
 statistics are a JSON-able dict stored with every checkpoint.
 """
 
@@ -51,9 +53,17 @@ def fit_normalizer(qpos: np.ndarray, action: np.ndarray, image_hw: tuple[int, in
     action = np.asarray(action)
     if qpos.ndim != 2 or action.ndim != 2 or len(qpos) == 0 or len(action) == 0:
         raise ValueError(f"fit_normalizer: need non-empty [N, D] arrays, got {qpos.shape}, {action.shape}")
-    qs, qo = _affine(qpos.min(0), qpos.max(0), range_eps)
-    as_, ao = _affine(action.min(0), action.max(0), range_eps)
     fixed = (action.max(0).astype(np.float64) - action.min(0)) < range_eps
+    q_lo, q_hi = qpos.min(0), qpos.max(0)
+    if qpos.shape[1] == action.shape[1]:
+        # A joint commanded to a constant only shows tracking jitter in qpos (upper_arm_roll:
+        # +-0.0025 rad). Min-max scaling would blow that up x400 into a full-range input the
+        # network learns to read, and any closed-loop drift (0.01-0.1 rad) lands far outside
+        # it; give such a joint the constant treatment (centred, unit scale) as its action.
+        q_lo = np.where(fixed, (q_lo + q_hi) / 2.0, q_lo)
+        q_hi = np.where(fixed, q_lo, q_hi)
+    qs, qo = _affine(q_lo, q_hi, range_eps)
+    as_, ao = _affine(action.min(0), action.max(0), range_eps)
     return Normalizer(qs, qo, as_, ao, int(image_hw[0]), int(image_hw[1]), fixed)
 
 
