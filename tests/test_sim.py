@@ -77,13 +77,16 @@ def test_same_seed_same_episode_bitwise_whatever_the_batch(sim_small):
 
 
 def test_cycle_end_steps_statistic(sim_small):
-    ends = rollout.cycle_end_steps(sim_small[3])
+    from cfgdp_jax.data.stats import cycle_end_steps, cycle_end_summary
+
+    ends = np.stack([cycle_end_steps(ep["cycles"], 3) for ep in sim_small[3]])
     assert ends.shape == (2, 3) and np.all(ends > 0) and np.all(np.diff(ends, axis=1) > 0)
     for ep, e in zip(sim_small[3], ends):
         for k, s in enumerate(e, 1):
             assert ep["cycles"][s] == k and ep["cycles"][s - 1] == k - 1
-    summ = rollout.cycle_end_summary(ends)
-    assert summ["cycle1"]["max"] < summ["cycle2"]["min"] + 50 and "gap1_2" in summ
+    summ = cycle_end_summary([ep["cycles"] for ep in sim_small[3]], 3)
+    assert summ["per_cycle"]["1"]["max"] < summ["per_cycle"]["2"]["min"] + 50
+    assert summ["gaps"]["1-2"] == summ["per_cycle"]["2"]["min"] - summ["per_cycle"]["1"]["max"]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -3,7 +3,8 @@
     traj = scripted_rollout(env, demo, keys)                 # batched numpy trajectories
                                                              # (demo=None: make_demo(env.sim_cfg))
     eps = generate_episodes(sim_cfg, seeds, render=True)    # episode dicts (data/episode.py)
-    ends = cycle_end_steps(eps)                              # S_t at which each cycle ends
+
+(The cycle-end S_t statistic of the demos is cfgdp_jax/data/stats.py.)
 
 Episode i's randomness comes only from PRNGKey(seed_i): split into a workpiece-pose key and a
 demonstrator key. XLA's CPU code can differ by an ulp between batch widths and lane positions
@@ -227,36 +228,3 @@ def generate_episodes(sim_cfg, seeds: Sequence[int], render: bool = True, batch_
             timing["render_s"] = timing.get("render_s", 0.0) + (time.perf_counter() - t1)
     return [by_seed[s] for s in seeds]
 
-
-def cycle_end_steps(episodes: Sequence[dict], cycles: int | None = None) -> np.ndarray:
-    """int [N, K]: the S_t at which the cycle counter first reaches k = 1..K (-1 if never).
-
-    K defaults to the largest required_cycles among the episodes. Dataset statistic for
-    DESIGN section 2 (the ends of cycles k and k + 1 should barely overlap across demos)."""
-    K = int(cycles or max(int(ep["meta"]["required_cycles"]) for ep in episodes))
-    out = np.full((len(episodes), K), -1, np.int64)
-    for i, ep in enumerate(episodes):
-        c = np.asarray(ep["cycles"])
-        ts = np.asarray(ep["timestep"])
-        for k in range(1, K + 1):
-            hit = np.nonzero(c >= k)[0]
-            if hit.size:
-                out[i, k - 1] = int(ts[hit[0]])
-    return out
-
-
-def cycle_end_summary(ends: np.ndarray) -> dict:
-    """Per cycle k: min / mean / max of its end S_t, and how cycle k's and k+1's ranges overlap
-    (gap = min(end_{k+1}) - max(end_k); > 0 means the distributions are apart)."""
-    out = {}
-    for k in range(ends.shape[1]):
-        e = ends[:, k][ends[:, k] >= 0]
-        out[f"cycle{k + 1}"] = {"min": int(e.min()), "mean": float(e.mean()), "max": int(e.max()),
-                                "std": float(e.std())}
-        if k + 1 < ends.shape[1]:
-            e2 = ends[:, k + 1][ends[:, k + 1] >= 0]
-            lo, hi = max(e.min(), e2.min()), min(e.max(), e2.max())
-            n_overlap = int(np.sum((e >= lo) & (e <= hi)) + np.sum((e2 >= lo) & (e2 <= hi))) if lo <= hi else 0
-            out[f"gap{k + 1}_{k + 2}"] = int(e2.min() - e.max())
-            out[f"overlap{k + 1}_{k + 2}_count"] = n_overlap
-    return out
