@@ -110,6 +110,13 @@ def _basic_block(p: Params, x: Array, stride: int, fpg: int) -> Array:
     return relu(out + x)
 
 
+def _pool(p: Params, h: Array) -> Array:
+    """The pooling head: spatial soft-argmax if the params have one, else global average pool."""
+    if "spatial_softmax" in p:
+        return spatial_softmax_apply(p["spatial_softmax"], h)
+    return jnp.mean(h.astype(jnp.promote_types(h.dtype, jnp.float32)), axis=(1, 2)).astype(h.dtype)
+
+
 def resnet18_gn_features(p: Params, x: Array, *, features_per_group: int = 16) -> Array:
     """The trunk: images `[N, H, W, C]` -> layer-4 feature map `[N, ceil(H/32), ceil(W/32), 512]`
     (no pooling head; ACT turns it into tokens)."""
@@ -126,10 +133,7 @@ def resnet18_gn_apply(p: Params, x: Array, *, features_per_group: int = 16) -> A
     """Images `[..., H, W, C]` -> features `[..., D]` (D = 512 or 2 * num_kp); x's dtype."""
     x4, lead = _flatten_images(x, "resnet18_gn_apply")
     h = resnet18_gn_features(p, x4, features_per_group=features_per_group)
-    if "spatial_softmax" in p:
-        f = spatial_softmax_apply(p["spatial_softmax"], h)
-    else:
-        f = jnp.mean(h.astype(jnp.promote_types(h.dtype, jnp.float32)), axis=(1, 2)).astype(h.dtype)
+    f = _pool(p, h)
     return f.reshape(lead + f.shape[-1:])
 
 
@@ -183,10 +187,7 @@ def small_cnn_apply(p: Params, x: Array, *, features_per_group: int = 16) -> Arr
     """Images `[..., H, W, C]` -> features `[..., feature_dim]` in x's dtype."""
     x4, lead = _flatten_images(x, "small_cnn_apply")
     h = small_cnn_features(p, x4, features_per_group=features_per_group)
-    if "spatial_softmax" in p:
-        f = spatial_softmax_apply(p["spatial_softmax"], h)
-    else:
-        f = jnp.mean(h.astype(jnp.promote_types(h.dtype, jnp.float32)), axis=(1, 2)).astype(h.dtype)
+    f = _pool(p, h)
     f = dense_apply(p["fc"], f)
     return f.reshape(lead + f.shape[-1:])
 
