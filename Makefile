@@ -1,5 +1,6 @@
-# cfgdp_jax: every target depends on the environment (.venv), so a fresh clone needs only
-# `make demos` (the main job for now) and `make test`.
+# cfgdp_jax: every target depends on the environment (.venv), and the ones that read demos on
+# the demos (written first if DATA has none), so a fresh clone needs only `make paper` (the main
+# job) and `make test`.
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
@@ -37,6 +38,10 @@ test: setup
 demos: setup
 	$(CFGDP) demos --config $(CONFIG) --data $(DATA) $(ARGS)
 
+# The demos a target reads: written by `cfgdp demos` when DATA has no dataset.json yet.
+$(DATA)/dataset.json: | setup
+	$(CFGDP) demos --config $(CONFIG) --data $(DATA)
+
 bench-sim: setup
 	$(PY) experiments/bench_sim.py --config $(CONFIG) --envs 256 $(ARGS)
 
@@ -45,7 +50,7 @@ bench: setup bench-sim
 	$(PY) experiments/bench_policy.py --config $(CONFIG) --policy cfgdp --out runs/bench/bench_policy_$(CONFIG).json
 	$(PY) experiments/bench_act.py --config $(CONFIG) --out runs/bench/bench_act_$(CONFIG).json
 
-train: setup
+train: setup $(DATA)/dataset.json
 	$(CFGDP) train --policy $(POLICY) --config $(CONFIG) --data $(DATA) --run $(RUN) --seed $(SEED) $(ARGS)
 
 clean-venv:
@@ -55,12 +60,12 @@ EPISODES ?= 100
 eval: setup
 	$(CFGDP) eval --run $(RUN) --episodes $(EPISODES) $(ARGS)
 
-ablate-lambda: setup
+ablate-lambda: setup $(DATA)/dataset.json
 	$(CFGDP) ablate-lambda --run $(RUN) --data $(DATA) $(ARGS)
 
 ENTROPY_RUNS ?= runs/cfgdp-nocfg-$(CONFIG)-seed$(SEED) runs/cfgdp-nostep-$(CONFIG)-seed$(SEED) runs/cfgdp-$(CONFIG)-seed$(SEED)
-entropy: setup
+entropy: setup $(DATA)/dataset.json
 	$(CFGDP) entropy --runs $(ENTROPY_RUNS) --data $(DATA) --out runs/entropy-$(CONFIG)-seed$(SEED) $(ARGS)
 
-paper: setup
+paper: setup $(DATA)/dataset.json
 	$(CFGDP) paper --config $(CONFIG) --seeds $(SEEDS) --data $(DATA) --episodes $(EPISODES) $(ARGS)

@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     for name, (module, help_) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_)
-        sp.add_argument("--config", default="cpu", help="preset: tiny, cpu (default), paper")
+        sp.add_argument("--config", default="cpu", help="preset: tiny, cpu (default), long, paper")
         sp.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
         mod = importlib.import_module(module)
         mod.add_arguments(sp)

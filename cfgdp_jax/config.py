@@ -111,6 +111,9 @@ class PolicyConfig:
     num_inference_steps: int = 10
     sampler: str = "ddim"  # ddim | ddpm
     clip_sample: bool = True
+    # float32 | bfloat16: the dtype of matmuls and convolutions (parameters stay float32 masters;
+    # norm statistics, softmaxes, the loss and the sampler's update are float32; docs/diffusion.md)
+    compute_dtype: str = "float32"
 
     def validate(self) -> None:
         _positive(self, "obs_horizon", "horizon", "action_horizon", "encoder_dim", "kernel_size",
@@ -159,6 +162,8 @@ class PolicyConfig:
                               "squaredcos_cap_v2 or linear")
         if self.sampler not in ("ddim", "ddpm"):
             raise ConfigError(f"policy.sampler={self.sampler!r}: must be ddim or ddpm")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ConfigError(f"policy.compute_dtype={self.compute_dtype!r}: must be float32 or bfloat16")
         if self.sampler == "ddim" and self.num_inference_steps > self.num_train_timesteps:
             raise ConfigError(f"policy.num_inference_steps={self.num_inference_steps}: must be <= "
                               f"policy.num_train_timesteps={self.num_train_timesteps}")
@@ -189,6 +194,7 @@ class TrainConfig:
     val_batches: int = 4  # fixed validation batches of batch_size windows
     checkpoint_every: int = 500
     keep_checkpoints: int = 3  # the newest N are kept
+    devices: str = "all"  # data parallel over: all local devices, or the first N (training/sharding.py)
 
     def validate(self) -> None:
         _positive(self, "batch_size", "num_steps", "lr", "adam_eps", "log_every",
@@ -207,6 +213,9 @@ class TrainConfig:
             raise ConfigError("train.ema_power / train.ema_max: need power > 0, 0 < max < 1")
         if self.val_every < 0:
             raise ConfigError(f"train.val_every={self.val_every}: must be >= 0")
+        d = str(self.devices).strip().lower()
+        if d != "all" and not (d.isdigit() and int(d) >= 1):
+            raise ConfigError(f"train.devices={self.devices!r}: must be 'all' or a positive device count")
 
 
 @dataclass(frozen=True)
@@ -316,7 +325,16 @@ def _preset_paper() -> Config:
     )
 
 
-PRESETS = {"tiny": _preset_tiny, "cpu": _preset_cpu, "paper": _preset_paper}
+def _preset_long() -> Config:
+    # The `cpu` model, task and optimiser, trained 4x longer (docs/policies.md, "Long preset"):
+    # ~20 min per diffusion policy on the 2-core CPU. Same sim and data sections as `cpu`, so it
+    # trains on the `cpu` demos.
+    cpu = _preset_cpu()
+    return replace(cpu, name="long", train=replace(cpu.train, num_steps=24_000, val_every=4000,
+                                                   checkpoint_every=2000))
+
+
+PRESETS = {"tiny": _preset_tiny, "cpu": _preset_cpu, "long": _preset_long, "paper": _preset_paper}
 
 
 def _act_policy_preset(base: Config) -> dict[str, Any]:
@@ -329,6 +347,9 @@ def _act_policy_preset(base: Config) -> dict[str, Any]:
         out.update({"train.lr": 1e-5})
     elif base.name == "cpu":
         out.update({"train.batch_size": 32, "train.num_steps": 2000, "train.lr": 2e-4,
+                    "train.warmup_steps": 100})
+    elif base.name == "long":
+        out.update({"train.batch_size": 32, "train.num_steps": 8000, "train.lr": 2e-4,
                     "train.warmup_steps": 100})
     return out
 

@@ -28,7 +28,7 @@ from cfgdp_jax.config import get_config
 from cfgdp_jax.nn.layers import count_params
 from cfgdp_jax.policies import make_policy
 from cfgdp_jax.policies import normalizer as nz
-from cfgdp_jax.policies.api import LoadedRun, load_run, make_batched_act
+from cfgdp_jax.policies.api import LoadedRun, inference_params, load_run, make_batched_act
 from cfgdp_jax.policies.base import DataSpec
 
 
@@ -50,7 +50,7 @@ def main(argv=None) -> int:
         pol = make_policy(cfg, spec)
         norm = nz.fit_normalizer(np.array([[-1.0] * 7, [1.0] * 7]), np.array([[-1.0] * 7, [1.0] * 7]),
                                  (spec.image_height, spec.image_width))
-        run = LoadedRun(cfg, pol, pol.init(jax.random.PRNGKey(0)), norm, spec, 0, Path("-"))
+        run = LoadedRun(cfg, pol, inference_params(cfg, pol.init(jax.random.PRNGKey(0))), norm, spec, 0, Path("-"))
     cfg, b, t_o = run.cfg, a.batch, run.policy.obs_horizon
     h, w = run.spec.image_height, run.spec.image_width
     rng = np.random.default_rng(0)
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
         ts.append((time.perf_counter() - t) * 1e3)
     ts = np.asarray(ts)
     res = {"policy": run.policy.name, "config": cfg.name, "batch": b, "calls": a.calls,
-           "sampler": cfg.policy.sampler, "num_inference_steps": cfg.policy.num_inference_steps,
+           "sampler": cfg.policy.sampler, "compute_dtype": cfg.policy.compute_dtype, "num_inference_steps": cfg.policy.num_inference_steps,
            "params": count_params(run.params), "compile_s": round(compile_s, 2),
            "p50_ms": round(float(np.percentile(ts, 50)), 3), "p99_ms": round(float(np.percentile(ts, 99)), 3),
            "mean_ms": round(float(ts.mean()), 3), "device": str(jax.devices()[0]),

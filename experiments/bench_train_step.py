@@ -1,6 +1,7 @@
 """Training throughput of one preset: samples/s of the jitted train step (issue 6's measure).
 
     python experiments/bench_train_step.py --config paper [--policy cfgdp] [--steps 30] [key=value ...]
+    (e.g. policy.compute_dtype=bfloat16, train.devices=1 vs train.devices=all for the scaling)
 
 Builds `make_train` on small synthetic episodes at the preset's image size (the step's cost does
 not depend on the pixel values; batches are gathered on the device from device-resident
@@ -84,7 +85,8 @@ def main(argv=None) -> int:
            "compile_plus_first_step_s": round(compile_s, 2), "median_step_ms": round(med * 1e3, 2),
            "p99_step_ms": round(float(np.quantile(times, 0.99)) * 1e3, 2),
            "samples_per_s": round(cfg.train.batch_size / med, 1), "steps_timed": a.steps,
-           "loss_last": float(m["loss"]), "device": str(jax.devices()[0]), "backend": jax.default_backend()}
+           "loss_last": float(m["loss"]), "device": str(jax.devices()[0]), "backend": jax.default_backend(),
+           "devices_used": fns.placement.num_devices, "compute_dtype": cfg.policy.compute_dtype}
     print(json.dumps(out, indent=1))
     if a.out:
         with open(a.out, "w") as f:

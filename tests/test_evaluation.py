@@ -190,6 +190,10 @@ def test_entropy_shapes_bounds_and_numpy_reference(tiny_run, dataset, tmp_path):
             p = np.bincount(idx[:, b, d], minlength=100) / S
             p = p[p > 0]
             ref[b, d] = -(p * np.log(p)).sum()
+    # a dimension the demos never move is executed as a constant: entropy 0 by definition
+    fixed = np.asarray(run.normalizer.action_fixed, bool)
+    assert fixed.any() and ref[:, fixed].max() > 0  # the network's output there is not constant
+    ref[:, fixed] = 0.0
     np.testing.assert_allclose(np.asarray(h), ref, atol=1e-5)
 
 

@@ -124,3 +124,17 @@ def test_entropy_uniform_point_mass_and_two_points():
     batch = np.stack([point[:, :3], two, np.full((100, 3), 5.0, np.float32)])
     hb = np.asarray(histogram_entropy(batch))
     np.testing.assert_allclose(hb, [[0, 0, 0], [np.log(2)] * 3, [0, 0, 0]], atol=1e-6)
+
+
+def test_grasp_rate_counts_grasps_before_the_end_only():
+    never = _trace(0, False, None)
+    never[2][:] = False  # the hand never closes on the handle
+    late = _trace(2, True, 45)
+    late_grasp = late[2].copy()
+    late_grasp[:] = False
+    late_grasp[50:] = True  # "grasped" only after the episode ended: ignored
+    late = (late[0], late[1], late_grasp, late[3], late[4])
+    m = _metrics(_trace(2, True, 45), never, late)
+    assert m.grasped_ever.tolist() == [True, False, False]
+    s = summarize(m)
+    assert s["grasp_rate"]["count"] == 1 and s["cycles"]["value"] == pytest.approx(4 / 3)

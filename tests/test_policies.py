@@ -257,3 +257,29 @@ def test_one_batch_overfits_to_near_zero_loss():
     final = float(pol.loss(p, batch, key)[0])
     assert float(losses[0]) > 0.5
     assert final < 0.02 * float(losses[0]), (float(losses[0]), final)
+
+
+def test_bfloat16_compute_agrees_with_float32():
+    """policy.compute_dtype=bfloat16: same parameters (float32 masters), bf16 matmuls/convs. The
+    loss, the gradient and a guided DDIM sample agree with float32 to bf16 precision, and the
+    gradient stays float32 (the optimiser updates float32 parameters)."""
+    obs = make_obs(b=4)
+    batch = dict(obs, action=jnp.asarray(np.random.default_rng(5).uniform(-1, 1, (4, 8, 7)), jnp.float32))
+    res = {}
+    params = None
+    for dt in ("float32", "bfloat16"):
+        pol = make_policy(micro_cfg("cfgdp", f"policy.compute_dtype={dt}"), SPEC)
+        params = pol.init(jax.random.PRNGKey(0)) if params is None else params
+        loss, grads = jax.value_and_grad(lambda p: pol.loss(p, batch, jax.random.PRNGKey(2))[0])(params)
+        a = pol.sample(params, obs, jax.random.PRNGKey(1))
+        g = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(grads)])
+        res[dt] = (float(loss), g, np.asarray(a), {x.dtype for x in jax.tree_util.tree_leaves(grads)})
+    (l32, g32, a32, _), (l16, g16, a16, dts) = res["float32"], res["bfloat16"]
+    assert dts == {np.dtype("float32")}
+    assert abs(l16 - l32) <= 1e-2 * l32
+    cos = g16 @ g32 / np.linalg.norm(g16) / np.linalg.norm(g32)
+    assert cos > 0.999 and np.linalg.norm(g16 - g32) <= 0.05 * np.linalg.norm(g32)
+    assert a16.dtype == np.float32 and np.mean(np.abs(a16 - a32)) < 0.03
+    assert not np.array_equal(a16, a32)  # the bf16 path really ran in bf16
+    with pytest.raises(ConfigError, match="policy.compute_dtype"):
+        micro_cfg("cfgdp", "policy.compute_dtype=float16")

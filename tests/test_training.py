@@ -259,3 +259,87 @@ def test_policy_runner_and_batched_act(ref_run, dataset):
     with pytest.raises(ConfigError, match="sim.image_height"):
         runner.act({"head": np.zeros((64, 64, 3), np.uint8), "wrist": ep["wrist"][0],
                     "qpos": ep["qpos"][0], "timestep": 3})
+
+
+# ----------------------------------------------------------------------------------------------
+# Data parallel (training/sharding.py) and inference-only exports
+# ----------------------------------------------------------------------------------------------
+
+SHARDED_CHECK = r"""
+import json, sys
+import jax, numpy as np
+from cfgdp_jax.config import get_config
+from cfgdp_jax.data.dataset import load_dataset
+from cfgdp_jax.training import train as tr
+micro, data = json.loads(sys.argv[1]), sys.argv[2]
+ds = load_dataset(data, verbose=False)
+out = {"devices": len(jax.devices())}
+for dev in ("1", "all"):
+    cfg = tr.resolve_config(get_config("tiny", micro + ["policy.name=cfgdp", "train.devices=" + dev]), ds)
+    fns = tr.make_train(cfg, ds)
+    state = fns.init_state()
+    if dev == "all":
+        hlo = fns.train_step.lower(state, fns.data).compile().as_text()
+        out["all_reduce"] = "all-reduce" in hlo
+        out["state_devices"] = len(jax.tree_util.tree_leaves(state)[0].sharding.device_set)
+    losses, gnorms = [], []
+    for _ in range(3):
+        state, m = fns.train_step(state, fns.data)
+        losses.append(float(m["loss"]))
+        gnorms.append(float(m["grad_norm"]))
+    leaves = [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(jax.device_get(state["params"]))]
+    out[dev] = {"loss": losses, "grad_norm": gnorms, "leaves": [x.ravel()[:64].tolist() for x in leaves],
+                "norm": float(sum((x ** 2).sum() for x in leaves))}
+print("RESULT " + json.dumps(out))
+"""
+
+
+def test_sharded_step_matches_single_device_step(data_dir):
+    """Two forced host devices: train.devices=all splits the batch over both (the compiled step
+    all-reduces) and gives the single-device update to float32 rounding. The gradient norm is
+    compared tightly; the parameters to 1 % of one lr step (tiny's lr 1e-3), since Adam turns
+    reduction-order noise on near-zero gradients into sign flips of g / sqrt(v)."""
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
+    proc = subprocess.run([sys.executable, "-c", SHARDED_CHECK, json.dumps(MICRO), str(data_dir)],
+                          env=env, capture_output=True, text=True, timeout=600)
+    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
+    assert proc.returncode == 0 and line, proc.stderr[-3000:]
+    out = json.loads(line[0][7:])
+    assert out["devices"] == 2 and out["all_reduce"] and out["state_devices"] == 2
+    one, two = out["1"], out["all"]
+    np.testing.assert_allclose(two["loss"], one["loss"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(two["grad_norm"], one["grad_norm"], rtol=1e-4)
+    for a, b in zip(two["leaves"], one["leaves"]):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    assert abs(two["norm"] - one["norm"]) <= 1e-5 * one["norm"]
+    assert one["loss"][0] != one["loss"][2]  # the steps did update the parameters
+
+
+def test_devices_setting_is_checked(dataset):
+    with pytest.raises(ConfigError, match="train.devices"):
+        get_config("tiny", ["train.devices=two"])
+    with pytest.raises(ConfigError, match="train.devices=64"):
+        tr.make_train(tr.resolve_config(get_config("tiny", MICRO + ["train.devices=64"]), dataset), dataset)
+
+
+def test_inference_export_loads_like_the_checkpoint_and_cannot_resume(ref_run, dataset, tmp_path):
+    src = ck.latest_checkpoint(ref_run.run / "checkpoints")
+    run = tmp_path / "exported"
+    (run / "checkpoints").mkdir(parents=True)
+    for name in ("config.json", "normalizer.json"):
+        (run / name).write_bytes((ref_run.run / name).read_bytes())
+    dst = ck.export_inference(src, run / "checkpoints" / src.name)
+    arrays, meta = ck.read_checkpoint(dst)
+    assert meta["inference_only"] and all(k.startswith("ema/") for k in arrays)
+    assert dst.stat().st_size < 0.4 * src.stat().st_size
+    a, b = load_run(ref_run.run), load_run(run)
+    assert b.step == a.step == 30
+    for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    log = []
+    assert tr.train_run(get_config("tiny", MICRO + ["policy.name=cfgdp"]), dataset, run, progress=False,
+                        log=lambda *m, **k: log.append(m)) == 0
+    assert "inference-only" in str(log)
+    with pytest.raises(ConfigError, match="inference-only"):
+        tr.train_run(get_config("tiny", MICRO + ["policy.name=cfgdp", "num_steps=40"]), dataset, run,
+                     progress=False, log=lambda *m, **k: None)

@@ -12,7 +12,9 @@ distribution from above (subadditivity); with 100 samples a 100^7-bin joint hist
 meaningless, which is why the sum of marginals is the estimator. Samples are vmapped (one key
 per sample) over a block of timesteps per call (the timesteps are the batch); one jitted
 function per run. Time is aligned on each episode's termination step (t - T_end, T_end = the
-episode's last frame) and averaged over episodes.
+episode's last frame) and averaged over episodes. A dimension the demos never move (the
+upper-arm roll, `normalizer.action_fixed`) is executed as its constant whatever the network
+samples, so its entropy is 0 by definition (not the histogram of an ignored output).
 Writes OUT/entropy.csv (run, policy, episode, t, t_rel, H_dim0..6, H_sum) and OUT/entropy.png.
 """
 
@@ -45,13 +47,17 @@ def make_entropy_fn(run, samples: int, bins: int = 100):
     [samples, B, 7]) with `samples` Monte-Carlo samples per observation window."""
     pol = run.policy
     i0 = pol.obs_horizon - 1
+    fixed = run.normalizer.action_fixed
+    fixed = jnp.asarray(np.zeros(len(JOINT_NAMES), bool) if fixed is None else np.asarray(fixed, bool))
 
     @jax.jit
     def fn(params, obs, key):
         keys = jax.random.split(key, samples)
         first = jax.vmap(lambda k: pol.sample(params, obs, k)[:, i0])(keys)  # [S, B, 7]
         h = histogram_entropy(jnp.swapaxes(first, 0, 1), bins=bins, low=-1.0, high=1.0)  # [B, 7]
-        return h, first
+        # a dimension that is constant in the demos is executed as that constant whatever the
+        # network outputs (normalizer.action_fixed): its action entropy is 0
+        return jnp.where(fixed, 0.0, h), first
 
     return fn
 

@@ -5,7 +5,7 @@
 Writes RUN/eval/ (or --out):
     metrics.json      settings, per-rollout arrays (seed, cycles, success, repetitive,
                       premature_stop, timeout, termination_step, completion_time_s,
-                      env_success, lambda at the end, mean latency) and the summary
+                      grasped_ever, env_success, lambda at the end, mean latency) and the summary
                       (metrics.summarize: Wilson / bootstrap 95 % intervals); written LAST, so
                       its presence marks a complete evaluation
     traces.npz        per-frame traces [N, S, ...] (qpos, action, cycles, lam, done, ...) (no pickle)
@@ -39,7 +39,7 @@ from cfgdp_jax.evaluation import metrics as M
 from cfgdp_jax.evaluation import rollout as R
 from cfgdp_jax.fileio import save_figure_atomic, savez_atomic, to_jsonable, write_json_atomic, write_text_atomic
 
-EVAL_VERSION = 1
+EVAL_VERSION = 2  # 2: grasped_ever / grasp_rate / cycles added
 
 
 def pyplot():
@@ -106,6 +106,8 @@ def table_markdown(summary: dict, title: str) -> str:
             ("repetitive actions (cycles beyond K)", _fmt(summary["repetitive_actions"])),
             ("premature stops", _fmt(summary["premature_stop_rate"], pct=True)),
             ("timeouts", _fmt(summary["timeout_rate"], pct=True)),
+            ("handle grasped (at any step)", _fmt(summary["grasp_rate"], pct=True)),
+            ("cycles counted", _fmt(summary["cycles"])),
             ("completion time, successful rollouts (s)", _fmt(summary["completion_time_s"])),
             ("termination step", _fmt(summary["termination_step"]))]
     n = summary["success_rate"]["n"]
@@ -214,7 +216,7 @@ def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offse
            "per_rollout": {"seed": res.seeds, "cycles": m.cycles, "success": m.success,
                            "repetitive": m.repetitive, "premature_stop": m.premature_stop,
                            "timeout": m.timeout, "termination_step": m.termination_step,
-                           "completion_time_s": m.completion_time_s,
+                           "completion_time_s": m.completion_time_s, "grasped_ever": m.grasped_ever,
                            "env_success": tr["success"][np.arange(episodes), ends - 1],
                            "lambda_at_end": lam_end},
            "latency_ms_per_call": res.timing["policy_s"] * 1e3 / calls}

@@ -35,6 +35,7 @@ class RolloutMetrics(NamedTuple):
     timeout: np.ndarray  # bool [N]
     termination_step: np.ndarray  # int [N]
     completion_time_s: np.ndarray  # float [N]
+    grasped_ever: np.ndarray  # bool [N] the handle was grasped at some step before the end
 
 
 def rollout_metrics(
@@ -68,6 +69,7 @@ def rollout_metrics(
     # Premature stop: ended by resting in the end-zone (released) with fewer than K cycles.
     premature = rested & released_in_zone & (final_cycles < required_cycles)
     termination = np.where(ended, end, max_steps).astype(np.int64)
+    grasped_ever = (grasped & (np.arange(t)[None, :] <= end[:, None])).any(axis=1)
     return RolloutMetrics(
         cycles=final_cycles,
         success=success,
@@ -76,6 +78,7 @@ def rollout_metrics(
         timeout=~ended,
         termination_step=termination,
         completion_time_s=termination / float(control_hz),
+        grasped_ever=grasped_ever,
     )
 
 
@@ -136,6 +139,8 @@ def summarize(m: RolloutMetrics, *, seed: int = 0) -> dict:
         "timeout_rate": rate(m.timeout),
         "completion_time_s": mean(m.completion_time_s[m.success]),
         "termination_step": mean(m.termination_step),
+        "grasp_rate": rate(m.grasped_ever),
+        "cycles": mean(m.cycles),
     }
 
 

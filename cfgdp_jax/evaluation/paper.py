@@ -10,7 +10,8 @@ draws Fig. 3 (wrist joint trajectories of closed-loop rollouts from the first va
 episodes' initial conditions, DP vs ACT vs CFG-DP, the demonstration overlaid) and Fig. 4 (the
 termination-step histograms together), and writes REPORT.md with Table I: per metric the mean
 over seeds and a 95 % interval over all rollouts of all seeds pooled (Wilson / bootstrap), plus
-the range over seeds when there are several.
+the range over seeds when there are several. Below it, rows beyond the paper (EXTRA_ROWS): the
+two ablations in closed loop and cfgdp evaluated with a constant lambda.
 """
 
 from __future__ import annotations
@@ -34,7 +35,16 @@ from cfgdp_jax.evaluation import metrics as M
 
 POLICIES = ("dp", "act", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep")
 TABLE_POLICIES = ("dp", "act", "cfgdp")
+# Beyond the paper: Table I rows for the ablations and for the lambda schedule (label -> (run's
+# policy, eval sub-directory, inference overrides)). With the paper's sigmoid and S_t0 = mean
+# episode length, lambda ~ 0 until the end, so "cfgdp" acts as its unconditional branch early;
+# constant lambda = lambda_max gives the step condition its weight at every step.
+EXTRA_ROWS = {"cfgdp-nocfg": ("cfgdp-nocfg", "eval", ()),
+              "cfgdp-nostep": ("cfgdp-nostep", "eval", ()),
+              "cfgdp, constant lambda": ("cfgdp", "eval_lambda_constant", ("policy.lambda_mode=constant",))}
 ENTROPY_POLICIES = ("cfgdp-nocfg", "cfgdp-nostep", "cfgdp")
+CLOSED_LOOP_LAMBDAS = (0.0, 1.1, 3.0)  # constant-lambda closed-loop points of Fig. 6b
+CLOSED_LOOP_EPISODES = 20
 WRIST = (4, 5)  # wrist_pitch, wrist_roll (spec.JOINT_NAMES)
 
 
@@ -47,11 +57,10 @@ def pooled_table(evals: dict) -> dict:
     out = {}
     for pol, per_seed in evals.items():
         pr = [e["per_rollout"] for e in per_seed]
-        pooled = M.RolloutMetrics(*[np.concatenate([np.asarray(p[k]) for p in pr]) for k in
-                                    ("cycles", "success", "repetitive", "premature_stop", "timeout",
-                                     "termination_step", "completion_time_s")])
-        pooled = pooled._replace(success=pooled.success.astype(bool), premature_stop=pooled.premature_stop.astype(bool),
-                                 timeout=pooled.timeout.astype(bool))
+        pooled = M.RolloutMetrics(*[np.concatenate([np.asarray(p[k]) for p in pr])
+                                    for k in M.RolloutMetrics._fields])
+        pooled = pooled._replace(**{k: getattr(pooled, k).astype(bool) for k in
+                                    ("success", "premature_stop", "timeout", "grasped_ever")})
         s = M.summarize(pooled)
         row = {}
         for k, v in s.items():
@@ -66,7 +75,8 @@ def pooled_table(evals: dict) -> dict:
 def table_md(table: dict, seeds: int) -> str:
     cols = [("success_rate", "success rate", True), ("repetitive_actions", "repetitive actions", False),
             ("completion_time_s", "completion time (s)", False), ("premature_stop_rate", "premature stops", True),
-            ("timeout_rate", "timeouts", True)]
+            ("timeout_rate", "timeouts", True), ("grasp_rate", "grasped", True),
+            ("cycles", "cycles counted", False)]
     lines = ["| policy | " + " | ".join(c[1] for c in cols) + " |", "| --- |" + " --- |" * len(cols)]
     for pol, row in table.items():
         cells = []
@@ -155,10 +165,19 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_r
             rd = run_dir(root, pol, config, k)
             cmds.append(f"cfgdp eval --run {rd} --episodes {episodes}")
             evals[pol].append(E.evaluate(load_run(rd), rd / "eval", episodes=episodes, progress=progress, log=log))
+    extra: dict = {label: [] for label in EXTRA_ROWS}
+    for k in range(seeds):
+        for label, (pol, sub, ov) in EXTRA_ROWS.items():
+            rd = run_dir(root, pol, config, k)
+            cmds.append(f"cfgdp eval --run {rd} --episodes {episodes}"
+                        + (f" --out {rd / sub} {' '.join(ov)}" if ov else ""))
+            extra[label].append(E.evaluate(E.load_run_with_overrides(rd, ov), rd / sub, episodes=episodes,
+                                           overrides=ov, progress=progress, log=log))
     rep = Path(reports_root) / config
     rep.mkdir(parents=True, exist_ok=True)
     table = pooled_table(evals)
-    fileio.write_json_atomic(rep / "table1.json", table)
+    table_extra = pooled_table(extra)
+    fileio.write_json_atomic(rep / "table1.json", {"paper": table, "beyond": table_extra})
     max_steps = load_run(run_dir(root, "cfgdp", config, 0)).cfg.sim.max_steps
     E.plot_termination_hist(rep / "fig4_termination.png",
                             {p: np.concatenate([e["per_rollout"]["termination_step"] for e in evals[p]])
@@ -170,11 +189,19 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_r
     cfg_run = run_dir(root, "cfgdp", config, 0)
     cmds.append(f"cfgdp ablate-lambda --run {cfg_run} --data {data}")
     abl = AL.run_ablation(load_run(cfg_run), dataset, cfg_run / "ablate_lambda", progress=progress, log=log)
+    # beyond the paper: the same sweep with a constant lambda, plus closed-loop success points
+    const = ("policy.lambda_mode=constant",)
+    cmds.append(f"cfgdp ablate-lambda --run {cfg_run} --data {data} --out {cfg_run / 'ablate_lambda_constant'} "
+                f"--closed-loop {','.join(f'{v:g}' for v in CLOSED_LOOP_LAMBDAS)} {' '.join(const)}")
+    abl_c = AL.run_ablation(E.load_run_with_overrides(cfg_run, const), dataset, cfg_run / "ablate_lambda_constant",
+                            closed_loop=CLOSED_LOOP_LAMBDAS, closed_loop_episodes=CLOSED_LOOP_EPISODES,
+                            overrides=const, progress=progress, log=log)
     ent_runs = [run_dir(root, p, config, 0) for p in ENTROPY_POLICIES]
     cmds.append(f"cfgdp entropy --runs {' '.join(map(str, ent_runs))} --data {data} --out {rep / 'entropy'}")
     ent = EN.run_entropy([load_run(r) for r in ent_runs], dataset, rep / "entropy",
                          labels=list(ENTROPY_POLICIES), log=log)
     for src, dst in ((cfg_run / "ablate_lambda" / "ablate_lambda.png", rep / "fig6_lambda_max.png"),
+                     (cfg_run / "ablate_lambda_constant" / "ablate_lambda.png", rep / "fig6b_lambda_max_constant.png"),
                      (rep / "entropy" / "entropy.png", rep / "fig5_entropy.png")):
         dst.write_bytes(src.read_bytes())
     text = [f"# CFG-DP reproduction: config `{config}`, {seeds} seed(s)", "",
@@ -183,6 +210,9 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_r
             "(PRNGKey(10_000_000 + i)). Intervals: 95 %, over all rollouts of all seeds pooled "
             "(Wilson for rates, bootstrap for means); the value is the mean over seeds.", "",
             "## Table I", "", table_md(table, seeds),
+            "Beyond the paper: the ablations in closed loop, and cfgdp with a constant lambda = "
+            "lambda_max (the same trained run, `policy.lambda_mode=constant` at evaluation).", "",
+            table_md(table_extra, seeds),
             "## Fig. 3: wrist joint trajectories (closed loop from validation initial conditions)", "",
             "![fig3](fig3_wrist.png)", "", "```", json.dumps(fig3), "```", "",
             "## Fig. 4: termination-step distribution", "", "![fig4](fig4_termination.png)", "",
@@ -192,6 +222,15 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_r
     text += ["", "## Fig. 6: validation MSE against lambda_max", "", "![fig6](fig6_lambda_max.png)", "",
              f"argmin lambda_max (executed actions): {abl['argmin_lambda_max']:.2f} "
              f"(MSE {abl['argmin_mse_exec']:.4f}); whole horizon: {abl['argmin_lambda_max_horizon']:.2f}.", "",
+             "Beyond the paper, the same sweep with a constant lambda (every step guided), with "
+             f"closed-loop success ({CLOSED_LOOP_EPISODES} rollouts) at lambda_max = "
+             f"{', '.join(f'{v:g}' for v in CLOSED_LOOP_LAMBDAS)}:", "",
+             "![fig6b](fig6b_lambda_max_constant.png)", "",
+             f"argmin lambda_max (executed actions): {abl_c['argmin_lambda_max']:.2f} "
+             f"(MSE {abl_c['argmin_mse_exec']:.4f}); whole horizon: {abl_c['argmin_lambda_max_horizon']:.2f}; "
+             "closed-loop success: " + ", ".join(
+                 f"{k}: {100 * v['value']:.0f} % [{100 * v['lo']:.0f}, {100 * v['hi']:.0f}]"
+                 for k, v in abl_c["closed_loop_success"].items()) + ".", "",
              "## Commands", "", "```", *cmds, "```", "",
              f"Total wall time of this `cfgdp paper` call: {time.time() - t_start:.0f} s.", ""]
     fileio.write_text_atomic(rep / "REPORT.md", "\n".join(text))

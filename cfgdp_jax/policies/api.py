@@ -31,6 +31,7 @@ from cfgdp_jax import config as C
 from cfgdp_jax.config import Config, ConfigError
 from cfgdp_jax.policies import make_policy
 from cfgdp_jax.policies import normalizer as nz
+from cfgdp_jax.policies import observation as ob
 from cfgdp_jax.policies.base import DataSpec, Policy
 from cfgdp_jax.training import checkpoint as ck
 
@@ -68,8 +69,16 @@ def load_run(run_dir: str | Path, *, use_ema: bool = True, checkpoint: str | Pat
     template = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
     prefix = "ema/" if use_ema and cfg.train.use_ema else "params/"
     params = ck.unflatten_into(template, arrays, prefix=prefix, where=str(path))
-    params = jax.tree_util.tree_map(jnp.asarray, params)
+    params = inference_params(cfg, jax.tree_util.tree_map(jnp.asarray, params))
     return LoadedRun(cfg, policy, params, norm, spec, int(meta["step"]), path)
+
+
+def inference_params(cfg, params):
+    """Parameters as the sampler uses them: cast once to policy.compute_dtype for the diffusion
+    policies (bf16 halves the weight traffic of every denoising step); unchanged otherwise."""
+    if cfg.policy.name == "act" or cfg.policy.compute_dtype == "float32":
+        return params
+    return ob.cast_params(params, ob.compute_dtype(cfg.policy))
 
 
 def check_obs_window(run: LoadedRun, obs: dict, where: str = "observation") -> None:

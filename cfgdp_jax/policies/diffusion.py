@@ -66,8 +66,12 @@ def make_diffusion_policy(cfg: Config, spec: DataSpec) -> Policy:
                                 cond_predict_scale=pc.cond_predict_scale),
         }
 
+    dt = ob.compute_dtype(pc)
+
     def eps_net(params, x, k, gc):
-        return unet1d_apply(params["unet"], x, k, gc, n_groups=pc.n_groups)
+        # matmuls / convs in policy.compute_dtype; the epsilon estimate is float32
+        return unet1d_apply(params["unet"], x.astype(dt), k, gc.astype(dt),
+                            n_groups=pc.n_groups).astype(jnp.float32)
 
     def loss(params, batch, key):
         """Epsilon-prediction MSE; batch normalised (base.py). Returns (loss, metrics)."""
@@ -116,6 +120,7 @@ def make_diffusion_policy(cfg: Config, spec: DataSpec) -> Policy:
     @jax.jit
     def sample_lambda(params, obs, key, lam):
         """CFG sampling with an explicit lam [B] (or scalar); single branch if not a CFG variant."""
+        params = ob.cast_params(params, dt)  # once, outside the denoising loop (no-op in fp32)
         c, u = _conds(params, obs)
         b = c.shape[0]
         if u is None:
@@ -134,6 +139,7 @@ def make_diffusion_policy(cfg: Config, spec: DataSpec) -> Policy:
         return sample_lambda(params, obs, key, guidance(obs))
 
     def _sample_branch(params, obs, key, cond: bool):
+        params = ob.cast_params(params, dt)
         c, u = _conds(params, obs)
         gc = c if (cond or u is None) else u
         return _run(lambda x, k: eps_net(params, x, k, gc), c.shape[0], key)

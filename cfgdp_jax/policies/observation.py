@@ -95,6 +95,17 @@ def center_crop(img: jax.Array, ch: int, cw: int) -> jax.Array:
     return img[..., y:y + ch, x:x + cw, :]
 
 
+def compute_dtype(pcfg: PolicyConfig):
+    """The dtype of the networks' matmuls and convolutions (policy.compute_dtype)."""
+    return jnp.bfloat16 if pcfg.compute_dtype == "bfloat16" else jnp.float32
+
+
+def cast_params(params: Params, dtype) -> Params:
+    """Floating leaves of `params` cast to `dtype` (inference copies; training keeps float32)."""
+    return jax.tree_util.tree_map(
+        lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
+
+
 def encode_frames(params: Params, obs: dict, pcfg: PolicyConfig, spec: DataSpec, *,
                   key: Optional[jax.Array] = None) -> jax.Array:
     """Per-frame features [B, T_o, F] from obs (head, wrist [B, T_o, H, W, 3] in [-1, 1], qpos).
@@ -110,9 +121,9 @@ def encode_frames(params: Params, obs: dict, pcfg: PolicyConfig, spec: DataSpec,
             raise ValueError(f"encode_frames: {cam} images are {img.shape[-3:-1]}, the policy "
                              f"expects {(spec.image_height, spec.image_width)}")
         img = random_crop(k, img, ch, cw) if k is not None else center_crop(img, ch, cw)
-        feats.append(_encoder_apply(pcfg, params[cam], img))
+        feats.append(_encoder_apply(pcfg, params[cam], img.astype(compute_dtype(pcfg))))
     feats.append(obs["qpos"].astype(jnp.float32))
-    return jnp.concatenate(feats, axis=-1)
+    return jnp.concatenate([f.astype(jnp.float32) for f in feats], axis=-1)
 
 
 def step_features(params: Params, timestep: jax.Array, spec: DataSpec, source: str,

@@ -21,6 +21,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
 
 META_KEY = "__meta__"
@@ -143,3 +144,22 @@ def latest_checkpoint(directory: str | os.PathLike) -> Path | None:
     return ck[-1][1] if ck else None
 
 
+
+
+def export_inference(src: str | os.PathLike, dst: str | os.PathLike, *, prefix: str = "ema/") -> Path:
+    """Write an inference-only copy of checkpoint `src` at `dst`: the `prefix` parameters
+    (EMA by default) and the metadata, without the raw parameters and the optimiser state
+    (a quarter of the size). `policies.api.load_run` reads it like a full checkpoint; training
+    cannot resume from it. The metadata records `inference_only` and where it came from."""
+    arrays, meta = read_checkpoint(src)
+    keep = {k: v for k, v in arrays.items() if k.startswith(prefix)}
+    if not keep:
+        raise ConfigError(f"{src}: no '{prefix}' arrays to export")
+    meta = dict(meta, inference_only=True, exported_from=Path(src).name)
+    keep[META_KEY] = np.frombuffer(json.dumps(meta, sort_keys=True).encode("utf-8"), np.uint8)
+    out = Path(dst)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with fileio.atomic_path(out, ".npz") as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **keep)
+    return out

@@ -41,6 +41,7 @@ from cfgdp_jax.policies import make_policy
 from cfgdp_jax.policies import normalizer as nz
 from cfgdp_jax.policies.base import DataSpec, Policy
 from cfgdp_jax.training import checkpoint as ck
+from cfgdp_jax.training.sharding import Placement, make_placement
 from cfgdp_jax.training.windows import build_window_index, gather_windows, sample_rows
 
 EXIT_OK = 0
@@ -53,7 +54,7 @@ _HOOK_NAN_AT = int(os.environ.get("CFGDP_TEST_NAN_AT_STEP", "0") or 0)
 
 # Settings that may differ between the saved run and a resumed command (bookkeeping only).
 RESUMABLE_CHANGES = ("train.num_steps", "train.log_every", "train.val_every",
-                     "train.checkpoint_every", "train.keep_checkpoints")
+                     "train.checkpoint_every", "train.keep_checkpoints", "train.devices")
 
 
 class TrainFns(NamedTuple):
@@ -62,7 +63,10 @@ class TrainFns(NamedTuple):
     init_state() -> state {'params', 'ema', 'opt', 'step' int32, 'key' uint32[2]}
     train_step(state, data) -> (state, metrics {'loss', 'lr', 'grad_norm'}); jitted, donates state
     eval_fn(params, data) -> {'val_loss', 'val_action_mse'} on fixed validation windows; jitted
-    data: device-resident arrays (frames, normalised qpos / action, window index tables)
+    data: device-resident arrays (frames, normalised qpos / action, window index tables),
+        replicated on every device of `placement`
+    placement: the device mesh (training/sharding.py): state and data replicated, the batch
+        split over the devices inside train_step
     """
 
     init_state: Callable[[], dict]
@@ -73,6 +77,7 @@ class TrainFns(NamedTuple):
     spec: DataSpec
     normalizer: nz.Normalizer
     cfg: Config
+    placement: Placement
 
 
 # ----------------------------------------------------------------------------------------------
@@ -149,23 +154,24 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
                                  pad_before=pad_before, pad_after=pad_after) for s in ("train", "val")}
     if len(idx["train"]) == 0:
         raise ConfigError(f"policy.horizon={pc.horizon}: no training windows (episodes too short?)")
+    place = make_placement(tc.devices, tc.batch_size)
     data = {
-        "head": jnp.asarray(dataset.head), "wrist": jnp.asarray(dataset.wrist),
-        "qpos": jnp.asarray(dataset.qpos), "action": jnp.asarray(dataset.action),
-        "timestep": jnp.asarray(dataset.timestep), "train_index": jnp.asarray(idx["train"]),
+        "head": dataset.head, "wrist": dataset.wrist, "qpos": dataset.qpos, "action": dataset.action,
+        "timestep": dataset.timestep, "train_index": idx["train"],
     }
     n_val = len(idx["val"])
     if n_val:
         # fixed validation windows: spread over the whole val split, same every evaluation
         m = min(n_val, tc.val_batches * tc.batch_size)
         pick = np.linspace(0, n_val - 1, m).round().astype(np.int64)
-        data["val_rows"] = jnp.asarray(idx["val"][pick])
+        data["val_rows"] = idx["val"][pick]
+    data = place.replicate({k: np.asarray(v) for k, v in data.items()})
 
     cache_key = json.dumps([C.to_dict(cfg), nz.to_dict(norm), n_val and int(data["val_rows"].shape[0]),
-                            policy.name], sort_keys=True)
+                            policy.name, [str(d) for d in place.mesh.devices.flat]], sort_keys=True)
     if cache_key in _COMPILED and policy is _COMPILED[cache_key][0]:
         _, init_j, step_j, eval_j = _COMPILED[cache_key]
-        return TrainFns(init_j, step_j, eval_j, data, policy, spec, norm, cfg)
+        return TrainFns(init_j, step_j, eval_j, data, policy, spec, norm, cfg, place)
 
     schedule = (warmup_cosine(tc.lr, min(tc.warmup_steps, tc.num_steps), tc.num_steps)
                 if tc.lr_schedule == "cosine" else
@@ -184,7 +190,8 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
     def train_step(state: dict, d: dict) -> tuple[dict, dict]:
         step = state["step"]
         k_batch, k_loss = jax.random.split(jax.random.fold_in(state["key"], step))
-        batch = gather(d, sample_rows(d["train_index"], k_batch, tc.batch_size))
+        # the batch is split over the devices (a no-op on one); XLA all-reduces the gradients
+        batch = place.constrain_batch(gather(d, sample_rows(d["train_index"], k_batch, tc.batch_size)))
         (loss, aux), grads = jax.value_and_grad(policy.loss, has_aux=True)(state["params"], batch, k_loss)
         params, opt_state, stats = opt.update(grads, state["opt"], state["params"])
         ema = (ema_update(state["ema"], params, ema_decay(step, power=tc.ema_power, max_value=tc.ema_max))
@@ -218,12 +225,14 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
 
         eval_fn = jax.jit(eval_fn)
 
-    init_j, step_j = jax.jit(init_state), jax.jit(train_step, donate_argnums=0)
+    rep = place.replicated
+    init_j = jax.jit(init_state, out_shardings=rep)
+    step_j = jax.jit(train_step, donate_argnums=0, in_shardings=(rep, rep), out_shardings=(rep, rep))
     while len(_COMPILED) >= _CACHE_SIZE:
         _COMPILED.pop(next(iter(_COMPILED)))
     _COMPILED[cache_key] = (policy, init_j, step_j, eval_fn)
     return TrainFns(init_state=init_j, train_step=step_j, eval_fn=eval_fn, data=data, policy=policy,
-                    spec=spec, normalizer=norm, cfg=cfg)
+                    spec=spec, normalizer=norm, cfg=cfg, placement=place)
 
 
 # Compiled training functions of recent (config, normaliser) pairs: a resumed or repeated run in
@@ -259,7 +268,7 @@ def restore_state(fns: TrainFns, path: Path) -> tuple[dict, dict]:
     state = ck.unflatten_into(state_template(fns), arrays, prefix="", where=str(path))
     # may_alias=False: fresh device-owned buffers. The step donates the state, and a buffer that
     # aliases numpy memory (CPU zero-copy) must never be handed to XLA for reuse.
-    return jax.device_put(state, may_alias=False), meta
+    return fns.placement.replicate(state, may_alias=False), meta
 
 
 def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
@@ -314,6 +323,12 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
     norm = None
     if latest is not None:
         _, meta0 = ck.read_checkpoint(latest)
+        if meta0.get("inference_only"):
+            if int(meta0.get("step", 0)) >= cfg.train.num_steps:
+                log(f"{run_dir}: already trained ({latest.name}, an inference-only export)")
+                return EXIT_OK
+            raise ConfigError(f"{latest}: an inference-only export (EMA parameters, no optimiser "
+                              f"state); training cannot resume from it: use a new --run")
         norm = nz.from_dict(meta0["normalizer"], where=f"{latest}: normalizer")
     fns = make_train(cfg, dataset, normalizer=norm)
     tc = cfg.train
@@ -358,33 +373,49 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
                                                keep=tc.keep_checkpoints)
                 return True
 
+            pending: list[tuple[int, dict]] = []  # device metrics not yet read back
+
+            def flush() -> bool:
+                """Read the pending steps' metrics back (one host sync per log interval, so
+                the device runs ahead of the host); False at the first non-finite loss."""
+                nonlocal window
+                rows = jax.device_get(pending)
+                pending.clear()
+                for s_i, m_i in rows:
+                    loss = float(m_i["loss"])
+                    if _HOOK_NAN_AT and s_i >= _HOOK_NAN_AT:
+                        loss = float("nan")
+                    if not math.isfinite(loss):
+                        emit({"step": s_i, "error": "non-finite loss", "time": elapsed()})
+                        log(f"cfgdp train: error: non-finite loss ({loss}) at step {s_i}; training "
+                            f"stopped, last good checkpoint kept: {last_good or 'none'} "
+                            f"(lower train.lr, or check the data)", file=sys.stderr)
+                        return False
+                    window.append((loss, float(m_i["lr"]), float(m_i["grad_norm"])))
+                return True
+
             while step < tc.num_steps:
                 state, m = fns.train_step(state, fns.data)
-                loss = float(m["loss"])
                 step += 1
+                pending.append((step, m))
                 if _HOOK_DELAY_S:
                     time.sleep(_HOOK_DELAY_S)
-                if _HOOK_NAN_AT and step >= _HOOK_NAN_AT:
-                    loss = float("nan")
-                if not math.isfinite(loss):
-                    emit({"step": step, "error": "non-finite loss", "time": elapsed()})
-                    log(f"cfgdp train: error: non-finite loss ({loss}) at step {step}; training "
-                        f"stopped, last good checkpoint kept: {last_good or 'none'} "
-                        f"(lower train.lr, or check the data)", file=sys.stderr)
-                    code = EXIT_NONFINITE
-                    break
-                window.append((loss, float(m["lr"]), float(m["grad_norm"])))
                 if bar is not None:
                     bar.update(1)
-                if step % tc.log_every == 0 or step == tc.num_steps:
+                do_log = step % tc.log_every == 0 or step == tc.num_steps
+                do_val = fns.eval_fn is not None and (
+                    (tc.val_every and step % tc.val_every == 0) or step == tc.num_steps)
+                do_save = step % tc.checkpoint_every == 0 or step == tc.num_steps
+                if (do_log or do_val or do_save or _HOOK_NAN_AT) and not flush():
+                    code = EXIT_NONFINITE
+                    break
+                if do_log and window:
                     w = np.asarray(window)
                     emit({"step": step, "loss": float(w[:, 0].mean()), "lr": float(w[-1, 1]),
                           "grad_norm": float(w[:, 2].mean()), "time": round(elapsed(), 3)})
                     if bar is not None:
                         bar.set_postfix(loss=f"{w[:, 0].mean():.4f}")
                     window = []
-                do_val = fns.eval_fn is not None and (
-                    (tc.val_every and step % tc.val_every == 0) or step == tc.num_steps)
                 if do_val:
                     v = fns.eval_fn(state["ema"], fns.data)
                     row = {"step": step, "val_loss": float(v["val_loss"]),
@@ -393,7 +424,7 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
                     if bar is not None:
                         bar.write(f"step {step}: val_loss {row['val_loss']:.4f} "
                                   f"val_action_mse {row['val_action_mse']:.4f}")
-                if step % tc.checkpoint_every == 0 or step == tc.num_steps:
+                if do_save:
                     if not save():
                         emit({"step": step, "error": "non-finite parameters", "time": elapsed()})
                         log(f"cfgdp train: error: non-finite parameters at step {step}; training "
