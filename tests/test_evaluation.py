@@ -219,3 +219,19 @@ def test_act_runs_in_the_loop_with_temporal_ensembling(tmp_path, dataset, env, s
     ref = np.asarray(nz.unnormalize_action(run.normalizer, chunk[:, 0]))
     np.testing.assert_allclose(res.traces["action"][:, 0], ref, atol=1e-5)
     assert not np.allclose(res.traces["action"][:, 1], res.traces["action"][:, 0])
+
+
+def test_finished_evaluation_is_reused_refused_or_redone(tmp_path):
+    """Same settings + all files: complete; other settings: refused (False); written by another
+    EVAL_VERSION: stale (None), so `make paper` redoes it after an upgrade."""
+    from cfgdp_jax.evaluation import evaluate as E
+
+    settings = {"version": E.EVAL_VERSION, "episodes": 5, "record": 0, "overrides": []}
+    assert E.is_complete(tmp_path, settings) is None
+    (tmp_path / "metrics.json").write_text(json.dumps({"settings": settings}))
+    for f in ("table.md", "termination_hist.png", "traces.npz"):
+        (tmp_path / f).write_bytes(b"x")
+    assert E.is_complete(tmp_path, settings) is True
+    assert E.is_complete(tmp_path, dict(settings, episodes=6)) is False
+    (tmp_path / "metrics.json").write_text(json.dumps({"settings": dict(settings, version=E.EVAL_VERSION - 1)}))
+    assert E.is_complete(tmp_path, settings) is None

@@ -147,7 +147,7 @@ def _settings(run, args_episodes: int, seed_offset: int, max_steps: int, record:
 
 def is_complete(out_dir: Path, settings: dict) -> bool | None:
     """True if out_dir holds a complete evaluation with these settings, False if one with other
-    settings, None if none."""
+    settings, None if none (or one written by another EVAL_VERSION, which is redone)."""
     mpath = out_dir / "metrics.json"
     if not mpath.exists():
         return None
@@ -155,6 +155,8 @@ def is_complete(out_dir: Path, settings: dict) -> bool | None:
         old = json.loads(mpath.read_text()).get("settings")
     except (json.JSONDecodeError, OSError):
         return None
+    if not isinstance(old, dict) or old.get("version") != settings["version"]:
+        return None  # written by an older evaluation code: stale, redone (not a settings clash)
     if old != settings:
         return False
     needed = ["table.md", "termination_hist.png", "traces.npz"]
