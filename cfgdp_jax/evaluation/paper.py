@@ -159,20 +159,20 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_r
             code = train_run(cfg, dataset, rd, progress=progress, log=log)
             if code != 0:
                 raise SystemExit(code)
-    evals: dict = {p: [] for p in TABLE_POLICIES}
-    for k in range(seeds):
-        for pol in TABLE_POLICIES:
-            rd = run_dir(root, pol, config, k)
-            cmds.append(f"cfgdp eval --run {rd} --episodes {episodes}")
-            evals[pol].append(E.evaluate(load_run(rd), rd / "eval", episodes=episodes, progress=progress, log=log))
-    extra: dict = {label: [] for label in EXTRA_ROWS}
-    for k in range(seeds):
-        for label, (pol, sub, ov) in EXTRA_ROWS.items():
-            rd = run_dir(root, pol, config, k)
-            cmds.append(f"cfgdp eval --run {rd} --episodes {episodes}"
-                        + (f" --out {rd / sub} {' '.join(ov)}" if ov else ""))
-            extra[label].append(E.evaluate(E.load_run_with_overrides(rd, ov), rd / sub, episodes=episodes,
-                                           overrides=ov, progress=progress, log=log))
+    def evaluate_rows(rows: dict) -> dict:
+        """label -> [metrics.json dict per seed] for rows label -> (policy, eval dir, overrides)."""
+        out: dict = {label: [] for label in rows}
+        for k in range(seeds):
+            for label, (pol, sub, ov) in rows.items():
+                rd = run_dir(root, pol, config, k)
+                cmds.append(f"cfgdp eval --run {rd} --episodes {episodes}"
+                            + (f" --out {rd / sub} {' '.join(ov)}" if ov else ""))
+                out[label].append(E.evaluate(E.load_run_with_overrides(rd, ov), rd / sub, episodes=episodes,
+                                             overrides=ov, progress=progress, log=log))
+        return out
+
+    evals = evaluate_rows({p: (p, "eval", ()) for p in TABLE_POLICIES})
+    extra = evaluate_rows(EXTRA_ROWS)
     rep = Path(reports_root) / config
     rep.mkdir(parents=True, exist_ok=True)
     table = pooled_table(evals)

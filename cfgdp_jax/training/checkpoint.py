@@ -94,14 +94,18 @@ def list_checkpoints(directory: str | os.PathLike) -> list[tuple[int, Path]]:
     return sorted(out)
 
 
+def _meta_array(meta: dict) -> np.ndarray:
+    """The metadata as stored under META_KEY: sorted UTF-8 JSON as uint8."""
+    return np.frombuffer(json.dumps(meta, sort_keys=True).encode("utf-8"), np.uint8)
+
+
 def save_checkpoint(directory: str | os.PathLike, step: int, tree: Any, meta: dict, *,
                     keep: int = 3) -> Path:
     """Write `tree` and `meta` (JSON-able) atomically as ckpt_<step>.npz; prune to `keep` newest."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     arrays = flatten_with_keys(jax.device_get(tree))
-    meta = dict(meta, step=int(step))
-    arrays[META_KEY] = np.frombuffer(json.dumps(meta, sort_keys=True).encode("utf-8"), np.uint8)
+    arrays[META_KEY] = _meta_array(dict(meta, step=int(step)))
     final = checkpoint_path(d, step)
     fd, tmp = tempfile.mkstemp(prefix=".tmp_ckpt_", suffix=".npz", dir=d)
     try:
@@ -155,8 +159,7 @@ def export_inference(src: str | os.PathLike, dst: str | os.PathLike, *, prefix: 
     keep = {k: v for k, v in arrays.items() if k.startswith(prefix)}
     if not keep:
         raise ConfigError(f"{src}: no '{prefix}' arrays to export")
-    meta = dict(meta, inference_only=True, exported_from=Path(src).name)
-    keep[META_KEY] = np.frombuffer(json.dumps(meta, sort_keys=True).encode("utf-8"), np.uint8)
+    keep[META_KEY] = _meta_array(dict(meta, inference_only=True, exported_from=Path(src).name))
     out = Path(dst)
     out.parent.mkdir(parents=True, exist_ok=True)
     with fileio.atomic_path(out, ".npz") as tmp:
