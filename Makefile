@@ -43,12 +43,12 @@ $(DATA)/dataset.json: | setup
 	$(CFGDP) demos --config $(CONFIG) --data $(DATA)
 
 bench-sim: setup
-	$(PY) experiments/bench_sim.py --config $(CONFIG) --envs 256 $(ARGS)
+	$(CFGDP) bench --config $(CONFIG) --only sim $(ARGS)
 
-# CPU benchmarks of this machine (warm-up, repeats, p50/p99); JSON under runs/bench/.
-bench: setup bench-sim
-	$(PY) experiments/bench_policy.py --config $(CONFIG) --policy cfgdp --out runs/bench/bench_policy_$(CONFIG).json
-	$(PY) experiments/bench_act.py --config $(CONFIG) --out runs/bench/bench_act_$(CONFIG).json
+# The benchmarks of this machine (warm-up, repeats, p50/p99): JSON + table under runs/bench/,
+# kept in docs/bench/ and the README's table rebuilt from every kept result.
+bench: setup
+	$(CFGDP) bench --config $(CONFIG) --record docs/bench --readme README.md $(ARGS)
 
 train: setup $(DATA)/dataset.json
 	$(CFGDP) train --policy $(POLICY) --config $(CONFIG) --data $(DATA) --run $(RUN) --seed $(SEED) $(ARGS)

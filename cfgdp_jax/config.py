@@ -110,6 +110,7 @@ class PolicyConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     num_inference_steps: int = 10
     sampler: str = "ddim"  # ddim | ddpm
+    sampler_unroll: int = 1  # denoising steps per loop iteration of the sampler (lax.scan unroll)
     clip_sample: bool = True
     # float32 | bfloat16: the dtype of matmuls and convolutions (parameters stay float32 masters;
     # norm statistics, softmaxes, the loss and the sampler's update are float32; docs/diffusion.md)
@@ -118,7 +119,7 @@ class PolicyConfig:
     def validate(self) -> None:
         _positive(self, "obs_horizon", "horizon", "action_horizon", "encoder_dim", "kernel_size",
                   "n_groups", "diffusion_step_embed_dim", "step_embed_dim",
-                  "num_train_timesteps", "num_inference_steps", "tau")
+                  "num_train_timesteps", "num_inference_steps", "tau", "sampler_unroll")
         if self.name not in POLICY_NAMES:
             raise ConfigError(f"policy.name={self.name!r}: unknown policy "
                               f"(choose from {', '.join(POLICY_NAMES)})")

@@ -296,6 +296,18 @@ def test_sample_traces_eps_fn_once_with_int32_scalar_k(sched):
         assert "scan" in str(jaxpr)
 
 
+@pytest.mark.parametrize("method", ["ddim", "ddpm"])
+def test_unrolled_sampler_gives_the_same_samples(sched, method):
+    eps_fn = _gauss_eps(sched.alphas_cumprod)
+    xT = jax.random.normal(jax.random.PRNGKey(3), (64, 4, 2))
+    run = jax.jit(lambda x, key, u: sample(eps_fn, sched, x, key, method=method, unroll=u), static_argnums=2)
+    ref = np.asarray(run(xT, jax.random.PRNGKey(4), 1))
+    for u in (2, 10):
+        np.testing.assert_allclose(np.asarray(run(xT, jax.random.PRNGKey(4), u)), ref, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ConfigError, match="sampler_unroll"):
+        sample(eps_fn, sched, xT, None, unroll=0)
+
+
 def test_sample_with_clip_stays_in_range_and_visits_ddim_steps(sched):
     visited = []
 

@@ -457,6 +457,27 @@ def test_unet_vmap_and_bfloat16(tiny_unet):
     assert rel < 0.1, rel
 
 
+def test_unet_cond_cache_equals_the_uncached_call(tiny_unet):
+    # the sampler's cache of the global condition's FiLM share: same function of (x, k, gc)
+    params, fn = tiny_unet
+    x = jnp.asarray(RNG.normal(size=(3, 16, 7)), jnp.float32)
+    g = jnp.asarray(RNG.normal(size=(3, 10)), jnp.float32)
+    k = jnp.array([0, 37, 99])
+    cache = jax.jit(U.unet1d_cond_cache)(params, g)
+    assert len(cache["blocks"]) == 3 * 2 + 2 + 2 * 2 and cache["blocks"][0].shape == (3, 2 * 16)
+    y = np.asarray(fn(params, x, k, g))
+    yc = np.asarray(jax.jit(lambda p, x, k, c: U.unet1d_apply(p, x, k, None, cond_cache=c))(params, x, k, cache))
+    np.testing.assert_allclose(yc, y, rtol=1e-5, atol=1e-5)
+    # and it is the cache that carries the condition: another gc's cache changes the output
+    other = U.unet1d_cond_cache(params, g + 1.0)
+    yo = np.asarray(U.unet1d_apply(params, x, k, None, cond_cache=other))
+    assert np.abs(yo - y).mean() > 1e-2 * np.abs(y).mean()
+    with pytest.raises(ValueError, match="not both"):
+        U.unet1d_apply(params, x, k, g, cond_cache=cache)
+    with pytest.raises(ValueError, match="global_cond"):
+        U.unet1d_cond_cache(params, g[:, :9])
+
+
 def test_unet_gradients_reach_every_parameter():
     # two levels (one down-, one upsample) keep the compile short; same code paths as three
     params = U.unet1d_init(jax.random.PRNGKey(1), 7, 10, down_dims=(16, 32), kernel_size=3,

@@ -44,7 +44,7 @@ def _abar(sched: NoiseSchedule, k, *, final: float) -> jnp.ndarray:
 
 def ddim_step(sched: NoiseSchedule, eps: jnp.ndarray, k, k_prev, x_k: jnp.ndarray, *,
               clip_sample: bool = True, clip_range: float = 1.0,
-              set_alpha_to_one: bool = True) -> jnp.ndarray:
+              set_alpha_to_one: bool = True, unroll: int = 1) -> jnp.ndarray:
     """One deterministic DDIM update (eta = 0) from step k to k_prev (< k; < 0 means "to x_0").
 
         x0_hat = (x_k - sqrt(1 - abar_k) eps) / sqrt(abar_k), clipped to +-clip_range if asked
@@ -108,14 +108,18 @@ def ddpm_step(sched: NoiseSchedule, eps: jnp.ndarray, k, x_k: jnp.ndarray, key: 
 def sample(eps_fn: EpsFn, sched: NoiseSchedule, x_T: jnp.ndarray, key: jax.Array | None, *,
            method: str = "ddim", num_inference_steps: int = 10, clip_sample: bool = True,
            clip_range: float = 1.0, variance_type: str = "fixed_small",
-           set_alpha_to_one: bool = True) -> jnp.ndarray:
+           set_alpha_to_one: bool = True, unroll: int = 1) -> jnp.ndarray:
     """Run the reverse process from x_T [B, ...] to x_0 as one `lax.scan` (jit the caller).
 
     eps_fn(x_k [B, ...], k int32 scalar) -> eps [B, ...]; it is traced once. For classifier-free
     guidance, eps_fn runs both branches as one batched call and mixes them (guidance.cfg_mix).
     method 'ddim': the `num_inference_steps` steps of `ddim_timesteps` (deterministic; key unused,
     may be None). method 'ddpm': all N = num_train_steps steps N-1 .. 0 (ancestral; key needed).
+    unroll: denoising steps per scan iteration (lax.scan's unroll; the same numbers, a larger
+    program with fewer loop iterations: on a GPU, fewer kernel-launch gaps between steps).
     """
+    if int(unroll) < 1:
+        raise ConfigError(f"policy.sampler_unroll={unroll}: must be >= 1")
     n_train = sched.num_train_steps
     if method == "ddim":
         ts = ddim_timesteps(n_train, num_inference_steps)
@@ -127,7 +131,7 @@ def sample(eps_fn: EpsFn, sched: NoiseSchedule, x_T: jnp.ndarray, key: jax.Array
             return ddim_step(sched, eps, k, kp, x, clip_sample=clip_sample, clip_range=clip_range,
                              set_alpha_to_one=set_alpha_to_one), None
 
-        x0, _ = jax.lax.scan(body, x_T, (jnp.asarray(ts), jnp.asarray(prev, jnp.int32)))
+        x0, _ = jax.lax.scan(body, x_T, (jnp.asarray(ts), jnp.asarray(prev, jnp.int32)), unroll=int(unroll))
         return x0
     if method == "ddpm":
         if key is None:
@@ -141,6 +145,6 @@ def sample(eps_fn: EpsFn, sched: NoiseSchedule, x_T: jnp.ndarray, key: jax.Array
             return ddpm_step(sched, eps, k, x, sk, clip_sample=clip_sample, clip_range=clip_range,
                              variance_type=variance_type), None
 
-        x0, _ = jax.lax.scan(body, x_T, (ts, keys))
+        x0, _ = jax.lax.scan(body, x_T, (ts, keys), unroll=int(unroll))
         return x0
     raise ConfigError(f"sampler={method!r}: unknown (choose from {', '.join(SAMPLERS)})")

@@ -36,7 +36,8 @@ from cfgdp_jax.nn.layers import (
 
 __all__ = [
     "conv1d_block_init", "conv1d_block_apply", "conv1d_block_spec", "cond_res_block_init",
-    "cond_res_block_apply", "cond_res_block_spec", "unet1d_init", "unet1d_apply",
+    "cond_res_block_apply", "cond_res_block_spec", "film_global_part", "unet1d_init", "unet1d_apply",
+    "unet1d_cond_cache",
 ]
 
 FINAL_BLOCK_GROUPS = 8  # the reference's final Conv1dBlock uses its default n_groups=8
@@ -82,11 +83,31 @@ def cond_res_block_init(key: Array, in_ch: int, out_ch: int, cond_dim: int, *, k
                                                    cond_predict_scale=cond_predict_scale))
 
 
-def cond_res_block_apply(p: Params, x: Array, cond: Array, *, n_groups: int) -> Array:
-    """x `[B, L, in]`, cond `[B, cond_dim]` -> `[B, L, out]` (FiLM mode read from shapes)."""
+def film_global_part(p: Params, global_cond: Array, step_dim: int) -> Array:
+    """The share of a block's FiLM projection that comes from the global condition:
+    mish(global_cond) @ W[step_dim:] + b, `[B, c or 2c]`. Because the FiLM input is
+    concat([step_embedding, global_cond]) and Mish is elementwise, FiLM(cond) =
+    mish(step_embedding) @ W[:step_dim] + film_global_part: the part that does not change
+    over the denoising steps of one sample call."""
+    w = p["film"]["w"]
+    y = jnp.matmul(mish(global_cond), w[step_dim:].astype(global_cond.dtype))
+    return y + p["film"]["b"].astype(y.dtype) if "b" in p["film"] else y
+
+
+def cond_res_block_apply(p: Params, x: Array, cond: Array, *, n_groups: int,
+                         film_global: Array | None = None) -> Array:
+    """x `[B, L, in]`, cond `[B, cond_dim]` -> `[B, L, out]` (FiLM mode read from shapes).
+
+    With `film_global` (film_global_part of the global condition), `cond` is the step
+    embedding alone `[B, step_dim]` and the FiLM projection is its share plus film_global."""
     out = conv1d_block_apply(p["block0"], x, n_groups=n_groups)
     c = out.shape[-1]
-    embed = dense_apply(p["film"], mish(cond)).astype(out.dtype)  # [B, c] or [B, 2c]
+    if film_global is None:
+        embed = dense_apply(p["film"], mish(cond))
+    else:
+        w = p["film"]["w"][:cond.shape[-1]]
+        embed = jnp.matmul(mish(cond), w.astype(cond.dtype)) + film_global.astype(cond.dtype)
+    embed = embed.astype(out.dtype)  # [B, c] or [B, 2c]
     if embed.shape[-1] == 2 * c:
         scale, bias = embed[:, :c], embed[:, c:]
         out = scale[:, None, :] * out + bias[:, None, :]
@@ -158,12 +179,39 @@ def _num_levels(p: Params) -> tuple[int, int]:
     return n_down, n_up
 
 
+def _res_blocks(p: Params) -> list[tuple[str, ...]]:
+    """Paths of every conditional residual block, in the order unet1d_apply runs them."""
+    n_down, n_up = _num_levels(p)
+    return ([(f"down_{i}", r) for i in range(n_down) for r in ("res0", "res1")] + [("mid_0",), ("mid_1",)]
+            + [(f"up_{i}", r) for i in range(n_up) for r in ("res0", "res1")])
+
+
+def _at(tree: Params, path: tuple[str, ...]) -> Params:
+    for k in path:
+        tree = tree[k]
+    return tree
+
+
+def unet1d_cond_cache(p: Params, global_cond: Array) -> dict:
+    """What the sampler computes once per call instead of once per denoising step: every
+    block's film_global_part of `global_cond` `[B, global_cond_dim]` (in its dtype). Pass it
+    to unet1d_apply as `cond_cache` with global_cond=None; the result equals the uncached
+    call up to float summation order. {"blocks": [film_global per block in run order]}."""
+    step_dim = p["step"]["fc1"]["w"].shape[0]
+    cond_dim = p["down_0"]["res0"]["film"]["w"].shape[0]
+    if global_cond.ndim != 2 or global_cond.shape[1] != cond_dim - step_dim:
+        raise ValueError(f"unet1d_cond_cache: global_cond has shape {global_cond.shape}, "
+                         f"expected (B, {cond_dim - step_dim})")
+    return {"blocks": [film_global_part(_at(p, path), global_cond, step_dim) for path in _res_blocks(p)]}
+
+
 def unet1d_apply(p: Params, x: Array, k: Array | int | float, global_cond: Array | None, *,
-                 n_groups: int = 8) -> Array:
+                 n_groups: int = 8, cond_cache: dict | None = None) -> Array:
     """Predict the noise (or sample) for a noisy action sequence.
 
     x: `[B, horizon, input_dim]` noisy actions; k: diffusion step, `[B]` or a scalar (int or
-    float); global_cond: `[B, global_cond_dim]` (None only if initialised with 0).
+    float); global_cond: `[B, global_cond_dim]` (None only if initialised with 0, or when
+    `cond_cache` = unet1d_cond_cache(p, global_cond) is given instead).
     Returns `[B, horizon, input_dim]` in x's dtype. Compute dtype is x's dtype (cast x and
     params to bfloat16 for bf16 compute; group norm statistics stay float32).
     """
@@ -182,7 +230,14 @@ def unet1d_apply(p: Params, x: Array, k: Array | int | float, global_cond: Array
     h = sinusoidal_embedding(k, step_dim).astype(dtype)
     h = dense_apply(p["step"]["fc2"], mish(dense_apply(p["step"]["fc1"], h)))
     cond_dim = p["down_0"]["res0"]["film"]["w"].shape[0]
-    if global_cond is not None:
+    blocks = iter([None] * len(_res_blocks(p)) if cond_cache is None else cond_cache["blocks"])
+    if cond_cache is not None:
+        if global_cond is not None:
+            raise ValueError("unet1d_apply: give global_cond or cond_cache, not both")
+        if len(cond_cache["blocks"]) != len(_res_blocks(p)):
+            raise ValueError(f"unet1d_apply: cond_cache has {len(cond_cache['blocks'])} blocks, "
+                             f"the model {len(_res_blocks(p))}")
+    elif global_cond is not None:
         if global_cond.shape != (b, cond_dim - step_dim):
             raise ValueError(f"unet1d_apply: global_cond has shape {global_cond.shape}, "
                              f"expected ({b}, {cond_dim - step_dim})")
@@ -196,18 +251,18 @@ def unet1d_apply(p: Params, x: Array, k: Array | int | float, global_cond: Array
     skips = []
     for i in range(n_down):
         lvl = p[f"down_{i}"]
-        out = cond_res_block_apply(lvl["res0"], out, cond, n_groups=n_groups)
-        out = cond_res_block_apply(lvl["res1"], out, cond, n_groups=n_groups)
+        out = cond_res_block_apply(lvl["res0"], out, cond, n_groups=n_groups, film_global=next(blocks))
+        out = cond_res_block_apply(lvl["res1"], out, cond, n_groups=n_groups, film_global=next(blocks))
         skips.append(out)
         if "down" in lvl:
             out = conv1d_apply(lvl["down"], out, stride=2, padding=1)
-    out = cond_res_block_apply(p["mid_0"], out, cond, n_groups=n_groups)
-    out = cond_res_block_apply(p["mid_1"], out, cond, n_groups=n_groups)
+    out = cond_res_block_apply(p["mid_0"], out, cond, n_groups=n_groups, film_global=next(blocks))
+    out = cond_res_block_apply(p["mid_1"], out, cond, n_groups=n_groups, film_global=next(blocks))
     for i in range(n_up):
         lvl = p[f"up_{i}"]
         out = jnp.concatenate([out, skips.pop()], axis=-1)
-        out = cond_res_block_apply(lvl["res0"], out, cond, n_groups=n_groups)
-        out = cond_res_block_apply(lvl["res1"], out, cond, n_groups=n_groups)
+        out = cond_res_block_apply(lvl["res0"], out, cond, n_groups=n_groups, film_global=next(blocks))
+        out = cond_res_block_apply(lvl["res1"], out, cond, n_groups=n_groups, film_global=next(blocks))
         out = conv_transpose1d_apply(lvl["up"], out, stride=2, padding=1)
     out = conv1d_block_apply(p["final"]["block"], out, n_groups=FINAL_BLOCK_GROUPS)
     return conv1d_apply(p["final"]["conv"], out).astype(dtype)

@@ -27,7 +27,7 @@ from cfgdp_jax.config import Config
 from cfgdp_jax.diffusion.guidance import cfg_mix, guidance_lambda
 from cfgdp_jax.diffusion.samplers import sample as diffusion_sample
 from cfgdp_jax.diffusion.schedule import add_noise, make_schedule
-from cfgdp_jax.nn.unet1d import unet1d_apply, unet1d_init
+from cfgdp_jax.nn.unet1d import unet1d_apply, unet1d_cond_cache, unet1d_init
 from cfgdp_jax.policies import observation as ob
 from cfgdp_jax.policies.base import DataSpec, Policy
 
@@ -73,6 +73,14 @@ def make_diffusion_policy(cfg: Config, spec: DataSpec) -> Policy:
         return unet1d_apply(params["unet"], x.astype(dt), k, gc.astype(dt),
                             n_groups=pc.n_groups).astype(jnp.float32)
 
+    def eps_fn_of(params, gc):
+        """The sampler's eps(x, k) for global condition gc: the condition's share of every FiLM
+        projection is computed here once per sample call, not at each denoising step
+        (nn/unet1d.unet1d_cond_cache; equal up to summation order)."""
+        cache = unet1d_cond_cache(params["unet"], gc.astype(dt))
+        return lambda x, k: unet1d_apply(params["unet"], x.astype(dt), k, None, n_groups=pc.n_groups,
+                                         cond_cache=cache).astype(jnp.float32)
+
     def loss(params, batch, key):
         """Epsilon-prediction MSE; batch normalised (base.py). Returns (loss, metrics)."""
         k_crop, k_drop, k_noise, k_step = jax.random.split(key, 4)
@@ -107,7 +115,7 @@ def make_diffusion_policy(cfg: Config, spec: DataSpec) -> Policy:
         x_t = jax.random.normal(k_init, (b, pc.horizon, a_dim), jnp.float32)
         return diffusion_sample(eps_fn, sched, x_t, k_sampler, method=pc.sampler,
                                 num_inference_steps=pc.num_inference_steps,
-                                clip_sample=pc.clip_sample)
+                                clip_sample=pc.clip_sample, unroll=pc.sampler_unroll)
 
     def guidance(obs):
         """lambda [B] at the last observed frame's S_t (1 for cfgdp-nocfg, None-like for dp)."""
@@ -124,11 +132,11 @@ def make_diffusion_policy(cfg: Config, spec: DataSpec) -> Policy:
         c, u = _conds(params, obs)
         b = c.shape[0]
         if u is None:
-            return _run(lambda x, k: eps_net(params, x, k, c), b, key)
-        gc2 = jnp.concatenate([c, u], axis=0)
+            return _run(eps_fn_of(params, c), b, key)
+        eps2 = eps_fn_of(params, jnp.concatenate([c, u], axis=0))
 
         def eps_fn(x, k):
-            e = eps_net(params, jnp.concatenate([x, x], axis=0), k, gc2)
+            e = eps2(jnp.concatenate([x, x], axis=0), k)
             return cfg_mix(e[:b], e[b:], lam)
 
         return _run(eps_fn, b, key)
@@ -142,7 +150,7 @@ def make_diffusion_policy(cfg: Config, spec: DataSpec) -> Policy:
         params = ob.cast_params(params, dt)
         c, u = _conds(params, obs)
         gc = c if (cond or u is None) else u
-        return _run(lambda x, k: eps_net(params, x, k, gc), c.shape[0], key)
+        return _run(eps_fn_of(params, gc), c.shape[0], key)
 
     _sample_branch_jit = jax.jit(_sample_branch, static_argnums=3)
 

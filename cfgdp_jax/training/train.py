@@ -54,7 +54,8 @@ _HOOK_NAN_AT = int(os.environ.get("CFGDP_TEST_NAN_AT_STEP", "0") or 0)
 
 # Settings that may differ between the saved run and a resumed command (bookkeeping only).
 RESUMABLE_CHANGES = ("train.num_steps", "train.log_every", "train.val_every",
-                     "train.checkpoint_every", "train.keep_checkpoints", "train.devices")
+                     "train.checkpoint_every", "train.keep_checkpoints", "train.devices",
+                     "policy.sampler_unroll")
 
 
 class TrainFns(NamedTuple):

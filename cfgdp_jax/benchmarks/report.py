@@ -1,0 +1,115 @@
+"""Benchmark results as files: one JSON per (machine, preset) run of `cfgdp bench`, a markdown
+table of it, and the README's table rebuilt from every recorded JSON (docs/bench/*.json).
+
+JSON layout: {"format": 1, "machine": timing.machine_info(), "config": preset, "command": argv,
+              "rows": [suite rows ...]}
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+from typing import Iterable
+
+from cfgdp_jax.benchmarks.timing import machine_label
+from cfgdp_jax.fileio import write_text_atomic
+
+FORMAT = 1
+README_BEGIN = "<!-- bench:begin (written by `cfgdp bench --record`; do not edit by hand) -->"
+README_END = "<!-- bench:end -->"
+ORDER = ("peak_matmul", "peak_copy", "sim", "policy", "act", "train", "rollouts")
+
+
+def slug(machine: dict) -> str:
+    """A file-name-safe machine name: 'nvidia-h100-80gb-hbm3', 'cpu-amd-epyc-2-cores'."""
+    if machine.get("backend") == "cpu":
+        s = f"cpu-{machine.get('host_cpu')}-{machine.get('host_cores')}-cores"
+    else:
+        s = str(machine.get("device")) + (f"-x{machine['device_count']}" if machine.get("device_count", 1) > 1 else "")
+    return re.sub(r"[^a-z0-9]+", "-", s.lower()).strip("-")
+
+
+def _num(v: float, unit: str) -> str:
+    if unit in ("physics steps/s",) and v >= 1e6:
+        return f"{v / 1e6:.2f} M {unit}"
+    if unit in ("physics steps/s",) and v >= 1e3:
+        return f"{v / 1e3:.0f}k {unit}"
+    if unit.startswith("ms"):
+        return f"{v:.2f} {unit}"
+    if v >= 100:
+        return f"{v:,.0f} {unit}"
+    return f"{v:.3g} {unit}"
+
+
+def _details(r: dict) -> str:
+    b = r["bench"]
+    if b in ("policy", "act"):
+        d = f"p99 {r['p99_ms']:.2f} ms, {r['n']} calls, compile + first call {r.get('compile_plus_first_call_s')} s"
+        if r.get("params"):
+            d += f", {r['params'] / 1e6:.1f} M params"
+        return d
+    if b == "train":
+        d = f"step p50 {r['p50_ms']:.1f} ms / p99 {r['p99_ms']:.1f} ms, {r['params'] / 1e6:.0f} M params"
+        if "gflop_per_sample" in r:
+            d += f", {r['gflop_per_sample']:.1f} GFLOP/sample, {r['achieved_tflops']:.0f} TFLOP/s"
+        if "mfu" in r:
+            d += f" = {100 * r['mfu']:.0f} % of the measured {r['compute_dtype']} matmul peak"
+        if r.get("devices_used", 1) > 1:
+            d += f", {r['devices_used']} devices"
+        return d
+    if b == "sim":
+        return (f"{r['control_steps_per_s']:,.0f} control steps/s, median of {r['n']} calls, "
+                f"compile + first call {r['compile_plus_first_call_s']} s")
+    if b == "rollouts":
+        return (f"{r['episodes']} rollouts in {r['total_s']} s (render {r['render_s']} s, physics "
+                f"{r['physics_s']} s, policy {r['policy_s']} s), {r['frames']} frames, {r['success']} succeeded")
+    return f"median of {r['n']}, p99 {r['p99_ms']:.3f} ms"
+
+
+def rows_markdown(results: Iterable[dict], *, header: bool = True) -> str:
+    """A markdown table of benchmark result files (dicts as written by `write_result`)."""
+    lines = ["| machine | preset | measure | number | details |", "| --- | --- | --- | --- | --- |"] if header else []
+    for res in results:
+        m = machine_label(res["machine"])
+        rows = sorted(res["rows"], key=lambda r: (ORDER.index(r["bench"]) if r["bench"] in ORDER else 99))
+        for r in rows:
+            lines.append(f"| {m} | {r.get('config') or '-'} | {r['what']} | **{_num(r['value'], r['unit'])}** | "
+                         f"{_details(r)} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_result(out_dir: str | os.PathLike, result: dict) -> Path:
+    """Write result JSON (and a .md table beside it) atomically; returns the JSON path."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"bench_{slug(result['machine'])}_{result['config']}.json"
+    write_text_atomic(path, json.dumps(result, indent=1) + "\n")
+    write_text_atomic(path.with_suffix(".md"), rows_markdown([result]))
+    return path
+
+
+def load_results(paths: Iterable[str | os.PathLike]) -> list[dict]:
+    out = []
+    for p in paths:
+        try:
+            res = json.loads(Path(p).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{p}: not a benchmark result ({e})") from e
+        if not isinstance(res, dict) or res.get("format") != FORMAT or "rows" not in res or "machine" not in res:
+            raise ValueError(f"{p}: not a cfgdp bench result (format {FORMAT} with 'machine' and 'rows')")
+        out.append(res)
+    return sorted(out, key=lambda r: (r["machine"].get("backend") == "cpu", machine_label(r["machine"]), r["config"]))
+
+
+def update_readme(readme: str | os.PathLike, results: list[dict]) -> None:
+    """Replace the README's block between README_BEGIN and README_END with the table of
+    `results`; refuses (ValueError naming the file) when the markers are missing."""
+    path = Path(readme)
+    text = path.read_text()
+    i, j = text.find(README_BEGIN), text.find(README_END)
+    if i < 0 or j < i:
+        raise ValueError(f"{path}: no benchmark block ({README_BEGIN!r} ... {README_END!r})")
+    block = f"{README_BEGIN}\n{rows_markdown(results)}{README_END}"
+    write_text_atomic(path, text[:i] + block + text[j + len(README_END):])
