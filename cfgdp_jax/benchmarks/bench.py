@@ -38,8 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calls", type=int, default=200, help="timed policy calls (after 20 warm-up calls)")
     p.add_argument("--train-steps", type=int, default=30, help="timed training steps")
     p.add_argument("--episodes", type=int, default=100, help="rollouts of the rollouts measure (vmapped together, as `cfgdp eval`)")
-    p.add_argument("--run", default=None, help="a trained run for the policy and rollouts measures "
-                   "(default: freshly initialised parameters of --config)")
+    p.add_argument("--run", default=None, help="a trained run for the policy rollouts (default: freshly "
+                   "initialised parameters of --config, which run every rollout to sim.max_steps)")
     p.add_argument("--out", default="runs/bench", help="folder of the result JSON and table")
     p.add_argument("--record", default=None, help="also keep the JSON in this folder (e.g. docs/bench)")
     p.add_argument("--readme", default=None, help="with --record: rebuild this README's benchmark table")
@@ -101,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         emit(suite.sim_throughput(cfg_of(), envs))
     if "policy" in only:
         for dt in dtypes:
-            emit(suite.policy_latency(cfg_of(f"policy.compute_dtype={dt}"), run_dir=args.run, calls=args.calls))
+            emit(suite.policy_latency(cfg_of(f"policy.compute_dtype={dt}"), calls=args.calls))
     if "act" in only:
         emit(suite.act_latency(get_config(args.config, [*base, "policy.name=act"])))
     if "train" in only:

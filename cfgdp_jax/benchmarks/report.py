@@ -51,9 +51,9 @@ def _details(r: dict) -> str:
             d += f", {r['params'] / 1e6:.1f} M params"
         return d
     if b == "train":
-        d = f"step p50 {r['p50_ms']:.1f} ms / p99 {r['p99_ms']:.1f} ms, {r['params'] / 1e6:.0f} M params"
+        d = f"step p50 {r['p50_ms']:.1f} ms / p99 {r['p99_ms']:.1f} ms, {r['params'] / 1e6:.3g} M params"
         if "gflop_per_sample" in r:
-            d += f", {r['gflop_per_sample']:.1f} GFLOP/sample, {r['achieved_tflops']:.0f} TFLOP/s"
+            d += f", {r['gflop_per_sample']:.3g} GFLOP/sample, {r['achieved_tflops']:.3g} TFLOP/s"
         if "mfu" in r:
             d += f" = {100 * r['mfu']:.0f} % of the measured {r['compute_dtype']} matmul peak"
         if r.get("devices_used", 1) > 1:

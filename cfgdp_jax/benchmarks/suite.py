@@ -143,15 +143,14 @@ def _raw_windows(run, batch: int, count: int = 4) -> list[dict]:
             for i in range(count)]
 
 
-def policy_latency(cfg: Config, *, run_dir: str | None = None, calls: int = 200, batch: int = 1,
-                   warmup: int = 20) -> list[dict]:
+def policy_latency(cfg: Config, *, calls: int = 200, batch: int = 1, warmup: int = 20) -> list[dict]:
     """One diffusion-policy call (api.make_batched_act: one jitted function), host -> host:
-    uint8 windows in numpy in, actions [B, T_a, 7] in numpy out; inputs rotate over 4 windows."""
+    uint8 windows in numpy in, actions [B, T_a, 7] in numpy out; inputs rotate over 4 windows.
+    Freshly initialised parameters of cfg (the time does not depend on their values)."""
     from cfgdp_jax.nn.layers import count_params
-    from cfgdp_jax.policies.api import load_run, make_batched_act
+    from cfgdp_jax.policies.api import make_batched_act
 
-    run = load_run(run_dir) if run_dir else _fresh_run(cfg)
-    cfg = run.cfg
+    run = _fresh_run(cfg)
     act = make_batched_act(run)
     wins = _raw_windows(run, batch)
     first, t = time_calls(lambda i: np.asarray(act(run.params, wins[i % 4], jax.random.PRNGKey(i))),
@@ -162,7 +161,7 @@ def policy_latency(cfg: Config, *, run_dir: str | None = None, calls: int = 200,
             f"{p.compute_dtype}, host -> host")
     return [_row("policy", what, cfg.name, t["p50_ms"], "ms p50", policy=run.policy.name,
                  compute_dtype=p.compute_dtype, batch=batch, params=count_params(run.params),
-                 compile_plus_first_call_s=round(first, 2), trained_run=run_dir, **t)]
+                 compile_plus_first_call_s=round(first, 2), **t)]
 
 
 def act_latency(cfg: Config, *, steps: int = 300, warmup: int = 20) -> list[dict]:
@@ -291,7 +290,7 @@ def rollout_rate(cfg: Config, *, controller: str = "scripted", episodes: int = 1
     generation renders; it stops when the episodes end). 'policy': the diffusion policy of
     `run_dir` (or freshly initialised parameters, which never finish: every rollout then runs
     to sim.max_steps, the worst case), rendering the frames its observation windows need.
-    The first call (compilation) runs on 2 episodes and is reported apart."""
+    A first 16-step loop of the same size compiles everything; it is reported apart."""
     from cfgdp_jax.evaluation import rollout as R
     from cfgdp_jax.policies.api import load_run
     from cfgdp_jax.sim.env import make_env
@@ -309,13 +308,15 @@ def rollout_rate(cfg: Config, *, controller: str = "scripted", episodes: int = 1
     else:
         raise ValueError(f"rollout_rate: controller={controller!r} must be 'scripted' or 'policy'")
     t0 = time.perf_counter()
-    R.closed_loop(env, ctrl, R.eval_seeds(2), record=range(2) if record else (), max_steps=16)
+    R.closed_loop(env, ctrl, R.eval_seeds(episodes), record=record, max_steps=16)  # compiles, same shapes
     first = time.perf_counter() - t0
     res = R.closed_loop(env, ctrl, R.eval_seeds(episodes), record=record)
     tm = res.timing
     frames = int(res.traces["done"].shape[1])
     steps = int(np.sum(~res.traces["done"][:, :-1])) + episodes  # control steps actually simulated
-    return [_row("rollouts", f"{controller}: {episodes} rollouts vmapped, "
+    who = "scripted demonstrator" if controller == "scripted" else (
+        f"{ctrl.name} ({run_dir})" if run_dir else f"{ctrl.name}, untrained (runs to max_steps)")
+    return [_row("rollouts", f"{who}: {episodes} rollouts vmapped, "
                  f"{cfg.sim.image_height}x{cfg.sim.image_width} head + wrist", cfg.name,
                  episodes / tm["total_s"] * 60.0, "rollouts/min", controller=controller, episodes=episodes,
                  frames=frames, env_steps=steps, total_s=round(tm["total_s"], 2),
