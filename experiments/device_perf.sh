@@ -5,7 +5,7 @@
 #
 #   bash experiments/device_perf.sh OUT_DIR --config paper --only peaks,policy,train
 #   bash experiments/device_perf.sh OUT_DIR --config cpu --only sim,rollouts --envs 1024 4096 16384
-# NO_WHEELS=1 PYTHON=.venv/bin/python: a dry run on this machine.
+# NO_WHEELS=1 PYTHON=.venv/bin/python: a dry run on this machine. TIMEOUT=seconds: see below.
 set -u
 PY=${PYTHON:-python3}
 OUT_DIR=${1:?usage: device_perf.sh OUT_DIR [cfgdp bench arguments ...]}
@@ -26,4 +26,6 @@ else
 fi
 export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv,noheader 2>/dev/null | tee "$OUT_DIR/gpu.txt"
-$PY -m cfgdp_jax.cli bench --out "$OUT_DIR" "$@" 2>&1 | grep -v -i -E "warp|^\s*$" | tail -40
+# TIMEOUT (s): stop this benchmark (not only the shell) after that long; what it measured so far
+# is already in OUT_DIR (the results are rewritten after every measure).
+timeout -k 5 "${TIMEOUT:-590}" $PY -m cfgdp_jax.cli bench --out "$OUT_DIR" "$@" 2>&1 | grep -v -i -E "warp|^\s*$"

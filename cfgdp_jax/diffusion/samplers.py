@@ -44,7 +44,7 @@ def _abar(sched: NoiseSchedule, k, *, final: float) -> jnp.ndarray:
 
 def ddim_step(sched: NoiseSchedule, eps: jnp.ndarray, k, k_prev, x_k: jnp.ndarray, *,
               clip_sample: bool = True, clip_range: float = 1.0,
-              set_alpha_to_one: bool = True, unroll: int = 1) -> jnp.ndarray:
+              set_alpha_to_one: bool = True) -> jnp.ndarray:
     """One deterministic DDIM update (eta = 0) from step k to k_prev (< k; < 0 means "to x_0").
 
         x0_hat = (x_k - sqrt(1 - abar_k) eps) / sqrt(abar_k), clipped to +-clip_range if asked
