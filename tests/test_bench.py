@@ -100,3 +100,19 @@ def test_bench_cli_runs_records_and_rebuilds_the_readme(tmp_path, capsys):
     assert res["machine"]["backend"] == "cpu" and res["machine"]["jax"]
     assert "cfgdp: DDIM-10 + CFG, batch 1, float32, host -> host" in readme.read_text()
     capsys.readouterr()
+
+
+def test_recording_merges_rows_by_what_was_measured(tmp_path):
+    def row(bench, what, value):
+        return {"bench": bench, "what": what, "config": "paper", "value": value, "unit": "ms p50",
+                "p50_ms": value, "p99_ms": value, "n": 3, "compile_plus_first_call_s": 1.0}
+
+    report.record_result(tmp_path, _result([row("policy", "fp32", 12.0), row("policy", "bf16", 6.0),
+                                            row("act", "act", 1.0)]))
+    path = report.record_result(tmp_path, _result([row("policy", "bf16", 4.0), row("policy", "bf16 [unroll]", 3.0)]))
+    rows = {r["what"]: r["value"] for r in json.loads(path.read_text())["rows"]}
+    assert rows == {"fp32": 12.0, "act": 1.0, "bf16": 4.0, "bf16 [unroll]": 3.0}
+    path.write_text("{}")  # a kept file that is not a result is refused, not overwritten
+    with pytest.raises(ValueError, match=path.name):
+        report.record_result(tmp_path, _result([row("act", "act", 2.0)]))
+    assert path.read_text() == "{}"

@@ -9,15 +9,15 @@ Measures (suite.py): peaks (matmul per dtype, copy), sim (physics steps/s per N)
 (DDIM + CFG call, batch 1, host -> host, per dtype), act (ACT step), train (samples/s, FLOPs,
 MFU, per dtype), rollouts (closed loop with rendering: scripted and policy). Every number is
 warm (compilation timed apart) and the median of many calls, with p99. Writes
-OUT/bench_<machine>_<config>.json and .md; --record also copies the JSON into a folder of
-kept results and rebuilds the README's table from all of them.
+OUT/bench_<machine>_<config>.json and .md; --record also merges the rows into the kept result
+of this machine and preset in a folder (a row replaces the kept row that measured the same
+thing; the others stay) and --readme rebuilds the README's table from all kept results.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 from pathlib import Path
 
@@ -90,6 +90,9 @@ def run(args: argparse.Namespace) -> int:
 
     def emit(new: list[dict]) -> None:
         for r in new:
+            if base:  # the settings belong to what was measured (and to its row's identity)
+                r["what"] += f" [{' '.join(base)}]"
+                r["overrides"] = base
             print(json.dumps({k: r[k] for k in ("bench", "what", "value", "unit")}), flush=True)
         rows.extend(new)
         report.write_result(args.out, result)  # after every measure: a crash keeps what was done
@@ -115,8 +118,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {path}")
     if args.record:
         kept = Path(args.record)
-        kept.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(path, kept / path.name)
+        try:
+            print(f"kept in {report.record_result(kept, result)}")
+        except ValueError as e:
+            raise ConfigError(str(e)) from e
         if args.readme:
             try:
                 report.update_readme(args.readme, report.load_results(sorted(kept.glob("bench_*.json"))))

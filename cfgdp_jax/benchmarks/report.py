@@ -90,6 +90,21 @@ def write_result(out_dir: str | os.PathLike, result: dict) -> Path:
     return path
 
 
+def record_result(kept_dir: str | os.PathLike, result: dict) -> Path:
+    """Merge `result` into the kept result of the same machine and preset in `kept_dir`: its
+    rows replace the kept rows with the same (bench, what), the other kept rows stay (so a
+    `--only sim` run does not drop the policy rows); the machine facts become the new ones.
+    A kept file that is not a result is refused (ValueError naming it), never overwritten."""
+    kept = Path(kept_dir)
+    path = kept / f"bench_{slug(result['machine'])}_{result['config']}.json"
+    rows = list(result["rows"])
+    if path.exists():
+        (old,) = load_results([path])
+        new_ids = {(r["bench"], r["what"]) for r in rows}
+        rows = [r for r in old["rows"] if (r["bench"], r["what"]) not in new_ids] + rows
+    return write_result(kept, {**result, "rows": rows})
+
+
 def load_results(paths: Iterable[str | os.PathLike]) -> list[dict]:
     out = []
     for p in paths:
