@@ -165,35 +165,22 @@ def policy_latency(cfg: Config, *, calls: int = 200, batch: int = 1, warmup: int
 
 
 def act_latency(cfg: Config, *, steps: int = 300, warmup: int = 20) -> list[dict]:
-    """One ACT policy step: policy.sample on the current (normalised, device-resident)
-    observation and the temporal-ensembling update, one jitted call, batch 1."""
-    from cfgdp_jax.policies import ensembling as E
-    from cfgdp_jax.policies import make_policy
-    from cfgdp_jax.policies.base import DataSpec
+    """One ACT step as the closed loop runs it (ensembling.make_batched_ensemble_step: policy
+    sample + temporal-ensembling update, one jitted call), batch 1, host -> host like `policy`;
+    freshly initialised parameters of cfg."""
+    from cfgdp_jax.policies import ensembling
 
-    spec = DataSpec(image_height=cfg.sim.image_height, image_width=cfg.sim.image_width)
-    policy = make_policy(cfg, spec)
-    params = jax.jit(policy.init)(jax.random.PRNGKey(0))
-    enabled, k, ta = cfg.act.temporal_ensemble, cfg.act.ensemble_k, cfg.policy.action_horizon
-
-    @jax.jit
-    def step(params, obs, ens):
-        return E.step(ens, policy.sample(params, obs, None)[0], enabled=enabled, k=k, exec_horizon=ta)
-
-    rng = np.random.default_rng(0)
-    h, w = spec.image_height, spec.image_width
-    obs = [{"head": jnp.asarray(rng.uniform(-1, 1, (1, 1, h, w, 3)), jnp.float32),
-            "wrist": jnp.asarray(rng.uniform(-1, 1, (1, 1, h, w, 3)), jnp.float32),
-            "qpos": jnp.asarray(rng.uniform(-1, 1, (1, 1, 7)), jnp.float32),
-            "timestep": jnp.full((1, 1), float(i), jnp.float32)} for i in range(8)]
-    box = [E.init(policy.horizon, spec.action_dim)]
+    run = _fresh_run(cfg)
+    init_fn, step_fn = ensembling.make_batched_ensemble_step(run)
+    wins = _raw_windows(run, 1)
+    box = [init_fn(1)]
 
     def call(i):
-        box[0], a = step(params, obs[i % 8], box[0])
-        return a
+        box[0], a = step_fn(run.params, wins[i % 4], box[0], jax.random.PRNGKey(i))
+        return np.asarray(a)
 
-    first, t = time_calls(call, warmup=warmup, repeats=steps)
-    return [_row("act", f"act: sample + temporal ensembling (ensemble={enabled}), batch 1", cfg.name,
+    first, t = time_calls(call, warmup=warmup, repeats=steps, sync=lambda x: x)
+    return [_row("act", "act: sample + temporal ensembling, batch 1, host -> host", cfg.name,
                  t["p50_ms"], "ms p50", compile_plus_first_call_s=round(first, 2), **t)]
 
 

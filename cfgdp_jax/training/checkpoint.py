@@ -21,7 +21,6 @@ from typing import Any
 import jax
 import numpy as np
 
-from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
 
 META_KEY = "__meta__"
@@ -99,6 +98,22 @@ def _meta_array(meta: dict) -> np.ndarray:
     return np.frombuffer(json.dumps(meta, sort_keys=True).encode("utf-8"), np.uint8)
 
 
+def _write_npz(path: Path, arrays: dict) -> Path:
+    """np.savez to a temp file beside `path`, fsync, then rename onto it (never half-written)."""
+    fd, tmp = tempfile.mkstemp(prefix=".tmp_ckpt_", suffix=".npz", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
 def save_checkpoint(directory: str | os.PathLike, step: int, tree: Any, meta: dict, *,
                     keep: int = 3) -> Path:
     """Write `tree` and `meta` (JSON-able) atomically as ckpt_<step>.npz; prune to `keep` newest."""
@@ -106,18 +121,7 @@ def save_checkpoint(directory: str | os.PathLike, step: int, tree: Any, meta: di
     d.mkdir(parents=True, exist_ok=True)
     arrays = flatten_with_keys(jax.device_get(tree))
     arrays[META_KEY] = _meta_array(dict(meta, step=int(step)))
-    final = checkpoint_path(d, step)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_ckpt_", suffix=".npz", dir=d)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, final)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    final = _write_npz(checkpoint_path(d, step), arrays)
     for _, old in list_checkpoints(d)[:-keep] if keep > 0 else []:
         try:
             old.unlink()
@@ -148,8 +152,6 @@ def latest_checkpoint(directory: str | os.PathLike) -> Path | None:
     return ck[-1][1] if ck else None
 
 
-
-
 def export_inference(src: str | os.PathLike, dst: str | os.PathLike, *, prefix: str = "ema/") -> Path:
     """Write an inference-only copy of checkpoint `src` at `dst`: the `prefix` parameters
     (EMA by default) and the metadata, without the raw parameters and the optimiser state
@@ -162,7 +164,4 @@ def export_inference(src: str | os.PathLike, dst: str | os.PathLike, *, prefix: 
     keep[META_KEY] = _meta_array(dict(meta, inference_only=True, exported_from=Path(src).name))
     out = Path(dst)
     out.parent.mkdir(parents=True, exist_ok=True)
-    with fileio.atomic_path(out, ".npz") as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **keep)
-    return out
+    return _write_npz(out, keep)
