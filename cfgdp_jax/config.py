@@ -94,6 +94,9 @@ class PolicyConfig:
     encoder_pool: str = "spatial_softmax"  # spatial_softmax | avgpool (resnet18_gn: avgpool)
     crop_height: int = 56  # random crop (training) / centre crop (inference); 0 = no crop
     crop_width: int = 56
+    # box-downsampling of the crop before the encoder (1 = none; 2: a 56x56 crop is seen as
+    # 28x28, ~3x cheaper training on the CPU; docs/policies.md, "Training speed")
+    image_downsample: int = 1
     down_dims: tuple[int, ...] = (32, 64, 128)  # conditional U-Net widths (paper 512/1024/2048)
     kernel_size: int = 3  # paper preset: 5
     n_groups: int = 8
@@ -119,7 +122,8 @@ class PolicyConfig:
     def validate(self) -> None:
         _positive(self, "obs_horizon", "horizon", "action_horizon", "encoder_dim", "kernel_size",
                   "n_groups", "diffusion_step_embed_dim", "step_embed_dim",
-                  "num_train_timesteps", "num_inference_steps", "tau", "sampler_unroll")
+                  "num_train_timesteps", "num_inference_steps", "tau", "sampler_unroll",
+                  "image_downsample")
         if self.name not in POLICY_NAMES:
             raise ConfigError(f"policy.name={self.name!r}: unknown policy "
                               f"(choose from {', '.join(POLICY_NAMES)})")
@@ -281,6 +285,11 @@ def _validate_policy_vs_sim(cfg: "Config") -> None:
         raise ConfigError(f"policy.crop_height x policy.crop_width = {p.crop_height}x{p.crop_width}: "
                           f"larger than the image sim.image_height x sim.image_width = "
                           f"{sim.image_height}x{sim.image_width}")
+    f = p.image_downsample
+    if (p.crop_height or sim.image_height) % f or (p.crop_width or sim.image_width) % f:
+        raise ConfigError(f"policy.image_downsample={f}: must divide the crop "
+                          f"policy.crop_height x policy.crop_width = {p.crop_height or sim.image_height}x"
+                          f"{p.crop_width or sim.image_width}")
     if p.s_t0 is not None and p.s_t0 > sim.max_steps:
         raise ConfigError(f"policy.s_t0={p.s_t0}: beyond the episode timeout sim.max_steps={sim.max_steps}")
 
@@ -291,10 +300,12 @@ def _validate_policy_vs_sim(cfg: "Config") -> None:
 
 
 def _preset_cpu() -> Config:
-    # Sized for `make train` <= 15 min on a 2-core CPU (docs/policies.md, "CPU preset").
-    return Config(name="cpu", policy=PolicyConfig(),
-                  train=TrainConfig(batch_size=32, num_steps=6000, lr=3e-4, warmup_steps=200,
-                                    val_every=500, checkpoint_every=500))
+    # The default: the 24,000-step recipe of `long` on images box-downsampled 2x before the
+    # encoder (a 56x56 crop seen as 28x28), ~3x cheaper a step on a 2-core CPU, so that the
+    # default `make paper` trains policies that succeed (docs/policies.md, "CPU preset").
+    return Config(name="cpu", policy=PolicyConfig(image_downsample=2),
+                  train=TrainConfig(batch_size=32, num_steps=24_000, lr=3e-4, warmup_steps=200,
+                                    val_every=4000, checkpoint_every=2000))
 
 
 def _preset_tiny() -> Config:
@@ -327,12 +338,11 @@ def _preset_paper() -> Config:
 
 
 def _preset_long() -> Config:
-    # The `cpu` model, task and optimiser, trained 4x longer (docs/policies.md, "Long preset"):
-    # ~20 min per diffusion policy on the 2-core CPU. Same sim and data sections as `cpu`, so it
-    # trains on the `cpu` demos.
+    # The `cpu` recipe on full-resolution crops (56x56 into the encoder), ~3x slower a step: the
+    # preset of the earlier full-resolution results (docs/evaluation.md). Same sim and data
+    # sections as `cpu`, so it trains on the `cpu` demos.
     cpu = _preset_cpu()
-    return replace(cpu, name="long", train=replace(cpu.train, num_steps=24_000, val_every=4000,
-                                                   checkpoint_every=2000))
+    return replace(cpu, name="long", policy=replace(cpu.policy, image_downsample=1))
 
 
 PRESETS = {"tiny": _preset_tiny, "cpu": _preset_cpu, "long": _preset_long, "paper": _preset_paper}
@@ -341,15 +351,11 @@ PRESETS = {"tiny": _preset_tiny, "cpu": _preset_cpu, "long": _preset_long, "pape
 def _act_policy_preset(base: Config) -> dict[str, Any]:
     """What `policy.name=act` changes in a preset (before the user's overrides; docs/act.md):
     ACT observes the current frame only (T_o = 1), and trains with its own optimiser settings
-    (paper: AdamW lr 1e-5, weight decay 1e-4; cpu: a shorter, smaller-batch run that fits
-    15 minutes on a 2-core CPU)."""
+    (paper: AdamW lr 1e-5, weight decay 1e-4; cpu and long: 8,000 steps at batch 32, lr 2e-4)."""
     out: dict[str, Any] = {"policy.obs_horizon": 1, "train.weight_decay": 1e-4}
     if base.name == "paper":
         out.update({"train.lr": 1e-5})
-    elif base.name == "cpu":
-        out.update({"train.batch_size": 32, "train.num_steps": 2000, "train.lr": 2e-4,
-                    "train.warmup_steps": 100})
-    elif base.name == "long":
+    elif base.name in ("cpu", "long"):
         out.update({"train.batch_size": 32, "train.num_steps": 8000, "train.lr": 2e-4,
                     "train.warmup_steps": 100})
     return out

@@ -250,7 +250,8 @@ def train_throughput(cfg: Config, *, steps: int = 30, warmup: int = 3, episodes:
     sec = t["p50_ms"] / 1e3
     dt = cfg.policy.compute_dtype
     extra = {"batch_size": b, "image": [cfg.sim.image_height, cfg.sim.image_width],
-             "crop": [cfg.policy.crop_height, cfg.policy.crop_width], "policy": cfg.policy.name,
+             "crop": [cfg.policy.crop_height, cfg.policy.crop_width],
+             "image_downsample": cfg.policy.image_downsample, "policy": cfg.policy.name,
              "params": count_params(box[0]["params"]), "compute_dtype": dt,
              "devices_used": fns.placement.num_devices, "compile_plus_first_step_s": round(first, 2)}
     if flops:

@@ -56,7 +56,8 @@ def pyplot():
 # ----------------------------------------------------------------------------------------------
 
 _FROZEN_FIELDS = ("sim.image_height", "sim.image_width", "policy.name", "policy.obs_horizon",
-                  "policy.horizon", "policy.crop_height", "policy.crop_width")
+                  "policy.horizon", "policy.crop_height", "policy.crop_width",
+                  "policy.image_downsample")
 
 
 def load_run_with_overrides(run_dir: str | os.PathLike, overrides: Sequence[str] = ()):

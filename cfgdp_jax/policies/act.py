@@ -67,7 +67,7 @@ def backbone_apply(p: Params, x: Array, fpg: int = 16) -> Array:
 
 def feature_map_shape(pcfg: PolicyConfig, spec: DataSpec) -> tuple[int, int, int]:
     """(h, w, C) of one camera's feature map for the configured crop (computed by tracing)."""
-    ch, cw = ob.crop_shape(pcfg, spec)
+    ch, cw = ob.encoder_image_shape(pcfg, spec)
     p, _ = jax.eval_shape(lambda k: backbone_init(k, pcfg), jax.random.PRNGKey(0))
     out = jax.eval_shape(backbone_apply, p, jax.ShapeDtypeStruct((1, ch, cw, 3), jnp.float32))
     return tuple(int(s) for s in out.shape[1:])  # type: ignore[return-value]
@@ -170,16 +170,10 @@ def masked_l1(pred: Array, target: Array, is_pad: Array | None = None) -> Array:
 def current_images(obs: dict, pcfg: PolicyConfig, spec: DataSpec, key: Array | None) -> Array:
     """The last observed frame of both cameras, cropped: [B, n_cams, ch, cw, 3].
     key given: random crop (one offset per sample and camera); None: centre crop."""
-    ch, cw = ob.crop_shape(pcfg, spec)
     keys = [None] * len(CAMERA_NAMES) if key is None else list(jax.random.split(key, len(CAMERA_NAMES)))
     out = []
     for cam, k in zip(CAMERA_NAMES, keys):
-        img = obs[cam]
-        if img.shape[-3:-1] != (spec.image_height, spec.image_width):
-            raise ValueError(f"act: {cam} images are {img.shape[-3:-1]}, the policy expects "
-                             f"{(spec.image_height, spec.image_width)}")
-        img = img[:, -1:]  # [B, 1, H, W, 3]
-        img = ob.random_crop(k, img, ch, cw) if k is not None else ob.center_crop(img, ch, cw)
+        img = ob.prepare_images(obs[cam][:, -1:], pcfg, spec, k, f"act: {cam}")  # [B, 1, h, w, 3]
         out.append(img[:, 0])
     return jnp.stack(out, axis=1).astype(jnp.float32)
 

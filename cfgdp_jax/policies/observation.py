@@ -43,8 +43,41 @@ def frame_dim(pcfg: PolicyConfig, spec: DataSpec) -> int:
 
 
 def crop_shape(pcfg: PolicyConfig, spec: DataSpec) -> tuple[int, int]:
-    """(h, w) of the crop; 0 in the config means the full image."""
+    """(h, w) of the crop in camera pixels; 0 in the config means the full image."""
     return (pcfg.crop_height or spec.image_height, pcfg.crop_width or spec.image_width)
+
+
+def encoder_image_shape(pcfg: PolicyConfig, spec: DataSpec) -> tuple[int, int]:
+    """(h, w) of what the encoder sees: the crop, downsampled by policy.image_downsample."""
+    ch, cw = crop_shape(pcfg, spec)
+    f = pcfg.image_downsample
+    return ch // f, cw // f
+
+
+def downsample(img: jax.Array, factor: int) -> jax.Array:
+    """Area (box) downsampling of images [..., H, W, C] by an integer factor: each output pixel
+    is the mean of a factor x factor block (H and W must be multiples of factor)."""
+    if factor == 1:
+        return img
+    h, w, c = img.shape[-3:]
+    if h % factor or w % factor:
+        raise ValueError(f"downsample: image {h}x{w} is not a multiple of the factor {factor}")
+    x = img.reshape(img.shape[:-3] + (h // factor, factor, w // factor, factor, c))
+    return jnp.mean(x, axis=(-4, -2), dtype=jnp.promote_types(img.dtype, jnp.float32)).astype(img.dtype)
+
+
+def prepare_images(img: jax.Array, pcfg: PolicyConfig, spec: DataSpec, key: Optional[jax.Array],
+                   where: str) -> jax.Array:
+    """Camera images [B, T, H, W, 3] (in [-1, 1]) -> what the encoder sees [B, T, h, w, 3]:
+    size check (the error names `where`), random crop (key given: training) or centre crop
+    (key None: inference), then policy.image_downsample. One path for every policy, so training
+    and inference see the same pixels."""
+    if img.shape[-3:-1] != (spec.image_height, spec.image_width):
+        raise ValueError(f"{where} images are {img.shape[-3:-1]}, the policy expects "
+                         f"{(spec.image_height, spec.image_width)}")
+    ch, cw = crop_shape(pcfg, spec)
+    img = random_crop(key, img, ch, cw) if key is not None else center_crop(img, ch, cw)
+    return downsample(img, pcfg.image_downsample)
 
 
 def _encoder_init(key, pcfg: PolicyConfig) -> Params:
@@ -112,15 +145,10 @@ def encode_frames(params: Params, obs: dict, pcfg: PolicyConfig, spec: DataSpec,
 
     key given: training (random crop); key None: inference (centre crop).
     """
-    ch, cw = crop_shape(pcfg, spec)
     feats = []
     keys = jax.random.split(key, len(CAMERA_NAMES)) if key is not None else [None] * len(CAMERA_NAMES)
     for cam, k in zip(CAMERA_NAMES, keys):
-        img = obs[cam]
-        if img.shape[-3:-1] != (spec.image_height, spec.image_width):
-            raise ValueError(f"encode_frames: {cam} images are {img.shape[-3:-1]}, the policy "
-                             f"expects {(spec.image_height, spec.image_width)}")
-        img = random_crop(k, img, ch, cw) if k is not None else center_crop(img, ch, cw)
+        img = prepare_images(obs[cam], pcfg, spec, k, f"encode_frames: {cam}")
         feats.append(_encoder_apply(pcfg, params[cam], img.astype(compute_dtype(pcfg))))
     feats.append(obs["qpos"].astype(jnp.float32))
     return jnp.concatenate([f.astype(jnp.float32) for f in feats], axis=-1)

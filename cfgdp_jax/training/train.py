@@ -52,6 +52,11 @@ EXIT_NONFINITE = 3
 _HOOK_DELAY_S = float(os.environ.get("CFGDP_TEST_STEP_DELAY_S", "0") or 0)
 _HOOK_NAN_AT = int(os.environ.get("CFGDP_TEST_NAN_AT_STEP", "0") or 0)
 
+# XLA options of the training computations (the step and the validation): the new fusion
+# emitters, which the MJX physics runs without (XLA_FLAGS, cfgdp_jax/cli.py), are ~6 % faster
+# here on the CPU (docs/policies.md, "Training speed"); other backends ignore the option.
+TRAIN_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": True}
+
 # Settings that may differ between the saved run and a resumed command (bookkeeping only).
 RESUMABLE_CHANGES = ("train.num_steps", "train.log_every", "train.val_every",
                      "train.checkpoint_every", "train.keep_checkpoints", "train.devices",
@@ -224,11 +229,12 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
             mse = jnp.mean(jnp.square(pred[:, sl] - b0["action"][:, sl]))
             return {"val_loss": jnp.mean(losses), "val_action_mse": mse}
 
-        eval_fn = jax.jit(eval_fn)
+        eval_fn = jax.jit(eval_fn, compiler_options=TRAIN_COMPILER_OPTIONS)
 
     rep = place.replicated
     init_j = jax.jit(init_state, out_shardings=rep)
-    step_j = jax.jit(train_step, donate_argnums=0, in_shardings=(rep, rep), out_shardings=(rep, rep))
+    step_j = jax.jit(train_step, donate_argnums=0, in_shardings=(rep, rep), out_shardings=(rep, rep),
+                     compiler_options=TRAIN_COMPILER_OPTIONS)
     while len(_COMPILED) >= _CACHE_SIZE:
         _COMPILED.pop(next(iter(_COMPILED)))
     _COMPILED[cache_key] = (policy, init_j, step_j, eval_fn)
