@@ -235,3 +235,24 @@ def test_finished_evaluation_is_reused_refused_or_redone(tmp_path):
     assert E.is_complete(tmp_path, dict(settings, episodes=6)) is False
     (tmp_path / "metrics.json").write_text(json.dumps({"settings": dict(settings, version=E.EVAL_VERSION - 1)}))
     assert E.is_complete(tmp_path, settings) is None
+
+
+def test_paper_time_estimate_times_each_config_once_and_keeps_its_compile(dataset, env):
+    from cfgdp_jax.evaluation import paper as P
+    from cfgdp_jax.training import train as T
+
+    cfg = T.resolve_config(get_config("tiny", TINY + ["policy.name=cfgdp", "num_steps=40"]), dataset)
+    before = set(T._COMPILED)
+    lines = []
+    est = P.estimate_seconds([(cfg, 40), (cfg, 20)], dataset, episodes=N_ENVS, seeds=1,
+                             log=lines.append)
+    step = est["train_step_s"]["cfgdp"]
+    assert 0 < step < 5
+    assert est["train_s"] == pytest.approx(60 * step)  # one timing for the two runs of one config
+    assert est["eval_s"] > 0 and est["other_s"] > 0
+    assert est["total_s"] == pytest.approx(est["train_s"] + est["eval_s"] + est["other_s"])
+    assert len(lines) == 1 and "min in all" in lines[0]
+    # the warm-up's compiled step is the one the training that follows gets
+    added = set(T._COMPILED) - before
+    assert len(added) == 1
+    assert T.make_train(cfg, dataset).train_step is T._COMPILED[added.pop()][2]

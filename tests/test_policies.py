@@ -159,6 +159,36 @@ def test_crops_and_step_features():
     np.testing.assert_array_equal(tok, np.broadcast_to(np.asarray(p["token"]), (2, 2, 4)))
 
 
+def test_image_downsample_is_a_box_mean_and_reaches_the_encoder():
+    rng = np.random.default_rng(0)
+    img = rng.uniform(-1, 1, (2, 2, 32, 32, 3)).astype(np.float32)
+    # float64 reference: each output pixel the mean of its 2x2 block
+    ref = np.zeros((2, 2, 16, 16, 3))
+    for y in range(16):
+        for x in range(16):
+            ref[:, :, y, x] = img[:, :, 2 * y:2 * y + 2, 2 * x:2 * x + 2].astype(np.float64).mean(axis=(2, 3))
+    np.testing.assert_allclose(np.asarray(ob.downsample(jnp.asarray(img), 2)), ref, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(ob.downsample(jnp.asarray(img), 1)), img)
+    with pytest.raises(ValueError, match="not a multiple"):
+        ob.downsample(jnp.zeros((1, 30, 30, 3)), 4)
+    # the policy's image path: centre crop 28x28, then 2x -> the encoder sees 14x14 images whose
+    # pixels are the block means of the crop; the same trained weights give other features at
+    # another factor (the setting reaches the encoder)
+    pc2 = micro_cfg("dp", "image_downsample=2").policy
+    prep = np.asarray(ob.prepare_images(jnp.asarray(img), pc2, SPEC, None, "test"))
+    assert prep.shape == (2, 2, 14, 14, 3)
+    crop = img[:, :, 2:30, 2:30].astype(np.float64)
+    np.testing.assert_allclose(prep, crop.reshape(2, 2, 14, 2, 14, 2, 3).mean(axis=(3, 5)), atol=1e-6)
+    pc1 = micro_cfg("dp").policy
+    p = ob.obs_init(jax.random.PRNGKey(0), pc1, SPEC, step=False)
+    obs = {"head": jnp.asarray(img), "wrist": jnp.asarray(img), "qpos": jnp.zeros((2, 2, 7))}
+    f1 = np.asarray(ob.encode_frames(p, obs, pc1, SPEC))
+    f2 = np.asarray(ob.encode_frames(p, obs, pc2, SPEC))
+    assert f1.shape == f2.shape and np.abs(f1 - f2).max() > 1e-3
+    with pytest.raises(ConfigError, match="policy.image_downsample"):
+        micro_cfg("dp", "image_downsample=3")  # 3 does not divide the 28x28 crop
+
+
 # ----------------------------------------------------------------------------------------------
 # Diffusion policies
 # ----------------------------------------------------------------------------------------------

@@ -26,6 +26,8 @@ import json
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from cfgdp_jax import fileio
@@ -134,31 +136,111 @@ def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int 
     return info
 
 
+# How much work `cfgdp paper` does besides training, for the time estimate: closed-loop
+# evaluations per seed (Table I and the rows beyond it), and sampled action chunks of the lambda
+# sweeps (paper schedule + constant: lambdas x 10 trials x <= 256 windows each) and of the
+# entropy curves (3 runs x 4 episodes x ~150 frames x 100 samples).
+EVALS_PER_SEED = len(TABLE_POLICIES) + len(EXTRA_ROWS)
+ABLATION_CHUNKS = 2 * 22 * 10 * 256
+ENTROPY_CHUNKS = 3 * 4 * 150 * 100
+WARMUP_STEPS = 10
+
+
+def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, log=print) -> dict:
+    """A short timed warm-up on this machine: what `cfgdp paper` will take, in seconds.
+
+    todo: (resolved config, steps still to train) per run to train. Per distinct config it
+    compiles the training step (kept in train.py's cache, so training reuses the compile) and
+    times WARMUP_STEPS steps; the closed loop is timed by 8 control steps of `episodes` scripted
+    rollouts with both cameras rendered (the compiled physics step is shared with the
+    evaluations), worst case (every evaluation runs to the timeout); one CFG sampling call
+    (batch `episodes`) prices the policy calls, the lambda sweeps and the entropy samples.
+    Returns {'train_s', 'eval_s', 'other_s', 'total_s', 'train_step_s': {policy: s}}."""
+    from cfgdp_jax.evaluation import rollout as R
+    from cfgdp_jax.sim.rollout import cached_env
+    from cfgdp_jax.training.train import make_train
+
+    step_s: dict = {}
+    train_s = 0.0
+    for cfg, steps in todo:
+        key = C.to_json(cfg)
+        if key not in step_s:
+            fns = make_train(cfg, dataset)
+            state = fns.init_state()
+            state, m = fns.train_step(state, fns.data)  # compile
+            jax.block_until_ready(m)
+            t0 = time.perf_counter()
+            for _ in range(WARMUP_STEPS):
+                state, m = fns.train_step(state, fns.data)
+            jax.block_until_ready(m)
+            step_s[key] = (cfg.policy.name, (time.perf_counter() - t0) / WARMUP_STEPS)
+            del state
+        train_s += steps * step_s[key][1]
+    cfg0 = next((c for c, _ in todo if c.policy.name == "cfgdp"), todo[0][0] if todo else None)
+    if cfg0 is None:
+        return {"train_s": 0.0, "eval_s": 0.0, "other_s": 0.0, "total_s": 0.0, "train_step_s": {}}
+    env = cached_env(cfg0.sim)
+    ctrl = R.scripted_controller(env)._replace(needs_images=True)
+    seeds_ = R.eval_seeds(episodes)
+    R.closed_loop(env, ctrl, seeds_, max_steps=2)  # compile
+    res = R.closed_loop(env, ctrl, seeds_, max_steps=8)
+    per_step = (res.timing["physics_s"] + res.timing["render_s"]) / 8
+    fns = make_train(cfg0, dataset)
+    policy, params = fns.policy, fns.init_state()["params"]
+    obs = {"head": jnp.zeros((episodes, policy.obs_horizon, cfg0.sim.image_height, cfg0.sim.image_width, 3)),
+           "qpos": jnp.zeros((episodes, policy.obs_horizon, 7)),
+           "timestep": jnp.zeros((episodes, policy.obs_horizon))}
+    obs["wrist"] = obs["head"]
+    jax.block_until_ready(policy.sample(params, obs, jax.random.PRNGKey(0)))  # compile
+    t0 = time.perf_counter()
+    jax.block_until_ready(policy.sample(params, obs, jax.random.PRNGKey(1)))
+    call_s = time.perf_counter() - t0
+    max_steps = cfg0.sim.max_steps
+    one_eval = max_steps * per_step + (max_steps / cfg0.policy.action_horizon) * call_s
+    eval_s = seeds * EVALS_PER_SEED * one_eval + len(CLOSED_LOOP_LAMBDAS) * one_eval * CLOSED_LOOP_EPISODES / episodes
+    other_s = (ABLATION_CHUNKS + ENTROPY_CHUNKS) * call_s / episodes
+    total = train_s + eval_s + other_s
+    log(f"time estimate on this machine (timed warm-up): training {train_s / 60:.1f} min ("
+        + ", ".join(f"{n} {1e3 * s:.1f} ms/step" for n, s in step_s.values())
+        + f"), closed-loop evaluations <= {eval_s / 60:.1f} min, lambda sweeps and entropy ~"
+        f"{other_s / 60:.1f} min: about {total / 60:.0f} min in all")
+    return {"train_s": train_s, "eval_s": eval_s, "other_s": other_s, "total_s": total,
+            "train_step_s": {n: s for n, s in step_s.values()}}
+
+
 def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_root: str = "runs",
-              reports_root: str = "reports", overrides=(), progress: bool = True, log=print) -> Path:
+              reports_root: str = "reports", overrides=(), progress: bool = True, estimate: bool = True,
+              log=print) -> Path:
     from cfgdp_jax.data.dataset import load_dataset
     from cfgdp_jax.evaluation import ablate_lambda as AL
     from cfgdp_jax.evaluation import entropy as EN
     from cfgdp_jax.policies.api import load_run
     from cfgdp_jax.training import checkpoint as ck
-    from cfgdp_jax.training.train import train_run
+    from cfgdp_jax.training.train import resolve_config, train_run
 
     t_start = time.time()
     root = Path(runs_root)
     dataset = load_dataset(data)
     cmds = []
+    plan = []  # (policy, seed, config, run dir, steps already trained)
     for k in range(seeds):
         for pol in POLICIES:
             cfg = C.get_config(config, list(overrides) + [f"policy.name={pol}", f"train.seed={k}"])
             rd = run_dir(root, pol, config, k)
-            cmds.append(f"cfgdp train --policy {pol} --config {config} --data {data} --run {rd} --seed {k}")
             done = ck.list_checkpoints(rd / "checkpoints") if (rd / "checkpoints").is_dir() else []
-            if done and done[-1][0] >= cfg.train.num_steps:
-                log(f"{rd}: trained ({done[-1][0]} steps); reused")
-                continue
-            code = train_run(cfg, dataset, rd, progress=progress, log=log)
-            if code != 0:
-                raise SystemExit(code)
+            plan.append((pol, k, cfg, rd, done[-1][0] if done else 0))
+    if estimate:
+        estimate_seconds([(resolve_config(cfg, dataset), cfg.train.num_steps - done)
+                          for _, _, cfg, _, done in plan if done < cfg.train.num_steps],
+                         dataset, episodes=episodes, seeds=seeds, log=log)
+    for pol, k, cfg, rd, done in plan:
+        cmds.append(f"cfgdp train --policy {pol} --config {config} --data {data} --run {rd} --seed {k}")
+        if done >= cfg.train.num_steps:
+            log(f"{rd}: trained ({done} steps); reused")
+            continue
+        code = train_run(cfg, dataset, rd, progress=progress, log=log)
+        if code != 0:
+            raise SystemExit(code)
     def evaluate_rows(rows: dict) -> dict:
         """label -> [metrics.json dict per seed] for rows label -> (policy, eval dir, overrides)."""
         out: dict = {label: [] for label in rows}
@@ -245,6 +327,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs-root", default="runs")
     p.add_argument("--reports-root", default="reports")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-estimate", action="store_true",
+                   help="skip the timed warm-up that prints how long the whole job will take")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -253,5 +337,6 @@ def run(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise ConfigError(f"--seeds={args.seeds}: must be >= 1")
     run_paper(args.config, args.seeds, args.data, episodes=args.episodes, runs_root=args.runs_root,
-              reports_root=args.reports_root, overrides=args.overrides, progress=not args.no_progress)
+              reports_root=args.reports_root, overrides=args.overrides, progress=not args.no_progress,
+              estimate=not args.no_estimate)
     return 0

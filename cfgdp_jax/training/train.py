@@ -245,7 +245,7 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
 # Compiled training functions of recent (config, normaliser) pairs: a resumed or repeated run in
 # the same process (tests, sweeps) does not compile again. Data arrays are arguments, not
 # constants, so only their shapes matter (part of the key).
-_CACHE_SIZE = 4
+_CACHE_SIZE = 8  # `cfgdp paper` warms up five policies first (evaluation/paper.py)
 _COMPILED: dict[str, tuple] = {}
 _POLICIES: dict[str, Policy] = {}
 
