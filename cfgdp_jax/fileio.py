@@ -57,6 +57,26 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
             os.unlink(tmp)
 
 
+@contextlib.contextmanager
+def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a fresh hidden directory path beside `path` (not yet created, for writers that
+    create their own directory); on success rename it to `path`, which must not exist (a
+    FileExistsError then, and the new directory is removed); on error remove it."""
+    import shutil
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    holder = Path(tempfile.mkdtemp(prefix=f".{p.name}.", dir=p.parent))
+    tmp = holder / p.name
+    try:
+        yield tmp
+        if p.exists():
+            raise FileExistsError(f"{p}: exists; refusing to overwrite it")
+        os.rename(tmp, p)
+    finally:
+        shutil.rmtree(holder, ignore_errors=True)
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text)

@@ -77,7 +77,14 @@ def check_compatible(cfg: Config, directory: Path) -> None:
     diffs: list[str] = []
     if summary_path.exists():
         try:
-            have = json.loads(summary_path.read_text())["fingerprint"]
+            summary = json.loads(summary_path.read_text())
+            if summary.get("source") in ("rosbag2", "lerobot"):
+                raise ConfigError(f"{directory} holds episodes imported from {summary['source']}"
+                                  f" (`cfgdp import`); use another --data directory for demos "
+                                  f"(nothing was changed)")
+            have = summary["fingerprint"]
+        except ConfigError:
+            raise
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise ConfigError(f"{summary_path}: unreadable dataset summary ({e}); move it away "
                               f"or pass --force to regenerate the dataset") from None

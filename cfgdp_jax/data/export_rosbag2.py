@@ -1,0 +1,146 @@
+"""`cfgdp export --format rosbag2`: episode files (demos or rollouts) -> ROS 2 bags.
+
+    cfgdp export --format rosbag2 --data data/screw --out /tmp/screw_bags [--episodes 0 1 2]
+    cfgdp export --format rosbag2 --data runs/cfgdp-cpu-seed0/eval --out /tmp/rollout_bags
+
+One bag per episode file (`<out>/<file stem>/`: metadata.yaml + an MCAP storage file), CDR
+messages on the episode's topic names, stamped (header and receive time) t * 100 ms:
+    /camera/head/image, /camera/wrist/image   sensor_msgs/msg/CompressedImage (the file's own
+                                              JPEG / PNG bytes, not re-encoded)
+    /joint_states                             sensor_msgs/msg/JointState (position, velocity)
+    /action                                   sensor_msgs/msg/JointState (position: the targets)
+The episode's metadata goes into the bag's custom_data as `cfgdp.episode` (JSON). `<out>/
+mapping.toml` is the mapping that imports the bags back (`cfgdp import --input <out>
+--mapping <out>/mapping.toml`). Bags are written into a hidden directory and renamed into
+place when complete; an existing bag is never overwritten (it is skipped with a line saying so).
+Readable by `rosbags` and by `ros2 bag info` / `ros2 bag play`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cfgdp_jax import fileio
+from cfgdp_jax.data import schemas as S
+from cfgdp_jax.data.episode import EpisodeError
+from cfgdp_jax.data.mcap_io import NS_PER_STEP, read_episode, read_metadata
+from cfgdp_jax.sim.spec import JOINT_NAMES
+
+FORMATS = ("rosbag2",)
+from cfgdp_jax.data.importers.rosbag2 import CUSTOM_META_KEY
+MAPPING_NAME = "mapping.toml"
+
+
+def mapping_toml(control_hz: float = 10.0) -> str:
+    """The mapping file that imports exported bags back (docs/data.md)."""
+    cams = "\n".join(f'{cam} = "{topic}"' for cam, topic in S.CAMERA_TOPICS.items())
+    names = ", ".join(f'"{n}"' for n in JOINT_NAMES)
+    return (f'# Written by `cfgdp export --format rosbag2`: imports these bags back.\n'
+            f'format = "rosbag2"\ncontrol_hz = {control_hz:g}\ntime = "header"\n\n'
+            f'[cameras]\n{cams}\n\n[joints]\nstate = "/joint_states"\naction = "/action"\n'
+            f'names = [{names}]\n')
+
+
+def export_episode(src: str | Path, bag: str | Path, typestore=None) -> Path:
+    """Write the episode file `src` as the rosbag2 directory `bag` (MCAP storage), atomically.
+    Raises FileExistsError if `bag` exists, EpisodeError for an unreadable `src`."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = typestore or get_typestore(Stores.ROS2_HUMBLE)
+    src, bag = Path(src), Path(bag)
+    if bag.exists():
+        raise FileExistsError(f"{bag}: exists; refusing to overwrite it")
+    ep = read_episode(src, decode_images=False)
+    fmt = read_metadata(src).get("cfgdp", {}).get("image_format", "jpeg")
+    T = len(ep["timestep"])
+    Time = ts.types["builtin_interfaces/msg/Time"]
+    Header = ts.types["std_msgs/msg/Header"]
+    Compressed = ts.types["sensor_msgs/msg/CompressedImage"]
+    JointState = ts.types["sensor_msgs/msg/JointState"]
+    names = list(JOINT_NAMES)
+    empty = np.zeros(0, dtype=np.float64)
+    with fileio.atomic_directory(bag) as tmp:
+        with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+            w.set_custom_data(CUSTOM_META_KEY, json.dumps(fileio.to_jsonable(ep["meta"])))
+            conn = {topic: w.add_connection(topic, Compressed.__msgtype__, typestore=ts)
+                    for topic in S.CAMERA_TOPICS.values()}
+            for topic in ("/joint_states", "/action"):
+                conn[topic] = w.add_connection(topic, JointState.__msgtype__, typestore=ts)
+            qpos = ep["qpos"].astype(np.float64)
+            qvel = ep["qvel"].astype(np.float64)
+            act = ep["action"].astype(np.float64)
+            for t in range(T):
+                ns = t * NS_PER_STEP
+                stamp = Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+                for cam, topic in S.CAMERA_TOPICS.items():
+                    msg = Compressed(header=Header(stamp=stamp, frame_id=cam), format=fmt,
+                                     data=np.frombuffer(ep[cam][t], dtype=np.uint8))
+                    w.write(conn[topic], ns, ts.serialize_cdr(msg, Compressed.__msgtype__))
+                js = JointState(header=Header(stamp=stamp, frame_id=""), name=names,
+                                position=qpos[t], velocity=qvel[t], effort=empty)
+                w.write(conn["/joint_states"], ns, ts.serialize_cdr(js, JointState.__msgtype__))
+                cmd = JointState(header=Header(stamp=stamp, frame_id=""), name=names,
+                                 position=act[t], velocity=empty, effort=empty)
+                w.write(conn["/action"], ns, ts.serialize_cdr(cmd, JointState.__msgtype__))
+    return bag
+
+
+def export_directory(data: str | Path, out: str | Path, episodes: list[int] | None = None,
+                     log=print) -> dict:
+    """Export the episode files of `data` (episode_*.mcap, or rollout_*.mcap of an evaluation)
+    into `out`; returns {"written", "skipped", "failed": [(file, reason)], "seconds"}."""
+    from rosbags.typesys import Stores, get_typestore
+
+    data, out = Path(data), Path(out)
+    files = sorted(data.glob("episode_*.mcap")) or sorted(data.glob("rollout_*.mcap"))
+    if not files:
+        raise EpisodeError(f"{data}: no episode_*.mcap or rollout_*.mcap files to export")
+    if episodes is not None:
+        files = [files[i] for i in episodes if 0 <= i < len(files)]
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    t0 = time.perf_counter()
+    written, skipped, failed = [], [], []
+    for f in files:
+        bag = out / f.stem
+        if bag.exists():
+            skipped.append(str(bag))
+            log(f"{bag}: exists; kept as it is")
+            continue
+        try:
+            export_episode(f, bag, ts)
+            written.append(str(bag))
+        except EpisodeError as e:
+            failed.append((str(f), str(e)))
+            log(f"warning: not exported: {e}", file=sys.stderr)
+    mapping = out / MAPPING_NAME
+    if not mapping.exists():
+        fileio.write_text_atomic(mapping, mapping_toml())
+    return {"written": written, "skipped": skipped, "failed": failed,
+            "seconds": time.perf_counter() - t0}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--format", choices=FORMATS, default="rosbag2", help="output format (rosbag2)")
+    p.add_argument("--data", default="data/screw",
+                   help="directory of episode_*.mcap (demos) or rollout_*.mcap (an eval directory)")
+    p.add_argument("--out", required=True, help="output directory (one bag per episode)")
+    p.add_argument("--episodes", type=int, nargs="*", default=None,
+                   help="indices of the files to export (default: all)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.overrides:
+        print(f"cfgdp export: ignoring config overrides {args.overrides}", file=sys.stderr)
+    r = export_directory(args.data, args.out, args.episodes, log=print)
+    n = len(r["written"])
+    print(f"{args.out}: {n} bags written ({n / max(r['seconds'], 1e-9):.1f} episodes/s), "
+          f"{len(r['skipped'])} kept, {len(r['failed'])} failed; import them back with "
+          f"`cfgdp import --input {args.out} --mapping {Path(args.out) / MAPPING_NAME}`")
+    return 1 if r["failed"] else 0

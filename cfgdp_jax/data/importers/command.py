@@ -1,0 +1,162 @@
+"""`cfgdp import`: a robot's recordings -> the project's episode files (DESIGN section 3).
+
+    cfgdp import --input recordings/ --mapping robot.toml --data data/robot [--config cpu]
+
+Reads every input (a rosbag2 directory, or a LeRobot dataset's episodes) with the mapping
+file (mapping.py), resamples it to the control rate (resample.py), resizes the images to the
+preset's `sim.image_height` x `sim.image_width` and writes `<data>/episode_NNNN.mcap` with the
+project's episode writer, then `<data>/dataset.json` (source, input, mapping, resampling,
+counts, split, failures, timings). Train / validation split: by input (all segments of a bag
+share it) with `split.val_fraction` and `split.seed` of the mapping, like `cfgdp demos`; a bag
+exported by `cfgdp export` keeps its recorded split and seed.
+
+Bad inputs are reported one line each (file, topic / feature, what is wrong) and left out;
+the others still import (exit code 1 when any failed, 0 otherwise). Nothing on disk is
+overwritten: a rerun into the same directory keeps the episodes it already imported (matched
+by input and segment) and numbers new ones after them; every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cfgdp_jax import fileio
+from cfgdp_jax.config import get_config, to_dict
+from cfgdp_jax.data.demos import SUMMARY_NAME, episode_path, split_assignment, summarize
+from cfgdp_jax.data.episode import EpisodeError
+from cfgdp_jax.data.importers.mapping import Mapping, load_mapping
+from cfgdp_jax.data.importers.resample import ImportFailure
+from cfgdp_jax.data.mcap_io import read_metadata, write_episode
+
+SUMMARY_VERSION = 1
+
+
+def _inputs(mapping: Mapping, root: Path) -> list[tuple[str, object]]:
+    """[(input name, handle)] in a fixed order, and the reader of a handle."""
+    if mapping.format == "rosbag2":
+        from cfgdp_jax.data.importers.rosbag2 import find_bags
+
+        return [(b.name, b) for b in find_bags(root)]
+    from cfgdp_jax.data.importers.lerobot import find_episodes
+
+    return find_episodes(root)
+
+
+def _read(mapping: Mapping, handle, image_size):
+    if mapping.format == "rosbag2":
+        from cfgdp_jax.data.importers.rosbag2 import read_bag
+
+        return read_bag(handle, mapping, image_size)
+    from cfgdp_jax.data.importers.lerobot import read_episode as read_lerobot
+
+    return read_lerobot(handle, mapping, image_size)
+
+
+def _existing(directory: Path) -> tuple[dict[str, dict], int]:
+    """{import key: meta} of the episode files already in `directory`, and the next index."""
+    found, nxt = {}, 0
+    for f in sorted(directory.glob("episode_*.mcap")):
+        stem = f.stem.split("_", 1)[1]
+        if stem.isdigit():
+            nxt = max(nxt, int(stem) + 1)
+        try:
+            meta = read_metadata(f).get("episode", {})
+        except EpisodeError:
+            continue  # a broken file keeps its number; the loader reports it
+        if "import_key" in meta:
+            found[str(meta["import_key"])] = {**meta, "file": f.name}
+    return found, nxt
+
+
+def import_recordings(input_dir: str | Path, mapping: Mapping, directory: str | Path, cfg,
+                      log=print) -> dict:
+    """Import every input of `input_dir` into `directory`; returns the dataset.json summary."""
+    input_dir, directory = Path(input_dir), Path(directory)
+    if not input_dir.is_dir():
+        raise EpisodeError(f"{input_dir}: not a directory")
+    inputs = _inputs(mapping, input_dir)
+    if not inputs:
+        raise EpisodeError(f"{input_dir}: no {mapping.format} inputs found"
+                           + (" (no subdirectory holds a metadata.yaml)"
+                              if mapping.format == "rosbag2" else ""))
+    directory.mkdir(parents=True, exist_ok=True)
+    existing, index = _existing(directory)
+    split = split_assignment(len(inputs), mapping.val_fraction, mapping.split_seed)
+    size = (cfg.sim.image_height, cfg.sim.image_width)
+    t0 = time.perf_counter()
+    written, kept, failed = [], [], []
+    for (name, handle), sp in zip(inputs, split):
+        if name in existing or any(k.startswith(name + "#") for k in existing):
+            kept += [k for k in existing if k == name or k.startswith(name + "#")]
+            continue
+        for key, ep in _read(mapping, handle, size):
+            if isinstance(ep, ImportFailure):
+                failed.append((key, str(ep)))
+                log(f"warning: not imported: {ep}", file=sys.stderr)
+                continue
+            origin = ep["meta"].get("origin", {})
+            meta = {"seed": origin.get("seed", index),
+                    "workpiece_pose": origin.get("workpiece_pose", {}),
+                    "required_cycles": mapping.meta.get("required_cycles",
+                                                        origin.get("required_cycles", cfg.sim.cycles)),
+                    "success": bool(origin.get("success", True)),
+                    "split": origin.get("split", str(sp)) if origin.get("split") in ("train", "val")
+                    else str(sp),
+                    **{k: v for k, v in mapping.meta.items() if k != "required_cycles"},
+                    **ep["meta"], "source": mapping.format, "import_key": key,
+                    "input": str(input_dir)}
+            path = episode_path(directory, index)
+            try:
+                write_episode(path, {**ep, "meta": meta}, cfg.data.image_format,
+                              cfg.data.jpeg_quality)
+            except EpisodeError as e:
+                failed.append((key, str(e)))
+                log(f"warning: not imported: {key}: {e}", file=sys.stderr)
+                continue
+            written.append(path.name)
+            existing[key] = {**meta, "length": len(ep["timestep"]), "file": path.name}
+            index += 1
+    seconds = time.perf_counter() - t0
+    metas = sorted(existing.values(), key=lambda m: m["file"])
+    light = [{"cycles": np.zeros(int(m["length"]), np.int32), "meta": m} for m in metas]
+    summary = summarize(cfg, light, [m["split"] for m in metas]) if light else {}
+    summary.update({
+        "version": SUMMARY_VERSION, "status": "complete", "source": mapping.format,
+        "input": str(input_dir.resolve()), "mapping_file": mapping.path,
+        "mapping": mapping.to_dict(),
+        "resampling": {"control_hz": mapping.control_hz, "method": "nearest sample by timestamp",
+                       "grid": "t_k = t_0 + k / control_hz from the latest first sample of all "
+                               "streams to the earliest last one; S_t = k",
+                       "image_size": list(size), "image_resize": "OpenCV INTER_AREA"},
+        "config": {"name": cfg.name, "sim": to_dict(cfg.sim), "data": to_dict(cfg.data)},
+        "files": [m["file"] for m in metas], "written": written, "kept": kept,
+        "failed": [{"input": k, "reason": r} for k, r in failed],
+        "timing": {"import_s": seconds,
+                   "episodes_per_s": len(written) / seconds if seconds > 0 else None},
+    })
+    fileio.write_json_atomic(directory / SUMMARY_NAME, summary)
+    return summary
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--input", required=True,
+                   help="a directory of rosbag2 bags (or one bag), or a LeRobot dataset directory")
+    p.add_argument("--mapping", required=True, help="mapping file (.toml or .json; docs/data.md)")
+    p.add_argument("--data", required=True, help="output directory of episode files")
+
+
+def run(args: argparse.Namespace) -> int:
+    mapping = load_mapping(args.mapping)
+    cfg = get_config(args.config, args.overrides)
+    s = import_recordings(args.input, mapping, args.data, cfg, log=print)
+    n, f = len(s["written"]), len(s["failed"])
+    eps = s["timing"]["episodes_per_s"]
+    print(f"{args.data}: {n} episodes imported from {args.input} ({mapping.format}) in "
+          f"{s['timing']['import_s']:.1f} s ({eps or 0:.1f} episodes/s), {len(s['kept'])} kept "
+          f"from before, {f} failed; {s.get('num_train', 0)} train / {s.get('num_val', 0)} val")
+    return 1 if f else 0
