@@ -83,14 +83,18 @@ def select(stream: Stream, grid: np.ndarray, period_ns: int, where: str) -> tupl
 def windows(times: np.ndarray, gap_ns: int | None = None,
             marks: np.ndarray | None = None) -> list[tuple[int, int]]:
     """[(start, end)] ns, end exclusive: the recording cut where `times` pauses longer than
-    `gap_ns` and at each time in `marks`. One window for the whole recording by default."""
+    `gap_ns` and at each time in `marks` (episodes then begin at the marks). One window for the
+    whole recording by default."""
     cuts = []
+    first = int(times[0])
     if gap_ns is not None and len(times) > 1:
         d = np.diff(times)
         cuts += [int(times[i + 1]) for i in np.flatnonzero(d > gap_ns)]
-    if marks is not None:
-        cuts += [int(m) for m in marks if times[0] < m <= times[-1]]
-    edges = [int(times[0])] + sorted(set(cuts)) + [int(times[-1]) + 1]
+    if marks is not None:  # episodes begin at the marks: what comes before the first is dropped
+        inside = [int(m) for m in marks if times[0] <= m <= times[-1]]
+        cuts += inside
+        first = min(inside) if inside else int(times[-1]) + 1
+    edges = [first] + sorted(c for c in set(cuts) if c > first) + [int(times[-1]) + 1]
     return [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
 
@@ -147,11 +151,11 @@ def build_episode(cameras: dict[str, Stream], state: Stream, action: Stream | No
           "grasped": np.zeros(T, bool), "in_end_zone": np.zeros(T, bool),
           "phase": np.zeros(T, np.int32)}
     H, W = image_size
-    original = {}
+    original = dict(meta.get("image_size_original", {}))  # readers that resize while decoding
     for cam, s in cameras.items():
         idx, offsets[s.name] = select(s, grid, period_ns, where)
         frames = s.get(idx)
-        original[cam] = [int(frames[0].shape[0]), int(frames[0].shape[1])]
+        original.setdefault(cam, [int(frames[0].shape[0]), int(frames[0].shape[1])])
         ep[cam] = np.stack([resize(f, H, W) for f in frames])
     ep["meta"] = {**meta, "length": T, "image_size_original": original,
                   "resample": {"control_hz": 1e9 / period_ns, "method": "nearest sample",

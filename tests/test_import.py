@@ -1,0 +1,476 @@
+"""`cfgdp import` / `cfgdp export --format rosbag2`: real ROS 2 bags written with the rosbags
+writer (both storage plugins), a LeRobot v3 layout written with pyarrow + PyAV, checked
+against the known signals they were made from; the round trip episodes -> rosbag2 -> episodes;
+and each bad input reported by name while the other inputs still import."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cfgdp_jax.config import get_config
+from cfgdp_jax.data.importers.command import import_recordings
+from cfgdp_jax.data.importers.mapping import MappingError, load_mapping, parse_mapping
+from cfgdp_jax.data.mcap_io import read_episode, write_episode
+from cfgdp_jax.sim.spec import JOINT_NAMES
+
+CFG = get_config("tiny")  # 64 x 64 images
+H, W = CFG.sim.image_height, CFG.sim.image_width
+PERIOD = 100_000_000  # 10 Hz control
+T0 = 1_700_000_000_000_000_000  # a wall-clock epoch, like a real recording
+ROBOT_JOINTS = [f"arm_{j}" for j in range(6)] + ["gripper"]  # the recording's names
+CAM_HZ, JOINT_HZ, CMD_HZ = 30, 200, 10
+DURATION_S = 2.5
+
+
+def _ns(hz, n, offset_ns=0):
+    return T0 + offset_ns + np.round(np.arange(n) * 1e9 / hz).astype(np.int64)
+
+
+def _joint_value(t_ns, j):  # the known joint signal (rad), j = recording column
+    t = (t_ns - T0) / 1e9
+    return np.sin(2 * np.pi * 0.7 * t + j) + 0.1 * j
+
+
+def _cam_value(i, cam):  # frame i of a camera is one flat colour (survives resizing, JPEG)
+    return np.array([(7 * i + 20) % 230, 60 if cam == "head" else 180, (3 * i + 40) % 230],
+                    dtype=np.uint8)
+
+
+def _mapping(tmp: Path, fmt="rosbag2", **over) -> Path:
+    raw = {"format": fmt, "control_hz": 10,
+           "cameras": {"head": "/cam/head/image_raw", "wrist": "/cam/wrist/compressed"},
+           "joints": {"state": "/joint_states", "action": "/cmd", "names": ROBOT_JOINTS},
+           "split": {"val_fraction": 0.5, "seed": 0}}
+    if fmt == "lerobot":
+        raw["cameras"] = {"head": "observation.images.head", "wrist": "observation.images.wrist"}
+        raw["joints"] = {"state": "observation.state", "action": "action", "names": ROBOT_JOINTS}
+    raw.update(over)
+    p = tmp / f"mapping_{fmt}.json"
+    p.write_text(json.dumps(raw))
+    return p
+
+
+# ----------------------------------------------------------------------------------------------
+# ROS 2 bags
+# ----------------------------------------------------------------------------------------------
+
+
+def write_bag(path: Path, storage: str, *, encoding="rgb8", drop_topic=None, back_in_time=False,
+              rename_joint=None, cmd_type="JointState", marks=()):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    Ty = ts.types
+    Time, Header = Ty["builtin_interfaces/msg/Time"], Ty["std_msgs/msg/Header"]
+    Image, Comp = Ty["sensor_msgs/msg/Image"], Ty["sensor_msgs/msg/CompressedImage"]
+    JS = Ty["sensor_msgs/msg/JointState"]
+    F64, Layout = Ty["std_msgs/msg/Float64MultiArray"], Ty["std_msgs/msg/MultiArrayLayout"]
+    import cv2
+
+    def hdr(ns):
+        return Header(stamp=Time(sec=int(ns // 10**9), nanosec=int(ns % 10**9)), frame_id="")
+
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    # the recording lists one extra joint, in another order than the project's
+    names = ["torso"] + ROBOT_JOINTS[::-1]
+    if rename_joint:
+        names = [rename_joint[1] if n == rename_joint[0] else n for n in names]
+    col = {n: (ROBOT_JOINTS.index(n) if n in ROBOT_JOINTS else 9) for n in names}
+    msgs = []  # (log ns, topic, type, cdr bytes)
+    n_cam = int(DURATION_S * CAM_HZ)
+    for i, ns in enumerate(_ns(CAM_HZ, n_cam, 3_000_000)):
+        px = _cam_value(i, "head")
+        if encoding == "mono8":
+            data, step = np.full((96, 80), px[0], np.uint8), 80
+        else:
+            rgb = np.broadcast_to(px, (96, 80, 3))
+            data, step = (rgb[..., ::-1] if encoding == "bgr8" else rgb), 240
+        m = Image(header=hdr(ns), height=96, width=80, encoding=encoding, is_bigendian=0,
+                  step=step, data=np.ascontiguousarray(data).reshape(-1))
+        msgs.append((ns + 1_000_000, "/cam/head/image_raw", Image.__msgtype__,
+                     ts.serialize_cdr(m, Image.__msgtype__)))
+    for i, ns in enumerate(_ns(CAM_HZ, n_cam, 11_000_000)):
+        bgr = np.ascontiguousarray(np.broadcast_to(_cam_value(i, "wrist")[::-1], (48, 64, 3)))
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        m = Comp(header=hdr(ns), format="jpeg", data=buf.reshape(-1))
+        msgs.append((ns + 2_000_000, "/cam/wrist/compressed", Comp.__msgtype__,
+                     ts.serialize_cdr(m, Comp.__msgtype__)))
+    jt = _ns(JOINT_HZ, int(DURATION_S * JOINT_HZ))
+    stamps = jt.copy()
+    if back_in_time:  # header stamps going back, received in order
+        stamps[100], stamps[101] = stamps[101], stamps[100]
+    for ns, st in zip(jt, stamps):
+        pos = np.array([_joint_value(ns, col[n]) for n in names])
+        m = JS(header=hdr(st), name=names, position=pos, velocity=np.cos(pos),
+               effort=np.zeros(0))
+        msgs.append((ns, "/joint_states", JS.__msgtype__, ts.serialize_cdr(m, JS.__msgtype__)))
+    for ns in _ns(CMD_HZ, int(DURATION_S * CMD_HZ), 40_000_000):
+        vals = np.array([_joint_value(ns, j) + 0.5 for j in range(7)])
+        if cmd_type == "JointState":
+            m = JS(header=hdr(ns), name=list(ROBOT_JOINTS), position=vals, velocity=np.zeros(0),
+                   effort=np.zeros(0))
+            typ = JS.__msgtype__
+        else:
+            m, typ = F64(layout=Layout(dim=[], data_offset=0), data=vals), F64.__msgtype__
+        msgs.append((ns, "/cmd", typ, ts.serialize_cdr(m, typ)))
+    Empty = Ty["std_msgs/msg/Empty"]
+    for t in marks:  # episode starts, seconds from T0
+        msgs.append((T0 + int(t * 1e9), "/episode_start", Empty.__msgtype__,
+                     ts.serialize_cdr(Empty(structure_needs_at_least_one_member=0),
+                                      Empty.__msgtype__)))
+    msgs.sort(key=lambda x: x[0])
+    with Writer(path, version=9, storage_plugin=plugin) as w:
+        conns = {}
+        for _, topic, typ, _ in msgs:
+            if topic not in conns and topic != drop_topic:
+                conns[topic] = w.add_connection(topic, typ, typestore=ts)
+        for ns, topic, _, data in msgs:
+            if topic != drop_topic:
+                w.write(conns[topic], int(ns), data)
+    return path
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bags")
+    write_bag(root / "run_a", "mcap", encoding="rgb8")
+    write_bag(root / "run_b", "sqlite3", encoding="bgr8", cmd_type="Float64MultiArray")
+    write_bag(root / "run_c", "sqlite3", encoding="mono8")
+    return root
+
+
+@pytest.fixture(scope="module")
+def imported_bags(bags, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("imp")
+    out = tmp / "data"
+    s = import_recordings(bags, load_mapping(_mapping(tmp)), out, CFG, log=lambda *a, **k: None)
+    return out, s
+
+
+def _check_against_signals(ep, head_gray=False):
+    """Resampled rows against the known signals, by an independent numpy nearest search."""
+    T = len(ep["timestep"])
+    cam_h = _ns(CAM_HZ, int(DURATION_S * CAM_HZ), 3_000_000)
+    cam_w = _ns(CAM_HZ, int(DURATION_S * CAM_HZ), 11_000_000)
+    jt = _ns(JOINT_HZ, int(DURATION_S * JOINT_HZ))
+    cmd = _ns(CMD_HZ, int(DURATION_S * CMD_HZ), 40_000_000)
+    t0 = max(cam_h[0], cam_w[0], jt[0], cmd[0])
+    t1 = min(cam_h[-1], cam_w[-1], jt[-1], cmd[-1])
+    assert T == (t1 - t0) // PERIOD + 1
+    grid = t0 + np.arange(T) * PERIOD
+    assert ep["meta"]["resample"]["t0_ns"] == t0
+    for k, t in enumerate(grid):
+        j = int(np.argmin(np.abs(jt - t)))
+        assert abs(jt[j] - t) <= PERIOD // 2
+        want = np.array([_joint_value(jt[j], c) for c in range(7)])
+        np.testing.assert_array_equal(ep["qpos"][k], want.astype(np.float32))  # a recorded value
+        np.testing.assert_array_equal(ep["qvel"][k], np.cos(want).astype(np.float32))
+        c = int(np.argmin(np.abs(cmd - t)))
+        assert abs(cmd[c] - t) <= PERIOD // 2
+        np.testing.assert_allclose(ep["action"][k], [_joint_value(cmd[c], q) + 0.5 for q in range(7)],
+                                   rtol=0, atol=1e-6)
+        for cam, times in (("head", cam_h), ("wrist", cam_w)):
+            i = int(np.argmin(np.abs(times - t)))
+            assert abs(times[i] - t) <= PERIOD // 2
+            want_px = _cam_value(i, cam).astype(float)
+            if cam == "head" and head_gray:
+                want_px = np.full(3, want_px[0])
+            # the episode file is JPEG (q90, 4:4:4) and the wrist camera was JPEG too
+            assert np.abs(ep[cam][k].astype(float) - want_px).mean() < 4.0, (cam, k)
+
+
+def test_rosbag2_import_both_storages_matches_signals(imported_bags):
+    out, s = imported_bags
+    assert s["failed"] == [] and len(s["written"]) == 3 and s["source"] == "rosbag2"
+    assert s["num_train"] + s["num_val"] == 3 and s["mapping"]["joints"]["names"] == ROBOT_JOINTS
+    for i, gray in ((0, False), (1, False), (2, True)):  # run_a mcap rgb8, run_b sqlite3 bgr8, run_c mono8
+        ep = read_episode(out / f"episode_{i:04d}.mcap")
+        assert ep["meta"]["source"] == "rosbag2"
+        assert ep["meta"]["image_size_original"] == {"head": [96, 80], "wrist": [48, 64]}
+        assert ep["head"].shape[1:3] == (H, W)
+        _check_against_signals(ep, head_gray=gray)
+        assert ep["meta"]["resample"]["max_offset_ms"]["/joint_states"] <= 2.5
+
+
+def test_imported_directory_loads_and_trains_windows(imported_bags):
+    from cfgdp_jax.data.dataset import load_dataset
+
+    out, _ = imported_bags
+    ds = load_dataset(out, verbose=False)
+    assert ds.num_episodes == 3 and ds.image_shape == (H, W)
+    assert sorted(set(ds.split)) == ["train", "val"]
+    assert json.loads((out / "dataset.json").read_text())["status"] == "complete"
+
+
+def test_segments(bags, tmp_path):
+    from cfgdp_jax.data.importers.resample import windows
+
+    t = np.array([0, 10, 20, 100, 110, 300], dtype=np.int64)
+    assert windows(t) == [(0, 301)]
+    assert windows(t, gap_ns=50) == [(0, 100), (100, 300), (300, 301)]
+    assert windows(t, marks=np.array([15, 500])) == [(15, 301)]
+    assert windows(t, gap_ns=50, marks=np.array([5])) == [(5, 100), (100, 300), (300, 301)]
+    write_bag(tmp_path / "bags" / "takes", "mcap", marks=(0.0, 1.2))
+    m = load_mapping(_mapping(tmp_path, segments={"topic": "/episode_start"}))
+    s = import_recordings(tmp_path / "bags", m, tmp_path / "seg", CFG, log=lambda *a, **k: None)
+    assert s["failed"] == [] and len(s["written"]) == 2  # an episode at each /episode_start
+    a, b = (read_episode(tmp_path / "seg" / f"episode_{i:04d}.mcap") for i in (0, 1))
+    assert (a["meta"]["import_key"], b["meta"]["import_key"]) == ("takes#0", "takes#1")
+    # take 0: from the latest first sample (the /cmd at 40 ms) to the last before 1.2 s
+    assert len(a["timestep"]) == 12 and a["meta"]["resample"]["t0_ns"] == T0 + 40_000_000
+    assert b["meta"]["resample"]["t0_ns"] >= T0 + 1_200_000_000
+    m2 = parse_mapping({**json.loads(_mapping(tmp_path).read_text()), "segments": {"gap_s": 0.2}})
+    s = import_recordings(bags / "run_a", m2, tmp_path / "gap", CFG, log=lambda *a, **k: None)
+    assert len(s["written"]) == 1  # the joint states never pause 0.2 s: one episode
+
+
+def test_next_state(bags, tmp_path):
+    m = load_mapping(_mapping(tmp_path, joints={"state": "/joint_states", "action": "next_state",
+                                                "names": ROBOT_JOINTS}))
+    s = import_recordings(bags / "run_a", m, tmp_path / "next", CFG, log=lambda *a, **k: None)
+    assert s["failed"] == []
+    ep = read_episode(tmp_path / "next" / "episode_0000.mcap")
+    np.testing.assert_array_equal(ep["action"][:-1], ep["qpos"][1:])
+    np.testing.assert_array_equal(ep["action"][-1], ep["qpos"][-1])
+
+
+# ----------------------------------------------------------------------------------------------
+# Round trip: episodes -> cfgdp export --format rosbag2 -> cfgdp import
+# ----------------------------------------------------------------------------------------------
+
+
+def _synthetic_episode(seed: int, T: int, split: str) -> dict:
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:H, 0:W]
+    img = np.stack([(xx * 4 + t * 3) % 256 for t in range(T)]).astype(np.uint8)
+    return {"head": np.stack([img, np.roll(img, 5, 1), 255 - img], -1),
+            "wrist": np.stack([255 - img, img, np.full_like(img, 90)], -1),
+            "qpos": rng.normal(size=(T, 7)).astype(np.float32),
+            "qvel": rng.normal(size=(T, 7)).astype(np.float32),
+            "action": rng.normal(size=(T, 7)).astype(np.float32),
+            "timestep": np.arange(T, dtype=np.int32), "cycles": np.zeros(T, np.int32),
+            "bolt_angle": np.zeros(T, np.float32), "grasped": np.zeros(T, bool),
+            "in_end_zone": np.zeros(T, bool), "phase": np.zeros(T, np.int32),
+            "meta": {"seed": seed, "workpiece_pose": {"x": 0.1, "y": 0.0, "yaw": 0.2},
+                     "required_cycles": 2, "length": T, "success": True, "split": split,
+                     "source": "scripted"}}
+
+
+def test_roundtrip_export_import(tmp_path):
+    from rosbags.highlevel import AnyReader
+
+    from cfgdp_jax.data.export_rosbag2 import export_directory
+
+    src = tmp_path / "demos"
+    for i, (T, sp) in enumerate(((23, "train"), (31, "val"), (27, "train"))):
+        write_episode(src / f"episode_{i:04d}.mcap", _synthetic_episode(100 + i, T, sp))
+    r = export_directory(src, tmp_path / "bags", log=lambda *a, **k: None)
+    assert len(r["written"]) == 3 and r["failed"] == []
+    with AnyReader([tmp_path / "bags" / "episode_0001"]) as rd:  # a plain rosbags reader
+        topics = {c.topic: c.msgtype for c in rd.connections}
+        assert topics == {"/camera/head/image": "sensor_msgs/msg/CompressedImage",
+                          "/camera/wrist/image": "sensor_msgs/msg/CompressedImage",
+                          "/joint_states": "sensor_msgs/msg/JointState",
+                          "/action": "sensor_msgs/msg/JointState"}
+        assert rd.message_count == 4 * 31
+    assert (tmp_path / "bags" / "episode_0001" / "metadata.yaml").read_text().count("mcap") >= 1
+    m = load_mapping(tmp_path / "bags" / "mapping.toml")
+    s = import_recordings(tmp_path / "bags", m, tmp_path / "back", CFG, log=lambda *a, **k: None)
+    assert s["failed"] == [] and len(s["written"]) == 3
+    for i in range(3):
+        a = read_episode(src / f"episode_{i:04d}.mcap")
+        b = read_episode(tmp_path / "back" / f"episode_{i:04d}.mcap")
+        for k in ("qpos", "qvel", "action", "timestep"):
+            np.testing.assert_array_equal(a[k], b[k])
+        for cam in ("head", "wrist"):  # JPEG once more
+            assert np.abs(a[cam].astype(float) - b[cam]).mean() < 3.0
+        assert (b["meta"]["seed"], b["meta"]["split"]) == (a["meta"]["seed"], a["meta"]["split"])
+        assert b["meta"]["source"] == "rosbag2" and b["meta"]["origin"]["source"] == "scripted"
+    # exporting again keeps the bags as they are
+    before = (tmp_path / "bags" / "episode_0000" / "metadata.yaml").stat().st_mtime_ns
+    r = export_directory(src, tmp_path / "bags", log=lambda *a, **k: None)
+    assert r["written"] == [] and len(r["skipped"]) == 3
+    assert (tmp_path / "bags" / "episode_0000" / "metadata.yaml").stat().st_mtime_ns == before
+
+
+# ----------------------------------------------------------------------------------------------
+# LeRobot (v3 layout: several episodes per parquet / mp4 file)
+# ----------------------------------------------------------------------------------------------
+
+LR_FPS = 30
+LR_LENGTHS = (75, 66)
+
+
+def _write_mp4(path: Path, frames: list[np.ndarray]):
+    import av
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), "w", options={"movflags": "faststart"}) as c:  # index first
+        s = c.add_stream("libx264", rate=LR_FPS)
+        s.width, s.height, s.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv444p"
+        s.options = {"crf": "4"}
+        for i, f in enumerate(frames):
+            fr = av.VideoFrame.from_ndarray(f, format="rgb24")
+            fr.pts = i
+            for p in s.encode(fr):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+
+
+def write_lerobot(root: Path, *, bad_shape=False, truncate_video=False):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    names = ["torso"] + ROBOT_JOINTS[::-1]
+    col = [ROBOT_JOINTS.index(n) if n in ROBOT_JOINTS else 9 for n in names]
+    rows, frames, ep_rows, start, t_start = [], {"head": [], "wrist": []}, [], 0, 0.0
+    for e, n in enumerate(LR_LENGTHS):
+        for i in range(n):
+            ns = T0 + int(round(i * 1e9 / LR_FPS))
+            st = [float(np.float32(_joint_value(ns, c))) for c in col]
+            rows.append({"observation.state": st[:-1] if bad_shape else st,
+                         "action": [v + 0.5 for v in st], "timestamp": np.float32(i / LR_FPS),
+                         "frame_index": i, "episode_index": e, "index": start + i, "task_index": 0})
+            for cam, (h, w) in (("head", (96, 128)), ("wrist", (72, 96))):
+                frames[cam].append(np.ascontiguousarray(np.broadcast_to(
+                    _cam_value(start + i, cam), (h, w, 3))))
+        ep_rows.append({"episode_index": e, "length": n, "data/chunk_index": 0, "data/file_index": 0,
+                        "dataset_from_index": start, "dataset_to_index": start + n,
+                        **{f"videos/observation.images.{cam}/{k}": v for cam in ("head", "wrist")
+                           for k, v in (("chunk_index", 0), ("file_index", 0),
+                                        ("from_timestamp", t_start),
+                                        ("to_timestamp", t_start + n / LR_FPS))}})
+        start += n
+        t_start += n / LR_FPS
+    feats = {"observation.state": {"dtype": "float32", "shape": [8], "names": names},
+             "action": {"dtype": "float32", "shape": [8], "names": names},
+             **{f"observation.images.{cam}": {"dtype": "video", "shape": [h, w, 3],
+                                              "names": ["height", "width", "channels"]}
+                for cam, (h, w) in (("head", (96, 128)), ("wrist", (72, 96)))},
+             "timestamp": {"dtype": "float32", "shape": [1]}}
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps({
+        "codebase_version": "v3.0", "fps": LR_FPS, "features": feats,
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+        "total_episodes": len(LR_LENGTHS), "total_frames": start}))
+    pq.write_table(pa.Table.from_pylist(ep_rows), root / "meta/episodes/chunk-000/file-000.parquet")
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    pq.write_table(pa.Table.from_pylist(rows), root / "data/chunk-000/file-000.parquet")
+    for cam in ("head", "wrist"):
+        p = root / f"videos/observation.images.{cam}/chunk-000/file-000.mp4"
+        _write_mp4(p, frames[cam])
+        if truncate_video:
+            data = p.read_bytes()
+            p.write_bytes(data[: len(data) * 9 // 10])  # the second episode breaks off
+    return root
+
+
+def test_lerobot_v3_import_matches_signals(tmp_path):
+    root = write_lerobot(tmp_path / "lr")
+    m = load_mapping(_mapping(tmp_path, "lerobot"))
+    s = import_recordings(root, m, tmp_path / "data", CFG, log=lambda *a, **k: None)
+    assert s["failed"] == [] and len(s["written"]) == 2 and s["source"] == "lerobot"
+    start = 0
+    for e, n in enumerate(LR_LENGTHS):
+        ep = read_episode(tmp_path / "data" / f"episode_{e:04d}.mcap")
+        ft = np.round(np.arange(n) * 1e9 / LR_FPS).astype(np.int64)  # frame times
+        T = len(ep["timestep"])
+        assert T == ft[-1] // PERIOD + 1
+        assert ep["meta"]["image_size_original"] == {"head": [96, 128], "wrist": [72, 96]}
+        for k in range(T):
+            i = int(np.argmin(np.abs(ft - k * PERIOD)))
+            assert abs(ft[i] - k * PERIOD) <= PERIOD // 2
+            want = np.array([_joint_value(T0 + ft[i], c) for c in range(7)], dtype=np.float32)
+            np.testing.assert_array_equal(ep["qpos"][k], want)
+            np.testing.assert_allclose(ep["action"][k], want + 0.5, atol=1e-6)
+            for cam in ("head", "wrist"):
+                assert np.abs(ep[cam][k].astype(float) - _cam_value(start + i, cam)).mean() < 4.0
+        start += n
+
+
+# ----------------------------------------------------------------------------------------------
+# Bad inputs: one message naming the file / topic; the others still import; nothing overwritten
+# ----------------------------------------------------------------------------------------------
+
+
+def _bad_case(tmp_path, make_bad, mapping_path, fmt="rosbag2"):
+    inp = tmp_path / "in"
+    inp.mkdir()
+    if fmt == "rosbag2":
+        write_bag(inp / "good", "mcap")
+    out = tmp_path / "out"
+    logs = []
+    make_bad(inp)
+    s = import_recordings(inp, load_mapping(mapping_path), out, CFG,
+                          log=lambda *a, **k: logs.append(" ".join(map(str, a))))
+    return s, logs, out
+
+
+@pytest.mark.parametrize("kind, kwargs, words", [
+    ("missing topic", {"drop_topic": "/cam/wrist/compressed"}, ["no topic /cam/wrist/compressed"]),
+    ("encoding", {"encoding": "yuv422"}, ["/cam/head/image_raw", "unknown image encoding 'yuv422'"]),
+    ("time", {"back_in_time": True}, ["/joint_states", "not monotonic"]),
+    ("joint", {"rename_joint": ("arm_3", "elbow_x")}, ["/joint_states", "no joint 'arm_3'"]),
+])
+def test_bad_bag_reported_others_import(tmp_path, kind, kwargs, words):
+    s, logs, out = _bad_case(tmp_path, lambda inp: write_bag(inp / "zbad", "sqlite3", **kwargs),
+                             _mapping(tmp_path))
+    assert len(s["written"]) == 1 and len(s["failed"]) == 1, kind
+    msg = s["failed"][0]["reason"]
+    assert "zbad" in msg and all(w in msg for w in words), msg
+    assert len(logs) == 1 and "zbad" in logs[0]
+    assert sorted(p.name for p in out.glob("*.mcap")) == ["episode_0000.mcap"]
+    assert not list(out.glob(".*"))  # no temp files left
+    # a rerun keeps what was imported, byte for byte, and does not import it twice
+    before = (out / "episode_0000.mcap").read_bytes()
+    s2 = import_recordings(tmp_path / "in", load_mapping(_mapping(tmp_path)), out, CFG,
+                           log=lambda *a, **k: None)
+    assert s2["written"] == [] and s2["kept"] == ["good"] and len(s2["failed"]) == 1
+    assert (out / "episode_0000.mcap").read_bytes() == before
+
+
+@pytest.mark.parametrize("kind, kwargs, words", [
+    ("parquet", {"bad_shape": True}, ["file-000.parquet", "observation.state", "does not match info.json"]),
+    ("mp4", {"truncate_video": True}, ["file-000.mp4", "observation.images.head", "truncated"]),
+])
+def test_bad_lerobot_reported(tmp_path, kind, kwargs, words):
+    root = write_lerobot(tmp_path / "lr", **kwargs)
+    s = import_recordings(root, load_mapping(_mapping(tmp_path, "lerobot")), tmp_path / "out", CFG,
+                          log=lambda *a, **k: None)
+    assert s["failed"], kind
+    for f in s["failed"]:
+        assert all(w in f["reason"] for w in words), f["reason"]
+    if kind == "mp4":  # the first episode lies in the readable half of the video
+        assert len(s["written"]) == 1
+
+
+def test_lerobot_joint_missing_from_info(tmp_path):
+    root = write_lerobot(tmp_path / "lr")
+    names = ROBOT_JOINTS[:-1] + ["claw"]
+    m = load_mapping(_mapping(tmp_path, "lerobot", joints={"state": "observation.state",
+                                                          "action": "action", "names": names}))
+    s = import_recordings(root, m, tmp_path / "out", CFG, log=lambda *a, **k: None)
+    assert len(s["failed"]) == 2 and s["written"] == []
+    assert "info.json" in s["failed"][0]["reason"] and "no joint 'claw'" in s["failed"][0]["reason"]
+
+
+def test_mapping_errors_name_the_key(tmp_path):
+    good = json.loads(_mapping(tmp_path).read_text())
+    for bad, word in ((dict(good, format="rosbag1"), "format"),
+                      (dict(good, cameras={"head": "/a"}), "cameras"),
+                      (dict(good, joints={**good["joints"], "names": ROBOT_JOINTS[:5]}), "joints.names"),
+                      (dict(good, control_hz=0), "control_hz"),
+                      (dict(good, colour="red"), "unknown key")):
+        with pytest.raises(MappingError, match=word):
+            parse_mapping(bad, where="robot.toml")
+    (tmp_path / "m.toml").write_text("format = ")
+    with pytest.raises(MappingError, match="m.toml: not valid TOML"):
+        load_mapping(tmp_path / "m.toml")
