@@ -19,10 +19,10 @@ ARGS ?=
 export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda entropy paper
+.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda entropy paper import export
 
 help:
-	@echo "make setup | test | demos | train | eval | ablate-lambda | entropy | paper | bench | bench-sim  (see README.md)"
+	@echo "make setup | test | demos | import | export | train | eval | ablate-lambda | entropy | paper | bench | bench-sim  (see README.md)"
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,19 @@ demos: setup
 # The demos a target reads: written by `cfgdp demos` when DATA has no dataset.json yet.
 $(DATA)/dataset.json: | setup
 	$(CFGDP) demos --config $(CONFIG) --data $(DATA)
+
+# A robot's recordings (INPUT: a directory of ROS 2 bags or a LeRobot dataset; MAPPING: the
+# mapping file, docs/data.md) -> episode files + dataset.json in DATA.
+INPUT ?=
+MAPPING ?=
+import: setup
+	@test -n "$(INPUT)" -a -n "$(MAPPING)" || { echo "make import needs INPUT=<bags or LeRobot dir> MAPPING=<mapping.toml> DATA=<new dir>"; exit 2; }
+	$(CFGDP) import --config $(CONFIG) --input $(INPUT) --mapping $(MAPPING) --data $(DATA) $(ARGS)
+
+# Episode files of DATA (demos, or RUN/eval rollouts) -> one ROS 2 bag each (MCAP storage) in OUT.
+OUT ?= $(DATA)-rosbag2
+export: setup
+	$(CFGDP) export --format rosbag2 --data $(DATA) --out $(OUT) $(ARGS)
 
 bench-sim: setup
 	$(CFGDP) bench --config $(CONFIG) --only sim $(ARGS)

@@ -474,3 +474,22 @@ def test_mapping_errors_name_the_key(tmp_path):
     (tmp_path / "m.toml").write_text("format = ")
     with pytest.raises(MappingError, match="m.toml: not valid TOML"):
         load_mapping(tmp_path / "m.toml")
+
+
+def test_import_and_demos_never_mix(bags, imported_bags, tmp_path):
+    from cfgdp_jax.config import ConfigError
+    from cfgdp_jax.data.demos import check_compatible
+    from cfgdp_jax.data.episode import EpisodeError
+
+    demos = tmp_path / "demos"
+    write_episode(demos / "episode_0000.mcap", _synthetic_episode(1, 12, "train"))
+    before = (demos / "episode_0000.mcap").read_bytes()
+    with pytest.raises(EpisodeError, match="not an episode imported from rosbag2"):
+        import_recordings(bags, load_mapping(_mapping(tmp_path)), demos, CFG)
+    assert sorted(p.name for p in demos.iterdir()) == ["episode_0000.mcap"]
+    assert (demos / "episode_0000.mcap").read_bytes() == before
+    out, _ = imported_bags  # `cfgdp demos` refuses a directory of imported episodes
+    with pytest.raises(ConfigError, match="imported from rosbag2"):
+        check_compatible(CFG, out)
+    with pytest.raises(EpisodeError, match="source 'rosbag2'"):  # nor does lerobot go there
+        import_recordings(tmp_path, load_mapping(_mapping(tmp_path, "lerobot")), out, CFG)

@@ -19,6 +19,7 @@ by input and segment) and numbers new ones after them; every file is written ato
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -57,8 +58,19 @@ def _read(mapping: Mapping, handle, image_size):
     return read_lerobot(handle, mapping, image_size)
 
 
-def _existing(directory: Path) -> tuple[dict[str, dict], int]:
-    """{import key: meta} of the episode files already in `directory`, and the next index."""
+def _existing(directory: Path, source: str) -> tuple[dict[str, dict], int]:
+    """{import key: meta} of the episode files already in `directory`, and the next index.
+    Refuses a directory holding episodes of another kind (demos, another importer's)."""
+    summary = directory / SUMMARY_NAME
+    if summary.exists():
+        try:
+            have = json.loads(summary.read_text()).get("source", "scripted")
+        except (OSError, ValueError, AttributeError):
+            have = None
+        if have != source:
+            raise EpisodeError(f"{directory} holds a dataset of source {have!r} ({summary}); "
+                               f"import {source} into another --data directory (nothing was "
+                               f"changed)")
     found, nxt = {}, 0
     for f in sorted(directory.glob("episode_*.mcap")):
         stem = f.stem.split("_", 1)[1]
@@ -68,8 +80,10 @@ def _existing(directory: Path) -> tuple[dict[str, dict], int]:
             meta = read_metadata(f).get("episode", {})
         except EpisodeError:
             continue  # a broken file keeps its number; the loader reports it
-        if "import_key" in meta:
-            found[str(meta["import_key"])] = {**meta, "file": f.name}
+        if "import_key" not in meta or meta.get("source") != source:
+            raise EpisodeError(f"{f}: not an episode imported from {source}; import into "
+                               f"another --data directory (nothing was changed)")
+        found[str(meta["import_key"])] = {**meta, "file": f.name}
     return found, nxt
 
 
@@ -79,13 +93,13 @@ def import_recordings(input_dir: str | Path, mapping: Mapping, directory: str | 
     input_dir, directory = Path(input_dir), Path(directory)
     if not input_dir.is_dir():
         raise EpisodeError(f"{input_dir}: not a directory")
+    existing, index = _existing(directory, mapping.format)  # refuse a wrong directory first
     inputs = _inputs(mapping, input_dir)
     if not inputs:
         raise EpisodeError(f"{input_dir}: no {mapping.format} inputs found"
                            + (" (no subdirectory holds a metadata.yaml)"
                               if mapping.format == "rosbag2" else ""))
     directory.mkdir(parents=True, exist_ok=True)
-    existing, index = _existing(directory)
     split = split_assignment(len(inputs), mapping.val_fraction, mapping.split_seed)
     size = (cfg.sim.image_height, cfg.sim.image_width)
     t0 = time.perf_counter()
