@@ -17,7 +17,7 @@ observing frame t). `timestep[t] == t` always: S_t counts control steps from the
     in_end_zone   bool   [T]
     phase         int32  [T]           index into spec.PHASES
     meta          dict: seed, workpiece_pose {x, y, yaw}, required_cycles, length, success,
-                        split ("train" / "val"), source ("scripted", "rollout:<policy>", "rosbag")
+                        split ("train" / "val"), source ("scripted", "rollout:<policy>", "rosbag2", "lerobot")
                         (extra JSON-serialisable keys are allowed and kept by the MCAP files)
     policy        optional dict, rollouts only (the `/policy` topic):
                         lambda      float32 [T]  CFG guidance factor used at step t
