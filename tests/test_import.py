@@ -324,7 +324,7 @@ def _write_mp4(path: Path, frames: list[np.ndarray]):
             c.mux(p)
 
 
-def write_lerobot(root: Path, *, bad_shape=False, truncate_video=False):
+def write_lerobot(root: Path, *, bad_shape=False, truncate_video=False, version="v3.0"):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -355,6 +355,24 @@ def write_lerobot(root: Path, *, bad_shape=False, truncate_video=False):
                                               "names": ["height", "width", "channels"]}
                 for cam, (h, w) in (("head", (96, 128)), ("wrist", (72, 96)))},
              "timestamp": {"dtype": "float32", "shape": [1]}}
+    if version == "v2.1":  # one parquet and one mp4 per episode, meta/episodes.jsonl
+        (root / "meta").mkdir(parents=True)
+        (root / "meta" / "info.json").write_text(json.dumps({
+            "codebase_version": "v2.1", "fps": LR_FPS, "features": feats, "chunks_size": 1000,
+            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+            "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"}))
+        (root / "meta" / "episodes.jsonl").write_text("".join(
+            json.dumps({"episode_index": e, "length": n}) + "\n" for e, n in enumerate(LR_LENGTHS)))
+        (root / "data" / "chunk-000").mkdir(parents=True)
+        a = 0
+        for e, n in enumerate(LR_LENGTHS):
+            pq.write_table(pa.Table.from_pylist(rows[a:a + n]),
+                           root / f"data/chunk-000/episode_{e:06d}.parquet")
+            for cam in ("head", "wrist"):
+                _write_mp4(root / f"videos/chunk-000/observation.images.{cam}/episode_{e:06d}.mp4",
+                           frames[cam][a:a + n])
+            a += n
+        return root
     (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
     (root / "meta" / "info.json").write_text(json.dumps({
         "codebase_version": "v3.0", "fps": LR_FPS, "features": feats,
@@ -373,8 +391,9 @@ def write_lerobot(root: Path, *, bad_shape=False, truncate_video=False):
     return root
 
 
-def test_lerobot_v3_import_matches_signals(tmp_path):
-    root = write_lerobot(tmp_path / "lr")
+@pytest.mark.parametrize("version", ["v3.0", "v2.1"])
+def test_lerobot_import_matches_signals(tmp_path, version):
+    root = write_lerobot(tmp_path / "lr", version=version)
     m = load_mapping(_mapping(tmp_path, "lerobot"))
     s = import_recordings(root, m, tmp_path / "data", CFG, log=lambda *a, **k: None)
     assert s["failed"] == [] and len(s["written"]) == 2 and s["source"] == "lerobot"
