@@ -29,11 +29,11 @@ import numpy as np
 from cfgdp_jax import fileio
 from cfgdp_jax.data import schemas as S
 from cfgdp_jax.data.episode import EpisodeError
+from cfgdp_jax.data.importers.rosbag2 import CUSTOM_META_KEY
 from cfgdp_jax.data.mcap_io import NS_PER_STEP, read_episode, read_metadata
 from cfgdp_jax.sim.spec import JOINT_NAMES
 
 FORMATS = ("rosbag2",)
-from cfgdp_jax.data.importers.rosbag2 import CUSTOM_META_KEY
 MAPPING_NAME = "mapping.toml"
 
 

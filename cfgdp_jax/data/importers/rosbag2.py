@@ -184,19 +184,17 @@ def read_bag(bag: str | Path, mapping: Mapping, image_size: tuple[int, int]
         key = bag.name if len(wins) == 1 else f"{bag.name}#{k}"
         w = where if len(wins) == 1 else f"{where} (segment {k})"
         try:
-            parts = [crop(s, a, b) for s in (*cams.values(), state)]
-            parts.append(crop(action, a, b) if action is not None else None)
-            empty = [s.name for s in (*cams.values(), state) if crop(s, a, b) is None]
-            if action is not None and parts[-1] is None:
-                empty.append(action.name)
+            whole = [*cams.values(), state] + ([action] if action is not None else [])
+            cut = [crop(s, a, b) for s in whole]
+            empty = [s.name for s, c in zip(whole, cut) if c is None]
             if empty:
                 raise ImportFailure(f"{w}: topic {', '.join(empty)}: no messages in this segment")
-            cam_s = dict(zip(cams, parts[:len(cams)]))
+            cam_s = dict(zip(cams, cut[:len(cams)]))
             meta = {"source_file": bag.name, "segment": k}
             if origin:
                 meta["origin"] = origin
-            yield key, build_episode(cam_s, parts[len(cams)], parts[-1], mapping.period_ns,
-                                     image_size, meta, w)
+            yield key, build_episode(cam_s, cut[len(cams)], cut[-1] if action is not None else None,
+                                     mapping.period_ns, image_size, meta, w)
         except ImportFailure as e:
             yield key, e
 
