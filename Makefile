@@ -30,7 +30,19 @@ $(VENV)/.installed: pyproject.toml
 	$(VENV)/bin/pip install -q -e '.[dev]'
 	touch $@
 
-setup: $(VENV)/.installed
+# GPU=1 (CUDA 12, NVIDIA driver >= 525) or GPU=cuda13 (driver >= 580): also install JAX's CUDA
+# plugin at the pinned JAX version (pip's nvidia-* wheels, no system CUDA needed); JAX then runs
+# the MJX physics and the policies on the GPU by itself, rendering stays EGL.
+GPU ?=
+JAX_VERSION := $(shell sed -n 's/.*"jax==\([0-9.]*\)".*/\1/p' pyproject.toml)
+JAX_CUDA := $(if $(GPU),$(if $(filter 1 cuda12,$(GPU)),cuda12,$(if $(filter cuda13,$(GPU)),cuda13,$(error GPU=$(GPU): use GPU=1 (CUDA 12) or GPU=cuda13))))
+
+$(VENV)/.installed-$(JAX_CUDA): $(VENV)/.installed
+	$(VENV)/bin/pip install -q "jax[$(JAX_CUDA)]==$(JAX_VERSION)"
+	$(PY) -c "import jax; d = jax.devices(); print('JAX devices:', d); assert d[0].platform == 'gpu', 'no GPU visible to JAX'"
+	touch $@
+
+setup: $(VENV)/.installed $(if $(JAX_CUDA),$(VENV)/.installed-$(JAX_CUDA))
 
 test: setup
 	$(PY) -m pytest -q tests

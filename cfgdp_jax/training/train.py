@@ -54,8 +54,12 @@ _HOOK_NAN_AT = int(os.environ.get("CFGDP_TEST_NAN_AT_STEP", "0") or 0)
 
 # XLA options of the training computations (the step and the validation): the new fusion
 # emitters, which the MJX physics runs without (XLA_FLAGS, cfgdp_jax/cli.py), are ~6 % faster
-# here on the CPU (docs/policies.md, "Training speed"); other backends ignore the option.
-TRAIN_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": True}
+# here on the CPU (docs/policies.md, "Training speed"). CPU only: other backends get none.
+_CPU_TRAIN_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": True}
+
+
+def train_compiler_options() -> dict | None:
+    return _CPU_TRAIN_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
 
 # Settings that may differ between the saved run and a resumed command (bookkeeping only).
 RESUMABLE_CHANGES = ("train.num_steps", "train.log_every", "train.val_every",
@@ -229,12 +233,12 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
             mse = jnp.mean(jnp.square(pred[:, sl] - b0["action"][:, sl]))
             return {"val_loss": jnp.mean(losses), "val_action_mse": mse}
 
-        eval_fn = jax.jit(eval_fn, compiler_options=TRAIN_COMPILER_OPTIONS)
+        eval_fn = jax.jit(eval_fn, compiler_options=train_compiler_options())
 
     rep = place.replicated
     init_j = jax.jit(init_state, out_shardings=rep)
     step_j = jax.jit(train_step, donate_argnums=0, in_shardings=(rep, rep), out_shardings=(rep, rep),
-                     compiler_options=TRAIN_COMPILER_OPTIONS)
+                     compiler_options=train_compiler_options())
     while len(_COMPILED) >= _CACHE_SIZE:
         _COMPILED.pop(next(iter(_COMPILED)))
     _COMPILED[cache_key] = (policy, init_j, step_j, eval_fn)
@@ -388,6 +392,8 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
                 nonlocal window
                 rows = jax.device_get(pending)
                 pending.clear()
+                if bar is not None:  # finished steps only: the rate and ETA are the device's
+                    bar.update(len(rows))
                 for s_i, m_i in rows:
                     loss = float(m_i["loss"])
                     if _HOOK_NAN_AT and s_i >= _HOOK_NAN_AT:
@@ -407,8 +413,6 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
                 pending.append((step, m))
                 if _HOOK_DELAY_S:
                     time.sleep(_HOOK_DELAY_S)
-                if bar is not None:
-                    bar.update(1)
                 do_log = step % tc.log_every == 0 or step == tc.num_steps
                 do_val = fns.eval_fn is not None and (
                     (tc.val_every and step % tc.val_every == 0) or step == tc.num_steps)
