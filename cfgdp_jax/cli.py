@@ -28,6 +28,7 @@ COMMANDS = {
     "entropy": ("cfgdp_jax.evaluation.entropy", "conditional entropy H(A_t|O_t) over time (Fig. 5)"),
     "paper": ("cfgdp_jax.evaluation.paper", "train, evaluate and ablate everything; write reports/<config>/REPORT.md"),
     "bench": ("cfgdp_jax.benchmarks.bench", "benchmarks of this machine: physics, policy latency, training, rollouts"),
+    "serve": ("cfgdp_jax.serving.server", "serve a run to robots: websocket + msgpack (docs/serving.md)"),
 }
 
 

@@ -129,12 +129,26 @@ def make_batched_act(run: LoadedRun, *, lam: bool = False) -> Callable:
     return jax.jit(act)
 
 
+_SHARED: dict = {}
+
+
+def shared_fn(run: LoadedRun, name: str, make: Callable[[], Any]) -> Any:
+    """make() once per LoadedRun and name: the runners of one run (e.g. one per connection of
+    `cfgdp serve`) share their jitted functions, so a new runner compiles nothing."""
+    hit = _SHARED.get((id(run), name))
+    if hit is not None and hit[0] is run:
+        return hit[1]
+    fn = make()
+    _SHARED[(id(run), name)] = (run, fn)  # keeps run alive so its id is not reused
+    return fn
+
+
 class ChunkExecutor:
     """Diffusion-policy execution: one sampled chunk per call, T_a actions returned."""
 
     def __init__(self, run: LoadedRun, key: jax.Array):
         self.run = run
-        self._act = make_batched_act(run)
+        self._act = shared_fn(run, "batched_act", lambda: make_batched_act(run))
         self._key = key
         self._calls = 0
         self.last_lambda: float | None = None
@@ -186,7 +200,10 @@ class PolicyRunner:
         self.executor.reset()
         self.info = {}
 
-    def act(self, observation: dict) -> np.ndarray:
+    def observe(self, observation: dict) -> None:
+        """Add an observation to the history without acting: the frames a chunk's open-loop steps
+        produce, so that the next act's window holds the last T_o consecutive frames (as the
+        training windows and evaluation's closed loop) rather than the last T_o act calls'."""
         check_obs_window(self.run, observation)
         obs = {"head": np.asarray(observation["head"], np.uint8),
                "wrist": np.asarray(observation["wrist"], np.uint8),
@@ -197,6 +214,10 @@ class PolicyRunner:
                 self.history.append(obs)
         else:
             self.history.append(obs)
+
+    def act(self, observation: dict) -> np.ndarray:
+        self.observe(observation)
+        obs = self.history[-1]
         window = {k: np.stack([o[k] for o in self.history]) for k in obs}
         t = time.perf_counter()
         out = self.executor.act(window)

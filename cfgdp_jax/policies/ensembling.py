@@ -163,7 +163,9 @@ class TemporalEnsembleExecutor:
 
     def __init__(self, run: Any, key: Array):
         self.run = run
-        self._init, self._step = make_batched_ensemble_step(run)
+        from cfgdp_jax.policies import api
+
+        self._init, self._step = api.shared_fn(run, "ensemble_step", lambda: make_batched_ensemble_step(run))
         self._key = key
         self.last_lambda = None
         self.reset()
