@@ -19,10 +19,10 @@ ARGS ?=
 export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda entropy paper
+.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda entropy paper serve
 
 help:
-	@echo "make setup | test | demos | train | eval | ablate-lambda | entropy | paper | bench | bench-sim  (see README.md)"
+	@echo "make setup | test | demos | train | eval | ablate-lambda | entropy | paper | bench | bench-sim | serve  (see README.md)"
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -55,6 +55,12 @@ train: setup $(DATA)/dataset.json
 
 clean-venv:
 	rm -rf $(VENV)
+
+# A trained run behind a websocket + msgpack server for robots (docs/serving.md); localhost only
+# unless ARGS="--host 0.0.0.0 --token ..." says otherwise.
+PORT ?= 8765
+serve: setup
+	$(CFGDP) serve --run $(RUN) --port $(PORT) $(ARGS)
 
 EPISODES ?= 100
 eval: setup
