@@ -44,7 +44,7 @@ class PolicyClient:
         self.timeout = float(timeout)
         self.max_message_bytes = int(max_message_bytes)
         self._ws = connect(url, additional_headers=headers, compression=None, open_timeout=timeout,
-                           max_size=max_message_bytes, legacy=False).connect()
+                           max_size=max_message_bytes, legacy=True)
         self.last: dict = {}  # the last act reply without its actions (timestep, lambda, latency_ms, ...)
         self._info: dict | None = None
 

@@ -26,9 +26,8 @@ from cfgdp_jax.serving import loop as L
 from cfgdp_jax.serving import protocol as P
 from cfgdp_jax.serving.server import BackgroundServer
 from cfgdp_jax.serving.session import Session
-from cfgdp_jax.sim.rollout import cached_env
 from cfgdp_jax.sim.spec import JOINT_NAMES
-from test_evaluation import MAX_STEPS, N_ENVS, dataset, tiny_run  # noqa: F401  (fixtures)
+from test_evaluation import MAX_STEPS, N_ENVS, dataset, env, tiny_run  # noqa: F401  (fixtures: shared compiles)
 
 
 @pytest.fixture(scope="module")
@@ -282,8 +281,8 @@ def test_fuzz_random_bytes_and_structures_then_a_good_client_is_served(server, r
         assert_same(drive(c, obs, seed=3), drive(Session(run), obs, seed=3))
 
 
-def test_closed_loop_over_the_wire_equals_the_same_loop_in_process(server, run):
-    env = cached_env(run.cfg.sim)
+def test_closed_loop_over_the_wire_equals_the_same_loop_in_process(server, run, env):
+    assert env.sim_cfg == run.cfg.sim  # the fixture env of test_evaluation: its compiles are shared
     seeds = [3, 4, 5, 6][:N_ENVS]
     kw = dict(obs_horizon=run.policy.obs_horizon, exec_steps=run.policy.action_horizon, max_steps=MAX_STEPS)
     clients = [PolicyClient(server.url) for _ in seeds]
@@ -292,13 +291,22 @@ def test_closed_loop_over_the_wire_equals_the_same_loop_in_process(server, run):
     finally:
         for c in clients:
             c.close()
-    local = L.run_sessions(env, [Session(run) for _ in seeds], seeds, **kw)
+    windows = []
+
+    class Recording(Session):  # the S_t of the window each act call sampled from
+        def act(self, obs):
+            a = super().act(obs)
+            windows.append([float(o["timestep"]) for o in self.runner.history])
+            return a
+
+    local = L.run_sessions(env, [Recording(run) for _ in seeds], seeds, **kw)
     cmp = L.compare(wire, local)
     assert cmp["same_actions"] and cmp["same_success"] and cmp["same_termination"] and cmp["max_action_diff"] == 0
     assert wire[0].traces["action"].shape == (len(seeds), MAX_STEPS + 1, 7)
-    # the sessions saw the window evaluation builds: consecutive frames, so the actions differ
-    # from a session that only ever sees the act calls' frames
-    assert np.any(wire[0].traces["action"][:, 8:] != wire[0].traces["action"][:, :1])
+    # the window is T_o consecutive frames (as in training), not the act calls' frames T_a apart
+    T_a, T_o = run.policy.action_horizon, run.policy.obs_horizon
+    expect = [[float(max(0, c * T_a - T_o + 1 + j)) for j in range(T_o)] for c in range(MAX_STEPS // T_a)]
+    assert windows == [w for w in expect for _ in seeds]
 
 
 def test_serve_refuses_bad_settings_with_exit_code_2(tiny_run, capsys):

@@ -218,6 +218,7 @@ class BackgroundServer:
         if self._stop is not None and not self._loop.is_closed():
             self._loop.call_soon_threadsafe(lambda: self._stop.done() or self._stop.set_result(None))
         self._thread.join(30)
+        self.server.pool.shutdown(wait=False)
 
     def __enter__(self):
         return self
