@@ -30,6 +30,7 @@ COMMANDS = {
     "import": ("cfgdp_jax.data.importers.command", "import a robot's ROS 2 bags or a LeRobot dataset as episode files"),
     "export": ("cfgdp_jax.data.export_rosbag2", "export episode files (demos, rollouts) as ROS 2 bags"),
     "bench": ("cfgdp_jax.benchmarks.bench", "benchmarks of this machine: physics, policy latency, training, rollouts"),
+    "serve": ("cfgdp_jax.serving.server", "serve a run to robots: websocket + msgpack (docs/serving.md)"),
 }
 
 
