@@ -22,6 +22,9 @@ observing frame t). `timestep[t] == t` always: S_t counts control steps from the
     policy        optional dict, rollouts only (the `/policy` topic):
                         lambda      float32 [T]  CFG guidance factor used at step t
                         latency_ms  float32 [T]  policy inference latency at step t (ms)
+    scene         optional dict (the `/scene` topic): what the scene needs beyond qpos, the
+                  workpiece pose (meta) and bolt_angle to be rebuilt exactly (sim/present.py)
+                        wrench_angle float32 [T] wrench angle (rad, tightening positive)
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ ARRAY_FIELDS: dict[str, Any] = {
 }
 TASK_FIELDS = ("cycles", "bolt_angle", "grasped", "in_end_zone", "phase")
 POLICY_FIELDS = ("lambda", "latency_ms")  # optional ep["policy"] arrays, float32 [T]
+SCENE_FIELDS = ("wrench_angle",)  # optional ep["scene"] arrays, float32 [T]
 META_FIELDS = ("seed", "workpiece_pose", "required_cycles", "length", "success", "split", "source")
 
 
@@ -78,17 +82,19 @@ def validate_episode(ep: dict, where: str = "episode") -> dict:
             raise EpisodeError(f"{where}: field {k} has shape {out[k].shape}, expected [{T}, {NUM_JOINTS}]")
     if not np.array_equal(out["timestep"], np.arange(T, dtype=np.int32)):
         raise EpisodeError(f"{where}: timestep must count 0, 1, ..., {T - 1} without gaps")
-    if ep.get("policy") is not None:
-        pol = ep["policy"]
-        missing_pol = [k for k in POLICY_FIELDS if k not in pol]
-        if missing_pol:
-            raise EpisodeError(f"{where}: policy lacks {', '.join(missing_pol)}")
-        out["policy"] = {}
-        for k in POLICY_FIELDS:
-            a = np.asarray(pol[k], dtype=np.float32)
+    for name, fields in (("policy", POLICY_FIELDS), ("scene", SCENE_FIELDS)):
+        if ep.get(name) is None:
+            continue
+        sub = ep[name]
+        missing_sub = [k for k in fields if k not in sub]
+        if missing_sub:
+            raise EpisodeError(f"{where}: {name} lacks {', '.join(missing_sub)}")
+        out[name] = {}
+        for k in fields:
+            a = np.asarray(sub[k], dtype=np.float32)
             if a.shape != (T,):
-                raise EpisodeError(f"{where}: policy.{k} has shape {a.shape}, expected [{T}]")
-            out["policy"][k] = a
+                raise EpisodeError(f"{where}: {name}.{k} has shape {a.shape}, expected [{T}]")
+            out[name][k] = a
     missing_meta = [k for k in META_FIELDS if k not in ep["meta"]]
     if missing_meta:
         raise EpisodeError(f"{where}: meta lacks {', '.join(missing_meta)}")

@@ -33,7 +33,7 @@ from mcap.writer import CompressionType, Writer
 
 from cfgdp_jax.data import schemas as S
 from cfgdp_jax.fileio import default_file_mode, to_jsonable
-from cfgdp_jax.data.episode import META_FIELDS, POLICY_FIELDS, EpisodeError, validate_episode
+from cfgdp_jax.data.episode import META_FIELDS, POLICY_FIELDS, SCENE_FIELDS, EpisodeError, validate_episode
 from cfgdp_jax.sim.spec import JOINT_NAMES, NUM_JOINTS, PHASES
 
 FORMAT_VERSION = 1
@@ -105,10 +105,10 @@ def write_episode(path: str | os.PathLike, ep: dict, image_format: str = "jpeg",
     for k in ("qpos", "qvel", "action", "bolt_angle"):
         if not np.all(np.isfinite(ep[k])):
             raise EpisodeError(f"{path}: field {k} has non-finite values")
-    if ep.get("policy") is not None:
-        for k in POLICY_FIELDS:
-            if not np.all(np.isfinite(ep["policy"][k])):
-                raise EpisodeError(f"{path}: field policy.{k} has non-finite values")
+    for name, fields in (("policy", POLICY_FIELDS), ("scene", SCENE_FIELDS)):
+        for k in fields if ep.get(name) is not None else ():
+            if not np.all(np.isfinite(ep[name][k])):
+                raise EpisodeError(f"{path}: field {name}.{k} has non-finite values")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -140,8 +140,7 @@ def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
     schema_ids = {}
     policy = ep.get("policy")
     topics = dict(S.TOPICS)
-    if policy is not None:
-        topics.update(S.OPTIONAL_TOPICS)
+    topics.update({t: n for t, n in S.OPTIONAL_TOPICS.items() if ep.get(S.OPTIONAL_FIELDS[t]) is not None})
     for name in sorted(set(topics.values())):
         schema_ids[name] = w.register_schema(name=name, encoding=S.SCHEMA_ENCODING,
                                              data=S.SCHEMAS[name])
@@ -172,6 +171,9 @@ def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
     if policy is not None:
         lam = policy["lambda"].astype(np.float64).tolist()
         lat = policy["latency_ms"].astype(np.float64).tolist()
+    scene = ep.get("scene")
+    if scene is not None:
+        wrench = scene["wrench_angle"].astype(np.float64).tolist()
 
     def put(topic: str, t: int, msg: dict) -> None:
         ns = t * NS_PER_STEP
@@ -194,6 +196,8 @@ def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
                          "grasped": grasped[t], "in_end_zone": inzone[t], "phase": phase[t]})
         if policy is not None:
             put("/policy", t, {"timestamp": stamp, "lambda": lam[t], "latency_ms": lat[t]})
+        if scene is not None:
+            put("/scene", t, {"timestamp": stamp, "wrench_angle": wrench[t]})
     w.finish()
 
 
@@ -227,7 +231,8 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
     """Read and validate the MCAP episode `path` -> episode dict (data/episode.py).
 
     With decode_images=False, `head` and `wrist` are lists of the encoded JPEG/PNG bytes (one per
-    frame) instead of arrays, and images are not checked. Rollout files also give `policy`.
+    frame) instead of arrays, and images are not checked. Rollout files also give `policy` (and `scene` when
+    written with it).
     Raises EpisodeError (message starting with the path, naming the topic) on any defect.
     """
     path = Path(path)
@@ -375,13 +380,15 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
             frames.append(img)
         ep[cam] = np.stack(frames)
 
-    if "/policy" in raw:
-        pol = parse("/policy")
+    for topic, fields in (("/policy", POLICY_FIELDS), ("/scene", SCENE_FIELDS)):
+        if topic not in raw:
+            continue
+        msgs = parse(topic)
         try:
-            ep["policy"] = {k: np.asarray(field("/policy", pol, k), dtype=np.float64
-                                          ).astype(np.float32) for k in POLICY_FIELDS}
+            ep[S.OPTIONAL_FIELDS[topic]] = {k: np.asarray(field(topic, msgs, k), dtype=np.float64
+                                                          ).astype(np.float32) for k in fields}
         except (TypeError, ValueError) as e:
-            raise EpisodeError(f"{path}: topic /policy: a field has the wrong type ({e})") from None
+            raise EpisodeError(f"{path}: topic {topic}: a field has the wrong type ({e})") from None
     ep["meta"] = meta
     if not decode_images:
         return ep

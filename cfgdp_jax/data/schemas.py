@@ -170,6 +170,18 @@ CFGDP_POLICY_INFO = {
     "required": ["lambda", "latency_ms"],
 }
 
+CFGDP_SCENE_STATE = {
+    "title": "cfgdp.SceneState",
+    "description": "Scene state beyond the joints, the workpiece pose (metadata) and the bolt angle "
+                   "(/task): with them the scene is rebuilt exactly (rollouts written by evaluation).",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "wrench_angle": {"type": "number", "description": "wrench angle in rad (0 at reset, tightening positive)"},
+    },
+    "required": ["wrench_angle"],
+}
+
 # schema name -> schema bytes as written into the MCAP Schema record.
 SCHEMAS: dict[str, bytes] = {
     "foxglove.CompressedImage": FOXGLOVE_COMPRESSED_IMAGE.encode(),
@@ -177,11 +189,13 @@ SCHEMAS: dict[str, bytes] = {
     "cfgdp.Timestep": json.dumps(CFGDP_TIMESTEP, indent=2).encode(),
     "cfgdp.TaskState": json.dumps(CFGDP_TASK_STATE, indent=2).encode(),
     "cfgdp.PolicyInfo": json.dumps(CFGDP_POLICY_INFO, indent=2).encode(),
+    "cfgdp.SceneState": json.dumps(CFGDP_SCENE_STATE, indent=2).encode(),
 }
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 
-# topic -> schema name. `/policy` only in rollout files.
+# topic -> schema name. `/policy` and `/scene` only in rollout files (each optional: written
+# when the episode has `policy` / `scene`; files without them still read).
 TOPICS: dict[str, str] = {
     "/camera/head/image": "foxglove.CompressedImage",
     "/camera/wrist/image": "foxglove.CompressedImage",
@@ -190,7 +204,8 @@ TOPICS: dict[str, str] = {
     "/timestep": "cfgdp.Timestep",
     "/task": "cfgdp.TaskState",
 }
-OPTIONAL_TOPICS: dict[str, str] = {"/policy": "cfgdp.PolicyInfo"}
+OPTIONAL_TOPICS: dict[str, str] = {"/policy": "cfgdp.PolicyInfo", "/scene": "cfgdp.SceneState"}
+OPTIONAL_FIELDS = {"/policy": "policy", "/scene": "scene"}  # optional topic -> episode key
 CAMERA_TOPICS = {"head": "/camera/head/image", "wrist": "/camera/wrist/image"}
 
 for _name, _data in SCHEMAS.items():  # the schema name must equal the title exactly

@@ -42,7 +42,7 @@ EVAL_SEED_BASE = 10_000_000  # rollout i of an evaluation starts from PRNGKey(EV
 
 # Per-frame traces kept for every environment (frame t = the observation at S_t = t).
 TRACE_FIELDS = ("qpos", "qvel", "timestep", "cycles", "bolt_angle", "grasped", "in_end_zone",
-                "phase", "done", "success", "rested")
+                "phase", "done", "success", "rested", "wrench_angle")
 
 
 def eval_seeds(n: int, offset: int = EVAL_SEED_BASE) -> list[int]:
@@ -363,5 +363,6 @@ def rollout_episodes(res: RolloutResult, sim_cfg, *, source: str, split: str = "
                       "required_cycles": int(sim_cfg.cycles), "length": T,
                       "success": bool(tr["success"][i, T - 1]), "split": split, "source": source}
         ep["policy"] = {"lambda": tr["lam"][i, :T], "latency_ms": tr["latency_ms"][i, :T]}
+        ep["scene"] = {"wrench_angle": tr["wrench_angle"][i, :T]}
         eps.append(ep)
     return eps

@@ -115,6 +115,19 @@ def bolt_mocap(pose, bolt_angle):
     return pos, yaw_quat(pose[2] - bolt_angle)
 
 
+def mocap_for(pose, wrench, bolt, nmocap: int = 3):
+    """mocap_pos [nmocap, 3], mocap_quat [nmocap, 4] for workpiece `pose` (x, y, yaw), wrench
+    and bolt angles: the whole scene state beside qpos (also used to replay recorded states)."""
+    pose = jnp.asarray(pose, jnp.float32)
+    wp = jnp.stack([pose[0], pose[1], jnp.float32(scene.WORKPIECE_Z)])
+    bpos, bquat = bolt_mocap(pose, jnp.asarray(bolt, jnp.float32))
+    mpos = jnp.zeros((nmocap, 3), jnp.float32).at[scene.MOCAP_WORKPIECE].set(wp)
+    mpos = mpos.at[scene.MOCAP_WRENCH].set(wp).at[scene.MOCAP_BOLT].set(bpos)
+    mquat = jnp.zeros((nmocap, 4), jnp.float32).at[scene.MOCAP_WORKPIECE].set(yaw_quat(pose[2]))
+    mquat = mquat.at[scene.MOCAP_WRENCH].set(yaw_quat(pose[2] - wrench)).at[scene.MOCAP_BOLT].set(bquat)
+    return mpos, mquat
+
+
 def make_env(sim_cfg) -> Env:
     """Build the MuJoCo / MJX models for `sim_cfg` and the env's pure functions."""
     sim_cfg.validate()
@@ -143,16 +156,6 @@ def make_env(sim_cfg) -> Env:
         return jnp.stack([scene.WORKPIECE_NOMINAL[0] + xy_r * u[0],
                           scene.WORKPIECE_NOMINAL[1] + xy_r * u[1], yaw_r * u[2]])
 
-    def mocap_for(pose, wrench, bolt):
-        """mocap_pos [3, 3], mocap_quat [3, 4] for workpiece pose, wrench and bolt angles."""
-        wp = jnp.stack([pose[0], pose[1], jnp.float32(scene.WORKPIECE_Z)])
-        bpos, bquat = bolt_mocap(pose, bolt)
-        mpos = jnp.zeros((m.nmocap, 3), jnp.float32).at[scene.MOCAP_WORKPIECE].set(wp)
-        mpos = mpos.at[scene.MOCAP_WRENCH].set(wp).at[scene.MOCAP_BOLT].set(bpos)
-        mquat = jnp.zeros((m.nmocap, 4), jnp.float32).at[scene.MOCAP_WORKPIECE].set(yaw_quat(pose[2]))
-        mquat = mquat.at[scene.MOCAP_WRENCH].set(yaw_quat(pose[2] - wrench)).at[scene.MOCAP_BOLT].set(bquat)
-        return mpos, mquat
-
     def grip_angle(pose, grip):
         """Wrench angle (rad) that would put the handle direction through the grip site."""
         phi = jnp.arctan2(grip[1] - pose[1], grip[0] - pose[0])
@@ -168,7 +171,7 @@ def make_env(sim_cfg) -> Env:
         pose = jnp.asarray(pose, jnp.float32)
         d = mjx.make_data(mx)
         f0, b0, i0 = jnp.float32(0.0), jnp.bool_(False), jnp.int32(0)
-        mpos, mquat = mocap_for(pose, f0, f0)
+        mpos, mquat = mocap_for(pose, f0, f0, m.nmocap)
         d = d.replace(qpos=d.qpos.at[:7].set(home), ctrl=home, mocap_pos=mpos, mocap_quat=mquat)
         d = mjx.forward(mx, d)
         task = TaskState(bolt_angle=f0, wrench_angle=f0, grasp_offset=f0, stroke_low=f0, stroke_high=f0,
@@ -223,7 +226,7 @@ def make_env(sim_cfg) -> Env:
                           jnp.where(grasped, spec.PHASE_INDEX["screw"],
                                     jnp.where(ever & in_zone, spec.PHASE_INDEX["rest"],
                                               jnp.where(ever, spec.PHASE_INDEX["retract"], spec.PHASE_INDEX["reach"]))))
-        mpos, mquat = mocap_for(pose, w, bolt)
+        mpos, mquat = mocap_for(pose, w, bolt, m.nmocap)
         d = d.replace(mocap_pos=mpos, mocap_quat=mquat)
         task = TaskState(bolt, w, offset, low, high, armed, cycles, grasped, ever, rest_count, grip, in_zone,
                          phase.astype(jnp.int32), done, success)
