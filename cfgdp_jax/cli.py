@@ -27,6 +27,7 @@ COMMANDS = {
     "ablate-lambda": ("cfgdp_jax.evaluation.ablate_lambda", "validation MSE against lambda_max (Fig. 6)"),
     "entropy": ("cfgdp_jax.evaluation.entropy", "conditional entropy H(A_t|O_t) over time (Fig. 5)"),
     "paper": ("cfgdp_jax.evaluation.paper", "train, evaluate and ablate everything; write reports/<config>/REPORT.md"),
+    "video": ("cfgdp_jax.evaluation.film", "re-render recorded rollouts (MCAP) as presentation films (third-person, overlays)"),
     "bench": ("cfgdp_jax.benchmarks.bench", "benchmarks of this machine: physics, policy latency, training, rollouts"),
 }
 

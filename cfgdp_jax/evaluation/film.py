@@ -1,0 +1,375 @@
+"""Presentation films of recorded rollouts (MCAP), rendered after the fact (docs/evaluation.md).
+
+    cfgdp video RUN_OR_EVAL_DIR [--seeds 10000000 ...] [--camera present|head|both] [--out DIR]
+
+Each recorded state (qpos, workpiece pose, bolt and wrench angle: the `/scene` topic of
+rollout files; older files get the wrench angle rebuilt from the joints) is set on the
+presentation model of sim/present.py and rendered from a third-person camera at 640x360
+(4x MSAA; `--shadows` for shadow maps), with an overlay: policy, S_t, cycles counted /
+required, lambda, phase, and on the last frame the outcome (success, premature stop,
+repeated cycles, timeout). Nothing is simulated again and the policy's cameras are untouched.
+
+MP4: H.264 (libx264, yuv420p, +faststart: plays in browsers and common players) through PyAV;
+where PyAV or its libx264 is missing, OpenCV's mp4v (MPEG-4 part 2; VLC / ffmpeg play it,
+browsers mostly do not). Written atomically. `paper_films` picks three initial conditions of
+the SELECTION seeds (rollout.selection_seeds) where the policies' outcomes differ and writes
+the side-by-side films DP | ACT | CFG-DP (+ the other rows), an animated WebP preview and one
+frame as PNG.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Iterable, Iterator, Sequence
+
+import cv2
+import numpy as np
+
+from cfgdp_jax import fileio
+from cfgdp_jax.config import ConfigError
+from cfgdp_jax.sim.spec import PHASE_INDEX, PHASES
+
+PRESENT_HEIGHT, PRESENT_WIDTH = 360, 640
+OUTCOMES = ("success", "premature stop", "repeated cycles", "timeout", "failure")
+_OUTCOME_RGB = {"success": (40, 170, 60), "premature stop": (200, 120, 20),
+                "repeated cycles": (200, 40, 40), "timeout": (120, 120, 120), "failure": (120, 40, 160)}
+
+
+# ----------------------------------------------------------------------------------------------
+# Episode -> states, outcome, overlay text (pure)
+# ----------------------------------------------------------------------------------------------
+
+
+def policy_label(ep: dict) -> str:
+    """The policy of a rollout file (meta.source `rollout:<policy>`), else its source."""
+    src = str(ep["meta"].get("source", "?"))
+    return src.split(":", 1)[1] if src.startswith("rollout:") else src
+
+
+def outcome_of(ep: dict) -> str:
+    """The rollout's outcome (metrics.rollout_metrics on its task trace): success, repeated
+    cycles (more than K counted), premature stop (rested with fewer than K), timeout, failure."""
+    from cfgdp_jax.evaluation.metrics import rollout_metrics
+
+    phase = np.asarray(ep["phase"])
+    m = rollout_metrics(ep["cycles"], phase == PHASE_INDEX["done"], ep["grasped"], ep["in_end_zone"], phase,
+                        required_cycles=int(ep["meta"]["required_cycles"]), max_steps=len(phase))
+    if m.success[0]:
+        return "success"
+    if m.repetitive[0] > 0:
+        return "repeated cycles"
+    if m.premature_stop[0]:
+        return "premature stop"
+    if m.timeout[0]:
+        return "timeout"
+    return "failure"
+
+
+def overlay_lines(ep: dict, t: int, label: str | None = None) -> list[str]:
+    """The overlay text of frame t of episode `ep` (t past the end: the last frame)."""
+    T = len(ep["timestep"])
+    t = min(int(t), T - 1)
+    lam = ep.get("policy", {}) or {}
+    lam = f"{float(lam['lambda'][t]):.2f}" if "lambda" in lam else "-"
+    lines = [label or policy_label(ep),
+             f"S_t {int(ep['timestep'][t])}   cycles {int(ep['cycles'][t])}/{int(ep['meta']['required_cycles'])}",
+             f"lambda {lam}   phase {PHASES[int(ep['phase'][t])]}"]
+    return lines
+
+
+def scene_states(ep: dict, sim_cfg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(qpos [T, 7], mocap_pos [T, 3, 3], mocap_quat [T, 3, 4]) of a recorded episode: the
+    exact scene of every frame (wrench angle from `/scene`, else rebuilt from the joints)."""
+    import jax
+
+    from cfgdp_jax.sim import env as sim_env
+    from cfgdp_jax.sim import present, scene
+
+    p = ep["meta"]["workpiece_pose"]
+    pose = np.asarray([p["x"], p["y"], p["yaw"]], np.float32)
+    if ep.get("scene") is not None:
+        wrench = np.asarray(ep["scene"]["wrench_angle"], np.float32)
+    else:
+        wrench = present.estimate_wrench_angle(scene.load_model(sim_cfg), ep["qpos"], ep["grasped"], pose)
+    mpos, mquat = jax.jit(jax.vmap(lambda w, b: sim_env.mocap_for(pose, w, b)))(
+        wrench, np.asarray(ep["bolt_angle"], np.float32))
+    return np.asarray(ep["qpos"], np.float64), np.asarray(mpos), np.asarray(mquat)
+
+
+# ----------------------------------------------------------------------------------------------
+# Drawing
+# ----------------------------------------------------------------------------------------------
+
+
+def draw_overlay(frame: np.ndarray, lines: Sequence[str], outcome: str | None = None) -> np.ndarray:
+    """Draw the text box (top left) and, if given, the outcome banner (bottom) on `frame` in place."""
+    H, W = frame.shape[:2]
+    s = max(0.45, H / 640)
+    font, lh = cv2.FONT_HERSHEY_SIMPLEX, int(26 * s / 0.56)
+    box_w = int(max(cv2.getTextSize(l, font, s, 1)[0][0] for l in lines)) + 16
+    box = frame[4:8 + lh * len(lines), 4:4 + box_w]
+    box[:] = (box.astype(np.uint16) * 2 // 5).astype(np.uint8)  # darken behind the text
+    for i, line in enumerate(lines):
+        cv2.putText(frame, line, (10, 4 + lh * (i + 1) - lh // 4), font, s * (1.15 if i == 0 else 1.0),
+                    (255, 255, 255), 2 if i == 0 else 1, cv2.LINE_AA)
+    if outcome is not None:
+        txt = outcome.upper()
+        (tw, th), _ = cv2.getTextSize(txt, font, 1.4 * s, 2)
+        y0 = H - th - 24
+        frame[y0:H - 6, 6:W - 6] = _OUTCOME_RGB.get(outcome, (0, 0, 0))
+        cv2.putText(frame, txt, ((W - tw) // 2, H - 15), font, 1.4 * s, (255, 255, 255), 2, cv2.LINE_AA)
+    return frame
+
+
+class EpisodeFilm:
+    """Frames of one recorded episode, rendered on demand (frame index past the end: the last
+    frame with the outcome banner, rendered once)."""
+
+    def __init__(self, ep: dict, renderer, sim_cfg, *, cameras: Sequence[str] = ("present",),
+                 label: str | None = None):
+        self.ep, self.r, self.cameras = ep, renderer, tuple(cameras)
+        self.label = label or policy_label(ep)
+        self.T = len(ep["timestep"])
+        self.states = scene_states(ep, sim_cfg)
+        self.outcome = outcome_of(ep)
+        self._last: np.ndarray | None = None
+        self.rendered = 0
+
+    def frame(self, t: int) -> np.ndarray:
+        if t >= self.T - 1 and self._last is not None:
+            return self._last
+        t = min(int(t), self.T - 1)
+        q, mp, mq = (a[t] for a in self.states)
+        views = [self.r.render_one(q, mp, mq, c) for c in self.cameras]
+        self.rendered += len(views)
+        img = np.concatenate(views, axis=1) if len(views) > 1 else views[0]
+        draw_overlay(img, overlay_lines(self.ep, t, self.label), self.outcome if t == self.T - 1 else None)
+        if t == self.T - 1:
+            self._last = img
+        return img
+
+
+def grid(tiles: Sequence[np.ndarray], cols: int) -> np.ndarray:
+    """Tiles [H, W, 3] (equal sizes) in rows of `cols`; missing cells black."""
+    H, W = tiles[0].shape[:2]
+    rows = -(-len(tiles) // cols)
+    out = np.zeros((rows * H, min(cols, len(tiles)) * W, 3), np.uint8)
+    for i, t in enumerate(tiles):
+        r, c = divmod(i, cols)
+        out[r * H:(r + 1) * H, c * W:(c + 1) * W] = t
+    return out
+
+
+def film_frames(films: Sequence[EpisodeFilm], *, stride: int = 1, cols: int = 3,
+                hold: int = 10) -> tuple[int, Iterator[np.ndarray]]:
+    """(number of frames, iterator of side-by-side frames): recorded step stride*f of each
+    film, the longest to its end, then `hold` frames of the final state."""
+    stride = max(1, int(stride))
+    T = max(f.T for f in films)
+    n = -(-T // stride) + int(hold)
+    if (T - 1) % stride:
+        n += 1  # the last recorded step is always shown
+
+    def gen():
+        for i in range(n):
+            t = min(i * stride, T - 1)
+            yield grid([f.frame(t) for f in films], cols)
+
+    return n, gen()
+
+
+# ----------------------------------------------------------------------------------------------
+# Writing: MP4 (H.264 through PyAV, else OpenCV mp4v), preview WebP
+# ----------------------------------------------------------------------------------------------
+
+
+def h264_available() -> bool:
+    try:
+        import av
+
+        av.codec.Codec("libx264", "w")
+        return True
+    except Exception:  # noqa: BLE001 - no PyAV, or a build without libx264
+        return False
+
+
+def write_mp4(path: str | os.PathLike, frames: Iterable[np.ndarray], *, fps: float = 10.0,
+              total: int | None = None, progress: bool = True, desc: str = "film",
+              on_frame: Callable[[int, np.ndarray], None] | None = None) -> dict:
+    """Encode uint8 RGB frames (equal size, streamed) to `path` atomically. Returns {path,
+    codec, frames, seconds}. H.264 (yuv420p, even size, crf 23) where PyAV gives libx264,
+    else OpenCV mp4v."""
+    from tqdm import tqdm
+
+    path = Path(path)
+    codec = "h264" if h264_available() else "mp4v"
+    t0 = time.perf_counter()
+    n = 0
+    bar = tqdm(total=total, desc=desc, unit="frame", file=sys.stderr, disable=not progress,
+               dynamic_ncols=True, mininterval=1.0)
+    with fileio.atomic_path(path, ".mp4") as tmp:
+        out = stream = vw = None
+        try:
+            for f in frames:
+                f = np.ascontiguousarray(f[: f.shape[0] // 2 * 2, : f.shape[1] // 2 * 2])
+                if n == 0:
+                    h, w = f.shape[:2]
+                    if codec == "h264":
+                        import av
+
+                        out = av.open(str(tmp), "w", format="mp4", options={"movflags": "+faststart"})
+                        stream = out.add_stream("libx264", rate=int(round(fps)))
+                        stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
+                        stream.options = {"crf": "23", "preset": "veryfast"}
+                    else:
+                        vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+                        if not vw.isOpened():
+                            raise OSError(f"{path}: cv2.VideoWriter could not open an mp4v stream")
+                if on_frame is not None:
+                    on_frame(n, f)
+                if codec == "h264":
+                    import av
+
+                    for pkt in stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+                        out.mux(pkt)
+                else:
+                    vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+                n += 1
+                bar.update(1)
+            if n == 0:
+                raise ValueError(f"{path}: no frames to write")
+            if codec == "h264":
+                for pkt in stream.encode():
+                    out.mux(pkt)
+        finally:
+            bar.close()
+            if out is not None:
+                out.close()
+            if vw is not None:
+                vw.release()
+    return {"path": str(path), "codec": codec, "frames": n, "seconds": time.perf_counter() - t0}
+
+
+def write_preview(path: str | os.PathLike, frames: Sequence[np.ndarray], *, fps: float = 5.0,
+                  quality: int = 50) -> Path:
+    """Animated WebP (Pillow) of `frames`, looping; atomic."""
+    from PIL import Image
+
+    if not frames:
+        raise ValueError(f"{path}: no preview frames")
+    ims = [Image.fromarray(f) for f in frames]
+    with fileio.atomic_path(path, ".webp") as tmp:
+        ims[0].save(tmp, format="WEBP", save_all=True, append_images=ims[1:], duration=int(1000 / fps),
+                    loop=0, quality=int(quality), method=4)
+    return Path(path)
+
+
+def write_png(path: str | os.PathLike, frame: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise OSError(f"{path}: OpenCV could not encode the frame as PNG")
+    with fileio.atomic_path(path, ".png") as tmp:
+        tmp.write_bytes(buf.tobytes())
+
+
+# ----------------------------------------------------------------------------------------------
+# Films of recorded files
+# ----------------------------------------------------------------------------------------------
+
+
+def render_film(path: str | os.PathLike, episodes: Sequence[dict], sim_cfg, *, labels: Sequence[str] | None = None,
+                height: int = PRESENT_HEIGHT, width: int = PRESENT_WIDTH, cameras: Sequence[str] = ("present",),
+                shadows: bool = False, stride: int = 1, cols: int = 3, fps: float | None = None,
+                progress: bool = True, preview: tuple | None = None, frame_png: str | os.PathLike | None = None) -> dict:
+    """The film of `episodes` side by side (one tile each) -> MP4 `path`. preview: (path,
+    width, every) for an animated WebP of every `every`-th frame scaled to `width`; frame_png:
+    one frame (mid film) as PNG. Returns timing and file info."""
+    from cfgdp_jax.sim.present import PresentRenderer
+
+    if not episodes:
+        raise ValueError(f"{path}: no episodes to film")
+    r = PresentRenderer(sim_cfg, height, width, shadows=shadows)
+    try:
+        films = [EpisodeFilm(ep, r, sim_cfg, cameras=cameras, label=(labels[i] if labels else None))
+                 for i, ep in enumerate(episodes)]
+        n, frames = film_frames(films, stride=stride, cols=cols)
+        pv: list[np.ndarray] = []
+        mid = (max(f.T for f in films) // 2) // max(1, stride)
+
+        def keep(i, f):
+            if preview is not None and i % int(preview[2]) == 0:
+                h = int(round(f.shape[0] * preview[1] / f.shape[1])) // 2 * 2
+                pv.append(cv2.resize(f, (int(preview[1]), h), interpolation=cv2.INTER_AREA))
+            if frame_png is not None and i == mid:
+                write_png(frame_png, f)
+
+        info = write_mp4(path, frames, fps=fps or sim_cfg.control_hz, total=n, progress=progress,
+                         desc=Path(path).name, on_frame=keep)
+        if preview is not None:
+            write_preview(preview[0], pv, fps=(fps or sim_cfg.control_hz) / int(preview[2]))
+            info["preview"] = str(preview[0])
+    finally:
+        r.close()
+    rendered = sum(f.rendered for f in films)
+    info.update(rendered_views=rendered, render_fps=rendered / max(info["seconds"], 1e-9),
+                outcomes={f.label: f.outcome for f in films}, size=[height, width])
+    return info
+
+
+def find_rollouts(directory: str | os.PathLike) -> list[Path]:
+    """The rollout MCAP files of a run directory (its eval/ and eval_*/) or of an eval directory."""
+    d = Path(directory)
+    if not d.is_dir():
+        raise ConfigError(f"{d}: no such directory")
+    files = sorted(d.glob("*.mcap"))
+    if not files:
+        files = sorted(p for sub in sorted(d.glob("eval*")) if sub.is_dir() for p in sub.glob("*.mcap"))
+    if not files:
+        raise ConfigError(f"{d}: no rollout MCAP files (*.mcap here or in eval*/); run `cfgdp eval` first")
+    return files
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dir", metavar="RUN_OR_EVAL_DIR", help="run directory (its eval*/ rollouts) or a directory of rollout MCAPs")
+    p.add_argument("--seeds", type=int, nargs="*", default=None, help="rollouts of these initial-condition seeds (default all)")
+    p.add_argument("--out", default=None, help="output directory (default DIR/video)")
+    p.add_argument("--camera", choices=("present", "head", "both"), default="present",
+                   help="third-person view, the head camera, or both side by side")
+    p.add_argument("--height", type=int, default=PRESENT_HEIGHT)
+    p.add_argument("--width", type=int, default=PRESENT_WIDTH)
+    p.add_argument("--stride", type=int, default=1, help="film every stride-th recorded step")
+    p.add_argument("--shadows", action="store_true", help="shadow maps (about 3x slower on a CPU)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cfgdp_jax import config as C
+    from cfgdp_jax.data.mcap_io import read_episode, read_metadata
+
+    if args.height < 16 or args.width < 16:
+        raise ConfigError(f"--height {args.height} / --width {args.width}: must be >= 16")
+    files = find_rollouts(args.dir)
+    if args.seeds:
+        want = {int(s) for s in args.seeds}
+        files = [f for f in files if int(read_metadata(f)["episode"]["seed"]) in want]
+        if not files:
+            raise ConfigError(f"{args.dir}: no rollout with seed {', '.join(map(str, sorted(want)))}")
+    sim_cfg = C.get_config(args.config, args.overrides).sim
+    out = Path(args.out) if args.out else Path(args.dir) / "video"
+    cams = {"present": ("present",), "head": ("head",), "both": ("present", "head")}[args.camera]
+    for f in files:
+        ep = read_episode(f)
+        info = render_film(out / f"{f.stem}.mp4", [ep], sim_cfg, height=args.height, width=args.width,
+                           cameras=cams, shadows=args.shadows, stride=args.stride, cols=1,
+                           progress=not args.no_progress)
+        print(f"{f} -> {info['path']} ({info['frames']} frames, {info['codec']}, {info['outcomes']}, "
+              f"{info['render_fps']:.1f} views/s incl. encoding)")
+    return 0
