@@ -324,6 +324,70 @@ def render_film(path: str | os.PathLike, episodes: Sequence[dict], sim_cfg, *, l
     return info
 
 
+def choose_initial_conditions(outcomes: dict, n: int, primary: Sequence[str] = ("dp", "act", "cfgdp")) -> list[int]:
+    """The n seeds where the policies' outcomes differ most: outcomes is label -> {seed:
+    outcome} (the same seeds for every label). Ranked by the number of distinct outcomes among
+    the `primary` labels, then among all labels, then by seed (a fixed rule, no looking at
+    which policy wins)."""
+    labels = list(outcomes)
+    seeds = sorted(set.intersection(*(set(v) for v in outcomes.values())))
+    prim = [l for l in labels if l in primary] or labels
+
+    def key(sd):
+        return (-len({outcomes[l][sd] for l in prim}), -len({outcomes[l][sd] for l in labels}), sd)
+
+    return sorted(seeds, key=key)[:int(n)]
+
+
+def paper_films(runs: dict, out_dir: str | os.PathLike, *, n_select: int = 8, n_films: int = 3,
+                stride: int = 2, progress: bool = True, log=print) -> dict:
+    """The report's films. runs: label -> LoadedRun (inference overrides applied), first the
+    primary DP, ACT, CFG-DP. Rolls every run out from the n_select SELECTION initial conditions
+    (recorded as out_dir/<label>/selection_<seed>.mcap, re-renderable with `cfgdp video`),
+    picks n_films seeds where the outcomes differ (choose_initial_conditions), and writes
+    out_dir/film_seed<seed>.mp4 (side by side, every `stride`-th step), preview.webp (the first
+    film) and film_frame.png. Returns {seeds, chosen, outcomes, films, timing}."""
+    import jax
+
+    from cfgdp_jax.data.mcap_io import read_episode, write_episode
+    from cfgdp_jax.evaluation import rollout as R
+    from cfgdp_jax.sim.rollout import cached_env
+
+    out_dir = Path(out_dir)
+    t0 = time.perf_counter()
+    seeds = R.selection_seeds(n_select)
+    outcomes: dict = {}
+    files: dict = {}
+    for label, run in runs.items():
+        env = cached_env(run.cfg.sim)
+        res = R.closed_loop(env, R.policy_controller(run), seeds, record=range(len(seeds)),
+                            key=jax.random.PRNGKey(0), progress=progress, desc=f"selection {label}")
+        slug = label.replace(",", "").replace(" ", "-")
+        outcomes[label], files[label] = {}, {}
+        for ep in R.rollout_episodes(res, run.cfg.sim, source=f"rollout:{run.policy.name}", split="selection"):
+            sd = int(ep["meta"]["seed"])
+            f = write_episode(out_dir / slug / f"selection_{sd}.mcap", ep, overwrite=True)
+            outcomes[label][sd], files[label][sd] = outcome_of(ep), f
+    t_roll = time.perf_counter() - t0
+    chosen = choose_initial_conditions(outcomes, n_films)
+    sim_cfg = next(iter(runs.values())).cfg.sim
+    films, render_s, views = [], 0.0, 0
+    for i, sd in enumerate(chosen):
+        eps = [read_episode(files[label][sd]) for label in runs]
+        info = render_film(out_dir / f"film_seed{sd}.mp4", eps, sim_cfg, labels=list(runs), stride=stride,
+                           cols=3, progress=progress,
+                           preview=(out_dir / "preview.webp", 720, 2) if i == 0 else None,
+                           frame_png=out_dir / "film_frame.png" if i == 0 else None)
+        films.append(info)
+        render_s += info["seconds"]
+        views += info["rendered_views"]
+        log(f"film seed {sd}: {info['outcomes']} -> {info['path']} ({info['frames']} frames, {info['codec']})")
+    timing = {"selection_rollouts_s": t_roll, "films_s": render_s, "rendered_views": views,
+              "views_per_s": views / max(render_s, 1e-9), "total_s": time.perf_counter() - t0}
+    return {"seeds": seeds, "chosen": chosen, "outcomes": outcomes, "films": films, "timing": timing,
+            "stride": stride}
+
+
 def find_rollouts(directory: str | os.PathLike) -> list[Path]:
     """The rollout MCAP files of a run directory (its eval/ and eval_*/) or of an eval directory."""
     d = Path(directory)

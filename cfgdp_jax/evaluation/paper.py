@@ -134,6 +134,36 @@ def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int 
     return info
 
 
+def films_section(root: Path, config: str, rep: Path, *, progress: bool = True, log=print) -> list[str]:
+    """Rollout films of DP | ACT | CFG-DP (+ constant lambda, nocfg) from three SELECTION initial
+    conditions where their outcomes differ (evaluation/film.paper_films) -> rep/films/; returns
+    the report's markdown lines (animated preview embedded, MP4s linked)."""
+    from cfgdp_jax.evaluation import film
+
+    rows = {p: (p, ()) for p in TABLE_POLICIES}
+    rows.update({"cfgdp, constant lambda": ("cfgdp", EXTRA_ROWS["cfgdp, constant lambda"][2]),
+                 "cfgdp-nocfg": ("cfgdp-nocfg", ())})
+    runs = {label: E.load_run_with_overrides(run_dir(root, pol, config, 0), ov) for label, (pol, ov) in rows.items()
+            if (run_dir(root, pol, config, 0) / "checkpoints").is_dir()}
+    res = film.paper_films(runs, rep / "films", progress=progress, log=log)
+    tm = res["timing"]
+    lines = ["## Rollout films", "",
+             f"Side by side, {' | '.join(runs)}, from the same initial condition: the three of "
+             f"{len(res['seeds'])} selection initial conditions (PRNGKey(20_000_000 + i), disjoint from the "
+             "test set above) where the outcomes differ most. Third-person view rendered after the fact "
+             f"from the recorded states (`cfgdp video`), every {res['stride']}nd control step "
+             "(2x real time). Preview (first film):", "",
+             "![film preview](films/preview.webp)", "",
+             "| initial condition | film | " + " | ".join(runs) + " |", "| --- | --- |" + " --- |" * len(runs)]
+    for sd, f in zip(res["chosen"], res["films"]):
+        lines.append(f"| seed {sd} | [MP4](films/{Path(f['path']).name}) ({f['codec']}) | "
+                     + " | ".join(res["outcomes"][l][sd] for l in runs) + " |")
+    lines += ["", f"Films: {tm['films_s']:.0f} s for {tm['rendered_views']} rendered 640x360 views "
+              f"({tm['views_per_s']:.0f} views/s with encoding); the selection rollouts {tm['selection_rollouts_s']:.0f} s.", ""]
+    fileio.write_json_atomic(rep / "films" / "films.json", res)
+    return lines
+
+
 def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_root: str = "runs",
               reports_root: str = "reports", overrides=(), progress: bool = True, log=print) -> Path:
     from cfgdp_jax.data.dataset import load_dataset
@@ -231,6 +261,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_r
              "closed-loop success: " + ", ".join(
                  f"{k}: {100 * v['value']:.0f} % [{100 * v['lo']:.0f}, {100 * v['hi']:.0f}]"
                  for k, v in abl_c["closed_loop_success"].items()) + ".", "",
+             *films_section(root, config, rep, progress=progress, log=log),
              "## Commands", "", "```", *cmds, "```", "",
              f"Total wall time of this `cfgdp paper` call: {time.time() - t_start:.0f} s.", ""]
     fileio.write_text_atomic(rep / "REPORT.md", "\n".join(text))

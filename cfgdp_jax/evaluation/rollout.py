@@ -18,7 +18,8 @@ It stops once every environment is done (rest in the end-zone, or timeout) or at
 
 Initial conditions: rollout i starts from PRNGKey(seed_i), split exactly as the scripted demos
 split theirs (sim/rollout.init_episode: pose key, demonstrator key). Evaluation seeds are
-EVAL_SEED_BASE + i, disjoint from the demos' data.seed * 100000 + i for data.seed < 100.
+EVAL_SEED_BASE + i, disjoint from the demos' data.seed * 100000 + i for data.seed < 100;
+selection seeds (SELECTION_SEED_BASE + i) serve choices such as the films' initial conditions.
 """
 
 from __future__ import annotations
@@ -39,6 +40,10 @@ import numpy as np
 from cfgdp_jax.sim.env import Env
 
 EVAL_SEED_BASE = 10_000_000  # rollout i of an evaluation starts from PRNGKey(EVAL_SEED_BASE + i)
+# The selection set: initial conditions for choices made on rollouts (which ones the report's
+# films show), disjoint from the demos (< 10_000_000) and from the test range above; never
+# used for a reported metric.
+SELECTION_SEED_BASE = 20_000_000
 
 # Per-frame traces kept for every environment (frame t = the observation at S_t = t).
 TRACE_FIELDS = ("qpos", "qvel", "timestep", "cycles", "bolt_angle", "grasped", "in_end_zone",
@@ -48,6 +53,11 @@ TRACE_FIELDS = ("qpos", "qvel", "timestep", "cycles", "bolt_angle", "grasped", "
 def eval_seeds(n: int, offset: int = EVAL_SEED_BASE) -> list[int]:
     """The integer seeds of n held-out initial conditions: offset, offset + 1, ..."""
     return [int(offset) + i for i in range(int(n))]
+
+
+def selection_seeds(n: int) -> list[int]:
+    """The integer seeds of n selection initial conditions (SELECTION_SEED_BASE + i)."""
+    return eval_seeds(n, SELECTION_SEED_BASE)
 
 
 class Controller(NamedTuple):

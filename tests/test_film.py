@@ -1,0 +1,149 @@
+"""Presentation films (`cfgdp video`, evaluation/film.py, sim/present.py).
+
+Recorded rollouts come from the scripted demonstrator in the closed loop (4 environments, like
+test_evaluation: the jitted control step is shared); films are rendered at a small size."""
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import av
+import numpy as np
+import pytest
+
+from cfgdp_jax import cli
+from cfgdp_jax.data.mcap_io import read_episode, write_episode
+from cfgdp_jax.evaluation import film as F
+from cfgdp_jax.evaluation import rollout as R
+from cfgdp_jax.sim import present, scene
+from cfgdp_jax.sim.render import BatchRenderer
+from cfgdp_jax.sim.rollout import cached_env
+
+H, W = 180, 320  # film size in these tests (the default is 640x360)
+
+
+@pytest.fixture(scope="module")
+def recorded(sim_cfg2, tmp_path_factory):
+    """Two recorded scripted rollouts written as rollout MCAPs (PNG: images exact)."""
+    env = cached_env(sim_cfg2)
+    res = R.closed_loop(env, R.scripted_controller(env, exec_steps=4), [0, 1, 2, R.EVAL_SEED_BASE],
+                        record=(0, 3))
+    eps = R.rollout_episodes(res, sim_cfg2, source="rollout:scripted")
+    d = tmp_path_factory.mktemp("rollouts")
+    for i, ep in enumerate(eps):
+        write_episode(d / f"rollout_{i:03d}.mcap", ep, image_format="png")
+    return d, eps
+
+
+def test_policy_cameras_unchanged_by_the_presentation_camera(sim_cfg2, recorded):
+    ep = recorded[1][0]
+    task = scene.load_model(sim_cfg2)
+    assert present.PRESENT_CAMERA not in scene.build_mjcf(sim_cfg2)
+    qpos, mpos, mquat = F.scene_states(ep, sim_cfg2)
+    rows = [0, len(qpos) // 2, len(qpos) - 1]
+    inputs = {"qpos": qpos[rows], "mocap_pos": mpos[rows], "mocap_quat": mquat[rows]}
+    before = BatchRenderer(task, sim_cfg2.image_height, sim_cfg2.image_width).render(inputs)
+    # the task's MJCF + the presentation camera + a bigger buffer, same quality: same head/wrist
+    import mujoco
+
+    pm = mujoco.MjModel.from_xml_string(present.build_present_mjcf(sim_cfg2, H, W, shadows=False, samples=0))
+    assert pm.ncam == task.ncam + 1 and (pm.nq, pm.nmocap, pm.ngeom) == (task.nq, task.nmocap, task.ngeom)
+    with_cam = BatchRenderer(pm, sim_cfg2.image_height, sim_cfg2.image_width).render(inputs)
+    pr = present.PresentRenderer(sim_cfg2, H, W)  # a presentation renderer in use beside it
+    pr.render(qpos[rows], mpos[rows], mquat[rows])
+    after = BatchRenderer(task, sim_cfg2.image_height, sim_cfg2.image_width).render(inputs)
+    pr.close()
+    for c in ("head", "wrist"):
+        assert np.array_equal(before[c], with_cam[c]) and np.array_equal(before[c], after[c])
+        assert before[c].std() > 5  # real images
+
+
+def test_recorded_scene_replays_the_policy_view_exactly(sim_cfg2, recorded):
+    """The /scene topic round-trips, and the replayed states give back the recorded head and
+    wrist images bit for bit (the scene is rebuilt exactly, nothing re-simulated)."""
+    d, eps = recorded
+    back = read_episode(d / "rollout_000.mcap")
+    assert np.array_equal(back["scene"]["wrench_angle"], eps[0]["scene"]["wrench_angle"])
+    w = back["scene"]["wrench_angle"]
+    assert w.max() > 1.0  # the wrench turned (two 60 deg strokes)
+    qpos, mpos, mquat = F.scene_states(back, sim_cfg2)
+    img = BatchRenderer(scene.load_model(sim_cfg2), sim_cfg2.image_height, sim_cfg2.image_width).render(
+        {"qpos": qpos, "mocap_pos": mpos, "mocap_quat": mquat})
+    assert np.array_equal(img["head"], back["head"]) and np.array_equal(img["wrist"], back["wrist"])
+    # files without /scene (older rollouts, demos): the wrench angle rebuilt from the joints
+    pose = [back["meta"]["workpiece_pose"][k] for k in ("x", "y", "yaw")]
+    est = present.estimate_wrench_angle(scene.load_model(sim_cfg2), back["qpos"], back["grasped"], pose)
+    assert np.abs(est - w).max() < 0.1
+
+
+def test_outcomes_and_the_choice_of_initial_conditions(recorded):
+    ep = recorded[1][0]
+    assert F.outcome_of(ep) == "success"
+    more = {**ep, "cycles": np.where(ep["cycles"] >= 2, ep["cycles"] + 1, ep["cycles"])}
+    assert F.outcome_of(more) == "repeated cycles"
+    fewer = {**ep, "cycles": np.minimum(ep["cycles"], 1)}
+    assert F.outcome_of(fewer) == "premature stop"
+    T = len(ep["phase"]) - 3  # cut before the end: never done
+    cut = {k: (v[:T] if isinstance(v, np.ndarray) else v) for k, v in ep.items()}
+    assert F.outcome_of(cut) == "timeout"
+    out = {"dp": {1: "timeout", 2: "success", 3: "premature stop", 4: "timeout"},
+           "act": {1: "timeout", 2: "success", 3: "timeout", 4: "success"},
+           "cfgdp": {1: "timeout", 2: "success", 3: "success", 4: "success"},
+           "cfgdp-nocfg": {1: "success", 2: "success", 3: "success", 4: "success"}}
+    assert F.choose_initial_conditions(out, 3) == [3, 4, 1]  # 3 kinds, 2 kinds, then all-timeout
+    assert R.selection_seeds(2) == [R.SELECTION_SEED_BASE, R.SELECTION_SEED_BASE + 1]
+    assert R.SELECTION_SEED_BASE >= R.EVAL_SEED_BASE + 10_000_000 // 2  # disjoint from test seeds
+
+
+def _decode(path):
+    with av.open(str(path)) as c:
+        codec = c.streams.video[0].codec_context.name
+        return codec, [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+
+
+def test_cfgdp_video_frames_size_and_overlay_text(sim_cfg2, recorded, tmp_path):
+    d, _ = recorded
+    out = tmp_path / "films"
+    assert cli.main(["video", str(d), "--seeds", str(R.EVAL_SEED_BASE), "--out", str(out), "--height", str(H),
+                     "--width", str(W), "--no-progress"]) == 0
+    assert [p.name for p in out.iterdir()] == ["rollout_001.mp4"]  # only the chosen seed
+    ep = read_episode(d / "rollout_001.mcap")  # the reference: the recorded file itself
+    codec, frames = _decode(out / "rollout_001.mp4")
+    T = len(ep["timestep"])
+    assert codec == "h264" and len(frames) == T + 10 and frames[0].shape == (H, W, 3)
+    r = present.PresentRenderer(sim_cfg2, H, W)
+    fl = F.EpisodeFilm(ep, r, sim_cfg2)
+    for t in (5, int(np.argmax(ep["cycles"] >= 1)), T - 1):
+        lines = F.overlay_lines(ep, t)
+        assert lines[0] == "scripted"
+        assert lines[1] == f"S_t {t}   cycles {int(ep['cycles'][t])}/2"
+        right = fl.frame(t).astype(float)
+        base = r.render_one(*(a[t] for a in fl.states))
+        wrong = F.draw_overlay(base, [lines[0], f"S_t {t + 7}   cycles {int(ep['cycles'][t]) + 1}/2", lines[2]],
+                               fl.outcome if t == T - 1 else None).astype(float)
+        got = frames[t].astype(float)
+        where = np.abs(right - wrong).sum(-1) > 0  # the pixels where the two texts differ
+        assert where.sum() > 50
+        err_right = np.abs(got[where] - right[where]).mean()
+        err_wrong = np.abs(got[where] - wrong[where]).mean()
+        assert err_right < 0.6 * err_wrong, (t, err_right, err_wrong)
+    r.close()
+
+
+def test_missing_or_corrupt_mcap_is_a_clear_error(recorded, tmp_path, capsys):
+    d, _ = recorded
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    raw = (d / "rollout_000.mcap").read_bytes()
+    (bad / "rollout_000.mcap").write_bytes(raw[: len(raw) // 2])
+    assert cli.main(["video", str(bad), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert str(bad / "rollout_000.mcap") in err and "corrupt" in err
+    assert not (bad / "video" / "rollout_000.mp4").exists()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert cli.main(["video", str(empty)]) == 2
+    assert str(empty) in capsys.readouterr().err
+    assert cli.main(["video", str(d), "--seeds", "12345"]) == 2
+    assert "12345" in capsys.readouterr().err
