@@ -19,10 +19,10 @@ ARGS ?=
 export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda entropy paper
+.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda entropy paper video
 
 help:
-	@echo "make setup | test | demos | train | eval | ablate-lambda | entropy | paper | bench | bench-sim  (see README.md)"
+	@echo "make setup | test | demos | train | eval | video | ablate-lambda | entropy | paper | bench | bench-sim  (see README.md)"
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -59,6 +59,11 @@ clean-venv:
 EPISODES ?= 100
 eval: setup
 	$(CFGDP) eval --run $(RUN) --episodes $(EPISODES) $(ARGS)
+
+# Presentation films (third-person, 640x360, overlays) of RUN's recorded rollouts (RUN/eval*/*.mcap,
+# or any directory of rollout MCAPs as RUN) -> RUN/video/; ARGS="--seeds 10000000 --camera both".
+video: setup
+	$(CFGDP) video $(RUN) $(ARGS)
 
 ablate-lambda: setup $(DATA)/dataset.json
 	$(CFGDP) ablate-lambda --run $(RUN) --data $(DATA) $(ARGS)

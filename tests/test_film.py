@@ -79,13 +79,15 @@ def test_recorded_scene_replays_the_policy_view_exactly(sim_cfg2, recorded):
 
 def test_outcomes_and_the_choice_of_initial_conditions(recorded):
     ep = recorded[1][0]
-    assert F.outcome_of(ep) == "success"
+    assert ep["meta"]["rested"] is True and F.outcome_of(ep) == "success"
+    assert F.outcome_of({**ep, "meta": {k: v for k, v in ep["meta"].items() if k != "rested"}}) == "success"
     more = {**ep, "cycles": np.where(ep["cycles"] >= 2, ep["cycles"] + 1, ep["cycles"])}
     assert F.outcome_of(more) == "repeated cycles"
     fewer = {**ep, "cycles": np.minimum(ep["cycles"], 1)}
     assert F.outcome_of(fewer) == "premature stop"
     T = len(ep["phase"]) - 3  # cut before the end: never done
     cut = {k: (v[:T] if isinstance(v, np.ndarray) else v) for k, v in ep.items()}
+    cut["meta"] = {**ep["meta"], "rested": False}
     assert F.outcome_of(cut) == "timeout"
     out = {"dp": {1: "timeout", 2: "success", 3: "premature stop", 4: "timeout"},
            "act": {1: "timeout", 2: "success", 3: "timeout", 4: "success"},

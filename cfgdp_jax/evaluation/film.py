@@ -60,7 +60,12 @@ def outcome_of(ep: dict) -> str:
     from cfgdp_jax.evaluation.metrics import rollout_metrics
 
     phase = np.asarray(ep["phase"])
-    m = rollout_metrics(ep["cycles"], phase == PHASE_INDEX["done"], ep["grasped"], ep["in_end_zone"], phase,
+    rested = ep["meta"].get("rested")  # rollout files: ended by resting (not by the timeout)
+    if rested is None:  # other files: resting at the end, released in the end-zone
+        rested = phase[-1] == PHASE_INDEX["done"] and ep["in_end_zone"][-1] and not ep["grasped"][-1]
+    done = np.zeros(len(phase), bool)
+    done[-1] = bool(rested)
+    m = rollout_metrics(ep["cycles"], done, ep["grasped"], ep["in_end_zone"], phase,
                         required_cycles=int(ep["meta"]["required_cycles"]), max_steps=len(phase))
     if m.success[0]:
         return "success"
@@ -157,11 +162,25 @@ class EpisodeFilm:
         return img
 
 
-def grid(tiles: Sequence[np.ndarray], cols: int) -> np.ndarray:
-    """Tiles [H, W, 3] (equal sizes) in rows of `cols`; missing cells black."""
+def caption_tile(lines: Sequence[str], height: int, width: int) -> np.ndarray:
+    """A dark tile with centred-left text lines (the film's caption in an empty grid cell)."""
+    img = np.full((height, width, 3), 24, np.uint8)
+    s = max(0.45, height / 560)
+    lh = int(30 * s / 0.56)
+    y0 = (height - lh * len(lines)) // 2
+    for i, line in enumerate(lines):
+        cv2.putText(img, line, (20, y0 + lh * (i + 1)), cv2.FONT_HERSHEY_SIMPLEX, s, (230, 230, 230), 1, cv2.LINE_AA)
+    return img
+
+
+def grid(tiles: Sequence[np.ndarray], cols: int, filler: np.ndarray | None = None) -> np.ndarray:
+    """Tiles [H, W, 3] (equal sizes) in rows of `cols`; the first missing cell gets `filler`,
+    the others stay black."""
     H, W = tiles[0].shape[:2]
     rows = -(-len(tiles) // cols)
     out = np.zeros((rows * H, min(cols, len(tiles)) * W, 3), np.uint8)
+    if filler is not None and len(tiles) < rows * cols:
+        tiles = list(tiles) + [filler]
     for i, t in enumerate(tiles):
         r, c = divmod(i, cols)
         out[r * H:(r + 1) * H, c * W:(c + 1) * W] = t
@@ -169,7 +188,7 @@ def grid(tiles: Sequence[np.ndarray], cols: int) -> np.ndarray:
 
 
 def film_frames(films: Sequence[EpisodeFilm], *, stride: int = 1, cols: int = 3,
-                hold: int = 10) -> tuple[int, Iterator[np.ndarray]]:
+                hold: int = 10, caption: Sequence[str] | None = None) -> tuple[int, Iterator[np.ndarray]]:
     """(number of frames, iterator of side-by-side frames): recorded step stride*f of each
     film, the longest to its end, then `hold` frames of the final state."""
     stride = max(1, int(stride))
@@ -178,10 +197,14 @@ def film_frames(films: Sequence[EpisodeFilm], *, stride: int = 1, cols: int = 3,
     if (T - 1) % stride:
         n += 1  # the last recorded step is always shown
 
+    filler = None
+    if caption and len(films) % cols:
+        filler = caption_tile(caption, films[0].r.height, films[0].r.width * len(films[0].cameras))
+
     def gen():
         for i in range(n):
             t = min(i * stride, T - 1)
-            yield grid([f.frame(t) for f in films], cols)
+            yield grid([f.frame(t) for f in films], cols, filler)
 
     return n, gen()
 
@@ -259,7 +282,7 @@ def write_mp4(path: str | os.PathLike, frames: Iterable[np.ndarray], *, fps: flo
 
 
 def write_preview(path: str | os.PathLike, frames: Sequence[np.ndarray], *, fps: float = 5.0,
-                  quality: int = 50) -> Path:
+                  quality: int = 40) -> Path:
     """Animated WebP (Pillow) of `frames`, looping; atomic."""
     from PIL import Image
 
@@ -288,10 +311,12 @@ def write_png(path: str | os.PathLike, frame: np.ndarray) -> None:
 def render_film(path: str | os.PathLike, episodes: Sequence[dict], sim_cfg, *, labels: Sequence[str] | None = None,
                 height: int = PRESENT_HEIGHT, width: int = PRESENT_WIDTH, cameras: Sequence[str] = ("present",),
                 shadows: bool = False, stride: int = 1, cols: int = 3, fps: float | None = None,
+                caption: Sequence[str] | None = None,
                 progress: bool = True, preview: tuple | None = None, frame_png: str | os.PathLike | None = None) -> dict:
     """The film of `episodes` side by side (one tile each) -> MP4 `path`. preview: (path,
-    width, every) for an animated WebP of every `every`-th frame scaled to `width`; frame_png:
-    one frame (mid film) as PNG. Returns timing and file info."""
+    width, max_frames) for an animated WebP of at most max_frames evenly spaced frames scaled
+    to `width` (same playing time as the film); frame_png: one frame (mid film) as PNG.
+    Returns timing and file info."""
     from cfgdp_jax.sim.present import PresentRenderer
 
     if not episodes:
@@ -300,12 +325,13 @@ def render_film(path: str | os.PathLike, episodes: Sequence[dict], sim_cfg, *, l
     try:
         films = [EpisodeFilm(ep, r, sim_cfg, cameras=cameras, label=(labels[i] if labels else None))
                  for i, ep in enumerate(episodes)]
-        n, frames = film_frames(films, stride=stride, cols=cols)
+        n, frames = film_frames(films, stride=stride, cols=cols, caption=caption)
+        every = max(1, -(-n // int(preview[2]))) if preview is not None else 1
         pv: list[np.ndarray] = []
         mid = (max(f.T for f in films) // 2) // max(1, stride)
 
         def keep(i, f):
-            if preview is not None and i % int(preview[2]) == 0:
+            if preview is not None and i % every == 0:
                 h = int(round(f.shape[0] * preview[1] / f.shape[1])) // 2 * 2
                 pv.append(cv2.resize(f, (int(preview[1]), h), interpolation=cv2.INTER_AREA))
             if frame_png is not None and i == mid:
@@ -314,7 +340,7 @@ def render_film(path: str | os.PathLike, episodes: Sequence[dict], sim_cfg, *, l
         info = write_mp4(path, frames, fps=fps or sim_cfg.control_hz, total=n, progress=progress,
                          desc=Path(path).name, on_frame=keep)
         if preview is not None:
-            write_preview(preview[0], pv, fps=(fps or sim_cfg.control_hz) / int(preview[2]))
+            write_preview(preview[0], pv, fps=(fps or sim_cfg.control_hz) / every)
             info["preview"] = str(preview[0])
     finally:
         r.close()
@@ -376,7 +402,9 @@ def paper_films(runs: dict, out_dir: str | os.PathLike, *, n_select: int = 8, n_
         eps = [read_episode(files[label][sd]) for label in runs]
         info = render_film(out_dir / f"film_seed{sd}.mp4", eps, sim_cfg, labels=list(runs), stride=stride,
                            cols=3, progress=progress,
-                           preview=(out_dir / "preview.webp", 720, 2) if i == 0 else None,
+                           caption=[f"initial condition: seed {sd}", f"(selection set, {n_films} of {len(seeds)})",
+                                    f"played at {stride}x real time"],
+                           preview=(out_dir / "preview.webp", 640, 60) if i == 0 else None,
                            frame_png=out_dir / "film_frame.png" if i == 0 else None)
         films.append(info)
         render_s += info["seconds"]

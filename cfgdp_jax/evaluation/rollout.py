@@ -371,7 +371,8 @@ def rollout_episodes(res: RolloutResult, sim_cfg, *, source: str, split: str = "
         x, y, yaw = (float(v) for v in res.pose[i])
         ep["meta"] = {"seed": int(res.seeds[i]), "workpiece_pose": {"x": x, "y": y, "yaw": yaw},
                       "required_cycles": int(sim_cfg.cycles), "length": T,
-                      "success": bool(tr["success"][i, T - 1]), "split": split, "source": source}
+                      "success": bool(tr["success"][i, T - 1]), "split": split, "source": source,
+                      "rested": bool(tr["rested"][i, T - 1])}
         ep["policy"] = {"lambda": tr["lam"][i, :T], "latency_ms": tr["latency_ms"][i, :T]}
         ep["scene"] = {"wrench_angle": tr["wrench_angle"][i, :T]}
         eps.append(ep)
