@@ -25,16 +25,16 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse
-import sys
 import time
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Sequence
+from typing import Iterator, Sequence
 
 import cv2
 import numpy as np
 
 from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
+from cfgdp_jax.evaluation.video import write_mp4
 from cfgdp_jax.sim.spec import PHASE_INDEX, PHASES
 
 PRESENT_HEIGHT, PRESENT_WIDTH = 360, 640
@@ -210,75 +210,8 @@ def film_frames(films: Sequence[EpisodeFilm], *, stride: int = 1, cols: int = 3,
 
 
 # ----------------------------------------------------------------------------------------------
-# Writing: MP4 (H.264 through PyAV, else OpenCV mp4v), preview WebP
+# Writing: MP4 (video.write_mp4: H.264 through PyAV, else OpenCV mp4v), preview WebP, PNG
 # ----------------------------------------------------------------------------------------------
-
-
-def h264_available() -> bool:
-    try:
-        import av
-
-        av.codec.Codec("libx264", "w")
-        return True
-    except Exception:  # noqa: BLE001 - no PyAV, or a build without libx264
-        return False
-
-
-def write_mp4(path: str | os.PathLike, frames: Iterable[np.ndarray], *, fps: float = 10.0,
-              total: int | None = None, progress: bool = True, desc: str = "film",
-              on_frame: Callable[[int, np.ndarray], None] | None = None) -> dict:
-    """Encode uint8 RGB frames (equal size, streamed) to `path` atomically. Returns {path,
-    codec, frames, seconds}. H.264 (yuv420p, even size, crf 23) where PyAV gives libx264,
-    else OpenCV mp4v."""
-    from tqdm import tqdm
-
-    path = Path(path)
-    codec = "h264" if h264_available() else "mp4v"
-    t0 = time.perf_counter()
-    n = 0
-    bar = tqdm(total=total, desc=desc, unit="frame", file=sys.stderr, disable=not progress,
-               dynamic_ncols=True, mininterval=1.0)
-    with fileio.atomic_path(path, ".mp4") as tmp:
-        out = stream = vw = None
-        try:
-            for f in frames:
-                f = np.ascontiguousarray(f[: f.shape[0] // 2 * 2, : f.shape[1] // 2 * 2])
-                if n == 0:
-                    h, w = f.shape[:2]
-                    if codec == "h264":
-                        import av
-
-                        out = av.open(str(tmp), "w", format="mp4", options={"movflags": "+faststart"})
-                        stream = out.add_stream("libx264", rate=int(round(fps)))
-                        stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
-                        stream.options = {"crf": "23", "preset": "veryfast"}
-                    else:
-                        vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
-                        if not vw.isOpened():
-                            raise OSError(f"{path}: cv2.VideoWriter could not open an mp4v stream")
-                if on_frame is not None:
-                    on_frame(n, f)
-                if codec == "h264":
-                    import av
-
-                    for pkt in stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
-                        out.mux(pkt)
-                else:
-                    vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-                n += 1
-                bar.update(1)
-            if n == 0:
-                raise ValueError(f"{path}: no frames to write")
-            if codec == "h264":
-                for pkt in stream.encode():
-                    out.mux(pkt)
-        finally:
-            bar.close()
-            if out is not None:
-                out.close()
-            if vw is not None:
-                vw.release()
-    return {"path": str(path), "codec": codec, "frames": n, "seconds": time.perf_counter() - t0}
 
 
 def write_preview(path: str | os.PathLike, frames: Sequence[np.ndarray], *, fps: float = 5.0,

@@ -1,15 +1,20 @@
 """MP4 of an episode: head and wrist cameras side by side, upscaled, with S_t, lambda and the
-cycle count drawn on each frame (cv2.VideoWriter, mp4v, control rate fps). Written atomically
-(temp file in the same directory, then os.replace)."""
+cycle count drawn on each frame, at the control rate. `write_mp4` (also used by the films of
+film.py) encodes H.264 (libx264, yuv420p, +faststart: browsers and common players) through
+PyAV, or OpenCV's mp4v where PyAV or its libx264 is missing. Written atomically."""
 
 from __future__ import annotations
 
 import os
-import tempfile
+import sys
+import time
 from pathlib import Path
+from typing import Callable, Iterable
 
 import cv2
 import numpy as np
+
+from cfgdp_jax import fileio
 
 
 def compose_frames(ep: dict, *, scale: int | None = None, min_height: int = 240) -> np.ndarray:
@@ -40,26 +45,77 @@ def compose_frames(ep: dict, *, scale: int | None = None, min_height: int = 240)
     return out
 
 
+def h264_available() -> bool:
+    try:
+        import av
+
+        av.codec.Codec("libx264", "w")
+        return True
+    except Exception:  # noqa: BLE001 - no PyAV, or a build without libx264
+        return False
+
+
+def write_mp4(path: str | os.PathLike, frames: Iterable[np.ndarray], *, fps: float = 10.0,
+              total: int | None = None, progress: bool = True, desc: str = "film",
+              on_frame: Callable[[int, np.ndarray], None] | None = None) -> dict:
+    """Encode uint8 RGB frames (equal size, streamed) to `path` atomically. Returns {path,
+    codec, frames, seconds}. H.264 (yuv420p, even size, crf 23) where PyAV gives libx264,
+    else OpenCV mp4v."""
+    from tqdm import tqdm
+
+    path = Path(path)
+    codec = "h264" if h264_available() else "mp4v"
+    t0 = time.perf_counter()
+    n = 0
+    bar = tqdm(total=total, desc=desc, unit="frame", file=sys.stderr, disable=not progress,
+               dynamic_ncols=True, mininterval=1.0)
+    with fileio.atomic_path(path, ".mp4") as tmp:
+        out = stream = vw = None
+        try:
+            for f in frames:
+                f = np.ascontiguousarray(f[: f.shape[0] // 2 * 2, : f.shape[1] // 2 * 2])
+                if n == 0:
+                    h, w = f.shape[:2]
+                    if codec == "h264":
+                        import av
+
+                        out = av.open(str(tmp), "w", format="mp4", options={"movflags": "+faststart"})
+                        stream = out.add_stream("libx264", rate=int(round(fps)))
+                        stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
+                        stream.options = {"crf": "23", "preset": "veryfast"}
+                    else:
+                        vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+                        if not vw.isOpened():
+                            raise OSError(f"{path}: cv2.VideoWriter could not open an mp4v stream")
+                if on_frame is not None:
+                    on_frame(n, f)
+                if codec == "h264":
+                    import av
+
+                    for pkt in stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+                        out.mux(pkt)
+                else:
+                    vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+                n += 1
+                bar.update(1)
+            if n == 0:
+                raise ValueError(f"{path}: no frames to write")
+            if codec == "h264":
+                for pkt in stream.encode():
+                    out.mux(pkt)
+        finally:
+            bar.close()
+            if out is not None:
+                out.close()
+            if vw is not None:
+                vw.release()
+    return {"path": str(path), "codec": codec, "frames": n, "seconds": time.perf_counter() - t0}
+
+
 def write_video(path: str | os.PathLike, ep: dict, *, fps: float = 10.0, scale: int | None = None) -> Path:
     """Write the episode's MP4 to `path` atomically; returns `path`."""
-    path = Path(path)
-    frames = compose_frames(ep, scale=scale)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".mp4")
-    os.close(fd)
-    try:
-        h, w = frames.shape[1:3]
-        vw = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
-        if not vw.isOpened():
-            raise OSError(f"{path}: cv2.VideoWriter could not open an mp4v stream")
-        for f in frames:
-            vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-        vw.release()
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    write_mp4(path, compose_frames(ep, scale=scale), fps=fps, progress=False)
+    return Path(path)
 
 
 def read_video_frames(path: str | os.PathLike) -> tuple[int, tuple[int, int]]:
