@@ -390,9 +390,11 @@ def run(args: argparse.Namespace) -> int:
     sim_cfg = C.get_config(args.config, args.overrides).sim
     out = Path(args.out) if args.out else Path(args.dir) / "video"
     cams = {"present": ("present",), "head": ("head",), "both": ("present", "head")}[args.camera]
+    root = Path(args.dir)
     for f in files:
         ep = read_episode(f)
-        info = render_film(out / f"{f.stem}.mp4", [ep], sim_cfg, height=args.height, width=args.width,
+        name = f.stem if f.parent == root else f"{f.parent.name}_{f.stem}"  # eval/, eval_*/ apart
+        info = render_film(out / f"{name}.mp4", [ep], sim_cfg, height=args.height, width=args.width,
                            cameras=cams, shadows=args.shadows, stride=args.stride, cols=1,
                            progress=not args.no_progress)
         print(f"{f} -> {info['path']} ({info['frames']} frames, {info['codec']}, {info['outcomes']}, "
