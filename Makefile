@@ -19,10 +19,10 @@ ARGS ?=
 export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda entropy paper import export serve
+.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda entropy paper import export serve video
 
 help:
-	@echo "make setup | test | demos | import | export | train | eval | ablate-lambda | entropy | paper | bench | bench-sim | serve  (see README.md)"
+	@echo "make setup | test | demos | import | export | train | eval | video | ablate-lambda | entropy | paper | bench | bench-sim | serve  (see README.md)"
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -90,6 +90,11 @@ serve: setup
 EPISODES ?= 100
 eval: setup
 	$(CFGDP) eval --run $(RUN) --episodes $(EPISODES) $(ARGS)
+
+# Presentation films (third-person, 640x360, overlays) of RUN's recorded rollouts (RUN/eval*/*.mcap,
+# or any directory of rollout MCAPs as RUN) -> RUN/video/; ARGS="--seeds 10000000 --camera both".
+video: setup
+	$(CFGDP) video $(RUN) $(ARGS)
 
 ablate-lambda: setup $(DATA)/dataset.json
 	$(CFGDP) ablate-lambda --run $(RUN) --data $(DATA) $(ARGS)

@@ -29,6 +29,7 @@ COMMANDS = {
     "paper": ("cfgdp_jax.evaluation.paper", "train, evaluate and ablate everything; write reports/<config>/REPORT.md"),
     "import": ("cfgdp_jax.data.importers.command", "import a robot's ROS 2 bags or a LeRobot dataset as episode files"),
     "export": ("cfgdp_jax.data.export_rosbag2", "export episode files (demos, rollouts) as ROS 2 bags"),
+    "video": ("cfgdp_jax.evaluation.film", "re-render recorded rollouts (MCAP) as presentation films (third-person, overlays)"),
     "bench": ("cfgdp_jax.benchmarks.bench", "benchmarks of this machine: physics, policy latency, training, rollouts"),
     "serve": ("cfgdp_jax.serving.server", "serve a run to robots: websocket + msgpack (docs/serving.md)"),
 }
