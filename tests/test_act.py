@@ -170,13 +170,16 @@ def test_gradients_reach_every_part(overfit):
 def test_feature_map_shape_and_obs_horizon_check():
     cfg = get_config("cpu", ["policy.name=act"])
     assert cfg.policy.obs_horizon == 1  # the act preset
-    assert (cfg.train.batch_size, cfg.train.num_steps) == (32, 2000)
+    assert (cfg.train.batch_size, cfg.train.num_steps) == (32, 8000)
     assert get_config("cpu").policy.obs_horizon == 2  # other policies keep the preset
     user = get_config("cpu", ["policy.name=act", "train.num_steps=7", "batch_size=5"])
     assert (user.train.num_steps, user.train.batch_size) == (7, 5)  # the user's overrides win
     assert get_config("paper", ["policy.name=act"]).train.lr == 1e-5
     h, w, c = A.feature_map_shape(cfg.policy, DataSpec(64, 64))
-    assert (h, w, c) == (7, 7, cfg.policy.encoder_channels[-1])  # 56 px crop, three stride-2 convs
+    # cpu: the 56 px crop downsampled to 28 px, three stride-2 convs -> 4; long: 56 px -> 7
+    assert (h, w, c) == (4, 4, cfg.policy.encoder_channels[-1])
+    long = get_config("long", ["policy.name=act"]).policy
+    assert A.feature_map_shape(long, DataSpec(64, 64)) == (7, 7, long.encoder_channels[-1])
     with pytest.raises(ConfigError, match="policy.obs_horizon"):
         A.make_act_policy(get_config("cpu", ["policy.name=act", "policy.obs_horizon=2"]),
                           DataSpec(64, 64))

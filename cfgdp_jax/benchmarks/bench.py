@@ -1,4 +1,4 @@
-"""`cfgdp bench`: the benchmark suite of one preset on this machine (issue 6).
+"""`cfgdp bench`: the benchmark suite of one preset on this machine.
 
     cfgdp bench --config cpu                               # make bench: this CPU
     cfgdp bench --config paper --only peaks,policy,train --dtypes float32,bfloat16   # a GPU

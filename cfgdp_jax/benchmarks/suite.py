@@ -1,4 +1,4 @@
-"""The measurements of `cfgdp bench` (issue 6). Each returns result rows (dicts):
+"""The measurements of `cfgdp bench`. Each returns result rows (dicts):
 
     {"bench": id, "what": what was timed, "config": preset, "value": headline, "unit": its unit,
      "p50_ms" / "p99_ms" / "mean_ms" / "min_ms" / "max_ms" / "n": the repeated calls, ...details}
