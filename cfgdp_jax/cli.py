@@ -25,6 +25,7 @@ COMMANDS = {
     "train": ("cfgdp_jax.training.train", "train a policy into a run directory (resumes)"),
     "eval": ("cfgdp_jax.evaluation.evaluate", "closed-loop evaluation of a run (metrics, table, MCAP, MP4)"),
     "ablate-lambda": ("cfgdp_jax.evaluation.ablate_lambda", "validation MSE against lambda_max (Fig. 6)"),
+    "lambda-study": ("cfgdp_jax.evaluation.lambda_study", "the guidance schedule over a grid, selection set"),
     "entropy": ("cfgdp_jax.evaluation.entropy", "conditional entropy H(A_t|O_t) over time (Fig. 5)"),
     "paper": ("cfgdp_jax.evaluation.paper", "train, evaluate and ablate everything; write reports/<config>/REPORT.md"),
     "import": ("cfgdp_jax.data.importers.command", "import a robot's ROS 2 bags or a LeRobot dataset as episode files"),

@@ -170,31 +170,37 @@ def test_ablate_lambda_shapes_and_lambda_zero_is_the_unconditional_branch(tiny_r
 def test_entropy_shapes_bounds_and_numpy_reference(tiny_run, dataset, tmp_path):
     run = load_run(tiny_run)
     S = 8
-    res = EN.run_entropy([run, run], dataset, tmp_path, episodes=1, samples=S, block=16,
+    res = EN.run_entropy([run, run], dataset, tmp_path, episodes=1, samples=S, block=16, stride=1,
                          labels=["a", "b"], log=lambda *a, **k: None)
     T = int(dataset.episode_lengths[dataset.val_episodes()[0]])
     lines = (tmp_path / "entropy.csv").read_text().strip().splitlines()
-    assert len(lines) == 1 + 2 * T and lines[0].endswith("H_sum")
+    assert len(lines) == 1 + 2 * T and lines[0].endswith("H_sum,H_chunk_sum")
+    # a stride keeps every k-th frame counted back from the termination step (t_rel = 0 kept)
+    per = EN.conditional_entropy(run, dataset, [int(dataset.val_episodes()[0])], samples=S, stride=5)
+    assert per[0]["t_rel"][-1] == 0 and (np.diff(per[0]["t_rel"]) == 5).all() and len(per[0]["t"]) == -(-T // 5)
     H = np.array([[float(x) for x in ln.split(",")[5:12]] for ln in lines[1:]])
     assert (H >= -1e-6).all() and (H <= np.log(S) + 1e-5).all() and H.max() > 0
     assert (tmp_path / "entropy.png").exists() and res["runs"]["a"]["policy"] == "cfgdp"
     # float64 numpy reference of the binned entropy on the same samples
     fn = EN.make_entropy_fn(run, S)
     obs = {k: v[:16] for k, v in EN.episode_windows(run, dataset, int(dataset.val_episodes()[0])).items()}
-    h, first = fn(run.params, obs, jax.random.PRNGKey(3))
-    x = np.asarray(first, np.float64)  # [S, B, 7]
+    h, h_chunk, chunk = fn(run.params, obs, jax.random.PRNGKey(3))
+    x = np.asarray(chunk, np.float64)  # [S, B, T_a, 7]
+    assert x.shape[2] == run.policy.action_horizon
     idx = np.clip(np.floor((x + 1.0) / 2.0 * 100), 0, 99).astype(int)
-    ref = np.zeros(x.shape[1:])
+    ref = np.zeros(x.shape[1:])  # [B, T_a, 7]
     for b in range(x.shape[1]):
-        for d in range(7):
-            p = np.bincount(idx[:, b, d], minlength=100) / S
-            p = p[p > 0]
-            ref[b, d] = -(p * np.log(p)).sum()
+        for j in range(x.shape[2]):
+            for d in range(7):
+                p = np.bincount(idx[:, b, j, d], minlength=100) / S
+                p = p[p > 0]
+                ref[b, j, d] = -(p * np.log(p)).sum()
     # a dimension the demos never move is executed as a constant: entropy 0 by definition
     fixed = np.asarray(run.normalizer.action_fixed, bool)
-    assert fixed.any() and ref[:, fixed].max() > 0  # the network's output there is not constant
-    ref[:, fixed] = 0.0
-    np.testing.assert_allclose(np.asarray(h), ref, atol=1e-5)
+    assert fixed.any() and ref[:, :, fixed].max() > 0  # the network's output there is not constant
+    ref[:, :, fixed] = 0.0
+    np.testing.assert_allclose(np.asarray(h), ref[:, 0], atol=1e-5)  # the first action
+    np.testing.assert_allclose(np.asarray(h_chunk), ref.mean(axis=1), atol=1e-5)  # the executed chunk
 
 
 def test_act_runs_in_the_loop_with_temporal_ensembling(tmp_path, dataset, env, sim_cfg2):
@@ -256,3 +262,67 @@ def test_paper_time_estimate_times_each_config_once_and_keeps_its_compile(datase
     added = set(T._COMPILED) - before
     assert len(added) == 1
     assert T.make_train(cfg, dataset).train_step is T._COMPILED[added.pop()][2]
+
+
+def _np_sigmoid_lambda(s_t, lm, s0, tau, const):
+    """float64 reference of the guidance factor: lambda_max / (1 + exp(-(S_t - S_t0) / tau))."""
+    s_t, lm, s0, tau = (np.asarray(a, np.float64) for a in (s_t, lm, s0, tau))
+    return np.where(const, lm, lm / (1.0 + np.exp(-(s_t - s0) / tau)))
+
+
+def test_lambda_study_settings_reach_each_environment_and_resume(tiny_run, dataset, tmp_path):
+    from cfgdp_jax.evaluation import lambda_study as LS
+
+    run = load_run(tiny_run)
+    cand = LS.s_t0_candidates(dataset, 2)
+    # S_t0 candidates against the train episodes' cycle counters, counted by hand here
+    ends = []
+    for e in dataset.train_episodes():
+        c = np.asarray(dataset.cycles[dataset.episode_slice(int(e))])
+        ends.append((np.flatnonzero(c >= 1)[0], np.flatnonzero(c >= 2)[0], len(c)))
+    ends = np.array(ends, np.float64)
+    assert list(cand.values()) == pytest.approx([0.0, ends[:, 0].min(), ends[:, 0].mean(), ends[:, 1].mean(),
+                                                 ends[:, 2].mean()])
+    full = LS.grid(cand)
+    assert len(full.label) == 5 * 4 * 6 + 6 + 6 == len(set(full.label))
+    # every environment of the batched closed loop samples with ITS setting
+    sub = LS._take(full, [0, 37, 119, 121, 131])
+    ctrl = LS.grid_controller(run, sub)
+    T_o = run.policy.obs_horizon
+    H, W = run.cfg.sim.image_height, run.cfg.sim.image_width
+    s_t = np.array([0.0, 40.0, 75.0, 130.0, 300.0], np.float32)
+    window = {"head": np.zeros((5, T_o, H, W, 3), np.uint8), "wrist": np.zeros((5, T_o, H, W, 3), np.uint8),
+              "qpos": np.zeros((5, T_o, 7), np.float32), "timestep": np.repeat(s_t[:, None], T_o, 1)}
+    _, acts, lam = ctrl.act(None, window, 0, jax.random.PRNGKey(0))
+    assert acts.shape == (5, run.policy.action_horizon, 7)
+    ref = _np_sigmoid_lambda(s_t, sub.lambda_max, sub.s_t0, sub.tau, sub.constant)
+    np.testing.assert_allclose(lam, ref, rtol=1e-5, atol=1e-7)
+    assert sub.constant[-1] and lam[-1] == pytest.approx(sub.lambda_max[-1])
+    # the study itself: a one-value grid, 4 selection rollouts per setting (4 envs per loop)
+    logs = []
+    out = LS.run_study(run, dataset, tmp_path / "study", episodes=N_ENVS, batch_envs=N_ENVS, max_steps=MAX_STEPS,
+                       lambda_max=(1.1,), taus=(1.0,), progress=False, log=logs.append)
+    assert len(out["rows"]) == 7 and all(r["success_rate"]["n"] == N_ENVS for r in out["rows"])
+    assert all(np.isfinite(r["mse_exec"]) for r in out["rows"])
+    assert len({round(r["mse_exec"], 9) for r in out["rows"]}) > 1  # the setting changes the samples
+    assert out["settings"]["seed_set"] == "selection" and out["settings"]["first_seed"] == R.SELECTION_SEED_BASE
+    assert (tmp_path / "study" / "heatmap.png").exists() and (tmp_path / "study" / "table.md").exists()
+    logs.clear()
+    again = LS.run_study(run, dataset, tmp_path / "study", episodes=N_ENVS, batch_envs=N_ENVS, max_steps=MAX_STEPS,
+                         lambda_max=(1.1,), taus=(1.0,), progress=False, log=logs.append)
+    assert not any("lambda study:" in m or "validation MSE" in m for m in logs)  # resumed: nothing redone
+    assert again["rows"] == json.loads((tmp_path / "study" / "study.json").read_text())["rows"]
+
+
+def test_selected_schedule_overrides_reach_the_policy(tiny_run):
+    from cfgdp_jax.evaluation import evaluate as E
+    from cfgdp_jax.evaluation.paper import selected_overrides
+
+    row = {"constant": False, "lambda_max": 2.0, "s_t0": 46.4, "tau": 5.0}
+    run = E.load_run_with_overrides(tiny_run, selected_overrides(row))
+    s_t = np.array([0.0, 40.0, 46.4, 60.0, 200.0], np.float32)
+    lam = np.asarray(run.policy.guidance({"timestep": np.repeat(s_t[:, None], run.policy.obs_horizon, 1)}))
+    np.testing.assert_allclose(lam, _np_sigmoid_lambda(s_t, 2.0, 46.4, 5.0, False), rtol=1e-5)
+    const = E.load_run_with_overrides(tiny_run, selected_overrides({**row, "constant": True}))
+    lam_c = np.asarray(const.policy.guidance({"timestep": np.repeat(s_t[:, None], run.policy.obs_horizon, 1)}))
+    np.testing.assert_allclose(lam_c, 2.0)

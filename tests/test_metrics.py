@@ -5,9 +5,11 @@ import pytest
 
 from cfgdp_jax.evaluation.metrics import (
     bootstrap_interval,
+    hierarchical_bootstrap,
     histogram_entropy,
     rollout_metrics,
     summarize,
+    summarize_seeds,
     wilson_interval,
 )
 from cfgdp_jax.sim.spec import PHASE_INDEX
@@ -78,7 +80,9 @@ def test_batch_and_summary():
     s = summarize(m)
     assert s["success_rate"]["value"] == 0.5
     assert s["repetitive_actions"]["value"] == 0.25
-    assert s["completion_time_s"]["value"] == pytest.approx(4.55)
+    # completion time over ALL rollouts (4.5, 5.5, 3.5, 4.6 s), and over the successes apart
+    assert s["completion_time_s"]["value"] == pytest.approx(4.525)
+    assert s["completion_time_success_s"]["value"] == pytest.approx(4.55)
     lo, hi = s["success_rate"]["lo"], s["success_rate"]["hi"]
     assert 0 < lo < 0.5 < hi < 1
 
@@ -138,3 +142,91 @@ def test_grasp_rate_counts_grasps_before_the_end_only():
     assert m.grasped_ever.tolist() == [True, False, False]
     s = summarize(m)
     assert s["grasp_rate"]["count"] == 1 and s["cycles"]["value"] == pytest.approx(4 / 3)
+
+
+def test_completion_time_counts_a_timeout_at_the_limit():
+    m = _metrics(_trace(2, True, 45), _trace(5, False, None))
+    s = summarize(m)
+    assert m.completion_time_s.tolist() == pytest.approx([4.5, 60.0])  # 600 steps at 10 Hz
+    assert s["completion_time_s"]["value"] == pytest.approx((4.5 + 60.0) / 2)
+    assert s["completion_time_success_s"]["value"] == pytest.approx(4.5)
+    assert s["timeout_rate"]["value"] == 0.5 and s["timeout_rate"]["count"] == 1
+
+
+def _bolt(strokes_deg):
+    """Accumulated bolt angle (rad) [T]: tightening strokes of the given sizes, one every 10
+    steps from step 10 (each turns the bolt linearly over 5 steps)."""
+    b = np.zeros(T)
+    acc = 0.0
+    for i, d in enumerate(strokes_deg):
+        t0 = 10 + 10 * i
+        b[t0:t0 + 5] = acc + np.radians(d) * np.arange(1, 6) / 5
+        acc += np.radians(d)
+        b[t0 + 5:] = acc
+    return b
+
+
+def test_extra_rotation_counts_partial_strokes():
+    # Two full strokes and a 30 deg one that never reaches the 45 deg count: 2 cycles counted
+    # (no repetitive action), but half a stroke of extra rotation.
+    tr_partial = _trace(2, True, 45)
+    tr_three = _trace(3, True, 55)
+    arrs = [np.stack(a) for a in zip(tr_partial, tr_three)]
+    bolt = np.stack([_bolt([60, 60, 30]), _bolt([60, 60, 60])])
+    m = rollout_metrics(*arrs, required_cycles=K, max_steps=600, bolt_angle=bolt)
+    assert m.repetitive.tolist() == [0, 1]
+    assert m.extra_rotation == pytest.approx([0.5, 1.0])
+    short = rollout_metrics(*[a[:1] for a in arrs], required_cycles=K, max_steps=600,
+                            bolt_angle=_bolt([60, 40])[None])
+    assert short.extra_rotation[0] == 0.0  # fewer than K strokes: no extra rotation
+    assert np.isnan(_metrics(tr_partial).extra_rotation[0])  # no bolt trace: unknown
+    assert summarize(m)["repetitive_rotation"]["value"] == pytest.approx(0.75)
+
+
+def test_hierarchical_bootstrap_sees_the_spread_between_seeds():
+    # Two seeds, one never succeeds, one always: the mean over seeds of a resample is 0, 0.5
+    # or 1 with probabilities 1/4, 1/2, 1/4 (no noise within a seed), so the 95 % interval is
+    # [0, 1]; pooling the 200 rollouts would give about 0.5 +- 0.07.
+    lo, hi = hierarchical_bootstrap([np.zeros(100), np.ones(100)])
+    assert (lo, hi) == (0.0, 1.0)
+    p_lo, p_hi = bootstrap_interval(np.r_[np.zeros(100), np.ones(100)])
+    assert p_hi - p_lo < 0.2
+    # Seeds from one distribution: about the pooled rollout bootstrap's width.
+    rng = np.random.default_rng(1)
+    groups = [rng.random(300) < 0.8 for _ in range(3)]
+    lo, hi = hierarchical_bootstrap(groups)
+    p_lo, p_hi = bootstrap_interval(np.concatenate(groups))
+    assert lo < np.mean(np.concatenate(groups)) < hi
+    assert 0.7 < (hi - lo) / (p_hi - p_lo) < 2.0
+    with pytest.raises(ValueError):
+        hierarchical_bootstrap([np.zeros(3), np.zeros(0)])
+
+
+def test_summarize_seeds_is_the_mean_over_seeds():
+    seed_a = _metrics(_trace(2, True, 45), _trace(1, True, 35), _trace(2, True, 45), _trace(3, True, 55))
+    seed_b = _metrics(_trace(2, True, 45), _trace(2, True, 47))
+    s = summarize_seeds([seed_a, seed_b])
+    sr = s["success_rate"]
+    assert sr["value"] == pytest.approx((0.5 + 1.0) / 2)  # not the pooled 4 / 6
+    assert (sr["seed_min"], sr["seed_max"]) == (0.5, 1.0) and sr["n"] == 6 and sr["count"] == 4
+    assert sr["lo"] <= 0.5 and sr["hi"] == 1.0
+    one = summarize_seeds([seed_a])
+    assert one["success_rate"]["lo"] == pytest.approx(wilson_interval(2, 4)[0])  # one seed: Wilson
+
+
+def test_demo_selection_and_test_seed_sets_are_disjoint():
+    from cfgdp_jax.config import DataConfig
+    from cfgdp_jax.evaluation import rollout as R
+
+    demos = R.demo_seeds(DataConfig())
+    assert demos[0] == 0 and len(demos) == 200
+    sets = {"demos": demos, "selection": R.seed_set("selection", 100_000), "test": R.seed_set("test", 100_000)}
+    R.check_disjoint(sets)  # the defaults never overlap
+    assert R.seed_set("test", 2) == [10_000_000, 10_000_001] and R.seed_set("selection", 1) == [20_000_000]
+    # a dataset seed of 100 puts the demos on the test range: refused, naming both sets
+    with pytest.raises(ValueError, match="demos and test"):
+        R.check_disjoint({**sets, "demos": R.demo_seeds(DataConfig(seed=100))})
+    with pytest.raises(ValueError, match="selection and test"):
+        R.check_disjoint({"selection": R.seed_set("selection", 3), "test": R.eval_seeds(3, 20_000_002)})
+    with pytest.raises(ValueError, match="unknown"):
+        R.seed_set("train", 3)

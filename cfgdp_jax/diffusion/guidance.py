@@ -17,16 +17,18 @@ def guidance_lambda(s_t, *, lambda_max: float = 1.1, s_t0: float, tau: float = 1
 
     s_t: the timestep count S_t (control steps since episode start), scalar or [B], any
     numeric dtype; s_t0: the step where guidance reaches lambda_max / 2; tau (> 0, steps):
-    the sigmoid's temperature. mode 'constant' returns lambda_max for every row.
+    the sigmoid's temperature; lambda_max, s_t0 and tau may also be arrays that broadcast
+    against s_t (one setting per row, traced: a grid of settings in one compiled call).
+    mode 'constant' returns lambda_max for every row.
     Returns float32 with s_t's shape.
     """
     if mode not in GUIDANCE_MODES:
         raise ConfigError(f"guidance mode={mode!r}: unknown (choose from {', '.join(GUIDANCE_MODES)})")
-    if not tau > 0:
+    if isinstance(tau, (int, float)) and not tau > 0:
         raise ConfigError(f"tau={tau}: must be > 0")
     s = jnp.asarray(s_t, jnp.float32)
     if mode == "constant":
-        return jnp.full(s.shape, lambda_max, jnp.float32)
+        return jnp.broadcast_to(jnp.asarray(lambda_max, jnp.float32), s.shape)
     return (lambda_max * jax.nn.sigmoid((s - s_t0) / tau)).astype(jnp.float32)
 
 

@@ -1,21 +1,26 @@
 """`cfgdp entropy`: conditional entropy H(A_t | O_t) over time (paper Fig. 5).
 
     cfgdp entropy --runs runs/cfgdp-nocfg-cpu-seed0 runs/cfgdp-nostep-cpu-seed0 runs/cfgdp-cpu-seed0
-                  --data data/screw [--episodes 4] [--samples 100] [--out runs/entropy]
+                  --data data/screw [--episodes 20] [--stride 4] [--samples 100] [--out runs/entropy]
 
-For every observation window along the first `--episodes` validation episodes (one window per
-frame t, padded at the start as in training), the policy draws `--samples` Monte-Carlo samples
-of its first action a_t (chunk index T_o - 1, normalised units). Each of the 7 dimensions is
+For every `--stride`-th observation window along the first `--episodes` validation episodes
+(one window per frame t, padded at the start as in training), the policy draws `--samples`
+Monte-Carlo samples of its action chunk. Two estimates per frame: H of the first action a_t
+(chunk index T_o - 1: the paper's Fig. 5) and H of the executed chunk, the mean over its T_a
+executed actions of the same per-action estimate (what the robot runs before it observes
+again). Each of the 7 dimensions is
 binned into 100 equal bins over [-1, 1] (metrics.histogram_entropy, nats); the per-dimension
 entropies and their sum are reported. The sum bounds the entropy of the joint (binned) 7-D
 distribution from above (subadditivity); with 100 samples a 100^7-bin joint histogram would be
 meaningless, which is why the sum of marginals is the estimator. Samples are vmapped (one key
 per sample) over a block of timesteps per call (the timesteps are the batch); one jitted
 function per run. Time is aligned on each episode's termination step (t - T_end, T_end = the
-episode's last frame) and averaged over episodes. A dimension the demos never move (the
+episode's last frame) and averaged over episodes, with a 95 % percentile-bootstrap band over
+the episodes at each aligned step (metrics.bootstrap_interval). A dimension the demos never move (the
 upper-arm roll, `normalizer.action_fixed`) is executed as its constant whatever the network
 samples, so its entropy is 0 by definition (not the histogram of an ignored output).
-Writes OUT/entropy.csv (run, policy, episode, t, t_rel, H_dim0..6, H_sum) and OUT/entropy.png.
+Writes OUT/entropy.csv (run, policy, episode, t, t_rel, H_dim0..6, H_sum, H_chunk_sum),
+OUT/entropy.json and OUT/entropy.png.
 """
 
 from __future__ import annotations
@@ -43,21 +48,24 @@ from cfgdp_jax.sim.spec import JOINT_NAMES
 
 
 def make_entropy_fn(run, samples: int, bins: int = 100):
-    """Jitted fn(params, obs [B] normalised, key) -> (entropy [B, 7] nats, first actions
-    [samples, B, 7]) with `samples` Monte-Carlo samples per observation window."""
+    """Jitted fn(params, obs [B] normalised, key) -> (entropy of the first action [B, 7],
+    entropy of the executed chunk [B, 7] (mean over its T_a actions), both nats, and the
+    executed chunks [samples, B, T_a, 7]) with `samples` Monte-Carlo samples per window."""
     pol = run.policy
     i0 = pol.obs_horizon - 1
+    ta = pol.action_horizon
     fixed = run.normalizer.action_fixed
     fixed = jnp.asarray(np.zeros(len(JOINT_NAMES), bool) if fixed is None else np.asarray(fixed, bool))
 
     @jax.jit
     def fn(params, obs, key):
         keys = jax.random.split(key, samples)
-        first = jax.vmap(lambda k: pol.sample(params, obs, k)[:, i0])(keys)  # [S, B, 7]
-        h = histogram_entropy(jnp.swapaxes(first, 0, 1), bins=bins, low=-1.0, high=1.0)  # [B, 7]
+        chunk = jax.vmap(lambda k: pol.sample(params, obs, k)[:, i0:i0 + ta])(keys)  # [S, B, T_a, 7]
+        h = histogram_entropy(jnp.moveaxis(chunk, 0, 2), bins=bins, low=-1.0, high=1.0)  # [B, T_a, 7]
         # a dimension that is constant in the demos is executed as that constant whatever the
         # network outputs (normalizer.action_fixed): its action entropy is 0
-        return jnp.where(fixed, 0.0, h), first
+        h = jnp.where(fixed, 0.0, h)
+        return h[:, 0], h.mean(axis=1), chunk
 
     return fn
 
@@ -81,76 +89,93 @@ def episode_windows(run, dataset, e: int) -> dict:
 
 
 def conditional_entropy(run, dataset, episodes: Sequence[int], *, samples: int = 100, block: int = 16,
-                        seed: int = 0, bins: int = 100) -> list[dict]:
-    """Per episode: {"episode", "t" [T], "t_rel" [T], "H" [T, 7]} (nats)."""
+                        seed: int = 0, bins: int = 100, stride: int = 1) -> list[dict]:
+    """Per episode: {"episode", "t" [T'], "t_rel" [T'], "H" [T', 7], "H_chunk" [T', 7]} (nats)
+    at every `stride`-th frame, counted back from the termination step (so t_rel = 0 is kept)."""
     from cfgdp_jax.policies.api import check_dataset
 
     check_dataset(run, dataset)
+    if stride < 1:
+        raise ConfigError(f"--stride={stride}: must be >= 1")
     fn = make_entropy_fn(run, samples, bins)
     key = jax.random.PRNGKey(seed)
     out = []
     for e in episodes:
         obs = episode_windows(run, dataset, int(e))
         T = int(obs["qpos"].shape[0])
-        hs = []
-        for b0 in range(0, T, block):
+        t = np.arange(T - 1, -1, -stride)[::-1]
+        obs = {k: v[jnp.asarray(t)] for k, v in obs.items()}
+        hs, hc = [], []
+        for b0 in range(0, len(t), block):
             sub = {k: v[b0:b0 + block] for k, v in obs.items()}
             n = int(sub["qpos"].shape[0])
             if n < block:  # pad to the block size: one compiled shape
                 sub = {k: jnp.concatenate([v, jnp.repeat(v[-1:], block - n, 0)]) for k, v in sub.items()}
-            h, _ = fn(run.params, sub, jax.random.fold_in(jax.random.fold_in(key, int(e)), b0))
+            h, h_chunk, _ = fn(run.params, sub, jax.random.fold_in(jax.random.fold_in(key, int(e)), b0))
             hs.append(np.asarray(h)[:n])
-        H = np.concatenate(hs).astype(np.float64)
-        t = np.arange(T)
-        out.append({"episode": int(e), "t": t, "t_rel": t - (T - 1), "H": H})
+            hc.append(np.asarray(h_chunk)[:n])
+        out.append({"episode": int(e), "t": t, "t_rel": t - (T - 1),
+                    "H": np.concatenate(hs).astype(np.float64), "H_chunk": np.concatenate(hc).astype(np.float64)})
     return out
 
 
-def aligned_mean(per_episode: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def aligned_mean(per_episode: list[dict], field: str = "H", band: bool = False):
     """(t_rel [L] ascending, mean summed entropy [L], number of episodes [L]) over episodes,
-    aligned on their termination step."""
-    lo = min(int(p["t_rel"][0]) for p in per_episode)
-    L = -lo + 1
-    acc, cnt = np.zeros(L), np.zeros(L)
+    aligned on their termination step; with band=True also (lo [L], hi [L]), the 95 %
+    percentile bootstrap of the mean over the episodes present at each step."""
+    from cfgdp_jax.evaluation.metrics import bootstrap_interval
+
+    steps = np.unique(np.concatenate([p["t_rel"] for p in per_episode]))
+    vals = {int(s): [] for s in steps}
     for p in per_episode:
-        idx = p["t_rel"] - lo
-        acc[idx] += p["H"].sum(1)
-        cnt[idx] += 1
-    with np.errstate(invalid="ignore"):
-        return np.arange(lo, 1), acc / np.where(cnt > 0, cnt, np.nan), cnt
+        for tr, h in zip(p["t_rel"], p[field].sum(1)):
+            vals[int(tr)].append(float(h))
+    mean = np.array([np.mean(vals[int(s)]) for s in steps])
+    cnt = np.array([len(vals[int(s)]) for s in steps])
+    if not band:
+        return steps, mean, cnt
+    lo, hi = np.array([bootstrap_interval(np.asarray(vals[int(s)]), num_resamples=2000) for s in steps]).T
+    return steps, mean, cnt, lo, hi
 
 
 def write_csv(path, rows: list[tuple[str, str, dict]]) -> None:
     buf = io.StringIO()
     dims = [f"H_{n}" for n in JOINT_NAMES]
-    buf.write(",".join(["run", "policy", "episode", "t", "t_rel", *dims, "H_sum"]) + "\n")
+    buf.write(",".join(["run", "policy", "episode", "t", "t_rel", *dims, "H_sum", "H_chunk_sum"]) + "\n")
     for label, policy, p in rows:
         for i in range(len(p["t"])):
             h = p["H"][i]
             buf.write(",".join([label, policy, str(p["episode"]), str(int(p["t"][i])), str(int(p["t_rel"][i])),
-                                *(f"{x:.5f}" for x in h), f"{h.sum():.5f}"]) + "\n")
+                                *(f"{x:.5f}" for x in h), f"{h.sum():.5f}", f"{p['H_chunk'][i].sum():.5f}"]) + "\n")
     fileio.write_text_atomic(path, buf.getvalue())
 
 
 def plot(path, curves: dict, title: str = "") -> None:
-    """curves: label -> (t_rel, mean H_sum). Fig. 5 style."""
+    """curves: label -> {"first": (t_rel, mean, lo, hi), "chunk": (...)}. Fig. 5 style: the
+    first action (left, the paper's) and the executed chunk (right), 95 % bootstrap bands."""
     plt = E.pyplot()
-    fig, ax = plt.subplots(figsize=(6.4, 3.8))
-    for label, (t, h) in curves.items():
-        ax.plot(t, h, lw=1.3, label=label)
-    ax.axvline(0, color="k", ls="--", lw=1, label="termination step")
-    ax.set_xlabel("control steps relative to the episode's termination")
-    ax.set_ylabel("sum over 7 dims of H(a_t,d | O_t) (nats)")
-    ax.set_title(title or "conditional entropy of the first action (100 bins per dimension)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
+    for ax, part, name in ((axes[0], "first", "first action a_t"), (axes[1], "chunk", "executed chunk (mean over T_a)")):
+        for i, (label, c) in enumerate(curves.items()):
+            t, h, lo, hi = c[part]
+            ax.plot(t, h, lw=1.3, color=f"C{i}", label=label)
+            ax.fill_between(t, lo, hi, color=f"C{i}", alpha=0.2, lw=0)
+        ax.axvline(0, color="k", ls="--", lw=1, label="termination step")
+        ax.set_xlabel("control steps relative to the episode's termination")
+        ax.set_title(name, fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("sum over 7 dims of H(a_d | O_t) (nats)")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title or "conditional entropy (100 bins per dimension; bands: 95 % bootstrap over episodes)",
+                 fontsize=9)
     fig.tight_layout()
     fileio.save_figure_atomic(fig, path)
     plt.close(fig)
 
 
-def run_entropy(runs: Sequence, dataset, out_dir, *, episodes: int = 4, samples: int = 100,
-                block: int = 16, seed: int = 0, labels: Sequence[str] | None = None, log=print) -> dict:
+def run_entropy(runs: Sequence, dataset, out_dir, *, episodes: int = 20, samples: int = 100,
+                block: int = 16, seed: int = 0, stride: int = 4, labels: Sequence[str] | None = None,
+                log=print) -> dict:
     """Entropy curves of every LoadedRun in `runs` on the same validation episodes."""
     if samples < 2:
         raise ConfigError(f"--samples={samples}: must be >= 2")
@@ -165,18 +190,28 @@ def run_entropy(runs: Sequence, dataset, out_dir, *, episodes: int = 4, samples:
     rows, curves, summary = [], {}, {}
     for label, r in zip(labels, runs):
         t0 = time.perf_counter()
-        per = conditional_entropy(r, dataset, eps, samples=samples, block=block, seed=seed)
-        t_rel, mean_h, cnt = aligned_mean(per)
-        curves[f"{label} ({r.policy.name})"] = (t_rel, mean_h)
+        per = conditional_entropy(r, dataset, eps, samples=samples, block=block, seed=seed, stride=stride)
+        t_rel, mean_h, cnt, lo, hi = aligned_mean(per, "H", band=True)
+        tc, mean_c, _, lo_c, hi_c = aligned_mean(per, "H_chunk", band=True)
+        curves[f"{label} ({r.policy.name})"] = {"first": (t_rel, mean_h, lo, hi), "chunk": (tc, mean_c, lo_c, hi_c)}
         rows += [(label, r.policy.name, p) for p in per]
-        last = mean_h[-10:]
+        last = t_rel > -10
         summary[label] = {"policy": r.policy.name, "mean_H_sum": float(np.nanmean(mean_h)),
-                          "mean_H_sum_last10": float(np.nanmean(last)), "wall_s": time.perf_counter() - t0}
-        log(f"{label}: mean summed entropy {summary[label]['mean_H_sum']:.3f} nats "
-            f"(last 10 steps {summary[label]['mean_H_sum_last10']:.3f}); {summary[label]['wall_s']:.1f} s")
+                          "mean_H_sum_last10": float(np.nanmean(mean_h[last])),
+                          "mean_H_chunk_sum": float(np.nanmean(mean_c)),
+                          "mean_H_chunk_sum_last10": float(np.nanmean(mean_c[last])),
+                          "wall_s": time.perf_counter() - t0}
+        log(f"{label}: mean summed entropy {summary[label]['mean_H_sum']:.3f} nats (chunk "
+            f"{summary[label]['mean_H_chunk_sum']:.3f}; last 10 steps {summary[label]['mean_H_sum_last10']:.3f}); "
+            f"{summary[label]['wall_s']:.1f} s")
     write_csv(out_dir / "entropy.csv", rows)
     plot(out_dir / "entropy.png", curves)
-    res = {"episodes": eps, "samples": samples, "bins": 100, "runs": summary}
+    res = {"episodes": eps, "samples": samples, "bins": 100, "stride": stride, "runs": summary,
+           "estimator": "per frame: sum over the 7 action dimensions of the plug-in entropy of "
+                        f"{samples} samples binned in 100 equal bins over [-1, 1] (an upper bound of "
+                        "the joint binned entropy); chunk: the mean of that over the T_a executed "
+                        "actions; mean over episodes aligned on their termination step, 95 % "
+                        "percentile bootstrap over episodes"}
     fileio.write_json_atomic(out_dir / "entropy.json", res)
     return res
 
@@ -186,7 +221,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "cfgdp-nostep, cfgdp runs)")
     p.add_argument("--data", default="data/screw", help="dataset directory (validation split)")
     p.add_argument("--out", default="runs/entropy", help="output directory (default runs/entropy)")
-    p.add_argument("--episodes", type=int, default=4, help="validation episodes (the first N)")
+    p.add_argument("--episodes", type=int, default=20, help="validation episodes (the first N)")
+    p.add_argument("--stride", type=int, default=4, help="every N-th frame, counted back from the end")
     p.add_argument("--samples", type=int, default=100, help="Monte-Carlo samples per observation")
     p.add_argument("--block", type=int, default=16, help="timesteps per batched call")
     p.add_argument("--seed", type=int, default=0)
@@ -198,5 +234,5 @@ def run(args: argparse.Namespace) -> int:
     runs = [E.load_run_with_overrides(r, args.overrides) for r in args.runs]
     dataset = load_dataset(args.data)
     run_entropy(runs, dataset, args.out, episodes=args.episodes, samples=args.samples, block=args.block,
-                seed=args.seed)
+                seed=args.seed, stride=args.stride)
     return 0

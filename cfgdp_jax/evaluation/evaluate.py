@@ -39,7 +39,7 @@ from cfgdp_jax.evaluation import metrics as M
 from cfgdp_jax.evaluation import rollout as R
 from cfgdp_jax.fileio import save_figure_atomic, savez_atomic, to_jsonable, write_json_atomic, write_text_atomic
 
-EVAL_VERSION = 2  # 2: grasped_ever / grasp_rate / cycles added
+EVAL_VERSION = 3  # 2: grasped_ever / grasp_rate / cycles; 3: extra rotation, completion time over all rollouts
 
 
 def pyplot():
@@ -105,11 +105,13 @@ def table_markdown(summary: dict, title: str) -> str:
     """The summary (metrics.summarize) as a markdown table with 95 % intervals."""
     rows = [("success rate", _fmt(summary["success_rate"], pct=True)),
             ("repetitive actions (cycles beyond K)", _fmt(summary["repetitive_actions"])),
+            ("repetitive actions (extra bolt rotation / 60 deg)", _fmt(summary["repetitive_rotation"])),
             ("premature stops", _fmt(summary["premature_stop_rate"], pct=True)),
             ("timeouts", _fmt(summary["timeout_rate"], pct=True)),
             ("handle grasped (at any step)", _fmt(summary["grasp_rate"], pct=True)),
             ("cycles counted", _fmt(summary["cycles"])),
-            ("completion time, successful rollouts (s)", _fmt(summary["completion_time_s"])),
+            ("completion time, all rollouts, timeouts at the limit (s)", _fmt(summary["completion_time_s"])),
+            ("completion time, successful rollouts (s)", _fmt(summary["completion_time_success_s"])),
             ("termination step", _fmt(summary["termination_step"]))]
     n = summary["success_rate"]["n"]
     lines = [f"# {title}", "", f"{n} closed-loop rollouts from held-out initial conditions; "
@@ -220,6 +222,7 @@ def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offse
                            "repetitive": m.repetitive, "premature_stop": m.premature_stop,
                            "timeout": m.timeout, "termination_step": m.termination_step,
                            "completion_time_s": m.completion_time_s, "grasped_ever": m.grasped_ever,
+                           "extra_rotation": m.extra_rotation,
                            "env_success": tr["success"][np.arange(episodes), ends - 1],
                            "lambda_at_end": lam_end},
            "latency_ms_per_call": res.timing["policy_s"] * 1e3 / calls}
@@ -241,8 +244,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="output directory (default RUN/eval)")
     p.add_argument("--episodes", type=int, default=100, help="closed-loop rollouts (default 100)")
     p.add_argument("--record", type=int, default=3, help="rollouts written as MCAP + MP4 (default 3)")
-    p.add_argument("--seed-offset", type=int, default=R.EVAL_SEED_BASE,
-                   help=f"rollout i starts from PRNGKey(offset + i) (default {R.EVAL_SEED_BASE})")
+    p.add_argument("--set", default="test", choices=tuple(R.SEED_SETS),
+                   help="initial conditions: test (reported; default) or selection (for choosing settings)")
+    p.add_argument("--seed-offset", type=int, default=None,
+                   help="rollout i starts from PRNGKey(offset + i) (default: the first seed of --set)")
     p.add_argument("--max-steps", type=int, default=None, help="default sim.max_steps")
     p.add_argument("--sample-seed", type=int, default=0, help="policy sampling seed")
     p.add_argument("--force", action="store_true", help="redo and overwrite a finished evaluation")
@@ -252,7 +257,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     run_ = load_run_with_overrides(args.run, args.overrides)
     out = Path(args.out) if args.out else Path(args.run) / "eval"
-    evaluate(run_, out, episodes=args.episodes, seed_offset=args.seed_offset, record=args.record,
+    offset = R.SEED_SETS[args.set] if args.seed_offset is None else args.seed_offset
+    evaluate(run_, out, episodes=args.episodes, seed_offset=offset, record=args.record,
              max_steps=args.max_steps, sample_seed=args.sample_seed, force=args.force,
              overrides=args.overrides, progress=not args.no_progress)
     return 0

@@ -7,13 +7,17 @@ hand-built traces and applied unchanged to simulator rollouts:
 - success: the episode ended by resting in the end-zone (not by timeout), released, with
   exactly K counted cycles;
 - repetitive actions: max(0, cycles - K), the redundant screwing cycles (paper, Table I);
+  also as extra bolt rotation: max(0, bolt_angle / 60 deg - K), so that strokes that stop
+  short of the 45 deg count threshold still show (a demonstrator stroke turns the bolt
+  ~61.8 deg, so a perfect K = 2 demo scores ~0.06 on this one);
 - premature stop: the episode ended by resting in the end-zone (the policy retracted and
   stopped) with fewer than K cycles; a rollout that only wanders through the end-zone and
   times out is a timeout, not a premature stop;
 - termination step: the control step at which the episode ended (done), or max_steps on
   timeout (the paper's Fig. 4 distribution);
-- completion time: termination step / control rate, in seconds (averaged over successful
-  rollouts in the tables; over all rollouts it is the termination step in seconds).
+- completion time: termination step / control rate, in seconds, over ALL rollouts (as the
+  paper: a timeout counts at the limit, max_steps / control rate, and the timeouts are also
+  listed apart); the mean over successful rollouts only is kept beside it.
 """
 
 from __future__ import annotations
@@ -26,6 +30,10 @@ import numpy as np
 
 from cfgdp_jax.sim.spec import PHASE_INDEX
 
+# The tightening stroke of one screwing cycle (the task contract: the handle swings +60 deg);
+# extra bolt rotation is counted in these units.
+CYCLE_ROTATION_RAD = float(np.radians(60.0))
+
 
 class RolloutMetrics(NamedTuple):
     cycles: np.ndarray  # int [N] cycles counted at the end
@@ -36,6 +44,7 @@ class RolloutMetrics(NamedTuple):
     termination_step: np.ndarray  # int [N]
     completion_time_s: np.ndarray  # float [N]
     grasped_ever: np.ndarray  # bool [N] the handle was grasped at some step before the end
+    extra_rotation: np.ndarray  # float [N] max(0, bolt_angle / 60 deg - K) at the end (NaN: no trace)
 
 
 def rollout_metrics(
@@ -48,12 +57,14 @@ def rollout_metrics(
     required_cycles: int,
     max_steps: int,
     control_hz: float = 10.0,
+    bolt_angle: np.ndarray | None = None,
 ) -> RolloutMetrics:
     """Metrics of N rollouts from their task traces, each an array [N, T] (or [T] for one).
 
     `done[n, t]` is True from the step the episode ended (by resting in the end-zone); a rollout
     whose `done` never turns True timed out. Traces may be longer than the episode: values after
-    the end are ignored.
+    the end are ignored. `bolt_angle` [N, T] (rad, accumulated tightening) gives the extra
+    rotation; without it that field is NaN.
     """
     cycles, done, grasped, in_end_zone, phase = (
         np.atleast_2d(np.asarray(a)) for a in (cycles, done, grasped, in_end_zone, phase)
@@ -70,6 +81,11 @@ def rollout_metrics(
     premature = rested & released_in_zone & (final_cycles < required_cycles)
     termination = np.where(ended, end, max_steps).astype(np.int64)
     grasped_ever = (grasped & (np.arange(t)[None, :] <= end[:, None])).any(axis=1)
+    if bolt_angle is None:
+        extra = np.full(n, np.nan)
+    else:
+        bolt_end = np.atleast_2d(np.asarray(bolt_angle, np.float64))[rows, end]
+        extra = np.maximum(0.0, bolt_end / CYCLE_ROTATION_RAD - required_cycles)
     return RolloutMetrics(
         cycles=final_cycles,
         success=success,
@@ -79,6 +95,7 @@ def rollout_metrics(
         termination_step=termination,
         completion_time_s=termination / float(control_hz),
         grasped_ever=grasped_ever,
+        extra_rotation=extra,
     )
 
 
@@ -116,6 +133,66 @@ def bootstrap_interval(
     return float(lo), float(hi)
 
 
+def hierarchical_bootstrap(groups, *, num_resamples: int = 10_000, alpha: float = 0.05,
+                           seed: int = 0) -> tuple[float, float]:
+    """Percentile interval (1 - alpha) of the mean over training seeds of per-seed means, by a
+    two-stage bootstrap: draw the seeds with replacement, then each drawn seed's rollouts with
+    replacement. `groups`: one array of per-rollout values per training seed. It accounts for
+    the spread between seeds (which pooling all rollouts ignores) and for the rollouts' noise."""
+    gs = [np.asarray(g, np.float64).ravel() for g in groups]
+    if not gs or any(g.size == 0 for g in gs):
+        raise ValueError("hierarchical_bootstrap: every seed needs at least one value")
+    rng = np.random.default_rng(seed)
+    S = len(gs)
+    # stage 2 first, per seed: num_resamples bootstrap means of each seed's rollouts
+    within = np.stack([g[rng.integers(0, g.size, size=(num_resamples, g.size))].mean(axis=1) for g in gs])
+    pick = rng.integers(0, S, size=(num_resamples, S))  # stage 1: which seeds each resample holds
+    means = within[pick, np.arange(num_resamples)[:, None]].mean(axis=1)
+    lo, hi = np.quantile(means, [alpha / 2, 1 - alpha / 2])
+    return float(lo), float(hi)
+
+
+RATE_METRICS = {"success_rate": "success", "premature_stop_rate": "premature_stop",
+                "timeout_rate": "timeout", "grasp_rate": "grasped_ever"}
+
+
+def summarize_seeds(per_seed: list, *, seed: int = 0) -> dict:
+    """Table I's cells over several training seeds: per metric the mean over seeds of the
+    per-seed values (metrics.summarize of each seed's rollouts), a 95 % interval that accounts
+    for seeds and rollouts (hierarchical_bootstrap; with one seed: Wilson for rates, the
+    rollout bootstrap for means, as summarize), the range over seeds and the rollout count.
+    per_seed: one RolloutMetrics per training seed."""
+    if not per_seed:
+        raise ValueError("summarize_seeds: no seeds")
+    sums = [summarize(m, seed=seed) for m in per_seed]
+    if len(per_seed) == 1:
+        one = sums[0]
+        return {k: {**v, "seed_min": v["value"], "seed_max": v["value"], "seeds": 1} for k, v in one.items()}
+    values = {  # metric -> per-seed arrays of the per-rollout values its summary averages
+        **{k: [np.asarray(getattr(m, f), np.float64) for m in per_seed] for k, f in RATE_METRICS.items()},
+        "repetitive_actions": [np.asarray(m.repetitive, np.float64) for m in per_seed],
+        "completion_time_s": [np.asarray(m.completion_time_s, np.float64) for m in per_seed],
+        "completion_time_success_s": [np.asarray(m.completion_time_s, np.float64)[m.success] for m in per_seed],
+        "repetitive_rotation": [np.asarray(m.extra_rotation)[~np.isnan(m.extra_rotation)] for m in per_seed],
+        "termination_step": [np.asarray(m.termination_step, np.float64) for m in per_seed],
+        "cycles": [np.asarray(m.cycles, np.float64) for m in per_seed],
+    }
+    out = {}
+    for k, groups in values.items():
+        groups = [g for g in groups if g.size]  # e.g. a seed without a single success
+        if not groups:
+            out[k] = {"value": None, "lo": None, "hi": None, "n": 0, "seed_min": None, "seed_max": None,
+                      "seeds": 0}
+            continue
+        per = [float(g.mean()) for g in groups]
+        lo, hi = hierarchical_bootstrap(groups, seed=seed)
+        out[k] = {"value": float(np.mean(per)), "lo": lo, "hi": hi, "n": int(sum(g.size for g in groups)),
+                  "seed_min": min(per), "seed_max": max(per), "seeds": len(groups)}
+        if k in RATE_METRICS:
+            out[k]["count"] = int(sum(g.sum() for g in groups))
+    return out
+
+
 def summarize(m: RolloutMetrics, *, seed: int = 0) -> dict:
     """Table-ready means with 95 % intervals (Wilson for rates, bootstrap for means)."""
     n = len(m.success)
@@ -137,7 +214,9 @@ def summarize(m: RolloutMetrics, *, seed: int = 0) -> dict:
         "repetitive_actions": mean(m.repetitive),
         "premature_stop_rate": rate(m.premature_stop),
         "timeout_rate": rate(m.timeout),
-        "completion_time_s": mean(m.completion_time_s[m.success]),
+        "completion_time_s": mean(m.completion_time_s),  # all rollouts, timeouts at the limit
+        "completion_time_success_s": mean(m.completion_time_s[m.success]),
+        "repetitive_rotation": mean(m.extra_rotation[~np.isnan(m.extra_rotation)]),
         "termination_step": mean(m.termination_step),
         "grasp_rate": rate(m.grasped_ever),
         "cycles": mean(m.cycles),

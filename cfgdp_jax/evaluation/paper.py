@@ -1,17 +1,29 @@
 """`cfgdp paper`: everything of the paper's experiment section, then reports/<config>/REPORT.md.
 
-    cfgdp paper --config tiny --seeds 1 [--data data/screw] [--episodes 100]
+    cfgdp paper --config tiny --seeds 1 [--data data/screw] [--episodes 300]
+                [--selection-episodes 30] [--control-episodes 100 | --no-control]
 
-For each seed k < --seeds and each policy of POLICIES it trains runs/<policy>-<config>-seed<k>
-(training/train.train_run: resumes, so a finished run is reused), evaluates dp, act and cfgdp
-in closed loop (`cfgdp eval`, reused when complete), runs the lambda_max ablation on the cfgdp
-run of seed 0 and the conditional entropy of cfgdp-nocfg, cfgdp-nostep and cfgdp (seed 0),
-draws Fig. 3 (wrist joint trajectories of closed-loop rollouts from the first validation
-episodes' initial conditions, DP vs ACT vs CFG-DP, the demonstration overlaid) and Fig. 4 (the
-termination-step histograms together), and writes REPORT.md with Table I: per metric the mean
-over seeds and a 95 % interval over all rollouts of all seeds pooled (Wilson / bootstrap), plus
-the range over seeds when there are several. Below it, rows beyond the paper (EXTRA_ROWS): the
-two ablations in closed loop and cfgdp evaluated with a constant lambda.
+The protocol: three disjoint sets of initial conditions (checked at the start): the demos
+(train/validation), the SELECTION set (PRNGKey(20_000_000 + i)), on which every choice is
+made, and the TEST set (PRNGKey(10_000_000 + i)), which only reports.
+
+1. Trains, for each seed k < --seeds and each policy of POLICIES, runs/<policy>-<config>-seed<k>
+   (training/train.train_run: resumes, so a finished run is reused); with the control (default)
+   also dp, act and cfgdp on demos with sim.cycles = 1 (<data>-k1, written if missing) as
+   runs/<policy>-<config>-k1-seed0.
+2. Selection: the lambda study (evaluation/lambda_study.py) of the cfgdp run of seed 0 on the
+   selection set; the dynamic schedule (sigmoid or normalised reading) with the best selection
+   success becomes the Table I row "cfgdp (schedule chosen on selection)".
+3. Test: `cfgdp eval` (reused when complete) of every Table I row and of the rows beyond it
+   (EXTRA_ROWS) for every seed, --episodes test rollouts each; the K = 1 control runs.
+4. Figures: Fig. 3 (wrist joints of closed-loop rollouts from validation initial conditions,
+   the demonstration overlaid), Fig. 4 (termination steps of all test rollouts of all seeds),
+   Fig. 5 (conditional entropy of cfgdp-nocfg, cfgdp-nostep and cfgdp, seed 0, first action and
+   executed chunk, bootstrap bands), Fig. 6 (validation MSE against lambda_max, the paper's
+   schedule), the lambda-study heat-map, the films (selection initial conditions).
+5. REPORT.md: the protocol, Table I (per metric the mean over seeds and a 95 % interval over
+   seeds and rollouts, metrics.summarize_seeds), the answer to the paper's comparison, the
+   rows beyond the paper, the K = 1 control, per-seed rows in an appendix, the commands.
 """
 
 from __future__ import annotations
@@ -45,8 +57,6 @@ EXTRA_ROWS = {"cfgdp-nocfg": ("cfgdp-nocfg", "eval", ()),
               "cfgdp-nostep": ("cfgdp-nostep", "eval", ()),
               "cfgdp, constant lambda": ("cfgdp", "eval_lambda_constant", ("policy.lambda_mode=constant",))}
 ENTROPY_POLICIES = ("cfgdp-nocfg", "cfgdp-nostep", "cfgdp")
-CLOSED_LOOP_LAMBDAS = (0.0, 1.1, 3.0)  # constant-lambda closed-loop points of Fig. 6b
-CLOSED_LOOP_EPISODES = 20
 WRIST = (4, 5)  # wrist_pitch, wrist_roll (spec.JOINT_NAMES)
 
 
@@ -54,28 +64,24 @@ def run_dir(runs_root: Path, policy: str, config: str, seed: int) -> Path:
     return runs_root / f"{policy}-{config}-seed{seed}"
 
 
+def metrics_of(e: dict) -> M.RolloutMetrics:
+    """The RolloutMetrics of one metrics.json dict (its per-rollout arrays)."""
+    pr = e["per_rollout"]
+    m = M.RolloutMetrics(*[np.asarray(pr[k]) for k in M.RolloutMetrics._fields])
+    return m._replace(**{k: getattr(m, k).astype(bool) for k in
+                         ("success", "premature_stop", "timeout", "grasped_ever")},
+                      extra_rotation=np.asarray(pr["extra_rotation"], np.float64))
+
+
 def pooled_table(evals: dict) -> dict:
-    """policy -> {metric: {mean over seeds, lo, hi (pooled rollouts), seed_min, seed_max}}."""
-    out = {}
-    for pol, per_seed in evals.items():
-        pr = [e["per_rollout"] for e in per_seed]
-        pooled = M.RolloutMetrics(*[np.concatenate([np.asarray(p[k]) for p in pr])
-                                    for k in M.RolloutMetrics._fields])
-        pooled = pooled._replace(**{k: getattr(pooled, k).astype(bool) for k in
-                                    ("success", "premature_stop", "timeout", "grasped_ever")})
-        s = M.summarize(pooled)
-        row = {}
-        for k, v in s.items():
-            vals = [e["summary"][k]["value"] for e in per_seed if e["summary"][k]["value"] is not None]
-            row[k] = {"value": float(np.mean(vals)) if vals else None, "lo": v["lo"], "hi": v["hi"],
-                      "seed_min": min(vals) if vals else None, "seed_max": max(vals) if vals else None,
-                      "n": v["n"]}
-        out[pol] = row
-    return out
+    """label -> {metric: mean over seeds, 95 % interval over seeds and rollouts, seed range}
+    (metrics.summarize_seeds) for evals: label -> [metrics.json dict per training seed]."""
+    return {label: M.summarize_seeds([metrics_of(e) for e in per_seed]) for label, per_seed in evals.items()}
 
 
 def table_md(table: dict, seeds: int) -> str:
     cols = [("success_rate", "success rate", True), ("repetitive_actions", "repetitive actions", False),
+            ("repetitive_rotation", "extra rotation / 60 deg", False),
             ("completion_time_s", "completion time (s)", False), ("premature_stop_rate", "premature stops", True),
             ("timeout_rate", "timeouts", True), ("grasp_rate", "grasped", True),
             ("cycles", "cycles counted", False)]
@@ -140,15 +146,17 @@ def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int 
 # evaluations per seed (Table I and the rows beyond it), and sampled action chunks of the lambda
 # sweeps (paper schedule + constant: lambdas x 10 trials x <= 256 windows each) and of the
 # entropy curves (3 runs x 4 episodes x ~150 frames x 100 samples).
-EVALS_PER_SEED = len(TABLE_POLICIES) + len(EXTRA_ROWS)
-ABLATION_CHUNKS = 2 * 22 * 10 * 256
-ENTROPY_CHUNKS = 3 * 4 * 150 * 100
+EVALS_PER_SEED = len(TABLE_POLICIES) + 1 + len(EXTRA_ROWS)  # + the schedule chosen on selection
+ABLATION_CHUNKS = 22 * 10 * 256 + 132 * 2 * 256  # Fig. 6 sweep + the lambda study's MSE
+ENTROPY_CHUNKS = 3 * 20 * 35 * 100 * 2  # 3 runs x 20 episodes x ~35 frames (stride 4) x 100 samples (x2: batch pad)
+STUDY_SETTINGS, STUDY_MAX_STEPS = 132, 300
 FILM_ROWS, FILM_SEEDS = 5, 8  # films_section: rows rolled out from the selection seeds
 FILM_RENDER_S = 75.0  # rendering + encoding the three films, measured on the 2-core CPU (docs/evaluation.md)
 WARMUP_STEPS = 10
 
 
-def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, log=print) -> dict:
+def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selection_episodes: int = 30,
+                     control_episodes: int = 0, log=print) -> dict:
     """A short timed warm-up on this machine: what `cfgdp paper` will take, in seconds.
 
     todo: (resolved config, steps still to train) per run to train. Per distinct config it
@@ -199,13 +207,15 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, log=prin
     call_s = time.perf_counter() - t0
     max_steps = cfg0.sim.max_steps
     one_eval = max_steps * per_step + (max_steps / cfg0.policy.action_horizon) * call_s
-    eval_s = seeds * EVALS_PER_SEED * one_eval + len(CLOSED_LOOP_LAMBDAS) * one_eval * CLOSED_LOOP_EPISODES / episodes
+    eval_s = seeds * EVALS_PER_SEED * one_eval
+    eval_s += len(TABLE_POLICIES) * one_eval * control_episodes / episodes  # the K = 1 control
+    eval_s += one_eval * (STUDY_MAX_STEPS / max_steps) * STUDY_SETTINGS * selection_episodes / episodes
     eval_s += FILM_ROWS * one_eval * FILM_SEEDS / episodes
     other_s = (ABLATION_CHUNKS + ENTROPY_CHUNKS) * call_s / episodes + FILM_RENDER_S
     total = train_s + eval_s + other_s
     log(f"time estimate on this machine (timed warm-up): training {train_s / 60:.1f} min ("
         + ", ".join(f"{n} {1e3 * s:.1f} ms/step" for n, s in step_s.values())
-        + f"), closed-loop evaluations <= {eval_s / 60:.1f} min, lambda sweeps, entropy and films ~"
+        + f"), closed-loop evaluations and the lambda study <= {eval_s / 60:.1f} min, lambda sweeps, entropy and films ~"
         f"{other_s / 60:.1f} min: about {total / 60:.0f} min in all")
     return {"train_s": train_s, "eval_s": eval_s, "other_s": other_s, "total_s": total,
             "train_step_s": {n: s for n, s in step_s.values()}}
@@ -241,12 +251,32 @@ def films_section(root: Path, config: str, rep: Path, *, progress: bool = True, 
     return lines
 
 
-def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_root: str = "runs",
+def selected_overrides(row: dict) -> tuple[str, ...]:
+    """The inference overrides of a lambda-study row (evaluation/lambda_study.py)."""
+    if row["constant"]:
+        return ("policy.lambda_mode=constant", f"policy.lambda_max={row['lambda_max']:g}")
+    return ("policy.lambda_mode=sigmoid", f"policy.lambda_max={row['lambda_max']:g}",
+            f"policy.s_t0={row['s_t0']:.4f}", f"policy.tau={row['tau']:.4f}")
+
+
+def control_data_dir(data: str) -> str:
+    """The K = 1 control's demos: beside `data`, same settings but sim.cycles = 1."""
+    return str(Path(data).with_name(Path(data).name + "-k1"))
+
+
+def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_root: str = "runs",
               reports_root: str = "reports", overrides=(), progress: bool = True, estimate: bool = True,
+              selection_episodes: int = 30, control: bool = True, control_episodes: int = 100,
               log=print) -> Path:
+    """Everything of the experiment section; see the module docstring. episodes: TEST rollouts
+    per trained run; selection_episodes: selection rollouts per setting of the lambda study;
+    control: also train and evaluate TABLE_POLICIES on the K = 1 control (seed 0)."""
     from cfgdp_jax.data.dataset import load_dataset
+    from cfgdp_jax.data.demos import make_demos
     from cfgdp_jax.evaluation import ablate_lambda as AL
     from cfgdp_jax.evaluation import entropy as EN
+    from cfgdp_jax.evaluation import lambda_study
+    from cfgdp_jax.evaluation import rollout as R
     from cfgdp_jax.policies.api import load_run
     from cfgdp_jax.training import checkpoint as ck
     from cfgdp_jax.training.train import resolve_config, train_run
@@ -254,99 +284,147 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_r
     t_start = time.time()
     root = Path(runs_root)
     dataset = load_dataset(data)
+    # the protocol: demos, selection and test initial conditions never overlap
+    R.check_disjoint({"demos": [int(m["seed"]) for m in dataset.meta if "seed" in m],
+                      "selection": R.seed_set("selection", max(selection_episodes, film_seeds_needed())),
+                      "test": R.seed_set("test", episodes)})
     cmds = []
-    plan = []  # (policy, seed, config, run dir, steps already trained)
+    plan = []  # (policy, seed, config, run dir, steps already trained, dataset, its dir, overrides)
+
+    def add_plan(pol, k, ov, rd, ds, ds_dir):
+        cfg = C.get_config(config, list(overrides) + list(ov) + [f"policy.name={pol}", f"train.seed={k}"])
+        done = ck.list_checkpoints(rd / "checkpoints") if (rd / "checkpoints").is_dir() else []
+        plan.append((pol, k, cfg, rd, done[-1][0] if done else 0, ds, ds_dir, ov))
+
     for k in range(seeds):
         for pol in POLICIES:
-            cfg = C.get_config(config, list(overrides) + [f"policy.name={pol}", f"train.seed={k}"])
-            rd = run_dir(root, pol, config, k)
-            done = ck.list_checkpoints(rd / "checkpoints") if (rd / "checkpoints").is_dir() else []
-            plan.append((pol, k, cfg, rd, done[-1][0] if done else 0))
+            add_plan(pol, k, (), run_dir(root, pol, config, k), dataset, data)
+    control_ds = None
+    if control:
+        cdata = control_data_dir(data)
+        ccfg = C.get_config(config, list(overrides) + ["sim.cycles=1"])
+        cmds.append(f"cfgdp demos --config {config} --data {cdata} sim.cycles=1")
+        make_demos(ccfg, cdata, progress=progress, log=log)
+        control_ds = load_dataset(cdata)
+        for pol in TABLE_POLICIES:
+            add_plan(pol, 0, ("sim.cycles=1",), run_dir(root, pol, config + "-k1", 0), control_ds, cdata)
     if estimate:
-        estimate_seconds([(resolve_config(cfg, dataset), cfg.train.num_steps - done)
-                          for _, _, cfg, _, done in plan if done < cfg.train.num_steps],
-                         dataset, episodes=episodes, seeds=seeds, log=log)
-    for pol, k, cfg, rd, done in plan:
-        cmds.append(f"cfgdp train --policy {pol} --config {config} --data {data} --run {rd} --seed {k}")
+        estimate_seconds([(resolve_config(cfg, ds), cfg.train.num_steps - done)
+                          for _, _, cfg, _, done, ds, _, _ in plan if done < cfg.train.num_steps],
+                         dataset, episodes=episodes, seeds=seeds, selection_episodes=selection_episodes,
+                         control_episodes=control_episodes if control else 0, log=log)
+    for pol, k, cfg, rd, done, ds, ds_dir, ov in plan:
+        cmds.append(f"cfgdp train --policy {pol} --config {config} --data {ds_dir} "
+                    f"--run {rd} --seed {k}" + "".join(f" {o}" for o in ov))
         if done >= cfg.train.num_steps:
             log(f"{rd}: trained ({done} steps); reused")
             continue
-        code = train_run(cfg, dataset, rd, progress=progress, log=log)
+        code = train_run(cfg, ds, rd, progress=progress, log=log)
         if code != 0:
             raise SystemExit(code)
-    def evaluate_rows(rows: dict) -> dict:
+
+    # selection: the lambda study on the SELECTION set (seed 0's cfgdp run); the best dynamic
+    # schedule (sigmoid or normalised reading, not the constant) becomes a Table I row
+    cfg_run = run_dir(root, "cfgdp", config, 0)
+    cmds.append(f"cfgdp lambda-study --run {cfg_run} --data {data} --episodes {selection_episodes}")
+    study = lambda_study.run_study(load_run(cfg_run), dataset, cfg_run / "lambda_study",
+                                   episodes=selection_episodes, progress=progress, log=log)
+    dynamic = [r for r in lambda_study.best_rows(study, k=len(study["rows"])) if not r["constant"]]
+    chosen = dynamic[0]
+    chosen_ov = selected_overrides(chosen)
+    log(f"selected on the selection set: {chosen['label']} "
+        f"({100 * chosen['success_rate']['value']:.0f} % of {selection_episodes})")
+    table_rows = {"dp": ("dp", "eval", ()), "act": ("act", "eval", ()),
+                  "cfgdp (paper's schedule)": ("cfgdp", "eval", ()),
+                  "cfgdp (schedule chosen on selection)": ("cfgdp", "eval_selected_lambda", chosen_ov)}
+
+    def evaluate_rows(rows: dict, cfg_name: str = config, n_seeds: int = seeds, n_episodes: int = episodes) -> dict:
         """label -> [metrics.json dict per seed] for rows label -> (policy, eval dir, overrides)."""
         out: dict = {label: [] for label in rows}
-        for k in range(seeds):
+        for k in range(n_seeds):
             for label, (pol, sub, ov) in rows.items():
-                rd = run_dir(root, pol, config, k)
-                cmds.append(f"cfgdp eval --run {rd} --episodes {episodes}"
+                rd = run_dir(root, pol, cfg_name, k)
+                cmds.append(f"cfgdp eval --run {rd} --episodes {n_episodes} --set test"
                             + (f" --out {rd / sub} {' '.join(ov)}" if ov else ""))
-                out[label].append(E.evaluate(E.load_run_with_overrides(rd, ov), rd / sub, episodes=episodes,
+                out[label].append(E.evaluate(E.load_run_with_overrides(rd, ov), rd / sub, episodes=n_episodes,
                                              overrides=ov, progress=progress, log=log))
         return out
 
-    evals = evaluate_rows({p: (p, "eval", ()) for p in TABLE_POLICIES})
+    evals = evaluate_rows(table_rows)
     extra = evaluate_rows(EXTRA_ROWS)
+    ctrl_evals = (evaluate_rows({p: (p, "eval", ()) for p in TABLE_POLICIES}, config + "-k1", 1, control_episodes)
+                  if control else {})
     rep = Path(reports_root) / config
     rep.mkdir(parents=True, exist_ok=True)
     table = pooled_table(evals)
     table_extra = pooled_table(extra)
-    fileio.write_json_atomic(rep / "table1.json", {"paper": table, "beyond": table_extra})
-    max_steps = load_run(run_dir(root, "cfgdp", config, 0)).cfg.sim.max_steps
+    table_ctrl = pooled_table(ctrl_evals) if control else {}
+    per_seed = {label: [pooled_table({label: [e]})[label] for e in es] for label, es in {**evals, **extra}.items()}
+    fileio.write_json_atomic(rep / "table1.json", {"paper": table, "beyond": table_extra, "control_k1": table_ctrl,
+                                                   "per_seed": per_seed, "selected": chosen,
+                                                   "protocol": protocol(dataset, episodes, selection_episodes)})
+    max_steps = load_run(cfg_run).cfg.sim.max_steps
     E.plot_termination_hist(rep / "fig4_termination.png",
                             {p: np.concatenate([e["per_rollout"]["termination_step"] for e in evals[p]])
-                             for p in TABLE_POLICIES}, max_steps=max_steps,
-                            expected=load_run(run_dir(root, "cfgdp", config, 0)).spec.s_t0,
-                            title="Fig. 4: termination steps")
+                             for p in table_rows}, max_steps=max_steps,
+                            expected=load_run(cfg_run).spec.s_t0,
+                            title=f"Fig. 4: termination steps (test set, all rollouts of {seeds} seed(s))")
     runs0 = {p: load_run(run_dir(root, p, config, 0)) for p in TABLE_POLICIES}
     fig3 = figure3(rep / "fig3_wrist.png", runs0, dataset)
-    cfg_run = run_dir(root, "cfgdp", config, 0)
     cmds.append(f"cfgdp ablate-lambda --run {cfg_run} --data {data}")
     abl = AL.run_ablation(load_run(cfg_run), dataset, cfg_run / "ablate_lambda", progress=progress, log=log)
-    # beyond the paper: the same sweep with a constant lambda, plus closed-loop success points
-    const = ("policy.lambda_mode=constant",)
-    cmds.append(f"cfgdp ablate-lambda --run {cfg_run} --data {data} --out {cfg_run / 'ablate_lambda_constant'} "
-                f"--closed-loop {','.join(f'{v:g}' for v in CLOSED_LOOP_LAMBDAS)} {' '.join(const)}")
-    abl_c = AL.run_ablation(E.load_run_with_overrides(cfg_run, const), dataset, cfg_run / "ablate_lambda_constant",
-                            closed_loop=CLOSED_LOOP_LAMBDAS, closed_loop_episodes=CLOSED_LOOP_EPISODES,
-                            overrides=const, progress=progress, log=log)
     ent_runs = [run_dir(root, p, config, 0) for p in ENTROPY_POLICIES]
     cmds.append(f"cfgdp entropy --runs {' '.join(map(str, ent_runs))} --data {data} --out {rep / 'entropy'}")
     ent = EN.run_entropy([load_run(r) for r in ent_runs], dataset, rep / "entropy",
                          labels=list(ENTROPY_POLICIES), log=log)
     for src, dst in ((cfg_run / "ablate_lambda" / "ablate_lambda.png", rep / "fig6_lambda_max.png"),
-                     (cfg_run / "ablate_lambda_constant" / "ablate_lambda.png", rep / "fig6b_lambda_max_constant.png"),
+                     (cfg_run / "lambda_study" / "heatmap.png", rep / "fig7_lambda_study.png"),
                      (rep / "entropy" / "entropy.png", rep / "fig5_entropy.png")):
         dst.write_bytes(src.read_bytes())
-    text = [f"# CFG-DP reproduction: config `{config}`, {seeds} seed(s)", "",
-            f"Data: `{data}` ({dataset.num_episodes} episodes, {len(dataset.val_episodes())} validation). "
-            f"Closed loop: {episodes} rollouts per run from held-out initial conditions "
-            "(PRNGKey(10_000_000 + i)). Intervals: 95 %, over all rollouts of all seeds pooled "
-            "(Wilson for rates, bootstrap for means); the value is the mean over seeds.", "",
-            "## Table I", "", table_md(table, seeds),
-            "Beyond the paper: the ablations in closed loop, and cfgdp with a constant lambda = "
-            "lambda_max (the same trained run, `policy.lambda_mode=constant` at evaluation).", "",
-            table_md(table_extra, seeds),
-            "## Fig. 3: wrist joint trajectories (closed loop from validation initial conditions)", "",
-            "![fig3](fig3_wrist.png)", "", "```", json.dumps(fig3), "```", "",
-            "## Fig. 4: termination-step distribution", "", "![fig4](fig4_termination.png)", "",
-            "## Fig. 5: conditional entropy H(A_t | O_t) (sum over the 7 dimensions)", "",
-            "![fig5](fig5_entropy.png)", "", "| run | mean H_sum (nats) | last 10 steps |", "| --- | --- | --- |"]
-    text += [f"| {k} | {v['mean_H_sum']:.3f} | {v['mean_H_sum_last10']:.3f} |" for k, v in ent["runs"].items()]
-    text += ["", "## Fig. 6: validation MSE against lambda_max", "", "![fig6](fig6_lambda_max.png)", "",
+    text = [f"# CFG-DP reproduction: config `{config}`, {seeds} training seed(s)", "",
+            *protocol_lines(dataset, data, episodes, selection_episodes, seeds),
+            "## Table I (test set)", "", table_md(table, seeds),
+            answer_lines(table, table_extra, chosen, seeds),
+            "Beyond the paper (test set): the ablations in closed loop, and cfgdp with a constant "
+            "lambda = lambda_max = 1.1 (the same trained run, `policy.lambda_mode=constant`).", "",
+            table_md(table_extra, seeds)]
+    if control:
+        text += ["## K = 1 control (one cycle, nothing to count; test set, seed 0)", "",
+                 f"The same recipe trained on demos with `sim.cycles=1` (`{control_data_dir(data)}`), "
+                 f"{control_episodes} test rollouts each. Every policy should succeed here: a policy that "
+                 "fails the control has a bug or cannot do the task at all, not an aliasing problem.", "",
+                 table_md(table_ctrl, 1)]
+    text += ["## The lambda schedule on the selection set", "",
+             f"The paper's formula lambda = lambda_max * sigmoid((S_t - S_t0) / tau) over S_t0 x tau x "
+             f"lambda_max, the normalised reading (S_t / L against 1) and the constant; "
+             f"{selection_episodes} selection rollouts per setting (max {study['settings']['max_steps']} "
+             f"steps), cfgdp seed 0 (`cfgdp lambda-study`). Chosen (best selection success among the "
+             f"dynamic schedules, ties by validation MSE): **{chosen['label']}**, "
+             f"{100 * chosen['success_rate']['value']:.0f} % [{100 * chosen['success_rate']['lo']:.0f}, "
+             f"{100 * chosen['success_rate']['hi']:.0f}] on the selection set.", "",
+             "![fig7](fig7_lambda_study.png)", "", "Best five settings (selection set):", "",
+             "| setting | success | grasped | val MSE |", "| --- | --- | --- | --- |",
+             *[f"| {r['label']} | {100 * r['success_rate']['value']:.0f} % | {100 * r['grasp_rate']['value']:.0f} % | "
+               f"{r.get('mse_exec', float('nan')):.4f} |" for r in lambda_study.best_rows(study)],
+             "", "The whole grid: `runs/.../lambda_study/table.md`.", "",
+             "## Fig. 3: wrist joint trajectories (closed loop from validation initial conditions)", "",
+             "![fig3](fig3_wrist.png)", "", "```", json.dumps(fig3), "```", "",
+             "## Fig. 4: termination-step distribution (test set, all rollouts of all seeds)", "",
+             "![fig4](fig4_termination.png)", "",
+             "## Fig. 5: conditional entropy H(A_t | O_t) (sum over the 7 dimensions)", "",
+             f"Estimator: {ent['estimator']}; {len(ent['episodes'])} validation episodes, every "
+             f"{ent['stride']}th frame.", "",
+             "![fig5](fig5_entropy.png)", "",
+             "| run | mean H_sum, first action (nats) | last 10 steps | executed chunk | last 10 steps |",
+             "| --- | --- | --- | --- | --- |"]
+    text += [f"| {k} | {v['mean_H_sum']:.3f} | {v['mean_H_sum_last10']:.3f} | {v['mean_H_chunk_sum']:.3f} | "
+             f"{v['mean_H_chunk_sum_last10']:.3f} |" for k, v in ent["runs"].items()]
+    text += ["", "## Fig. 6: validation MSE against lambda_max (the paper's schedule)", "",
+             "![fig6](fig6_lambda_max.png)", "",
              f"argmin lambda_max (executed actions): {abl['argmin_lambda_max']:.2f} "
              f"(MSE {abl['argmin_mse_exec']:.4f}); whole horizon: {abl['argmin_lambda_max_horizon']:.2f}.", "",
-             "Beyond the paper, the same sweep with a constant lambda (every step guided), with "
-             f"closed-loop success ({CLOSED_LOOP_EPISODES} rollouts) at lambda_max = "
-             f"{', '.join(f'{v:g}' for v in CLOSED_LOOP_LAMBDAS)}:", "",
-             "![fig6b](fig6b_lambda_max_constant.png)", "",
-             f"argmin lambda_max (executed actions): {abl_c['argmin_lambda_max']:.2f} "
-             f"(MSE {abl_c['argmin_mse_exec']:.4f}); whole horizon: {abl_c['argmin_lambda_max_horizon']:.2f}; "
-             "closed-loop success: " + ", ".join(
-                 f"{k}: {100 * v['value']:.0f} % [{100 * v['lo']:.0f}, {100 * v['hi']:.0f}]"
-                 for k, v in abl_c["closed_loop_success"].items()) + ".", "",
              *films_section(root, config, rep, progress=progress, log=log),
+             "## Appendix: per-seed rows (test set)", "", *per_seed_lines(per_seed),
              "## Commands", "", "```", *cmds, "```", "",
              f"Total wall time of this `cfgdp paper` call: {time.time() - t_start:.0f} s.", ""]
     fileio.write_text_atomic(rep / "REPORT.md", "\n".join(text))
@@ -354,10 +432,82 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_r
     return rep / "REPORT.md"
 
 
+def film_seeds_needed() -> int:
+    return FILM_SEEDS
+
+
+def protocol(dataset, episodes: int, selection_episodes: int) -> dict:
+    from cfgdp_jax.evaluation import rollout as R
+
+    seeds = [int(m["seed"]) for m in dataset.meta if "seed" in m]
+    return {"demos": {"episodes": dataset.num_episodes, "seed_min": min(seeds) if seeds else None,
+                      "seed_max": max(seeds) if seeds else None},
+            "selection": {"first_seed": R.SEED_SETS["selection"], "per_setting": selection_episodes},
+            "test": {"first_seed": R.SEED_SETS["test"], "per_run": episodes}}
+
+
+def protocol_lines(dataset, data: str, episodes: int, selection_episodes: int, seeds: int) -> list[str]:
+    pr = protocol(dataset, episodes, selection_episodes)
+    d = pr["demos"]
+    return ["Protocol: three disjoint sets of initial conditions (checked at the start of the run).", "",
+            f"- demos (train/validation): `{data}`, {d['episodes']} episodes "
+            f"({len(dataset.val_episodes())} validation), simulator seeds {d['seed_min']}-{d['seed_max']};",
+            f"- selection: PRNGKey({pr['selection']['first_seed']:_} + i); every setting that is chosen "
+            f"(here the lambda schedule, {selection_episodes} rollouts per setting; the films' initial "
+            "conditions) is chosen on it;",
+            f"- test: PRNGKey({pr['test']['first_seed']:_} + i), {episodes} rollouts per trained run; "
+            "only reported, nothing is chosen on it.", "",
+            f"Table cells: the mean over {seeds} training seed(s) and a 95 % interval "
+            + ("over seeds and rollouts (two-stage bootstrap: seeds, then rollouts; "
+               "metrics.hierarchical_bootstrap), the range over seeds in brackets after it" if seeds > 1 else
+               "over rollouts (Wilson for rates, percentile bootstrap for means)")
+            + ". Completion time is over ALL rollouts, a timeout counted at the limit (60 s) and the "
+            "timeouts listed apart; 'extra rotation' is the bolt turned beyond K strokes / 60 deg, so "
+            "strokes that stop short of the 45 deg count show (a demo scores ~0.06: its strokes turn "
+            "the bolt ~61.8 deg).", ""]
+
+
+def answer_lines(table: dict, extra: dict, chosen: dict, seeds: int) -> str:
+    """The paper's comparison, answered from the test set: does CFG-DP with the schedule chosen
+    on the selection set beat cfgdp-nocfg and DP?"""
+    def sr(row):
+        v = row["success_rate"]
+        return v["value"], v["lo"], v["hi"]
+
+    a = sr(table["cfgdp (schedule chosen on selection)"])
+    lines = []
+    for name, row in (("dp", table["dp"]), ("cfgdp-nocfg", extra["cfgdp-nocfg"]),
+                      ("cfgdp (paper's schedule)", table["cfgdp (paper's schedule)"])):
+        b = sr(row)
+        verdict = ("higher, intervals apart" if a[1] > b[2] else "lower, intervals apart" if a[2] < b[1]
+                   else "not distinguishable (intervals overlap)")
+        lines.append(f"{name} {100 * b[0]:.1f} % [{100 * b[1]:.1f}, {100 * b[2]:.1f}]: {verdict} "
+                     f"({100 * (a[0] - b[0]):+.1f} points)")
+    return ("**The paper's comparison on the test set.** CFG-DP with the dynamic schedule chosen on the "
+            f"selection set ({chosen['label']}): {100 * a[0]:.1f} % [{100 * a[1]:.1f}, {100 * a[2]:.1f}] "
+            "success, against " + "; ".join(lines) + ".\n")
+
+
+def per_seed_lines(per_seed: dict) -> list[str]:
+    lines = ["| row | seed | success | repetitive | extra rotation | completion time (s) | premature stops | timeouts |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for label, rows in per_seed.items():
+        for k, r in enumerate(rows):
+            f = lambda e, pct=False: "n/a" if e["value"] is None else (f"{100 * e['value']:.1f} %" if pct else f"{e['value']:.2f}")
+            lines.append(f"| {label} | {k} | {f(r['success_rate'], True)} | {f(r['repetitive_actions'])} | "
+                         f"{f(r['repetitive_rotation'])} | {f(r['completion_time_s'])} | "
+                         f"{f(r['premature_stop_rate'], True)} | {f(r['timeout_rate'], True)} |")
+    return lines + [""]
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, default=1, help="training seeds per policy")
     p.add_argument("--data", default="data/screw")
-    p.add_argument("--episodes", type=int, default=100, help="closed-loop rollouts per run")
+    p.add_argument("--episodes", type=int, default=300, help="closed-loop TEST rollouts per trained run")
+    p.add_argument("--selection-episodes", type=int, default=30,
+                   help="SELECTION rollouts per setting of the lambda study")
+    p.add_argument("--control-episodes", type=int, default=100, help="test rollouts per K = 1 control run")
+    p.add_argument("--no-control", action="store_true", help="skip the K = 1 control")
     p.add_argument("--runs-root", default="runs")
     p.add_argument("--reports-root", default="reports")
     p.add_argument("--no-progress", action="store_true")
@@ -372,5 +522,6 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--seeds={args.seeds}: must be >= 1")
     run_paper(args.config, args.seeds, args.data, episodes=args.episodes, runs_root=args.runs_root,
               reports_root=args.reports_root, overrides=args.overrides, progress=not args.no_progress,
-              estimate=not args.no_estimate)
+              estimate=not args.no_estimate, selection_episodes=args.selection_episodes,
+              control=not args.no_control, control_episodes=args.control_episodes)
     return 0

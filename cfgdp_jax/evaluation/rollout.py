@@ -60,6 +60,38 @@ def selection_seeds(n: int) -> list[int]:
     return eval_seeds(n, SELECTION_SEED_BASE)
 
 
+# The two closed-loop sets of initial conditions: every setting that is chosen (lambda
+# schedule, checkpoint, variant) is chosen on `selection`; `test` only reports.
+SEED_SETS = {"test": EVAL_SEED_BASE, "selection": SELECTION_SEED_BASE}
+
+
+def seed_set(name: str, n: int) -> list[int]:
+    """The first n seeds of the named set (SEED_SETS)."""
+    if name not in SEED_SETS:
+        raise ValueError(f"seed set {name!r}: unknown (choose from {', '.join(SEED_SETS)})")
+    return eval_seeds(n, SEED_SETS[name])
+
+
+def demo_seeds(data_cfg) -> list[int]:
+    """The simulator seeds of the scripted demos of data_cfg (data/demos.py)."""
+    from cfgdp_jax.data.demos import SEED_STRIDE
+
+    return [int(data_cfg.seed) * SEED_STRIDE + i for i in range(int(data_cfg.num_episodes))]
+
+
+def check_disjoint(sets: dict) -> None:
+    """Raise ValueError naming the two sets and a shared seed when any two of the named
+    integer seed collections overlap (demos, selection and test must be disjoint)."""
+    names = list(sets)
+    as_sets = {k: set(int(x) for x in v) for k, v in sets.items()}
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            common = as_sets[a] & as_sets[b]
+            if common:
+                raise ValueError(f"initial conditions: the {a} and {b} sets share {len(common)} "
+                                 f"seed(s), e.g. {min(common)}")
+
+
 class Controller(NamedTuple):
     """What closed_loop drives. `act` is a host-side callable (it may call jitted functions):
 
@@ -349,7 +381,7 @@ def rollout_metrics_of(res: RolloutResult, sim_cfg, max_steps: int | None = None
     return rollout_metrics(tr["cycles"], tr["rested"], tr["grasped"], tr["in_end_zone"], tr["phase"],
                            required_cycles=int(sim_cfg.cycles),
                            max_steps=int(max_steps or sim_cfg.max_steps),
-                           control_hz=float(sim_cfg.control_hz))
+                           control_hz=float(sim_cfg.control_hz), bolt_angle=tr["bolt_angle"])
 
 
 def episode_end(res: RolloutResult, i: int) -> int:

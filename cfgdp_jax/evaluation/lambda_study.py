@@ -1,0 +1,335 @@
+"""`cfgdp lambda-study`: the paper's guidance schedule over a grid of its settings, in closed
+loop on the SELECTION initial conditions and by validation MSE (docs/evaluation.md).
+
+    cfgdp lambda-study --run runs/cfgdp-cpu-seed0 --data data/screw [--episodes 30]
+
+The paper's formula, lambda(S_t) = lambda_max * sigmoid((S_t - S_t0) / tau) (eq. 2: tau = 1 and
+S_t0 = the mean episode length), over
+  S_t0 in {0, the earliest cycle-1 end, the mean cycle-1 end, the mean last-cycle end, the mean
+           episode length} (from the TRAIN demos; a cycle "ends" at the frame its count is
+           made, the tightening stroke passing 45 deg),
+  tau in {1, 5, 10, 20} steps, lambda_max in {0.5, 1, 1.1, 1.5, 2, 3};
+plus the reading where S_t is the normalised count S_t / L (L the mean episode length) with
+S_t0 = 1 and tau = 1 in those units (= S_t0 = L, tau = L in steps), and the constant lambda_max.
+
+Closed loop: every setting from the same `--episodes` selection initial conditions
+(PRNGKey(20_000_000 + i)), all settings' environments batched into closed loops of at most
+`--batch-envs` environments, one compile for the whole grid: the settings are arrays, one
+entry per environment, so nothing is reloaded or recompiled per setting. Validation MSE of the
+executed actions (the paper's Fig. 6 metric) for every setting, with the same sampling keys
+for all settings (common random numbers). Resumable: study.json is rewritten after every
+closed-loop batch and a rerun continues with the settings not yet done.
+
+Writes RUN/lambda_study/ (or --out): study.json, heatmap.png (success and MSE per S_t0 panel,
+tau x lambda_max), table.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cfgdp_jax import fileio
+from cfgdp_jax.config import ConfigError
+from cfgdp_jax.data.stats import cycle_end_steps
+from cfgdp_jax.diffusion.guidance import guidance_lambda
+from cfgdp_jax.evaluation import metrics
+from cfgdp_jax.evaluation import rollout as rollouts
+
+STUDY_VERSION = 1
+LAMBDA_MAX = (0.5, 1.0, 1.1, 1.5, 2.0, 3.0)
+TAUS = (1.0, 5.0, 10.0, 20.0)
+S_T0_NAMES = ("zero", "earliest cycle-1 end", "mean cycle-1 end", "mean last-cycle end", "mean episode length")
+
+
+class Settings(NamedTuple):
+    """P guidance settings as arrays [P] (one per setting; broadcast to environments)."""
+
+    label: list  # str [P]
+    family: list  # "sigmoid" | "normalised" | "constant"
+    lambda_max: np.ndarray
+    s_t0: np.ndarray  # steps
+    tau: np.ndarray  # steps
+    constant: np.ndarray  # bool
+
+
+def s_t0_candidates(dataset, required_cycles: int) -> dict:
+    """The five S_t0 values (steps) of the grid, from the train episodes that reach K cycles
+    (cycle ends as data/stats.cycle_end_steps: the frame the count is made)."""
+    tr = dataset.train_episodes()
+    if len(tr) == 0:
+        raise ConfigError("dataset: has no train episodes to take S_t0 candidates from")
+    ends, length = [], []
+    for e in tr:
+        sl = dataset.episode_slice(int(e))
+        k = cycle_end_steps(np.asarray(dataset.cycles[sl]), required_cycles)
+        if (k >= 0).all():
+            ends.append(k)
+            length.append(sl.stop - sl.start)
+    if not ends:
+        raise ConfigError(f"dataset: no train episode reaches {required_cycles} cycles (sim.cycles?)")
+    ends = np.stack(ends)
+    return dict(zip(S_T0_NAMES, (0.0, float(ends[:, 0].min()), float(ends[:, 0].mean()),
+                                 float(ends[:, -1].mean()), float(np.mean(length)))))
+
+
+def grid(s_t0: dict, *, lambda_max: Sequence[float] = LAMBDA_MAX, taus: Sequence[float] = TAUS) -> Settings:
+    rows = []
+    for name, s0 in s_t0.items():
+        for tau in taus:
+            for lm in lambda_max:
+                rows.append((f"sigmoid S_t0={name} ({s0:.1f}) tau={tau:g} lambda_max={lm:g}", "sigmoid",
+                             lm, s0, tau, False))
+    L = s_t0["mean episode length"]
+    for lm in lambda_max:
+        rows.append((f"normalised S_t/L, S_t0=1, tau=1 (L={L:.1f}) lambda_max={lm:g}", "normalised",
+                     lm, L, L, False))
+    for lm in lambda_max:
+        rows.append((f"constant lambda_max={lm:g}", "constant", lm, 0.0, 1.0, True))
+    lab, fam, lm, s0, tau, const = zip(*rows)
+    return Settings(list(lab), list(fam), np.asarray(lm, np.float32), np.asarray(s0, np.float32),
+                    np.asarray(tau, np.float32), np.asarray(const, bool))
+
+
+def lambda_of(s_t, lambda_max, s_t0, tau, constant):
+    """lambda per row: the paper's sigmoid (diffusion/guidance.guidance_lambda) or the constant."""
+    lam = guidance_lambda(s_t, lambda_max=lambda_max, s_t0=s_t0, tau=tau, mode="sigmoid")
+    return jnp.where(constant, jnp.asarray(lambda_max, jnp.float32), lam)
+
+
+def grid_controller(run, per_env: Settings) -> rollouts.Controller:
+    """A chunk-executing Controller whose environment i samples with setting per_env[i]."""
+    from cfgdp_jax.policies.api import make_batched_act
+
+    pol = run.policy
+    if pol.sample_lambda is None:
+        raise ConfigError(f"policy.name={pol.name!r}: has no guidance factor to study")
+    fn = make_batched_act(run, lam=True)
+    lam_fn = jax.jit(lambda s, lm, s0, tau, c: lambda_of(s, lm, s0, tau, c))
+    arrs = tuple(jnp.asarray(a) for a in (per_env.lambda_max, per_env.s_t0, per_env.tau, per_env.constant))
+
+    def act(state, window, t, key):
+        lam = lam_fn(jnp.asarray(window["timestep"][:, -1], jnp.float32), *arrs)
+        return state, np.asarray(fn(run.params, window, key, lam)), np.asarray(lam)
+
+    return rollouts.Controller(f"{pol.name}-grid", pol.obs_horizon, pol.action_horizon, True,
+                               lambda n, keys: None, act)
+
+
+def validation_mse(run, dataset, settings: Settings, *, trials: int = 2, max_windows: int = 256,
+                   seed: int = 0) -> np.ndarray:
+    """MSE [P, trials] of the executed actions over validation windows, per setting; the same
+    sampling keys for every setting. One jitted lax.map over the settings."""
+    from cfgdp_jax.evaluation.ablate_lambda import validation_windows
+
+    obs, target = validation_windows(run, dataset, max_windows=max_windows)
+    pol = run.policy
+    s0, s1 = pol.obs_horizon - 1, pol.obs_horizon - 1 + pol.action_horizon
+    tgt = jnp.asarray(target[:, s0:s1])
+    s_t = obs["timestep"][:, -1]
+
+    @jax.jit
+    def fn(params, keys, lm, st0, tau, const):
+        def one(p):
+            lam = lambda_of(s_t, p[0], p[1], p[2], p[3] > 0.5)
+            return jax.vmap(lambda k: jnp.mean(jnp.square(
+                pol.sample_lambda(params, obs, k, lam)[:, s0:s1] - tgt)))(keys)
+        return jax.lax.map(one, jnp.stack([lm, st0, tau, const.astype(jnp.float32)], 1))
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), trials)
+    return np.asarray(fn(run.params, keys, *(jnp.asarray(a) for a in (
+        settings.lambda_max, settings.s_t0, settings.tau, settings.constant))), np.float64)
+
+
+def _take(s: Settings, idx) -> Settings:
+    idx = np.asarray(idx)
+    return Settings([s.label[i] for i in idx], [s.family[i] for i in idx], s.lambda_max[idx], s.s_t0[idx],
+                    s.tau[idx], s.constant[idx])
+
+
+def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 600, max_steps: int = 300,
+              trials: int = 2, max_windows: int = 256, sample_seed: int = 0, force: bool = False,
+              lambda_max: Sequence[float] = LAMBDA_MAX, taus: Sequence[float] = TAUS,
+              progress: bool = True, log=print) -> dict:
+    """The grid in closed loop (selection set) and by validation MSE into out_dir."""
+    from cfgdp_jax.sim.rollout import cached_env
+
+    if episodes < 1 or batch_envs < episodes:
+        raise ConfigError(f"--episodes={episodes}, --batch-envs={batch_envs}: need 1 <= episodes <= batch-envs")
+    out_dir = Path(out_dir)
+    cfg = run.cfg
+    cand = s_t0_candidates(dataset, cfg.sim.cycles)
+    settings = grid(cand, lambda_max=lambda_max, taus=taus)
+    P = len(settings.label)
+    seeds = rollouts.seed_set("selection", episodes)
+    rollouts.check_disjoint({"demos": [int(m["seed"]) for m in dataset.meta if "seed" in m],
+                             "selection": seeds, "test": rollouts.seed_set("test", 1000)})
+    study_settings = {"version": STUDY_VERSION, "checkpoint": run.path.name, "step": int(run.step),
+                      "episodes": int(episodes), "max_steps": int(max_steps), "sample_seed": int(sample_seed),
+                      "trials": int(trials), "max_windows": int(max_windows), "s_t0_candidates": cand,
+                      "lambda_max": [float(v) for v in lambda_max], "taus": [float(v) for v in taus],
+                      "seed_set": "selection", "first_seed": seeds[0]}
+    jpath = out_dir / "study.json"
+    done: dict = {}
+    if jpath.exists() and not force:
+        old = json.loads(jpath.read_text())
+        if old.get("settings") == study_settings:
+            done = {r["label"]: r for r in old["rows"]}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    todo = [i for i in range(P) if settings.label[i] not in done or "success_rate" not in done[settings.label[i]]]
+    mse = None
+    if any("mse_exec" not in done.get(lab, {}) for lab in settings.label):
+        t0 = time.perf_counter()
+        mse = validation_mse(run, dataset, settings, trials=trials, max_windows=max_windows, seed=sample_seed)
+        log(f"validation MSE of {P} settings x {trials} trials: {time.perf_counter() - t0:.0f} s")
+    rows = {lab: dict(done.get(lab, {"label": lab})) for lab in settings.label}
+    for i, lab in enumerate(settings.label):
+        rows[lab].update(family=settings.family[i], lambda_max=float(settings.lambda_max[i]),
+                         s_t0=float(settings.s_t0[i]), tau=float(settings.tau[i]),
+                         constant=bool(settings.constant[i]))
+        if mse is not None:
+            rows[lab].update(mse_exec=float(mse[i].mean()), mse_exec_std=float(mse[i].std()))
+
+    def save():
+        fileio.write_json_atomic(jpath, {"settings": study_settings, "rows": [rows[lab] for lab in settings.label]})
+
+    save()
+    env = cached_env(cfg.sim)
+    per_batch = max(1, batch_envs // episodes)
+    for b0 in range(0, len(todo), per_batch):
+        idx = todo[b0:b0 + per_batch]
+        sub = _take(settings, np.repeat(idx, episodes))
+        t0 = time.perf_counter()
+        res = rollouts.closed_loop(env, grid_controller(run, sub), seeds * len(idx), max_steps=max_steps,
+                                   key=jax.random.PRNGKey(sample_seed), progress=progress,
+                                   desc=f"lambda study {b0 + len(idx)}/{len(todo)}")
+        m = rollouts.rollout_metrics_of(res, cfg.sim, max_steps)
+        for j, i in enumerate(idx):
+            sl = slice(j * episodes, (j + 1) * episodes)
+            mi = metrics.RolloutMetrics(*[np.asarray(f)[sl] for f in m])
+            s = metrics.summarize(mi)
+            rows[settings.label[i]].update({k: s[k] for k in ("success_rate", "grasp_rate", "repetitive_actions",
+                                                               "repetitive_rotation", "premature_stop_rate",
+                                                               "timeout_rate", "completion_time_s")})
+        save()
+        log(f"lambda study: {b0 + len(idx)}/{len(todo)} settings, {len(idx) * episodes} rollouts in "
+            f"{time.perf_counter() - t0:.0f} s")
+    out = {"settings": study_settings, "rows": [rows[lab] for lab in settings.label]}
+    heatmap(out_dir / "heatmap.png", out, title=f"{run.policy.name} ({run.path.parent.parent.name}, step {run.step})")
+    fileio.write_text_atomic(out_dir / "table.md", table_markdown(out))
+    return out
+
+
+def best_rows(study: dict, k: int = 5) -> list[dict]:
+    """The k settings of highest closed-loop success (ties: lower validation MSE first)."""
+    rows = [r for r in study["rows"] if "success_rate" in r]
+    return sorted(rows, key=lambda r: (-r["success_rate"]["value"], r.get("mse_exec", np.inf)))[:k]
+
+
+def table_markdown(study: dict) -> str:
+    st = study["settings"]
+    lines = [f"Closed loop: {st['episodes']} selection rollouts per setting (max {st['max_steps']} steps); "
+             f"validation MSE of the executed actions, {st['trials']} trials. S_t0 candidates (steps): "
+             + ", ".join(f"{k} {v:.1f}" for k, v in st["s_t0_candidates"].items()), "",
+             "| setting | success | grasped | repetitive | premature stops | val MSE |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for r in study["rows"]:
+        if "success_rate" not in r:
+            continue
+        sr, g = r["success_rate"], r["grasp_rate"]
+        lines.append(f"| {r['label']} | {100 * sr['value']:.0f} % [{100 * sr['lo']:.0f}, {100 * sr['hi']:.0f}] | "
+                     f"{100 * g['value']:.0f} % | {r['repetitive_actions']['value']:.2f} | "
+                     f"{100 * r['premature_stop_rate']['value']:.0f} % | {r.get('mse_exec', float('nan')):.4f} |")
+    return "\n".join(lines) + "\n"
+
+
+def heatmap(path, study: dict, *, title: str = "") -> None:
+    """Success (top) and validation MSE (bottom): one panel per S_t0 candidate (tau x
+    lambda_max), then one panel of the normalised reading and the constant (rows x lambda_max)."""
+    from cfgdp_jax.evaluation.evaluate import pyplot
+
+    plt = pyplot()
+    rows = study["rows"]
+    cand = study["settings"]["s_t0_candidates"]
+    lms = sorted({r["lambda_max"] for r in rows})
+    taus = sorted({r["tau"] for r in rows if r["family"] == "sigmoid"})
+    panels = list(cand.items()) + [("other", None)]
+    fig, axes = plt.subplots(2, len(panels), figsize=(3.1 * len(panels), 6.4), squeeze=False)
+    for row_i, (key, cmap, vmin, vmax) in enumerate((("success", "viridis", 0.0, 1.0), ("mse", "magma_r", None, None))):
+        vals_all = [r.get("mse_exec") for r in rows if r.get("mse_exec") is not None]
+        lo, hi = (vmin, vmax) if key == "success" else ((min(vals_all), max(vals_all)) if vals_all else (0, 1))
+        for j, (name, s0) in enumerate(panels):
+            if s0 is None:
+                fams = [("normalised", "S_t/L"), ("constant", "const")]
+                ylab = [f for _, f in fams]
+                sel = lambda fam, lm: [r for r in rows if r["family"] == fam and r["lambda_max"] == lm]
+                cells = [[sel(f, lm) for lm in lms] for f, _ in fams]
+            else:
+                ylab = [f"tau {t:g}" for t in taus]
+                cells = [[[r for r in rows if r["family"] == "sigmoid" and r["s_t0"] == np.float32(s0)
+                           and r["tau"] == t and r["lambda_max"] == lm] for lm in lms] for t in taus]
+            grid_v = np.full((len(cells), len(lms)), np.nan)
+            for a, line in enumerate(cells):
+                for b, rs in enumerate(line):
+                    if rs:
+                        v = rs[0].get("success_rate", {}).get("value") if key == "success" else rs[0].get("mse_exec")
+                        grid_v[a, b] = np.nan if v is None else v
+            ax = axes[row_i][j]
+            im = ax.imshow(grid_v, cmap=cmap, vmin=lo, vmax=hi, aspect="auto")
+            for a in range(grid_v.shape[0]):
+                for b in range(grid_v.shape[1]):
+                    if np.isfinite(grid_v[a, b]):
+                        txt = f"{100 * grid_v[a, b]:.0f}" if key == "success" else f"{grid_v[a, b]:.3f}"
+                        r_, g_, b_, _ = im.cmap(im.norm(grid_v[a, b]))
+                        ax.text(b, a, txt, ha="center", va="center", fontsize=6.5,
+                                color="k" if 0.299 * r_ + 0.587 * g_ + 0.114 * b_ > 0.5 else "w")
+            ax.set_xticks(range(len(lms)), [f"{v:g}" for v in lms], fontsize=7)
+            ax.set_yticks(range(len(ylab)), ylab, fontsize=7)
+            ax.set_title((f"S_t0 = {name}\n({s0:.1f} steps)" if s0 is not None else "other readings")
+                         if row_i == 0 else "", fontsize=8)
+            if row_i == 1:
+                ax.set_xlabel("lambda_max", fontsize=8)
+        fig.colorbar(im, ax=list(axes[row_i]), shrink=0.8,
+                     label="success (% in cells)" if key == "success" else "val MSE (exec.)")
+    fig.suptitle(title or "lambda study", fontsize=9)
+    fileio.save_figure_atomic(fig, path)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line
+# ----------------------------------------------------------------------------------------------
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", required=True, help="run directory of a CFG policy (cfgdp)")
+    p.add_argument("--data", default="data/screw", help="the run's dataset (S_t0 candidates, validation MSE)")
+    p.add_argument("--out", default=None, help="output directory (default RUN/lambda_study)")
+    p.add_argument("--episodes", type=int, default=30, help="selection rollouts per setting (default 30)")
+    p.add_argument("--batch-envs", type=int, default=600, help="environments per closed loop")
+    p.add_argument("--max-steps", type=int, default=300, help="timeout of the study's rollouts (default 300)")
+    p.add_argument("--trials", type=int, default=2, help="sampling keys of the validation MSE")
+    p.add_argument("--force", action="store_true", help="redo settings already in study.json")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cfgdp_jax.data.dataset import load_dataset
+    from cfgdp_jax.evaluation.evaluate import load_run_with_overrides
+
+    run_ = load_run_with_overrides(args.run, args.overrides)
+    out = Path(args.out) if args.out else Path(args.run) / "lambda_study"
+    study = run_study(run_, load_dataset(args.data), out, episodes=args.episodes, batch_envs=args.batch_envs,
+                      max_steps=args.max_steps, trials=args.trials, force=args.force,
+                      progress=not args.no_progress)
+    for r in best_rows(study):
+        sr = r["success_rate"]
+        print(f"{100 * sr['value']:5.1f} % [{100 * sr['lo']:.0f}, {100 * sr['hi']:.0f}]  {r['label']}")
+    return 0
