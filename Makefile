@@ -19,10 +19,10 @@ ARGS ?=
 export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda entropy paper import export serve video
+.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda lambda-study entropy paper import export serve video
 
 help:
-	@echo "make setup | test | demos | import | export | train | eval | video | ablate-lambda | entropy | paper | bench | bench-sim | serve  (see README.md)"
+	@echo "make setup | test | demos | import | export | train | eval | video | ablate-lambda | lambda-study | entropy | paper | bench | bench-sim | serve  (see README.md)"
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -99,9 +99,14 @@ video: setup
 ablate-lambda: setup $(DATA)/dataset.json
 	$(CFGDP) ablate-lambda --run $(RUN) --data $(DATA) $(ARGS)
 
+# The paper's lambda schedule over its grid (S_t0 x tau x lambda_max, normalised, constant) in
+# closed loop on the SELECTION initial conditions, and by validation MSE -> RUN/lambda_study/.
+lambda-study: setup $(DATA)/dataset.json
+	$(CFGDP) lambda-study --run $(RUN) --data $(DATA) $(ARGS)
+
 ENTROPY_RUNS ?= runs/cfgdp-nocfg-$(CONFIG)-seed$(SEED) runs/cfgdp-nostep-$(CONFIG)-seed$(SEED) runs/cfgdp-$(CONFIG)-seed$(SEED)
 entropy: setup $(DATA)/dataset.json
 	$(CFGDP) entropy --runs $(ENTROPY_RUNS) --data $(DATA) --out runs/entropy-$(CONFIG)-seed$(SEED) $(ARGS)
 
 paper: setup $(DATA)/dataset.json
-	$(CFGDP) paper --config $(CONFIG) --seeds $(SEEDS) --data $(DATA) --episodes $(EPISODES) $(ARGS)
+	$(CFGDP) paper --config $(CONFIG) --seeds $(SEEDS) --data $(DATA) $(if $(filter command line environment,$(origin EPISODES)),--episodes $(EPISODES)) $(ARGS)
