@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
@@ -42,19 +43,52 @@ def default_file_mode() -> int:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
-    """Yield a temp path beside `path`; on success move it onto `path`, on error remove it."""
+def atomic_path(path: str | os.PathLike, suffix: str | None = None, *, overwrite: bool = True,
+                fsync: bool = False) -> Iterator[Path]:
+    """Yield a temp path beside `path`; on success move it onto `path`, on error remove it.
+
+    overwrite=False: never replace an existing file (FileExistsError, also when `path`
+    appeared while writing: the move is a hard link, which fails on an existing name).
+    fsync=True: flush the bytes to the disk before the move (checkpoints, episodes).
+    """
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
+    if not overwrite and p.exists():
+        raise FileExistsError(f"{p}: exists; refusing to overwrite it")
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=suffix or p.suffix or ".tmp", dir=p.parent)
     os.close(fd)
     try:
         yield Path(tmp)
         os.chmod(tmp, default_file_mode())
-        os.replace(tmp, p)
+        if fsync:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+        if overwrite:
+            os.replace(tmp, p)
+        else:
+            try:  # link() fails if `path` appeared meanwhile: never clobber another writer's file
+                os.link(tmp, p)
+            except FileExistsError:
+                raise FileExistsError(f"{p}: exists; refusing to overwrite it") from None
+            except OSError:  # filesystems without hard links
+                os.replace(tmp, p)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike, mode: str = "wb", **kw) -> Iterator[Any]:
+    """An open file (binary by default) whose content replaces `path` whole on success
+    (atomic_path's keywords: overwrite, fsync)."""
+    with atomic_path(path, **kw) as tmp, open(tmp, mode) as f:
+        yield f
+
+
+def stale_temp_files(path: str | os.PathLike) -> list[Path]:
+    """Temp files that atomic_path left beside `path` (a process killed while writing)."""
+    p = Path(path)
+    return sorted(p.parent.glob(f".{p.name}.*")) if p.parent.is_dir() else []
 
 
 @contextlib.contextmanager
@@ -62,8 +96,6 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a fresh hidden directory path beside `path` (not yet created, for writers that
     create their own directory); on success rename it to `path`, which must not exist (a
     FileExistsError then, and the new directory is removed); on error remove it."""
-    import shutil
-
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     holder = Path(tempfile.mkdtemp(prefix=f".{p.name}.", dir=p.parent))
@@ -91,7 +123,15 @@ def save_figure_atomic(fig, path: str | os.PathLike, dpi: int = 110) -> None:
         fig.savefig(tmp, dpi=dpi, format="png")
 
 
-def savez_atomic(path: str | os.PathLike, **arrays) -> None:
-    with atomic_path(path, ".npz") as tmp:
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
+def savez_atomic(path: str | os.PathLike, *, compressed: bool = True, fsync: bool = False,
+                 **arrays) -> None:
+    """np.savez(_compressed) of `arrays` at `path`, atomically (never pickled)."""
+    with atomic_file(path, suffix=".npz", fsync=fsync) as f:
+        (np.savez_compressed if compressed else np.savez)(f, **arrays)
+
+
+def write_lines_atomic(path: str | os.PathLike, lines) -> None:
+    """Each item of `lines` plus a newline, replacing `path` whole (e.g. a JSON-lines log)."""
+    with atomic_file(path, "w", suffix=".tmp") as f:
+        for line in lines:
+            f.write(line + "\n")

@@ -21,15 +21,16 @@ import json
 import multiprocessing
 import os
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
 
-from cfgdp_jax.fileio import default_file_mode, to_jsonable
+from cfgdp_jax import fileio
 from cfgdp_jax.data.episode import ARRAY_FIELDS, EpisodeError, validate_episode
+from cfgdp_jax.data.mcap_io import read_episode
+from cfgdp_jax.fileio import to_jsonable
 
 # Bump when the cache layout or the decoding changes: old caches are then ignored and rebuilt.
 CACHE_VERSION = 1
@@ -195,8 +196,6 @@ def _cache_key(files: Sequence[Path]) -> str:
 
 def _read_one(path: str) -> tuple[str, dict | None, str | None]:
     """Worker: (path, episode or None, error message or None). Top-level for process pools."""
-    from cfgdp_jax.data.mcap_io import read_episode
-
     try:
         return path, read_episode(path, decode_images=True), None
     except EpisodeError as e:
@@ -213,25 +212,14 @@ def _read_all(paths: list[str], workers: int) -> list[tuple[str, dict | None, st
 
 
 def _save_cache(path: Path, ds: Dataset, skipped: list[tuple[str, str]]) -> None:
-    """Write the cache atomically (temp file in the same directory, then os.replace)."""
-
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write the cache atomically (fileio.savez_atomic)."""
     arrays = {k: getattr(ds, k) for k in ARRAY_FIELDS}
     arrays["episode_ends"] = ds.episode_ends
     arrays["split"] = ds.split
     side = {"version": CACHE_VERSION, "meta": list(ds.meta), "files": list(ds.files),
             "skipped": skipped}
     arrays["json"] = np.array(json.dumps(side))
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            os.fchmod(f.fileno(), default_file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    fileio.savez_atomic(path, compressed=False, **arrays)
     for old in path.parent.glob("dataset-*.npz"):  # drop caches of earlier directory states
         if old != path:
             try:

@@ -1,4 +1,4 @@
-"""One episode <-> one MCAP file (DESIGN section 3; the layout is described in docs/data.md).
+"""One episode <-> one MCAP file (the layout is described in docs/data.md).
 
     write_episode("data/screw/episode_0000.mcap", ep)          # atomic; refuses to overwrite
     ep = read_episode("data/screw/episode_0000.mcap")          # validated episode dict
@@ -22,7 +22,6 @@ from __future__ import annotations
 import base64
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -31,8 +30,9 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from cfgdp_jax.data import schemas as S
-from cfgdp_jax.fileio import default_file_mode, to_jsonable
+from cfgdp_jax import fileio
+from cfgdp_jax.data import schemas
+from cfgdp_jax.fileio import to_jsonable
 from cfgdp_jax.data.episode import META_FIELDS, POLICY_FIELDS, SCENE_FIELDS, EpisodeError, validate_episode
 from cfgdp_jax.sim.spec import JOINT_NAMES, NUM_JOINTS, PHASES
 
@@ -109,26 +109,11 @@ def write_episode(path: str | os.PathLike, ep: dict, image_format: str = "jpeg",
         for k in fields if ep.get(name) is not None else ():
             if not np.all(np.isfinite(ep[name][k])):
                 raise EpisodeError(f"{path}: field {name}.{k} has non-finite values")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
+    try:  # overwrite=False never clobbers another writer's file, even one that appears meanwhile
+        with fileio.atomic_file(path, suffix=".tmp", overwrite=overwrite, fsync=True) as f:
             _write_stream(f, ep, image_format, jpeg_quality)
-            f.flush()
-            os.fchmod(f.fileno(), default_file_mode())
-            os.fsync(f.fileno())
-        if overwrite:
-            os.replace(tmp, path)
-        else:
-            try:  # link() fails if `path` appeared meanwhile: never clobber another writer's file
-                os.link(tmp, path)
-            except FileExistsError:
-                raise EpisodeExistsError(f"{path}: exists; refusing to overwrite it") from None
-            except OSError:  # filesystems without hard links
-                os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    except FileExistsError:
+        raise EpisodeExistsError(f"{path}: exists; refusing to overwrite it") from None
     return path
 
 
@@ -139,12 +124,12 @@ def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
     w.start(profile="", library=LIBRARY)
     schema_ids = {}
     policy = ep.get("policy")
-    topics = dict(S.TOPICS)
-    topics.update({t: n for t, n in S.OPTIONAL_TOPICS.items() if ep.get(S.OPTIONAL_FIELDS[t]) is not None})
+    topics = dict(schemas.TOPICS)
+    topics.update({t: n for t, n in schemas.OPTIONAL_TOPICschemas.items() if ep.get(schemas.OPTIONAL_FIELDS[t]) is not None})
     for name in sorted(set(topics.values())):
-        schema_ids[name] = w.register_schema(name=name, encoding=S.SCHEMA_ENCODING,
-                                             data=S.SCHEMAS[name])
-    chan = {topic: w.register_channel(topic=topic, message_encoding=S.MESSAGE_ENCODING,
+        schema_ids[name] = w.register_schema(name=name, encoding=schemas.SCHEMA_ENCODING,
+                                             data=schemas.SCHEMAS[name])
+    chan = {topic: w.register_channel(topic=topic, message_encoding=schemas.MESSAGE_ENCODING,
                                       schema_id=schema_ids[name])
             for topic, name in topics.items()}
     # Metadata first: a truncated file then still says how long it should be.
@@ -182,7 +167,7 @@ def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
 
     for t in range(T):
         stamp = _stamp(t)
-        for cam, topic in S.CAMERA_TOPICS.items():
+        for cam, topic in schemas.CAMERA_TOPICschemas.items():
             data = encode_image(ep[cam][t], image_format, jpeg_quality)
             put(topic, t, {"timestamp": stamp, "frame_id": cam, "format": image_format,
                            "data": base64.b64encode(data).decode("ascii")})
@@ -236,7 +221,7 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
     Raises EpisodeError (message starting with the path, naming the topic) on any defect.
     """
     path = Path(path)
-    wanted = {**S.TOPICS, **S.OPTIONAL_TOPICS}
+    wanted = {**schemas.TOPICS, **schemas.OPTIONAL_TOPICS}
     raw: dict[str, list[tuple[int, bytes]]] = {}
     try:
         with open(path, "rb") as f:
@@ -253,7 +238,7 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
                     if name != wanted[topic]:
                         raise EpisodeError(f"{path}: topic {topic} has schema {name!r}, "
                                            f"expected {wanted[topic]!r}")
-                    if channel.message_encoding != S.MESSAGE_ENCODING:
+                    if channel.message_encoding != schemas.MESSAGE_ENCODING:
                         raise EpisodeError(f"{path}: topic {topic} has message encoding "
                                            f"{channel.message_encoding!r}, expected 'json'")
                     raw[topic] = []
@@ -276,7 +261,7 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
     missing = [k for k in META_FIELDS if k not in meta]
     if missing:
         raise EpisodeError(f"{path}: metadata record 'episode' lacks {', '.join(missing)}")
-    for topic in S.TOPICS:
+    for topic in schemas.TOPICS:
         if topic not in raw:
             raise EpisodeError(f"{path}: missing topic {topic}")
 
@@ -353,7 +338,7 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
     except (TypeError, ValueError) as e:
         raise EpisodeError(f"{path}: topic /task: a field has the wrong type ({e})") from None
 
-    for cam, topic in S.CAMERA_TOPICS.items():
+    for cam, topic in schemas.CAMERA_TOPICschemas.items():
         msgs = parse(topic)
         blobs = []
         for i, m in enumerate(msgs):
@@ -385,7 +370,7 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
             continue
         msgs = parse(topic)
         try:
-            ep[S.OPTIONAL_FIELDS[topic]] = {k: np.asarray(field(topic, msgs, k), dtype=np.float64
+            ep[schemas.OPTIONAL_FIELDS[topic]] = {k: np.asarray(field(topic, msgs, k), dtype=np.float64
                                                           ).astype(np.float32) for k in fields}
         except (TypeError, ValueError) as e:
             raise EpisodeError(f"{path}: topic {topic}: a field has the wrong type ({e})") from None

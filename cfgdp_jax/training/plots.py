@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
+
+from cfgdp_jax import fileio
+from cfgdp_jax.plotting import pyplot
 
 
 def read_metrics(path: str | os.PathLike) -> list[dict]:
@@ -23,11 +25,7 @@ def read_metrics(path: str | os.PathLike) -> list[dict]:
 
 def plot_loss_curve(metrics_path: str | os.PathLike, out_png: str | os.PathLike) -> None:
     """Training loss (log_every means) and validation loss against step, log-scale y."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     rows = read_metrics(metrics_path)
     tr = [(r["step"], r["loss"]) for r in rows if "loss" in r]
     va = [(r["step"], r["val_loss"]) for r in rows if "val_loss" in r]
@@ -48,13 +46,7 @@ def plot_loss_curve(metrics_path: str | os.PathLike, out_png: str | os.PathLike)
         ax.legend()
     ax.set_title(Path(out_png).parent.name)
     fig.tight_layout()
-    out = Path(out_png)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".png", dir=out.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, format="png")
-        os.replace(tmp, out)
+        fileio.save_figure_atomic(fig, out_png, dpi=100)
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
