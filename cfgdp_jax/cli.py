@@ -11,13 +11,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
 
-# Set before jax / mujoco are imported anywhere: the CPU fast path for MJX (DESIGN section 2)
-# and headless rendering (EGL; Mesa's software rasteriser on a machine without a GPU).
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
+from cfgdp_jax.config import ConfigError
+from cfgdp_jax.data.episode import EpisodeError
+from cfgdp_jax.runtime import setup_environment
 
 # subcommand -> (module, help). The module has `add_arguments(parser)` and `run(args) -> int`.
 COMMANDS = {
@@ -36,22 +34,21 @@ COMMANDS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
+    # the command modules import jax and mujoco: the environment first (runtime.py)
+    setup_environment()
     p = argparse.ArgumentParser(prog="cfgdp", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     for name, (module, help_) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_)
         sp.add_argument("--config", default="cpu", help="preset: tiny, cpu (default), long, paper")
         sp.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
-        mod = importlib.import_module(module)
+        mod = importlib.import_module(module)  # COMMANDS names modules as strings: one table
         mod.add_arguments(sp)
         sp.set_defaults(_module=mod)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    from cfgdp_jax.config import ConfigError
-    from cfgdp_jax.data.episode import EpisodeError
-
     args = build_parser().parse_args(argv)
     try:
         return int(args._module.run(args) or 0)

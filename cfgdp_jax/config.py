@@ -28,7 +28,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class SimConfig:
-    """The screwing task (DESIGN section 2)."""
+    """The screwing task (docs/sim.md)."""
 
     image_height: int = 64  # camera resolution; `paper` uses 240x320 like the real cameras
     image_width: int = 64
@@ -57,7 +57,7 @@ class SimConfig:
 
 @dataclass(frozen=True)
 class DataConfig:
-    """The demonstration dataset (DESIGN section 3)."""
+    """The demonstration dataset (docs/data.md)."""
 
     num_episodes: int = 200
     val_fraction: float = 0.2  # 80/20 train/validation split by episode
@@ -79,7 +79,7 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    """The policy (DESIGN section 4; docs/policies.md says why each default is what it is).
+    """The policy (docs/policies.md says what each default is and why).
 
     Image sizes are pixels, horizons are control steps (10 Hz), S_t values are control steps.
     """
@@ -174,7 +174,8 @@ class PolicyConfig:
                               f"policy.num_train_timesteps={self.num_train_timesteps}")
 
 
-POLICY_NAMES = ("dp", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep", "act")
+POLICY_NAMES = ("dp", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep", "act")  # the one list of policies
+DIFFUSION_POLICIES = ("dp", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep")
 
 
 @dataclass(frozen=True)
@@ -295,6 +296,61 @@ def _validate_policy_vs_sim(cfg: "Config") -> None:
 
 
 # ----------------------------------------------------------------------------------------------
+# What each setting is for: declared once, read by a training resume (training/train.py) and by
+# evaluation-time overrides (policies/api.with_overrides)
+# ----------------------------------------------------------------------------------------------
+
+# The guidance schedule (diffusion/guidance.Guidance): values passed to the sampler, so changing
+# one neither rebuilds the policy nor compiles anything.
+GUIDANCE_SETTINGS = ("policy.lambda_max", "policy.lambda_mode", "policy.s_t0", "policy.s_t0_fraction",
+                     "policy.tau")
+# Settings only inference reads (the trained parameters do not depend on them): a resumed
+# training run and an evaluation both accept a change. The others rebuild the policy.
+INFERENCE_SETTINGS = GUIDANCE_SETTINGS + ("policy.sampler", "policy.num_inference_steps",
+                                          "policy.sampler_unroll", "policy.clip_sample",
+                                          "act.temporal_ensemble", "act.ensemble_k")
+# How long and how verbosely training runs: a resumed run accepts a change.
+BOOKKEEPING_SETTINGS = ("train.num_steps", "train.log_every", "train.val_every",
+                        "train.checkpoint_every", "train.keep_checkpoints", "train.devices")
+# The camera size the policy was trained on: a sim.* setting that evaluation cannot change.
+TRAINED_SIM_SETTINGS = ("sim.image_height", "sim.image_width")
+
+
+def is_resumable_change(path: str) -> bool:
+    """Whether a resumed training run accepts a change of the setting `path` (dotted)."""
+    return path in INFERENCE_SETTINGS or path in BOOKKEEPING_SETTINGS
+
+
+def is_training_setting(path: str) -> bool:
+    """Whether `path` shaped what a run learned, so evaluation cannot change it: every policy.*,
+    act.* and train.* setting except the inference and bookkeeping ones, and the camera size.
+    The task (other sim.* settings) and the data format may change at evaluation."""
+    if path in TRAINED_SIM_SETTINGS:
+        return True
+    return path.split(".", 1)[0] in ("policy", "act", "train") and not is_resumable_change(path)
+
+
+def config_diff(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """Dotted paths of the settings that differ between two `to_dict` configs (tuples and lists
+    compare equal)."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += config_diff(va, vb, f"{prefix}{k}.")
+        elif (list(va) if isinstance(va, (list, tuple)) else va) != \
+                (list(vb) if isinstance(vb, (list, tuple)) else vb):
+            out.append(f"{prefix}{k}")
+    return out
+
+
+def override_paths(cfg: "Config", overrides: Iterable[str] | Mapping[str, Any]) -> list[str]:
+    """The dotted paths that `overrides` name (bare names resolved as apply_overrides does)."""
+    leaves = _leaf_paths(cfg)
+    return [_resolve_key(leaves, k) for k, _ in _override_items(overrides)]
+
+
+# ----------------------------------------------------------------------------------------------
 # Presets
 # ----------------------------------------------------------------------------------------------
 
@@ -402,11 +458,6 @@ _SECTION_NAMES = {"SimConfig": "sim", "DataConfig": "data", "PolicyConfig": "pol
                   "TrainConfig": "train", "ActConfig": "act"}
 
 
-def register_section_name(cls_name: str, section: str) -> None:
-    """Used by sections defined elsewhere so that error messages carry the dotted path."""
-    _SECTION_NAMES[cls_name] = section
-
-
 def _leaf_paths(cfg: Any, prefix: str = "") -> dict[str, tuple[Any, dataclasses.Field]]:
     out: dict[str, tuple[Any, dataclasses.Field]] = {}
     hints = typing.get_type_hints(type(cfg))
@@ -452,29 +503,34 @@ def _parse(path: str, typ: Any, raw: Any) -> Any:
     raise ConfigError(f"{path}: cannot parse a value of type {typ} from the command line")
 
 
+def _override_items(overrides: Iterable[str] | Mapping[str, Any]) -> list[tuple[str, Any]]:
+    if isinstance(overrides, Mapping):
+        return list(overrides.items())
+    items: list[tuple[str, Any]] = []
+    for ov in overrides:
+        if "=" not in ov:
+            raise ConfigError(f"override {ov!r}: expected key=value")
+        k, v = ov.split("=", 1)
+        items.append((k.strip(), v))
+    return items
+
+
+def _resolve_key(leaves: Mapping[str, Any], key: str) -> str:
+    if key in leaves:
+        return key
+    matches = [p for p in leaves if p.rsplit(".", 1)[-1] == key]
+    if len(matches) == 1:
+        return matches[0]
+    if not matches:
+        raise ConfigError(f"{key}: unknown config field")
+    raise ConfigError(f"{key}: ambiguous config field, say one of {', '.join(matches)}")
+
+
 def apply_overrides(cfg: Config, overrides: Iterable[str] | Mapping[str, Any]) -> Config:
     """Return `cfg` with overrides (`"a.b=v"` strings or a mapping) applied; unknown keys raise."""
-    items: list[tuple[str, Any]] = []
-    if isinstance(overrides, Mapping):
-        items = list(overrides.items())
-    else:
-        for ov in overrides:
-            if "=" not in ov:
-                raise ConfigError(f"override {ov!r}: expected key=value")
-            k, v = ov.split("=", 1)
-            items.append((k.strip(), v))
     leaves = _leaf_paths(cfg)
-    for key, raw in items:
-        if key in leaves:
-            path = key
-        else:
-            matches = [p for p in leaves if p.rsplit(".", 1)[-1] == key]
-            if len(matches) == 1:
-                path = matches[0]
-            elif not matches:
-                raise ConfigError(f"{key}: unknown config field")
-            else:
-                raise ConfigError(f"{key}: ambiguous config field, say one of {', '.join(matches)}")
+    for key, raw in _override_items(overrides):
+        path = _resolve_key(leaves, key)
         typ, _ = leaves[path]
         cfg = _replace_path(cfg, path.split("."), _parse(path, typ, raw))
     return cfg

@@ -18,7 +18,9 @@ import os
 import sys
 import time
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+from cfgdp_jax.runtime import setup_environment
+
+setup_environment()  # an entry point: before jax starts
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -26,10 +28,11 @@ import numpy as np  # noqa: E402
 
 from cfgdp_jax.config import get_config  # noqa: E402
 from cfgdp_jax.data.dataset import dataset_from_episodes  # noqa: E402
+from cfgdp_jax import checkpoint  # noqa: E402
+from cfgdp_jax.data.windows import build_window_index, gather_windows  # noqa: E402
 from cfgdp_jax.policies import api  # noqa: E402
-from cfgdp_jax.training import checkpoint as ck  # noqa: E402
-from cfgdp_jax.training import train as T  # noqa: E402
-from cfgdp_jax.training.windows import build_window_index, gather_windows  # noqa: E402
+from cfgdp_jax.policies.normalizer import normalize_batch  # noqa: E402
+from cfgdp_jax.training import train  # noqa: E402
 
 
 def synthetic_episode(T_len: int, seed: int, split: str, hw: int = 64) -> dict:
@@ -64,9 +67,9 @@ def val_l1(policy, params, fns, rows) -> float:
     @jax.jit
     def one(rows_b):
         raw = gather_windows(fns.data, rows_b, obs_horizon=pc.obs_horizon, horizon=pc.horizon)
-        b = T.normalize_batch(fns.normalizer, raw)
+        b = normalize_batch(fns.normalizer, raw)
         obs = {k: v for k, v in b.items() if k != "action"}
-        return jnp.mean(jnp.abs(policy.sample(params, obs, None) - b["action"]))
+        return jnp.mean(jnp.abs(policy.sample(params, obs, None, fns.guidance)[0] - b["action"]))
 
     rows = np.resize(rows, (-(-len(rows) // 64) * 64, rows.shape[1]))  # whole batches of 64
     vals = [float(one(jnp.asarray(rows[i:i + 64]))) for i in range(0, len(rows), 64)]
@@ -87,20 +90,20 @@ def main(argv: list[str] | None = None) -> int:
            for s in range(args.episodes)]
     ds = dataset_from_episodes(eps)
     t0 = time.time()
-    code = T.train_run(cfg, ds, args.run, progress=True)
+    code = train.train_run(cfg, ds, args.run, progress=True)
     wall = time.time() - t0
     if code != 0:
         return code
 
     run = api.load_run(args.run)
-    fns = T.make_train(run.cfg, ds, policy=run.policy, normalizer=run.normalizer)
+    fns = train.make_train(run.cfg, ds, policy=run.policy, normalizer=run.normalizer)
     pc = run.cfg.policy
     rows = build_window_index(ds.episode_ends, ds.split == "val", horizon=pc.horizon,
                               pad_before=pc.obs_horizon - 1, pad_after=pc.action_horizon - 1)
     rows = rows[np.linspace(0, len(rows) - 1, min(len(rows), 512)).round().astype(int)]
     curve = {0: val_l1(run.policy, run.policy.init(jax.random.fold_in(jax.random.PRNGKey(run.cfg.train.seed), 0x1A17)), fns, rows)}
-    for step, path in ck.list_checkpoints(os.path.join(args.run, "checkpoints")):
-        r = api.load_run(args.run, checkpoint=path)
+    for step, path in checkpoint.list_checkpoints(os.path.join(args.run, "checkpoints")):
+        r = api.load_run(args.run, checkpoint_path=path)
         curve[int(step)] = val_l1(r.policy, r.params, fns, rows)
     metrics = [json.loads(line) for line in open(os.path.join(args.run, "metrics.jsonl"))]
     summary = {"wall_s": round(wall, 1), "train_steps": run.cfg.train.num_steps,

@@ -25,40 +25,20 @@ from pathlib import Path
 
 import numpy as np
 
-
-def synthetic_episode(i: int, split: str, size: int = 64) -> dict:
-    rng = np.random.default_rng(i)
-    length = int(rng.integers(140, 170))
-    t = np.arange(length)
-    speed = rng.uniform(0.9, 1.1)
-    qpos = np.stack([0.6 * np.sin(2 * np.pi * t * speed / 28 + j) * np.minimum(1, t / 30)
-                     for j in range(7)], 1).astype(np.float32)
-    action = np.concatenate([qpos[1:], qpos[-1:]]).astype(np.float32)
-    head = np.full((length, size, size, 3), 30, np.uint8)
-    wrist = np.full((length, size, size, 3), 60, np.uint8)
-    ys = ((qpos[:, 0] / 0.6 + 1) / 2 * (size - 10)).astype(int)
-    xs = ((qpos[:, 1] / 0.6 + 1) / 2 * (size - 10)).astype(int)
-    for k in range(length):
-        head[k, ys[k]:ys[k] + 10, xs[k]:xs[k] + 10] = (220, 180, 40)
-        wrist[k, xs[k]:xs[k] + 10, :, 1] = 200
-    z = np.zeros(length)
-    return {"head": head, "wrist": wrist, "qpos": qpos, "qvel": np.zeros_like(qpos), "action": action,
-            "timestep": t.astype(np.int32), "cycles": z.astype(np.int32), "bolt_angle": z.astype(np.float32),
-            "grasped": z.astype(bool), "in_end_zone": z.astype(bool), "phase": z.astype(np.int32),
-            "meta": {"seed": i, "workpiece_pose": {"x": 0.0, "y": 0.0, "yaw": 0.0}, "required_cycles": 2,
-                     "length": length, "success": True, "split": split, "source": "synthetic"}}
+from cfgdp_jax.data.mcap_io import write_episode
+from cfgdp_jax.data.synthetic import synthetic_episode
 
 
 def write_synthetic(directory: Path, n: int = 200) -> None:
-    from cfgdp_jax.data.mcap_io import write_episode
-
     directory.mkdir(parents=True, exist_ok=True)
     if list(directory.glob("episode_*.mcap")):
         return
     rng = np.random.default_rng(0)
     val = set(rng.permutation(n)[: n // 5].tolist())
     for i in range(n):
-        write_episode(directory / f"episode_{i:04d}.mcap", synthetic_episode(i, "val" if i in val else "train"))
+        length = int(np.random.default_rng(i).integers(140, 170))
+        write_episode(directory / f"episode_{i:04d}.mcap",
+                      synthetic_episode(length, 64, 64, seed=i, split="val" if i in val else "train", pattern="square"))
 
 
 def main(argv=None) -> int:

@@ -13,12 +13,11 @@ Stable fixture names, for every test module:
 
 from __future__ import annotations
 
-import os
+from cfgdp_jax.runtime import setup_environment
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
+setup_environment()  # the test entry point: before any test module imports jax or mujoco
 
-import pytest
+import pytest  # noqa: E402
 
 SMALL_BATCH = 4
 SEEDS2 = (0, 1, 2)

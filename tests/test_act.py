@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from cfgdp_jax.config import ConfigError, get_config
+from cfgdp_jax.data.synthetic import synthetic_episode
 from cfgdp_jax.optim.adamw import adamw
 from cfgdp_jax.policies import act as A
-from cfgdp_jax.policies import ensembling as E
+from cfgdp_jax.policies import ensembling
 from cfgdp_jax.policies import make_policy
 from cfgdp_jax.policies.base import DataSpec
 
@@ -98,9 +99,10 @@ def test_policy_shapes_and_contract(setup):
     assert policy.execution == "temporal_ensemble"
     batch = make_batch()
     obs = {k: v for k, v in batch.items() if k != "action"}
-    a1 = policy.sample(params, obs, jax.random.PRNGKey(1))
-    a2 = policy.sample(params, obs, jax.random.PRNGKey(2))
+    a1, lam = policy.sample(params, obs, jax.random.PRNGKey(1), None)
+    a2, _ = policy.sample(params, obs, jax.random.PRNGKey(2), None)
     assert a1.shape == (4, K, 7)
+    np.testing.assert_array_equal(np.asarray(lam), np.zeros(4))  # ACT is unguided: lambda 0
     np.testing.assert_array_equal(np.asarray(a1), np.asarray(a2))  # z = 0: deterministic
     # sample is decode at z = 0
     imgs = A.current_images(obs, cfg.policy, SPEC, None)
@@ -116,7 +118,7 @@ def test_policy_shapes_and_contract(setup):
     b2 = {k: (jnp.concatenate([v[:, :1] * 0 + 0.5, v], axis=1) if k != "action" else v)
           for k, v in batch.items()}
     obs2 = {k: v for k, v in b2.items() if k != "action"}
-    np.testing.assert_allclose(np.asarray(policy.sample(params, obs2, None)), np.asarray(a1),
+    np.testing.assert_allclose(np.asarray(policy.sample(params, obs2, None, None)[0]), np.asarray(a1),
                                atol=1e-6)
 
 
@@ -191,7 +193,7 @@ def test_overfits_one_batch(setup, overfit):
     _, policy, _ = setup
     batch, p, l1s, _ = overfit
     obs = {k: v for k, v in batch.items() if k != "action"}
-    l1_test = float(jnp.mean(jnp.abs(policy.sample(p, obs, None) - batch["action"])))
+    l1_test = float(jnp.mean(jnp.abs(policy.sample(p, obs, None, None)[0] - batch["action"])))
     assert l1s[0] > 0.3  # random targets in [-1, 1]: the untrained error is large
     assert l1_test < 0.05, (l1s[0], l1s[-1], l1_test)
 
@@ -208,12 +210,6 @@ def hand_chunks(n):
     return np.array([[[10.0 * t + j] for j in range(H3)] for t in range(n)], np.float32)
 
 
-def test_ensemble_weights():
-    w = E.weights(4, 0.01)
-    np.testing.assert_allclose(w, np.exp(-0.01 * np.arange(4)) / np.exp(-0.01 * np.arange(4)).sum())
-    assert abs(w.sum() - 1.0) < 1e-12 and w[0] > w[1] > w[2] > w[3]  # the oldest weighs most
-
-
 @pytest.mark.parametrize("k", [0.01, 1.0])
 def test_ensemble_on_hand_made_chunks(k):
     chunks = hand_chunks(5)
@@ -226,8 +222,8 @@ def test_ensemble_on_hand_made_chunks(k):
         (12 * e(0) + 21 * e(1) + 30 * e(2)) / (e(0) + e(1) + e(2)),
         (22 * e(0) + 31 * e(1) + 40 * e(2)) / (e(0) + e(1) + e(2)),
     ]
-    step = jax.jit(lambda s, c: E.step(s, c, enabled=True, k=k))
-    s = E.init(H3, 1)
+    step = jax.jit(lambda s, c: ensembling.step(s, c, k=k))
+    s = ensembling.init(H3, 1)
     got = []
     for t in range(5):
         s, a = step(s, jnp.asarray(chunks[t]))
@@ -235,10 +231,10 @@ def test_ensemble_on_hand_made_chunks(k):
     np.testing.assert_allclose(got, expected, rtol=1e-5)
     # vmapped over two environments and scanned over time: same numbers, second env offset
     both = jnp.asarray(np.stack([chunks, chunks + 100.0], axis=1))  # [T, 2, H3, 1]
-    s0 = jax.vmap(lambda _: E.init(H3, 1))(jnp.arange(2))
+    s0 = jax.vmap(lambda _: ensembling.init(H3, 1))(jnp.arange(2))
 
     def body(st, c):
-        st, a = jax.vmap(lambda x, y: E.step(x, y, enabled=True, k=k))(st, c)
+        st, a = jax.vmap(lambda x, y: ensembling.step(x, y, k=k))(st, c)
         return st, a
 
     _, acts = jax.jit(lambda s0, cs: jax.lax.scan(body, s0, cs))(s0, both)
@@ -246,43 +242,9 @@ def test_ensemble_on_hand_made_chunks(k):
     np.testing.assert_allclose(np.asarray(acts)[:, 1, 0], np.array(expected) + 100.0, rtol=1e-5)
 
 
-def test_ensembling_off_plays_chunks_open_loop():
-    chunks = hand_chunks(6)
-    s = E.init(H3, 1)
-    got, queried = [], []
-    for t in range(6):
-        queried.append(bool(E.needs_query(s, enabled=False, exec_horizon=2)))
-        s, a = E.step(s, jnp.asarray(chunks[t]), enabled=False, exec_horizon=2)
-        got.append(float(a[0]))
-    # chunks adopted at t = 0, 2, 4; entries 0 and 1 of each are played
-    assert got == [0.0, 1.0, 20.0, 21.0, 40.0, 41.0]
-    assert queried == [True, False, True, False, True, False]
-    with pytest.raises(ValueError):
-        E.step(E.init(H3, 1), jnp.asarray(chunks[0]), enabled=False, exec_horizon=4)
-
-
 # ----------------------------------------------------------------------------------------------
 # Through the generic machinery: train_run (train, validate, checkpoint) and the api runner
 # ----------------------------------------------------------------------------------------------
-
-
-def synthetic_episode(T, seed, split):
-    """A contract episode (data/episode.py) whose actions follow the joint state smoothly."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(T, dtype=np.float64)
-    phase = rng.uniform(0, 2 * np.pi)
-    q = 0.5 * np.sin(0.15 * t[:, None] + phase + np.arange(7)[None]).astype(np.float32)
-    img = np.zeros((T, IMG, IMG, 3), np.uint8)
-    x = ((np.sin(0.15 * t + phase) + 1) / 2 * (IMG - 4)).astype(int)
-    for i in range(T):
-        img[i, 4:8, x[i]:x[i] + 4] = 255
-    return dict(head=img, wrist=img[:, ::-1].copy(), qpos=q, qvel=np.gradient(q, axis=0),
-                action=np.roll(q, -1, axis=0), timestep=np.arange(T, dtype=np.int32),
-                cycles=np.zeros(T, np.int32), bolt_angle=np.zeros(T, np.float32),
-                grasped=np.zeros(T, bool), in_end_zone=np.zeros(T, bool),
-                phase=np.zeros(T, np.int32),
-                meta=dict(seed=seed, workpiece_pose=dict(x=0.0, y=0.0, yaw=0.0), required_cycles=2,
-                          length=T, success=True, split=split, source="scripted"))
 
 
 def test_trains_and_runs_through_generic_loop_and_api(tmp_path):
@@ -291,8 +253,8 @@ def test_trains_and_runs_through_generic_loop_and_api(tmp_path):
     from cfgdp_jax.policies import normalizer as nz
     from cfgdp_jax.training.train import train_run
 
-    ds = dataset_from_episodes([synthetic_episode(24, s, "val" if s == 3 else "train")
-                                for s in range(4)])
+    ds = dataset_from_episodes([synthetic_episode(24, IMG, IMG, seed=s, split="val" if s == 3 else "train",
+                                                  pattern="square") for s in range(4)])
     run = tmp_path / "act-run"
     train = ["train.batch_size=4", "train.val_batches=1", "train.log_every=2",
              "train.val_every=2", "train.checkpoint_every=2", "train.warmup_steps=1"]
@@ -319,9 +281,12 @@ def test_trains_and_runs_through_generic_loop_and_api(tmp_path):
     chunks = []
     for o in obs:
         w = {k: np.asarray(v)[None, None] for k, v in o.items()}
-        c = loaded.policy.sample(loaded.params, api._normalize_obs(loaded, w), None)
+        c, _ = loaded.policy.sample(loaded.params, nz.normalize_batch(loaded.normalizer, w), None,
+                                    loaded.guidance)
         chunks.append(np.asarray(nz.unnormalize_action(loaded.normalizer, c))[0])
-    w = E.weights(3, loaded.cfg.act.ensemble_k)
+    # ACT's weights exp(-k i), i = 0 for the oldest prediction, normalised
+    w = np.exp(-loaded.cfg.act.ensemble_k * np.arange(3.0))
+    w = w / w.sum()
     want = w[0] * chunks[0][2] + w[1] * chunks[1][1] + w[2] * chunks[2][0]
     np.testing.assert_allclose(acts[2][0], want, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(acts[0][0], chunks[0][0], rtol=1e-4, atol=1e-5)

@@ -3,19 +3,16 @@
 from __future__ import annotations
 
 import math
-import os
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cfgdp_jax.config import ConfigError
-from cfgdp_jax.diffusion import (add_noise, betas_for, cfg_mix, ddim_step, ddim_timesteps,
-                                 ddpm_mean_var, ddpm_step, guidance_lambda, make_schedule,
-                                 sample)
+from cfgdp_jax.config import ConfigError, get_config
+from cfgdp_jax.diffusion import (Guidance, add_noise, betas_for, cfg_mix, ddim_step, ddim_timesteps,
+                                 ddpm_mean_var, ddpm_step, guidance_from_config, guidance_lambda,
+                                 make_guidance, make_schedule, sample)
 
 N = 100
 
@@ -326,29 +323,68 @@ def test_sample_with_clip_stays_in_range_and_visits_ddim_steps(sched):
 # ---------------------------------------------------------------------------------------------
 
 
+def _sigmoid_ref(s, lambda_max, s_t0, tau):
+    """The paper's eq. 2 in float64: lambda_max / (1 + exp(-(S_t - S_t0) / tau))."""
+    return lambda_max / (1.0 + np.exp(-(np.asarray(s, np.float64) - s_t0) / tau))
+
+
 def test_guidance_lambda_values():
-    s0, lm = 250.0, 1.1
-    lam = lambda s, **kw: np.asarray(guidance_lambda(jnp.asarray(s), s_t0=s0, lambda_max=lm, **kw))  # noqa: E731
+    s0, lm = 250.0, 1.7
+    lam = lambda s, **kw: np.asarray(guidance_lambda(jnp.asarray(s), make_guidance(  # noqa: E731
+        kw.get("lambda_max", lm), s0, kw.get("tau", 1.0), kw.get("mode", "sigmoid"))))
     assert lam(250.0) == pytest.approx(lm / 2)
     assert lam(250.0 - 50) == pytest.approx(0.0, abs=1e-15 + lm * 2e-22)
     assert lam(250.0 + 50) == pytest.approx(lm, rel=1e-6)
     s = np.arange(0, 600, 7.0)
-    np.testing.assert_allclose(lam(s), lm / (1 + np.exp(-(s - s0))), rtol=1e-5, atol=1e-30)
-    np.testing.assert_allclose(lam(s, tau=40.0), lm / (1 + np.exp(-(s - s0) / 40.0)), rtol=1e-5)
+    np.testing.assert_allclose(lam(s), _sigmoid_ref(s, lm, s0, 1.0), rtol=1e-5, atol=1e-30)
+    np.testing.assert_allclose(lam(s, tau=40.0), _sigmoid_ref(s, lm, s0, 40.0), rtol=1e-5)
     assert lam(s0 + 40.0, tau=40.0) == pytest.approx(lm / (1 + math.exp(-1)), rel=1e-6)
     np.testing.assert_array_equal(lam(s, mode="constant"), np.full(s.shape, lm, np.float32))
+    np.testing.assert_array_equal(lam(s, lambda_max=3.25, mode="constant"), np.full(s.shape, 3.25, np.float32))
     # integer S_t and extreme distances are fine (no overflow to nan)
-    out = np.asarray(guidance_lambda(jnp.array([0, 10 ** 6], jnp.int32), s_t0=s0))
+    out = np.asarray(guidance_lambda(jnp.array([0, 10 ** 6], jnp.int32), make_guidance(1.1, s0, 1.0)))
     assert np.all(np.isfinite(out)) and out[0] == 0.0 and out[1] == pytest.approx(1.1)
     # monotone non-decreasing in S_t
     assert np.all(np.diff(lam(s, tau=20.0)) >= 0)
 
 
-def test_guidance_lambda_bad_settings():
-    with pytest.raises(ConfigError, match="mode"):
-        guidance_lambda(1.0, s_t0=0.0, mode="linear")
+def test_guidance_values_are_traced_arguments():
+    """A vmapped batch of schedules in one compiled call equals the float64 sigmoid of each,
+    and new values compile nothing (lambda_max, s_t0 and tau are leaves, mode is static)."""
+    calls = []
+
+    @jax.jit
+    def f(s, g):
+        calls.append(1)  # runs once per trace
+        return guidance_lambda(s, g)
+
+    s = jnp.arange(0.0, 120.0, 3.0)
+    gs = Guidance(jnp.array([0.5, 1.1, 4.0]), jnp.array([10.0, 60.0, 90.0]), jnp.array([1.0, 5.0, 20.0]))
+    out = np.asarray(jax.vmap(lambda g: f(s, g))(gs))
+    for i, (lm, s0, tau) in enumerate(zip([0.5, 1.1, 4.0], [10.0, 60.0, 90.0], [1.0, 5.0, 20.0])):
+        np.testing.assert_allclose(out[i], _sigmoid_ref(s, lm, s0, tau), rtol=1e-5, atol=1e-7)
+    n = len(calls)
+    f(s, make_guidance(2.0, 30.0, 3.0))
+    f(s, make_guidance(0.3, 70.0, 9.0))
+    assert len(calls) == n + 1  # the unbatched shape traced once, then reused for other values
+    f(s, make_guidance(0.3, 70.0, 9.0, "constant"))
+    assert len(calls) == n + 2  # another mode is another program
+    leaves, _ = jax.tree_util.tree_flatten(make_guidance(1.0, 2.0, 3.0, "constant"))
+    assert leaves == [1.0, 2.0, 3.0]
+
+
+def test_guidance_bad_settings():
+    with pytest.raises(ConfigError, match="lambda_mode"):
+        make_guidance(1.0, 0.0, 1.0, "linear")
     with pytest.raises(ConfigError, match="tau"):
-        guidance_lambda(1.0, s_t0=0.0, tau=0.0)
+        make_guidance(1.0, 0.0, 0.0)
+    with pytest.raises(ConfigError, match="lambda_max"):
+        make_guidance(-1.0, 0.0, 1.0)
+    with pytest.raises(ConfigError, match="s_t0"):
+        guidance_from_config(get_config("tiny").policy)  # unresolved (no dataset yet)
+    g = guidance_from_config(get_config("tiny", ["s_t0=33", "lambda_max=2.5", "tau=4",
+                                                 "lambda_mode=constant"]).policy)
+    assert (g.lambda_max, g.s_t0, g.tau, g.mode) == (2.5, 33.0, 4.0, "constant")
 
 
 def test_cfg_mix_per_row_matches_numpy():

@@ -5,11 +5,6 @@ every closed loop here runs 4 environments, so the jitted control step compiles 
 The scripted demonstrator replayed inside the same loop must reproduce its demos and succeed
 (this validates the loop); a controller that holds still must fail (timeouts)."""
 
-import os
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import json
 
 import cv2
@@ -18,14 +13,16 @@ import numpy as np
 import pytest
 
 from cfgdp_jax import cli
-from cfgdp_jax.config import get_config
+from cfgdp_jax.config import ConfigError, get_config
 from cfgdp_jax.data.dataset import dataset_from_episodes
 from cfgdp_jax.data.mcap_io import read_episode
 from cfgdp_jax.evaluation import ablate_lambda as AL
 from cfgdp_jax.evaluation import entropy as EN
 from cfgdp_jax.evaluation import rollout as R
 from cfgdp_jax.evaluation.video import read_video_frames
-from cfgdp_jax.policies.api import load_run
+from cfgdp_jax.evaluation import run_eval
+from cfgdp_jax.policies import api
+from cfgdp_jax.policies.api import load_run, with_overrides
 from cfgdp_jax.sim.rollout import cached_env
 
 TINY = ["image_height=32", "image_width=40", "crop_height=28", "crop_width=36", "encoder_channels=8,8",
@@ -118,7 +115,7 @@ def test_eval_writes_metrics_table_figure_mcap_and_mp4(evaluated, tiny_run):
     tr = np.load(evaluated / "traces.npz", allow_pickle=False)
     assert tr["qpos"].shape == (N_ENVS, MAX_STEPS + 1, 7)
     run = load_run(tiny_run)
-    s_t0, lam_max, T_a = run.spec.s_t0, run.cfg.policy.lambda_max, run.policy.action_horizon
+    s_t0, lam_max, T_a = run.cfg.policy.s_t0, run.cfg.policy.lambda_max, run.policy.action_horizon
     for i in range(2):
         ep = read_episode(evaluated / f"rollout_{i:03d}.mcap")
         T = len(ep["timestep"])
@@ -146,6 +143,45 @@ def test_eval_rerun_skips_and_other_settings_need_force(evaluated, tiny_run, cap
     assert "--force" in capsys.readouterr().err
     assert cli.main(args + ["--episodes", "3", "policy.down_dims=32"]) == 2  # not an inference setting
     assert (evaluated / "metrics.json").stat().st_mtime_ns == mtime
+
+
+def test_overridden_guidance_is_the_lambda_the_closed_loop_samples_with(tiny_run, env, dataset):
+    """A run with lambda_max, tau and mode overridden at evaluation (in memory, no reload) samples
+    with exactly that lambda: the closed loop's lambda trace equals a float64 numpy sigmoid of
+    the override's values, and the actions follow it. Other guidance values reuse the compiled
+    policy call; s_t0_fraction takes effect; a training setting is refused."""
+    run = load_run(tiny_run)
+    s_t0, T_a = run.cfg.policy.s_t0, run.policy.action_horizon
+    seeds = R.eval_seeds(N_ENVS)
+    key = jax.random.PRNGKey(0)
+    base = R.closed_loop(env, R.policy_controller(run), seeds, max_steps=MAX_STEPS, key=key)
+    act_fn = api.batched_act(run)
+    compiled = act_fn._cache_size()
+    q = np.minimum((np.arange(MAX_STEPS + 1) // T_a) * T_a, (MAX_STEPS - 1) // T_a * T_a)  # S_t of the call
+    for ov, ref in ((["policy.lambda_max=3.5", "policy.tau=6"], 3.5 / (1.0 + np.exp(-(q - s_t0) / 6.0))),
+                    (["policy.s_t0=10", "policy.lambda_max=0.7", "policy.tau=2.5"],
+                     0.7 / (1.0 + np.exp(-(q - 10.0) / 2.5)))):
+        sub = with_overrides(run, ov)
+        assert sub.policy is run.policy and sub.params is run.params  # no reload, no rebuild
+        res = R.closed_loop(env, R.policy_controller(sub), seeds, max_steps=MAX_STEPS, key=key)
+        np.testing.assert_allclose(res.traces["lam"], np.broadcast_to(ref, (N_ENVS, MAX_STEPS + 1)),
+                                   rtol=1e-5, atol=1e-7)
+        assert np.abs(res.traces["action"] - base.traces["action"]).max() > 1e-4  # lambda reached the mix
+    assert api.batched_act(sub) is act_fn and act_fn._cache_size() == compiled  # nothing recompiled
+    const = with_overrides(run, ["policy.lambda_mode=constant", "policy.lambda_max=2.25"])
+    res = R.closed_loop(env, R.policy_controller(const), seeds, max_steps=MAX_STEPS, key=key)
+    np.testing.assert_array_equal(res.traces["lam"], np.full((N_ENVS, MAX_STEPS + 1), 2.25, np.float32))
+    # s_t0_fraction at evaluation: S_t0 = fraction x the mean train episode length (numpy)
+    mean_len = float(np.mean(dataset.episode_lengths[dataset.train_episodes()]))
+    assert run.cfg.policy.s_t0 == pytest.approx(mean_len)
+    half = with_overrides(run, ["policy.s_t0_fraction=0.5"])
+    assert half.guidance.s_t0 == pytest.approx(0.5 * mean_len) and half.cfg.policy.s_t0 == half.guidance.s_t0
+    with pytest.raises(ConfigError, match="policy.p_uncond"):
+        with_overrides(run, ["policy.p_uncond=0.3"])  # a training setting
+    with pytest.raises(ConfigError, match="sim.image_height"):
+        with_overrides(run, ["sim.image_height=64"])
+    with pytest.raises(ConfigError, match="s_t0_fraction"):  # a checkpoint without the mean length
+        with_overrides(run._replace(train_episode_length=None), ["policy.s_t0_fraction=0.5"])
 
 
 def test_ablate_lambda_shapes_and_lambda_zero_is_the_unconditional_branch(tiny_run, dataset, tmp_path):
@@ -198,7 +234,6 @@ def test_entropy_shapes_bounds_and_numpy_reference(tiny_run, dataset, tmp_path):
 
 
 def test_act_runs_in_the_loop_with_temporal_ensembling(tmp_path, dataset, env, sim_cfg2):
-    from cfgdp_jax.policies import api
     from cfgdp_jax.policies import normalizer as nz
     from cfgdp_jax.training.train import train_run
 
@@ -215,7 +250,8 @@ def test_act_runs_in_the_loop_with_temporal_ensembling(tmp_path, dataset, env, s
     w = {"head": np.stack([res.images[i]["head"][:1] for i in range(N_ENVS)]),
          "wrist": np.stack([res.images[i]["wrist"][:1] for i in range(N_ENVS)]),
          "qpos": res.traces["qpos"][:, :1], "timestep": res.traces["timestep"][:, :1].astype(np.float32)}
-    chunk = run.policy.sample(run.params, api._normalize_obs(run, w), jax.random.fold_in(jax.random.PRNGKey(0), 0))
+    chunk, _ = run.policy.sample(run.params, nz.normalize_batch(run.normalizer, w),
+                                 jax.random.fold_in(jax.random.PRNGKey(0), 0), run.guidance)
     ref = np.asarray(nz.unnormalize_action(run.normalizer, chunk[:, 0]))
     np.testing.assert_allclose(res.traces["action"][:, 0], ref, atol=1e-5)
     assert not np.allclose(res.traces["action"][:, 1], res.traces["action"][:, 0])
@@ -224,8 +260,7 @@ def test_act_runs_in_the_loop_with_temporal_ensembling(tmp_path, dataset, env, s
 def test_finished_evaluation_is_reused_refused_or_redone(tmp_path):
     """Same settings + all files: complete; other settings: refused (False); written by another
     EVAL_VERSION: stale (None), so `make paper` redoes it after an upgrade."""
-    from cfgdp_jax.evaluation import evaluate as E
-
+    E = run_eval
     settings = {"version": E.EVAL_VERSION, "episodes": 5, "record": 0, "overrides": []}
     assert E.is_complete(tmp_path, settings) is None
     (tmp_path / "metrics.json").write_text(json.dumps({"settings": settings}))

@@ -3,11 +3,6 @@
 Recorded rollouts come from the scripted demonstrator in the closed loop (4 environments, like
 test_evaluation: the jitted control step is shared); films are rendered at a small size."""
 
-import os
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import av
 import numpy as np
 import pytest

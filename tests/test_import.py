@@ -16,6 +16,7 @@ from cfgdp_jax.config import get_config
 from cfgdp_jax.data.importers.command import import_recordings
 from cfgdp_jax.data.importers.mapping import MappingError, load_mapping, parse_mapping
 from cfgdp_jax.data.mcap_io import read_episode, write_episode
+from cfgdp_jax.data.synthetic import synthetic_episode
 from cfgdp_jax.sim.spec import JOINT_NAMES
 
 CFG = get_config("tiny")  # 64 x 64 images
@@ -245,23 +246,6 @@ def test_next_state(bags, tmp_path):
 # ----------------------------------------------------------------------------------------------
 
 
-def _synthetic_episode(seed: int, T: int, split: str) -> dict:
-    rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:H, 0:W]
-    img = np.stack([(xx * 4 + t * 3) % 256 for t in range(T)]).astype(np.uint8)
-    return {"head": np.stack([img, np.roll(img, 5, 1), 255 - img], -1),
-            "wrist": np.stack([255 - img, img, np.full_like(img, 90)], -1),
-            "qpos": rng.normal(size=(T, 7)).astype(np.float32),
-            "qvel": rng.normal(size=(T, 7)).astype(np.float32),
-            "action": rng.normal(size=(T, 7)).astype(np.float32),
-            "timestep": np.arange(T, dtype=np.int32), "cycles": np.zeros(T, np.int32),
-            "bolt_angle": np.zeros(T, np.float32), "grasped": np.zeros(T, bool),
-            "in_end_zone": np.zeros(T, bool), "phase": np.zeros(T, np.int32),
-            "meta": {"seed": seed, "workpiece_pose": {"x": 0.1, "y": 0.0, "yaw": 0.2},
-                     "required_cycles": 2, "length": T, "success": True, "split": split,
-                     "source": "scripted"}}
-
-
 def test_roundtrip_export_import(tmp_path):
     from rosbags.highlevel import AnyReader
 
@@ -269,7 +253,7 @@ def test_roundtrip_export_import(tmp_path):
 
     src = tmp_path / "demos"
     for i, (T, sp) in enumerate(((23, "train"), (31, "val"), (27, "train"))):
-        write_episode(src / f"episode_{i:04d}.mcap", _synthetic_episode(100 + i, T, sp))
+        write_episode(src / f"episode_{i:04d}.mcap", synthetic_episode(T, H, W, seed=100 + i, split=sp, pattern="square"))
     r = export_directory(src, tmp_path / "bags", log=lambda *a, **k: None)
     assert len(r["written"]) == 3 and r["failed"] == []
     with AnyReader([tmp_path / "bags" / "episode_0001"]) as rd:  # a plain rosbags reader
@@ -291,7 +275,7 @@ def test_roundtrip_export_import(tmp_path):
         for cam in ("head", "wrist"):  # JPEG once more
             assert np.abs(a[cam].astype(float) - b[cam]).mean() < 3.0
         assert (b["meta"]["seed"], b["meta"]["split"]) == (a["meta"]["seed"], a["meta"]["split"])
-        assert b["meta"]["source"] == "rosbag2" and b["meta"]["origin"]["source"] == "scripted"
+        assert b["meta"]["source"] == "rosbag2" and b["meta"]["origin"]["source"] == "synthetic"
     # exporting again keeps the bags as they are
     before = (tmp_path / "bags" / "episode_0000" / "metadata.yaml").stat().st_mtime_ns
     r = export_directory(src, tmp_path / "bags", log=lambda *a, **k: None)
@@ -501,7 +485,7 @@ def test_import_and_demos_never_mix(bags, imported_bags, tmp_path):
     from cfgdp_jax.data.episode import EpisodeError
 
     demos = tmp_path / "demos"
-    write_episode(demos / "episode_0000.mcap", _synthetic_episode(1, 12, "train"))
+    write_episode(demos / "episode_0000.mcap", synthetic_episode(12, H, W, seed=1, pattern="square"))
     before = (demos / "episode_0000.mcap").read_bytes()
     with pytest.raises(EpisodeError, match="not an episode imported from rosbag2"):
         import_recordings(bags, load_mapping(_mapping(tmp_path)), demos, CFG)

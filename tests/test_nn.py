@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 
 import jax
 import jax.numpy as jnp
@@ -519,19 +517,14 @@ def test_resnet18_gn_forward_shapes():
     assert float(jnp.abs(fa[0, 0] - fa[0, 1]).max()) > 0  # different images, different features
 
 
-def test_small_cnn_shapes_flops_and_factory():
-    params, apply_fn = enc.make_image_encoder("small_cnn", jax.random.PRNGKey(0))
+def test_small_cnn_shapes():
+    params = enc.small_cnn_init(jax.random.PRNGKey(0))
     x = jnp.asarray(RNG.uniform(-1, 1, size=(2, 2, 64, 64, 3)), jnp.float32)
-    f = jax.jit(apply_fn)(params, x)
+    f = jax.jit(enc.small_cnn_apply)(params, x)
     assert f.shape == (2, 2, 64) and f.dtype == jnp.float32
     direct = enc.small_cnn_apply(params, x.reshape(4, 64, 64, 3)).reshape(2, 2, 64)
     np.testing.assert_allclose(np.asarray(f), np.asarray(direct), rtol=1e-5, atol=1e-6)
-    # hand count: convs 32x32x32x27 + 16x16x64x288 + 8x8x128x576 MACs, 1x1 keypoint conv, fc
-    macs = 32 * 32 * 32 * 27 + 16 * 16 * 64 * 288 + 8 * 8 * 128 * 576 + 8 * 8 * 128 * 32 + 64 * 64
-    assert enc.small_cnn_flops(64, 64) == 2 * macs == 21_176_320
     pavg = enc.small_cnn_init(jax.random.PRNGKey(1), pool="avgpool", feature_dim=16)
     assert enc.small_cnn_apply(pavg, x[0]).shape == (2, 16)
-    with pytest.raises(ValueError, match="kind"):
-        enc.make_image_encoder("vit", jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="feature"):
         enc.resnet18_gn_init(jax.random.PRNGKey(0), feature="max")

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import math
-import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 
 import jax
 import jax.numpy as jnp

@@ -4,10 +4,6 @@ Models are micro-sized (one U-Net level, one conv layer, 32x32 images) so that e
 function takes seconds; compiled policies are shared through module fixtures.
 """
 
-import os
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,11 +14,13 @@ from cfgdp_jax.optim.adamw import adamw
 from cfgdp_jax.policies import DataSpec, make_policy
 from cfgdp_jax.policies import normalizer as nz
 from cfgdp_jax.policies import observation as ob
+from cfgdp_jax.diffusion.guidance import make_guidance
 
 MICRO = ["image_height=32", "image_width=32", "crop_height=28", "crop_width=28",
          "encoder_channels=8", "encoder_dim=8", "down_dims=16", "n_groups=4",
          "diffusion_step_embed_dim=8", "step_embed_dim=4", "horizon=8", "action_horizon=4"]
-SPEC = DataSpec(image_height=32, image_width=32, s_t0=50.0, s_scale=600.0)
+SPEC = DataSpec(image_height=32, image_width=32, s_scale=600.0)
+GUIDANCE = make_guidance(1.1, 50.0, 1.0)
 
 
 def micro_cfg(name, *extra):
@@ -199,8 +197,9 @@ def test_registry_and_shapes(policies):
         get_config("tiny", ["policy.name=bogus"])
     obs = make_obs()
     for name, (pol, params) in policies.items():
-        a = np.asarray(pol.sample(params, obs, jax.random.PRNGKey(1)))
-        assert a.shape == (3, 8, 7), name
+        a, lam = pol.sample(params, obs, jax.random.PRNGKey(1), GUIDANCE)
+        a = np.asarray(a)
+        assert a.shape == (3, 8, 7) and lam.shape == (3,), name
         assert np.all(np.isfinite(a)) and np.abs(a).max() <= 1.0 + 1e-6  # clip_sample
     dp_p, cf_p = policies["dp"][1], policies["cfgdp"][1]
     assert "step" not in dp_p["obs"] and "step" in cf_p["obs"]
@@ -238,12 +237,28 @@ def test_cfg_lambda_one_and_zero_equal_single_branches(policies):
         np.testing.assert_allclose(mixed[1], unc[1], atol=1e-5)
 
 
-def test_guidance_is_the_papers_sigmoid(policies):
-    pol, _ = policies["cfgdp"]
+def test_sampler_returns_the_lambda_it_used(policies):
+    """sample(..., guidance) -> (chunk, lam): lam is the paper's sigmoid of the last observed
+    S_t (float64 reference) for any lambda_max, S_t0, tau, and that lam is the one mixed in:
+    the chunk equals sample_lambda with it. Unguided variants report 1 (nocfg) / 0 (dp)."""
+    key = jax.random.PRNGKey(11)
     ts = np.array([[0, 0], [49, 50], [60, 70], [500, 599]], np.float32)
-    lam = np.asarray(pol.guidance({"timestep": jnp.asarray(ts)}))
-    ref = 1.1 / (1 + np.exp(-(ts[:, -1].astype(np.float64) - 50.0)))
-    np.testing.assert_allclose(lam, ref, rtol=1e-5, atol=1e-7)
+    obs = make_obs(4, timestep=ts)
+    s_last = ts[:, -1].astype(np.float64)
+    for name in ("cfgdp", "cfgdp-nostep"):
+        pol, params = policies[name]
+        for lm, s0, tau in ((1.1, 50.0, 1.0), (2.5, 65.0, 7.0), (0.4, 0.0, 100.0)):
+            chunk, lam = pol.sample(params, obs, key, make_guidance(lm, s0, tau))
+            ref = lm / (1.0 + np.exp(-(s_last - s0) / tau))
+            np.testing.assert_allclose(np.asarray(lam), ref, rtol=1e-5, atol=1e-7, err_msg=name)
+            np.testing.assert_allclose(np.asarray(chunk), np.asarray(pol.sample_lambda(params, obs, key, lam)),
+                                       atol=1e-6, err_msg=name)
+        chunk, lam = pol.sample(params, obs, key, make_guidance(2.5, 65.0, 7.0, "constant"))
+        np.testing.assert_array_equal(np.asarray(lam), np.full(4, 2.5, np.float32))
+    for name, want in (("cfgdp-nocfg", 1.0), ("dp", 0.0)):
+        pol, params = policies[name]
+        _, lam = pol.sample(params, obs, key, GUIDANCE)
+        np.testing.assert_array_equal(np.asarray(lam), np.full(4, want, np.float32))
 
 
 def test_nostep_never_reads_s_t_but_cfgdp_does(policies):
@@ -255,8 +270,8 @@ def test_nostep_never_reads_s_t_but_cfgdp_does(policies):
     np.testing.assert_array_equal(np.asarray(pol.sample_lambda(params, obs_a, key, lam)),
                                   np.asarray(pol.sample_lambda(params, obs_b, key, lam)))
     # with its schedule, S_t acts only through lambda
-    np.testing.assert_allclose(np.asarray(pol.sample(params, obs_a, key)),
-                               np.asarray(pol.sample_lambda(params, obs_b, key, pol.guidance(obs_a))),
+    chunk_a, lam_a = pol.sample(params, obs_a, key, GUIDANCE)
+    np.testing.assert_allclose(np.asarray(chunk_a), np.asarray(pol.sample_lambda(params, obs_b, key, lam_a)),
                                atol=1e-6)
     pol, params = policies["cfgdp"]
     ya = np.asarray(pol.sample_lambda(params, obs_a, key, lam))
@@ -297,13 +312,13 @@ def test_bfloat16_compute_agrees_with_float32():
     batch = dict(obs, action=jnp.asarray(np.random.default_rng(5).uniform(-1, 1, (4, 8, 7)), jnp.float32))
     res = {}
     params = None
-    for dt in ("float32", "bfloat16"):
-        pol = make_policy(micro_cfg("cfgdp", f"policy.compute_dtype={dt}"), SPEC)
+    for compute_dtype in ("float32", "bfloat16"):
+        pol = make_policy(micro_cfg("cfgdp", f"policy.compute_dtype={compute_dtype}"), SPEC)
         params = pol.init(jax.random.PRNGKey(0)) if params is None else params
         loss, grads = jax.value_and_grad(lambda p: pol.loss(p, batch, jax.random.PRNGKey(2))[0])(params)
-        a = pol.sample(params, obs, jax.random.PRNGKey(1))
+        a, _ = pol.sample(params, obs, jax.random.PRNGKey(1), GUIDANCE)
         g = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(grads)])
-        res[dt] = (float(loss), g, np.asarray(a), {x.dtype for x in jax.tree_util.tree_leaves(grads)})
+        res[compute_dtype] = (float(loss), g, np.asarray(a), {x.dtype for x in jax.tree_util.tree_leaves(grads)})
     (l32, g32, a32, _), (l16, g16, a16, dts) = res["float32"], res["bfloat16"]
     assert dts == {np.dtype("float32")}
     assert abs(l16 - l32) <= 1e-2 * l32

@@ -5,8 +5,6 @@ fixture) served on loopback by a server thread of this process."""
 
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import subprocess
 import sys

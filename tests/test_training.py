@@ -2,11 +2,9 @@
 settings), and the policy API on a trained run. Micro models on 32x32 synthetic episodes
 written as MCAP (PNG, lossless), so the CLI path is the real one."""
 
-import os
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-
 import json
+import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -23,10 +21,11 @@ from cfgdp_jax import cli
 from cfgdp_jax.config import ConfigError, get_config
 from cfgdp_jax.data.dataset import load_dataset
 from cfgdp_jax.data.mcap_io import write_episode
+from cfgdp_jax.data.synthetic import synthetic_episode
+from cfgdp_jax import checkpoint as ck
+from cfgdp_jax.data.windows import build_window_index, gather_windows
 from cfgdp_jax.policies.api import load_policy, load_run, make_batched_act
-from cfgdp_jax.training import checkpoint as ck
 from cfgdp_jax.training import train as tr
-from cfgdp_jax.training.windows import build_window_index, gather_windows
 
 MICRO = ["image_height=32", "image_width=32", "crop_height=28", "crop_width=28",
          "encoder_channels=8", "encoder_dim=8", "down_dims=16", "n_groups=4",
@@ -35,36 +34,12 @@ MICRO = ["image_height=32", "image_width=32", "crop_height=28", "crop_width=28",
          "warmup_steps=5", "val_batches=1", "lr=1e-3"]
 
 
-def synth_episode(i: int, length: int, split: str) -> dict:
-    """A smooth joint trajectory; the head camera shows a square placed by two joints."""
-    rng = np.random.default_rng(i)
-    t = np.arange(length)
-    qpos = np.stack([np.sin(2 * np.pi * t / 20 + j + rng.uniform()) * (0.3 + 0.1 * j)
-                     for j in range(7)], 1).astype(np.float32)
-    action = np.concatenate([qpos[1:], qpos[-1:]]).astype(np.float32)
-    head = np.zeros((length, 32, 32, 3), np.uint8)
-    wrist = np.full((length, 32, 32, 3), 40, np.uint8)
-    ys = ((qpos[:, 0] / 0.3 + 1) / 2 * 24).astype(int)
-    xs = ((qpos[:, 1] / 0.4 + 1) / 2 * 24).astype(int)
-    for k in range(length):
-        head[k, ys[k]:ys[k] + 6, xs[k]:xs[k] + 6] = 250
-        wrist[k, :, xs[k]:xs[k] + 4, 1] = 200
-    z = np.zeros(length)
-    return {"head": head, "wrist": wrist, "qpos": qpos, "qvel": np.zeros_like(qpos),
-            "action": action, "timestep": t.astype(np.int32), "cycles": z.astype(np.int32),
-            "bolt_angle": z.astype(np.float32), "grasped": z.astype(bool),
-            "in_end_zone": z.astype(bool), "phase": z.astype(np.int32),
-            "meta": {"seed": i, "workpiece_pose": {"x": 0.0, "y": 0.0, "yaw": 0.0},
-                     "required_cycles": 2, "length": length, "success": True, "split": split,
-                     "source": "scripted"}}
-
-
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("screw")
     for i in range(6):
-        write_episode(d / f"episode_{i:04d}.mcap", synth_episode(i, 30 + 4 * i, "val" if i == 2 else "train"),
-                      image_format="png")
+        ep = synthetic_episode(30 + 4 * i, 32, 32, seed=i, split="val" if i == 2 else "train", pattern="square")
+        write_episode(d / f"episode_{i:04d}.mcap", ep, image_format="png")
     return d
 
 
@@ -224,10 +199,22 @@ def test_cli_refuses_bad_settings_with_exit_code_2(data_dir, tmp_path, capsys, o
     assert not (tmp_path / "r").exists()
 
 
-def test_resume_with_other_settings_is_refused(ref_run, dataset):
-    with pytest.raises(ConfigError, match="policy.lambda_max"):
-        tr.train_run(get_config("tiny", MICRO + ["policy.name=cfgdp", "lambda_max=2"]), dataset,
-                     ref_run.run, progress=False)
+def test_resume_accepts_inference_settings_and_refuses_training_ones(ref_run, dataset, tmp_path):
+    """config.INFERENCE_SETTINGS (lambda_max, tau, the sampler, ...) may change on a resume; a
+    training setting may not (named in the error)."""
+    run = tmp_path / "copy"
+    shutil.copytree(ref_run.run, run)
+    quiet = lambda *a, **k: None  # noqa: E731
+    for change, field in (("p_uncond=0.2", "policy.p_uncond"), ("lr=0.01", "train.lr"),
+                          ("down_dims=32", "policy.down_dims")):
+        with pytest.raises(ConfigError, match=field):
+            tr.train_run(get_config("tiny", MICRO + ["policy.name=cfgdp", change]), dataset, run,
+                         progress=False, log=quiet)
+    inference = ["lambda_max=2.5", "tau=3", "lambda_mode=constant", "num_inference_steps=5"]
+    assert tr.train_run(get_config("tiny", MICRO + ["policy.name=cfgdp", *inference]), dataset, run,
+                        progress=False, log=quiet) == 0
+    saved = json.loads((run / "config.json").read_text())["policy"]
+    assert (saved["lambda_max"], saved["tau"], saved["lambda_mode"]) == (2.5, 3.0, "constant")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -252,10 +239,11 @@ def test_policy_runner_and_batched_act(ref_run, dataset):
          "qpos": np.stack([ep["qpos"][0]] * 2)[None], "timestep": np.zeros((1, 2), np.float32)}
     runner.reset()
     first = runner.act({"head": ep["head"][0], "wrist": ep["wrist"][0], "qpos": ep["qpos"][0], "timestep": 0})
-    np.testing.assert_allclose(np.asarray(act(run.params, w, jax.random.fold_in(jax.random.PRNGKey(1), 0)))[0],
-                               first, atol=1e-5)
+    actions, lam = act(run.params, w, jax.random.fold_in(jax.random.PRNGKey(1), 0), run.guidance)
+    np.testing.assert_allclose(np.asarray(actions)[0], first, atol=1e-5)
+    assert float(lam[0]) == runner.info["lambda"]
     wb = {k: np.concatenate([v, v, v]) for k, v in w.items()}
-    assert act(run.params, wb, jax.random.PRNGKey(0)).shape == (3, 4, 7)
+    assert act(run.params, wb, jax.random.PRNGKey(0), run.guidance)[0].shape == (3, 4, 7)
     with pytest.raises(ConfigError, match="sim.image_height"):
         runner.act({"head": np.zeros((64, 64, 3), np.uint8), "wrist": ep["wrist"][0],
                     "qpos": ep["qpos"][0], "timestep": 3})

@@ -255,10 +255,3 @@ def test_sine_2d_matches_detr_formula():
     assert np.all(dists[~np.eye(h * w, dtype=bool)] > 1e-3)
     with pytest.raises(ValueError):
         tf.sine_position_2d(2, 2, 7)
-
-
-def test_learned_position_table():
-    p = tf.learned_position_init(jax.random.PRNGKey(0), 9, 4)
-    assert tf.learned_position_apply(p).shape == (9, 4)
-    np.testing.assert_array_equal(np.asarray(tf.learned_position_apply(p, 3)),
-                                  np.asarray(p["embedding"][:3]))

@@ -21,6 +21,10 @@ import json
 import sys
 from pathlib import Path
 
+import jax
+
+from cfgdp_jax.benchmarks import report, suite
+from cfgdp_jax.benchmarks.timing import machine_info
 from cfgdp_jax.config import ConfigError, get_config
 
 MEASURES = ("peaks", "sim", "policy", "act", "train", "rollouts")
@@ -69,11 +73,6 @@ def run(args: argparse.Namespace) -> int:
     only, dtypes = _parse(args)
     base = list(args.overrides)
     get_config(args.config, base)  # a bad preset or override stops here, before any timing
-    import jax
-
-    from cfgdp_jax.benchmarks import report, suite
-    from cfgdp_jax.benchmarks.timing import machine_info
-
     gpu = jax.default_backend() != "cpu"
     envs = args.envs or ([1024, 4096, 16384] if gpu else [256])
     dtypes = dtypes or (list(DTYPES) if gpu else ["float32"])
@@ -103,13 +102,13 @@ def run(args: argparse.Namespace) -> int:
     if "sim" in only:
         emit(suite.sim_throughput(cfg_of(), envs))
     if "policy" in only:
-        for dt in dtypes:
-            emit(suite.policy_latency(cfg_of(f"policy.compute_dtype={dt}"), calls=args.calls))
+        for dtype in dtypes:
+            emit(suite.policy_latency(cfg_of(f"policy.compute_dtype={dtype}"), calls=args.calls))
     if "act" in only:
         emit(suite.act_latency(get_config(args.config, [*base, "policy.name=act"])))
     if "train" in only:
-        for dt in dtypes:
-            emit(suite.train_throughput(cfg_of(f"policy.compute_dtype={dt}"), steps=args.train_steps, peaks=rows))
+        for dtype in dtypes:
+            emit(suite.train_throughput(cfg_of(f"policy.compute_dtype={dtype}"), steps=args.train_steps, peaks=rows))
     if "rollouts" in only:
         emit(suite.rollout_rate(cfg_of(), controller="scripted", episodes=args.episodes))
         emit(suite.rollout_rate(cfg_of(), controller="policy", episodes=args.episodes, run_dir=args.run))

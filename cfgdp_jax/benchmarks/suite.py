@@ -18,13 +18,9 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
 from pathlib import Path
 from typing import Sequence
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +28,17 @@ import numpy as np
 
 from cfgdp_jax.benchmarks.timing import time_calls
 from cfgdp_jax.config import Config
+from cfgdp_jax.data.dataset import dataset_from_episodes
+from cfgdp_jax.data.synthetic import synthetic_episodes
+from cfgdp_jax.diffusion.guidance import guidance_from_config
+from cfgdp_jax.evaluation import rollout
+from cfgdp_jax.nn.layers import count_params
+from cfgdp_jax.policies import ensembling, make_policy
+from cfgdp_jax.policies import normalizer as norm_lib
+from cfgdp_jax.policies.api import LoadedRun, inference_params, load_run, make_batched_act
+from cfgdp_jax.sim import scene
+from cfgdp_jax.sim.env import make_env
+from cfgdp_jax.training.train import data_spec, make_train, resolve_config
 
 MATMUL_N = {"gpu": 8192, "cpu": 1024}  # square matrix product size per backend
 COPY_MIB = {"gpu": 1024, "cpu": 256}
@@ -54,11 +61,11 @@ def peak_rates(*, repeats: int = 20, dtypes: Sequence[str] = ("bfloat16", "float
     n = MATMUL_N.get(backend, MATMUL_N["gpu"])
     rows = []
     mm = jax.jit(lambda x, y: x @ y)
-    for dt in dtypes:
-        mats = [jax.random.normal(jax.random.PRNGKey(i), (n, n), jnp.dtype(dt)) for i in range(3)]
+    for dtype in dtypes:
+        mats = [jax.random.normal(jax.random.PRNGKey(i), (n, n), jnp.dtype(dtype)) for i in range(3)]
         first, t = time_calls(lambda i: mm(mats[i % 3], mats[(i + 1) % 3]), warmup=3, repeats=repeats)
-        rows.append(_row("peak_matmul", f"{n}x{n} @ {n}x{n} matrix product, {dt}", None,
-                         2 * n**3 / (t["p50_ms"] / 1e3) / 1e12, "TFLOP/s", dtype=dt, size=n, **t))
+        rows.append(_row("peak_matmul", f"{n}x{n} @ {n}x{n} matrix product, {dtype}", None,
+                         2 * n**3 / (t["p50_ms"] / 1e3) / 1e12, "TFLOP/s", dtype=dtype, size=n, **t))
         del mats
     m = COPY_MIB.get(backend, COPY_MIB["gpu"]) * 2**20 // 4
     xs = [jax.random.uniform(jax.random.PRNGKey(10 + i), (m,), jnp.float32) for i in range(2)]
@@ -77,9 +84,6 @@ def peak_rates(*, repeats: int = 20, dtypes: Sequence[str] = ("bfloat16", "float
 def sim_throughput(cfg: Config, envs: Sequence[int], *, steps: int = 20, repeats: int = 5) -> list[dict]:
     """Physics steps/s of N vmapped environments: a jitted lax.scan of `steps` control steps
     (each sim.substeps MJX steps + task logic) with moving arm targets; median of `repeats`."""
-    from cfgdp_jax.sim import scene
-    from cfgdp_jax.sim.env import make_env
-
     env = make_env(cfg.sim)
     home = jnp.asarray(scene.HOME_QPOS, jnp.float32)
     mask = jnp.array([1, 1, 0, 1, 1, 1, 0], jnp.float32)
@@ -118,19 +122,14 @@ def sim_throughput(cfg: Config, envs: Sequence[int], *, steps: int = 20, repeats
 
 def _fresh_run(cfg: Config):
     """A LoadedRun with freshly initialised parameters (latency does not depend on their values)."""
-    from cfgdp_jax.policies import make_policy
-    from cfgdp_jax.policies import normalizer as nz
-    from cfgdp_jax.policies.api import LoadedRun, inference_params
-    from cfgdp_jax.policies.base import DataSpec
-
     if cfg.policy.s_t0 is None:  # no dataset to resolve it from: any S_t0 costs the same
         cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, s_t0=100.0))
-    spec = DataSpec(cfg.sim.image_height, cfg.sim.image_width, s_t0=float(cfg.policy.s_t0),
-                    s_scale=float(cfg.sim.max_steps))
+    spec = data_spec(cfg)
     pol = make_policy(cfg, spec)
     ones = np.array([[-1.0] * 7, [1.0] * 7])
-    norm = nz.fit_normalizer(ones, ones, (spec.image_height, spec.image_width))
-    return LoadedRun(cfg, pol, inference_params(cfg, pol.init(jax.random.PRNGKey(0))), norm, spec, 0, Path("-"))
+    norm = norm_lib.fit_normalizer(ones, ones, (spec.image_height, spec.image_width))
+    return LoadedRun(cfg, pol, inference_params(cfg, pol.init(jax.random.PRNGKey(0))), norm, spec, 0, Path("-"),
+                     guidance_from_config(cfg.policy))
 
 
 def _raw_windows(run, batch: int, count: int = 4) -> list[dict]:
@@ -147,13 +146,10 @@ def policy_latency(cfg: Config, *, calls: int = 200, batch: int = 1, warmup: int
     """One diffusion-policy call (api.make_batched_act: one jitted function), host -> host:
     uint8 windows in numpy in, actions [B, T_a, 7] in numpy out; inputs rotate over 4 windows.
     Freshly initialised parameters of cfg (the time does not depend on their values)."""
-    from cfgdp_jax.nn.layers import count_params
-    from cfgdp_jax.policies.api import make_batched_act
-
     run = _fresh_run(cfg)
     act = make_batched_act(run)
     wins = _raw_windows(run, batch)
-    first, t = time_calls(lambda i: np.asarray(act(run.params, wins[i % 4], jax.random.PRNGKey(i))),
+    first, t = time_calls(lambda i: np.asarray(act(run.params, wins[i % 4], jax.random.PRNGKey(i), run.guidance)[0]),
                           warmup=warmup, repeats=calls, sync=lambda x: x)
     p = cfg.policy
     what = (f"{run.policy.name}: {p.sampler.upper()}-{p.num_inference_steps}"
@@ -168,15 +164,13 @@ def act_latency(cfg: Config, *, steps: int = 300, warmup: int = 20) -> list[dict
     """One ACT step as the closed loop runs it (ensembling.make_batched_ensemble_step: policy
     sample + temporal-ensembling update, one jitted call), batch 1, host -> host like `policy`;
     freshly initialised parameters of cfg."""
-    from cfgdp_jax.policies import ensembling
-
     run = _fresh_run(cfg)
     init_fn, step_fn = ensembling.make_batched_ensemble_step(run)
     wins = _raw_windows(run, 1)
     box = [init_fn(1)]
 
     def call(i):
-        box[0], a = step_fn(run.params, wins[i % 4], box[0], jax.random.PRNGKey(i))
+        box[0], a, _ = step_fn(run.params, wins[i % 4], box[0], jax.random.PRNGKey(i), run.guidance)
         return np.asarray(a)
 
     first, t = time_calls(call, warmup=warmup, repeats=steps, sync=lambda x: x)
@@ -187,27 +181,6 @@ def act_latency(cfg: Config, *, steps: int = 300, warmup: int = 20) -> list[dict
 # ----------------------------------------------------------------------------------------------
 # Training
 # ----------------------------------------------------------------------------------------------
-
-
-def synthetic_episodes(n: int, length: int, h: int, w: int, seed: int = 0) -> list[dict]:
-    """Episode dicts with the demos' fields and sizes and random pixels (the step's cost does
-    not depend on the values); episode 0 is the validation split."""
-    rng = np.random.default_rng(seed)
-    eps = []
-    for i in range(n):
-        t = np.arange(length)
-        q = np.stack([0.5 * np.sin(2 * np.pi * t / 40 + j + i) for j in range(7)], 1).astype(np.float32)
-        z = np.zeros(length)
-        eps.append({"head": rng.integers(0, 255, (length, h, w, 3), dtype=np.uint8),
-                    "wrist": rng.integers(0, 255, (length, h, w, 3), dtype=np.uint8),
-                    "qpos": q, "qvel": np.zeros_like(q), "action": np.roll(q, -1, 0),
-                    "timestep": t.astype(np.int32), "cycles": z.astype(np.int32),
-                    "bolt_angle": z.astype(np.float32), "grasped": z.astype(bool),
-                    "in_end_zone": z.astype(bool), "phase": z.astype(np.int32),
-                    "meta": {"seed": i, "workpiece_pose": {"x": 0.0, "y": 0.0, "yaw": 0.0},
-                             "required_cycles": 2, "length": length, "success": True,
-                             "split": "val" if i == 0 else "train", "source": "synthetic"}})
-    return eps
 
 
 def _flops(cost) -> float | None:
@@ -225,10 +198,6 @@ def train_throughput(cfg: Config, *, steps: int = 30, warmup: int = 3, episodes:
     synthetic device-resident episodes (batches gathered and cropped inside the step, as in
     `cfgdp train`). FLOPs per step: XLA's cost analysis of the lowered step (a multiply-add
     counts 2); `mfu` = achieved FLOP/s over the measured matrix-product peak of the dtype."""
-    from cfgdp_jax.data.dataset import dataset_from_episodes
-    from cfgdp_jax.nn.layers import count_params
-    from cfgdp_jax.training.train import make_train, resolve_config
-
     ds = dataset_from_episodes(synthetic_episodes(episodes, length, cfg.sim.image_height, cfg.sim.image_width))
     cfg = resolve_config(cfg, ds)
     fns = make_train(cfg, ds)
@@ -248,20 +217,20 @@ def train_throughput(cfg: Config, *, steps: int = 30, warmup: int = 3, episodes:
     _, t = time_calls(call, warmup=warmup, repeats=steps)
     b = cfg.train.batch_size
     sec = t["p50_ms"] / 1e3
-    dt = cfg.policy.compute_dtype
+    compute_dtype = cfg.policy.compute_dtype
     extra = {"batch_size": b, "image": [cfg.sim.image_height, cfg.sim.image_width],
              "crop": [cfg.policy.crop_height, cfg.policy.crop_width],
              "image_downsample": cfg.policy.image_downsample, "policy": cfg.policy.name,
-             "params": count_params(box[0]["params"]), "compute_dtype": dt,
+             "params": count_params(box[0]["params"]), "compute_dtype": compute_dtype,
              "devices_used": fns.placement.num_devices, "compile_plus_first_step_s": round(first, 2)}
     if flops:
         extra["gflop_per_step"] = round(flops / 1e9, 1)
         extra["gflop_per_sample"] = round(flops / b / 1e9, 2)
         extra["achieved_tflops"] = round(flops / sec / 1e12, 2)
-        peak = next((r["value"] for r in peaks if r["bench"] == "peak_matmul" and r["dtype"] == dt), None)
+        peak = next((r["value"] for r in peaks if r["bench"] == "peak_matmul" and r["dtype"] == compute_dtype), None)
         if peak:
             extra["mfu"] = round(flops / sec / 1e12 / peak, 3)
-    return [_row("train", f"{cfg.policy.name} train step, batch {b}, {dt}", cfg.name, b / sec,
+    return [_row("train", f"{cfg.policy.name} train step, batch {b}, {compute_dtype}", cfg.name, b / sec,
                  "samples/s", **extra, **t)]
 
 
@@ -279,26 +248,22 @@ def rollout_rate(cfg: Config, *, controller: str = "scripted", episodes: int = 1
     `run_dir` (or freshly initialised parameters, which never finish: every rollout then runs
     to sim.max_steps, the worst case), rendering the frames its observation windows need.
     A first 16-step loop of the same size compiles everything; it is reported apart."""
-    from cfgdp_jax.evaluation import rollout as R
-    from cfgdp_jax.policies.api import load_run
-    from cfgdp_jax.sim.env import make_env
-
     if controller == "scripted":
         env = make_env(cfg.sim)
-        ctrl = R.scripted_controller(env, obs_horizon=cfg.policy.obs_horizon)
+        ctrl = rollout.scripted_controller(env, obs_horizon=cfg.policy.obs_horizon)
         record = range(episodes)
     elif controller == "policy":
         run = load_run(run_dir) if run_dir else _fresh_run(cfg)
         cfg = run.cfg
         env = make_env(cfg.sim)
-        ctrl = R.policy_controller(run)
+        ctrl = rollout.policy_controller(run)
         record = ()
     else:
         raise ValueError(f"rollout_rate: controller={controller!r} must be 'scripted' or 'policy'")
     t0 = time.perf_counter()
-    R.closed_loop(env, ctrl, R.eval_seeds(episodes), record=record, max_steps=16)  # compiles, same shapes
+    rollout.closed_loop(env, ctrl, rollout.eval_seeds(episodes), record=record, max_steps=16)  # compiles, same shapes
     first = time.perf_counter() - t0
-    res = R.closed_loop(env, ctrl, R.eval_seeds(episodes), record=record)
+    res = rollout.closed_loop(env, ctrl, rollout.eval_seeds(episodes), record=record)
     tm = res.timing
     frames = int(res.traces["done"].shape[1])
     steps = int(np.sum(~res.traces["done"][:, :-1])) + episodes  # control steps actually simulated

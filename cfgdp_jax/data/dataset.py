@@ -167,8 +167,8 @@ def dataset_from_episodes(episodes: Sequence[dict], files: Sequence[str] | None 
                 where = files[i] if files else f"episode {i}"
                 raise EpisodeError(f"{where}: {cam} images are {ep[cam].shape[1:3]}, "
                                    f"other episodes have {shape0[:2]}")
-    kw = {k: np.concatenate([ep[k] for ep in eps]).astype(dt, copy=False)
-          for k, dt in ARRAY_FIELDS.items()}
+    kw = {k: np.concatenate([ep[k] for ep in eps]).astype(dtype, copy=False)
+          for k, dtype in ARRAY_FIELDS.items()}
     lengths = np.array([len(ep["timestep"]) for ep in eps], dtype=np.int64)
     return Dataset(**kw, episode_ends=np.cumsum(lengths),
                    split=np.array([ep["meta"]["split"] for ep in eps], dtype="<U5"),

@@ -26,15 +26,12 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-# As in cli.py: effective if this module is imported before jax / mujoco (library use, tests).
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 from cfgdp_jax.config import Config, ConfigError, get_config, to_dict
 from cfgdp_jax.data.episode import EpisodeError
 from cfgdp_jax import fileio
 from cfgdp_jax.data.mcap_io import read_episode, read_metadata, write_episode
 from cfgdp_jax.data.stats import cycle_end_summary, describe_lengths
+from cfgdp_jax.sim import rollout
 
 SEED_STRIDE = 100_000  # episode i of dataset seed s uses simulator seed s * SEED_STRIDE + i
 SUMMARY_NAME = "dataset.json"
@@ -241,8 +238,6 @@ def _timed_simulator(timing: dict[str, float]) -> GenerateFn:
     """sim.rollout.generate_episodes, in its two stages, adding their wall times (s) to
     timing["simulate_s"] (jitted vmapped rollout, compile included) and timing["render_s"]
     (cutting episodes + MuJoCo rendering of both cameras)."""
-    from cfgdp_jax.sim import rollout
-
     def generate(sim_cfg, seeds, render=True, batch_size=None):
         env = rollout.cached_env(sim_cfg)
         t0 = time.perf_counter()

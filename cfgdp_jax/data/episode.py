@@ -69,11 +69,11 @@ def validate_episode(ep: dict, where: str = "episode") -> dict:
     T = len(ep["timestep"])
     if T == 0:
         raise EpisodeError(f"{where}: empty episode")
-    for k, dt in ARRAY_FIELDS.items():
+    for k, dtype in ARRAY_FIELDS.items():
         a = np.asarray(ep[k])
         if a.shape[:1] != (T,):
             raise EpisodeError(f"{where}: field {k} has {a.shape[:1]} rows, expected {T}")
-        out[k] = a.astype(dt, copy=False)
+        out[k] = a.astype(dtype, copy=False)
     for k in ("head", "wrist"):
         if out[k].ndim != 4 or out[k].shape[-1] != 3:
             raise EpisodeError(f"{where}: field {k} has shape {out[k].shape}, expected [T, H, W, 3]")

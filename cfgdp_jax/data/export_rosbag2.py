@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from cfgdp_jax import fileio
-from cfgdp_jax.data import schemas as S
+from cfgdp_jax.data import schemas
 from cfgdp_jax.data.episode import EpisodeError
 from cfgdp_jax.data.importers.rosbag2 import CUSTOM_META_KEY
 from cfgdp_jax.data.mcap_io import NS_PER_STEP, read_episode, read_metadata
@@ -39,7 +39,7 @@ MAPPING_NAME = "mapping.toml"
 
 def mapping_toml(control_hz: float = 10.0) -> str:
     """The mapping file that imports exported bags back (docs/data.md)."""
-    cams = "\n".join(f'{cam} = "{topic}"' for cam, topic in S.CAMERA_TOPICS.items())
+    cams = "\n".join(f'{cam} = "{topic}"' for cam, topic in schemas.CAMERA_TOPICS.items())
     names = ", ".join(f'"{n}"' for n in JOINT_NAMES)
     return (f'# Written by `cfgdp export --format rosbag2`: imports these bags back.\n'
             f'format = "rosbag2"\ncontrol_hz = {control_hz:g}\ntime = "header"\n\n'
@@ -70,7 +70,7 @@ def export_episode(src: str | Path, bag: str | Path, typestore=None) -> Path:
         with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as w:
             w.set_custom_data(CUSTOM_META_KEY, json.dumps(fileio.to_jsonable(ep["meta"])))
             conn = {topic: w.add_connection(topic, Compressed.__msgtype__, typestore=ts)
-                    for topic in S.CAMERA_TOPICS.values()}
+                    for topic in schemas.CAMERA_TOPICS.values()}
             for topic in ("/joint_states", "/action"):
                 conn[topic] = w.add_connection(topic, JointState.__msgtype__, typestore=ts)
             qpos = ep["qpos"].astype(np.float64)
@@ -79,7 +79,7 @@ def export_episode(src: str | Path, bag: str | Path, typestore=None) -> Path:
             for t in range(T):
                 ns = t * NS_PER_STEP
                 stamp = Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
-                for cam, topic in S.CAMERA_TOPICS.items():
+                for cam, topic in schemas.CAMERA_TOPICS.items():
                     msg = Compressed(header=Header(stamp=stamp, frame_id=cam), format=fmt,
                                      data=np.frombuffer(ep[cam][t], dtype=np.uint8))
                     w.write(conn[topic], ns, ts.serialize_cdr(msg, Compressed.__msgtype__))

@@ -1,6 +1,6 @@
 """Dataset statistics: when does each screwing cycle end (in S_t), and how far apart are they?
 
-DESIGN section 2: S_t must carry what the cameras lack, so across the demos the S_t at which
+docs/sim.md: S_t must carry what the cameras lack, so across the demos the S_t at which
 cycle k ends and the S_t at which cycle k+1 ends should barely overlap. `cycle_end_steps`
 gives, per episode, the first S_t at which the `cycles` counter reaches k (the control step at
 which the tighten stroke of cycle k passed 45 deg); `cycle_end_summary` summarises them.

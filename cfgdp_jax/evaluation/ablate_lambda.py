@@ -4,8 +4,9 @@
     cfgdp ablate-lambda --run runs/cfgdp-cpu-seed0 --data data/screw [--trials 10]
                         [--windows 256] [--closed-loop 0,1.1,3 --closed-loop-episodes 20]
 
-lambda_max runs over linspace(0, 5, 21) plus 1.1 (22 values); at each value the policy's own
-schedule gives lambda(S_t) = lambda_max * sigmoid((S_t - S_t0) / tau) (or the constant).
+lambda_max runs over linspace(0, 5, 21) plus 1.1 (22 values); at each value the run's guidance
+schedule with that lambda_max (run.guidance, S_t0, tau and mode kept) gives
+lambda(S_t) = lambda_max * sigmoid((S_t - S_t0) / tau) (or the constant), inside the sampler.
 For each value and each of `--trials` sampling keys (the SAME keys at every lambda_max: common
 random numbers, so the curve's shape is not sampling noise), the policy samples the chunks of
 up to `--windows` validation windows (evenly spaced over the validation episodes' windows, as
@@ -13,15 +14,13 @@ the training windows pad them). MSE is in normalised action units ([-1, 1]), ove
 executed actions (chunk[T_o-1 : T_o-1+T_a], what the robot runs; the primary curve) and over
 the whole horizon (also reported). One jitted function: lax.map over groups of
 (lambda_max, trial) pairs, each group vmapped (group size bounded by --vmap-budget windows).
+The closed-loop points run the same loaded run with policy.lambda_max=v applied in memory
+(policies/api.with_overrides): no checkpoint reload, and the guidance values are arguments of
+the compiled policy call, so the points share one compile.
 Writes RUN/ablate_lambda/ (or --out): ablate_lambda.json, ablate_lambda.png.
 """
 
 from __future__ import annotations
-
-import os
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse
 import json
@@ -35,7 +34,12 @@ import numpy as np
 
 from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
-from cfgdp_jax.evaluation import evaluate as E
+from cfgdp_jax.data.dataset import load_dataset
+from cfgdp_jax.data.windows import build_window_index, gather_windows
+from cfgdp_jax.evaluation.run_eval import evaluate
+from cfgdp_jax.plotting import pyplot
+from cfgdp_jax.policies.api import check_dataset, load_run, with_overrides
+from cfgdp_jax.policies.normalizer import normalize_batch
 
 ABLATE_VERSION = 1
 
@@ -48,10 +52,6 @@ def lambda_grid() -> np.ndarray:
 def validation_windows(run, dataset, *, max_windows: int = 256) -> tuple[dict, np.ndarray]:
     """(normalised Obs batch [M, ...], target actions float32 [M, horizon, 7] normalised) of up to
     max_windows validation windows, evenly spaced (deterministic)."""
-    from cfgdp_jax.policies.api import check_dataset
-    from cfgdp_jax.training.train import normalize_batch
-    from cfgdp_jax.training.windows import build_window_index, gather_windows
-
     check_dataset(run, dataset)
     val = dataset.val_episodes()
     if len(val) == 0:
@@ -73,18 +73,16 @@ def validation_windows(run, dataset, *, max_windows: int = 256) -> tuple[dict, n
 
 def make_lambda_sampler(run, num_pairs: int, group: int):
     """Jitted fn(params, obs [M], keys [P, 2], lmax [P]) -> chunks [P, M, horizon, 7] (normalised)
-    for P = num_pairs (lambda_max, key) pairs: lax.map over groups of `group` vmapped pairs."""
-    from cfgdp_jax.diffusion.guidance import guidance_lambda
-
-    pol, pc, spec = run.policy, run.cfg.policy, run.spec
+    for P = num_pairs (lambda_max, key) pairs: lax.map over groups of `group` vmapped pairs,
+    each sampled with run.guidance at that lambda_max."""
+    pol, guidance = run.policy, run.guidance
     if pol.sample_lambda is None:
         raise ConfigError(f"policy.name={pol.name!r}: has no guidance factor (lambda_max) to ablate")
     n_groups = -(-num_pairs // group)
 
     def one(params, obs, key, lm):
-        lam = guidance_lambda(obs["timestep"][:, -1], lambda_max=lm, s_t0=spec.s_t0, tau=pc.tau,
-                              mode=pc.lambda_mode)
-        return pol.sample_lambda(params, obs, key, lam)
+        chunk, _ = pol.sample(params, obs, key, guidance.replace(lambda_max=lm))
+        return chunk
 
     @jax.jit
     def fn(params, obs, keys, lmax):
@@ -106,16 +104,17 @@ def ablate(run, dataset, *, trials: int = 10, max_windows: int = 256, lambdas: S
         raise ConfigError(f"--trials={trials}: must be >= 1")
     lams = np.asarray(lambda_grid() if lambdas is None else lambdas, np.float64)
     obs, target = validation_windows(run, dataset, max_windows=max_windows)
-    M = target.shape[0]
-    L = len(lams)
-    P = L * trials
-    group = int(max(1, min(P, vmap_budget // max(1, M))))
-    fn = make_lambda_sampler(run, P, group)
+    n_windows = target.shape[0]
+    n_lambdas = len(lams)
+    n_pairs = n_lambdas * trials
+    group = int(max(1, min(n_pairs, vmap_budget // max(1, n_windows))))
+    fn = make_lambda_sampler(run, n_pairs, group)
     tkeys = jax.random.split(jax.random.PRNGKey(seed), trials)  # the same keys at every lambda_max
-    keys = jnp.tile(tkeys, (L, 1))
+    keys = jnp.tile(tkeys, (n_lambdas, 1))
     lmax = jnp.repeat(jnp.asarray(lams, jnp.float32), trials)
     t0 = time.perf_counter()
-    chunks = np.asarray(fn(run.params, obs, keys, lmax)).reshape(L, trials, M, *target.shape[1:])
+    chunks = np.asarray(fn(run.params, obs, keys, lmax)).reshape(n_lambdas, trials, n_windows,
+                                                                 *target.shape[1:])
     wall = time.perf_counter() - t0
     pol = run.policy
     s0, s1 = pol.obs_horizon - 1, pol.obs_horizon - 1 + pol.action_horizon
@@ -128,12 +127,12 @@ def ablate(run, dataset, *, trials: int = 10, max_windows: int = 256, lambdas: S
             "mse_horizon_mean": mse_hor.mean(1), "mse_horizon_std": mse_hor.std(1),
             "argmin_lambda_max": float(lams[best]), "argmin_mse_exec": float(mse_exec.mean(1)[best]),
             "argmin_lambda_max_horizon": float(lams[int(np.argmin(mse_hor.mean(1)))]),
-            "windows": int(M), "trials": int(trials), "vmap_group": group, "wall_s": wall}
+            "windows": int(n_windows), "trials": int(trials), "vmap_group": group, "wall_s": wall}
 
 
 def plot(path, res: dict, closed: dict | None = None, title: str = "") -> None:
     """Fig. 6: MSE (mean +- std over trials) against lambda_max; success rate on a twin axis."""
-    plt = E.pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.8))
     lm = np.asarray(res["lambda_max"])
     ax.errorbar(lm, res["mse_exec_mean"], yerr=res["mse_exec_std"], fmt="o-", ms=3, capsize=2,
@@ -169,7 +168,8 @@ def run_ablation(run, dataset, out_dir, *, trials: int = 10, max_windows: int = 
                  vmap_budget: int = 512, force: bool = False, progress: bool = True, log=print,
                  overrides: Sequence[str] = ()) -> dict:
     """ablate() into out_dir (JSON + PNG), plus closed-loop success at the `closed_loop` values
-    (the run reloaded with `overrides` and policy.lambda_max=v). Skips when complete."""
+    (`run` with policy.lambda_max=v applied in memory; `overrides` are those `run` was loaded
+    with, recorded in the settings). Skips when complete."""
     out_dir = Path(out_dir)
     settings = {"version": ABLATE_VERSION, "checkpoint": run.path.name, "step": int(run.step),
                 "trials": int(trials), "max_windows": int(max_windows), "seed": int(seed),
@@ -189,8 +189,8 @@ def run_ablation(run, dataset, out_dir, *, trials: int = 10, max_windows: int = 
     closed = {}
     for lm in closed_loop:
         ov = list(overrides) + [f"policy.lambda_max={lm}"]
-        sub = E.load_run_with_overrides(run.path.parent.parent, ov)
-        ev = E.evaluate(sub, out_dir / "closed_loop" / f"lambda_{lm:g}", episodes=closed_loop_episodes,
+        sub = with_overrides(run, [f"policy.lambda_max={lm}"])
+        ev = evaluate(sub, out_dir / "closed_loop" / f"lambda_{lm:g}", episodes=closed_loop_episodes,
                         record=0, force=force, overrides=ov, progress=progress,
                         log=log)
         closed[float(lm)] = ev["summary"]["success_rate"]
@@ -227,9 +227,7 @@ def _floats(s: str, name: str) -> list[float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cfgdp_jax.data.dataset import load_dataset
-
-    run_ = E.load_run_with_overrides(args.run, args.overrides)
+    run_ = load_run(args.run, overrides=args.overrides)
     dataset = load_dataset(args.data)
     out = Path(args.out) if args.out else Path(args.run) / "ablate_lambda"
     run_ablation(run_, dataset, out, trials=args.trials, max_windows=args.windows, seed=args.seed,

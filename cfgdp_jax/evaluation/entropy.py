@@ -20,11 +20,6 @@ Writes OUT/entropy.csv (run, policy, episode, t, t_rel, H_dim0..6, H_sum) and OU
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import argparse
 import io
 import time
@@ -37,8 +32,12 @@ import numpy as np
 
 from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
-from cfgdp_jax.evaluation import evaluate as E
+from cfgdp_jax.data.dataset import load_dataset
+from cfgdp_jax.data.windows import gather_windows
 from cfgdp_jax.evaluation.metrics import histogram_entropy
+from cfgdp_jax.plotting import pyplot
+from cfgdp_jax.policies.api import check_dataset, load_run
+from cfgdp_jax.policies.normalizer import normalize_batch
 from cfgdp_jax.sim.spec import JOINT_NAMES
 
 
@@ -53,7 +52,7 @@ def make_entropy_fn(run, samples: int, bins: int = 100):
     @jax.jit
     def fn(params, obs, key):
         keys = jax.random.split(key, samples)
-        first = jax.vmap(lambda k: pol.sample(params, obs, k)[:, i0])(keys)  # [S, B, 7]
+        first = jax.vmap(lambda k: pol.sample(params, obs, k, run.guidance)[0][:, i0])(keys)  # [S, B, 7]
         h = histogram_entropy(jnp.swapaxes(first, 0, 1), bins=bins, low=-1.0, high=1.0)  # [B, 7]
         # a dimension that is constant in the demos is executed as that constant whatever the
         # network outputs (normalizer.action_fixed): its action entropy is 0
@@ -64,9 +63,6 @@ def make_entropy_fn(run, samples: int, bins: int = 100):
 
 def episode_windows(run, dataset, e: int) -> dict:
     """Normalised observation windows of every frame of episode e (padded at the start)."""
-    from cfgdp_jax.training.train import normalize_batch
-    from cfgdp_jax.training.windows import gather_windows
-
     sl = dataset.episode_slice(e)
     T = sl.stop - sl.start
     T_o = run.policy.obs_horizon
@@ -83,8 +79,6 @@ def episode_windows(run, dataset, e: int) -> dict:
 def conditional_entropy(run, dataset, episodes: Sequence[int], *, samples: int = 100, block: int = 16,
                         seed: int = 0, bins: int = 100) -> list[dict]:
     """Per episode: {"episode", "t" [T], "t_rel" [T], "H" [T, 7]} (nats)."""
-    from cfgdp_jax.policies.api import check_dataset
-
     check_dataset(run, dataset)
     fn = make_entropy_fn(run, samples, bins)
     key = jax.random.PRNGKey(seed)
@@ -134,7 +128,7 @@ def write_csv(path, rows: list[tuple[str, str, dict]]) -> None:
 
 def plot(path, curves: dict, title: str = "") -> None:
     """curves: label -> (t_rel, mean H_sum). Fig. 5 style."""
-    plt = E.pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
     for label, (t, h) in curves.items():
         ax.plot(t, h, lw=1.3, label=label)
@@ -193,9 +187,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cfgdp_jax.data.dataset import load_dataset
-
-    runs = [E.load_run_with_overrides(r, args.overrides) for r in args.runs]
+    runs = [load_run(r, overrides=args.overrides) for r in args.runs]
     dataset = load_dataset(args.data)
     run_entropy(runs, dataset, args.out, episodes=args.episodes, samples=args.samples, block=args.block,
                 seed=args.seed)

@@ -19,22 +19,27 @@ frame as PNG.
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import argparse
+import os
 import time
 from pathlib import Path
 from typing import Iterator, Sequence
 
 import cv2
+import jax
 import numpy as np
 
+from cfgdp_jax import config as config_lib
 from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
+from cfgdp_jax.data.mcap_io import read_episode, read_metadata, write_episode
+from cfgdp_jax.evaluation import rollout
+from cfgdp_jax.evaluation.metrics import rollout_metrics
 from cfgdp_jax.evaluation.video import write_mp4
+from cfgdp_jax.sim import env as sim_env
+from cfgdp_jax.sim import present, scene
+from cfgdp_jax.sim.present import PresentRenderer
+from cfgdp_jax.sim.rollout import cached_env
 from cfgdp_jax.sim.spec import PHASE_INDEX, PHASES
 
 PRESENT_HEIGHT, PRESENT_WIDTH = 360, 640
@@ -57,8 +62,6 @@ def policy_label(ep: dict) -> str:
 def outcome_of(ep: dict) -> str:
     """The rollout's outcome (metrics.rollout_metrics on its task trace): success, repeated
     cycles (more than K counted), premature stop (rested with fewer than K), timeout, failure."""
-    from cfgdp_jax.evaluation.metrics import rollout_metrics
-
     phase = np.asarray(ep["phase"])
     rested = ep["meta"].get("rested")  # rollout files: ended by resting (not by the timeout)
     if rested is None:  # other files: resting at the end, released in the end-zone
@@ -93,11 +96,6 @@ def overlay_lines(ep: dict, t: int, label: str | None = None) -> list[str]:
 def scene_states(ep: dict, sim_cfg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(qpos [T, 7], mocap_pos [T, 3, 3], mocap_quat [T, 3, 4]) of a recorded episode: the
     exact scene of every frame (wrench angle from `/scene`, else rebuilt from the joints)."""
-    import jax
-
-    from cfgdp_jax.sim import env as sim_env
-    from cfgdp_jax.sim import present, scene
-
     p = ep["meta"]["workpiece_pose"]
     pose = np.asarray([p["x"], p["y"], p["yaw"]], np.float32)
     if ep.get("scene") is not None:
@@ -250,8 +248,6 @@ def render_film(path: str | os.PathLike, episodes: Sequence[dict], sim_cfg, *, l
     width, max_frames) for an animated WebP of at most max_frames evenly spaced frames scaled
     to `width` (same playing time as the film); frame_png: one frame (mid film) as PNG.
     Returns timing and file info."""
-    from cfgdp_jax.sim.present import PresentRenderer
-
     if not episodes:
         raise ValueError(f"{path}: no episodes to film")
     r = PresentRenderer(sim_cfg, height, width, shadows=shadows)
@@ -306,24 +302,18 @@ def paper_films(runs: dict, out_dir: str | os.PathLike, *, n_select: int = 8, n_
     picks n_films seeds where the outcomes differ (choose_initial_conditions), and writes
     out_dir/film_seed<seed>.mp4 (side by side, every `stride`-th step), preview.webp (the first
     film) and film_frame.png. Returns {seeds, chosen, outcomes, films, timing}."""
-    import jax
-
-    from cfgdp_jax.data.mcap_io import read_episode, write_episode
-    from cfgdp_jax.evaluation import rollout as R
-    from cfgdp_jax.sim.rollout import cached_env
-
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
-    seeds = R.selection_seeds(n_select)
+    seeds = rollout.selection_seeds(n_select)
     outcomes: dict = {}
     files: dict = {}
     for label, run in runs.items():
         env = cached_env(run.cfg.sim)
-        res = R.closed_loop(env, R.policy_controller(run), seeds, record=range(len(seeds)),
-                            key=jax.random.PRNGKey(0), progress=progress, desc=f"selection {label}")
+        res = rollout.closed_loop(env, rollout.policy_controller(run), seeds, record=range(len(seeds)),
+                                  key=jax.random.PRNGKey(0), progress=progress, desc=f"selection {label}")
         slug = label.replace(",", "").replace(" ", "-")
         outcomes[label], files[label] = {}, {}
-        for ep in R.rollout_episodes(res, run.cfg.sim, source=f"rollout:{run.policy.name}", split="selection"):
+        for ep in rollout.rollout_episodes(res, run.cfg.sim, source=f"rollout:{run.policy.name}", split="selection"):
             sd = int(ep["meta"]["seed"])
             f = write_episode(out_dir / slug / f"selection_{sd}.mcap", ep, overwrite=True)
             outcomes[label][sd], files[label][sd] = outcome_of(ep), f
@@ -376,9 +366,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cfgdp_jax import config as C
-    from cfgdp_jax.data.mcap_io import read_episode, read_metadata
-
     if args.height < 16 or args.width < 16:
         raise ConfigError(f"--height {args.height} / --width {args.width}: must be >= 16")
     files = find_rollouts(args.dir)
@@ -387,7 +374,7 @@ def run(args: argparse.Namespace) -> int:
         files = [f for f in files if int(read_metadata(f)["episode"]["seed"]) in want]
         if not files:
             raise ConfigError(f"{args.dir}: no rollout with seed {', '.join(map(str, sorted(want)))}")
-    sim_cfg = C.get_config(args.config, args.overrides).sim
+    sim_cfg = config_lib.get_config(args.config, args.overrides).sim
     out = Path(args.out) if args.out else Path(args.dir) / "video"
     cams = {"present": ("present",), "head": ("head",), "both": ("present", "head")}[args.camera]
     root = Path(args.dir)

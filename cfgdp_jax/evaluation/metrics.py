@@ -1,4 +1,4 @@
-"""Closed-loop metrics of the paper (DESIGN section 5), interval estimates and the entropy
+"""Closed-loop metrics of the paper (docs/evaluation.md), interval estimates and the entropy
 estimator of Fig. 5.
 
 All per-rollout metrics are pure functions of a rollout's task trace, so they are tested on

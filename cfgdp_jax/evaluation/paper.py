@@ -16,11 +16,6 @@ two ablations in closed loop and cfgdp evaluated with a constant lambda.
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import argparse
 import json
 import time
@@ -30,12 +25,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfgdp_jax import fileio
-from cfgdp_jax import config as C
-from cfgdp_jax.evaluation import evaluate as E
-from cfgdp_jax.evaluation import metrics as M
+from cfgdp_jax import checkpoint, fileio
+from cfgdp_jax import config as config_lib
+from cfgdp_jax.config import ConfigError
+from cfgdp_jax.data.dataset import load_dataset
+from cfgdp_jax.evaluation import ablate_lambda, entropy, film, metrics, rollout
+from cfgdp_jax.evaluation.run_eval import evaluate, plot_termination_hist
+from cfgdp_jax.evaluation.tables import format_value, markdown_table
+from cfgdp_jax.plotting import pyplot
+from cfgdp_jax.policies.api import load_run
+from cfgdp_jax.sim.rollout import cached_env
+from cfgdp_jax.sim.spec import JOINT_NAMES
+from cfgdp_jax.training.train import make_train, resolve_config, train_run
 
-POLICIES = ("dp", "act", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep")
+POLICIES = ("dp", "act", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep")  # what the paper trains, in report order
 TABLE_POLICIES = ("dp", "act", "cfgdp")
 # Beyond the paper: Table I rows for the ablations and for the lambda schedule (label -> (run's
 # policy, eval sub-directory, inference overrides)). With the paper's sigmoid and S_t0 = mean
@@ -59,11 +62,11 @@ def pooled_table(evals: dict) -> dict:
     out = {}
     for pol, per_seed in evals.items():
         pr = [e["per_rollout"] for e in per_seed]
-        pooled = M.RolloutMetrics(*[np.concatenate([np.asarray(p[k]) for p in pr])
-                                    for k in M.RolloutMetrics._fields])
+        pooled = metrics.RolloutMetrics(*[np.concatenate([np.asarray(p[k]) for p in pr])
+                                          for k in metrics.RolloutMetrics._fields])
         pooled = pooled._replace(**{k: getattr(pooled, k).astype(bool) for k in
                                     ("success", "premature_stop", "timeout", "grasped_ever")})
-        s = M.summarize(pooled)
+        s = metrics.summarize(pooled)
         row = {}
         for k, v in s.items():
             vals = [e["summary"][k]["value"] for e in per_seed if e["summary"][k]["value"] is not None]
@@ -79,7 +82,7 @@ def table_md(table: dict, seeds: int) -> str:
             ("completion_time_s", "completion time (s)", False), ("premature_stop_rate", "premature stops", True),
             ("timeout_rate", "timeouts", True), ("grasp_rate", "grasped", True),
             ("cycles", "cycles counted", False)]
-    lines = ["| policy | " + " | ".join(c[1] for c in cols) + " |", "| --- |" + " --- |" * len(cols)]
+    rows = []
     for pol, row in table.items():
         cells = []
         for k, _, pct in cols:
@@ -87,36 +90,33 @@ def table_md(table: dict, seeds: int) -> str:
             if v["value"] is None:
                 cells.append("n/a")
                 continue
-            f = (lambda x: f"{100 * x:.1f} %") if pct else (lambda x: f"{x:.2f}")
+            f = lambda x: format_value(x, pct)  # noqa: E731
             c = f"{f(v['value'])} [{f(v['lo'])}, {f(v['hi'])}]"
             if seeds > 1:
                 c += f" (seeds {f(v['seed_min'])}-{f(v['seed_max'])})"
             cells.append(c)
-        lines.append(f"| {pol} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+        rows.append([pol, *cells])
+    return "\n".join(markdown_table(["policy", *(c[1] for c in cols)], rows)) + "\n"
 
 
 def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int | None = None) -> dict:
     """Closed-loop rollouts of each run from the first n_init validation episodes' initial
     conditions (their seeds: the same workpiece pose), wrist joints against time, the demo
     overlaid. Returns {policy: {"seeds", "cycles", "length"}}."""
-    from cfgdp_jax.evaluation import rollout as R
-    from cfgdp_jax.sim.rollout import cached_env
-
     val = dataset.val_episodes()[:n_init]
     seeds = [int(dataset.meta[e]["seed"]) for e in val]
-    plt = E.pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(len(WRIST), len(runs), figsize=(4 * len(runs), 5), squeeze=False, sharey="row")
     info = {}
     for j, (pol, run) in enumerate(runs.items()):
         env = cached_env(run.cfg.sim)
-        res = R.closed_loop(env, R.policy_controller(run), seeds, max_steps=max_steps)
+        res = rollout.closed_loop(env, rollout.policy_controller(run), seeds, max_steps=max_steps)
         info[pol] = {"seeds": seeds, "cycles": res.traces["cycles"][:, -1].tolist(),
-                     "length": [R.episode_end(res, i) for i in range(len(seeds))]}
+                     "length": [rollout.episode_end(res, i) for i in range(len(seeds))]}
         for r, d in enumerate(WRIST):
             ax = axes[r][j]
             for i, e in enumerate(val):
-                T = R.episode_end(res, i)
+                T = rollout.episode_end(res, i)
                 demo = dataset.qpos[dataset.episode_slice(int(e)), d]
                 ax.plot(np.arange(len(demo)), demo, color=f"C{i}", ls=":", lw=1)
                 ax.plot(np.arange(T), res.traces["qpos"][i, :T, d], color=f"C{i}", lw=1.2,
@@ -126,7 +126,6 @@ def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int 
                 ax.legend(fontsize=7)
             ax.set_xlabel("control step")
             if j == 0:
-                from cfgdp_jax.sim.spec import JOINT_NAMES
                 ax.set_ylabel(f"{JOINT_NAMES[d]} (rad)")
             ax.grid(alpha=0.3)
     fig.suptitle("Fig. 3: wrist joints, closed loop (solid) vs demonstration (dotted)")
@@ -158,14 +157,10 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, log=prin
     evaluations), worst case (every evaluation runs to the timeout); one CFG sampling call
     (batch `episodes`) prices the policy calls, the lambda sweeps and the entropy samples.
     Returns {'train_s', 'eval_s', 'other_s', 'total_s', 'train_step_s': {policy: s}}."""
-    from cfgdp_jax.evaluation import rollout as R
-    from cfgdp_jax.sim.rollout import cached_env
-    from cfgdp_jax.training.train import make_train
-
     step_s: dict = {}
     train_s = 0.0
     for cfg, steps in todo:
-        key = C.to_json(cfg)
+        key = config_lib.to_json(cfg)
         if key not in step_s:
             fns = make_train(cfg, dataset)
             state = fns.init_state()
@@ -182,10 +177,10 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, log=prin
     if cfg0 is None:
         return {"train_s": 0.0, "eval_s": 0.0, "other_s": 0.0, "total_s": 0.0, "train_step_s": {}}
     env = cached_env(cfg0.sim)
-    ctrl = R.scripted_controller(env)._replace(needs_images=True)
-    seeds_ = R.eval_seeds(episodes)
-    R.closed_loop(env, ctrl, seeds_, max_steps=2)  # compile
-    res = R.closed_loop(env, ctrl, seeds_, max_steps=8)
+    ctrl = rollout.scripted_controller(env)._replace(needs_images=True)
+    seeds_ = rollout.eval_seeds(episodes)
+    rollout.closed_loop(env, ctrl, seeds_, max_steps=2)  # compile
+    res = rollout.closed_loop(env, ctrl, seeds_, max_steps=8)
     per_step = (res.timing["physics_s"] + res.timing["render_s"]) / 8
     fns = make_train(cfg0, dataset)
     policy, params = fns.policy, fns.init_state()["params"]
@@ -193,9 +188,9 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, log=prin
            "qpos": jnp.zeros((episodes, policy.obs_horizon, 7)),
            "timestep": jnp.zeros((episodes, policy.obs_horizon))}
     obs["wrist"] = obs["head"]
-    jax.block_until_ready(policy.sample(params, obs, jax.random.PRNGKey(0)))  # compile
+    jax.block_until_ready(policy.sample(params, obs, jax.random.PRNGKey(0), fns.guidance))  # compile
     t0 = time.perf_counter()
-    jax.block_until_ready(policy.sample(params, obs, jax.random.PRNGKey(1)))
+    jax.block_until_ready(policy.sample(params, obs, jax.random.PRNGKey(1), fns.guidance))
     call_s = time.perf_counter() - t0
     max_steps = cfg0.sim.max_steps
     one_eval = max_steps * per_step + (max_steps / cfg0.policy.action_horizon) * call_s
@@ -215,12 +210,10 @@ def films_section(root: Path, config: str, rep: Path, *, progress: bool = True, 
     """Rollout films of DP | ACT | CFG-DP (+ constant lambda, nocfg) from three SELECTION initial
     conditions where their outcomes differ (evaluation/film.paper_films) -> rep/films/; returns
     the report's markdown lines (animated preview embedded, MP4s linked)."""
-    from cfgdp_jax.evaluation import film
-
     rows = {p: (p, ()) for p in TABLE_POLICIES}
     rows.update({"cfgdp, constant lambda": ("cfgdp", EXTRA_ROWS["cfgdp, constant lambda"][2]),
                  "cfgdp-nocfg": ("cfgdp-nocfg", ())})
-    runs = {label: E.load_run_with_overrides(run_dir(root, pol, config, 0), ov) for label, (pol, ov) in rows.items()
+    runs = {label: load_run(run_dir(root, pol, config, 0), overrides=ov) for label, (pol, ov) in rows.items()
             if (run_dir(root, pol, config, 0) / "checkpoints").is_dir()}
     res = film.paper_films(runs, rep / "films", progress=progress, log=log)
     tm = res["timing"]
@@ -244,13 +237,6 @@ def films_section(root: Path, config: str, rep: Path, *, progress: bool = True, 
 def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_root: str = "runs",
               reports_root: str = "reports", overrides=(), progress: bool = True, estimate: bool = True,
               log=print) -> Path:
-    from cfgdp_jax.data.dataset import load_dataset
-    from cfgdp_jax.evaluation import ablate_lambda as AL
-    from cfgdp_jax.evaluation import entropy as EN
-    from cfgdp_jax.policies.api import load_run
-    from cfgdp_jax.training import checkpoint as ck
-    from cfgdp_jax.training.train import resolve_config, train_run
-
     t_start = time.time()
     root = Path(runs_root)
     dataset = load_dataset(data)
@@ -258,9 +244,9 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_r
     plan = []  # (policy, seed, config, run dir, steps already trained)
     for k in range(seeds):
         for pol in POLICIES:
-            cfg = C.get_config(config, list(overrides) + [f"policy.name={pol}", f"train.seed={k}"])
+            cfg = config_lib.get_config(config, list(overrides) + [f"policy.name={pol}", f"train.seed={k}"])
             rd = run_dir(root, pol, config, k)
-            done = ck.list_checkpoints(rd / "checkpoints") if (rd / "checkpoints").is_dir() else []
+            done = checkpoint.list_checkpoints(rd / "checkpoints") if (rd / "checkpoints").is_dir() else []
             plan.append((pol, k, cfg, rd, done[-1][0] if done else 0))
     if estimate:
         estimate_seconds([(resolve_config(cfg, dataset), cfg.train.num_steps - done)
@@ -282,8 +268,8 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_r
                 rd = run_dir(root, pol, config, k)
                 cmds.append(f"cfgdp eval --run {rd} --episodes {episodes}"
                             + (f" --out {rd / sub} {' '.join(ov)}" if ov else ""))
-                out[label].append(E.evaluate(E.load_run_with_overrides(rd, ov), rd / sub, episodes=episodes,
-                                             overrides=ov, progress=progress, log=log))
+                out[label].append(evaluate(load_run(rd, overrides=ov), rd / sub, episodes=episodes,
+                                           overrides=ov, progress=progress, log=log))
         return out
 
     evals = evaluate_rows({p: (p, "eval", ()) for p in TABLE_POLICIES})
@@ -294,26 +280,26 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 100, runs_r
     table_extra = pooled_table(extra)
     fileio.write_json_atomic(rep / "table1.json", {"paper": table, "beyond": table_extra})
     max_steps = load_run(run_dir(root, "cfgdp", config, 0)).cfg.sim.max_steps
-    E.plot_termination_hist(rep / "fig4_termination.png",
-                            {p: np.concatenate([e["per_rollout"]["termination_step"] for e in evals[p]])
-                             for p in TABLE_POLICIES}, max_steps=max_steps,
-                            expected=load_run(run_dir(root, "cfgdp", config, 0)).spec.s_t0,
-                            title="Fig. 4: termination steps")
+    plot_termination_hist(rep / "fig4_termination.png",
+                          {p: np.concatenate([e["per_rollout"]["termination_step"] for e in evals[p]])
+                           for p in TABLE_POLICIES}, max_steps=max_steps,
+                          s_t0=load_run(run_dir(root, "cfgdp", config, 0)).guidance.s_t0,
+                          title="Fig. 4: termination steps")
     runs0 = {p: load_run(run_dir(root, p, config, 0)) for p in TABLE_POLICIES}
     fig3 = figure3(rep / "fig3_wrist.png", runs0, dataset)
     cfg_run = run_dir(root, "cfgdp", config, 0)
     cmds.append(f"cfgdp ablate-lambda --run {cfg_run} --data {data}")
-    abl = AL.run_ablation(load_run(cfg_run), dataset, cfg_run / "ablate_lambda", progress=progress, log=log)
+    abl = ablate_lambda.run_ablation(load_run(cfg_run), dataset, cfg_run / "ablate_lambda", progress=progress, log=log)
     # beyond the paper: the same sweep with a constant lambda, plus closed-loop success points
     const = ("policy.lambda_mode=constant",)
     cmds.append(f"cfgdp ablate-lambda --run {cfg_run} --data {data} --out {cfg_run / 'ablate_lambda_constant'} "
                 f"--closed-loop {','.join(f'{v:g}' for v in CLOSED_LOOP_LAMBDAS)} {' '.join(const)}")
-    abl_c = AL.run_ablation(E.load_run_with_overrides(cfg_run, const), dataset, cfg_run / "ablate_lambda_constant",
-                            closed_loop=CLOSED_LOOP_LAMBDAS, closed_loop_episodes=CLOSED_LOOP_EPISODES,
-                            overrides=const, progress=progress, log=log)
+    abl_c = ablate_lambda.run_ablation(load_run(cfg_run, overrides=const), dataset, cfg_run / "ablate_lambda_constant",
+                                       closed_loop=CLOSED_LOOP_LAMBDAS, closed_loop_episodes=CLOSED_LOOP_EPISODES,
+                                       overrides=const, progress=progress, log=log)
     ent_runs = [run_dir(root, p, config, 0) for p in ENTROPY_POLICIES]
     cmds.append(f"cfgdp entropy --runs {' '.join(map(str, ent_runs))} --data {data} --out {rep / 'entropy'}")
-    ent = EN.run_entropy([load_run(r) for r in ent_runs], dataset, rep / "entropy",
+    ent = entropy.run_entropy([load_run(r) for r in ent_runs], dataset, rep / "entropy",
                          labels=list(ENTROPY_POLICIES), log=log)
     for src, dst in ((cfg_run / "ablate_lambda" / "ablate_lambda.png", rep / "fig6_lambda_max.png"),
                      (cfg_run / "ablate_lambda_constant" / "ablate_lambda.png", rep / "fig6b_lambda_max_constant.png"),
@@ -366,8 +352,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cfgdp_jax.config import ConfigError
-
     if args.seeds < 1:
         raise ConfigError(f"--seeds={args.seeds}: must be >= 1")
     run_paper(args.config, args.seeds, args.data, episodes=args.episodes, runs_root=args.runs_root,

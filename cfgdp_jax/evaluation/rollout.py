@@ -24,11 +24,6 @@ selection seeds (SELECTION_SEED_BASE + i) serve choices such as the films' initi
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import sys
 import time
 from typing import Any, Callable, NamedTuple, Sequence
@@ -37,7 +32,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cfgdp_jax.evaluation.metrics import rollout_metrics
+from cfgdp_jax.policies import api, ensembling
+from cfgdp_jax.sim import demonstrator
+from cfgdp_jax.sim import rollout as sim_rollout
 from cfgdp_jax.sim.env import Env
+from cfgdp_jax.sim.render import get_renderer
 
 EVAL_SEED_BASE = 10_000_000  # rollout i of an evaluation starts from PRNGKey(EVAL_SEED_BASE + i)
 # The selection set: initial conditions for choices made on rollouts (which ones the report's
@@ -137,40 +137,33 @@ def _env_fns(env: Env):
 # ----------------------------------------------------------------------------------------------
 
 
-def policy_controller(run, *, lam_fn: Callable | None = None) -> Controller:
+def policy_controller(run) -> Controller:
     """A trained policy (policies/api.LoadedRun) as a Controller.
 
-    Chunk execution: make_batched_act every T_a steps; temporal ensembling (ACT): the batched
-    ensemble step of policies/ensembling.py every step. lambda per call is the policy's
-    configured guidance(S_t) (0 for policies without guidance: DP and ACT are unconditional).
+    Chunk execution: the run's batched act every T_a steps; temporal ensembling (ACT): the
+    batched ensemble step of policies/ensembling.py every step. Both sample with the run's
+    guidance (run.guidance, an argument of the shared jitted function: runs that differ only in
+    guidance values compile once) and return the lambda the sampler used (0 for DP and ACT,
+    which are unguided; 1 for cfgdp-nocfg).
     """
-    from cfgdp_jax.policies import api
-
     pol = run.policy
-    guidance = jax.jit(pol.guidance) if pol.guidance is not None else None
-
-    def lam_of(window):
-        if guidance is None:
-            return np.zeros(window["qpos"].shape[0], np.float32)
-        return np.asarray(guidance({"timestep": jnp.asarray(window["timestep"], jnp.float32)}))
-
     if pol.execution == "temporal_ensemble":
-        from cfgdp_jax.policies import ensembling
-
-        init_fn, step_fn = ensembling.make_batched_ensemble_step(run)
+        init_fn, step_fn = api.shared_fn(run, "ensemble_step",
+                                         lambda: ensembling.make_batched_ensemble_step(run))
 
         def act(ens, window, t, key):
-            ens, a = step_fn(run.params, window, ens, key)
-            return ens, np.asarray(a)[:, None, :], lam_of(window)
+            ens, a, lam = step_fn(run.params, window, ens, key, run.guidance)
+            return ens, np.asarray(a)[:, None, :], np.asarray(lam)
 
         return Controller(pol.name, pol.obs_horizon, 1, True, lambda n, keys: init_fn(n), act)
     if pol.execution != "chunk":
         raise ValueError(f"policy {pol.name!r}: execution mode {pol.execution!r} not supported "
                          "by closed_loop")
-    fn = api.make_batched_act(run)
+    fn = api.batched_act(run)
 
     def act_chunk(state, window, t, key):
-        return state, np.asarray(fn(run.params, window, key)), lam_of(window)
+        actions, lam = fn(run.params, window, key, run.guidance)
+        return state, np.asarray(actions), np.asarray(lam)
 
     return Controller(pol.name, pol.obs_horizon, pol.action_horizon, True, lambda n, keys: None,
                       act_chunk)
@@ -180,8 +173,6 @@ def scripted_controller(env: Env, exec_steps: int = 8, obs_horizon: int = 2) -> 
     """The scripted demonstrator replayed inside the closed loop (validates the loop: from the
     same PRNGKey it must reproduce the scripted demo and succeed). Its plan comes from the
     rollout key exactly as sim/rollout.init_episode draws it; it ignores the images."""
-    from cfgdp_jax.sim import demonstrator
-
     demo = demonstrator.make_demo(env.sim_cfg)
 
     @jax.jit
@@ -221,8 +212,6 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
     vmapped together). Returns a RolloutResult over S = min(max_steps, last done step) + 1
     frames. `record`: rollout indices whose every frame is rendered (for MCAP / MP4).
     `key`: sampling key of the policy (call c uses fold_in(key, c))."""
-    from cfgdp_jax.sim.render import get_renderer
-
     seeds = np.asarray([int(s) for s in seeds], np.int64)
     N = len(seeds)
     if N == 0:
@@ -343,8 +332,6 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
 def rollout_metrics_of(res: RolloutResult, sim_cfg, max_steps: int | None = None):
     """metrics.rollout_metrics of a RolloutResult: an episode ends when it rested in the end-zone
     (the env's `done` also turns True on timeout, which the metrics count as no end)."""
-    from cfgdp_jax.evaluation.metrics import rollout_metrics
-
     tr = res.traces
     return rollout_metrics(tr["cycles"], tr["rested"], tr["grasped"], tr["in_end_zone"], tr["phase"],
                            required_cycles=int(sim_cfg.cycles),
@@ -354,25 +341,20 @@ def rollout_metrics_of(res: RolloutResult, sim_cfg, max_steps: int | None = None
 
 def episode_end(res: RolloutResult, i: int) -> int:
     """Number of frames of rollout i: up to and including the first `done` frame."""
-    d = res.traces["done"][i]
-    return int(np.argmax(d)) + 1 if d.any() else int(d.shape[0])
+    return sim_rollout.episode_end(res.traces["done"][i])
 
 
 def rollout_episodes(res: RolloutResult, sim_cfg, *, source: str, split: str = "eval") -> list[dict]:
     """Episode dicts (data/episode.py, with `policy`) of the recorded rollouts, cut after the
-    first done frame like the scripted demos."""
+    first done frame like the scripted demos (sim/rollout.cut_episode)."""
     eps = []
     tr = res.traces
     for i, imgs in res.images.items():
-        T = episode_end(res, i)
-        ep = {k: tr[k][i, :T] for k in ("qpos", "qvel", "action", "timestep", "cycles", "bolt_angle",
-                                        "grasped", "in_end_zone", "phase")}
+        ep = sim_rollout.cut_episode(tr, i, sim_cfg, seed=int(res.seeds[i]), source=source, split=split,
+                                     pose=res.pose[i])
+        T = ep["meta"]["length"]
+        ep["meta"]["rested"] = bool(tr["rested"][i, T - 1])
         ep["head"], ep["wrist"] = imgs["head"][:T], imgs["wrist"][:T]
-        x, y, yaw = (float(v) for v in res.pose[i])
-        ep["meta"] = {"seed": int(res.seeds[i]), "workpiece_pose": {"x": x, "y": y, "yaw": yaw},
-                      "required_cycles": int(sim_cfg.cycles), "length": T,
-                      "success": bool(tr["success"][i, T - 1]), "split": split, "source": source,
-                      "rested": bool(tr["rested"][i, T - 1])}
         ep["policy"] = {"lambda": tr["lam"][i, :T], "latency_ms": tr["latency_ms"][i, :T]}
         ep["scene"] = {"wrench_angle": tr["wrench_angle"][i, :T]}
         eps.append(ep)

@@ -15,7 +15,7 @@ group counts from the channel counts, so `apply` needs no settings besides
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Sequence
+from typing import Sequence
 
 import jax.numpy as jnp
 
@@ -25,8 +25,7 @@ from cfgdp_jax.nn.layers import (
     spatial_softmax_spec,
 )
 
-__all__ = ["resnet18_gn_init", "resnet18_gn_apply", "small_cnn_init", "small_cnn_apply",
-           "small_cnn_flops", "make_image_encoder", "ENCODER_KINDS"]
+__all__ = ["resnet18_gn_init", "resnet18_gn_apply", "small_cnn_init", "small_cnn_apply"]
 
 _POOLS = ("avgpool", "spatial_softmax")
 
@@ -68,16 +67,15 @@ _RESNET18_STAGES = ((64, 1), (128, 2), (256, 2), (512, 2))  # (width, stride of 
 
 
 def resnet18_gn_init(key: Array, in_ch: int = 3, *, features_per_group: int = 16,
-                     feature: str = "avgpool", num_kp: int = 32,
-                     groups_per_channel: int | None = None) -> Params:
+                     feature: str = "avgpool", num_kp: int = 32) -> Params:
     """torchvision resnet18 without fc, BatchNorm -> GroupNorm(C // features_per_group, C).
 
     feature: 'avgpool' (global mean of the 512-channel map -> D = 512) or 'spatial_softmax'
     (robomimic-style 1x1 conv to num_kp maps + soft-argmax -> D = 2 * num_kp).
     Convs have no bias and torchvision's kaiming-normal (fan_out) init; norms scale 1, bias 0.
-    `groups_per_channel` is an alias of `features_per_group` (channels per group).
+    features_per_group: channels per GroupNorm group (groups = C // features_per_group).
     """
-    fpg = features_per_group if groups_per_channel is None else groups_per_channel
+    fpg = features_per_group
     _check_pool("resnet18_gn_init", feature)
     _check_fpg("resnet18_gn_init", [w for w, _ in _RESNET18_STAGES], fpg)
     p: dict = {"stem": {"conv": {"w": _kaiming_normal_fan_out(7, 7, in_ch, 64)},
@@ -190,52 +188,3 @@ def small_cnn_apply(p: Params, x: Array, *, features_per_group: int = 16) -> Arr
     f = _pool(p, h)
     f = dense_apply(p["fc"], f)
     return f.reshape(lead + f.shape[-1:])
-
-
-def small_cnn_flops(height: int, width: int, in_ch: int = 3, *,
-                    channels: Sequence[int] = (32, 64, 128), kernel: int = 3,
-                    pool: str = "spatial_softmax", num_kp: int = 32,
-                    feature_dim: int = 64) -> int:
-    """Forward multiply-adds x 2 (FLOPs) of one image through `small_cnn` (convs and dense
-    only; norms and activations are O(activations) and left out)."""
-    flops = 0
-    h, w, cin = height, width, in_ch
-    pad = kernel // 2
-    for c in channels:
-        h = (h + 2 * pad - kernel) // 2 + 1
-        w = (w + 2 * pad - kernel) // 2 + 1
-        flops += 2 * h * w * c * cin * kernel * kernel
-        cin = c
-    if pool == "spatial_softmax":
-        flops += 2 * h * w * cin * num_kp + 2 * (2 * num_kp) * feature_dim
-    else:
-        flops += 2 * cin * feature_dim
-    return flops
-
-
-# ----------------------------------------------------------------------------------------------
-# Factory
-# ----------------------------------------------------------------------------------------------
-
-ENCODER_KINDS = ("resnet18_gn", "small_cnn")
-
-
-def make_image_encoder(kind: str, key: Array, **kw: Any) -> tuple[Params, Callable[[Params, Array], Array]]:
-    """(params, apply_fn) for kind 'resnet18_gn' or 'small_cnn'; kw go to the init function
-    (`features_per_group` is passed on to apply as well). apply_fn(params, images [..., H, W, C])
-    -> [..., D]."""
-    fpg = kw.get("features_per_group", 16)
-    if kind == "resnet18_gn":
-        params = resnet18_gn_init(key, **kw)
-        fpg = kw.get("groups_per_channel", fpg) or fpg
-
-        def apply_fn(p: Params, x: Array) -> Array:
-            return resnet18_gn_apply(p, x, features_per_group=fpg)
-    elif kind == "small_cnn":
-        params = small_cnn_init(key, **kw)
-
-        def apply_fn(p: Params, x: Array) -> Array:
-            return small_cnn_apply(p, x, features_per_group=fpg)
-    else:
-        raise ValueError(f"make_image_encoder: kind={kind!r} must be one of {ENCODER_KINDS}")
-    return params, apply_fn

@@ -375,12 +375,6 @@ def learned_position_init(key: Array, length: int, dim: int, std: float = 1.0) -
     return {"embedding": std * jax.random.normal(key, (length, dim), jnp.float32)}
 
 
-def learned_position_apply(params: Params, length: int | None = None) -> Array:
-    """The first `length` rows (all by default) of the table, [length, dim]."""
-    table = params["embedding"]
-    return table if length is None else table[:length]
-
-
 def sinusoidal_position_1d(length: int, dim: int, base: float = 10000.0) -> np.ndarray:
     """Fixed 1-D table [length, dim] (float32, numpy, a compile-time constant):
     angle(p, j) = p / base^(2 floor(j/2) / dim); even channels sin, odd channels cos

@@ -35,17 +35,18 @@ def constant(lr: float) -> Schedule:
 
 
 def linear_warmup(base_lr: float, warmup_steps: int) -> Schedule:
-    """`base_lr * step / warmup_steps` for `step < warmup_steps`, then `base_lr`.
+    """`base_lr * step / warmup_steps` for `step < warmup_steps`, then `base_lr` (the
+    `train.lr_schedule=constant` of training/train.py).
 
     As diffusers' `get_constant_schedule_with_warmup`; `warmup_steps = 0` is a constant.
     """
     _check("base_lr", base_lr)
     _check("warmup_steps", warmup_steps)
-    w = float(max(1, warmup_steps))
+    w = max(1, warmup_steps)
 
     def schedule(step) -> jnp.ndarray:
-        s = jnp.asarray(step, jnp.float32)
-        return jnp.asarray(base_lr, jnp.float32) * jnp.minimum(s / w, 1.0)
+        s = jnp.asarray(step)
+        return jnp.where(s < warmup_steps, base_lr * s / w, base_lr).astype(jnp.float32)
 
     return schedule
 

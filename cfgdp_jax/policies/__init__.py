@@ -1,52 +1,29 @@
-"""Policies: a registry from `cfg.policy.name` to a factory `(cfg, spec) -> Policy`.
+"""Policies: `make_policy(cfg, spec) -> Policy` for every name of config.POLICY_NAMES.
 
     from cfgdp_jax.policies import make_policy
     policy = make_policy(cfg, spec)      # base.Policy of pure functions
 
-dp, cfgdp, cfgdp-nocfg and cfgdp-nostep come from diffusion.py; `act` is imported lazily from
-cfgdp_jax.policies.act (function `make_act_policy(cfg, spec) -> Policy`).
+dp, cfgdp, cfgdp-nocfg and cfgdp-nostep (config.DIFFUSION_POLICIES) come from diffusion.py,
+act from act.py. A new policy: a factory `(cfg, spec) -> Policy` in its own module, its name
+in config.POLICY_NAMES and a branch below (docs/ARCHITECTURE.md).
 """
 
 from __future__ import annotations
 
-import importlib
-from typing import Callable
-
-from cfgdp_jax.config import Config, ConfigError
+from cfgdp_jax.config import DIFFUSION_POLICIES, POLICY_NAMES, Config, ConfigError
+from cfgdp_jax.policies.act import make_act_policy
 from cfgdp_jax.policies.base import DataSpec, Policy
-
-_FACTORIES: dict[str, Callable[[Config, DataSpec], Policy]] = {}
-_LAZY = {
-    "dp": ("cfgdp_jax.policies.diffusion", "make_diffusion_policy"),
-    "cfgdp": ("cfgdp_jax.policies.diffusion", "make_diffusion_policy"),
-    "cfgdp-nocfg": ("cfgdp_jax.policies.diffusion", "make_diffusion_policy"),
-    "cfgdp-nostep": ("cfgdp_jax.policies.diffusion", "make_diffusion_policy"),
-    "act": ("cfgdp_jax.policies.act", "make_act_policy"),
-}
-
-
-def register_policy(name: str, factory: Callable[[Config, DataSpec], Policy]) -> None:
-    """Add (or replace) a policy factory under `name`."""
-    _FACTORIES[name] = factory
-
-
-def policy_names() -> tuple[str, ...]:
-    return tuple(sorted(set(_FACTORIES) | set(_LAZY)))
+from cfgdp_jax.policies.diffusion import make_diffusion_policy
 
 
 def make_policy(cfg: Config, spec: DataSpec) -> Policy:
     """The Policy named by cfg.policy.name (ConfigError naming policy.name if unknown)."""
     name = cfg.policy.name
-    if name not in _FACTORIES:
-        if name not in _LAZY:
-            raise ConfigError(f"policy.name={name!r}: unknown policy (choose from {', '.join(policy_names())})")
-        module, fn = _LAZY[name]
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as e:
-            raise ConfigError(f"policy.name={name!r}: not available ({e})") from None
-        _FACTORIES[name] = getattr(mod, fn)
-    return _FACTORIES[name](cfg, spec)
+    if name in DIFFUSION_POLICIES:
+        return make_diffusion_policy(cfg, spec)
+    if name == "act":
+        return make_act_policy(cfg, spec)
+    raise ConfigError(f"policy.name={name!r}: unknown policy (choose from {', '.join(POLICY_NAMES)})")
 
 
-__all__ = ["DataSpec", "Policy", "make_policy", "register_policy", "policy_names"]
+__all__ = ["DataSpec", "Policy", "make_policy"]

@@ -30,10 +30,10 @@ import jax
 import jax.numpy as jnp
 
 from cfgdp_jax.config import ActConfig, Config, ConfigError, PolicyConfig
-from cfgdp_jax.nn import encoders as enc
-from cfgdp_jax.nn import transformer as tf
+from cfgdp_jax.nn import encoders
+from cfgdp_jax.nn import transformer
 from cfgdp_jax.nn.layers import dense_apply
-from cfgdp_jax.policies import observation as ob
+from cfgdp_jax.policies import observation
 from cfgdp_jax.policies.base import DataSpec, Policy
 from cfgdp_jax.sim.spec import CAMERA_NAMES
 
@@ -52,8 +52,8 @@ def backbone_init(key: Array, pcfg: PolicyConfig) -> tuple[Params, int]:
     resnet18_gn: encoders.resnet18_gn_init (C = 512). Pooling heads are not created.
     """
     if pcfg.encoder == "resnet18_gn":
-        return enc.resnet18_gn_init(key, 3, feature="avgpool"), 512
-    p = enc.small_cnn_init(key, 3, channels=pcfg.encoder_channels, pool="avgpool", feature_dim=1)
+        return encoders.resnet18_gn_init(key, 3, feature="avgpool"), 512
+    p = encoders.small_cnn_init(key, 3, channels=pcfg.encoder_channels, pool="avgpool", feature_dim=1)
     p = {k: v for k, v in p.items() if k.startswith("conv")}  # drop the dense head
     return p, int(pcfg.encoder_channels[-1])
 
@@ -61,13 +61,13 @@ def backbone_init(key: Array, pcfg: PolicyConfig) -> tuple[Params, int]:
 def backbone_apply(p: Params, x: Array, fpg: int = 16) -> Array:
     """Images [N, H, W, 3] -> feature map [N, h, w, C] (the trunk of the pooled encoders)."""
     if "stem" in p:  # ResNet-18 with GroupNorm: layer4 output, stride 32
-        return enc.resnet18_gn_features(p, x, features_per_group=fpg)
-    return enc.small_cnn_features(p, x, features_per_group=fpg)
+        return encoders.resnet18_gn_features(p, x, features_per_group=fpg)
+    return encoders.small_cnn_features(p, x, features_per_group=fpg)
 
 
 def feature_map_shape(pcfg: PolicyConfig, spec: DataSpec) -> tuple[int, int, int]:
     """(h, w, C) of one camera's feature map for the configured crop (computed by tracing)."""
-    ch, cw = ob.encoder_image_shape(pcfg, spec)
+    ch, cw = observation.encoder_image_shape(pcfg, spec)
     p, _ = jax.eval_shape(lambda k: backbone_init(k, pcfg), jax.random.PRNGKey(0))
     out = jax.eval_shape(backbone_apply, p, jax.ShapeDtypeStruct((1, ch, cw, 3), jnp.float32))
     return tuple(int(s) for s in out.shape[1:])  # type: ignore[return-value]
@@ -85,20 +85,20 @@ def act_init(key: Array, acfg: ActConfig, pcfg: PolicyConfig, spec: DataSpec, ch
     backbone, c = backbone_init(next(k), pcfg)
     return {
         "backbone": backbone,
-        "input_proj": tf.linear_init(next(k), c, d),  # 1x1 conv of the feature map
-        "qpos_proj": tf.linear_init(next(k), spec.qpos_dim, d),
-        "latent_out_proj": tf.linear_init(next(k), lat, d),
-        "additional_pos": tf.learned_position_init(next(k), 2, d),  # latent, proprio tokens
-        "query_embed": tf.learned_position_init(next(k), chunk, d),
-        "encoder": tf.encoder_init(next(k), acfg.enc_layers, d, ff, final_norm=acfg.pre_norm),
-        "decoder": tf.decoder_init(next(k), acfg.dec_layers, d, ff),
-        "action_head": tf.linear_init(next(k), d, spec.action_dim),
+        "input_proj": transformer.linear_init(next(k), c, d),  # 1x1 conv of the feature map
+        "qpos_proj": transformer.linear_init(next(k), spec.qpos_dim, d),
+        "latent_out_proj": transformer.linear_init(next(k), lat, d),
+        "additional_pos": transformer.learned_position_init(next(k), 2, d),  # latent, proprio tokens
+        "query_embed": transformer.learned_position_init(next(k), chunk, d),
+        "encoder": transformer.encoder_init(next(k), acfg.enc_layers, d, ff, final_norm=acfg.pre_norm),
+        "decoder": transformer.decoder_init(next(k), acfg.dec_layers, d, ff),
+        "action_head": transformer.linear_init(next(k), d, spec.action_dim),
         "cvae": {
-            "cls": tf.learned_position_init(next(k), 1, d),
-            "action_proj": tf.linear_init(next(k), spec.action_dim, d),
-            "joint_proj": tf.linear_init(next(k), spec.qpos_dim, d),
-            "encoder": tf.encoder_init(next(k), acfg.cvae_layers, d, ff, final_norm=acfg.pre_norm),
-            "latent_proj": tf.linear_init(next(k), d, 2 * lat),
+            "cls": transformer.learned_position_init(next(k), 1, d),
+            "action_proj": transformer.linear_init(next(k), spec.action_dim, d),
+            "joint_proj": transformer.linear_init(next(k), spec.qpos_dim, d),
+            "encoder": transformer.encoder_init(next(k), acfg.cvae_layers, d, ff, final_norm=acfg.pre_norm),
+            "latent_proj": transformer.linear_init(next(k), d, 2 * lat),
         },
     }
 
@@ -115,11 +115,11 @@ def posterior(params: Params, qpos: Array, actions: Array, acfg: ActConfig,
         dense_apply(p["joint_proj"], qpos)[:, None],
         dense_apply(p["action_proj"], actions),
     ], axis=1)  # [B, K + 2, D]
-    pos = jnp.asarray(tf.sinusoidal_position_1d(kk + 2, d))[None]
+    pos = jnp.asarray(transformer.sinusoidal_position_1d(kk + 2, d))[None]
     mask = None
     if is_pad is not None:
         mask = jnp.concatenate([jnp.zeros((b, 2), bool), is_pad.astype(bool)], axis=1)
-    h = tf.encoder_apply(p["encoder"], tokens, pos, num_heads=acfg.num_heads,
+    h = transformer.encoder_apply(p["encoder"], tokens, pos, num_heads=acfg.num_heads,
                          pre_norm=acfg.pre_norm, key_padding_mask=mask,
                          dropout_rate=acfg.dropout, rng=rng)
     stats = dense_apply(p["latent_proj"], h[:, 0])
@@ -135,17 +135,17 @@ def decode(params: Params, images: Array, qpos: Array, z: Array, acfg: ActConfig
     fmap = backbone_apply(params["backbone"], images.reshape((b * n_cams,) + images.shape[2:]))
     _, fh, fw, _ = fmap.shape
     feats = dense_apply(params["input_proj"], fmap).reshape(b, n_cams * fh * fw, d)
-    img_pos = jnp.asarray(tf.sine_position_2d(fh, fw, d)).reshape(fh * fw, d)
+    img_pos = jnp.asarray(transformer.sine_position_2d(fh, fw, d)).reshape(fh * fw, d)
     pos = jnp.concatenate([params["additional_pos"]["embedding"]]
                           + [img_pos] * n_cams, axis=0)[None]  # [1, 2 + n_cams h w, D]
     src = jnp.concatenate([dense_apply(params["latent_out_proj"], z)[:, None],
                            dense_apply(params["qpos_proj"], qpos)[:, None], feats], axis=1)
     r_enc, r_dec = (None, None) if rng is None else tuple(jax.random.split(rng))
-    memory = tf.encoder_apply(params["encoder"], src, pos, num_heads=acfg.num_heads,
+    memory = transformer.encoder_apply(params["encoder"], src, pos, num_heads=acfg.num_heads,
                               pre_norm=acfg.pre_norm, dropout_rate=acfg.dropout, rng=r_enc)
     queries = params["query_embed"]["embedding"][None]  # [1, K, D]
     tgt = jnp.zeros((b,) + queries.shape[1:], memory.dtype)
-    hs = tf.decoder_apply(params["decoder"], tgt, memory, query_pos=queries, memory_pos=pos,
+    hs = transformer.decoder_apply(params["decoder"], tgt, memory, query_pos=queries, memory_pos=pos,
                           num_heads=acfg.num_heads, pre_norm=acfg.pre_norm,
                           dropout_rate=acfg.dropout, rng=r_dec)
     return dense_apply(params["action_head"], hs)
@@ -173,7 +173,7 @@ def current_images(obs: dict, pcfg: PolicyConfig, spec: DataSpec, key: Array | N
     keys = [None] * len(CAMERA_NAMES) if key is None else list(jax.random.split(key, len(CAMERA_NAMES)))
     out = []
     for cam, k in zip(CAMERA_NAMES, keys):
-        img = ob.prepare_images(obs[cam][:, -1:], pcfg, spec, k, f"act: {cam}")  # [B, 1, h, w, 3]
+        img = observation.prepare_images(obs[cam][:, -1:], pcfg, spec, k, f"act: {cam}")  # [B, 1, h, w, 3]
         out.append(img[:, 0])
     return jnp.stack(out, axis=1).astype(jnp.float32)
 
@@ -243,9 +243,11 @@ def make_act_policy(cfg: Config, spec: DataSpec) -> Policy:
         # crop offsets, dropout masks and z noise from an RBG key: cheaper to compile and to run
         return act_loss(params, batch, init_key(key), ac, pc, spec, train=True)
 
-    def sample(params: Params, obs: dict, key: Array) -> Array:
-        del key  # deterministic: z = 0
-        return act_sample(params, obs, ac, pc, spec)
+    def sample(params: Params, obs: dict, key: Array, guidance=None) -> tuple[Array, Array]:
+        """(chunk [B, K, 7], lam [B] = 0: ACT has no guidance); deterministic (z = 0)."""
+        del key, guidance
+        chunk = act_sample(params, obs, ac, pc, spec)
+        return chunk, jnp.zeros(chunk.shape[:1], jnp.float32)
 
     return Policy(name="act", init=init, loss=loss, sample=sample, obs_horizon=1,
                   horizon=chunk, action_horizon=pc.action_horizon,

@@ -11,9 +11,14 @@ the first observation is repeated, matching the training windows' padding).
 Execution modes (base.Policy.execution) pick an executor from EXECUTORS:
   "chunk"  (diffusion policies): every `act` call samples a chunk and returns the T_a actions
            chunk[T_o-1 : T_o-1+T_a] to execute open loop before the next call.
-  others   (e.g. ACT's "temporal_ensemble"): registered with `register_executor(mode, factory)`;
-           factory(run, key) -> an object with reset() and act(obs_window) -> [n, 7] actions
-           (n = 1 for temporal ensembling: call act every step).
+  "temporal_ensemble" (ACT): every call queries the policy and returns the one ensembled
+           action of this step (policies/ensembling.py).
+An executor is a factory(run, key) -> an object with reset() and act(obs_window) -> [n, 7].
+
+The guidance schedule (diffusion/guidance.Guidance) is resolved once from the run's config
+(`LoadedRun.guidance`) and passed to the jitted functions as an argument: `with_overrides`
+changes it (and any other inference setting) without reloading the checkpoint, and a new
+lambda_max, S_t0 or tau compiles nothing.
 """
 
 from __future__ import annotations
@@ -21,45 +26,53 @@ from __future__ import annotations
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfgdp_jax import config as C
+from cfgdp_jax import checkpoint
+from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import Config, ConfigError
-from cfgdp_jax.policies import make_policy
-from cfgdp_jax.policies import normalizer as nz
-from cfgdp_jax.policies import observation as ob
+from cfgdp_jax.diffusion.guidance import Guidance, guidance_from_config
+from cfgdp_jax.policies import ensembling, make_policy
+from cfgdp_jax.policies import normalizer as norm_lib
+from cfgdp_jax.policies import observation
 from cfgdp_jax.policies.base import DataSpec, Policy
-from cfgdp_jax.training import checkpoint as ck
 
 
 class LoadedRun(NamedTuple):
-    """A trained policy: config, Policy functions, parameters (EMA or raw), normaliser, spec."""
+    """A trained policy: config, Policy functions, parameters (EMA or raw), normaliser, spec,
+    the guidance schedule it samples with (resolved once from cfg.policy), and the mean train
+    episode length S_t0 was resolved from (None in checkpoints that predate it)."""
 
     cfg: Config
     policy: Policy
     params: Any
-    normalizer: nz.Normalizer
+    normalizer: norm_lib.Normalizer
     spec: DataSpec
     step: int
     path: Path
+    guidance: Guidance
+    train_episode_length: float | None = None
 
 
-def load_run(run_dir: str | Path, *, use_ema: bool = True, checkpoint: str | Path | None = None) -> LoadedRun:
-    """Read the newest (or the given) checkpoint of a run. Never unpickles."""
+def load_run(run_dir: str | Path, *, use_ema: bool = True, checkpoint_path: str | Path | None = None,
+             overrides: Sequence[str] = ()) -> LoadedRun:
+    """Read the newest (or the given) checkpoint of a run, then apply `overrides` (inference
+    settings, with_overrides). Never unpickles."""
     run_dir = Path(run_dir)
-    path = Path(checkpoint) if checkpoint else ck.latest_checkpoint(run_dir / "checkpoints")
+    path = Path(checkpoint_path) if checkpoint_path else checkpoint.latest_checkpoint(run_dir / "checkpoints")
     if path is None:
         raise ConfigError(f"{run_dir}: no checkpoints (train it first: cfgdp train --run {run_dir})")
-    arrays, meta = ck.read_checkpoint(path)
+    arrays, meta = checkpoint.read_checkpoint(path)
     try:
-        cfg = C.from_dict(meta["config"])
+        cfg = config_lib.from_dict(meta["config"])
         cfg.validate()
-        spec = DataSpec(**meta["spec"])
-        norm = nz.from_dict(meta["normalizer"], where=f"{path}: normalizer")
+        # checkpoints written before S_t0 moved to the config carry it in the spec too
+        spec = DataSpec(**{k: v for k, v in meta["spec"].items() if k in DataSpec._fields})
+        norm = norm_lib.from_dict(meta["normalizer"], where=f"{path}: normalizer")
     except (KeyError, TypeError) as e:
         raise ConfigError(f"{path}: incomplete checkpoint metadata ({e!r})") from None
     if (norm.image_height, norm.image_width) != (cfg.sim.image_height, cfg.sim.image_width):
@@ -68,9 +81,53 @@ def load_run(run_dir: str | Path, *, use_ema: bool = True, checkpoint: str | Pat
     policy = make_policy(cfg, spec)
     template = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
     prefix = "ema/" if use_ema and cfg.train.use_ema else "params/"
-    params = ck.unflatten_into(template, arrays, prefix=prefix, where=str(path))
+    params = checkpoint.unflatten_into(template, arrays, prefix=prefix, where=str(path))
     params = inference_params(cfg, jax.tree_util.tree_map(jnp.asarray, params))
-    return LoadedRun(cfg, policy, params, norm, spec, int(meta["step"]), path)
+    length = meta.get("train_episode_length")
+    run = LoadedRun(cfg, policy, params, norm, spec, int(meta["step"]), path,
+                    guidance_from_config(cfg.policy), None if length is None else float(length))
+    return with_overrides(run, overrides)
+
+
+def with_overrides(run: LoadedRun, overrides: Sequence[str] = ()) -> LoadedRun:
+    """`run` with `key=value` overrides applied to its config, in memory (no reload).
+
+    Only settings that do not shape what the run learned may change (config.is_training_setting
+    refuses the others, naming the field). Guidance settings (config.GUIDANCE_SETTINGS) give a
+    new `guidance` and keep the Policy, so its compiled functions are reused; other inference
+    settings rebuild the Policy (its parameters must still fit). policy.s_t0_fraction alone
+    sets S_t0 = s_t0_fraction x the run's mean train episode length."""
+    overrides = list(overrides or [])
+    if not overrides:
+        return run
+    named = config_lib.override_paths(run.cfg, overrides)
+    cfg = config_lib.apply_overrides(run.cfg, overrides)
+    if "policy.s_t0_fraction" in named and "policy.s_t0" not in named:
+        if run.train_episode_length is None:
+            raise ConfigError(f"policy.s_t0_fraction: {run.path} does not record the mean train episode "
+                              f"length S_t0 was resolved from; give policy.s_t0 (steps) instead")
+        cfg = config_lib.apply_overrides(
+            cfg, {"policy.s_t0": cfg.policy.s_t0_fraction * run.train_episode_length})
+    cfg.validate()
+    old, new = config_lib.to_dict(run.cfg), config_lib.to_dict(cfg)
+    changed = config_lib.config_diff(old, new)
+    for f in changed:
+        if config_lib.is_training_setting(f):
+            sec, name = f.split(".")
+            raise ConfigError(f"{f}: a training setting, cannot be changed at evaluation time (the run "
+                              f"was trained with {old[sec][name]!r}); evaluation takes inference "
+                              f"settings ({', '.join(config_lib.INFERENCE_SETTINGS)}) and the task's sim.*")
+    policy = run.policy
+    if any(f.split(".")[0] in ("policy", "act") and f not in config_lib.GUIDANCE_SETTINGS for f in changed):
+        policy = make_policy(cfg, run.spec)
+        template = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
+        same = jax.tree_util.tree_structure(template) == jax.tree_util.tree_structure(run.params) and all(
+            a.shape == b.shape for a, b in zip(jax.tree_util.tree_leaves(template),
+                                               jax.tree_util.tree_leaves(run.params)))
+        if not same:
+            raise ConfigError(f"overrides {' '.join(overrides)}: change the model's shapes; only inference "
+                              f"settings can be overridden at evaluation time")
+    return run._replace(cfg=cfg, policy=policy, guidance=guidance_from_config(cfg.policy))
 
 
 def inference_params(cfg, params):
@@ -78,7 +135,7 @@ def inference_params(cfg, params):
     policies (bf16 halves the weight traffic of every denoising step); unchanged otherwise."""
     if cfg.policy.name == "act" or cfg.policy.compute_dtype == "float32":
         return params
-    return ob.cast_params(params, ob.compute_dtype(cfg.policy))
+    return observation.cast_params(params, observation.compute_dtype(cfg.policy))
 
 
 def check_obs_window(run: LoadedRun, obs: dict, where: str = "observation") -> None:
@@ -86,7 +143,7 @@ def check_obs_window(run: LoadedRun, obs: dict, where: str = "observation") -> N
     for cam in ("head", "wrist"):
         if cam not in obs:
             raise ConfigError(f"{where}: missing field {cam}")
-        nz.check_image_size(run.normalizer, np.shape(obs[cam]), f"{where}.{cam}")
+        norm_lib.check_image_size(run.normalizer, np.shape(obs[cam]), f"{where}.{cam}")
     for k in ("qpos", "timestep"):
         if k not in obs:
             raise ConfigError(f"{where}: missing field {k}")
@@ -94,37 +151,21 @@ def check_obs_window(run: LoadedRun, obs: dict, where: str = "observation") -> N
         raise ConfigError(f"{where}.qpos: has {np.shape(obs['qpos'])[-1]} values, expected {run.spec.qpos_dim}")
 
 
-def _normalize_obs(run: LoadedRun, w: dict) -> dict:
-    return {"head": nz.normalize_image(w["head"]), "wrist": nz.normalize_image(w["wrist"]),
-            "qpos": nz.normalize_qpos(run.normalizer, jnp.asarray(w["qpos"], jnp.float32)),
-            "timestep": jnp.asarray(w["timestep"], jnp.float32)}
-
-
-def make_batched_act(run: LoadedRun, *, lam: bool = False) -> Callable:
-    """Jitted fn(params, obs_window_batch, key) -> actions [B, T_a, 7] in joint units.
+def make_batched_act(run: LoadedRun) -> Callable:
+    """Jitted fn(params, obs_window_batch, key, guidance) -> (actions [B, T_a, 7] joint units,
+    lam [B] the guidance factor used).
 
     obs_window_batch (raw): head, wrist uint8 [B, T_o, H, W, 3]; qpos float [B, T_o, 7];
-    timestep int or float [B, T_o]. With lam=True the function takes a 4th argument, lambda [B]
-    (or a scalar), for CFG policies (e.g. the lambda_max ablation); else the configured lambda.
+    timestep int or float [B, T_o]. guidance: a Guidance (run.guidance, or any other values:
+    traced, so they compile nothing new).
     """
-    pol = run.policy
+    pol, norm = run.policy, run.normalizer
     t0 = pol.obs_horizon - 1
     ta = pol.action_horizon
 
-    def post(chunk):
-        return nz.unnormalize_action(run.normalizer, chunk[:, t0:t0 + ta])
-
-    if lam:
-        if pol.sample_lambda is None:
-            raise ConfigError(f"policy.name={pol.name!r}: has no guidance factor to set")
-
-        def act_lam(params, w, key, lam_value):
-            return post(pol.sample_lambda(params, _normalize_obs(run, w), key, lam_value))
-
-        return jax.jit(act_lam)
-
-    def act(params, w, key):
-        return post(pol.sample(params, _normalize_obs(run, w), key))
+    def act(params, w, key, guidance):
+        chunk, lam = pol.sample(params, norm_lib.normalize_batch(norm, w), key, guidance)
+        return norm_lib.unnormalize_action(norm, chunk[:, t0:t0 + ta]), lam
 
     return jax.jit(act)
 
@@ -133,14 +174,21 @@ _SHARED: dict = {}
 
 
 def shared_fn(run: LoadedRun, name: str, make: Callable[[], Any]) -> Any:
-    """make() once per LoadedRun and name: the runners of one run (e.g. one per connection of
-    `cfgdp serve`) share their jitted functions, so a new runner compiles nothing."""
-    hit = _SHARED.get((id(run), name))
-    if hit is not None and hit[0] is run:
-        return hit[1]
+    """make() once per (Policy, normaliser) and name: the runners of one run (e.g. one per
+    connection of `cfgdp serve`), and the same run with other guidance values
+    (with_overrides), share their jitted functions, so they compile nothing new."""
+    key = (id(run.policy), id(run.normalizer), name)
+    hit = _SHARED.get(key)
+    if hit is not None and hit[0] is run.policy and hit[1] is run.normalizer:
+        return hit[2]
     fn = make()
-    _SHARED[(id(run), name)] = (run, fn)  # keeps run alive so its id is not reused
+    _SHARED[key] = (run.policy, run.normalizer, fn)  # keeps them alive so their ids are not reused
     return fn
+
+
+def batched_act(run: LoadedRun) -> Callable:
+    """make_batched_act(run), shared (shared_fn)."""
+    return shared_fn(run, "batched_act", lambda: make_batched_act(run))
 
 
 class ChunkExecutor:
@@ -148,7 +196,7 @@ class ChunkExecutor:
 
     def __init__(self, run: LoadedRun, key: jax.Array):
         self.run = run
-        self._act = shared_fn(run, "batched_act", lambda: make_batched_act(run))
+        self._act = batched_act(run)
         self._key = key
         self._calls = 0
         self.last_lambda: float | None = None
@@ -160,19 +208,37 @@ class ChunkExecutor:
         k = jax.random.fold_in(self._key, self._calls)
         self._calls += 1
         batch = {n: np.asarray(v)[None] for n, v in window.items()}
-        out = np.asarray(self._act(self.run.params, batch, k))[0]
-        if self.run.policy.guidance is not None:
-            obs = {"timestep": jnp.asarray(batch["timestep"], jnp.float32)}
-            self.last_lambda = float(self.run.policy.guidance(obs)[0])
-        return out
+        out, lam = self._act(self.run.params, batch, k, self.run.guidance)
+        self.last_lambda = float(lam[0])
+        return np.asarray(out)[0]
 
 
-EXECUTORS: dict[str, Callable[[LoadedRun, jax.Array], Any]] = {"chunk": ChunkExecutor}
+class TemporalEnsembleExecutor:
+    """ACT execution for ONE robot: act(window) queries the policy and returns [1, 7] actions
+    (joint units), the temporally ensembled action for this step; reset() empties the buffer."""
+
+    def __init__(self, run: LoadedRun, key: jax.Array):
+        self.run = run
+        self._init, self._step = shared_fn(run, "ensemble_step",
+                                           lambda: ensembling.make_batched_ensemble_step(run))
+        self._key = key
+        self.last_lambda = None
+        self.reset()
+
+    def reset(self) -> None:
+        self._ens = self._init(1)
+        self._calls = 0
+
+    def act(self, window: dict) -> np.ndarray:
+        k = jax.random.fold_in(self._key, self._calls)
+        self._calls += 1
+        batch = {n: np.asarray(v)[None] for n, v in window.items()}
+        self._ens, a, _ = self._step(self.run.params, batch, self._ens, k, self.run.guidance)
+        return np.asarray(a)  # [1, 7]
 
 
-def register_executor(mode: str, factory: Callable[[LoadedRun, jax.Array], Any]) -> None:
-    """Make execution mode `mode` available to PolicyRunner (ACT registers "temporal_ensemble")."""
-    EXECUTORS[mode] = factory
+EXECUTORS: dict[str, Callable[[LoadedRun, jax.Array], Any]] = {
+    "chunk": ChunkExecutor, "temporal_ensemble": TemporalEnsembleExecutor}
 
 
 class PolicyRunner:
@@ -186,11 +252,7 @@ class PolicyRunner:
         self.run = run
         mode = run.policy.execution
         if mode not in EXECUTORS:
-            if mode == "temporal_ensemble":  # lives with ACT; importing it registers the executor
-                import importlib
-                importlib.import_module("cfgdp_jax.policies.ensembling")
-            if mode not in EXECUTORS:
-                raise ConfigError(f"policy {run.policy.name!r}: execution mode {mode!r} has no executor")
+            raise ConfigError(f"policy {run.policy.name!r}: execution mode {mode!r} has no executor")
         self.executor = EXECUTORS[mode](run, key if key is not None else jax.random.PRNGKey(0))
         self.history: deque = deque(maxlen=run.policy.obs_horizon)
         self.info: dict = {}

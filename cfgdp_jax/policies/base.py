@@ -20,12 +20,6 @@ Batch = dict
 Obs = dict
 PRNGKey = jax.Array
 
-# How a runner turns predictions into executed actions (api.py keeps a registry of executors):
-#   "chunk": call the policy every T_a steps, execute chunk[T_o-1 : T_o-1+T_a] (Diffusion Policy)
-#   "temporal_ensemble": call it every step and average the overlapping predictions (ACT)
-EXECUTION_MODES = ("chunk", "temporal_ensemble")
-
-
 class DataSpec(NamedTuple):
     """What a policy needs to know about the data (sizes in pixels, S_t in control steps)."""
 
@@ -33,7 +27,6 @@ class DataSpec(NamedTuple):
     image_width: int
     action_dim: int = 7
     qpos_dim: int = 7
-    s_t0: float = 0.0  # resolved S_t0 (steps) of the guidance schedule
     s_scale: float = 600.0  # S_t is fed to the step embedding as S_t / s_scale (sim.max_steps)
 
 
@@ -42,21 +35,25 @@ class Policy(NamedTuple):
 
     init(key) -> params
     loss(params, batch, key) -> (scalar loss, dict of scalar metrics)
-    sample(params, obs, key) -> normalised action chunk [B, horizon, action_dim]
+    sample(params, obs, key, guidance) -> (normalised action chunk [B, horizon, action_dim],
+        lam [B]): guidance is a diffusion/guidance.Guidance (the run's, passed explicitly);
+        lam is the guidance factor the sampler used (CFG variants: lambda(S_t) at the last
+        observed frame; cfgdp-nocfg: 1; dp and ACT, unguided: 0)
+    execution: how a runner turns chunks into executed actions: "chunk" (call every T_a
+        steps, execute chunk[T_o-1 : T_o-1+T_a]) or "temporal_ensemble" (ACT: call every step,
+        average the overlapping predictions; policies/ensembling.py)
     Optional extras (None when a policy has no such notion):
     sample_lambda(params, obs, key, lam [B]) -> chunk: CFG sampling with an explicit lambda
-    guidance(obs) -> lam [B]: the configured lambda(S_t) at the last observed frame
     sample_branch(params, obs, key, cond: bool) -> chunk: one branch only (tests, analysis)
     """
 
     name: str
     init: Callable[[PRNGKey], Params]
     loss: Callable[[Params, Batch, PRNGKey], tuple[jax.Array, dict]]
-    sample: Callable[[Params, Obs, PRNGKey], jax.Array]
+    sample: Callable[..., tuple[jax.Array, jax.Array]]
     obs_horizon: int = 2
     horizon: int = 16
     action_horizon: int = 8
     execution: str = "chunk"
     sample_lambda: Optional[Callable[..., jax.Array]] = None
-    guidance: Optional[Callable[[Obs], jax.Array]] = None
     sample_branch: Optional[Callable[..., jax.Array]] = None

@@ -15,12 +15,8 @@ Only the last `horizon` chunks can cover t, so the state is a fixed-size ring bu
                   .t      int32   []                     current step (0 at reset)
 
 All functions act on one environment; `jax.vmap` them over environments (the state is a
-pytree of arrays). With `enabled=False` the same state runs plain chunk execution: a new
-chunk is adopted every `exec_horizon` steps and its actions are played open loop
-(`needs_query` tells the caller when a policy call is needed at all).
-
-Importing this module registers the "temporal_ensemble" executor with policies/api.py
-(`TemporalEnsembleExecutor`; `make_batched_ensemble_step` for many environments at once).
+pytree of arrays). `make_batched_ensemble_step` runs a loaded policy this way over many
+environments; policies/api.py's TemporalEnsembleExecutor runs it for one robot.
 """
 
 from __future__ import annotations
@@ -29,7 +25,8 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
+
+from cfgdp_jax.policies import normalizer as norm_lib
 
 Array = jax.Array
 
@@ -53,12 +50,6 @@ def init(horizon: int, action_dim: int) -> EnsembleState:
         valid=jnp.zeros((horizon,), bool),
         t=jnp.zeros((), jnp.int32),
     )
-
-
-def weights(n: int, k: float = DEFAULT_K) -> np.ndarray:
-    """The normalised weights of `n` predictions, index 0 the oldest (numpy float64 [n])."""
-    w = np.exp(-k * np.arange(n, dtype=np.float64))
-    return w / w.sum()
 
 
 def add_chunk(state: EnsembleState, chunk: Array) -> EnsembleState:
@@ -86,62 +77,24 @@ def ensembled_action(state: EnsembleState, k: float = DEFAULT_K) -> Array:
     return jnp.sum(w[:, None] * preds, axis=0)
 
 
-def needs_query(state: EnsembleState, enabled: bool = True, exec_horizon: int = 1) -> Array:
-    """Whether the policy must be called at step state.t: every step when ensembling, else at
-    the start and every `exec_horizon` steps. Bool []."""
-    if enabled:
-        return jnp.ones((), bool)
-    return (state.t % exec_horizon == 0) | ~jnp.any(state.valid)
-
-
-def step(
-    state: EnsembleState,
-    chunk: Array,
-    *,
-    enabled: bool = True,
-    k: float = DEFAULT_K,
-    exec_horizon: int = 8,
-) -> tuple[EnsembleState, Array]:
-    """One control step: given the chunk [horizon, A] predicted now, return (next state, action [A]).
-
-    enabled=True: temporal ensembling over all chunks covering this step (query every step).
-    enabled=False: plain chunk execution; `chunk` is adopted only when `needs_query` is true
-    (it is ignored otherwise, so the caller may pass anything of the right shape), and the
-    action is the adopted chunk's entry for this step. `exec_horizon` must be <= horizon.
-    """
-    h = state.chunks.shape[0]
-    if enabled:
-        state = add_chunk(state, chunk)
-        action = ensembled_action(state, k)
-    else:
-        if not 1 <= exec_horizon <= h:
-            raise ValueError(f"exec_horizon={exec_horizon}: must be in [1, {h}]")
-        q = needs_query(state, False, exec_horizon)
-        # keep exactly one chunk: the newest adopted one
-        cleared = state._replace(valid=jnp.zeros_like(state.valid))
-        state = jax.tree_util.tree_map(
-            lambda a, b: jnp.where(q, a, b), add_chunk(cleared, chunk), state)
-        action = ensembled_action(state, k)  # a single covering chunk: its entry for step t
+def step(state: EnsembleState, chunk: Array, *, k: float = DEFAULT_K) -> tuple[EnsembleState, Array]:
+    """One control step: given the chunk [horizon, A] predicted now, return (next state, the
+    action [A]: the weighted mean over all chunks covering this step)."""
+    state = add_chunk(state, chunk)
+    action = ensembled_action(state, k)
     return state._replace(t=state.t + 1), action
 
 
-# ----------------------------------------------------------------------------------------------
-# Runners (policies/api.py): the "temporal_ensemble" execution mode
-# ----------------------------------------------------------------------------------------------
-
-
 def make_batched_ensemble_step(run: Any) -> tuple[Callable[[int], EnsembleState], Callable]:
-    """For a loaded run (api.LoadedRun) of a policy with execution "temporal_ensemble":
+    """For a loaded run (policies/api.LoadedRun) of a policy with execution "temporal_ensemble":
 
     init_fn(B) -> EnsembleState batched over B environments (leading axis B);
-    step_fn(params, obs_window_batch, ens, key) -> (ens, actions [B, 7] in joint units), jitted.
-    obs_window_batch is raw, as api.make_batched_act takes it (uint8 images [B, T_o, H, W, 3],
-    qpos [B, T_o, 7] joint units, timestep [B, T_o]). The policy is queried every step.
+    step_fn(params, obs_window_batch, ens, key, guidance) -> (ens, actions [B, 7] in joint
+    units, lam [B]), jitted. obs_window_batch is raw, as api.make_batched_act takes it (uint8
+    images [B, T_o, H, W, 3], qpos [B, T_o, 7] joint units, timestep [B, T_o]). The policy is
+    queried every step.
     """
-    from cfgdp_jax.policies import api
-    from cfgdp_jax.policies import normalizer as nz
-
-    pol = run.policy
+    pol, norm = run.policy, run.normalizer
     k = float(getattr(getattr(run.cfg, "act", None), "ensemble_k", DEFAULT_K))
     horizon, a_dim = pol.horizon, run.spec.action_dim
 
@@ -149,43 +102,9 @@ def make_batched_ensemble_step(run: Any) -> tuple[Callable[[int], EnsembleState]
         one = init(horizon, a_dim)
         return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), one)
 
-    def step_fn(params, window: dict, ens: EnsembleState, key: Array):
-        chunks = pol.sample(params, api._normalize_obs(run, window), key)  # [B, K, A] normalised
-        ens, a = jax.vmap(lambda s, c: step(s, c, enabled=True, k=k))(ens, chunks)
-        return ens, nz.unnormalize_action(run.normalizer, a)
+    def step_fn(params, window: dict, ens: EnsembleState, key: Array, guidance):
+        chunks, lam = pol.sample(params, norm_lib.normalize_batch(norm, window), key, guidance)
+        ens, a = jax.vmap(lambda s, c: step(s, c, k=k))(ens, chunks)
+        return ens, norm_lib.unnormalize_action(norm, a), lam
 
     return init_fn, jax.jit(step_fn)
-
-
-class TemporalEnsembleExecutor:
-    """api executor for ONE robot: act(window) queries the policy and returns [1, 7] actions
-    (joint units), the temporally ensembled action for this step; reset() empties the buffer."""
-
-    def __init__(self, run: Any, key: Array):
-        self.run = run
-        from cfgdp_jax.policies import api
-
-        self._init, self._step = api.shared_fn(run, "ensemble_step", lambda: make_batched_ensemble_step(run))
-        self._key = key
-        self.last_lambda = None
-        self.reset()
-
-    def reset(self) -> None:
-        self._ens = self._init(1)
-        self._calls = 0
-
-    def act(self, window: dict) -> np.ndarray:
-        k = jax.random.fold_in(self._key, self._calls)
-        self._calls += 1
-        batch = {n: np.asarray(v)[None] for n, v in window.items()}
-        self._ens, a = self._step(self.run.params, batch, self._ens, k)
-        return np.asarray(a)  # [1, 7]
-
-
-def _register_executor() -> None:
-    from cfgdp_jax.policies import api
-
-    api.register_executor("temporal_ensemble", TemporalEnsembleExecutor)
-
-
-_register_executor()

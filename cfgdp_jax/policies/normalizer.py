@@ -92,6 +92,21 @@ def normalize_image(img):
     return img.astype(jnp.float32) * (2.0 / 255.0) - 1.0
 
 
+def normalize_batch(n: Normalizer, raw: Mapping[str, Any]) -> dict:
+    """Raw observation windows (uint8 images, joint units, S_t counts) -> a policy Obs / Batch
+    (policies/base.py): images and qpos to [-1, 1], timestep float32 (raw S_t); `action`
+    (training windows) normalised, `action_is_pad` passed through. The one normalisation of
+    policy inputs, shared by training, evaluation and the runners of policies/api.py."""
+    out = {"head": normalize_image(raw["head"]), "wrist": normalize_image(raw["wrist"]),
+           "qpos": normalize_qpos(n, jnp.asarray(raw["qpos"], jnp.float32)),
+           "timestep": jnp.asarray(raw["timestep"], jnp.float32)}
+    if "action" in raw:
+        out["action"] = normalize_action(n, raw["action"])
+    if "action_is_pad" in raw:
+        out["action_is_pad"] = raw["action_is_pad"]
+    return out
+
+
 def to_dict(n: Normalizer) -> dict[str, Any]:
     return {
         "qpos_scale": [float(x) for x in n.qpos_scale],

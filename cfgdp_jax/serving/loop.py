@@ -14,19 +14,25 @@ client.act against the in-process act on the same observations, interleaved (p50
 
 from __future__ import annotations
 
-import os
+from cfgdp_jax.runtime import setup_environment
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
+setup_environment()  # an entry point (python -m): before jax and mujoco start
 
-import argparse
-import sys
-import time
-from typing import Sequence
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from typing import Sequence  # noqa: E402
 
-import numpy as np
+import numpy as np  # noqa: E402
 
-from cfgdp_jax.evaluation import rollout as R
+from cfgdp_jax import config as config_lib  # noqa: E402
+from cfgdp_jax.benchmarks.timing import summarize_ms  # noqa: E402
+from cfgdp_jax.client import PolicyClient  # noqa: E402
+from cfgdp_jax.evaluation import rollout  # noqa: E402
+from cfgdp_jax.fileio import write_json_atomic  # noqa: E402
+from cfgdp_jax.policies.api import load_run  # noqa: E402
+from cfgdp_jax.serving.session import Session  # noqa: E402
+from cfgdp_jax.sim.rollout import cached_env  # noqa: E402
 
 
 def session_controller(sessions: Sequence, *, obs_horizon: int, exec_steps: int, name: str = "sessions"):
@@ -58,7 +64,7 @@ def session_controller(sessions: Sequence, *, obs_horizon: int, exec_steps: int,
             st["last_t"][i] = ts[-1]
         return st, st["actions"].copy(), st["lam"].copy()
 
-    return R.Controller(name, T_o, n, True, init, act)
+    return rollout.Controller(name, T_o, n, True, init, act)
 
 
 def run_sessions(env, sessions: Sequence, seeds: Sequence[int], *, obs_horizon: int, exec_steps: int,
@@ -68,8 +74,8 @@ def run_sessions(env, sessions: Sequence, seeds: Sequence[int], *, obs_horizon: 
     for s, seed in zip(sessions, seeds):
         s.reset(seed=int(seed))
     ctrl = session_controller(sessions, obs_horizon=obs_horizon, exec_steps=exec_steps, name=desc)
-    res = R.closed_loop(env, ctrl, seeds, max_steps=max_steps, progress=progress, desc=desc)
-    return res, R.rollout_metrics_of(res, env.sim_cfg, max_steps)
+    res = rollout.closed_loop(env, ctrl, seeds, max_steps=max_steps, progress=progress, desc=desc)
+    return res, rollout.rollout_metrics_of(res, env.sim_cfg, max_steps)
 
 
 def compare(a, b) -> dict:
@@ -89,8 +95,6 @@ def compare(a, b) -> dict:
 def latency(client, session, obs: dict, calls: int, warmup: int = 10) -> dict:
     """p50 / p99 of client.act and of the in-process session.act on the same observation,
     interleaved call by call (so both see the same machine load)."""
-    from cfgdp_jax.benchmarks.timing import summarize_ms
-
     wire, local, server = [], [], []
     for i in range(warmup + calls):
         t = time.perf_counter()
@@ -109,16 +113,11 @@ def latency(client, session, obs: dict, calls: int, warmup: int = 10) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from cfgdp_jax import config as C
-    from cfgdp_jax.client import PolicyClient
-    from cfgdp_jax.fileio import write_json_atomic
-    from cfgdp_jax.sim.rollout import cached_env
-
     p = argparse.ArgumentParser(prog="python -m cfgdp_jax.serving.loop", description=__doc__.split("\n")[0])
     p.add_argument("--url", default="ws://127.0.0.1:8765")
     p.add_argument("--token", default=None, help="default $CFGDP_SERVE_TOKEN")
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--seed-offset", type=int, default=R.EVAL_SEED_BASE)
+    p.add_argument("--seed-offset", type=int, default=rollout.EVAL_SEED_BASE)
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--compare", default=None, metavar="RUN", help="run in process too and compare")
     p.add_argument("--latency", type=int, default=0, metavar="N", help="time N act calls instead")
@@ -126,12 +125,9 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     first = PolicyClient(a.url, token=a.token)
     info = first.info()
-    cfg = C.from_dict(info["config"])
+    cfg = config_lib.from_dict(info["config"])
     out: dict = {"url": a.url, "policy": info["policy"], "step": info["step"]}
     if a.latency:
-        from cfgdp_jax.policies.api import load_run
-        from cfgdp_jax.serving.session import Session
-
         if not a.compare:
             p.error("--latency needs --compare RUN (the in-process reference)")
         rng = np.random.default_rng(0)
@@ -143,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         out["latency"] = latency(first, local, obs, a.latency)
         print(out["latency"])
     else:
-        seeds = R.eval_seeds(a.episodes, a.seed_offset)
+        seeds = rollout.eval_seeds(a.episodes, a.seed_offset)
         env = cached_env(cfg.sim)
         kw = dict(obs_horizon=info["obs_horizon"], exec_steps=info["action_horizon"], max_steps=a.max_steps,
                   progress=True)
@@ -155,10 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         for c in clients[1:]:
             c.close()
         if a.compare:
-            from cfgdp_jax.evaluation.evaluate import load_run_with_overrides
-            from cfgdp_jax.serving.session import Session
-
-            run_ = load_run_with_overrides(a.compare, [])
+            run_ = load_run(a.compare)
             t = time.perf_counter()
             local = run_sessions(env, [Session(run_) for _ in seeds], seeds, desc="in process", **kw)
             out["in_process_seconds"] = time.perf_counter() - t

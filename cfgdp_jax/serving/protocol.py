@@ -29,8 +29,8 @@ class ProtocolError(ValueError):
 def _default(x: Any) -> Any:
     if isinstance(x, np.ndarray):
         a = np.ascontiguousarray(x)
-        dt = a.dtype.newbyteorder("<") if a.dtype.byteorder == ">" else a.dtype
-        a = a.astype(dt, copy=False)
+        dtype = a.dtype.newbyteorder("<") if a.dtype.byteorder == ">" else a.dtype
+        a = a.astype(dtype, copy=False)
         if a.dtype.str not in ARRAY_DTYPES:
             raise TypeError(f"array dtype {a.dtype} cannot be sent (one of {', '.join(ARRAY_DTYPES)})")
         return {"__ndarray__": True, "dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
@@ -52,12 +52,12 @@ def _decode_array(d: dict) -> Any:
         raise ProtocolError(f"array record: shape {shape!r} is not a list of <= {MAX_NDIM} sizes >= 0")
     if not isinstance(data, bytes):
         raise ProtocolError("array record: data is not bytes")
-    dt = np.dtype(dtype)
+    np_dtype = np.dtype(dtype)
     n = int(np.prod(shape, dtype=np.int64)) if shape else 1
-    if n * dt.itemsize != len(data):
+    if n * np_dtype.itemsize != len(data):
         raise ProtocolError(f"array record: {len(data)} data bytes, shape {shape} of {dtype} needs "
-                            f"{n * dt.itemsize}")
-    return np.frombuffer(data, dt).reshape(shape)
+                            f"{n * np_dtype.itemsize}")
+    return np.frombuffer(data, np_dtype).reshape(shape)
 
 
 def pack(msg: dict) -> bytes:

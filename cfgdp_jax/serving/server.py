@@ -11,17 +11,13 @@ connections (and their pings) while one samples. One log line per connection.
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import argparse
 import asyncio
 import hmac
 import http
 import itertools
 import logging
+import os
 import sys
 import threading
 import time
@@ -33,7 +29,8 @@ from websockets.asyncio.server import serve
 from websockets.exceptions import ConnectionClosed
 
 from cfgdp_jax.config import ConfigError
-from cfgdp_jax.serving import protocol as P
+from cfgdp_jax.policies.api import load_run
+from cfgdp_jax.serving import protocol
 from cfgdp_jax.serving.session import Session, exec_steps, run_info
 
 MAX_SEED = 2**31 - 1
@@ -50,7 +47,7 @@ def _quiet_logger() -> logging.Logger:
 
 
 def warm_up(run) -> float:
-    """Compile the policy (and its guidance) with a dummy observation; returns the seconds."""
+    """Compile the policy with a dummy observation; returns the seconds."""
     t = time.perf_counter()
     H, W = run.normalizer.image_height, run.normalizer.image_width
     obs = {"head": np.zeros((H, W, 3), np.uint8), "wrist": np.zeros((H, W, 3), np.uint8),
@@ -64,13 +61,13 @@ def warm_up(run) -> float:
 class PolicyServer:
     """The request handling of `cfgdp serve` for one LoadedRun (asyncio; see module doc)."""
 
-    def __init__(self, run, *, token: str | None = None, max_message_bytes: int = P.DEFAULT_MAX_MESSAGE_BYTES,
+    def __init__(self, run, *, token: str | None = None, max_message_bytes: int = protocol.DEFAULT_MAX_MESSAGE_BYTES,
                  log: Callable[[str], None] = _log_stderr):
         self.run = run
         self.token = token or None
         self.max_message_bytes = int(max_message_bytes)
         self.log = log
-        self.info = run_info(run, P.PROTOCOL)
+        self.info = run_info(run, protocol.PROTOCOL)
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cfgdp-policy")
         self._ids = itertools.count(1)
         self.connections = 0
@@ -102,7 +99,7 @@ class PolicyServer:
             async for data in ws:
                 counts["messages"] += 1
                 reply = await self._reply(loop, session, data, counts)
-                await ws.send(P.pack(reply))
+                await ws.send(protocol.pack(reply))
         except ConnectionClosed as e:
             end = f"connection lost ({_close_text(e)})"
         except Exception as e:  # never takes the server down
@@ -118,20 +115,20 @@ class PolicyServer:
         t = time.perf_counter()
         rid = None
         try:
-            msg = P.unpack(data, max_bytes=self.max_message_bytes)
+            msg = protocol.unpack(data, max_bytes=self.max_message_bytes)
             rid = msg.get("id")
             if rid is not None and not isinstance(rid, (int, str)):
                 rid = None
-                raise P.ProtocolError("id: must be an integer or a string")
+                raise protocol.ProtocolError("id: must be an integer or a string")
             kind = msg.get("type")
-            if kind not in P.REQUESTS:
-                raise P.ProtocolError(f"type: {kind!r} is not one of {', '.join(P.REQUESTS)}")
+            if kind not in protocol.REQUESTS:
+                raise protocol.ProtocolError(f"type: {kind!r} is not one of {', '.join(protocol.REQUESTS)}")
             if kind == "info":
                 reply = {"type": "info", **self.info}
             elif kind == "reset":
                 seed = msg.get("seed", 0)
                 if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
-                    raise P.ProtocolError(f"seed: expected an integer in [0, {MAX_SEED}], got {seed!r}")
+                    raise protocol.ProtocolError(f"seed: expected an integer in [0, {MAX_SEED}], got {seed!r}")
                 await loop.run_in_executor(self.pool, session.reset, seed)
                 reply = {"type": "reset", "seed": seed}
             elif kind == "observe":
@@ -139,11 +136,11 @@ class PolicyServer:
                 reply = {"type": "observe"}
             else:
                 if "obs" not in msg:
-                    raise P.ProtocolError("obs: missing (the observation map)")
+                    raise protocol.ProtocolError("obs: missing (the observation map)")
                 actions = await loop.run_in_executor(self.pool, session.act, msg["obs"])
                 counts["act"] += 1
                 reply = {"type": "act", "actions": actions, **session.last}
-        except (P.ProtocolError, ConfigError) as e:
+        except (protocol.ProtocolError, ConfigError) as e:
             counts["errors"] += 1
             reply = {"type": "error", "error": "bad_request", "message": str(e)}
         except Exception as e:  # a failing policy call: reported, the session goes on
@@ -235,26 +232,24 @@ class BackgroundServer:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", required=True, help="run directory (with checkpoints/)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    p.add_argument("--port", type=int, default=P.DEFAULT_PORT, help=f"port (default {P.DEFAULT_PORT})")
+    p.add_argument("--port", type=int, default=protocol.DEFAULT_PORT, help=f"port (default {protocol.DEFAULT_PORT})")
     p.add_argument("--token", default=None,
-                   help=f"shared token clients must send (default: ${P.TOKEN_ENV} if set; none otherwise)")
-    p.add_argument("--max-message-bytes", type=int, default=P.DEFAULT_MAX_MESSAGE_BYTES,
+                   help=f"shared token clients must send (default: ${protocol.TOKEN_ENV} if set; none otherwise)")
+    p.add_argument("--max-message-bytes", type=int, default=protocol.DEFAULT_MAX_MESSAGE_BYTES,
                    help=f"largest message accepted; larger ones close the connection (default "
-                        f"{P.DEFAULT_MAX_MESSAGE_BYTES})")
+                        f"{protocol.DEFAULT_MAX_MESSAGE_BYTES})")
 
 
 def run(args: argparse.Namespace) -> int:
-    from cfgdp_jax.evaluation.evaluate import load_run_with_overrides
-
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port={args.port}: must be in [0, 65535]")
     if args.max_message_bytes < 1024:
         raise ConfigError(f"--max-message-bytes={args.max_message_bytes}: must be >= 1024")
-    token = args.token if args.token is not None else os.environ.get(P.TOKEN_ENV) or None
-    run_ = load_run_with_overrides(args.run, args.overrides)
+    token = args.token if args.token is not None else os.environ.get(protocol.TOKEN_ENV) or None
+    run_ = load_run(args.run, overrides=args.overrides)
     if args.host not in ("127.0.0.1", "localhost", "::1") and token is None:
         _log_stderr(f"serve: warning: listening on {args.host} without a token: anyone who reaches "
-                    f"the port can drive the policy (--token or ${P.TOKEN_ENV})")
+                    f"the port can drive the policy (--token or ${protocol.TOKEN_ENV})")
     secs = warm_up(run_)
     srv = PolicyServer(run_, token=token, max_message_bytes=args.max_message_bytes)
 

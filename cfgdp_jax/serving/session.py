@@ -13,6 +13,7 @@ from numbers import Integral, Real
 import jax
 import numpy as np
 
+from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.policies import api
 from cfgdp_jax.sim.spec import CAMERA_NAMES, JOINT_NAMES
@@ -27,8 +28,6 @@ def exec_steps(run: api.LoadedRun) -> int:
 
 def run_info(run: api.LoadedRun, protocol: str) -> dict:
     """What a client needs to drive the robot: the `info` reply (docs/serving.md)."""
-    from cfgdp_jax import config as C
-
     cfg = run.cfg
     return {"protocol": protocol, "policy": run.policy.name, "checkpoint": run.path.name,
             "step": int(run.step), "joint_names": list(JOINT_NAMES), "cameras": list(CAMERA_NAMES),
@@ -36,7 +35,7 @@ def run_info(run: api.LoadedRun, protocol: str) -> dict:
             "obs_horizon": int(run.policy.obs_horizon), "action_horizon": exec_steps(run),
             "prediction_horizon": int(run.policy.horizon), "execution": run.policy.execution,
             "control_hz": float(cfg.sim.control_hz), "qpos_dim": int(run.spec.qpos_dim),
-            "action_dim": int(run.spec.action_dim), "config": C.to_dict(cfg)}
+            "action_dim": int(run.spec.action_dim), "config": config_lib.to_dict(cfg)}
 
 
 def check_observation(run: api.LoadedRun, obs, where: str = "obs") -> dict:

@@ -21,7 +21,7 @@ upper_arm_roll held at 0; the hand axis points down and its z axis along the han
 the bolt. `demo_action(plan, t)` gives the 7 absolute joint targets at control step t; both
 are pure and vmap over episodes.
 
-Timing (DESIGN section 2): the reach phase A = (REACH + DESCEND + CLOSE) f + three pauses
+Timing (docs/sim.md): the reach phase A = (REACH + DESCEND + CLOSE) f + three pauses
 = 31 f + 0..9 steps and a cycle C = 2 STROKE f = 28 f steps, so A < 3.5 C holds at +-10 %
 speed spread (the cycle-end distributions stay apart) while A ~ C at +-20 % (they may touch:
 the setting that measures how much timing variance CFG-DP tolerates).

@@ -32,11 +32,7 @@ Task logic (per control step; angles in rad, tightening positive):
 from __future__ import annotations
 
 import math
-import os
 from typing import Any, Callable, NamedTuple
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")  # before jax (CPU fast path)
-os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco: headless rendering (sim/render.py)
 
 import jax
 import jax.numpy as jnp

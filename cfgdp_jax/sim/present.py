@@ -15,9 +15,6 @@ only mj_kinematics + mj_camlight run (no simulation), one reused MjData and Rend
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 

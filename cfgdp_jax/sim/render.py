@@ -9,9 +9,6 @@ a millisecond.
 from __future__ import annotations
 
 import atexit
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 from typing import Mapping
 

@@ -18,11 +18,7 @@ after the first frame whose observation is `done` (that frame is kept, phase 'do
 from __future__ import annotations
 
 import functools
-import os
 import time
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
 from typing import Sequence
 
 import jax
@@ -31,6 +27,7 @@ import numpy as np
 
 from cfgdp_jax.sim import demonstrator
 from cfgdp_jax.sim.env import Env, make_env
+from cfgdp_jax.sim.render import get_renderer
 
 CHUNK = 32  # control steps per scan call; Python stops once every episode is done
 
@@ -134,43 +131,47 @@ def scripted_rollout(env: Env, demo: demonstrator.Demo | None = None, keys: jax.
     return out
 
 
+# The per-frame fields of an episode (data/episode.py) and their dtypes.
+EPISODE_FIELDS = {"qpos": np.float32, "qvel": np.float32, "action": np.float32, "timestep": np.int32,
+                  "cycles": np.int32, "bolt_angle": np.float32, "grasped": np.bool_,
+                  "in_end_zone": np.bool_, "phase": np.int32}
+
+
+def episode_end(done: np.ndarray) -> int:
+    """Number of frames of an episode whose per-frame `done` flags are `done` [S]: up to and
+    including the first done frame (all S if none is)."""
+    done = np.asarray(done)
+    return int(np.argmax(done)) + 1 if done.any() else int(done.shape[0])
+
+
+def cut_episode(traj: dict, i: int, sim_cfg, *, seed: int, source: str, split: str | None,
+                pose) -> dict:
+    """Row i of batched trajectories [N, S, ...] (EPISODE_FIELDS, done, success) as an episode
+    dict (data/episode.py, without images), cut after the first done frame. The one episode
+    cutter: scripted demos here, closed-loop rollouts in evaluation/rollout.py."""
+    T = episode_end(traj["done"][i])
+    ep = {k: np.asarray(traj[k][i, :T]).astype(dtype) for k, dtype in EPISODE_FIELDS.items()}
+    x, y, yaw = (float(v) for v in pose)
+    ep["meta"] = {"seed": int(seed), "workpiece_pose": {"x": x, "y": y, "yaw": yaw},
+                  "required_cycles": int(sim_cfg.cycles), "length": T,
+                  "success": bool(traj["success"][i, T - 1]), "split": split, "source": source}
+    return ep
+
+
 def episodes_from_rollout(traj: dict, seeds: Sequence[int], sim_cfg, env: Env | None = None,
                           render: bool = True, source: str = "scripted") -> list[dict]:
     """Cut the batched trajectories into episode dicts of the data/episode.py contract."""
-    from cfgdp_jax.sim.render import get_renderer
-
     eps = []
     renderer = get_renderer(env.mj_model, sim_cfg.image_height, sim_cfg.image_width) if render else None
     for i, seed in enumerate(seeds):
-        done = traj["done"][i]
-        T = int(np.argmax(done)) + 1 if done.any() else done.shape[0]
-        ep = {
-            "qpos": traj["qpos"][i, :T].astype(np.float32),
-            "qvel": traj["qvel"][i, :T].astype(np.float32),
-            "action": traj["action"][i, :T].astype(np.float32),
-            "timestep": traj["timestep"][i, :T].astype(np.int32),
-            "cycles": traj["cycles"][i, :T].astype(np.int32),
-            "bolt_angle": traj["bolt_angle"][i, :T].astype(np.float32),
-            "grasped": traj["grasped"][i, :T].astype(np.bool_),
-            "in_end_zone": traj["in_end_zone"][i, :T].astype(np.bool_),
-            "phase": traj["phase"][i, :T].astype(np.int32),
-        }
+        ep = cut_episode(traj, i, sim_cfg, seed=seed, source=source, split=None, pose=traj["pose"][i])
+        T = ep["meta"]["length"]
         if renderer is not None:
             imgs = renderer.render({k: traj["render_" + k][i, :T] for k in ("qpos", "mocap_pos", "mocap_quat")})
             ep["head"], ep["wrist"] = imgs["head"], imgs["wrist"]
         else:  # placeholders of the right rank, no pixels
             ep["head"] = np.zeros((T, 0, 0, 3), np.uint8)
             ep["wrist"] = np.zeros((T, 0, 0, 3), np.uint8)
-        x, y, yaw = (float(v) for v in traj["pose"][i])
-        ep["meta"] = {
-            "seed": int(seed),
-            "workpiece_pose": {"x": x, "y": y, "yaw": yaw},
-            "required_cycles": int(sim_cfg.cycles),
-            "length": T,
-            "success": bool(traj["success"][i, T - 1]),
-            "split": None,
-            "source": source,
-        }
         eps.append(ep)
     return eps
 

@@ -1,4 +1,4 @@
-"""The ratchet-screwing scene as an MJCF string built in Python (DESIGN section 2).
+"""The ratchet-screwing scene as an MJCF string built in Python (docs/sim.md).
 
 World frame: z up, metres, the robot's torso faces +x, its right arm is on the -y side.
 
@@ -31,9 +31,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported anywhere (headless rendering)
 
 import numpy as np
 

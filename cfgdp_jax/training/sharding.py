@@ -1,4 +1,4 @@
-"""Data parallelism over the local devices with `jax.sharding` (docs/training.md, "Several GPUs").
+"""Data parallelism over the local devices with `jax.sharding` (docs/policies.md, "Several GPUs").
 
 One mesh axis, `data`. The training state (parameters, EMA, optimiser state) and the
 device-resident dataset are replicated on every device; the batch gathered inside the jitted

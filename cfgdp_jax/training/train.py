@@ -31,18 +31,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfgdp_jax import fileio
-from cfgdp_jax import config as C
+from cfgdp_jax import checkpoint, fileio
+from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import Config, ConfigError
+from cfgdp_jax.data.dataset import load_dataset
+from cfgdp_jax.data.windows import build_window_index, gather_windows, sample_rows
+from cfgdp_jax.diffusion.guidance import Guidance, guidance_from_config
 from cfgdp_jax.optim.adamw import adamw
 from cfgdp_jax.optim.ema import ema_decay, ema_init, ema_update
-from cfgdp_jax.optim.schedules import warmup_cosine
+from cfgdp_jax.optim.schedules import linear_warmup, warmup_cosine
 from cfgdp_jax.policies import make_policy
-from cfgdp_jax.policies import normalizer as nz
+from cfgdp_jax.policies import normalizer as norm_lib
 from cfgdp_jax.policies.base import DataSpec, Policy
-from cfgdp_jax.training import checkpoint as ck
+from cfgdp_jax.training.plots import plot_loss_curve
 from cfgdp_jax.training.sharding import Placement, make_placement
-from cfgdp_jax.training.windows import build_window_index, gather_windows, sample_rows
 
 EXIT_OK = 0
 EXIT_NONFINITE = 3
@@ -61,11 +63,6 @@ _CPU_TRAIN_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": True}
 def train_compiler_options() -> dict | None:
     return _CPU_TRAIN_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
 
-# Settings that may differ between the saved run and a resumed command (bookkeeping only).
-RESUMABLE_CHANGES = ("train.num_steps", "train.log_every", "train.val_every",
-                     "train.checkpoint_every", "train.keep_checkpoints", "train.devices",
-                     "policy.sampler_unroll")
-
 
 class TrainFns(NamedTuple):
     """What make_train returns.
@@ -77,6 +74,8 @@ class TrainFns(NamedTuple):
         replicated on every device of `placement`
     placement: the device mesh (training/sharding.py): state and data replicated, the batch
         split over the devices inside train_step
+    guidance: the run's guidance schedule (eval_fn samples with it)
+    train_episode_length: the mean train episode length S_t0 is resolved from (steps)
     """
 
     init_state: Callable[[], dict]
@@ -85,9 +84,11 @@ class TrainFns(NamedTuple):
     data: dict
     policy: Policy
     spec: DataSpec
-    normalizer: nz.Normalizer
+    normalizer: norm_lib.Normalizer
     cfg: Config
     placement: Placement
+    guidance: Guidance
+    train_episode_length: float
 
 
 # ----------------------------------------------------------------------------------------------
@@ -103,31 +104,34 @@ def check_image_size(cfg: Config, dataset, where: str = "dataset") -> None:
                           f"image_height={h} image_width={w}, or use matching data)")
 
 
+def train_episode_length(dataset) -> float:
+    """The mean length (steps) of the dataset's train episodes: what S_t0 is a fraction of."""
+    tr = dataset.train_episodes()
+    if len(tr) == 0:
+        raise ConfigError("dataset has no train episodes (data.val_fraction too large?)")
+    return float(np.mean(dataset.episode_lengths[tr]))
+
+
 def resolve_config(cfg: Config, dataset) -> Config:
     """Fill policy.s_t0 from the train split (s_t0_fraction x mean train episode length)."""
     check_image_size(cfg, dataset)
     if cfg.policy.s_t0 is None:
-        tr = dataset.train_episodes()
-        if len(tr) == 0:
-            raise ConfigError("dataset has no train episodes (data.val_fraction too large?)")
-        mean_len = float(np.mean(dataset.episode_lengths[tr]))
-        cfg = C.apply_overrides(cfg, {"policy.s_t0": cfg.policy.s_t0_fraction * mean_len})
+        cfg = config_lib.apply_overrides(
+            cfg, {"policy.s_t0": cfg.policy.s_t0_fraction * train_episode_length(dataset)})
     cfg.validate()
     return cfg
 
 
 def data_spec(cfg: Config) -> DataSpec:
-    """DataSpec of a resolved config."""
-    if cfg.policy.s_t0 is None:
-        raise ConfigError("policy.s_t0: unresolved (call resolve_config with the dataset)")
+    """DataSpec of a config."""
     return DataSpec(image_height=cfg.sim.image_height, image_width=cfg.sim.image_width,
-                    s_t0=float(cfg.policy.s_t0), s_scale=float(cfg.sim.max_steps))
+                    s_scale=float(cfg.sim.max_steps))
 
 
-def fit_dataset_normalizer(dataset) -> nz.Normalizer:
+def fit_dataset_normalizer(dataset) -> norm_lib.Normalizer:
     rows = np.concatenate([np.arange(dataset.episode_slice(e).start, dataset.episode_slice(e).stop)
                            for e in dataset.train_episodes()])
-    return nz.fit_normalizer(dataset.qpos[rows], dataset.action[rows], dataset.image_shape)
+    return norm_lib.fit_normalizer(dataset.qpos[rows], dataset.action[rows], dataset.image_shape)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -135,29 +139,20 @@ def fit_dataset_normalizer(dataset) -> nz.Normalizer:
 # ----------------------------------------------------------------------------------------------
 
 
-def normalize_batch(n: nz.Normalizer, raw: dict) -> dict:
-    """Raw gathered windows (uint8 images, joint units) -> a policy Batch (base.py)."""
-    out = {"head": nz.normalize_image(raw["head"]), "wrist": nz.normalize_image(raw["wrist"]),
-           "qpos": nz.normalize_qpos(n, raw["qpos"]), "timestep": raw["timestep"].astype(jnp.float32)}
-    if "action" in raw:
-        out["action"] = nz.normalize_action(n, raw["action"])
-    if "action_is_pad" in raw:
-        out["action_is_pad"] = raw["action_is_pad"]
-    return out
-
-
 def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
-               normalizer: nz.Normalizer | None = None) -> TrainFns:
+               normalizer: norm_lib.Normalizer | None = None) -> TrainFns:
     """Build the jitted training functions for a resolved config (resolve_config) and a Dataset."""
     check_image_size(cfg, dataset)
     pc, tc = cfg.policy, cfg.train
     spec = data_spec(cfg)
+    guidance = guidance_from_config(pc)
+    mean_length = train_episode_length(dataset)
     if policy is None:
         # one Policy (and so one set of compiled functions) per config, reused by later calls
         if len(_POLICIES) > 2 * _CACHE_SIZE:
             _POLICIES.clear()
-        policy = _POLICIES.get(C.to_json(cfg)) or make_policy(cfg, spec)
-        _POLICIES[C.to_json(cfg)] = policy
+        policy = _POLICIES.get(config_lib.to_json(cfg)) or make_policy(cfg, spec)
+        _POLICIES[config_lib.to_json(cfg)] = policy
     norm = normalizer or fit_dataset_normalizer(dataset)
     pad_before, pad_after = pc.obs_horizon - 1, pc.action_horizon - 1
     idx = {s: build_window_index(dataset.episode_ends, dataset.split == s, horizon=pc.horizon,
@@ -177,18 +172,17 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
         data["val_rows"] = idx["val"][pick]
     data = place.replicate({k: np.asarray(v) for k, v in data.items()})
 
-    cache_key = json.dumps([C.to_dict(cfg), nz.to_dict(norm), n_val and int(data["val_rows"].shape[0]),
+    cache_key = json.dumps([config_lib.to_dict(cfg), norm_lib.to_dict(norm), n_val and int(data["val_rows"].shape[0]),
                             policy.name, [str(d) for d in place.mesh.devices.flat]], sort_keys=True)
     if cache_key in _COMPILED and policy is _COMPILED[cache_key][0]:
         _, init_j, step_j, eval_j = _COMPILED[cache_key]
-        return TrainFns(init_j, step_j, eval_j, data, policy, spec, norm, cfg, place)
+        return TrainFns(init_j, step_j, eval_j, data, policy, spec, norm, cfg, place, guidance, mean_length)
 
     schedule = (warmup_cosine(tc.lr, min(tc.warmup_steps, tc.num_steps), tc.num_steps)
-                if tc.lr_schedule == "cosine" else
-                (lambda s: jnp.where(s < tc.warmup_steps, tc.lr * s / max(1, tc.warmup_steps), tc.lr)))
+                if tc.lr_schedule == "cosine" else linear_warmup(tc.lr, tc.warmup_steps))
     opt = adamw(schedule, b1=tc.betas[0], b2=tc.betas[1], eps=tc.adam_eps,
                 weight_decay=tc.weight_decay, clip_norm=tc.grad_clip or None)
-    gather = lambda d, rows: normalize_batch(  # noqa: E731
+    gather = lambda d, rows: norm_lib.normalize_batch(  # noqa: E731
         norm, gather_windows(d, rows, obs_horizon=pc.obs_horizon, horizon=pc.horizon))
 
     def init_state() -> dict:
@@ -227,7 +221,7 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
             losses = jax.lax.map(one, jnp.arange(nb))
             b0 = gather(d, rows[0])
             obs = {k: v for k, v in b0.items() if k != "action"}
-            pred = policy.sample(params, obs, jax.random.fold_in(ekey, 0x5A))
+            pred, _ = policy.sample(params, obs, jax.random.fold_in(ekey, 0x5A), guidance)
             t0 = pc.obs_horizon - 1
             sl = slice(t0, t0 + pc.action_horizon)
             mse = jnp.mean(jnp.square(pred[:, sl] - b0["action"][:, sl]))
@@ -243,7 +237,8 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
         _COMPILED.pop(next(iter(_COMPILED)))
     _COMPILED[cache_key] = (policy, init_j, step_j, eval_fn)
     return TrainFns(init_state=init_j, train_step=step_j, eval_fn=eval_fn, data=data, policy=policy,
-                    spec=spec, normalizer=norm, cfg=cfg, placement=place)
+                    spec=spec, normalizer=norm, cfg=cfg, placement=place, guidance=guidance,
+                    train_episode_length=mean_length)
 
 
 # Compiled training functions of recent (config, normaliser) pairs: a resumed or repeated run in
@@ -270,28 +265,17 @@ def state_template(fns: TrainFns):
 
 
 def checkpoint_meta(fns: TrainFns, elapsed: float) -> dict:
-    return {"config": C.to_dict(fns.cfg), "normalizer": nz.to_dict(fns.normalizer),
-            "spec": fns.spec._asdict(), "policy": fns.cfg.policy.name, "elapsed_s": float(elapsed)}
+    return {"config": config_lib.to_dict(fns.cfg), "normalizer": norm_lib.to_dict(fns.normalizer),
+            "spec": fns.spec._asdict(), "policy": fns.cfg.policy.name, "elapsed_s": float(elapsed),
+            "train_episode_length": fns.train_episode_length}
 
 
 def restore_state(fns: TrainFns, path: Path) -> tuple[dict, dict]:
-    arrays, meta = ck.read_checkpoint(path)
-    state = ck.unflatten_into(state_template(fns), arrays, prefix="", where=str(path))
+    arrays, meta = checkpoint.read_checkpoint(path)
+    state = checkpoint.unflatten_into(state_template(fns), arrays, prefix="", where=str(path))
     # may_alias=False: fresh device-owned buffers. The step donates the state, and a buffer that
     # aliases numpy memory (CPU zero-copy) must never be handed to XLA for reuse.
     return fns.placement.replicate(state, may_alias=False), meta
-
-
-def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
-    out = []
-    for k in sorted(set(a) | set(b)):
-        va, vb = a.get(k), b.get(k)
-        if isinstance(va, dict) and isinstance(vb, dict):
-            out += _config_diff(va, vb, f"{prefix}{k}.")
-        elif (list(va) if isinstance(va, (list, tuple)) else va) != \
-                (list(vb) if isinstance(vb, (list, tuple)) else vb):
-            out.append(f"{prefix}{k}")
-    return out
 
 
 def _read_metrics(path: Path, max_step: int) -> list[dict]:
@@ -308,11 +292,7 @@ def _read_metrics(path: Path, max_step: int) -> list[dict]:
 
 
 def _rewrite_metrics(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_name(".tmp_" + path.name)
-    with open(tmp, "w") as f:
-        for r in rows:
-            f.write(json.dumps(r) + "\n")
-    os.replace(tmp, path)
+    fileio.write_lines_atomic(path, (json.dumps(r) for r in rows))
 
 
 def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: bool = True,
@@ -321,35 +301,37 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
     run_dir = Path(run_dir)
     cfg = resolve_config(cfg, dataset)
     ckpt_dir = run_dir / "checkpoints"
-    latest = ck.latest_checkpoint(ckpt_dir)
+    latest = checkpoint.latest_checkpoint(ckpt_dir)
     saved_cfg_path = run_dir / "config.json"
     if latest is not None and saved_cfg_path.exists():
         saved = json.loads(saved_cfg_path.read_text())
         ignore = ("data.",) + (("act.",) if cfg.policy.name != "act" else ())  # not used here
-        diff = [d for d in _config_diff(saved, C.to_dict(cfg))
-                if d not in RESUMABLE_CHANGES and not d.startswith(ignore)]
+        diff = [d for d in config_lib.config_diff(saved, config_lib.to_dict(cfg))
+                if not config_lib.is_resumable_change(d) and not d.startswith(ignore)]
         if diff:
             raise ConfigError(f"{run_dir}: the run was started with different settings "
-                              f"({', '.join(diff)}); resume with the same settings or use a new --run")
+                              f"({', '.join(diff)}); resume with the same settings or use a new --run "
+                              f"(a resume accepts changes of the inference and bookkeeping settings, "
+                              f"config.INFERENCE_SETTINGS and config.BOOKKEEPING_SETTINGS)")
     norm = None
     if latest is not None:
-        _, meta0 = ck.read_checkpoint(latest)
+        _, meta0 = checkpoint.read_checkpoint(latest)
         if meta0.get("inference_only"):
             if int(meta0.get("step", 0)) >= cfg.train.num_steps:
                 log(f"{run_dir}: already trained ({latest.name}, an inference-only export)")
                 return EXIT_OK
             raise ConfigError(f"{latest}: an inference-only export (EMA parameters, no optimiser "
                               f"state); training cannot resume from it: use a new --run")
-        norm = nz.from_dict(meta0["normalizer"], where=f"{latest}: normalizer")
+        norm = norm_lib.from_dict(meta0["normalizer"], where=f"{latest}: normalizer")
     fns = make_train(cfg, dataset, normalizer=norm)
     tc = cfg.train
     run_dir.mkdir(parents=True, exist_ok=True)
-    fileio.write_json_atomic(saved_cfg_path, C.to_dict(cfg))
-    fileio.write_json_atomic(run_dir / "normalizer.json", nz.to_dict(fns.normalizer))
+    fileio.write_json_atomic(saved_cfg_path, config_lib.to_dict(cfg))
+    fileio.write_json_atomic(run_dir / "normalizer.json", norm_lib.to_dict(fns.normalizer))
     metrics_path = run_dir / "metrics.jsonl"
 
-    for stale in ckpt_dir.glob(".tmp_ckpt_*") if ckpt_dir.is_dir() else []:
-        stale.unlink()  # left by a run killed while writing a checkpoint
+    for stale in ckpt_dir.glob(".ckpt_*") if ckpt_dir.is_dir() else []:
+        stale.unlink()  # temp files (fileio.atomic_path) of a run killed while writing a checkpoint
     elapsed0 = 0.0
     if latest is not None:
         state, meta = restore_state(fns, latest)
@@ -380,7 +362,7 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
                 nonlocal last_good
                 if not all_finite(state["params"]):
                     return False
-                last_good = ck.save_checkpoint(ckpt_dir, step, state, checkpoint_meta(fns, elapsed()),
+                last_good = checkpoint.save_checkpoint(ckpt_dir, step, state, checkpoint_meta(fns, elapsed()),
                                                keep=tc.keep_checkpoints)
                 return True
 
@@ -455,7 +437,6 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
 
 def _plot(run_dir: Path) -> None:
     try:
-        from cfgdp_jax.training.plots import plot_loss_curve
         plot_loss_curve(run_dir / "metrics.jsonl", run_dir / "loss_curve.png")
     except Exception as e:  # a figure must never kill a training run
         print(f"cfgdp train: warning: loss curve not drawn ({e})", file=sys.stderr)
@@ -467,7 +448,7 @@ def _plot(run_dir: Path) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policy", default=None, help="dp, cfgdp, cfgdp-nocfg, cfgdp-nostep, act "
+    p.add_argument("--policy", default=None, help=f"{', '.join(config_lib.POLICY_NAMES)} "
                    "(default: the config's policy.name)")
     p.add_argument("--data", default="data/screw", help="directory of episode_*.mcap files")
     p.add_argument("--run", default=None, help="run directory (default runs/<policy>-<config>-seed<k>)")
@@ -481,12 +462,11 @@ def config_from_args(args: argparse.Namespace) -> Config:
         overrides.append(f"policy.name={args.policy}")
     if args.seed is not None:
         overrides.append(f"train.seed={args.seed}")
-    return C.get_config(args.config, overrides)
+    return config_lib.get_config(args.config, overrides)
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    from cfgdp_jax.data.dataset import load_dataset
     dataset = load_dataset(args.data)
     run_dir = args.run or f"runs/{cfg.policy.name}-{cfg.name}-seed{cfg.train.seed}"
     return train_run(cfg, dataset, run_dir, progress=not args.no_progress,

@@ -1,5 +1,5 @@
 """Importers of recordings made outside the project (a robot's ROS 2 bags, a LeRobot dataset)
-into the project's episode files (DESIGN section 3), and the `cfgdp import` command.
+into the project's episode files (docs/data.md), and the `cfgdp import` command.
 
     mapping.py   the mapping file (TOML or JSON): which topic / feature is which camera, the
                  joint state, the commanded action and the joint order

@@ -1,4 +1,4 @@
-"""`cfgdp import`: a robot's recordings -> the project's episode files (DESIGN section 3).
+"""`cfgdp import`: a robot's recordings -> the project's episode files (docs/data.md).
 
     cfgdp import --input recordings/ --mapping robot.toml --data data/robot [--config cpu]
 
@@ -32,6 +32,7 @@ from cfgdp_jax.data.demos import SUMMARY_NAME, episode_path, split_assignment, s
 from cfgdp_jax.data.episode import EpisodeError
 from cfgdp_jax.data.importers.mapping import Mapping, load_mapping
 from cfgdp_jax.data.importers.resample import ImportFailure
+from cfgdp_jax.data.importers import lerobot, rosbag2
 from cfgdp_jax.data.mcap_io import read_metadata, write_episode
 
 SUMMARY_VERSION = 1
@@ -40,22 +41,14 @@ SUMMARY_VERSION = 1
 def _inputs(mapping: Mapping, root: Path) -> list[tuple[str, object]]:
     """[(input name, handle)] in a fixed order, and the reader of a handle."""
     if mapping.format == "rosbag2":
-        from cfgdp_jax.data.importers.rosbag2 import find_bags
-
-        return [(b.name, b) for b in find_bags(root)]
-    from cfgdp_jax.data.importers.lerobot import find_episodes
-
-    return find_episodes(root)
+        return [(b.name, b) for b in rosbag2.find_bags(root)]
+    return lerobot.find_episodes(root)
 
 
 def _read(mapping: Mapping, handle, image_size):
     if mapping.format == "rosbag2":
-        from cfgdp_jax.data.importers.rosbag2 import read_bag
-
-        return read_bag(handle, mapping, image_size)
-    from cfgdp_jax.data.importers.lerobot import read_episode as read_lerobot
-
-    return read_lerobot(handle, mapping, image_size)
+        return rosbag2.read_bag(handle, mapping, image_size)
+    return lerobot.read_episode(handle, mapping, image_size)
 
 
 def _existing(directory: Path, source: str) -> tuple[dict[str, dict], int]:

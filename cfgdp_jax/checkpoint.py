@@ -3,9 +3,10 @@
 A checkpoint file `ckpt_<step:08d>.npz` holds every array leaf of a pytree (training state:
 params, EMA params, optimiser state, PRNG key) under its path key, e.g.
 `params/obs/head/conv0/w`, plus one uint8 array `__meta__` with UTF-8 JSON (config,
-normaliser, step, anything JSON-able). It is written to a temporary file in the same directory
-and moved into place with `os.replace`, so a reader (or a crash) never sees half a file; the
-newest `keep` files are kept. Loading uses `np.load(allow_pickle=False)` and restores into a
+normaliser, step, anything JSON-able). It is written atomically (fileio.atomic_file: a temp
+file in the same directory, fsynced, moved into place), so a reader (or a crash) never sees
+half a file; the newest `keep` files are kept. Training (training/train.py) writes and resumes
+checkpoints, the policy API (policies/api.py) reads them: this module sits below both. Loading uses `np.load(allow_pickle=False)` and restores into a
 template pytree (from `jax.eval_shape` of the init function), checking every key and shape.
 """
 
@@ -14,13 +15,13 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 
+from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
 
 META_KEY = "__meta__"
@@ -69,10 +70,10 @@ def unflatten_into(template: Any, arrays: dict[str, np.ndarray], *, prefix: str 
         if tuple(a.shape) != tuple(leaf.shape):
             raise ConfigError(f"{where}: array {k!r} has shape {tuple(a.shape)}, the model expects "
                               f"{tuple(leaf.shape)} (written by a different model config?)")
-        dt = np.dtype(leaf.dtype)
-        if a.dtype.kind == "V" and a.dtype.itemsize == dt.itemsize:
-            a = a.view(dt)  # bfloat16 & co. are stored by numpy as raw void bytes
-        leaves.append(a.astype(dt, copy=False))
+        dtype = np.dtype(leaf.dtype)
+        if a.dtype.kind == "V" and a.dtype.itemsize == dtype.itemsize:
+            a = a.view(dtype)  # bfloat16 & co. are stored by numpy as raw void bytes
+        leaves.append(a.astype(dtype, copy=False))
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
@@ -99,18 +100,8 @@ def _meta_array(meta: dict) -> np.ndarray:
 
 
 def _write_npz(path: Path, arrays: dict) -> Path:
-    """np.savez to a temp file beside `path`, fsync, then rename onto it (never half-written)."""
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_ckpt_", suffix=".npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """np.savez (uncompressed) atomically and fsynced (never half-written)."""
+    fileio.savez_atomic(path, compressed=False, fsync=True, **arrays)
     return path
 
 

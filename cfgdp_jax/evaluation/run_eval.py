@@ -1,0 +1,176 @@
+"""Closed-loop evaluation of a trained run into a directory: `evaluate(run, out_dir)` (used by
+`cfgdp eval`, the lambda ablation's closed-loop points and `cfgdp paper`).
+
+Writes out_dir:
+    metrics.json      settings, per-rollout arrays (seed, cycles, success, repetitive,
+                      premature_stop, timeout, termination_step, completion_time_s,
+                      grasped_ever, env_success, lambda at the end, mean latency) and the summary
+                      (metrics.summarize: Wilson / bootstrap 95 % intervals); written LAST, so
+                      its presence marks a complete evaluation
+    traces.npz        per-frame traces [N, S, ...] (qpos, action, cycles, lam, done, ...) (no pickle)
+    table.md          the summary as a markdown table
+    termination_hist.png   termination-step histogram (paper Fig. 4 style)
+    rollout_NNN.mcap / rollout_NNN.mp4   the first `record` rollouts (same layout as the demos,
+                      meta.source rollout:<policy>, plus the /policy topic)
+A rerun with the same settings skips; other settings need force=True.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Sequence
+
+import jax
+import numpy as np
+
+from cfgdp_jax.config import ConfigError
+from cfgdp_jax.data.mcap_io import write_episode
+from cfgdp_jax.evaluation import metrics
+from cfgdp_jax.evaluation import rollout
+from cfgdp_jax.evaluation.tables import format_value, markdown_table
+from cfgdp_jax.evaluation.video import write_video
+from cfgdp_jax.fileio import save_figure_atomic, savez_atomic, to_jsonable, write_json_atomic, write_text_atomic
+from cfgdp_jax.plotting import pyplot
+from cfgdp_jax.sim.rollout import cached_env
+
+EVAL_VERSION = 2  # 2: grasped_ever / grasp_rate / cycles added
+
+
+# ----------------------------------------------------------------------------------------------
+# Outputs
+# ----------------------------------------------------------------------------------------------
+
+
+def _cells(entry: dict, pct: bool = False, unit: str = "") -> list[str]:
+    if entry.get("value") is None:
+        return ["n/a", "n/a"]
+    f = lambda v: format_value(v, pct, unit)  # noqa: E731
+    return [f(entry["value"]), f"[{f(entry['lo'])}, {f(entry['hi'])}]"]
+
+
+def table_markdown(summary: dict, title: str) -> str:
+    """The summary (metrics.summarize) as a markdown table with 95 % intervals."""
+    rows = [("success rate", _cells(summary["success_rate"], pct=True)),
+            ("repetitive actions (cycles beyond K)", _cells(summary["repetitive_actions"])),
+            ("premature stops", _cells(summary["premature_stop_rate"], pct=True)),
+            ("timeouts", _cells(summary["timeout_rate"], pct=True)),
+            ("handle grasped (at any step)", _cells(summary["grasp_rate"], pct=True)),
+            ("cycles counted", _cells(summary["cycles"])),
+            ("completion time, successful rollouts (s)", _cells(summary["completion_time_s"])),
+            ("termination step", _cells(summary["termination_step"]))]
+    n = summary["success_rate"]["n"]
+    lines = [f"# {title}", "", f"{n} closed-loop rollouts from held-out initial conditions; "
+             "95 % intervals: Wilson (rates), percentile bootstrap (means).", ""]
+    lines += markdown_table(["metric", "value", "95 % interval"], [[k, *v] for k, v in rows])
+    return "\n".join(lines) + "\n"
+
+
+def plot_termination_hist(path, termination: dict, *, max_steps: int, s_t0: float | None = None,
+                          title: str = "") -> None:
+    """Histogram(s) of termination steps (Fig. 4 style). termination: label -> int array [N];
+    s_t0: the guidance schedule's S_t0 (steps), marked when given."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    bins = np.linspace(0, max_steps + 10, 42)
+    for label, x in termination.items():
+        ax.hist(np.asarray(x), bins=bins, alpha=0.55, label=f"{label} (n={len(x)})")
+    if s_t0 is not None:
+        ax.axvline(s_t0, color="k", ls="--", lw=1, label=f"S_t0 = {s_t0:.0f} (lambda = lambda_max / 2)")
+    ax.axvline(max_steps, color="r", ls=":", lw=1, label="timeout")
+    ax.set_xlabel("termination step (control steps, 10 Hz)")
+    ax.set_ylabel("rollouts")
+    ax.set_title(title or "termination-step distribution")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure_atomic(fig, path)
+    plt.close(fig)
+
+
+def _settings(run, args_episodes: int, seed_offset: int, max_steps: int, record: int, sample_seed: int,
+              overrides: Sequence[str]) -> dict:
+    return {"version": EVAL_VERSION, "checkpoint": run.path.name, "checkpoint_step": int(run.step), "policy": run.policy.name,
+            "episodes": int(args_episodes), "seed_offset": int(seed_offset), "max_steps": int(max_steps),
+            "record": int(record), "sample_seed": int(sample_seed), "overrides": list(overrides)}
+
+
+def is_complete(out_dir: Path, settings: dict) -> bool | None:
+    """True if out_dir holds a complete evaluation with these settings, False if one with other
+    settings, None if none (or one written by another EVAL_VERSION, which is redone)."""
+    mpath = out_dir / "metrics.json"
+    if not mpath.exists():
+        return None
+    try:
+        old = json.loads(mpath.read_text()).get("settings")
+    except (json.JSONDecodeError, OSError):
+        return None
+    if not isinstance(old, dict) or old.get("version") != settings["version"]:
+        return None  # written by an older evaluation code: stale, redone (not a settings clash)
+    if old != settings:
+        return False
+    needed = ["table.md", "termination_hist.png", "traces.npz"]
+    needed += [f"rollout_{i:03d}.{ext}" for i in range(min(settings["record"], settings["episodes"]))
+               for ext in ("mcap", "mp4")]
+    return all((out_dir / f).exists() for f in needed)
+
+
+def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offset: int = rollout.EVAL_SEED_BASE,
+             record: int = 3, max_steps: int | None = None, sample_seed: int = 0, force: bool = False,
+             overrides: Sequence[str] = (), progress: bool = True, log=print) -> dict:
+    """Closed-loop evaluation of a LoadedRun into out_dir; returns the metrics.json dict."""
+    if episodes < 1:
+        raise ConfigError(f"--episodes={episodes}: must be >= 1")
+    if record < 0:
+        raise ConfigError(f"--record={record}: must be >= 0")
+    cfg = run.cfg
+    max_steps = int(max_steps or cfg.sim.max_steps)
+    if max_steps < 1:
+        raise ConfigError(f"--max-steps={max_steps}: must be >= 1")
+    out_dir = Path(out_dir)
+    settings = _settings(run, episodes, seed_offset, max_steps, record, sample_seed, overrides)
+    state = is_complete(out_dir, settings)
+    if state and not force:
+        log(f"{out_dir}: evaluation complete with these settings; skipping (--force to redo)")
+        return json.loads((out_dir / "metrics.json").read_text())
+    if state is False and not force:
+        raise ConfigError(f"{out_dir}/metrics.json: holds an evaluation with other settings; "
+                          f"pass --force to overwrite it (or --out for another directory)")
+    env = cached_env(cfg.sim)
+    ctrl = rollout.policy_controller(run)
+    seeds = rollout.eval_seeds(episodes, seed_offset)
+    res = rollout.closed_loop(env, ctrl, seeds, max_steps=max_steps, record=range(min(record, episodes)),
+                        key=jax.random.PRNGKey(sample_seed), progress=progress,
+                        desc=f"eval {run.policy.name}")
+    m = rollout.rollout_metrics_of(res, cfg.sim, max_steps)
+    summary = metrics.summarize(m)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tr = res.traces
+    ends = np.array([rollout.episode_end(res, i) for i in range(episodes)])
+    savez_atomic(out_dir / "traces.npz", seeds=res.seeds, pose=res.pose, episode_length=ends,
+                 **{k: tr[k] for k in ("qpos", "action", "timestep", "cycles", "bolt_angle", "grasped",
+                                        "in_end_zone", "phase", "done", "rested", "lam", "latency_ms")})
+    for ep_i, ep in enumerate(rollout.rollout_episodes(res, cfg.sim, source=f"rollout:{run.policy.name}")):
+        write_episode(out_dir / f"rollout_{ep_i:03d}.mcap", ep, image_format=cfg.data.image_format,
+                      jpeg_quality=cfg.data.jpeg_quality, overwrite=True)
+        write_video(out_dir / f"rollout_{ep_i:03d}.mp4", ep, fps=cfg.sim.control_hz)
+    title = f"{run.policy.name} ({run.path.parent.parent.name}, step {run.step})"
+    write_text_atomic(out_dir / "table.md", table_markdown(summary, title))
+    plot_termination_hist(out_dir / "termination_hist.png", {run.policy.name: m.termination_step},
+                          max_steps=max_steps, s_t0=run.guidance.s_t0 or None, title=title)
+    lam_end = tr["lam"][np.arange(episodes), ends - 1]
+    calls = max(1, res.timing["calls"])
+    out = {"settings": settings, "summary": summary, "timing": res.timing,
+           "per_rollout": {"seed": res.seeds, "cycles": m.cycles, "success": m.success,
+                           "repetitive": m.repetitive, "premature_stop": m.premature_stop,
+                           "timeout": m.timeout, "termination_step": m.termination_step,
+                           "completion_time_s": m.completion_time_s, "grasped_ever": m.grasped_ever,
+                           "env_success": tr["success"][np.arange(episodes), ends - 1],
+                           "lambda_at_end": lam_end},
+           "latency_ms_per_call": res.timing["policy_s"] * 1e3 / calls}
+    write_json_atomic(out_dir / "metrics.json", out)  # last: marks the evaluation complete
+    sr = summary["success_rate"]
+    log(f"{run.policy.name}: success {100 * sr['value']:.1f} % [{100 * sr['lo']:.1f}, {100 * sr['hi']:.1f}] "
+        f"over {episodes} rollouts; {res.timing['total_s']:.1f} s (policy {res.timing['policy_s']:.1f} s, "
+        f"physics {res.timing['physics_s']:.1f} s, render {res.timing['render_s']:.1f} s) -> {out_dir}")
+    return json.loads(json.dumps(to_jsonable(out)))
