@@ -125,7 +125,7 @@ def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
     schema_ids = {}
     policy = ep.get("policy")
     topics = dict(schemas.TOPICS)
-    topics.update({t: n for t, n in schemas.OPTIONAL_TOPICschemas.items() if ep.get(schemas.OPTIONAL_FIELDS[t]) is not None})
+    topics.update({t: n for t, n in schemas.OPTIONAL_TOPICS.items() if ep.get(schemas.OPTIONAL_FIELDS[t]) is not None})
     for name in sorted(set(topics.values())):
         schema_ids[name] = w.register_schema(name=name, encoding=schemas.SCHEMA_ENCODING,
                                              data=schemas.SCHEMAS[name])
@@ -167,7 +167,7 @@ def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
 
     for t in range(T):
         stamp = _stamp(t)
-        for cam, topic in schemas.CAMERA_TOPICschemas.items():
+        for cam, topic in schemas.CAMERA_TOPICS.items():
             data = encode_image(ep[cam][t], image_format, jpeg_quality)
             put(topic, t, {"timestamp": stamp, "frame_id": cam, "format": image_format,
                            "data": base64.b64encode(data).decode("ascii")})
@@ -338,7 +338,7 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
     except (TypeError, ValueError) as e:
         raise EpisodeError(f"{path}: topic /task: a field has the wrong type ({e})") from None
 
-    for cam, topic in schemas.CAMERA_TOPICschemas.items():
+    for cam, topic in schemas.CAMERA_TOPICS.items():
         msgs = parse(topic)
         blobs = []
         for i, m in enumerate(msgs):

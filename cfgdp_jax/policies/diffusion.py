@@ -8,9 +8,9 @@ are appended to every frame of the global condition and in how the sampler mixes
 | variant       | training step features                     | sampling                                  |
 | ------------- | ------------------------------------------ | ----------------------------------------- |
 | dp            | none                                       | one branch                                |
-| cfgdp         | embed(S_t), null with probservation. p_uncond       | eps* = lam eps(embed) + (1-lam) eps(null) |
+| cfgdp         | embed(S_t), null with prob. p_uncond       | eps* = lam eps(embed) + (1-lam) eps(null) |
 | cfgdp-nocfg   | embed(S_t), never dropped                  | one branch, embed(S_t) (lambda = 1)       |
-| cfgdp-nostep  | token, null with probservation. p_uncond            | eps* = lam eps(token) + (1-lam) eps(null) |
+| cfgdp-nostep  | token, null with prob. p_uncond            | eps* = lam eps(token) + (1-lam) eps(null) |
 
 lam = lambda_max * sigmoid((S_t - S_t0) / tau) with S_t the last observed frame's count (paper
 eq. 2 with tau = 1), or lambda_max with lambda_mode = constant: the Guidance passed to
