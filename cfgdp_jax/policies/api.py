@@ -38,7 +38,7 @@ from cfgdp_jax.config import Config, ConfigError
 from cfgdp_jax.diffusion.guidance import Guidance, guidance_from_config
 from cfgdp_jax.policies import ensembling, make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
-from cfgdp_jax.policies import observation
+from cfgdp_jax.policies.observation import cast_params, compute_dtype
 from cfgdp_jax.policies.base import DataSpec, Policy
 
 
@@ -135,7 +135,7 @@ def inference_params(cfg, params):
     policies (bf16 halves the weight traffic of every denoising step); unchanged otherwise."""
     if cfg.policy.name == "act" or cfg.policy.compute_dtype == "float32":
         return params
-    return observation.cast_params(params, observation.compute_dtype(cfg.policy))
+    return cast_params(params, compute_dtype(cfg.policy))
 
 
 def check_obs_window(run: LoadedRun, obs: dict, where: str = "observation") -> None:
