@@ -25,11 +25,6 @@ OUT/entropy.json and OUT/entropy.png.
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import argparse
 import io
 import time
@@ -42,8 +37,12 @@ import numpy as np
 
 from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
-from cfgdp_jax.evaluation import evaluate as E
-from cfgdp_jax.evaluation.metrics import histogram_entropy
+from cfgdp_jax.data.dataset import load_dataset
+from cfgdp_jax.data.windows import gather_windows
+from cfgdp_jax.evaluation.metrics import bootstrap_interval, histogram_entropy
+from cfgdp_jax.plotting import pyplot
+from cfgdp_jax.policies.api import check_dataset, load_run
+from cfgdp_jax.policies.normalizer import normalize_batch
 from cfgdp_jax.sim.spec import JOINT_NAMES
 
 
@@ -60,7 +59,7 @@ def make_entropy_fn(run, samples: int, bins: int = 100):
     @jax.jit
     def fn(params, obs, key):
         keys = jax.random.split(key, samples)
-        chunk = jax.vmap(lambda k: pol.sample(params, obs, k)[:, i0:i0 + ta])(keys)  # [S, B, T_a, 7]
+        chunk = jax.vmap(lambda k: pol.sample(params, obs, k, run.guidance)[0][:, i0:i0 + ta])(keys)  # [S, B, T_a, 7]
         h = histogram_entropy(jnp.moveaxis(chunk, 0, 2), bins=bins, low=-1.0, high=1.0)  # [B, T_a, 7]
         # a dimension that is constant in the demos is executed as that constant whatever the
         # network outputs (normalizer.action_fixed): its action entropy is 0
@@ -72,9 +71,6 @@ def make_entropy_fn(run, samples: int, bins: int = 100):
 
 def episode_windows(run, dataset, e: int) -> dict:
     """Normalised observation windows of every frame of episode e (padded at the start)."""
-    from cfgdp_jax.training.train import normalize_batch
-    from cfgdp_jax.training.windows import gather_windows
-
     sl = dataset.episode_slice(e)
     T = sl.stop - sl.start
     T_o = run.policy.obs_horizon
@@ -92,8 +88,6 @@ def conditional_entropy(run, dataset, episodes: Sequence[int], *, samples: int =
                         seed: int = 0, bins: int = 100, stride: int = 1) -> list[dict]:
     """Per episode: {"episode", "t" [T'], "t_rel" [T'], "H" [T', 7], "H_chunk" [T', 7]} (nats)
     at every `stride`-th frame, counted back from the termination step (so t_rel = 0 is kept)."""
-    from cfgdp_jax.policies.api import check_dataset
-
     check_dataset(run, dataset)
     if stride < 1:
         raise ConfigError(f"--stride={stride}: must be >= 1")
@@ -123,8 +117,6 @@ def aligned_mean(per_episode: list[dict], field: str = "H", band: bool = False):
     """(t_rel [L] ascending, mean summed entropy [L], number of episodes [L]) over episodes,
     aligned on their termination step; with band=True also (lo [L], hi [L]), the 95 %
     percentile bootstrap of the mean over the episodes present at each step."""
-    from cfgdp_jax.evaluation.metrics import bootstrap_interval
-
     steps = np.unique(np.concatenate([p["t_rel"] for p in per_episode]))
     vals = {int(s): [] for s in steps}
     for p in per_episode:
@@ -153,7 +145,7 @@ def write_csv(path, rows: list[tuple[str, str, dict]]) -> None:
 def plot(path, curves: dict, title: str = "") -> None:
     """curves: label -> {"first": (t_rel, mean, lo, hi), "chunk": (...)}. Fig. 5 style: the
     first action (left, the paper's) and the executed chunk (right), 95 % bootstrap bands."""
-    plt = E.pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
     for ax, part, name in ((axes[0], "first", "first action a_t"), (axes[1], "chunk", "executed chunk (mean over T_a)")):
         for i, (label, c) in enumerate(curves.items()):
@@ -229,9 +221,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cfgdp_jax.data.dataset import load_dataset
-
-    runs = [E.load_run_with_overrides(r, args.overrides) for r in args.runs]
+    runs = [load_run(r, overrides=args.overrides) for r in args.runs]
     dataset = load_dataset(args.data)
     run_entropy(runs, dataset, args.out, episodes=args.episodes, samples=args.samples, block=args.block,
                 seed=args.seed, stride=args.stride)

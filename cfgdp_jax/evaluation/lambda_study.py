@@ -38,10 +38,14 @@ import numpy as np
 
 from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
+from cfgdp_jax.data.dataset import load_dataset
 from cfgdp_jax.data.stats import cycle_end_steps
-from cfgdp_jax.diffusion.guidance import guidance_lambda
-from cfgdp_jax.evaluation import metrics
-from cfgdp_jax.evaluation import rollout as rollouts
+from cfgdp_jax.diffusion.guidance import Guidance
+from cfgdp_jax.evaluation import metrics, rollout
+from cfgdp_jax.evaluation.ablate_lambda import validation_windows
+from cfgdp_jax.plotting import pyplot
+from cfgdp_jax.policies.api import load_run
+from cfgdp_jax.sim.rollout import cached_env
 
 STUDY_VERSION = 1
 LAMBDA_MAX = (0.5, 1.0, 1.1, 1.5, 2.0, 3.0)
@@ -98,54 +102,44 @@ def grid(s_t0: dict, *, lambda_max: Sequence[float] = LAMBDA_MAX, taus: Sequence
                     np.asarray(tau, np.float32), np.asarray(const, bool))
 
 
-def lambda_of(s_t, lambda_max, s_t0, tau, constant):
-    """lambda per row: the paper's sigmoid (diffusion/guidance.guidance_lambda) or the constant."""
-    lam = guidance_lambda(s_t, lambda_max=lambda_max, s_t0=s_t0, tau=tau, mode="sigmoid")
-    return jnp.where(constant, jnp.asarray(lambda_max, jnp.float32), lam)
+# A constant lambda_max is the sigmoid with S_t0 far below any S_t (sigmoid(+1e9) = 1 exactly in
+# float32), so the whole grid is ONE Guidance in sigmoid mode with one setting per row.
+CONSTANT_S_T0 = -1e9
 
 
-def grid_controller(run, per_env: Settings) -> rollouts.Controller:
-    """A chunk-executing Controller whose environment i samples with setting per_env[i]."""
-    from cfgdp_jax.policies.api import make_batched_act
+def guidance_of(settings: Settings) -> Guidance:
+    """The settings as one Guidance of arrays [P] (sigmoid mode; constants as CONSTANT_S_T0)."""
+    s0 = np.where(settings.constant, np.float32(CONSTANT_S_T0), settings.s_t0).astype(np.float32)
+    return Guidance(jnp.asarray(settings.lambda_max, jnp.float32), jnp.asarray(s0), jnp.asarray(settings.tau, jnp.float32),
+                    "sigmoid")
 
-    pol = run.policy
-    if pol.sample_lambda is None:
-        raise ConfigError(f"policy.name={pol.name!r}: has no guidance factor to study")
-    fn = make_batched_act(run, lam=True)
-    lam_fn = jax.jit(lambda s, lm, s0, tau, c: lambda_of(s, lm, s0, tau, c))
-    arrs = tuple(jnp.asarray(a) for a in (per_env.lambda_max, per_env.s_t0, per_env.tau, per_env.constant))
 
-    def act(state, window, t, key):
-        lam = lam_fn(jnp.asarray(window["timestep"][:, -1], jnp.float32), *arrs)
-        return state, np.asarray(fn(run.params, window, key, lam)), np.asarray(lam)
-
-    return rollouts.Controller(f"{pol.name}-grid", pol.obs_horizon, pol.action_horizon, True,
-                               lambda n, keys: None, act)
+def grid_controller(run, per_env: Settings) -> rollout.Controller:
+    """The run's closed-loop Controller with environment i sampling under setting per_env[i]:
+    the run's own jitted act, given a Guidance of per-environment arrays (no recompile)."""
+    if run.policy.sample_lambda is None:
+        raise ConfigError(f"policy.name={run.policy.name!r}: has no guidance factor to study")
+    return rollout.policy_controller(run._replace(guidance=guidance_of(per_env)))
 
 
 def validation_mse(run, dataset, settings: Settings, *, trials: int = 2, max_windows: int = 256,
                    seed: int = 0) -> np.ndarray:
     """MSE [P, trials] of the executed actions over validation windows, per setting; the same
     sampling keys for every setting. One jitted lax.map over the settings."""
-    from cfgdp_jax.evaluation.ablate_lambda import validation_windows
-
     obs, target = validation_windows(run, dataset, max_windows=max_windows)
     pol = run.policy
     s0, s1 = pol.obs_horizon - 1, pol.obs_horizon - 1 + pol.action_horizon
     tgt = jnp.asarray(target[:, s0:s1])
-    s_t = obs["timestep"][:, -1]
 
     @jax.jit
-    def fn(params, keys, lm, st0, tau, const):
-        def one(p):
-            lam = lambda_of(s_t, p[0], p[1], p[2], p[3] > 0.5)
-            return jax.vmap(lambda k: jnp.mean(jnp.square(
-                pol.sample_lambda(params, obs, k, lam)[:, s0:s1] - tgt)))(keys)
-        return jax.lax.map(one, jnp.stack([lm, st0, tau, const.astype(jnp.float32)], 1))
+    def fn(params, keys, grid: Guidance):
+        def one(g):
+            g = Guidance(g[0], g[1], g[2], "sigmoid")
+            return jax.vmap(lambda k: jnp.mean(jnp.square(pol.sample(params, obs, k, g)[0][:, s0:s1] - tgt)))(keys)
+        return jax.lax.map(one, jnp.stack([grid.lambda_max, grid.s_t0, grid.tau], 1))
 
     keys = jax.random.split(jax.random.PRNGKey(seed), trials)
-    return np.asarray(fn(run.params, keys, *(jnp.asarray(a) for a in (
-        settings.lambda_max, settings.s_t0, settings.tau, settings.constant))), np.float64)
+    return np.asarray(fn(run.params, keys, guidance_of(settings)), np.float64)
 
 
 def _take(s: Settings, idx) -> Settings:
@@ -159,8 +153,6 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
               lambda_max: Sequence[float] = LAMBDA_MAX, taus: Sequence[float] = TAUS,
               progress: bool = True, log=print) -> dict:
     """The grid in closed loop (selection set) and by validation MSE into out_dir."""
-    from cfgdp_jax.sim.rollout import cached_env
-
     if episodes < 1 or batch_envs < episodes:
         raise ConfigError(f"--episodes={episodes}, --batch-envs={batch_envs}: need 1 <= episodes <= batch-envs")
     out_dir = Path(out_dir)
@@ -168,9 +160,9 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
     cand = s_t0_candidates(dataset, cfg.sim.cycles)
     settings = grid(cand, lambda_max=lambda_max, taus=taus)
     P = len(settings.label)
-    seeds = rollouts.seed_set("selection", episodes)
-    rollouts.check_disjoint({"demos": [int(m["seed"]) for m in dataset.meta if "seed" in m],
-                             "selection": seeds, "test": rollouts.seed_set("test", 1000)})
+    seeds = rollout.seed_set("selection", episodes)
+    rollout.check_disjoint({"demos": [int(m["seed"]) for m in dataset.meta if "seed" in m],
+                             "selection": seeds, "test": rollout.seed_set("test", 1000)})
     study_settings = {"version": STUDY_VERSION, "checkpoint": run.path.name, "step": int(run.step),
                       "episodes": int(episodes), "max_steps": int(max_steps), "sample_seed": int(sample_seed),
                       "trials": int(trials), "max_windows": int(max_windows), "s_t0_candidates": cand,
@@ -207,10 +199,10 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
         idx = todo[b0:b0 + per_batch]
         sub = _take(settings, np.repeat(idx, episodes))
         t0 = time.perf_counter()
-        res = rollouts.closed_loop(env, grid_controller(run, sub), seeds * len(idx), max_steps=max_steps,
+        res = rollout.closed_loop(env, grid_controller(run, sub), seeds * len(idx), max_steps=max_steps,
                                    key=jax.random.PRNGKey(sample_seed), progress=progress,
                                    desc=f"lambda study {b0 + len(idx)}/{len(todo)}")
-        m = rollouts.rollout_metrics_of(res, cfg.sim, max_steps)
+        m = rollout.rollout_metrics_of(res, cfg.sim, max_steps)
         for j, i in enumerate(idx):
             sl = slice(j * episodes, (j + 1) * episodes)
             mi = metrics.RolloutMetrics(*[np.asarray(f)[sl] for f in m])
@@ -253,8 +245,6 @@ def table_markdown(study: dict) -> str:
 def heatmap(path, study: dict, *, title: str = "") -> None:
     """Success (top) and validation MSE (bottom): one panel per S_t0 candidate (tau x
     lambda_max), then one panel of the normalised reading and the constant (rows x lambda_max)."""
-    from cfgdp_jax.evaluation.evaluate import pyplot
-
     plt = pyplot()
     rows = study["rows"]
     cand = study["settings"]["s_t0_candidates"]
@@ -321,10 +311,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cfgdp_jax.data.dataset import load_dataset
-    from cfgdp_jax.evaluation.evaluate import load_run_with_overrides
-
-    run_ = load_run_with_overrides(args.run, args.overrides)
+    run_ = load_run(args.run, overrides=args.overrides)
     out = Path(args.out) if args.out else Path(args.run) / "lambda_study"
     study = run_study(run_, load_dataset(args.data), out, episodes=args.episodes, batch_envs=args.batch_envs,
                       max_steps=args.max_steps, trials=args.trials, force=args.force,
