@@ -158,6 +158,7 @@ def test_overridden_guidance_is_the_lambda_the_closed_loop_samples_with(tiny_run
     act_fn = api.batched_act(run)
     compiled = act_fn._cache_size()
     q = np.minimum((np.arange(MAX_STEPS + 1) // T_a) * T_a, (MAX_STEPS - 1) // T_a * T_a)  # S_t of the call
+    mixed = False
     for ov, ref in ((["policy.lambda_max=3.5", "policy.tau=6"], 3.5 / (1.0 + np.exp(-(q - s_t0) / 6.0))),
                     (["policy.s_t0=10", "policy.lambda_max=0.7", "policy.tau=2.5"],
                      0.7 / (1.0 + np.exp(-(q - 10.0) / 2.5)))):
@@ -166,7 +167,11 @@ def test_overridden_guidance_is_the_lambda_the_closed_loop_samples_with(tiny_run
         res = R.closed_loop(env, R.policy_controller(sub), seeds, max_steps=MAX_STEPS, key=key)
         np.testing.assert_allclose(res.traces["lam"], np.broadcast_to(ref, (N_ENVS, MAX_STEPS + 1)),
                                    rtol=1e-5, atol=1e-7)
-        assert np.abs(res.traces["action"] - base.traces["action"]).max() > 1e-4  # lambda reached the mix
+        if np.abs(res.traces["lam"] - base.traces["lam"]).max() > 0.1:  # (the first override's lambda
+            # stays ~0, like the base's, over these 24 steps: S_t << S_t0)
+            assert np.abs(res.traces["action"] - base.traces["action"]).max() > 1e-4  # lambda reached the mix
+            mixed = True
+    assert mixed
     assert api.batched_act(sub) is act_fn and act_fn._cache_size() == compiled  # nothing recompiled
     const = with_overrides(run, ["policy.lambda_mode=constant", "policy.lambda_max=2.25"])
     res = R.closed_loop(env, R.policy_controller(const), seeds, max_steps=MAX_STEPS, key=key)
@@ -347,6 +352,9 @@ def test_lambda_study_settings_reach_each_environment_and_resume(tiny_run, datas
                          lambda_max=(1.1,), taus=(1.0,), progress=False, log=logs.append)
     assert not any("lambda study:" in m or "validation MSE" in m for m in logs)  # resumed: nothing redone
     assert again["rows"] == json.loads((tmp_path / "study" / "study.json").read_text())["rows"]
+    with pytest.raises(ConfigError, match="other settings"):  # never overwritten silently
+        LS.run_study(run, dataset, tmp_path / "study", episodes=2, batch_envs=N_ENVS, max_steps=MAX_STEPS,
+                     lambda_max=(1.1,), taus=(1.0,), progress=False, log=logs.append)
 
 
 def test_selected_schedule_overrides_reach_the_sampler(tiny_run):

@@ -171,9 +171,14 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
     jpath = out_dir / "study.json"
     done: dict = {}
     if jpath.exists() and not force:
-        old = json.loads(jpath.read_text())
-        if old.get("settings") == study_settings:
-            done = {r["label"]: r for r in old["rows"]}
+        try:
+            old = json.loads(jpath.read_text())
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{jpath}: not a study file ({e}); pass --force to overwrite it") from None
+        if old.get("settings") != study_settings:
+            raise ConfigError(f"{jpath}: holds a study with other settings; pass --force to overwrite it "
+                              "(or --out for another directory)")
+        done = {r["label"]: r for r in old["rows"]}
     out_dir.mkdir(parents=True, exist_ok=True)
     todo = [i for i in range(P) if settings.label[i] not in done or "success_rate" not in done[settings.label[i]]]
     mse = None
