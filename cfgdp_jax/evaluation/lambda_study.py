@@ -255,8 +255,9 @@ def heatmap(path, study: dict, *, title: str = "") -> None:
     cand = study["settings"]["s_t0_candidates"]
     lms = sorted({r["lambda_max"] for r in rows})
     taus = sorted({r["tau"] for r in rows if r["family"] == "sigmoid"})
-    panels = list(cand.items()) + [("other", None)]
-    fig, axes = plt.subplots(2, len(panels), figsize=(3.1 * len(panels), 6.4), squeeze=False)
+    panels = sorted(cand.items(), key=lambda kv: kv[1]) + [("other", None)]  # by S_t0 (JSON may sort keys)
+    fig, axes = plt.subplots(2, len(panels), figsize=(3.3 * len(panels), 6.4), squeeze=False,
+                             gridspec_kw={"wspace": 0.45})
     for row_i, (key, cmap, vmin, vmax) in enumerate((("success", "viridis", 0.0, 1.0), ("mse", "magma_r", None, None))):
         vals_all = [r.get("mse_exec") for r in rows if r.get("mse_exec") is not None]
         lo, hi = (vmin, vmax) if key == "success" else ((min(vals_all), max(vals_all)) if vals_all else (0, 1))
@@ -281,7 +282,7 @@ def heatmap(path, study: dict, *, title: str = "") -> None:
             for a in range(grid_v.shape[0]):
                 for b in range(grid_v.shape[1]):
                     if np.isfinite(grid_v[a, b]):
-                        txt = f"{100 * grid_v[a, b]:.0f}" if key == "success" else f"{grid_v[a, b]:.3f}"
+                        txt = f"{100 * grid_v[a, b]:.0f}" if key == "success" else f"{1e3 * grid_v[a, b]:.1f}"
                         r_, g_, b_, _ = im.cmap(im.norm(grid_v[a, b]))
                         ax.text(b, a, txt, ha="center", va="center", fontsize=6.5,
                                 color="k" if 0.299 * r_ + 0.587 * g_ + 0.114 * b_ > 0.5 else "w")
@@ -292,7 +293,7 @@ def heatmap(path, study: dict, *, title: str = "") -> None:
             if row_i == 1:
                 ax.set_xlabel("lambda_max", fontsize=8)
         fig.colorbar(im, ax=list(axes[row_i]), shrink=0.8,
-                     label="success (% in cells)" if key == "success" else "val MSE (exec.)")
+                     label="success (% in cells)" if key == "success" else "val MSE, executed actions (x 1e-3 in cells)")
     fig.suptitle(title or "lambda study", fontsize=9)
     fileio.save_figure_atomic(fig, path)
     plt.close(fig)
