@@ -26,6 +26,7 @@ COMMANDS = {
     "eval": ("cfgdp_jax.evaluation.evaluate", "closed-loop evaluation of a run (metrics, table, MCAP, MP4)"),
     "ablate-lambda": ("cfgdp_jax.evaluation.ablate_lambda", "validation MSE against lambda_max (Fig. 6)"),
     "entropy": ("cfgdp_jax.evaluation.entropy", "conditional entropy H(A_t|O_t) over time (Fig. 5)"),
+    "probe": ("cfgdp_jax.evaluation.probe", "linear probes of a demos directory: stroke 1 vs 2, pre-grasp vs post-release"),
     "paper": ("cfgdp_jax.evaluation.paper", "train, evaluate and ablate everything; write reports/<config>/REPORT.md"),
     "import": ("cfgdp_jax.data.importers.command", "import a robot's ROS 2 bags or a LeRobot dataset as episode files"),
     "export": ("cfgdp_jax.data.export_rosbag2", "export episode files (demos, rollouts) as ROS 2 bags"),
