@@ -115,7 +115,9 @@ def scripted_rollout(env: Env, demo: demonstrator.Demo | None = None, keys: jax.
             state, traj = chunk(state, plan)
             parts.append(jax.device_get(traj))
             steps += CHUNK
-            if bool(np.all(np.asarray(state.task.done)[:n])):
+            # stop once every episode's done frame is recorded (an episode done by the chunk's
+            # last step has its done observation in the next chunk)
+            if bool(np.all(np.asarray(parts[-1]["done"])[-1, :n])):
                 break
         traj = {k: np.concatenate([np.swapaxes(p[k], 0, 1) for p in parts], 1)[:n] for k in parts[0]}
         traj["pose"] = np.asarray(state.pose)[:n]
