@@ -43,16 +43,26 @@ class SimConfig:
     workpiece_yaw_range_deg: float = 15.0
     solver_iterations: int = 2  # Newton iterations (MJX)
     ls_iterations: int = 4  # line-search iterations (MJX)
+    # the scripted demonstrator's task (docs/sim.md, "Task variants"): paper (only the cycle
+    # count is aliased) | aliased_start (the hover before the grasp also looks like the hover
+    # after the release) | legacy (aliased_start before the strokes were made alike, bit for bit)
+    task_variant: str = "paper"
 
     def validate(self) -> None:
         _positive(self, "image_height", "image_width", "cycles", "control_hz", "substeps",
                   "max_steps", "rest_steps", "solver_iterations", "ls_iterations")
+        if self.task_variant not in TASK_VARIANTS:
+            raise ConfigError(f"sim.task_variant={self.task_variant!r}: must be one of "
+                              f"{', '.join(TASK_VARIANTS)}")
         if not 0.0 <= self.speed_spread < 0.5:
             raise ConfigError(f"sim.speed_spread={self.speed_spread}: must be in [0, 0.5)")
         if self.max_pause_steps < 0:
             raise ConfigError(f"sim.max_pause_steps={self.max_pause_steps}: must be >= 0")
         if self.workpiece_xy_range < 0 or self.workpiece_yaw_range_deg < 0:
             raise ConfigError("sim.workpiece_xy_range / sim.workpiece_yaw_range_deg: must be >= 0")
+
+
+TASK_VARIANTS = ("paper", "aliased_start", "legacy")  # sim/demonstrator.py VARIANTS
 
 
 @dataclass(frozen=True)

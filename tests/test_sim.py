@@ -183,9 +183,11 @@ def test_ratchet_and_cycle_counter_on_a_hand_driven_wrench(sim_small):
     demo = demonstrator.make_demo(cfg)
     plans = jax.vmap(lambda k: rollout.init_episode(env, demo, k)[1])(keys)
     # the 4 stroke segments (K = 2) driven through: 0 -> 40 (< 45: no count) -> 0 -> 55 (count)
-    # -> 25 (back 30: not re-armed); then the open segment drags the wrench back to 0 (re-arm)
+    # -> 25 (back 30: not re-armed); then the settle (or, without one, the open segment) drags
+    # the wrench back to 0 (re-arm)
     deg = math.radians
-    arc = np.nonzero(np.asarray(plans.mode[0]) == demonstrator.MODE_ARC)[0][1:]  # skip the pause
+    mode, wa0, wb0 = (np.asarray(x[0]) for x in (plans.mode, plans.wa, plans.wb))
+    arc = np.nonzero((mode == demonstrator.MODE_ARC) & (wa0 != wb0))[0]  # not the pause, settles
     assert len(arc) == 4
     wa, wb = np.asarray(plans.wa).copy(), np.asarray(plans.wb).copy()
     for seg, (a, b) in zip(arc, [(0, 40), (40, 0), (0, 55), (55, 25)]):

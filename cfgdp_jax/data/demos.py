@@ -41,6 +41,8 @@ SUMMARY_NAME = "dataset.json"
 SUMMARY_VERSION = 1
 # data.* settings that change what the episodes are (seeds, split); sim.* all do.
 _DATA_FINGERPRINT = ("num_episodes", "seed", "split_seed", "val_fraction")
+# sim.* settings added after datasets were written: the value a summary without them was made with
+_SIM_ABSENT_MEANS = {"task_variant": "legacy"}
 
 # generate(sim_cfg, seeds, render=True, batch_size=B) -> [episode dict], like
 # sim.rollout.generate_episodes (B: the fixed vmapped width, data.batch_envs).
@@ -90,6 +92,8 @@ def check_compatible(cfg: Config, directory: Path) -> None:
                               f"or pass --force to regenerate the dataset") from None
         for section in ("sim", "data"):
             h, w = have.get(section, {}), want[section]
+            if section == "sim":
+                h = {**_SIM_ABSENT_MEANS, **h}
             for k in sorted(set(h) & set(w)):
                 if h[k] != w[k]:
                     diffs.append(f"{section}.{k}={h[k]!r} there, {w[k]!r} now")

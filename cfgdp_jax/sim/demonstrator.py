@@ -1,19 +1,37 @@
 """The scripted expert in JAX: a per-episode plan of timed segments -> 7-D joint targets.
 
 `plan_demo(sim_cfg, pose, key)` draws the episode's randomness (speed factor f ~ U[1-s, 1+s],
-pauses of 0..max_pause_steps control steps after reach, descend, close, open and lift, and an
-end position inside the end-zone) and lays out the segments (nominal durations in control
-steps, each multiplied by f):
+pauses of 0..max_pause_steps control steps between phases, and an end position inside the
+end-zone) and lays out the segments (nominal durations in control steps, each multiplied by
+f; settles are fixed) of `sim_cfg.task_variant` (VARIANTS):
 
-    reach    joint-space move from HOME to 8 cm above the handle, hand aligned   REACH
-    descend  straight down onto the handle                                       DESCEND
-    close    close the grip                                                      CLOSE
-    K x      tighten: wrench 0 -> +STROKE along the handle's arc                 STROKE
-             return:  wrench +STROKE -> 0                                        STROKE
-    open     open the grip                                                       OPEN
-    lift     straight up 10 cm                                                   LIFT
-    move     joint-space move to the end position (4 cm above the end-zone)       MOVE
-    rest     hold (until the env reports done)
+    paper (default)                                   aliased_start / legacy
+    reach     joint-space move from HOME to the       reach    to 8 cm above the handle  REACH
+              approach point: on the handle's axis
+              10 cm beyond the grasp point (3 cm
+              beyond the handle's tip), 1 cm up
+    2 pauses  at the approach point                   pause, descend straight down,    DESCEND
+    approach  slide on along the handle to it                pause
+    close     close the grip                                                              CLOSE
+    pause, settle (hold SETTLE_STEPS, paper and aliased_start; 0 in legacy)
+    K x       tighten: wrench 0 -> +STROKE along the handle's arc                         STROKE
+              return:  wrench +STROKE -> 0                                                STROKE
+              settle:  hold SETTLE_STEPS (0 in legacy)
+    open      open the grip                           open, pause                         OPEN
+    lift      straight up 10 cm, 2 pauses             lift, pause                         LIFT
+    move      joint-space move to the end position (4 cm above the end-zone)              MOVE
+    rest      hold (until the env reports done)
+
+Why (docs/sim.md, "Task variants"): only the cycle count should be aliased. The settles make
+every tighten stroke start from the same settled state (without them the second stroke began
+while the arm still lagged the return stroke: 1.2 deg of wrench, 0.02 rad of joint angle, so
+its first frames told it from the first stroke); the `paper` stroke of 60.07 deg turns the
+bolt by 60.0 deg (tracking lag), so the 6-fold hex looks the same in every stroke (62 deg left
+it 1.8 deg further per stroke). In `paper` the way in (along the handle's axis, at handle
+height) and the way out (straight up) never share a pose with the hand open, and there is no
+pause at the handle with the hand open; in `aliased_start` and `legacy` the hover above the
+handle before the grasp and the one after the release look alike. `legacy` is the earlier
+task bit for bit (zero-length settles change nothing).
 
 Inside a segment the progress is smoothed with (1 - cos(pi s)) / 2, so every segment starts
 and ends at rest. Cartesian targets go through the analytic IK (sim/ik.py) with
@@ -22,7 +40,8 @@ the bolt. `demo_action(plan, t)` gives the 7 absolute joint targets at control s
 are pure and vmap over episodes.
 
 Timing (DESIGN section 2): the reach phase A = (REACH + DESCEND + CLOSE) f + three pauses
-= 31 f + 0..9 steps and a cycle C = 2 STROKE f = 28 f steps, so A < 3.5 C holds at +-10 %
+(+ a settle) = 31 f + 0..9 (+ 4) steps and a cycle C = 2 STROKE f (+ a settle) = 28 f (+ 4)
+steps, so A < 3.5 C holds at +-10 %
 speed spread (the cycle-end distributions stay apart) while A ~ C at +-20 % (they may touch:
 the setting that measures how much timing variance CFG-DP tolerates).
 """
@@ -40,8 +59,18 @@ from cfgdp_jax.sim import scene
 from cfgdp_jax.sim.ik import arm_ik
 
 REACH, DESCEND, CLOSE, STROKE, OPEN, LIFT, MOVE = 18.0, 8.0, 5.0, 14.0, 4.0, 7.0, 18.0
-STROKE_ANGLE = math.radians(62.0)  # commanded stroke (a little over 60 deg: tracking lag)
-PRE_GRASP_HEIGHT = 0.08  # m above the handle before descending
+STROKE_ANGLE = math.radians(62.0)  # commanded stroke of `legacy` (a little over 60 deg)
+PAPER_STROKE_DEG = 60.07  # commanded stroke of `paper`: the bolt turns 60.0 deg a stroke (lag)
+SETTLE_STEPS = 4  # control steps of hold after every return stroke (`paper`, `aliased_start`)
+PRE_GRASP_HEIGHT = 0.08  # m above the handle before descending (approach "above")
+APPROACH_OUT = 0.10  # m beyond the grasp point along the handle (approach "handle") ...
+APPROACH_UP = 0.01  # m ... and this much above it
+# sim.task_variant -> (approach, settle steps, commanded stroke in deg); see the module doc
+VARIANTS = {
+    "paper": ("handle", SETTLE_STEPS, PAPER_STROKE_DEG),
+    "aliased_start": ("above", SETTLE_STEPS, PAPER_STROKE_DEG),
+    "legacy": ("above", 0, 62.0),
+}
 LIFT_HEIGHT = 0.10  # m
 END_HEIGHT = 0.04  # m above the table for the grip site at rest
 END_MARGIN = 0.02  # m, end positions are drawn this far inside the end-zone's edges
@@ -51,7 +80,7 @@ MODE_JOINT, MODE_LINE, MODE_ARC = 0, 1, 2
 
 
 class DemoPlan(NamedTuple):
-    """Segments of one demo (leading axis NSEG = 10 + 2K); all float32 unless noted."""
+    """Segments of one demo (leading axis NSEG = 11 + 3K); all float32 unless noted."""
 
     seg_end: jax.Array  # [NSEG] cumulative end time (control steps)
     seg_dur: jax.Array  # [NSEG] duration (control steps, may be 0 for pauses)
@@ -78,9 +107,20 @@ def handle_grip_pose(pose, wrench_angle):
     return jnp.stack([x, y, z], -1), phi + jnp.pi
 
 
+def variant_settings(sim_cfg) -> tuple[str, float, float]:
+    """(approach, settle steps, commanded stroke in rad) of `sim_cfg.task_variant`."""
+    try:
+        approach, settle, stroke_deg = VARIANTS[sim_cfg.task_variant]
+    except KeyError:
+        raise ValueError(f"sim.task_variant={sim_cfg.task_variant!r}: choose from "
+                         f"{', '.join(VARIANTS)}") from None
+    return approach, float(settle), math.radians(stroke_deg)
+
+
 def plan_demo(sim_cfg, pose, key) -> DemoPlan:
     """The plan for workpiece `pose` (f32[3]) from `key`; K = sim_cfg.cycles (static)."""
     K = int(sim_cfg.cycles)
+    approach, settle, stroke = variant_settings(sim_cfg)
     k_speed, k_pause, k_end = jax.random.split(key, 3)
     s = float(sim_cfg.speed_spread)
     f = jax.random.uniform(k_speed, (), jnp.float32, 1.0 - s, 1.0 + s)
@@ -93,34 +133,59 @@ def plan_demo(sim_cfg, pose, key) -> DemoPlan:
     home = jnp.asarray(scene.HOME_QPOS[:6], jnp.float32)
     grasp, gyaw = handle_grip_pose(pose, jnp.float32(0.0))
     up = jnp.asarray([0.0, 0.0, 1.0], jnp.float32)
-    pre = grasp + PRE_GRASP_HEIGHT * up
+    if approach == "above":
+        pre = grasp + PRE_GRASP_HEIGHT * up
+    else:  # beyond the handle's tip, on its axis: the hand slides on along the handle
+        out = -jnp.stack([jnp.cos(gyaw), jnp.sin(gyaw), jnp.float32(0.0)])  # away from the bolt
+        pre = grasp + APPROACH_OUT * out + APPROACH_UP * up
     lift = grasp + LIFT_HEIGHT * up
     q_pre = arm_ik(pre, gyaw)
     q_lift = arm_ik(lift, gyaw)
     q_end = arm_ik(end, gyaw)
     z3, z6 = jnp.zeros(3, jnp.float32), jnp.zeros(6, jnp.float32)
     hc, ho = jnp.float32(scene.HAND_CLOSED), jnp.float32(scene.HAND_OPEN)
-    w1 = jnp.float32(STROKE_ANGLE)
+    w1 = jnp.float32(stroke)
     w0 = jnp.float32(0.0)
+    hold = jnp.float32(settle)
 
     # (duration, mode, qa, qb, pa, pb, wa, wb, ha, hb)
-    segs = [
-        (REACH * f, MODE_JOINT, home, q_pre, z3, z3, w0, w0, ho, ho),
-        (pauses[0], MODE_JOINT, q_pre, q_pre, z3, z3, w0, w0, ho, ho),
-        (DESCEND * f, MODE_LINE, z6, z6, pre, grasp, w0, w0, ho, ho),
-        (pauses[1], MODE_LINE, z6, z6, grasp, grasp, w0, w0, ho, ho),
-        (CLOSE * f, MODE_LINE, z6, z6, grasp, grasp, w0, w0, ho, hc),
-    ]
+    if approach == "above":
+        segs = [
+            (REACH * f, MODE_JOINT, home, q_pre, z3, z3, w0, w0, ho, ho),
+            (pauses[0], MODE_JOINT, q_pre, q_pre, z3, z3, w0, w0, ho, ho),
+            (DESCEND * f, MODE_LINE, z6, z6, pre, grasp, w0, w0, ho, ho),
+            (pauses[1], MODE_LINE, z6, z6, grasp, grasp, w0, w0, ho, ho),
+        ]
+    else:  # no pause at the handle with the hand open: that pose is the release's
+        segs = [
+            (REACH * f, MODE_JOINT, home, q_pre, z3, z3, w0, w0, ho, ho),
+            (pauses[0], MODE_JOINT, q_pre, q_pre, z3, z3, w0, w0, ho, ho),
+            (pauses[1], MODE_JOINT, q_pre, q_pre, z3, z3, w0, w0, ho, ho),
+            (DESCEND * f, MODE_LINE, z6, z6, pre, grasp, w0, w0, ho, ho),
+        ]
+    segs.append((CLOSE * f, MODE_LINE, z6, z6, grasp, grasp, w0, w0, ho, hc))
     for k in range(K):
         if k == 0:
             segs.append((pauses[2], MODE_ARC, z6, z6, z3, z3, w0, w0, hc, hc))
+            segs.append((hold, MODE_ARC, z6, z6, z3, z3, w0, w0, hc, hc))  # settle (0: none)
         segs.append((STROKE * f, MODE_ARC, z6, z6, z3, z3, w0, w1, hc, hc))
         segs.append((STROKE * f, MODE_ARC, z6, z6, z3, z3, w1, w0, hc, hc))
+        segs.append((hold, MODE_ARC, z6, z6, z3, z3, w0, w0, hc, hc))  # settle (0: none)
+    if approach == "above":
+        segs += [
+            (OPEN * f, MODE_LINE, z6, z6, grasp, grasp, w0, w0, hc, ho),
+            (pauses[3], MODE_LINE, z6, z6, grasp, grasp, w0, w0, ho, ho),
+            (LIFT * f, MODE_LINE, z6, z6, grasp, lift, w0, w0, ho, ho),
+            (pauses[4], MODE_JOINT, q_lift, q_lift, z3, z3, w0, w0, ho, ho),
+        ]
+    else:  # lift straight up as soon as the hand is open; pause above the handle
+        segs += [
+            (OPEN * f, MODE_LINE, z6, z6, grasp, grasp, w0, w0, hc, ho),
+            (LIFT * f, MODE_LINE, z6, z6, grasp, lift, w0, w0, ho, ho),
+            (pauses[3], MODE_JOINT, q_lift, q_lift, z3, z3, w0, w0, ho, ho),
+            (pauses[4], MODE_JOINT, q_lift, q_lift, z3, z3, w0, w0, ho, ho),
+        ]
     segs += [
-        (OPEN * f, MODE_LINE, z6, z6, grasp, grasp, w0, w0, hc, ho),
-        (pauses[3], MODE_LINE, z6, z6, grasp, grasp, w0, w0, ho, ho),
-        (LIFT * f, MODE_LINE, z6, z6, grasp, lift, w0, w0, ho, ho),
-        (pauses[4], MODE_JOINT, q_lift, q_lift, z3, z3, w0, w0, ho, ho),
         (MOVE * f, MODE_JOINT, q_lift, q_end, z3, z3, w0, w0, ho, ho),
         (jnp.float32(1e6), MODE_JOINT, q_end, q_end, z3, z3, w0, w0, ho, ho),  # rest
     ]
@@ -154,7 +219,7 @@ def max_demo_steps(sim_cfg) -> int:
     K = int(sim_cfg.cycles)
     nominal = REACH + DESCEND + CLOSE + 2 * STROKE * K + OPEN + LIFT + MOVE
     return int(math.ceil(nominal * (1 + sim_cfg.speed_spread) + NUM_PAUSES * sim_cfg.max_pause_steps
-                         + sim_cfg.rest_steps + 15))
+                         + (K + 1) * variant_settings(sim_cfg)[1] + sim_cfg.rest_steps + 15))
 
 
 class Demo(NamedTuple):
