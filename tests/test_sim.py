@@ -181,7 +181,9 @@ def test_ratchet_and_cycle_counter_on_a_hand_driven_wrench(sim_small):
     env = rollout.cached_env(cfg)
     keys = rollout.episode_keys([5] * B)
     demo = demonstrator.make_demo(cfg)
-    plans = jax.vmap(lambda k: rollout.init_episode(env, demo, k)[1])(keys)
+    # the plans init_episode draws (pose key, demonstrator key), without the env reset's MJX ops
+    plans = jax.jit(jax.vmap(lambda k: demo.plan(env.sample_pose(jax.random.split(k)[0]),
+                                                 jax.random.split(k)[1])))(keys)
     # the 4 stroke segments (K = 2) driven through: 0 -> 40 (< 45: no count) -> 0 -> 55 (count)
     # -> 25 (back 30: not re-armed); then the settle (or, without one, the open segment) drags
     # the wrench back to 0 (re-arm)

@@ -101,8 +101,8 @@ def _episodes(sim_small, variant, seeds):
     env = rollout.cached_env(cfg)
     keys = rollout.episode_keys(seeds)
     vcfg = dataclasses.replace(cfg, task_variant=variant)
-    poses = jax.vmap(lambda k: env.sample_pose(jax.random.split(k)[0]))(keys)
-    plans = jax.vmap(lambda p, k: demonstrator.plan_demo(vcfg, p, jax.random.split(k)[1]))(poses, keys)
+    plans = jax.jit(jax.vmap(lambda k: demonstrator.plan_demo(
+        vcfg, env.sample_pose(jax.random.split(k)[0]), jax.random.split(k)[1])))(keys)
     traj = rollout.scripted_rollout(env, None, keys, batch_size=B, plans=plans)
     return rollout.episodes_from_rollout(traj, seeds, cfg, env, render=False)
 
