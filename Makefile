@@ -19,10 +19,10 @@ ARGS ?=
 export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda lambda-study entropy paper import export serve video
+.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda lambda-study entropy probe paper import export serve video
 
 help:
-	@echo "make setup | test | demos | import | export | train | eval | video | ablate-lambda | lambda-study | entropy | paper | bench | bench-sim | serve  (see README.md)"
+	@echo "make setup | test | demos | import | export | train | eval | video | ablate-lambda | lambda-study | entropy | probe | paper | bench | bench-sim | serve  (see README.md)"
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -103,6 +103,10 @@ ablate-lambda: setup $(DATA)/dataset.json
 # closed loop on the SELECTION initial conditions, and by validation MSE -> RUN/lambda_study/.
 lambda-study: setup $(DATA)/dataset.json
 	$(CFGDP) lambda-study --run $(RUN) --data $(DATA) $(ARGS)
+
+# Linear probes of what the observations of DATA alias (stroke 1 vs 2, pre-grasp vs post-release).
+probe: setup $(DATA)/dataset.json
+	$(CFGDP) probe --data $(DATA) $(ARGS)
 
 ENTROPY_RUNS ?= runs/cfgdp-nocfg-$(CONFIG)-seed$(SEED) runs/cfgdp-nostep-$(CONFIG)-seed$(SEED) runs/cfgdp-$(CONFIG)-seed$(SEED)
 entropy: setup $(DATA)/dataset.json
