@@ -8,8 +8,9 @@ hand-built traces and applied unchanged to simulator rollouts:
   exactly K counted cycles;
 - repetitive actions: max(0, cycles - K), the redundant screwing cycles (paper, Table I);
   also as extra bolt rotation: max(0, bolt_angle / 60 deg - K), so that strokes that stop
-  short of the 45 deg count threshold still show (a demonstrator stroke turns the bolt
-  ~61.8 deg, so a perfect K = 2 demo scores ~0.06 on this one);
+  short of the 45 deg count threshold still show (a demonstrator stroke of the default
+  task turns the bolt 60.0 deg, so a perfect demo scores ~0; `legacy` strokes turn it ~61.8
+  deg: ~0.06);
 - premature stop: the episode ended by resting in the end-zone (the policy retracted and
   stopped) with fewer than K cycles; a rollout that only wanders through the end-zone and
   times out is a timeout, not a premature stop;

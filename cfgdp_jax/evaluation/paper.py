@@ -445,8 +445,8 @@ def protocol_lines(dataset, data: str, episodes: int, selection_episodes: int, s
                "over rollouts (Wilson for rates, percentile bootstrap for means)")
             + ". Completion time is over ALL rollouts, a timeout counted at the limit (60 s) and the "
             "timeouts listed apart; 'extra rotation' is the bolt turned beyond K strokes / 60 deg, so "
-            "strokes that stop short of the 45 deg count show (a demo scores ~0.06: its strokes turn "
-            "the bolt ~61.8 deg).", ""]
+            "strokes that stop short of the 45 deg count show (a demo of the default task scores ~0, "
+            "of the `legacy` task ~0.06: its strokes turn the bolt ~61.8 deg).", ""]
 
 
 def answer_lines(table: dict, extra: dict, chosen: dict, seeds: int) -> str:
