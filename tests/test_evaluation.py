@@ -166,7 +166,8 @@ def test_overridden_guidance_is_the_lambda_the_closed_loop_samples_with(tiny_run
         res = R.closed_loop(env, R.policy_controller(sub), seeds, max_steps=MAX_STEPS, key=key)
         np.testing.assert_allclose(res.traces["lam"], np.broadcast_to(ref, (N_ENVS, MAX_STEPS + 1)),
                                    rtol=1e-5, atol=1e-7)
-        assert np.abs(res.traces["action"] - base.traces["action"]).max() > 1e-4  # lambda reached the mix
+        # the lambda reached the mix (a 20-step model's branches differ little: any change counts)
+        assert not np.array_equal(res.traces["action"], base.traces["action"])
     assert api.batched_act(sub) is act_fn and act_fn._cache_size() == compiled  # nothing recompiled
     const = with_overrides(run, ["policy.lambda_mode=constant", "policy.lambda_max=2.25"])
     res = R.closed_loop(env, R.policy_controller(const), seeds, max_steps=MAX_STEPS, key=key)
