@@ -6,7 +6,8 @@ Joint states are smooth sinusoids (a different phase per episode), each action i
 frame's joint state (so a chunk is predictable from the state), and the task fields are zeros.
 Images: pattern "random" (uniform noise: costs the same as real frames, what the training
 benchmark needs) or "square" (a bright square whose position follows the first two joints:
-a policy can learn the joint state from the pixels).
+a policy can learn the joint state from the pixels). experiments/act_train_synthetic.py keeps
+its own generator: the ACT results of docs/act.md were measured on exactly those episodes.
 """
 
 from __future__ import annotations
