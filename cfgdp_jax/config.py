@@ -228,8 +228,9 @@ class TrainConfig:
 class ActConfig:
     """ACT, the Action Chunking Transformer baseline (policy.name=act; docs/act.md).
 
-    ACT sees the current frame only (T_o = 1) and predicts a chunk of policy.horizon actions
-    (10 Hz) starting at the current frame. The image encoder is policy.encoder (shared by
+    ACT sees the last policy.obs_horizon frames (the act preset: T_o = 1, the current frame
+    only, as the original; policy.obs_horizon=2 adds the previous frame) and predicts a chunk
+    of policy.horizon actions (10 Hz) from the first observed frame on. The image encoder is policy.encoder (shared by
     both cameras) read as a spatial feature map; widths are channels.
     """
 
@@ -244,6 +245,8 @@ class ActConfig:
     dropout: float = 0.1
     pre_norm: bool = False  # post-norm as DETR / ACT
     temporal_ensemble: bool = True  # query every step, exp(-k i) ensembling; else chunks of T_a
+    # ensembling decay (the original's 0.01 at 50 Hz over 100 steps); 1 / policy.horizon = 0.0625
+    # spans the 16-step chunk as the original's spans its 100 (ensembling.span_k, docs/act.md)
     ensemble_k: float = 0.01
 
     def validate(self) -> None:

@@ -105,7 +105,9 @@ def test_policy_shapes_and_contract(setup):
     np.testing.assert_array_equal(np.asarray(lam), np.zeros(4))  # ACT is unguided: lambda 0
     np.testing.assert_array_equal(np.asarray(a1), np.asarray(a2))  # z = 0: deterministic
     # sample is decode at z = 0
-    imgs = A.current_images(obs, cfg.policy, SPEC, None)
+    imgs = A.window_images(obs, cfg.policy, SPEC, None)
+    assert imgs.shape == (4, 1, 2, IMG, IMG, 3)
+    np.testing.assert_array_equal(np.asarray(A.window_state(obs, cfg.policy)), np.asarray(obs["qpos"][:, -1]))
     dz = A.decode(params, imgs, obs["qpos"][:, -1], jnp.zeros((4, cfg.act.latent_dim)), cfg.act)
     np.testing.assert_allclose(np.asarray(dz), np.asarray(a1), atol=1e-6)
     # z matters to the decoder (the CVAE is wired in)
@@ -182,9 +184,10 @@ def test_feature_map_shape_and_obs_horizon_check():
     assert (h, w, c) == (4, 4, cfg.policy.encoder_channels[-1])
     long = get_config("long", ["policy.name=act"]).policy
     assert A.feature_map_shape(long, DataSpec(64, 64)) == (7, 7, long.encoder_channels[-1])
+    assert get_config("cpu", ["policy.name=act", "policy.obs_horizon=2"]).policy.obs_horizon == 2
     with pytest.raises(ConfigError, match="policy.obs_horizon"):
-        A.make_act_policy(get_config("cpu", ["policy.name=act", "policy.obs_horizon=2"]),
-                          DataSpec(64, 64))
+        A.make_act_policy(get_config("cpu", ["policy.name=act", "policy.obs_horizon=16",
+                                             "policy.action_horizon=1"]), DataSpec(64, 64))
     with pytest.raises(ConfigError, match="act.hidden_dim"):
         get_config("cpu", ["policy.name=act", "act.num_heads=5"])
 
@@ -196,6 +199,88 @@ def test_overfits_one_batch(setup, overfit):
     l1_test = float(jnp.mean(jnp.abs(policy.sample(p, obs, None, None)[0] - batch["action"])))
     assert l1s[0] > 0.3  # random targets in [-1, 1]: the untrained error is large
     assert l1_test < 0.05, (l1s[0], l1s[-1], l1_test)
+
+
+# ----------------------------------------------------------------------------------------------
+# T_o = 2: the previous frame's images and joint state
+# ----------------------------------------------------------------------------------------------
+
+
+def test_state_vector_is_current_qpos_then_its_changes():
+    rng = np.random.default_rng(7)
+    q = rng.normal(size=(3, 3, 7))
+    got = np.asarray(A.state_vector(jnp.asarray(q, jnp.float32)))
+    want = np.concatenate([q[:, 2], q[:, 2] - q[:, 1], q[:, 1] - q[:, 0]], axis=1)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(A.state_vector(jnp.asarray(q[:, :1], jnp.float32))), q[:, 0],
+                               atol=1e-7)
+
+
+def two_frame_obs(seed=0):
+    b = make_batch(seed=seed)
+    rng = np.random.default_rng(seed + 100)
+    return {"head": jnp.concatenate([jnp.asarray(rng.uniform(-1, 1, (4, 1, IMG, IMG, 3)), jnp.float32), b["head"]], 1),
+            "wrist": jnp.concatenate([jnp.asarray(rng.uniform(-1, 1, (4, 1, IMG, IMG, 3)), jnp.float32), b["wrist"]], 1),
+            "qpos": jnp.concatenate([jnp.asarray(rng.uniform(-1, 1, (4, 1, 7)), jnp.float32), b["qpos"]], 1),
+            "timestep": jnp.concatenate([b["timestep"] - 1, b["timestep"]], 1)}
+
+
+def test_two_frame_act_sees_the_previous_frame_and_one_frame_act_does_not(setup):
+    cfg1, pol1, params1 = setup
+    cfg2 = tiny_cfg("act.dropout=0.0", "policy.obs_horizon=2")
+    pol2 = make_policy(cfg2, SPEC)
+    params2 = pol2.init(jax.random.PRNGKey(0))
+    assert pol2.obs_horizon == 2
+    assert params2["frame_embed"]["embedding"].shape == (2, 32) and "frame_embed" not in params1
+    assert params2["qpos_proj"]["w"].shape[0] == 14 and params1["qpos_proj"]["w"].shape[0] == 7
+    obs = two_frame_obs()
+    base2 = np.asarray(pol2.sample(params2, obs, None, None)[0])
+    base1 = np.asarray(pol1.sample(params1, obs, None, None)[0])
+    for field in ("head", "wrist", "qpos"):  # only the previous frame (index 0) changes
+        o = dict(obs)
+        o[field] = obs[field].at[:, 0].add(0.5)
+        d2 = np.abs(np.asarray(pol2.sample(params2, o, None, None)[0]) - base2).max()
+        d1 = np.abs(np.asarray(pol1.sample(params1, o, None, None)[0]) - base1).max()
+        assert d2 > 1e-4, field
+        assert d1 == 0.0, field
+    # swapping the two frames' images changes the output (the frame embedding tells them apart)
+    o = dict(obs)
+    for cam in ("head", "wrist"):
+        o[cam] = obs[cam][:, ::-1]
+    assert np.abs(np.asarray(pol2.sample(params2, o, None, None)[0]) - base2).max() > 1e-4
+    # one frame is not enough for a two-frame policy
+    with pytest.raises(ValueError, match="policy.obs_horizon=2"):
+        pol2.sample(params2, {k: v[:, -1:] for k, v in obs.items()}, None, None)
+    loss, m = pol2.loss(params2, {**obs, "action": make_batch()["action"]}, jax.random.PRNGKey(3))
+    assert np.isfinite(float(loss))
+
+
+def test_two_frame_windows_at_an_episode_start_repeat_frame_zero():
+    from cfgdp_jax.data.dataset import dataset_from_episodes
+    from cfgdp_jax.data.windows import build_window_index, gather_windows
+
+    cfg = tiny_cfg("policy.obs_horizon=2")
+    pc = cfg.policy
+    eps = [synthetic_episode(12, IMG, IMG, seed=s, split="train", pattern="square") for s in range(2)]
+    ds = dataset_from_episodes(eps)
+    # as training/train.py builds them: pad_before = T_o - 1, pad_after = T_a - 1
+    idx = build_window_index(ds.episode_ends, ds.split == "train", horizon=pc.horizon,
+                             pad_before=pc.obs_horizon - 1, pad_after=pc.action_horizon - 1)
+    data = {k: jnp.asarray(getattr(ds, k)) for k in ("head", "wrist", "qpos", "action", "timestep")}
+    w = jax.tree_util.tree_map(np.asarray, gather_windows(data, jnp.asarray(idx), obs_horizon=2, horizon=K))
+    for e, start in enumerate((0, 12)):
+        first = int(np.flatnonzero(idx[:, 0] == start)[0])  # the episode's first window
+        assert idx[first, 2] == start - 1  # starts one frame before the episode
+        for f in ("head", "wrist", "qpos"):  # both observed frames are frame 0
+            np.testing.assert_array_equal(w[f][first, 0], getattr(ds, f)[start])
+            np.testing.assert_array_equal(w[f][first, 1], getattr(ds, f)[start])
+        np.testing.assert_array_equal(w["timestep"][first], [0, 0])
+        # actions: frame 0's (the padded previous frame), frame 0's (current), then 1, 2, ...
+        np.testing.assert_array_equal(w["action"][first], ds.action[[start, start] + list(range(start + 1, start + K - 1))])
+        # the next window: frames 0 and 1, actions from frame 0 on
+        np.testing.assert_array_equal(w["qpos"][first + 1], ds.qpos[[start, start + 1]])
+        np.testing.assert_array_equal(w["action"][first + 1], ds.action[start:start + K])
+    assert not np.array_equal(ds.qpos[0], ds.qpos[1])  # the frames do differ
 
 
 # ----------------------------------------------------------------------------------------------
@@ -240,6 +325,55 @@ def test_ensemble_on_hand_made_chunks(k):
     _, acts = jax.jit(lambda s0, cs: jax.lax.scan(body, s0, cs))(s0, both)
     np.testing.assert_allclose(np.asarray(acts)[:, 0, 0], expected, rtol=1e-5)
     np.testing.assert_allclose(np.asarray(acts)[:, 1, 0], np.array(expected) + 100.0, rtol=1e-5)
+
+
+def test_ensembled_action_for_k_half_against_hand_computed_means():
+    # horizon 4, k = 0.5; the chunk predicted at step t' holds 10 t' + j + 1 for step t' + j.
+    # Weights oldest first: exp(0), exp(-0.5), exp(-1), exp(-1.5)
+    w = [1.0, 0.6065306597126334, 0.36787944117144233, 0.22313016014842982]
+    # step 0: chunk0[0] = 1; step 1: chunk0[1] = 2, chunk1[0] = 11; step 2: 3, 12, 21;
+    # step 3: 4, 13, 22, 31 (= 12.23881160384322 by hand: 26.8953... / 2.19754...)
+    expected = [1.0,
+                (2 * w[0] + 11 * w[1]) / (w[0] + w[1]),  # 5.397866019183309
+                (3 * w[0] + 12 * w[1] + 21 * w[2]) / (w[0] + w[1] + w[2]),  # 9.118589989531742
+                12.23881160384322]
+    np.testing.assert_allclose(expected[1:3], [5.397866019183309, 9.118589989531742], rtol=1e-12)
+    s = ensembling.init(4, 1)
+    got = []
+    for t in range(4):
+        chunk = jnp.asarray([[10.0 * t + j + 1] for j in range(4)], jnp.float32)
+        s = ensembling.add_chunk(s, chunk)
+        got.append(float(ensembling.ensembled_action(s, k=0.5)[0]))
+        s = s._replace(t=s.t + 1)
+    np.testing.assert_allclose(got, expected, rtol=1e-6)
+
+
+def full_buffer_weights(horizon, k):
+    """The normalised weights of the `horizon` predictions for step horizon - 1, oldest first:
+    chunk t' predicts the one-hot e_t' for every step, so the ensembled action IS the weights."""
+    s = ensembling.init(horizon, horizon)
+    for t in range(horizon):
+        s, a = ensembling.step(s, jnp.broadcast_to(jnp.eye(horizon)[t], (horizon, horizon)), k=k)
+    return np.asarray(a, np.float64)
+
+
+def test_span_k_makes_the_weights_span_the_chunk_as_the_originals():
+    assert ensembling.span_k(16) == 0.0625 and ensembling.span_k(100) == 0.01
+    with pytest.raises(ValueError, match="chunk"):
+        ensembling.span_k(0)
+    # the original: k = 0.01 over 100 steps, newest / oldest = exp(-0.99) = 0.3716
+    w100 = full_buffer_weights(100, 0.01)
+    assert abs(w100.sum() - 1.0) < 1e-5
+    np.testing.assert_allclose(w100[-1] / w100[0], 0.3715766910220457, rtol=1e-5)
+    # ours: k = 1/16 over the 16-step chunk, newest / oldest = exp(-15/16) = 0.3916, and the
+    # decay over one chunk length exp(-16 k) = e^-1 exactly as the original's exp(-100 x 0.01)
+    w16 = full_buffer_weights(16, ensembling.span_k(16))
+    np.testing.assert_allclose(w16[-1] / w16[0], 0.391605626676799, rtol=1e-5)
+    np.testing.assert_allclose(w16[1:] / w16[:-1], np.full(15, 0.9394130628134758), rtol=1e-5)
+    assert math.exp(-16 * ensembling.span_k(16)) == math.exp(-1.0)
+    # the original's k on our chunk barely decays: exp(-0.15) = 0.8607
+    w = full_buffer_weights(16, 0.01)
+    np.testing.assert_allclose(w[-1] / w[0], 0.8607079764250578, rtol=1e-5)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -292,3 +426,63 @@ def test_trains_and_runs_through_generic_loop_and_api(tmp_path):
     np.testing.assert_allclose(acts[0][0], chunks[0][0], rtol=1e-4, atol=1e-5)
     runner.reset()  # a reset empties the buffer: the first action is again c0[0]
     np.testing.assert_allclose(runner.act(obs[0])[0], chunks[0][0], rtol=1e-4, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def two_frame_run(tmp_path_factory):
+    """A T_o = 2 ACT trained 4 steps through train_run on synthetic episodes, and its frames."""
+    from cfgdp_jax.data.dataset import dataset_from_episodes
+    from cfgdp_jax.training.train import train_run
+
+    ds = dataset_from_episodes([synthetic_episode(24, IMG, IMG, seed=s, split="val" if s == 3 else "train",
+                                                  pattern="square") for s in range(4)])
+    run = tmp_path_factory.mktemp("act2") / "act-to2"
+    cfg = tiny_cfg("policy.obs_horizon=2", "train.batch_size=4", "train.val_batches=1", "train.log_every=2",
+                   "train.val_every=4", "train.checkpoint_every=4", "train.warmup_steps=1", "train.num_steps=4")
+    assert train_run(cfg, ds, run, progress=False, log=lambda *a, **k: None) == 0
+    obs = [{"head": ds.head[i], "wrist": ds.wrist[i], "qpos": ds.qpos[i], "timestep": i} for i in range(5)]
+    return run, obs
+
+
+def chunk_of(loaded, frames):
+    """The policy's chunk [K, 7] in joint units for a window of raw observations (oldest first)."""
+    from cfgdp_jax.policies import normalizer as nz
+
+    w = {k: np.stack([np.asarray(o[k]) for o in frames])[None] for k in frames[0]}
+    c, _ = loaded.policy.sample(loaded.params, nz.normalize_batch(loaded.normalizer, w), None, loaded.guidance)
+    return np.asarray(nz.unnormalize_action(loaded.normalizer, c))[0]
+
+
+def test_two_frame_act_trains_and_runs_chunked_and_ensembled_through_the_api(two_frame_run):
+    from cfgdp_jax.policies import api
+
+    run, obs = two_frame_run
+    loaded = api.load_run(run)
+    assert loaded.step == 4 and loaded.policy.obs_horizon == 2 and loaded.cfg.policy.obs_horizon == 2
+    # chunked execution (act.temporal_ensemble=false): T_a = 3 actions per call from chunk[T_o - 1:]
+    chunked = api.with_overrides(loaded, ["act.temporal_ensemble=false"])
+    assert chunked.policy.execution == "chunk"
+    runner = api.PolicyRunner(chunked)
+    runner.reset()
+    a0 = runner.act(obs[0])
+    assert a0.shape == (3, 7)
+    np.testing.assert_allclose(a0, chunk_of(chunked, [obs[0], obs[0]])[1:4], rtol=1e-4, atol=1e-5)
+    for o in obs[1:3]:  # the frames the open-loop steps produce
+        runner.observe(o)
+    a3 = runner.act(obs[3])  # window: frames 2 and 3
+    np.testing.assert_allclose(a3, chunk_of(chunked, [obs[2], obs[3]])[1:4], rtol=1e-4, atol=1e-5)
+    assert not np.allclose(a3, a0)
+    # temporal ensembling with k = 1/16: the chunks from the current frame on (chunk[1:])
+    ens = api.with_overrides(loaded, [f"act.ensemble_k={ensembling.span_k(16)}"])
+    assert ens.cfg.act.ensemble_k == 0.0625 and ens.policy.execution == "temporal_ensemble"
+    runner = api.PolicyRunner(ens)
+    runner.reset()
+    acts = [runner.act(o) for o in obs[:3]]
+    assert all(a.shape == (1, 7) for a in acts)
+    c0 = chunk_of(ens, [obs[0], obs[0]])
+    c1 = chunk_of(ens, [obs[0], obs[1]])
+    c2 = chunk_of(ens, [obs[1], obs[2]])
+    np.testing.assert_allclose(acts[0][0], c0[1], rtol=1e-4, atol=1e-5)
+    w = np.array([1.0, math.exp(-0.0625), math.exp(-0.125)])
+    want = (w[0] * c0[3] + w[1] * c1[2] + w[2] * c2[1]) / w.sum()
+    np.testing.assert_allclose(acts[2][0], want, rtol=1e-4, atol=1e-5)

@@ -263,6 +263,34 @@ def test_act_runs_in_the_loop_with_temporal_ensembling(tmp_path, dataset, env, s
     assert not np.allclose(res.traces["action"][:, 1], res.traces["action"][:, 0])
 
 
+def test_two_frame_act_runs_chunked_in_the_loop(tmp_path, dataset, env):
+    """T_o = 2 ACT with act.temporal_ensemble=false: T_a actions per call, chunk[1 : 1 + T_a] of
+    the window [frame 0, frame 0] first, then of [frame T_a - 1, frame T_a]."""
+    from cfgdp_jax.policies import normalizer as nz
+    from cfgdp_jax.training.train import train_run
+
+    cfg = get_config("tiny", TINY + ["policy.name=act", "policy.obs_horizon=2", "num_steps=3",
+                                     "checkpoint_every=3"])
+    assert train_run(cfg, dataset, tmp_path / "act2", progress=False, log=lambda *a, **k: None) == 0
+    run = load_run(tmp_path / "act2", overrides=["act.temporal_ensemble=false"])
+    assert run.policy.execution == "chunk" and run.policy.obs_horizon == 2
+    ta = run.policy.action_horizon
+    res = R.closed_loop(env, R.policy_controller(run), R.eval_seeds(N_ENVS), max_steps=2 * ta,
+                        record=range(N_ENVS))
+    assert res.timing["calls"] == 2  # one query per T_a steps
+
+    def chunk(frames):
+        w = {c: np.stack([res.images[i][c][frames] for i in range(N_ENVS)]) for c in ("head", "wrist")}
+        w["qpos"] = res.traces["qpos"][:, frames]
+        w["timestep"] = res.traces["timestep"][:, frames].astype(np.float32)
+        out, _ = run.policy.sample(run.params, nz.normalize_batch(run.normalizer, w), None, run.guidance)
+        return np.asarray(nz.unnormalize_action(run.normalizer, out))
+
+    np.testing.assert_allclose(res.traces["action"][:, :ta], chunk([0, 0])[:, 1:1 + ta], atol=1e-5)
+    np.testing.assert_allclose(res.traces["action"][:, ta:2 * ta], chunk([ta - 1, ta])[:, 1:1 + ta],
+                               atol=1e-5)
+
+
 def test_finished_evaluation_is_reused_refused_or_redone(tmp_path):
     """Same settings + all files: complete; other settings: refused (False); written by another
     EVAL_VERSION: stale (None), so `make paper` redoes it after an upgrade."""

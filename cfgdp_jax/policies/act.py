@@ -6,20 +6,27 @@ CVAE encoder (training only), tokens [CLS, joint state, action_1..action_K] (K =
     = [cls_embed, dense(qpos), dense(a_k)] + fixed 1-D sinusoidal positions; a post-norm
     transformer encoder (`cvae_layers`); dense(CLS output) -> (mu, logvar) of a `latent_dim`-D z.
     Padded chunk steps (optional `action_is_pad`) are masked as keys. z = mu + exp(logvar/2) eps.
-Observation: the CURRENT frame only (T_o = 1): both cameras through ONE shared image encoder
-    trunk (policy.encoder, read as a spatial feature map [h, w, C]), a 1x1 projection to the
-    width D, 2-D sine position embeddings (DETR, normalised; the same embedding for both cameras,
-    as the reference concatenates the per-camera maps along width); the joint state by dense.
-Transformer encoder over [dense(z), dense(qpos), head tokens, wrist tokens] with positions
-    [learned, learned, sine 2-D, sine 2-D] (`enc_layers`).
+Observation: the last T_o = policy.obs_horizon frames (the original: T_o = 1, the current
+    frame only). Every frame of both cameras goes through ONE shared image encoder trunk
+    (policy.encoder, read as a spatial feature map [h, w, C]), a 1x1 projection to the width D,
+    2-D sine position embeddings (DETR, normalised; the same embedding for both cameras, as the
+    reference concatenates the per-camera maps along width). With T_o > 1 a learned frame
+    embedding [T_o, D] is added to the image tokens of each frame (their content), so the
+    tokens of the previous frame are told apart from the current one's. The joint state token
+    is dense(state_vector(qpos window)): the current qpos, then its changes between the frames.
+Transformer encoder over [dense(z), dense(state), image tokens (frame-major: frame 0 head,
+    frame 0 wrist, frame 1 head, ...)] with positions [learned, learned, sine 2-D, ...]
+    (`enc_layers`).
 Decoder: K learned queries (query_embed, zero targets) attend the memory (`dec_layers`, final
     layer norm); dense -> K actions of 7 (normalised joint targets).
+Chunk: K = policy.horizon actions from the first observed frame on (the windows' convention,
+    base.py): action index T_o - 1 is the current frame's (index 0 for T_o = 1).
 Loss: masked L1 between predicted and demonstrated chunk + kl_weight * KL(q(z|.) || N(0, I)),
     KL summed over latent dims, averaged over the batch (as the reference). Inference: z = 0.
 
 All functions are pure; `make_act_policy(cfg, spec)` closes over the config and returns the
-`Policy` (base.py) with obs_horizon 1 and execution "temporal_ensemble" (ensembling.py) or
-"chunk" when act.temporal_ensemble is off.
+`Policy` (base.py) with obs_horizon T_o and execution "temporal_ensemble" (ensembling.py,
+over chunk[T_o - 1:]) or "chunk" (chunk[T_o - 1 : T_o - 1 + T_a]) when act.temporal_ensemble is off.
 """
 
 from __future__ import annotations
@@ -78,15 +85,17 @@ def feature_map_shape(pcfg: PolicyConfig, spec: DataSpec) -> tuple[int, int, int
 # ----------------------------------------------------------------------------------------------
 
 
-def act_init(key: Array, acfg: ActConfig, pcfg: PolicyConfig, spec: DataSpec, chunk: int) -> Params:
-    """All ACT parameters for chunk length `chunk` (control steps)."""
+def act_init(key: Array, acfg: ActConfig, pcfg: PolicyConfig, spec: DataSpec, chunk: int,
+             obs_horizon: int = 1) -> Params:
+    """All ACT parameters for chunk length `chunk` (control steps) and T_o = `obs_horizon`
+    observed frames (T_o > 1 adds `frame_embed` [T_o, D]; the state projection reads T_o * 7)."""
     d, ff, lat = acfg.hidden_dim, acfg.dim_feedforward, acfg.latent_dim
     k = iter(jax.random.split(key, 16))
     backbone, c = backbone_init(next(k), pcfg)
-    return {
+    params = {
         "backbone": backbone,
         "input_proj": transformer.linear_init(next(k), c, d),  # 1x1 conv of the feature map
-        "qpos_proj": transformer.linear_init(next(k), spec.qpos_dim, d),
+        "qpos_proj": transformer.linear_init(next(k), obs_horizon * spec.qpos_dim, d),
         "latent_out_proj": transformer.linear_init(next(k), lat, d),
         "additional_pos": transformer.learned_position_init(next(k), 2, d),  # latent, proprio tokens
         "query_embed": transformer.learned_position_init(next(k), chunk, d),
@@ -101,6 +110,18 @@ def act_init(key: Array, acfg: ActConfig, pcfg: PolicyConfig, spec: DataSpec, ch
             "latent_proj": transformer.linear_init(next(k), d, 2 * lat),
         },
     }
+    if obs_horizon > 1:  # drawn last: T_o = 1 keeps the parameters of the original layout
+        params["frame_embed"] = transformer.learned_position_init(next(k), obs_horizon, d)
+    return params
+
+
+def state_vector(qpos: Array) -> Array:
+    """The joint-state input of the state token: qpos window [B, T, 7] -> [B, T * 7] =
+    [q_T, q_T - q_{T-1}, ..., q_2 - q_1] (the current state, then its changes, newest first).
+    T = 1: the current qpos, as the original."""
+    q = qpos.astype(jnp.float32)
+    diffs = [q[:, j] - q[:, j - 1] for j in range(q.shape[1] - 1, 0, -1)]
+    return jnp.concatenate([q[:, -1]] + diffs, axis=-1)
 
 
 def posterior(params: Params, qpos: Array, actions: Array, acfg: ActConfig,
@@ -126,20 +147,27 @@ def posterior(params: Params, qpos: Array, actions: Array, acfg: ActConfig,
     return stats[:, :acfg.latent_dim], stats[:, acfg.latent_dim:]
 
 
-def decode(params: Params, images: Array, qpos: Array, z: Array, acfg: ActConfig,
+def decode(params: Params, images: Array, state: Array, z: Array, acfg: ActConfig,
            rng: Array | None = None) -> Array:
-    """The CVAE decoder (the policy): images [B, n_cams, h, w, 3] (cropped, [-1, 1]),
-    qpos [B, 7], z [B, latent_dim] -> normalised action chunk [B, K, 7]."""
-    b, n_cams = images.shape[:2]
+    """The CVAE decoder (the policy): images [B, T_o, n_cams, h, w, 3] (cropped, [-1, 1]),
+    state [B, T_o * 7] (state_vector), z [B, latent_dim] -> normalised action chunk [B, K, 7]."""
+    b, t_o, n_cams = images.shape[:3]
     d = acfg.hidden_dim
-    fmap = backbone_apply(params["backbone"], images.reshape((b * n_cams,) + images.shape[2:]))
+    fmap = backbone_apply(params["backbone"], images.reshape((b * t_o * n_cams,) + images.shape[3:]))
     _, fh, fw, _ = fmap.shape
-    feats = dense_apply(params["input_proj"], fmap).reshape(b, n_cams * fh * fw, d)
+    feats = dense_apply(params["input_proj"], fmap).reshape(b, t_o, n_cams * fh * fw, d)
+    n_frames = params["frame_embed"]["embedding"].shape[0] if "frame_embed" in params else 1
+    if n_frames != t_o:
+        raise ValueError(f"act decode: images hold {t_o} frames, the parameters were built for "
+                         f"policy.obs_horizon={n_frames}")
+    if t_o > 1:  # which frame each image token comes from (added to the content)
+        feats = feats + params["frame_embed"]["embedding"][None, :, None, :]
+    feats = feats.reshape(b, t_o * n_cams * fh * fw, d)
     img_pos = jnp.asarray(transformer.sine_position_2d(fh, fw, d)).reshape(fh * fw, d)
     pos = jnp.concatenate([params["additional_pos"]["embedding"]]
-                          + [img_pos] * n_cams, axis=0)[None]  # [1, 2 + n_cams h w, D]
+                          + [img_pos] * (t_o * n_cams), axis=0)[None]  # [1, 2 + T_o n_cams h w, D]
     src = jnp.concatenate([dense_apply(params["latent_out_proj"], z)[:, None],
-                           dense_apply(params["qpos_proj"], qpos)[:, None], feats], axis=1)
+                           dense_apply(params["qpos_proj"], state)[:, None], feats], axis=1)
     r_enc, r_dec = (None, None) if rng is None else tuple(jax.random.split(rng))
     memory = transformer.encoder_apply(params["encoder"], src, pos, num_heads=acfg.num_heads,
                               pre_norm=acfg.pre_norm, dropout_rate=acfg.dropout, rng=r_enc)
@@ -167,15 +195,28 @@ def masked_l1(pred: Array, target: Array, is_pad: Array | None = None) -> Array:
     return jnp.sum(err * w) / jnp.maximum(jnp.sum(w) * err.shape[-1], 1.0)
 
 
-def current_images(obs: dict, pcfg: PolicyConfig, spec: DataSpec, key: Array | None) -> Array:
-    """The last observed frame of both cameras, cropped: [B, n_cams, ch, cw, 3].
-    key given: random crop (one offset per sample and camera); None: centre crop."""
+def window_images(obs: dict, pcfg: PolicyConfig, spec: DataSpec, key: Array | None) -> Array:
+    """The last T_o = policy.obs_horizon frames of both cameras, cropped:
+    [B, T_o, n_cams, ch, cw, 3]. key given: random crop (one offset per sample and camera,
+    shared by the frames, so the motion between them is kept); None: centre crop."""
+    t_o = pcfg.obs_horizon
     keys = [None] * len(CAMERA_NAMES) if key is None else list(jax.random.split(key, len(CAMERA_NAMES)))
     out = []
     for cam, k in zip(CAMERA_NAMES, keys):
-        img = observation.prepare_images(obs[cam][:, -1:], pcfg, spec, k, f"act: {cam}")  # [B, 1, h, w, 3]
-        out.append(img[:, 0])
-    return jnp.stack(out, axis=1).astype(jnp.float32)
+        if obs[cam].shape[1] < t_o:
+            raise ValueError(f"act: {cam} window holds {obs[cam].shape[1]} frames, "
+                             f"policy.obs_horizon={t_o} needs {t_o}")
+        out.append(observation.prepare_images(obs[cam][:, -t_o:], pcfg, spec, k, f"act: {cam}"))
+    return jnp.stack(out, axis=2).astype(jnp.float32)  # [B, T_o, n_cams, h, w, 3]
+
+
+def window_state(obs: dict, pcfg: PolicyConfig) -> Array:
+    """state_vector of the last T_o qpos of the window: [B, T_o * 7]."""
+    t_o = pcfg.obs_horizon
+    if obs["qpos"].shape[1] < t_o:
+        raise ValueError(f"act: qpos window holds {obs['qpos'].shape[1]} frames, "
+                         f"policy.obs_horizon={t_o} needs {t_o}")
+    return state_vector(obs["qpos"][:, -t_o:])
 
 
 def act_loss(params: Params, batch: dict, key: Array, acfg: ActConfig, pcfg: PolicyConfig,
@@ -186,11 +227,11 @@ def act_loss(params: Params, batch: dict, key: Array, acfg: ActConfig, pcfg: Pol
     k_crop, k_cvae, k_z, k_dec = jax.random.split(key, 4)
     actions = batch["action"].astype(jnp.float32)
     is_pad = batch.get("action_is_pad")
-    qpos = batch["qpos"][:, -1].astype(jnp.float32)
-    images = current_images(batch, pcfg, spec, k_crop if train else None)
+    qpos = batch["qpos"][:, -1].astype(jnp.float32)  # the posterior reads the current state
+    images = window_images(batch, pcfg, spec, k_crop if train else None)
     mu, logvar = posterior(params, qpos, actions, acfg, is_pad, k_cvae if train else None)
     z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(k_z, mu.shape) if train else mu
-    pred = decode(params, images, qpos, z, acfg, k_dec if train else None)
+    pred = decode(params, images, window_state(batch, pcfg), z, acfg, k_dec if train else None)
     l1 = masked_l1(pred, actions, is_pad)
     kl = kl_divergence(mu, logvar)
     loss = l1 + acfg.kl_weight * kl
@@ -200,10 +241,10 @@ def act_loss(params: Params, batch: dict, key: Array, acfg: ActConfig, pcfg: Pol
 def act_sample(params: Params, obs: dict, acfg: ActConfig, pcfg: PolicyConfig,
                spec: DataSpec) -> Array:
     """Inference: z = 0 (the prior mean), centre crop, no dropout -> chunk [B, K, 7]."""
-    qpos = obs["qpos"][:, -1].astype(jnp.float32)
-    images = current_images(obs, pcfg, spec, None)
-    z = jnp.zeros((qpos.shape[0], acfg.latent_dim), jnp.float32)
-    return decode(params, images, qpos, z, acfg)
+    state = window_state(obs, pcfg)
+    images = window_images(obs, pcfg, spec, None)
+    z = jnp.zeros((state.shape[0], acfg.latent_dim), jnp.float32)
+    return decode(params, images, state, z, acfg)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -223,21 +264,22 @@ def init_key(key: Array) -> Array:
 
 
 def make_act_policy(cfg: Config, spec: DataSpec) -> Policy:
-    """The `act` Policy: obs_horizon 1, horizon policy.horizon, execution temporal_ensemble
-    (every step) or chunk (every policy.action_horizon steps)."""
+    """The `act` Policy: obs_horizon policy.obs_horizon (the act preset: 1), horizon
+    policy.horizon, execution temporal_ensemble (every step) or chunk (every
+    policy.action_horizon steps)."""
     pc, ac = cfg.policy, cfg.act
     if pc.name != "act":
         raise ConfigError(f"policy.name={pc.name!r}: make_act_policy builds 'act' only")
     chunk = pc.horizon
-    if pc.obs_horizon != 1:
-        raise ConfigError(f"policy.obs_horizon={pc.obs_horizon}: act observes the current frame "
-                          "only and needs policy.obs_horizon=1 (the act preset sets it)")
+    if pc.obs_horizon >= chunk:
+        raise ConfigError(f"policy.obs_horizon={pc.obs_horizon}: act needs obs_horizon < "
+                          f"policy.horizon={chunk} (the chunk must reach past the current frame)")
     if ac.hidden_dim % 2 or ac.hidden_dim % ac.num_heads:
         raise ConfigError(f"act.hidden_dim={ac.hidden_dim}: must be even and divisible by "
                           f"act.num_heads={ac.num_heads}")
 
     # jitted, and drawn from an RBG key: ~50 threefry draws take ~20 s to compile on this CPU
-    init = jax.jit(lambda key: act_init(init_key(key), ac, pc, spec, chunk))
+    init = jax.jit(lambda key: act_init(init_key(key), ac, pc, spec, chunk, pc.obs_horizon))
 
     def loss(params: Params, batch: dict, key: Array) -> tuple[Array, dict]:
         # crop offsets, dropout masks and z noise from an RBG key: cheaper to compile and to run
@@ -249,11 +291,12 @@ def make_act_policy(cfg: Config, spec: DataSpec) -> Policy:
         chunk = act_sample(params, obs, ac, pc, spec)
         return chunk, jnp.zeros(chunk.shape[:1], jnp.float32)
 
-    return Policy(name="act", init=init, loss=loss, sample=sample, obs_horizon=1,
+    return Policy(name="act", init=init, loss=loss, sample=sample, obs_horizon=pc.obs_horizon,
                   horizon=chunk, action_horizon=pc.action_horizon,
                   execution="temporal_ensemble" if ac.temporal_ensemble else "chunk")
 
 
 __all__: list[str] = ["make_act_policy", "act_init", "posterior", "decode", "kl_divergence",
                       "masked_l1", "act_loss", "act_sample", "backbone_init", "backbone_apply",
-                      "feature_map_shape", "current_images", "init_key"]
+                      "feature_map_shape", "window_images", "window_state", "state_vector",
+                      "init_key"]

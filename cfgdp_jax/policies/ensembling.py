@@ -7,6 +7,10 @@ for step t; the executed action is their weighted mean with
     w_i = exp(-k * i),  i = 0 for the OLDEST prediction, 1 for the next, ...;  normalised,
 
 exactly as ACT's `imitate_episodes.py` with k = 0.01 (older predictions weigh slightly more).
+With n predictions for a step the weights fall from 1 (oldest) to exp(-k (n - 1)) (newest). The
+original's k = 0.01 over its 100-step chunk makes k x chunk = 1, so the weights span 1 .. e^-0.99
+across the chunk; `span_k(chunk)` = 1 / chunk is that choice for another chunk length (1/16 =
+0.0625 for the 16-step chunk at 10 Hz, where k = 0.01 only falls to exp(-0.15) = 0.86).
 Only the last `horizon` chunks can cover t, so the state is a fixed-size ring buffer:
 
     EnsembleState.chunks  float32 [horizon, horizon, A]  slot s = t' mod horizon
@@ -30,7 +34,15 @@ from cfgdp_jax.policies import normalizer as norm_lib
 
 Array = jax.Array
 
-DEFAULT_K = 0.01
+DEFAULT_K = 0.01  # the original's (50 Hz, 100-step chunks); act.ensemble_k
+
+
+def span_k(chunk: int) -> float:
+    """The decay k whose weights span a `chunk`-step chunk as the original's span its 100 steps
+    (k x chunk = 1, the original's 0.01 x 100): 1 / chunk. Pass it as act.ensemble_k."""
+    if chunk < 1:
+        raise ValueError(f"span_k: chunk={chunk} must be >= 1")
+    return 1.0 / float(chunk)
 
 
 class EnsembleState(NamedTuple):
@@ -92,11 +104,13 @@ def make_batched_ensemble_step(run: Any) -> tuple[Callable[[int], EnsembleState]
     step_fn(params, obs_window_batch, ens, key, guidance) -> (ens, actions [B, 7] in joint
     units, lam [B]), jitted. obs_window_batch is raw, as api.make_batched_act takes it (uint8
     images [B, T_o, H, W, 3], qpos [B, T_o, 7] joint units, timestep [B, T_o]). The policy is
-    queried every step.
+    queried every step. A chunk's index T_o - 1 is the current frame's action (base.py), so the
+    buffer holds chunk[T_o - 1:], horizon - T_o + 1 steps from the current frame on.
     """
     pol, norm = run.policy, run.normalizer
     k = float(getattr(getattr(run.cfg, "act", None), "ensemble_k", DEFAULT_K))
-    horizon, a_dim = pol.horizon, run.spec.action_dim
+    t0 = pol.obs_horizon - 1
+    horizon, a_dim = pol.horizon - t0, run.spec.action_dim
 
     def init_fn(batch: int) -> EnsembleState:
         one = init(horizon, a_dim)
@@ -104,7 +118,7 @@ def make_batched_ensemble_step(run: Any) -> tuple[Callable[[int], EnsembleState]
 
     def step_fn(params, window: dict, ens: EnsembleState, key: Array, guidance):
         chunks, lam = pol.sample(params, norm_lib.normalize_batch(norm, window), key, guidance)
-        ens, a = jax.vmap(lambda s, c: step(s, c, k=k))(ens, chunks)
+        ens, a = jax.vmap(lambda s, c: step(s, c, k=k))(ens, chunks[:, t0:])
         return ens, norm_lib.unnormalize_action(norm, a), lam
 
     return init_fn, jax.jit(step_fn)
