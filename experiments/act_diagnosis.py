@@ -184,6 +184,50 @@ def teacher_forced(run, ds, val, phases):
     return res, chunks
 
 
+def aliasing_probe(run, ds, val, sim_cfg, horizon=T_A):
+    """At the two look-alike states of the demos, the hand open above the handle before the
+    descent (pre-grasp: the last reach frame to the first descend frame) and after the lift
+    (the last lift frame to the first move frame): the grip-site displacement over `horizon`
+    steps that the policy's chunk commands (forward kinematics of chunk[T_o - 1 + horizon - 1]
+    minus that of the current qpos) against the demo's. Returns medians (mm) of the downward
+    and the horizontal displacement."""
+    demo = demonstrator.make_demo(sim_cfg)
+    rows, kind = [], []
+    for e in val:
+        sl = ds.episode_slice(e)
+        k_pose, k_demo = jax.random.split(jax.random.PRNGKey(int(ds.meta[e]["seed"])))
+        plan = demo.plan(jnp.asarray(workpiece_pose(ds.meta[e])), k_demo)
+        ends = np.asarray(plan.seg_end)
+        n = sl.stop - sl.start
+        pre = range(int(math.floor(ends[0])), int(math.ceil(ends[1])) + 2)  # reach end .. descend start
+        lift = range(int(math.ceil(ends[-5])), int(math.floor(ends[-4])))  # during the lift
+        post = range(int(math.floor(ends[-4])), int(math.ceil(ends[-3])) + 2)  # lift end .. move start
+        for name, frames in (("pre_grasp", pre), ("lifting", lift), ("after_lift", post)):
+            for t in frames:
+                if 0 <= t < n - horizon:
+                    rows.append(sl.start + t)
+                    kind.append(name)
+    rows, kind = np.asarray(rows), np.asarray(kind)
+    sub = [ds.episode_slice(e) for e in val]
+    t_o = run.policy.obs_horizon
+    win = np.stack([np.maximum(rows - t_o + 1 + j, [next(s.start for s in sub if s.start <= r < s.stop) for r in rows])
+                    for j in range(t_o)], 1)
+    w = {"head": ds.head[win], "wrist": ds.wrist[win], "qpos": ds.qpos[win], "timestep": ds.timestep[win].astype(np.float32)}
+    c, _ = run.policy.sample(run.params, nz.normalize_batch(run.normalizer, w), jax.random.PRNGKey(0), run.guidance)
+    c = np.asarray(nz.unnormalize_action(run.normalizer, c))
+    now = grip_positions(sim_cfg, ds.qpos[rows])
+    pred = grip_positions(sim_cfg, c[:, t_o - 1 + horizon - 1]) - now
+    demo_d = grip_positions(sim_cfg, ds.action[rows + horizon - 1]) - now
+    out = {}
+    for name in ("pre_grasp", "lifting", "after_lift"):
+        m = kind == name
+        f = lambda d: [float(1e3 * np.median(-d[m, 2])), float(1e3 * np.median(np.linalg.norm(d[m, :2], axis=-1)))]  # noqa: E731
+        out[name] = {"frames": int(m.sum()), "policy_down_horiz_mm": f(pred), "demo_down_horiz_mm": f(demo_d),
+                     "policy_down_gt_20mm": int((-pred[m, 2] > 0.02).sum()),
+                     "policy_horiz_gt_20mm": int((np.linalg.norm(pred[m, :2], axis=-1) > 0.02).sum())}
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # (b) closed-loop traces
 # ----------------------------------------------------------------------------------------------
@@ -275,6 +319,7 @@ def main(argv=None):
     p.add_argument("--evals", nargs="*", default=[], help="evaluation directories (traces.npz)")
     p.add_argument("--out", required=True)
     p.add_argument("--max-val", type=int, default=40, help="validation episodes used (a)")
+    p.add_argument("--probe-only", action="store_true", help="only the look-alike-state probe of (a)")
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -288,14 +333,19 @@ def main(argv=None):
                                for i, n in enumerate(PHASE_NAMES)},
               "teacher_forced": {}, "closed_loop": {}}
     print(f"plan reconstruction: max |plan action - recorded action| = {dev:.2e}", flush=True)
+    report["aliasing_probe"] = {}
     for r in a.runs:
         run = api.load_run(r)
+        report["aliasing_probe"][Path(r).name] = aliasing_probe(run, ds, val, sim_cfg)
+        print(Path(r).name, "probe", json.dumps(report["aliasing_probe"][Path(r).name]), flush=True)
+        if a.probe_only:
+            continue
         res, _ = teacher_forced(run, ds, val, phases)
         report["teacher_forced"][Path(r).name] = res
         print(Path(r).name, json.dumps({k: v for k, v in res.items() if k != "executed"}), flush=True)
         print("  executed:", json.dumps(res["executed"]), flush=True)
     report["demo_reference"] = demo_reference(ds, sim_cfg, val)
-    for ev in a.evals:
+    for ev in ([] if a.probe_only else a.evals):
         s, rows = first_attempts(Path(ev) / "traces.npz", sim_cfg)
         report["closed_loop"][str(ev)] = s
         print(ev, json.dumps(s), flush=True)

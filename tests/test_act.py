@@ -185,6 +185,14 @@ def test_feature_map_shape_and_obs_horizon_check():
     long = get_config("long", ["policy.name=act"]).policy
     assert A.feature_map_shape(long, DataSpec(64, 64)) == (7, 7, long.encoder_channels[-1])
     assert get_config("cpu", ["policy.name=act", "policy.obs_horizon=2"]).policy.obs_horizon == 2
+    # docs/act.md, "Variants": DP's number of training samples, the paper's width on cpu images
+    dp = get_config("cpu", ["policy.name=dp"]).train
+    same = get_config("cpu", ["policy.name=act", "train.num_steps=24000"]).train
+    assert same.num_steps * same.batch_size == dp.num_steps * dp.batch_size == 768_000
+    wide = get_config("cpu", ["policy.name=act", "act.hidden_dim=512", "act.num_heads=8",
+                              "act.dim_feedforward=3200", "act.enc_layers=4", "act.cvae_layers=4"])
+    assert wide.act == get_config("paper", ["policy.name=act"]).act
+    assert wide.sim.image_height == 64 and wide.policy.encoder == "small_cnn"
     with pytest.raises(ConfigError, match="policy.obs_horizon"):
         A.make_act_policy(get_config("cpu", ["policy.name=act", "policy.obs_horizon=16",
                                              "policy.action_horizon=1"]), DataSpec(64, 64))
