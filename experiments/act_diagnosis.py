@@ -39,9 +39,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from cfgdp_jax import fileio  # noqa: E402
-from cfgdp_jax.config import SimConfig, from_dict  # noqa: E402
 from cfgdp_jax.data import dataset as dataset_lib  # noqa: E402
-from cfgdp_jax.policies import api, ensembling  # noqa: E402
+from cfgdp_jax.policies import api  # noqa: E402
 from cfgdp_jax.policies import normalizer as nz  # noqa: E402
 from cfgdp_jax.sim import demonstrator, scene  # noqa: E402
 
@@ -278,7 +277,22 @@ def first_attempts(traces_path, sim_cfg, window=150):
         v = np.asarray([r[key] for r in rows if (sel is None or sel(r))], float)
         v = v[np.isfinite(v)]
         return None if not v.size else [float(np.percentile(v, 25)), float(np.median(v)), float(np.percentile(v, 75))]
+    j = np.asarray([r["min_dist_step"] for r in rows])
+    off = d[np.arange(n), j]  # grip site - grip point at the closest approach [N, 3]
+    at = grip[np.arange(n), j]
+    fit = {}
+    for a, name in enumerate("xy"):  # does the closest point follow the workpiece?
+        slope = np.polyfit(grasp_pt[:, a], at[:, a], 1)[0]
+        fit[name] = [float(slope), float(np.corrcoef(grasp_pt[:, a], at[:, a])[0, 1])]
+    traj = {int(t): {"above_mm": float(1e3 * np.median(d[:, t, 2])),
+                     "beside_mm": float(1e3 * np.median(np.linalg.norm(d[:, t, :2], axis=-1))),
+                     "in_end_zone": int(z["in_end_zone"][:, t].sum()), "grasped": int(grasped[:, t].sum())}
+            for t in range(0, min(window, qpos.shape[1]), 10)}
     summary = {
+        "mean_offset_at_closest_mm": [float(v) for v in 1e3 * off.mean(0)],
+        "sd_offset_at_closest_mm": [float(v) for v in 1e3 * off.std(0)],
+        "closest_vs_handle_slope_r": fit,
+        "median_trajectory": traj,
         "rollouts": n,
         "grasped": int(sum(r["grasped"] for r in rows)),
         "closes_hand": int(sum(r["close_step"] >= 0 for r in rows)),
@@ -320,6 +334,7 @@ def main(argv=None):
     p.add_argument("--out", required=True)
     p.add_argument("--max-val", type=int, default=40, help="validation episodes used (a)")
     p.add_argument("--probe-only", action="store_true", help="only the look-alike-state probe of (a)")
+    p.add_argument("--evals-only", action="store_true", help="only (b), the evaluations' traces")
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -334,7 +349,7 @@ def main(argv=None):
               "teacher_forced": {}, "closed_loop": {}}
     print(f"plan reconstruction: max |plan action - recorded action| = {dev:.2e}", flush=True)
     report["aliasing_probe"] = {}
-    for r in a.runs:
+    for r in ([] if a.evals_only else a.runs):
         run = api.load_run(r)
         report["aliasing_probe"][Path(r).name] = aliasing_probe(run, ds, val, sim_cfg)
         print(Path(r).name, "probe", json.dumps(report["aliasing_probe"][Path(r).name]), flush=True)
@@ -344,7 +359,8 @@ def main(argv=None):
         report["teacher_forced"][Path(r).name] = res
         print(Path(r).name, json.dumps({k: v for k, v in res.items() if k != "executed"}), flush=True)
         print("  executed:", json.dumps(res["executed"]), flush=True)
-    report["demo_reference"] = demo_reference(ds, sim_cfg, val)
+    if not a.probe_only:
+        report["demo_reference"] = demo_reference(ds, sim_cfg, val)
     for ev in ([] if a.probe_only else a.evals):
         s, rows = first_attempts(Path(ev) / "traces.npz", sim_cfg)
         report["closed_loop"][str(ev)] = s
