@@ -9,9 +9,11 @@
     against the demo's actions, per demonstrator segment (reach, descend, close, screw, retract,
     rest; reconstructed from each episode's seed by the demonstrator's plan). Errors in joint
     units: the first executed action (index T_o - 1) and the mean over the T_a = 8 executed
-    steps; the hand joint separately (m). For temporal-ensembling runs, also the action that
-    ensembling with k = 0.01 and k = 1/16 makes of the SAME per-frame chunks, and the chunked
-    execution (a chunk every 8 frames), both replayed along the demo.
+    steps; the hand joint separately (m). Also the actions that ensembling with k = 0.01 and
+    k = 1/16 makes of the SAME per-frame chunks, and chunked execution (a chunk every 8
+    frames), replayed along the demo; and at the look-alike states (the hand open above the
+    handle before the descent, during and after the lift) the grip-site displacement the chunk
+    commands against the demo's (`aliasing_probe`).
 (b) Closed-loop traces of the first grasp attempt, from evaluations' traces.npz: the grip
     site (MuJoCo forward kinematics of qpos with the task's model) against the handle's grip
     point of each rollout's workpiece pose: the closest approach in the first 150 steps, its
