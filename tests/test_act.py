@@ -242,20 +242,19 @@ def test_two_frame_act_sees_the_previous_frame_and_one_frame_act_does_not(setup)
     assert params2["frame_embed"]["embedding"].shape == (2, 32) and "frame_embed" not in params1
     assert params2["qpos_proj"]["w"].shape[0] == 14 and params1["qpos_proj"]["w"].shape[0] == 7
     obs = two_frame_obs()
-    base2 = np.asarray(pol2.sample(params2, obs, None, None)[0])
-    base1 = np.asarray(pol1.sample(params1, obs, None, None)[0])
+    s1 = jax.jit(lambda o: pol1.sample(params1, o, None, None)[0])  # one compile each
+    s2 = jax.jit(lambda o: pol2.sample(params2, o, None, None)[0])
+    base2, base1 = np.asarray(s2(obs)), np.asarray(s1(obs))
     for field in ("head", "wrist", "qpos"):  # only the previous frame (index 0) changes
         o = dict(obs)
         o[field] = obs[field].at[:, 0].add(0.5)
-        d2 = np.abs(np.asarray(pol2.sample(params2, o, None, None)[0]) - base2).max()
-        d1 = np.abs(np.asarray(pol1.sample(params1, o, None, None)[0]) - base1).max()
-        assert d2 > 1e-4, field
-        assert d1 == 0.0, field
+        assert np.abs(np.asarray(s2(o)) - base2).max() > 1e-4, field
+        assert np.abs(np.asarray(s1(o)) - base1).max() == 0.0, field
     # swapping the two frames' images changes the output (the frame embedding tells them apart)
     o = dict(obs)
     for cam in ("head", "wrist"):
         o[cam] = obs[cam][:, ::-1]
-    assert np.abs(np.asarray(pol2.sample(params2, o, None, None)[0]) - base2).max() > 1e-4
+    assert np.abs(np.asarray(s2(o)) - base2).max() > 1e-4
     # one frame is not enough for a two-frame policy
     with pytest.raises(ValueError, match="policy.obs_horizon=2"):
         pol2.sample(params2, {k: v[:, -1:] for k, v in obs.items()}, None, None)
@@ -359,10 +358,9 @@ def test_ensembled_action_for_k_half_against_hand_computed_means():
 def full_buffer_weights(horizon, k):
     """The normalised weights of the `horizon` predictions for step horizon - 1, oldest first:
     chunk t' predicts the one-hot e_t' for every step, so the ensembled action IS the weights."""
-    s = ensembling.init(horizon, horizon)
-    for t in range(horizon):
-        s, a = ensembling.step(s, jnp.broadcast_to(jnp.eye(horizon)[t], (horizon, horizon)), k=k)
-    return np.asarray(a, np.float64)
+    chunks = jnp.broadcast_to(jnp.eye(horizon)[:, None, :], (horizon, horizon, horizon))  # [t', j, A]
+    _, acts = jax.lax.scan(lambda s, c: ensembling.step(s, c, k=k), ensembling.init(horizon, horizon), chunks)
+    return np.asarray(acts[-1], np.float64)
 
 
 def test_span_k_makes_the_weights_span_the_chunk_as_the_originals():
