@@ -390,7 +390,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
              "| setting | success | grasped | val MSE |", "| --- | --- | --- | --- |",
              *[f"| {r['label']} | {100 * r['success_rate']['value']:.0f} % | {100 * r['grasp_rate']['value']:.0f} % | "
                f"{r.get('mse_exec', float('nan')):.4f} |" for r in lambda_study.best_rows(study)],
-             "", "The whole grid: `runs/.../lambda_study/table.md`.", "",
+             "", f"The whole grid: `{cfg_run / 'lambda_study' / 'table.md'}`.", "",
              "## Fig. 3: wrist joint trajectories (closed loop from validation initial conditions)", "",
              "![fig3](fig3_wrist.png)", "", "```", json.dumps(fig3), "```", "",
              "## Fig. 4: termination-step distribution (test set, all rollouts of all seeds)", "",
