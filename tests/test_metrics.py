@@ -215,17 +215,18 @@ def test_summarize_seeds_is_the_mean_over_seeds():
 
 
 def test_demo_selection_and_test_seed_sets_are_disjoint():
-    from cfgdp_jax.config import DataConfig
+    from cfgdp_jax.config import get_config
+    from cfgdp_jax.data.demos import episode_seeds
     from cfgdp_jax.evaluation import rollout as R
 
-    demos = R.demo_seeds(DataConfig())
+    demos = episode_seeds(get_config("cpu"))
     assert demos[0] == 0 and len(demos) == 200
     sets = {"demos": demos, "selection": R.seed_set("selection", 100_000), "test": R.seed_set("test", 100_000)}
     R.check_disjoint(sets)  # the defaults never overlap
     assert R.seed_set("test", 2) == [10_000_000, 10_000_001] and R.seed_set("selection", 1) == [20_000_000]
     # a dataset seed of 100 puts the demos on the test range: refused, naming both sets
     with pytest.raises(ValueError, match="demos and test"):
-        R.check_disjoint({**sets, "demos": R.demo_seeds(DataConfig(seed=100))})
+        R.check_disjoint({**sets, "demos": episode_seeds(get_config("cpu", ["data.seed=100"]))})
     with pytest.raises(ValueError, match="selection and test"):
         R.check_disjoint({"selection": R.seed_set("selection", 3), "test": R.eval_seeds(3, 20_000_002)})
     with pytest.raises(ValueError, match="unknown"):

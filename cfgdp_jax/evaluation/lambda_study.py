@@ -161,7 +161,7 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
     settings = grid(cand, lambda_max=lambda_max, taus=taus)
     P = len(settings.label)
     seeds = rollout.seed_set("selection", episodes)
-    rollout.check_disjoint({"demos": [int(m["seed"]) for m in dataset.meta if "seed" in m],
+    rollout.check_disjoint({"demos": rollout.dataset_seeds(dataset),
                              "selection": seeds, "test": rollout.seed_set("test", 1000)})
     study_settings = {"version": STUDY_VERSION, "checkpoint": run.path.name, "step": int(run.step),
                       "episodes": int(episodes), "max_steps": int(max_steps), "sample_seed": int(sample_seed),

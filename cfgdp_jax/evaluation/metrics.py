@@ -153,8 +153,23 @@ def hierarchical_bootstrap(groups, *, num_resamples: int = 10_000, alpha: float 
     return float(lo), float(hi)
 
 
-RATE_METRICS = {"success_rate": "success", "premature_stop_rate": "premature_stop",
-                "timeout_rate": "timeout", "grasp_rate": "grasped_ever"}
+def per_rollout_values(m: RolloutMetrics) -> dict:
+    """summary key -> (float64 values it averages, is_rate): the one list of Table I's metrics
+    (summarize over the rollouts of one run, summarize_seeds over seeds)."""
+    f = lambda x: np.asarray(x, np.float64)  # noqa: E731
+    rot = np.asarray(m.extra_rotation, np.float64)
+    return {
+        "success_rate": (f(m.success), True),
+        "repetitive_actions": (f(m.repetitive), False),
+        "premature_stop_rate": (f(m.premature_stop), True),
+        "timeout_rate": (f(m.timeout), True),
+        "completion_time_s": (f(m.completion_time_s), False),  # all rollouts, timeouts at the limit
+        "completion_time_success_s": (f(m.completion_time_s)[np.asarray(m.success, bool)], False),
+        "repetitive_rotation": (rot[~np.isnan(rot)], False),
+        "termination_step": (f(m.termination_step), False),
+        "grasp_rate": (f(m.grasped_ever), True),
+        "cycles": (f(m.cycles), False),
+    }
 
 
 def summarize_seeds(per_seed: list, *, seed: int = 0) -> dict:
@@ -165,22 +180,13 @@ def summarize_seeds(per_seed: list, *, seed: int = 0) -> dict:
     per_seed: one RolloutMetrics per training seed."""
     if not per_seed:
         raise ValueError("summarize_seeds: no seeds")
-    sums = [summarize(m, seed=seed) for m in per_seed]
     if len(per_seed) == 1:
-        one = sums[0]
+        one = summarize(per_seed[0], seed=seed)
         return {k: {**v, "seed_min": v["value"], "seed_max": v["value"], "seeds": 1} for k, v in one.items()}
-    values = {  # metric -> per-seed arrays of the per-rollout values its summary averages
-        **{k: [np.asarray(getattr(m, f), np.float64) for m in per_seed] for k, f in RATE_METRICS.items()},
-        "repetitive_actions": [np.asarray(m.repetitive, np.float64) for m in per_seed],
-        "completion_time_s": [np.asarray(m.completion_time_s, np.float64) for m in per_seed],
-        "completion_time_success_s": [np.asarray(m.completion_time_s, np.float64)[m.success] for m in per_seed],
-        "repetitive_rotation": [np.asarray(m.extra_rotation)[~np.isnan(m.extra_rotation)] for m in per_seed],
-        "termination_step": [np.asarray(m.termination_step, np.float64) for m in per_seed],
-        "cycles": [np.asarray(m.cycles, np.float64) for m in per_seed],
-    }
+    tables = [per_rollout_values(m) for m in per_seed]
     out = {}
-    for k, groups in values.items():
-        groups = [g for g in groups if g.size]  # e.g. a seed without a single success
+    for k, (_, is_rate) in tables[0].items():
+        groups = [t[k][0] for t in tables if t[k][0].size]  # e.g. a seed without a single success
         if not groups:
             out[k] = {"value": None, "lo": None, "hi": None, "n": 0, "seed_min": None, "seed_max": None,
                       "seeds": 0}
@@ -189,39 +195,25 @@ def summarize_seeds(per_seed: list, *, seed: int = 0) -> dict:
         lo, hi = hierarchical_bootstrap(groups, seed=seed)
         out[k] = {"value": float(np.mean(per)), "lo": lo, "hi": hi, "n": int(sum(g.size for g in groups)),
                   "seed_min": min(per), "seed_max": max(per), "seeds": len(groups)}
-        if k in RATE_METRICS:
+        if is_rate:
             out[k]["count"] = int(sum(g.sum() for g in groups))
     return out
 
 
 def summarize(m: RolloutMetrics, *, seed: int = 0) -> dict:
     """Table-ready means with 95 % intervals (Wilson for rates, bootstrap for means)."""
-    n = len(m.success)
-
-    def rate(x: np.ndarray) -> dict:
-        k = int(np.sum(x))
-        lo, hi = wilson_interval(k, n)
-        return {"value": k / n, "lo": lo, "hi": hi, "count": k, "n": n}
-
-    def mean(x: np.ndarray) -> dict:
-        x = np.asarray(x, dtype=np.float64)
-        if x.size == 0:
-            return {"value": None, "lo": None, "hi": None, "n": 0}
-        lo, hi = bootstrap_interval(x, seed=seed)
-        return {"value": float(x.mean()), "lo": lo, "hi": hi, "n": int(x.size)}
-
-    return {
-        "success_rate": rate(m.success),
-        "repetitive_actions": mean(m.repetitive),
-        "premature_stop_rate": rate(m.premature_stop),
-        "timeout_rate": rate(m.timeout),
-        "completion_time_s": mean(m.completion_time_s),  # all rollouts, timeouts at the limit
-        "completion_time_success_s": mean(m.completion_time_s[m.success]),
-        "repetitive_rotation": mean(m.extra_rotation[~np.isnan(m.extra_rotation)]),
-        "termination_step": mean(m.termination_step),
-        "grasp_rate": rate(m.grasped_ever),
-        "cycles": mean(m.cycles),
-    }
+    out = {}
+    for k, (x, is_rate) in per_rollout_values(m).items():
+        if is_rate:
+            c, n = int(np.sum(x)), int(x.size)
+            lo, hi = wilson_interval(c, n)
+            out[k] = {"value": c / n, "lo": lo, "hi": hi, "count": c, "n": n}
+        elif x.size == 0:
+            out[k] = {"value": None, "lo": None, "hi": None, "n": 0}
+        else:
+            lo, hi = bootstrap_interval(x, seed=seed)
+            out[k] = {"value": float(x.mean()), "lo": lo, "hi": hi, "n": int(x.size)}
+    return out
 
 
 # ----------------------------------------------------------------------------------------------

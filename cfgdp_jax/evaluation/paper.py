@@ -46,7 +46,7 @@ from cfgdp_jax.evaluation import ablate_lambda, entropy, film, lambda_study, met
 from cfgdp_jax.evaluation.run_eval import evaluate, plot_termination_hist
 from cfgdp_jax.evaluation.tables import format_value, markdown_table
 from cfgdp_jax.plotting import pyplot
-from cfgdp_jax.policies.api import load_run
+from cfgdp_jax.policies.api import load_run, with_overrides
 from cfgdp_jax.sim.rollout import cached_env
 from cfgdp_jax.sim.spec import JOINT_NAMES
 from cfgdp_jax.training.train import make_train, resolve_config, train_run
@@ -269,8 +269,8 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
     root = Path(runs_root)
     dataset = load_dataset(data)
     # the protocol: demos, selection and test initial conditions never overlap
-    rollout.check_disjoint({"demos": [int(m["seed"]) for m in dataset.meta if "seed" in m],
-                      "selection": rollout.seed_set("selection", max(selection_episodes, film_seeds_needed())),
+    rollout.check_disjoint({"demos": rollout.dataset_seeds(dataset),
+                      "selection": rollout.seed_set("selection", max(selection_episodes, FILM_SEEDS)),
                       "test": rollout.seed_set("test", episodes)})
     cmds = []
     plan = []  # (policy, seed, config, run dir, steps already trained, dataset, its dir, overrides)
@@ -307,11 +307,20 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
         if code != 0:
             raise SystemExit(code)
 
+    loaded: dict = {}
+
+    def trained(rd: Path, ov=()):
+        """The run of rd loaded once; rows that differ in inference settings only (the lambda
+        schedule) are in-memory overrides of it, sharing its compiled functions."""
+        if rd not in loaded:
+            loaded[rd] = load_run(rd)
+        return with_overrides(loaded[rd], ov) if ov else loaded[rd]
+
     # selection: the lambda study on the SELECTION set (seed 0's cfgdp run); the best dynamic
     # schedule (sigmoid or normalised reading, not the constant) becomes a Table I row
     cfg_run = run_dir(root, "cfgdp", config, 0)
     cmds.append(f"cfgdp lambda-study --run {cfg_run} --data {data} --episodes {selection_episodes}")
-    study = lambda_study.run_study(load_run(cfg_run), dataset, cfg_run / "lambda_study",
+    study = lambda_study.run_study(trained(cfg_run), dataset, cfg_run / "lambda_study",
                                    episodes=selection_episodes, progress=progress, log=log)
     dynamic = [r for r in lambda_study.best_rows(study, k=len(study["rows"])) if not r["constant"]]
     chosen = dynamic[0]
@@ -330,7 +339,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
                 rd = run_dir(root, pol, cfg_name, k)
                 cmds.append(f"cfgdp eval --run {rd} --episodes {n_episodes} --set test"
                             + (f" --out {rd / sub} {' '.join(ov)}" if ov else ""))
-                out[label].append(evaluate(load_run(rd, overrides=ov), rd / sub, episodes=n_episodes,
+                out[label].append(evaluate(trained(rd, ov), rd / sub, episodes=n_episodes,
                                              overrides=ov, progress=progress, log=log))
         return out
 
@@ -343,23 +352,23 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
     table = pooled_table(evals)
     table_extra = pooled_table(extra)
     table_ctrl = pooled_table(ctrl_evals) if control else {}
-    per_seed = {label: [pooled_table({label: [e]})[label] for e in es] for label, es in {**evals, **extra}.items()}
+    per_seed = {label: [metrics.summarize(metrics_of(e)) for e in es] for label, es in {**evals, **extra}.items()}
     fileio.write_json_atomic(rep / "table1.json", {"paper": table, "beyond": table_extra, "control_k1": table_ctrl,
                                                    "per_seed": per_seed, "selected": chosen,
                                                    "protocol": protocol(dataset, episodes, selection_episodes)})
-    max_steps = load_run(cfg_run).cfg.sim.max_steps
+    max_steps = trained(cfg_run).cfg.sim.max_steps
     plot_termination_hist(rep / "fig4_termination.png",
                             {p: np.concatenate([e["per_rollout"]["termination_step"] for e in evals[p]])
                              for p in table_rows}, max_steps=max_steps,
-                            s_t0=load_run(cfg_run).guidance.s_t0,
+                            s_t0=trained(cfg_run).guidance.s_t0,
                             title=f"Fig. 4: termination steps (test set, all rollouts of {seeds} seed(s))")
-    runs0 = {p: load_run(run_dir(root, p, config, 0)) for p in TABLE_POLICIES}
+    runs0 = {p: trained(run_dir(root, p, config, 0)) for p in TABLE_POLICIES}
     fig3 = figure3(rep / "fig3_wrist.png", runs0, dataset)
     cmds.append(f"cfgdp ablate-lambda --run {cfg_run} --data {data}")
-    abl = ablate_lambda.run_ablation(load_run(cfg_run), dataset, cfg_run / "ablate_lambda", progress=progress, log=log)
+    abl = ablate_lambda.run_ablation(trained(cfg_run), dataset, cfg_run / "ablate_lambda", progress=progress, log=log)
     ent_runs = [run_dir(root, p, config, 0) for p in ENTROPY_POLICIES]
     cmds.append(f"cfgdp entropy --runs {' '.join(map(str, ent_runs))} --data {data} --out {rep / 'entropy'}")
-    ent = entropy.run_entropy([load_run(r) for r in ent_runs], dataset, rep / "entropy",
+    ent = entropy.run_entropy([trained(r) for r in ent_runs], dataset, rep / "entropy",
                          labels=list(ENTROPY_POLICIES), log=log)
     for src, dst in ((cfg_run / "ablate_lambda" / "ablate_lambda.png", rep / "fig6_lambda_max.png"),
                      (cfg_run / "lambda_study" / "heatmap.png", rep / "fig7_lambda_study.png"),
@@ -416,12 +425,8 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
     return rep / "REPORT.md"
 
 
-def film_seeds_needed() -> int:
-    return FILM_SEEDS
-
-
 def protocol(dataset, episodes: int, selection_episodes: int) -> dict:
-    seeds = [int(m["seed"]) for m in dataset.meta if "seed" in m]
+    seeds = rollout.dataset_seeds(dataset)
     return {"demos": {"episodes": dataset.num_episodes, "seed_min": min(seeds) if seeds else None,
                       "seed_max": max(seeds) if seeds else None},
             "selection": {"first_seed": rollout.SEED_SETS["selection"], "per_setting": selection_episodes},

@@ -32,7 +32,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfgdp_jax.data.demos import SEED_STRIDE
 from cfgdp_jax.evaluation.metrics import rollout_metrics
 from cfgdp_jax.policies import api, ensembling
 from cfgdp_jax.sim import demonstrator
@@ -73,9 +72,10 @@ def seed_set(name: str, n: int) -> list[int]:
     return eval_seeds(n, SEED_SETS[name])
 
 
-def demo_seeds(data_cfg) -> list[int]:
-    """The simulator seeds of the scripted demos of data_cfg (data/demos.py)."""
-    return [int(data_cfg.seed) * SEED_STRIDE + i for i in range(int(data_cfg.num_episodes))]
+def dataset_seeds(dataset) -> list[int]:
+    """The simulator seeds of a dataset's episodes (meta.seed; episodes without one, e.g. a
+    robot's recordings, have none)."""
+    return [int(m["seed"]) for m in dataset.meta if "seed" in m]
 
 
 def check_disjoint(sets: dict) -> None:
