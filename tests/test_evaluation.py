@@ -366,10 +366,23 @@ def test_lambda_study_settings_reach_each_environment_and_resume(tiny_run, datas
     ref = _np_sigmoid_lambda(s_t, sub.lambda_max, sub.s_t0, sub.tau, sub.constant)
     np.testing.assert_allclose(lam, ref, rtol=1e-5, atol=1e-7)
     assert sub.constant[-1] and lam[-1] == pytest.approx(sub.lambda_max[-1])
-    # the study itself: a one-value grid, 4 selection rollouts per setting (4 envs per loop)
+    # --only: shell patterns over the labels
+    assert LS.selected(full.label, ["constant*"]) == list(range(126, 132))
+    assert LS.selected(full.label, ["sigmoid S_t0=zero* tau=10 lambda_max=1.[15]"]) == [14, 15]
+    with pytest.raises(ConfigError, match="matches none"):
+        LS.selected(full.label, ["tau=1"])
+    # the study itself: a one-value grid, 4 selection rollouts per setting (4 envs per loop),
+    # first only the constant (every setting gets its validation MSE), then the rest
     logs = []
+    part = LS.run_study(run, dataset, tmp_path / "study", episodes=N_ENVS, batch_envs=N_ENVS, max_steps=MAX_STEPS,
+                        lambda_max=(1.1,), taus=(1.0,), only=("constant*",), progress=False, log=logs.append)
+    assert [r["label"] for r in part["rows"] if "success_rate" in r] == ["constant lambda_max=1.1"]
+    assert all(np.isfinite(r["mse_exec"]) for r in part["rows"])
+    logs.clear()
     out = LS.run_study(run, dataset, tmp_path / "study", episodes=N_ENVS, batch_envs=N_ENVS, max_steps=MAX_STEPS,
                        lambda_max=(1.1,), taus=(1.0,), progress=False, log=logs.append)
+    assert sum("lambda study:" in m for m in logs) == 6 and not any("validation MSE" in m for m in logs)
+    assert out["rows"][-1]["success_rate"] == part["rows"][-1]["success_rate"]  # kept, not redone
     assert len(out["rows"]) == 7 and all(r["success_rate"]["n"] == N_ENVS for r in out["rows"])
     assert all(np.isfinite(r["mse_exec"]) for r in out["rows"])
     assert len({round(r["mse_exec"], 9) for r in out["rows"]}) > 1  # the setting changes the samples

@@ -27,6 +27,7 @@ tau x lambda_max), table.md.
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import json
 import time
 from pathlib import Path
@@ -148,11 +149,25 @@ def _take(s: Settings, idx) -> Settings:
                     s.tau[idx], s.constant[idx])
 
 
+def selected(labels: Sequence[str], only: Sequence[str] = ()) -> list[int]:
+    """Indices of the settings whose label matches one of the shell-style patterns `only`
+    (fnmatch, case-sensitive; all settings when `only` is empty)."""
+    if not only:
+        return list(range(len(labels)))
+    idx = [i for i, lab in enumerate(labels) if any(fnmatch.fnmatchcase(lab, pat) for pat in only)]
+    if not idx:
+        raise ConfigError(f"--only {' '.join(only)!s}: matches none of the {len(labels)} settings "
+                          f"(labels look like {labels[0]!r})")
+    return idx
+
+
 def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 600, max_steps: int = 300,
               trials: int = 2, max_windows: int = 256, sample_seed: int = 0, force: bool = False,
               lambda_max: Sequence[float] = LAMBDA_MAX, taus: Sequence[float] = TAUS,
-              progress: bool = True, log=print) -> dict:
-    """The grid in closed loop (selection set) and by validation MSE into out_dir."""
+              only: Sequence[str] = (), progress: bool = True, log=print) -> dict:
+    """The grid in closed loop (selection set) and by validation MSE into out_dir. `only`:
+    label patterns (`selected`) of the settings to roll out in this call; the others keep
+    their validation MSE and are rolled out by a later call into the same study.json."""
     if episodes < 1 or batch_envs < episodes:
         raise ConfigError(f"--episodes={episodes}, --batch-envs={batch_envs}: need 1 <= episodes <= batch-envs")
     out_dir = Path(out_dir)
@@ -180,7 +195,8 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
                               "(or --out for another directory)")
         done = {r["label"]: r for r in old["rows"]}
     out_dir.mkdir(parents=True, exist_ok=True)
-    todo = [i for i in range(P) if settings.label[i] not in done or "success_rate" not in done[settings.label[i]]]
+    todo = [i for i in selected(settings.label, only)
+            if settings.label[i] not in done or "success_rate" not in done[settings.label[i]]]
     mse = None
     if any("mse_exec" not in done.get(lab, {}) for lab in settings.label):
         t0 = time.perf_counter()
@@ -313,6 +329,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-steps", type=int, default=300, help="timeout of the study's rollouts (default 300)")
     p.add_argument("--trials", type=int, default=2, help="sampling keys of the validation MSE")
     p.add_argument("--force", action="store_true", help="redo settings already in study.json")
+    p.add_argument("--only", nargs="+", default=(), metavar="PATTERN",
+                   help="roll out only the settings whose label matches one of these shell patterns, e.g. "
+                        "'constant*' 'sigmoid S_t0=zero* tau=10 *' (the rest later, into the same study.json)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -320,7 +339,7 @@ def run(args: argparse.Namespace) -> int:
     run_ = load_run(args.run, overrides=args.overrides)
     out = Path(args.out) if args.out else Path(args.run) / "lambda_study"
     study = run_study(run_, load_dataset(args.data), out, episodes=args.episodes, batch_envs=args.batch_envs,
-                      max_steps=args.max_steps, trials=args.trials, force=args.force,
+                      max_steps=args.max_steps, trials=args.trials, force=args.force, only=args.only,
                       progress=not args.no_progress)
     for r in best_rows(study):
         sr = r["success_rate"]
