@@ -19,8 +19,8 @@ Runs go to `runs/<run>`, evaluations to `runs/<run>/<out>`. Logs of every comman
 `--logs` (default /tmp/run_grid); `--pack FILE` writes, every 20 s and at the end, a
 tarball of the logs and of each run's small files (config, metrics, evaluation metrics and
 tables), replaced atomically, so a run stopped from outside still leaves its results behind.
-`"export": true` also writes `FILE`'s directory / `ckpt_<run>.tgz`: the run's newest
-checkpoint as an inference-only copy (EMA parameters, `checkpoint.export_inference`) with its
+`"export": true` also writes `FILE`'s directory / `ckpt_<run>.tgz` as soon as the training
+ends (before its evaluations): the run's newest checkpoint as an inference-only copy (EMA parameters, `checkpoint.export_inference`) with its
 config and normaliser, which `cfgdp eval` reads like the full run. `deadline_s`: no command
 runs past that many seconds after the start (trainings resume from their last checkpoint when
 the grid is run again).
@@ -106,11 +106,11 @@ class Grid:
                                           "--seed", str(job.get("seed", 0)), *job.get("args", [])])
         if rc != 0:
             return
+        if job.get("export"):  # before the evaluations, so that a deadline during them still leaves it
+            self.export(run)
         for ev in job.get("evals", []):
             self.cfgdp(f"eval_{run}_{ev['out']}", ["eval", "--run", f"runs/{run}", "--out", f"runs/{run}/{ev['out']}",
                                                     "--record", "0", "--no-progress", *ev["args"]])
-        if job.get("export"):
-            self.export(run)
 
     def run(self) -> None:
         stop = threading.Event()
