@@ -238,8 +238,9 @@ class TrainConfig:
 class ActConfig:
     """ACT, the Action Chunking Transformer baseline (policy.name=act; docs/act.md).
 
-    ACT sees the last policy.obs_horizon frames (the act preset: T_o = 1, the current frame
-    only, as the original; policy.obs_horizon=2 adds the previous frame) and predicts a chunk
+    ACT sees the last policy.obs_horizon frames (the preset's T_o = 2, the current frame and
+    the previous one, as the diffusion policies; policy.obs_horizon=1 is the original's
+    current frame only, which misses the grasp here: docs/act.md) and predicts a chunk
     of policy.horizon actions (10 Hz) from the first observed frame on. The image encoder is policy.encoder (shared by
     both cameras) read as a spatial feature map; widths are channels.
     """
@@ -419,9 +420,11 @@ PRESETS = {"tiny": _preset_tiny, "cpu": _preset_cpu, "long": _preset_long, "pape
 
 def _act_policy_preset(base: Config) -> dict[str, Any]:
     """What `policy.name=act` changes in a preset (before the user's overrides; docs/act.md):
-    ACT observes the current frame only (T_o = 1), and trains with its own optimiser settings
-    (paper: AdamW lr 1e-5, weight decay 1e-4; cpu and long: 8,000 steps at batch 32, lr 2e-4)."""
-    out: dict[str, Any] = {"policy.obs_horizon": 1, "train.weight_decay": 1e-4}
+    ACT's own optimiser settings (paper: AdamW lr 1e-5, weight decay 1e-4; cpu and long: 8,000
+    steps at batch 32, lr 2e-4). It keeps the preset's observation window (T_o = 2): with the
+    original's single frame (`policy.obs_horizon=1`) it grasps in a third of the K = 1 control's
+    rollouts, with two frames in all of them."""
+    out: dict[str, Any] = {"train.weight_decay": 1e-4}
     if base.name == "paper":
         out.update({"train.lr": 1e-5})
     elif base.name in ("cpu", "long"):
@@ -438,7 +441,7 @@ def get_config(name: str = "cpu", overrides: Iterable[str] | Mapping[str, Any] =
     """The preset `name` with `key=value` overrides applied, validated.
 
     If the (overridden) policy.name has an entry in POLICY_PRESETS, its adjustments of the
-    preset (e.g. act: policy.obs_horizon=1 and ACT's train settings) come first and the
+    preset (e.g. act: ACT's train settings) come first and the
     user's overrides are applied on top of them, so an explicit override always wins.
     """
     if name not in PRESETS:

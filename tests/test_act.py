@@ -27,7 +27,8 @@ OVERRIDES = [f"sim.image_height={IMG}", f"sim.image_width={IMG}", "policy.crop_h
 
 
 def tiny_cfg(*extra):
-    return get_config("tiny", ["policy.name=act", *OVERRIDES, *extra])
+    """The original layout (T_o = 1) unless `extra` says otherwise."""
+    return get_config("tiny", ["policy.name=act", *OVERRIDES, "policy.obs_horizon=1", *extra])
 
 
 SPEC = DataSpec(image_height=IMG, image_width=IMG)
@@ -173,9 +174,9 @@ def test_gradients_reach_every_part(overfit):
 
 def test_feature_map_shape_and_obs_horizon_check():
     cfg = get_config("cpu", ["policy.name=act"])
-    assert cfg.policy.obs_horizon == 1  # the act preset
-    assert (cfg.train.batch_size, cfg.train.num_steps) == (32, 8000)
-    assert get_config("cpu").policy.obs_horizon == 2  # other policies keep the preset
+    assert cfg.policy.obs_horizon == get_config("cpu").policy.obs_horizon == 2  # DP's window
+    assert (cfg.train.batch_size, cfg.train.num_steps) == (32, 8000)  # the act preset
+    assert get_config("cpu").train.num_steps == 24000  # other policies keep the preset
     user = get_config("cpu", ["policy.name=act", "train.num_steps=7", "batch_size=5"])
     assert (user.train.num_steps, user.train.batch_size) == (7, 5)  # the user's overrides win
     assert get_config("paper", ["policy.name=act"]).train.lr == 1e-5
@@ -184,7 +185,7 @@ def test_feature_map_shape_and_obs_horizon_check():
     assert (h, w, c) == (4, 4, cfg.policy.encoder_channels[-1])
     long = get_config("long", ["policy.name=act"]).policy
     assert A.feature_map_shape(long, DataSpec(64, 64)) == (7, 7, long.encoder_channels[-1])
-    assert get_config("cpu", ["policy.name=act", "policy.obs_horizon=2"]).policy.obs_horizon == 2
+    assert get_config("cpu", ["policy.name=act", "policy.obs_horizon=1"]).policy.obs_horizon == 1  # the original
     # docs/act.md, "Variants": DP's number of training samples, the paper's width on cpu images
     dp = get_config("cpu", ["policy.name=dp"]).train
     same = get_config("cpu", ["policy.name=act", "train.num_steps=24000"]).train

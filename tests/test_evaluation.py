@@ -248,7 +248,9 @@ def test_act_runs_in_the_loop_with_temporal_ensembling(tmp_path, dataset, env, s
     from cfgdp_jax.policies import normalizer as nz
     from cfgdp_jax.training.train import train_run
 
-    cfg = get_config("tiny", TINY + ["policy.name=act", "num_steps=5", "checkpoint_every=5"])
+    # the original's single frame (the act default is the preset's T_o = 2, tested below)
+    cfg = get_config("tiny", TINY + ["policy.name=act", "policy.obs_horizon=1", "num_steps=5",
+                                     "checkpoint_every=5"])
     assert train_run(cfg, dataset, tmp_path / "act", progress=False, log=lambda *a, **k: None) == 0
     run = load_run(tmp_path / "act")
     assert run.policy.execution == "temporal_ensemble" and run.policy.obs_horizon == 1
@@ -274,8 +276,7 @@ def test_two_frame_act_runs_chunked_in_the_loop(tmp_path, dataset, env):
     from cfgdp_jax.policies import normalizer as nz
     from cfgdp_jax.training.train import train_run
 
-    cfg = get_config("tiny", TINY + ["policy.name=act", "policy.obs_horizon=2", "num_steps=3",
-                                     "checkpoint_every=3"])
+    cfg = get_config("tiny", TINY + ["policy.name=act", "num_steps=3", "checkpoint_every=3"])  # T_o = 2: the default
     assert train_run(cfg, dataset, tmp_path / "act2", progress=False, log=lambda *a, **k: None) == 0
     run = load_run(tmp_path / "act2", overrides=["act.temporal_ensemble=false"])
     assert run.policy.execution == "chunk" and run.policy.obs_horizon == 2
