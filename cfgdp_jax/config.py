@@ -423,7 +423,7 @@ def _act_policy_preset(base: Config) -> dict[str, Any]:
     ACT's own optimiser settings (paper: AdamW lr 1e-5, weight decay 1e-4; cpu and long: 8,000
     steps at batch 32, lr 2e-4). It keeps the preset's observation window (T_o = 2): with the
     original's single frame (`policy.obs_horizon=1`) it grasps in a third of the K = 1 control's
-    rollouts, with two frames in all of them."""
+    rollouts, with two frames in 97-100 %."""
     out: dict[str, Any] = {"train.weight_decay": 1e-4}
     if base.name == "paper":
         out.update({"train.lr": 1e-5})

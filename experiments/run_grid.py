@@ -20,8 +20,9 @@ Runs go to `runs/<run>`, evaluations to `runs/<run>/<out>`. Logs of every comman
 tarball of the logs and of each run's small files (config, metrics, evaluation metrics and
 tables), replaced atomically, so a run stopped from outside still leaves its results behind.
 `"export": true` also writes `FILE`'s directory / `ckpt_<run>.tgz` as soon as the training
-ends (before its evaluations): the run's newest checkpoint as an inference-only copy (EMA parameters, `checkpoint.export_inference`) with its
-config and normaliser, which `cfgdp eval` reads like the full run. `deadline_s`: no command
+ends (before its evaluations): the run's newest checkpoint as an inference-only copy (EMA
+parameters, `checkpoint.export_inference`) with its config and normaliser, which `cfgdp eval`
+reads like the full run. `deadline_s`: no command
 runs past that many seconds after the start (trainings resume from their last checkpoint when
 the grid is run again).
 """

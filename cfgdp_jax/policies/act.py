@@ -7,8 +7,8 @@ CVAE encoder (training only), tokens [CLS, joint state, action_1..action_K] (K =
     transformer encoder (`cvae_layers`); dense(CLS output) -> (mu, logvar) of a `latent_dim`-D z.
     Padded chunk steps (optional `action_is_pad`) are masked as keys. z = mu + exp(logvar/2) eps.
 Observation: the last T_o = policy.obs_horizon frames (the presets' T_o = 2; the original:
-    T_o = 1, the current frame only). Every frame of both cameras goes through ONE shared image encoder trunk
-    (policy.encoder, read as a spatial feature map [h, w, C]), a 1x1 projection to the width D,
+    T_o = 1, the current frame only). Every frame of both cameras goes through ONE shared
+    image encoder trunk (policy.encoder, read as a spatial feature map [h, w, C]), a 1x1 projection to the width D,
     2-D sine position embeddings (DETR, normalised; the same embedding for both cameras, as the
     reference concatenates the per-camera maps along width). With T_o > 1 a learned frame
     embedding [T_o, D] is added to the image tokens of each frame (their content), so the
