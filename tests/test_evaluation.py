@@ -297,6 +297,28 @@ def test_two_frame_act_runs_chunked_in_the_loop(tmp_path, dataset, env):
                                atol=1e-5)
 
 
+def test_paper_refuses_a_finished_run_of_other_settings(tiny_run, sim_small, tmp_path):
+    """`cfgdp paper` reuses a finished run only if its settings are the ones it would train
+    (a changed preset must not be evaluated under the new name): a cfgdp run where the dp run
+    belongs is refused before anything is trained or evaluated."""
+    import shutil
+
+    from cfgdp_jax.data.mcap_io import write_episode
+    from cfgdp_jax.evaluation import paper
+
+    data = tmp_path / "data"
+    data.mkdir()
+    for i, ep in enumerate(sim_small[2]):
+        meta = {**ep["meta"], "split": "val" if i == 2 else "train"}
+        write_episode(data / f"episode_{i:04d}.mcap", {**ep, "meta": meta})
+    runs = tmp_path / "runs"
+    shutil.copytree(tiny_run, runs / "dp-tiny-seed0")
+    with pytest.raises(ConfigError, match="policy.name"):
+        paper.run_paper("tiny", 1, str(data), runs_root=str(runs), reports_root=str(tmp_path / "reports"),
+                        overrides=TINY, progress=False, estimate=False, control=False, log=lambda *a, **k: None)
+    assert not (tmp_path / "reports").exists()
+
+
 def test_finished_evaluation_is_reused_refused_or_redone(tmp_path):
     """Same settings + all files: complete; other settings: refused (False); written by another
     EVAL_VERSION: stale (None), so `make paper` redoes it after an upgrade."""

@@ -49,7 +49,7 @@ from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.api import load_run, with_overrides
 from cfgdp_jax.sim.rollout import cached_env
 from cfgdp_jax.sim.spec import JOINT_NAMES
-from cfgdp_jax.training.train import make_train, resolve_config, train_run
+from cfgdp_jax.training.train import check_run_settings, make_train, resolve_config, train_run
 
 POLICIES = ("dp", "act", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep")  # what the paper trains, in report order
 TABLE_POLICIES = ("dp", "act", "cfgdp")
@@ -301,6 +301,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
         cmds.append(f"cfgdp train --policy {pol} --config {config} --data {ds_dir} "
                     f"--run {rd} --seed {k}" + "".join(f" {o}" for o in ov))
         if done >= cfg.train.num_steps:
+            check_run_settings(resolve_config(cfg, ds), rd)  # a run of other settings is refused, not reused
             log(f"{rd}: trained ({done} steps); reused")
             continue
         code = train_run(cfg, ds, rd, progress=progress, log=log)

@@ -295,6 +295,26 @@ def _rewrite_metrics(path: Path, rows: list[dict]) -> None:
     fileio.write_lines_atomic(path, (json.dumps(r) for r in rows))
 
 
+def check_run_settings(cfg: Config, run_dir: str | os.PathLike) -> None:
+    """Refuse (ConfigError naming the fields) a run directory whose saved config.json differs
+    from `cfg` (resolved) in a setting that shaped the training; changes of the inference and
+    bookkeeping settings (config.INFERENCE_SETTINGS, config.BOOKKEEPING_SETTINGS) are accepted.
+    A run without config.json passes."""
+    run_dir = Path(run_dir)
+    saved_cfg_path = run_dir / "config.json"
+    if not saved_cfg_path.exists():
+        return
+    saved = json.loads(saved_cfg_path.read_text())
+    ignore = ("data.",) + (("act.",) if cfg.policy.name != "act" else ())  # not used here
+    diff = [d for d in config_lib.config_diff(saved, config_lib.to_dict(cfg))
+            if not config_lib.is_resumable_change(d) and not d.startswith(ignore)]
+    if diff:
+        raise ConfigError(f"{run_dir}: the run was started with different settings "
+                          f"({', '.join(diff)}); resume with the same settings or use a new --run "
+                          f"(a resume accepts changes of the inference and bookkeeping settings, "
+                          f"config.INFERENCE_SETTINGS and config.BOOKKEEPING_SETTINGS)")
+
+
 def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: bool = True,
               log=print) -> int:
     """Train `cfg` on `dataset` into `run_dir` (resuming). Returns an exit code (module doc)."""
@@ -302,17 +322,8 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
     cfg = resolve_config(cfg, dataset)
     ckpt_dir = run_dir / "checkpoints"
     latest = checkpoint.latest_checkpoint(ckpt_dir)
-    saved_cfg_path = run_dir / "config.json"
-    if latest is not None and saved_cfg_path.exists():
-        saved = json.loads(saved_cfg_path.read_text())
-        ignore = ("data.",) + (("act.",) if cfg.policy.name != "act" else ())  # not used here
-        diff = [d for d in config_lib.config_diff(saved, config_lib.to_dict(cfg))
-                if not config_lib.is_resumable_change(d) and not d.startswith(ignore)]
-        if diff:
-            raise ConfigError(f"{run_dir}: the run was started with different settings "
-                              f"({', '.join(diff)}); resume with the same settings or use a new --run "
-                              f"(a resume accepts changes of the inference and bookkeeping settings, "
-                              f"config.INFERENCE_SETTINGS and config.BOOKKEEPING_SETTINGS)")
+    if latest is not None:
+        check_run_settings(cfg, run_dir)
     norm = None
     if latest is not None:
         _, meta0 = checkpoint.read_checkpoint(latest)
@@ -326,7 +337,7 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
     fns = make_train(cfg, dataset, normalizer=norm)
     tc = cfg.train
     run_dir.mkdir(parents=True, exist_ok=True)
-    fileio.write_json_atomic(saved_cfg_path, config_lib.to_dict(cfg))
+    fileio.write_json_atomic(run_dir / "config.json", config_lib.to_dict(cfg))
     fileio.write_json_atomic(run_dir / "normalizer.json", norm_lib.to_dict(fns.normalizer))
     metrics_path = run_dir / "metrics.jsonl"
 
