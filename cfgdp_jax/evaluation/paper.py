@@ -8,7 +8,8 @@ The protocol: three disjoint sets of initial conditions (checked at the start): 
 made, and the TEST set (PRNGKey(10_000_000 + i)), which only reports.
 
 1. Trains, for each seed k < --seeds and each policy of POLICIES, runs/<policy>-<config>-seed<k>
-   (training/train.train_run: resumes, so a finished run is reused); with the control (default)
+   (training/train.train_run: resumes, so a finished run is reused when its settings are the
+   ones it would train, and refused, exit 2 naming the fields, when not); with the control (default)
    also dp, act and cfgdp on demos with sim.cycles = 1 (<data>-k1, written if missing) as
    runs/<policy>-<config>-k1-seed0.
 2. Selection: the lambda study (evaluation/lambda_study.py) of the cfgdp run of seed 0 on the
