@@ -322,10 +322,9 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
     cfg = resolve_config(cfg, dataset)
     ckpt_dir = run_dir / "checkpoints"
     latest = checkpoint.latest_checkpoint(ckpt_dir)
-    if latest is not None:
-        check_run_settings(cfg, run_dir)
     norm = None
     if latest is not None:
+        check_run_settings(cfg, run_dir)
         _, meta0 = checkpoint.read_checkpoint(latest)
         if meta0.get("inference_only"):
             if int(meta0.get("step", 0)) >= cfg.train.num_steps:
