@@ -47,6 +47,9 @@ class SimConfig:
     # count is aliased) | aliased_start (the hover before the grasp also looks like the hover
     # after the release) | legacy (aliased_start before the strokes were made alike, bit for bit)
     task_variant: str = "paper"
+    # the last cycle's return stroke: false ends the episode's strokes at the top of the last
+    # tighten stroke and releases there (with cycles=1: the control with nothing to count)
+    final_return: bool = True
 
     def validate(self) -> None:
         _positive(self, "image_height", "image_width", "cycles", "control_hz", "substeps",

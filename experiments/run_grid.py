@@ -9,7 +9,7 @@ each, one alone 279 s). The spec (JSON) names the preset, the demos to write fir
 jobs; every job is `cfgdp train` then its `cfgdp eval`s, as a user would type them:
 
     {"config": "cpu", "parallel": 6, "deadline_s": 560,
-     "demos": [{"data": "data/screw"}, {"data": "data/screw-k1", "args": ["sim.cycles=1"]}],
+     "demos": [{"data": "data/screw"}, {"data": "data/screw-control", "args": ["sim.cycles=1", "sim.final_return=false"]}],
      "jobs": [{"run": "act-to2-cpu-seed0", "policy": "act", "data": "data/screw", "seed": 0,
                "args": ["policy.obs_horizon=2"],
                "evals": [{"out": "sel_te", "args": ["--set", "selection", "--episodes", "100"]}],

@@ -1,5 +1,5 @@
 """The task variants of the scripted demonstrator (sim.task_variant), the probes that say what
-they alias (docs/sim.md, "Task variants"), and the K = 1 control."""
+they alias (docs/sim.md, "Task variants"), and the one-cycle control."""
 
 from __future__ import annotations
 
@@ -132,13 +132,59 @@ def test_default_task_strokes_alike_and_approach_unlike_retreat(sim_small):
     assert time.perf_counter() - t0 < 60
 
 
-def test_k1_control_demos_success_and_rollout_metrics(tmp_path, sim_cfg2):
-    """K = 1: one cycle, nothing to count. The demonstrator, the env's success check, the rollout
-    metrics and the dataset summary all work with a single cycle."""
+def _settled_grasps(plan):
+    """Joint targets at the middle of every settle (a wrench-still grasped hold of > 0 steps)."""
+    mids = [float(plan.seg_end[i]) - float(plan.seg_dur[i]) / 2 for i in range(len(plan.mode))
+            if int(plan.mode[i]) == demonstrator.MODE_ARC and float(plan.wa[i]) == float(plan.wb[i])
+            and float(plan.seg_dur[i]) == demonstrator.SETTLE_STEPS]
+    return np.stack([np.asarray(demonstrator.demo_action(plan, t)) for t in mids])
+
+
+def test_without_the_final_return_the_release_looks_like_no_other_decision():
+    """With the return stroke even K = 1 has two look-alike decision states: the settled grasp
+    before the stroke (tighten next) and after the return (release next) are the same targets.
+    sim.final_return=false releases at the top of the stroke instead: the two settles differ by
+    the 60 deg swing, and the hand lets go and lifts at the handle's turned grip point."""
+    import mujoco
+
+    pose = jnp.asarray([0.38, -0.12, 0.2], jnp.float32)
+    plan = lambda **kw: demonstrator.plan_demo(SimConfig(cycles=1, **kw), pose, jax.random.PRNGKey(7))  # noqa: E731
+    alias, ctrl = _settled_grasps(plan()), _settled_grasps(plan(final_return=False))
+    assert len(alias) == len(ctrl) == 2
+    np.testing.assert_allclose(alias[0], alias[1], atol=1e-6)  # before the stroke == after the return
+    np.testing.assert_allclose(ctrl[0], alias[0], atol=1e-6)  # the same first settle ...
+    assert np.abs(ctrl[1] - ctrl[0]).max() > 0.3  # ... but the release settle is 60 deg away
+    p = plan(final_return=False)
+    assert len(p.mode) == len(plan().mode) - 1  # one stroke fewer
+    # the hand opens at the turned grip point (the handle at +60.07 deg) and lifts 10 cm from it
+    m = scene.load_model(SimConfig())
+    d = mujoco.MjData(m)
+    top, _ = demonstrator.handle_grip_pose(pose, jnp.float32(math.radians(demonstrator.PAPER_STROKE_DEG)))
+    opens = [i for i in range(len(p.mode)) if float(p.ha[i]) > float(p.hb[i])]
+    t_open = float(p.seg_end[opens[0]]) - 0.5
+    np.testing.assert_allclose(_grip(p, t_open, m, d), np.asarray(top), atol=2e-3)
+    lifts = [i for i in range(len(p.mode)) if int(p.mode[i]) == demonstrator.MODE_LINE
+             and float(p.pb[i][2]) > float(p.pa[i][2]) + 0.05]
+    np.testing.assert_allclose(_grip(p, float(p.seg_end[lifts[0]]) + 0.01, m, d), np.asarray(top) + [0, 0, 0.10],
+                               atol=2e-3)
+    # K = 2 without the final return: the first cycle still returns, the second does not
+    p2 = demonstrator.plan_demo(SimConfig(cycles=2, final_return=False), pose, jax.random.PRNGKey(7))
+    strokes = [(float(p2.wa[i]), float(p2.wb[i])) for i in range(len(p2.mode))
+               if int(p2.mode[i]) == demonstrator.MODE_ARC and float(p2.wa[i]) != float(p2.wb[i])]
+    assert [b > a for a, b in strokes] == [True, False, True]
+
+
+def test_control_demos_success_and_rollout_metrics(tmp_path, sim_cfg2):
+    """The control (evaluation/paper.py CONTROL_OVERRIDES): one cycle, no return, nothing to
+    count. The demonstrator, the env's success check, the rollout metrics and the dataset summary
+    all work with a single stroke released at its top."""
     from cfgdp_jax.data import demos
+    from cfgdp_jax.evaluation import paper
     from cfgdp_jax.evaluation import rollout as R
 
-    cfg1 = dataclasses.replace(sim_cfg2, cycles=1)
+    cfg1 = dataclasses.replace(sim_cfg2, cycles=1, final_return=False)
+    assert get_config("tiny", list(paper.CONTROL_OVERRIDES)).sim == dataclasses.replace(get_config("tiny").sim,
+                                                                                         cycles=1, final_return=False)
     env = rollout.cached_env(cfg1)
     seeds = [0, 1, 2]
     res = R.closed_loop(env, R.scripted_controller(env, exec_steps=8), seeds, record=(0, 1, 2))
@@ -147,11 +193,12 @@ def test_k1_control_demos_success_and_rollout_metrics(tmp_path, sim_cfg2):
     np.testing.assert_array_equal(m.cycles, 1)
     np.testing.assert_array_equal(m.repetitive, 0)
     np.testing.assert_array_equal(res.traces["success"][:, -1], True)  # the env's own check
+    np.testing.assert_allclose(np.degrees(res.traces["wrench_angle"][:, -1]), 60.0, atol=1.0)  # left at the top
     eps = R.rollout_episodes(res, cfg1, source="scripted")
     for ep in eps:
         assert np.degrees(ep["bolt_angle"][-1]) == pytest.approx(60.0, abs=0.5)
 
-    cfg = get_config("tiny", ["sim.cycles=1", "sim.image_height=32", "sim.image_width=40",
+    cfg = get_config("tiny", [*paper.CONTROL_OVERRIDES, "sim.image_height=32", "sim.image_width=40",
                               "policy.crop_height=0", "policy.crop_width=0",
                               "data.num_episodes=3", "data.batch_envs=4"])
     assert cfg.sim == cfg1

@@ -39,7 +39,7 @@ SUMMARY_VERSION = 1
 # data.* settings that change what the episodes are (seeds, split); sim.* all do.
 _DATA_FINGERPRINT = ("num_episodes", "seed", "split_seed", "val_fraction")
 # sim.* settings added after datasets were written: the value a summary without them was made with
-_SIM_ABSENT_MEANS = {"task_variant": "legacy"}
+_SIM_ABSENT_MEANS = {"task_variant": "legacy", "final_return": True}  # settings added later
 
 # generate(sim_cfg, seeds, render=True, batch_size=B) -> [episode dict], like
 # sim.rollout.generate_episodes (B: the fixed vmapped width, data.batch_envs).

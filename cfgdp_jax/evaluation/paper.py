@@ -10,13 +10,14 @@ made, and the TEST set (PRNGKey(10_000_000 + i)), which only reports.
 1. Trains, for each seed k < --seeds and each policy of POLICIES, runs/<policy>-<config>-seed<k>
    (training/train.train_run: resumes, so a finished run is reused when its settings are the
    ones it would train, and refused, exit 2 naming the fields, when not); with the control (default)
-   also dp, act and cfgdp on demos with sim.cycles = 1 (<data>-k1, written if missing) as
-   runs/<policy>-<config>-k1-seed0.
+   also dp, act and cfgdp on the one-cycle control (CONTROL_OVERRIDES: one tighten stroke, released
+   at its top, so no decision state looks like another; demos in <data>-control, written if
+   missing) as runs/<policy>-<config>-control-seed0.
 2. Selection: the lambda study (evaluation/lambda_study.py) of the cfgdp run of seed 0 on the
    selection set; the dynamic schedule (sigmoid or normalised reading) with the best selection
    success becomes the Table I row "cfgdp (schedule chosen on selection)".
 3. Test: `cfgdp eval` (reused when complete) of every Table I row and of the rows beyond it
-   (EXTRA_ROWS) for every seed, --episodes test rollouts each; the K = 1 control runs.
+   (EXTRA_ROWS) for every seed, --episodes test rollouts each; the control runs.
 4. Figures: Fig. 3 (wrist joints of closed-loop rollouts from validation initial conditions,
    the demonstration overlaid), Fig. 4 (termination steps of all test rollouts of all seeds),
    Fig. 5 (conditional entropy of cfgdp-nocfg, cfgdp-nostep and cfgdp, seed 0, first action and
@@ -24,7 +25,7 @@ made, and the TEST set (PRNGKey(10_000_000 + i)), which only reports.
    schedule), the lambda-study heat-map, the films (selection initial conditions).
 5. REPORT.md: the protocol, Table I (per metric the mean over seeds and a 95 % interval over
    seeds and rollouts, metrics.summarize_seeds), the answer to the paper's comparison, the
-   rows beyond the paper, the K = 1 control, per-seed rows in an appendix, the commands.
+   rows beyond the paper, the control, per-seed rows in an appendix, the commands.
 """
 
 from __future__ import annotations
@@ -205,7 +206,7 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
     max_steps = cfg0.sim.max_steps
     one_eval = max_steps * per_step + (max_steps / cfg0.policy.action_horizon) * call_s
     eval_s = seeds * EVALS_PER_SEED * one_eval
-    eval_s += len(TABLE_POLICIES) * one_eval * control_episodes / episodes  # the K = 1 control
+    eval_s += len(TABLE_POLICIES) * one_eval * control_episodes / episodes  # the control
     eval_s += one_eval * (STUDY_MAX_STEPS / max_steps) * STUDY_SETTINGS * selection_episodes / episodes
     eval_s += FILM_ROWS * one_eval * FILM_SEEDS / episodes
     other_s = (ABLATION_CHUNKS + ENTROPY_CHUNKS) * call_s / episodes + FILM_RENDER_S
@@ -254,9 +255,17 @@ def selected_overrides(row: dict) -> tuple[str, ...]:
             f"policy.s_t0={row['s_t0']:.4f}", f"policy.tau={row['tau']:.4f}")
 
 
+# The control where the method should not matter: one cycle and no return stroke after it, so
+# the release (wrench at +60 deg) shares its pose with no other decision. With the return, K = 1
+# still has two look-alike decision states, the settled grasp before the stroke and after the
+# return (docs/evaluation.md, "The control").
+CONTROL_OVERRIDES = ("sim.cycles=1", "sim.final_return=false")
+CONTROL_NAME = "control"
+
+
 def control_data_dir(data: str) -> str:
-    """The K = 1 control's demos: beside `data`, same settings but sim.cycles = 1."""
-    return str(Path(data).with_name(Path(data).name + "-k1"))
+    """The control's demos: beside `data`, same settings plus CONTROL_OVERRIDES."""
+    return str(Path(data).with_name(f"{Path(data).name}-{CONTROL_NAME}"))
 
 
 def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_root: str = "runs",
@@ -265,7 +274,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
               log=print) -> Path:
     """Everything of the experiment section; see the module docstring. episodes: TEST rollouts
     per trained run; selection_episodes: selection rollouts per setting of the lambda study;
-    control: also train and evaluate TABLE_POLICIES on the K = 1 control (seed 0)."""
+    control: also train and evaluate TABLE_POLICIES on the control (CONTROL_OVERRIDES, seed 0)."""
     t_start = time.time()
     root = Path(runs_root)
     dataset = load_dataset(data)
@@ -287,12 +296,12 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
     control_ds = None
     if control:
         cdata = control_data_dir(data)
-        ccfg = config_lib.get_config(config, list(overrides) + ["sim.cycles=1"])
-        cmds.append(f"cfgdp demos --config {config} --data {cdata} sim.cycles=1")
+        ccfg = config_lib.get_config(config, list(overrides) + list(CONTROL_OVERRIDES))
+        cmds.append(f"cfgdp demos --config {config} --data {cdata} {' '.join(CONTROL_OVERRIDES)}")
         make_demos(ccfg, cdata, progress=progress, log=log)
         control_ds = load_dataset(cdata)
         for pol in TABLE_POLICIES:
-            add_plan(pol, 0, ("sim.cycles=1",), run_dir(root, pol, config + "-k1", 0), control_ds, cdata)
+            add_plan(pol, 0, CONTROL_OVERRIDES, run_dir(root, pol, f"{config}-{CONTROL_NAME}", 0), control_ds, cdata)
     if estimate:
         estimate_seconds([(resolve_config(cfg, ds), cfg.train.num_steps - done)
                           for _, _, cfg, _, done, ds, _, _ in plan if done < cfg.train.num_steps],
@@ -347,7 +356,8 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
 
     evals = evaluate_rows(table_rows)
     extra = evaluate_rows(EXTRA_ROWS)
-    ctrl_evals = (evaluate_rows({p: (p, "eval", ()) for p in TABLE_POLICIES}, config + "-k1", 1, control_episodes)
+    ctrl_evals = (evaluate_rows({p: (p, "eval", ()) for p in TABLE_POLICIES}, f"{config}-{CONTROL_NAME}", 1,
+                                control_episodes)
                   if control else {})
     rep = Path(reports_root) / config
     rep.mkdir(parents=True, exist_ok=True)
@@ -355,7 +365,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
     table_extra = pooled_table(extra)
     table_ctrl = pooled_table(ctrl_evals) if control else {}
     per_seed = {label: [metrics.summarize(metrics_of(e)) for e in es] for label, es in {**evals, **extra}.items()}
-    fileio.write_json_atomic(rep / "table1.json", {"paper": table, "beyond": table_extra, "control_k1": table_ctrl,
+    fileio.write_json_atomic(rep / "table1.json", {"paper": table, "beyond": table_extra, "control": table_ctrl,
                                                    "per_seed": per_seed, "selected": chosen,
                                                    "protocol": protocol(dataset, episodes, selection_episodes)})
     max_steps = trained(cfg_run).cfg.sim.max_steps
@@ -384,8 +394,9 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
             "lambda = lambda_max = 1.1 (the same trained run, `policy.lambda_mode=constant`).", "",
             table_md(table_extra, seeds)]
     if control:
-        text += ["## K = 1 control (one cycle, nothing to count; test set, seed 0)", "",
-                 f"The same recipe trained on demos with `sim.cycles=1` (`{control_data_dir(data)}`), "
+        text += ["## The control (one cycle, nothing to count; test set, seed 0)", "",
+                 f"The same recipe trained on demos with `{' '.join(CONTROL_OVERRIDES)}` "
+                 f"(`{control_data_dir(data)}`: one tighten stroke, released at its top), "
                  f"{control_episodes} test rollouts each. Every policy should succeed here: a policy that "
                  "fails the control has a bug or cannot do the task at all, not an aliasing problem.", "",
                  table_md(table_ctrl, 1)]
@@ -495,8 +506,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=300, help="closed-loop TEST rollouts per trained run")
     p.add_argument("--selection-episodes", type=int, default=30,
                    help="SELECTION rollouts per setting of the lambda study")
-    p.add_argument("--control-episodes", type=int, default=100, help="test rollouts per K = 1 control run")
-    p.add_argument("--no-control", action="store_true", help="skip the K = 1 control")
+    p.add_argument("--control-episodes", type=int, default=100, help="test rollouts per control run")
+    p.add_argument("--no-control", action="store_true", help="skip the control")
     p.add_argument("--runs-root", default="runs")
     p.add_argument("--reports-root", default="reports")
     p.add_argument("--no-progress", action="store_true")

@@ -17,6 +17,8 @@ f; settles are fixed) of `sim_cfg.task_variant` (VARIANTS):
     K x       tighten: wrench 0 -> +STROKE along the handle's arc                         STROKE
               return:  wrench +STROKE -> 0                                                STROKE
               settle:  hold SETTLE_STEPS (0 in legacy)
+              (sim.final_return=false: the last cycle is its tighten stroke and a settle at
+              +STROKE; the hand releases and lifts there)
     open      open the grip                           open, pause                         OPEN
     lift      straight up 10 cm, 2 pauses             lift, pause                         LIFT
     move      joint-space move to the end position (4 cm above the end-zone)              MOVE
@@ -32,6 +34,12 @@ height) and the way out (straight up) never share a pose with the hand open, and
 pause at the handle with the hand open; in `aliased_start` and `legacy` the hover above the
 handle before the grasp and the one after the release look alike. `legacy` is the earlier
 task bit for bit (zero-length settles change nothing).
+
+`sim.final_return=false` ends the last cycle at the top of its tighten stroke: with K = 1 it is
+the control with nothing to count. With the return (the default) even K = 1 has two look-alike
+decision states, the settled grasp before the stroke (go on: tighten) and the settled grasp
+after the return (release), the same pose with the same hex by design; without it the release
+happens with the wrench at +60 deg, a pose no other decision shares.
 
 Inside a segment the progress is smoothed with (1 - cos(pi s)) / 2, so every segment starts
 and ends at rest. Cartesian targets go through the analytic IK (sim/ik.py) with
@@ -80,7 +88,8 @@ MODE_JOINT, MODE_LINE, MODE_ARC = 0, 1, 2
 
 
 class DemoPlan(NamedTuple):
-    """Segments of one demo (leading axis NSEG = 11 + 3K); all float32 unless noted."""
+    """Segments of one demo (leading axis NSEG = 11 + 3K, 10 + 3K without the final return);
+    all float32 unless noted."""
 
     seg_end: jax.Array  # [NSEG] cumulative end time (control steps)
     seg_dur: jax.Array  # [NSEG] duration (control steps, may be 0 for pauses)
@@ -138,9 +147,7 @@ def plan_demo(sim_cfg, pose, key) -> DemoPlan:
     else:  # beyond the handle's tip, on its axis: the hand slides on along the handle
         out = -jnp.stack([jnp.cos(gyaw), jnp.sin(gyaw), jnp.float32(0.0)])  # away from the bolt
         pre = grasp + APPROACH_OUT * out + APPROACH_UP * up
-    lift = grasp + LIFT_HEIGHT * up
     q_pre = arm_ik(pre, gyaw)
-    q_lift = arm_ik(lift, gyaw)
     q_end = arm_ik(end, gyaw)
     z3, z6 = jnp.zeros(3, jnp.float32), jnp.zeros(6, jnp.float32)
     hc, ho = jnp.float32(scene.HAND_CLOSED), jnp.float32(scene.HAND_OPEN)
@@ -169,19 +176,30 @@ def plan_demo(sim_cfg, pose, key) -> DemoPlan:
             segs.append((pauses[2], MODE_ARC, z6, z6, z3, z3, w0, w0, hc, hc))
             segs.append((hold, MODE_ARC, z6, z6, z3, z3, w0, w0, hc, hc))  # settle (0: none)
         segs.append((STROKE * f, MODE_ARC, z6, z6, z3, z3, w0, w1, hc, hc))
-        segs.append((STROKE * f, MODE_ARC, z6, z6, z3, z3, w1, w0, hc, hc))
-        segs.append((hold, MODE_ARC, z6, z6, z3, z3, w0, w0, hc, hc))  # settle (0: none)
+        if k < K - 1 or sim_cfg.final_return:
+            segs.append((STROKE * f, MODE_ARC, z6, z6, z3, z3, w1, w0, hc, hc))
+            segs.append((hold, MODE_ARC, z6, z6, z3, z3, w0, w0, hc, hc))  # settle (0: none)
+        else:  # no return: settle at the top of the last stroke, release there
+            segs.append((hold, MODE_ARC, z6, z6, z3, z3, w1, w1, hc, hc))
+    n_grasped = len(segs)  # the segments from here on are the release's and the retreat's
+    # where the hand lets go: the grasp point, or the top of the last stroke (final_return off)
+    if sim_cfg.final_return:
+        grip, ryaw = grasp, gyaw
+    else:
+        grip, ryaw = handle_grip_pose(pose, w1)
+    lift = grip + LIFT_HEIGHT * up
+    q_lift = arm_ik(lift, ryaw)
     if approach == "above":
         segs += [
-            (OPEN * f, MODE_LINE, z6, z6, grasp, grasp, w0, w0, hc, ho),
-            (pauses[3], MODE_LINE, z6, z6, grasp, grasp, w0, w0, ho, ho),
-            (LIFT * f, MODE_LINE, z6, z6, grasp, lift, w0, w0, ho, ho),
+            (OPEN * f, MODE_LINE, z6, z6, grip, grip, w0, w0, hc, ho),
+            (pauses[3], MODE_LINE, z6, z6, grip, grip, w0, w0, ho, ho),
+            (LIFT * f, MODE_LINE, z6, z6, grip, lift, w0, w0, ho, ho),
             (pauses[4], MODE_JOINT, q_lift, q_lift, z3, z3, w0, w0, ho, ho),
         ]
     else:  # lift straight up as soon as the hand is open; pause above the handle
         segs += [
-            (OPEN * f, MODE_LINE, z6, z6, grasp, grasp, w0, w0, hc, ho),
-            (LIFT * f, MODE_LINE, z6, z6, grasp, lift, w0, w0, ho, ho),
+            (OPEN * f, MODE_LINE, z6, z6, grip, grip, w0, w0, hc, ho),
+            (LIFT * f, MODE_LINE, z6, z6, grip, lift, w0, w0, ho, ho),
             (pauses[3], MODE_JOINT, q_lift, q_lift, z3, z3, w0, w0, ho, ho),
             (pauses[4], MODE_JOINT, q_lift, q_lift, z3, z3, w0, w0, ho, ho),
         ]
@@ -191,9 +209,9 @@ def plan_demo(sim_cfg, pose, key) -> DemoPlan:
     ]
     col = lambda i, dt=jnp.float32: jnp.stack([jnp.asarray(sg[i], dt) for sg in segs])  # noqa: E731
     dur = col(0)
+    yaw = jnp.where(jnp.arange(len(segs)) < n_grasped, gyaw, ryaw).astype(jnp.float32)
     return DemoPlan(seg_end=jnp.cumsum(dur), seg_dur=dur, mode=col(1, jnp.int32), qa=col(2), qb=col(3),
-                    pa=col(4), pb=col(5), yaw=jnp.full((len(segs),), gyaw, jnp.float32), wa=col(6),
-                    wb=col(7), ha=col(8), hb=col(9), pose=jnp.asarray(pose, jnp.float32), speed=f)
+                    pa=col(4), pb=col(5), yaw=yaw, wa=col(6), wb=col(7), ha=col(8), hb=col(9), pose=jnp.asarray(pose, jnp.float32), speed=f)
 
 
 def demo_action(plan: DemoPlan, t) -> jax.Array:
