@@ -217,9 +217,12 @@ def test_a_dataset_from_before_the_variants_is_the_legacy_task(tmp_path):
 
     cfg = get_config("tiny")
     sim = to_dict(cfg.sim)
-    sim.pop("task_variant")  # a summary written before the setting existed
+    sim.pop("task_variant")  # a summary written before the settings existed
+    sim.pop("final_return")
     fp = {"sim": sim, "data": {k: getattr(cfg.data, k) for k in demos._DATA_FINGERPRINT}}
     (tmp_path / "dataset.json").write_text(json.dumps({"fingerprint": fp}))
     with pytest.raises(ConfigError, match="sim.task_variant='legacy' there, 'paper' now"):
         demos.check_compatible(cfg, tmp_path)
     demos.check_compatible(get_config("tiny", ["sim.task_variant=legacy"]), tmp_path)
+    with pytest.raises(ConfigError, match="sim.final_return=True there, False now"):  # it had the return
+        demos.check_compatible(get_config("tiny", ["sim.task_variant=legacy", "sim.final_return=false"]), tmp_path)

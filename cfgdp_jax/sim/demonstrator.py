@@ -211,7 +211,8 @@ def plan_demo(sim_cfg, pose, key) -> DemoPlan:
     dur = col(0)
     yaw = jnp.where(jnp.arange(len(segs)) < n_grasped, gyaw, ryaw).astype(jnp.float32)
     return DemoPlan(seg_end=jnp.cumsum(dur), seg_dur=dur, mode=col(1, jnp.int32), qa=col(2), qb=col(3),
-                    pa=col(4), pb=col(5), yaw=yaw, wa=col(6), wb=col(7), ha=col(8), hb=col(9), pose=jnp.asarray(pose, jnp.float32), speed=f)
+                    pa=col(4), pb=col(5), yaw=yaw, wa=col(6), wb=col(7), ha=col(8), hb=col(9),
+                    pose=jnp.asarray(pose, jnp.float32), speed=f)
 
 
 def demo_action(plan: DemoPlan, t) -> jax.Array:
