@@ -294,6 +294,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
         for pol in POLICIES:
             add_plan(pol, k, (), run_dir(root, pol, config, k), dataset, data)
     control_ds = None
+    control_config = f"{config}-{CONTROL_NAME}"  # the control's runs: runs/<policy>-<config>-control-seed0
     if control:
         cdata = control_data_dir(data)
         ccfg = config_lib.get_config(config, list(overrides) + list(CONTROL_OVERRIDES))
@@ -301,7 +302,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
         make_demos(ccfg, cdata, progress=progress, log=log)
         control_ds = load_dataset(cdata)
         for pol in TABLE_POLICIES:
-            add_plan(pol, 0, CONTROL_OVERRIDES, run_dir(root, pol, f"{config}-{CONTROL_NAME}", 0), control_ds, cdata)
+            add_plan(pol, 0, CONTROL_OVERRIDES, run_dir(root, pol, control_config, 0), control_ds, cdata)
     if estimate:
         estimate_seconds([(resolve_config(cfg, ds), cfg.train.num_steps - done)
                           for _, _, cfg, _, done, ds, _, _ in plan if done < cfg.train.num_steps],
@@ -356,8 +357,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
 
     evals = evaluate_rows(table_rows)
     extra = evaluate_rows(EXTRA_ROWS)
-    ctrl_evals = (evaluate_rows({p: (p, "eval", ()) for p in TABLE_POLICIES}, f"{config}-{CONTROL_NAME}", 1,
-                                control_episodes)
+    ctrl_evals = (evaluate_rows({p: (p, "eval", ()) for p in TABLE_POLICIES}, control_config, 1, control_episodes)
                   if control else {})
     rep = Path(reports_root) / config
     rep.mkdir(parents=True, exist_ok=True)

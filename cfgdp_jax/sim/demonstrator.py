@@ -183,10 +183,7 @@ def plan_demo(sim_cfg, pose, key) -> DemoPlan:
             segs.append((hold, MODE_ARC, z6, z6, z3, z3, w1, w1, hc, hc))
     n_grasped = len(segs)  # the segments from here on are the release's and the retreat's
     # where the hand lets go: the grasp point, or the top of the last stroke (final_return off)
-    if sim_cfg.final_return:
-        grip, ryaw = grasp, gyaw
-    else:
-        grip, ryaw = handle_grip_pose(pose, w1)
+    grip, ryaw = handle_grip_pose(pose, w0 if sim_cfg.final_return else w1)
     lift = grip + LIFT_HEIGHT * up
     q_lift = arm_ik(lift, ryaw)
     if approach == "above":
