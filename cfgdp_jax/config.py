@@ -570,6 +570,22 @@ def to_json(cfg: Any) -> str:
     return json.dumps(to_dict(cfg), indent=2, sort_keys=True)
 
 
+# Settings added after runs and datasets were written, and the value a saved config (a run's
+# config.json or checkpoint, a dataset summary's fingerprint) without them was made with: the
+# task before the variants was `legacy`, and every cycle had its return stroke.
+ADDED_LATER = {"sim": {"task_variant": "legacy", "final_return": True}}
+
+
+def with_settings_added_later(saved: Mapping[str, Any]) -> dict:
+    """A copy of a saved `to_dict` config (or of any dict of its sections) with each setting of
+    ADDED_LATER that it lacks filled in with the value it was made with."""
+    out = dict(saved)
+    for section, values in ADDED_LATER.items():
+        if isinstance(out.get(section), Mapping):
+            out[section] = {**values, **out[section]}
+    return out
+
+
 def from_dict(d: Mapping[str, Any], cls: type = Config) -> Any:
     """Rebuild a config from `to_dict` output (e.g. a run's config.json). Unknown keys raise."""
     hints = typing.get_type_hints(cls)

@@ -145,6 +145,38 @@ def test_eval_rerun_skips_and_other_settings_need_force(evaluated, tiny_run, cap
     assert (evaluated / "metrics.json").stat().st_mtime_ns == mtime
 
 
+def test_a_run_from_before_the_task_settings_is_the_legacy_task_with_the_return(tiny_run, tmp_path):
+    """A run written before sim.task_variant and sim.final_return existed was trained on the
+    legacy task, every cycle with its return: it loads as that task, and the reuse check of
+    `cfgdp paper` accepts it for that task only."""
+    import dataclasses
+    import shutil
+
+    from cfgdp_jax import checkpoint, fileio
+    from cfgdp_jax.training.train import check_run_settings
+
+    old = tmp_path / "old-run"
+    shutil.copytree(tiny_run, old, ignore=shutil.ignore_patterns("eval*"))
+    saved = json.loads((old / "config.json").read_text())
+    ck = checkpoint.latest_checkpoint(old / "checkpoints")
+    arrays, meta = checkpoint.read_checkpoint(ck)
+    for c in (saved, meta["config"]):
+        for k in ("task_variant", "final_return"):
+            c["sim"].pop(k)
+    (old / "config.json").write_text(json.dumps(saved))
+    fileio.savez_atomic(ck, compressed=False, **arrays, **{checkpoint.META_KEY: checkpoint._meta_array(meta)})
+
+    cfg = load_run(old).cfg
+    assert (cfg.sim.task_variant, cfg.sim.final_return) == ("legacy", True)
+    new = load_run(tiny_run).cfg  # the same run as it was written, today's settings present
+    as_task = lambda **kw: dataclasses.replace(new, sim=dataclasses.replace(new.sim, **kw))  # noqa: E731
+    check_run_settings(as_task(task_variant="legacy", final_return=True), old)
+    with pytest.raises(ConfigError, match=r"\(sim.task_variant\)"):
+        check_run_settings(as_task(task_variant="paper", final_return=True), old)
+    with pytest.raises(ConfigError, match=r"\(sim.final_return\)"):
+        check_run_settings(as_task(task_variant="legacy", final_return=False), old)
+
+
 def test_overridden_guidance_is_the_lambda_the_closed_loop_samples_with(tiny_run, env, dataset):
     """A run with lambda_max, tau and mode overridden at evaluation (in memory, no reload) samples
     with exactly that lambda: the closed loop's lambda trace equals a float64 numpy sigmoid of

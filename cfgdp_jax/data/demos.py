@@ -26,7 +26,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from cfgdp_jax.config import Config, ConfigError, get_config, to_dict
+from cfgdp_jax.config import Config, ConfigError, get_config, to_dict, with_settings_added_later
 from cfgdp_jax.data.episode import EpisodeError
 from cfgdp_jax import fileio
 from cfgdp_jax.data.mcap_io import read_episode, read_metadata, write_episode
@@ -38,8 +38,6 @@ SUMMARY_NAME = "dataset.json"
 SUMMARY_VERSION = 1
 # data.* settings that change what the episodes are (seeds, split); sim.* all do.
 _DATA_FINGERPRINT = ("num_episodes", "seed", "split_seed", "val_fraction")
-# sim.* settings added after datasets were written: the value a summary without them was made with
-_SIM_ABSENT_MEANS = {"task_variant": "legacy", "final_return": True}  # settings added later
 
 # generate(sim_cfg, seeds, render=True, batch_size=B) -> [episode dict], like
 # sim.rollout.generate_episodes (B: the fixed vmapped width, data.batch_envs).
@@ -81,7 +79,7 @@ def check_compatible(cfg: Config, directory: Path) -> None:
                 raise ConfigError(f"{directory} holds episodes imported from {summary['source']}"
                                   f" (`cfgdp import`); use another --data directory for demos "
                                   f"(nothing was changed)")
-            have = summary["fingerprint"]
+            have = with_settings_added_later(summary["fingerprint"])  # a summary from before a setting
         except ConfigError:
             raise
         except (OSError, ValueError, KeyError, TypeError) as e:
@@ -89,8 +87,6 @@ def check_compatible(cfg: Config, directory: Path) -> None:
                               f"or pass --force to regenerate the dataset") from None
         for section in ("sim", "data"):
             h, w = have.get(section, {}), want[section]
-            if section == "sim":
-                h = {**_SIM_ABSENT_MEANS, **h}
             for k in sorted(set(h) & set(w)):
                 if h[k] != w[k]:
                     diffs.append(f"{section}.{k}={h[k]!r} there, {w[k]!r} now")

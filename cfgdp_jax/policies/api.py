@@ -68,7 +68,7 @@ def load_run(run_dir: str | Path, *, use_ema: bool = True, checkpoint_path: str 
         raise ConfigError(f"{run_dir}: no checkpoints (train it first: cfgdp train --run {run_dir})")
     arrays, meta = checkpoint.read_checkpoint(path)
     try:
-        cfg = config_lib.from_dict(meta["config"])
+        cfg = config_lib.from_dict(config_lib.with_settings_added_later(meta["config"]))
         cfg.validate()
         # checkpoints written before S_t0 moved to the config carry it in the spec too
         spec = DataSpec(**{k: v for k, v in meta["spec"].items() if k in DataSpec._fields})

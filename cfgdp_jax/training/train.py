@@ -298,13 +298,14 @@ def _rewrite_metrics(path: Path, rows: list[dict]) -> None:
 def check_run_settings(cfg: Config, run_dir: str | os.PathLike) -> None:
     """Refuse (ConfigError naming the fields) a run directory whose saved config.json differs
     from `cfg` (resolved) in a setting that shaped the training; changes of the inference and
-    bookkeeping settings (config.INFERENCE_SETTINGS, config.BOOKKEEPING_SETTINGS) are accepted.
-    A run without config.json passes."""
+    bookkeeping settings (config.INFERENCE_SETTINGS, config.BOOKKEEPING_SETTINGS) are accepted;
+    a setting added after the run was started counts as the value it was made with
+    (config.ADDED_LATER). A run without config.json passes."""
     run_dir = Path(run_dir)
     saved_cfg_path = run_dir / "config.json"
     if not saved_cfg_path.exists():
         return
-    saved = json.loads(saved_cfg_path.read_text())
+    saved = config_lib.with_settings_added_later(json.loads(saved_cfg_path.read_text()))
     ignore = ("data.",) + (("act.",) if cfg.policy.name != "act" else ())  # not used here
     diff = [d for d in config_lib.config_diff(saved, config_lib.to_dict(cfg))
             if not config_lib.is_resumable_change(d) and not d.startswith(ignore)]
