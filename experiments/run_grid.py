@@ -22,7 +22,8 @@ tables), replaced atomically, so a run stopped from outside still leaves its res
 `"export": true` also writes `FILE`'s directory / `ckpt_<run>.tgz` as soon as the training
 ends (before its evaluations): the run's newest checkpoint as an inference-only copy (EMA
 parameters, `checkpoint.export_inference`) with its config and normaliser, which `cfgdp eval`
-reads like the full run. `deadline_s`: no command
+reads like the full run; and, after the evaluations, `evals_<run>.tgz` with every file of
+them (the evaluations use `cfgdp eval`'s own settings, so `cfgdp paper` reuses them). `deadline_s`: no command
 runs past that many seconds after the start (trainings resume from their last checkpoint when
 the grid is run again).
 """
@@ -100,6 +101,20 @@ class Grid:
                     tf.add(p, arcname=str(p))
         self.say(f"exported {run}: {dst.stat().st_size / 1e6:.1f} MB")
 
+    def pack_evals(self, run: str, outs: list[str]) -> None:
+        """runs/<run>/<out>/ of each evaluation, every file (traces and recordings included, so
+        that `cfgdp paper` finds them complete), as evals_<run>.tgz beside the pack."""
+        if self.pack_path is None:
+            return
+        dst = self.pack_path.parent / f"evals_{run}.tgz"
+        with fileio.atomic_path(dst, suffix=".tgz") as tmp, tarfile.open(tmp, "w:gz") as tf:
+            for out in outs:
+                d = Path("runs") / run / out
+                for p in sorted(d.iterdir()) if d.is_dir() else ():
+                    if p.is_file():
+                        tf.add(p, arcname=str(p))
+        self.say(f"packed the evaluations of {run}: {dst.stat().st_size / 1e6:.1f} MB")
+
     def job(self, job: dict) -> None:
         run = job["run"]
         rc = self.cfgdp(f"train_{run}", ["train", "--policy", job["policy"], "--config", self.spec["config"],
@@ -110,8 +125,12 @@ class Grid:
         if job.get("export"):  # before the evaluations, so that a deadline during them still leaves it
             self.export(run)
         for ev in job.get("evals", []):
+            # the evaluation settings of `cfgdp eval` / `cfgdp paper` (3 recorded rollouts included),
+            # so that `cfgdp paper` reuses the result instead of refusing a directory of other settings
             self.cfgdp(f"eval_{run}_{ev['out']}", ["eval", "--run", f"runs/{run}", "--out", f"runs/{run}/{ev['out']}",
-                                                    "--record", "0", "--no-progress", *ev["args"]])
+                                                    "--no-progress", *ev["args"]])
+        if job.get("export") and job.get("evals"):
+            self.pack_evals(run, [ev["out"] for ev in job["evals"]])
 
     def run(self) -> None:
         stop = threading.Event()

@@ -353,13 +353,17 @@ def test_paper_refuses_a_finished_run_of_other_settings(tiny_run, sim_small, tmp
 
 def test_finished_evaluation_is_reused_refused_or_redone(tmp_path):
     """Same settings + all files: complete; other settings: refused (False); written by another
-    EVAL_VERSION: stale (None), so `make paper` redoes it after an upgrade."""
+    EVAL_VERSION, or of the same settings with a file missing: redone (None), so `make paper`
+    redoes it after an upgrade or a kill, and never refuses its own settings."""
     E = run_eval
-    settings = {"version": E.EVAL_VERSION, "episodes": 5, "record": 0, "overrides": []}
+    settings = {"version": E.EVAL_VERSION, "episodes": 5, "record": 1, "overrides": []}
     assert E.is_complete(tmp_path, settings) is None
     (tmp_path / "metrics.json").write_text(json.dumps({"settings": settings}))
-    for f in ("table.md", "termination_hist.png", "traces.npz"):
+    for f in ("table.md", "termination_hist.png", "traces.npz", "rollout_000.mcap"):
         (tmp_path / f).write_bytes(b"x")
+    assert E.is_complete(tmp_path, settings) is None  # the recorded rollout's MP4 is missing
+    assert E.is_complete(tmp_path, dict(settings, episodes=6)) is False
+    (tmp_path / "rollout_000.mp4").write_bytes(b"x")
     assert E.is_complete(tmp_path, settings) is True
     assert E.is_complete(tmp_path, dict(settings, episodes=6)) is False
     (tmp_path / "metrics.json").write_text(json.dumps({"settings": dict(settings, version=E.EVAL_VERSION - 1)}))

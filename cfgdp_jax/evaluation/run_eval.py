@@ -99,7 +99,8 @@ def _settings(run, args_episodes: int, seed_offset: int, max_steps: int, record:
 
 def is_complete(out_dir: Path, settings: dict) -> bool | None:
     """True if out_dir holds a complete evaluation with these settings, False if one with other
-    settings, None if none (or one written by another EVAL_VERSION, which is redone)."""
+    settings, None if none (or one written by another EVAL_VERSION, or one of these settings
+    that lacks a file: cut short, or copied without its recordings; both are redone)."""
     mpath = out_dir / "metrics.json"
     if not mpath.exists():
         return None
@@ -114,7 +115,7 @@ def is_complete(out_dir: Path, settings: dict) -> bool | None:
     needed = ["table.md", "termination_hist.png", "traces.npz"]
     needed += [f"rollout_{i:03d}.{ext}" for i in range(min(settings["record"], settings["episodes"]))
                for ext in ("mcap", "mp4")]
-    return all((out_dir / f).exists() for f in needed)
+    return True if all((out_dir / f).exists() for f in needed) else None
 
 
 def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offset: int = rollout.EVAL_SEED_BASE,
