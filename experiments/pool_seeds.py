@@ -20,8 +20,7 @@ import sys
 from pathlib import Path
 
 from cfgdp_jax import fileio
-from cfgdp_jax.evaluation import metrics
-from cfgdp_jax.evaluation.paper import metrics_of, pooled_table, table_md
+from cfgdp_jax.evaluation.paper import per_seed_summaries, pooled_table, table_md
 
 
 def main(argv=None) -> int:
@@ -45,8 +44,7 @@ def main(argv=None) -> int:
     table = pooled_table(evals)
     print(table_md(table, len(a.seeds)))
     if a.json:
-        per_seed = {label: [metrics.summarize(metrics_of(e)) for e in es] for label, es in evals.items()}
-        fileio.write_json_atomic(a.json, {"seeds": a.seeds, "table": table, "per_seed": per_seed,
+        fileio.write_json_atomic(a.json, {"seeds": a.seeds, "table": table, "per_seed": per_seed_summaries(evals),
                                           "sources": sources})
     return 0
 

@@ -85,6 +85,11 @@ def pooled_table(evals: dict) -> dict:
     return {label: metrics.summarize_seeds([metrics_of(e) for e in per_seed]) for label, per_seed in evals.items()}
 
 
+def per_seed_summaries(evals: dict) -> dict:
+    """label -> [metrics.summarize of each training seed's evaluation] (the appendix rows)."""
+    return {label: [metrics.summarize(metrics_of(e)) for e in per_seed] for label, per_seed in evals.items()}
+
+
 def table_md(table: dict, seeds: int) -> str:
     cols = [("success_rate", "success rate", True), ("repetitive_actions", "repetitive actions", False),
             ("repetitive_rotation", "extra rotation / 60 deg", False),
@@ -364,7 +369,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
     table = pooled_table(evals)
     table_extra = pooled_table(extra)
     table_ctrl = pooled_table(ctrl_evals) if control else {}
-    per_seed = {label: [metrics.summarize(metrics_of(e)) for e in es] for label, es in {**evals, **extra}.items()}
+    per_seed = per_seed_summaries({**evals, **extra})
     fileio.write_json_atomic(rep / "table1.json", {"paper": table, "beyond": table_extra, "control": table_ctrl,
                                                    "per_seed": per_seed, "selected": chosen,
                                                    "protocol": protocol(dataset, episodes, selection_episodes)})
