@@ -240,7 +240,7 @@ def test_ablate_lambda_shapes_and_lambda_zero_is_the_unconditional_branch(tiny_r
     assert np.std(np.asarray(res["mse_exec"])[:, 0]) > 0  # lambda_max changes the samples
 
 
-def test_entropy_shapes_bounds_and_numpy_reference(tiny_run, dataset, tmp_path):
+def test_entropy_shapes_bounds_and_numpy_reference(tiny_run, dataset, tmp_path, monkeypatch):
     run = load_run(tiny_run)
     S = 8
     res = EN.run_entropy([run, run], dataset, tmp_path, episodes=1, samples=S, block=16, stride=1,
@@ -254,6 +254,16 @@ def test_entropy_shapes_bounds_and_numpy_reference(tiny_run, dataset, tmp_path):
     H = np.array([[float(x) for x in ln.split(",")[5:12]] for ln in lines[1:]])
     assert (H >= -1e-6).all() and (H <= np.log(S) + 1e-5).all() and H.max() > 0
     assert (tmp_path / "entropy.png").exists() and res["runs"]["a"]["policy"] == "cfgdp"
+    # a rerun of the same settings reuses entropy.json; other settings (labels, samples) are redone
+    def no_recompute(*a, **k):
+        raise AssertionError("recomputed")
+    with monkeypatch.context() as m:
+        m.setattr(EN, "conditional_entropy", no_recompute)
+        kw = dict(episodes=1, samples=S, block=16, stride=1, log=lambda *a, **k: None)
+        assert EN.run_entropy([run, run], dataset, tmp_path, labels=["a", "b"], **kw) == res
+        for other in (dict(kw, labels=["a", "c"]), dict(kw, labels=["a", "b"], samples=S + 1)):
+            with pytest.raises(AssertionError, match="recomputed"):
+                EN.run_entropy([run, run], dataset, tmp_path, **other)
     # float64 numpy reference of the binned entropy on the same samples
     fn = EN.make_entropy_fn(run, S)
     obs = {k: v[:16] for k, v in EN.episode_windows(run, dataset, int(dataset.val_episodes()[0])).items()}

@@ -89,6 +89,8 @@ def test_outcomes_and_the_choice_of_initial_conditions(recorded):
            "cfgdp": {1: "timeout", 2: "success", 3: "success", 4: "success"},
            "cfgdp-nocfg": {1: "success", 2: "success", 3: "success", 4: "success"}}
     assert F.choose_initial_conditions(out, 3) == [3, 4, 1]  # 3 kinds, 2 kinds, then all-timeout
+    # other primary rows rank otherwise: seed 1 now differs among them (nocfg succeeds), as seed 4 does
+    assert F.choose_initial_conditions(out, 3, primary=("dp", "act", "cfgdp-nocfg")) == [3, 1, 4]
     assert R.selection_seeds(2) == [R.SELECTION_SEED_BASE, R.SELECTION_SEED_BASE + 1]
     assert R.SELECTION_SEED_BASE >= R.EVAL_SEED_BASE + 10_000_000 // 2  # disjoint from test seeds
 

@@ -26,7 +26,9 @@ OUT/entropy.json and OUT/entropy.png.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import io
+import json
 import time
 from pathlib import Path
 from typing import Sequence
@@ -35,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cfgdp_jax import config as config_lib
 from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.dataset import load_dataset
@@ -43,6 +46,8 @@ from cfgdp_jax.evaluation.metrics import bootstrap_interval, histogram_entropy
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.api import check_dataset, load_run
 from cfgdp_jax.policies.normalizer import normalize_batch
+
+ENTROPY_VERSION = 1  # of the estimator and entropy.json; a result of another version is redone
 from cfgdp_jax.sim.spec import JOINT_NAMES
 
 
@@ -167,8 +172,11 @@ def plot(path, curves: dict, title: str = "") -> None:
 
 def run_entropy(runs: Sequence, dataset, out_dir, *, episodes: int = 20, samples: int = 100,
                 block: int = 16, seed: int = 0, stride: int = 4, labels: Sequence[str] | None = None,
-                log=print) -> dict:
-    """Entropy curves of every LoadedRun in `runs` on the same validation episodes."""
+                force: bool = False, log=print) -> dict:
+    """Entropy curves of every LoadedRun in `runs` on the same validation episodes -> out_dir
+    (entropy.json, .csv, .png). Skipped (the old entropy.json returned) when out_dir holds a
+    complete result of the same settings: runs (checkpoint, step, resolved config), episodes,
+    samples, block, seed, stride, demos."""
     if samples < 2:
         raise ConfigError(f"--samples={samples}: must be >= 2")
     if episodes < 1:
@@ -179,6 +187,20 @@ def run_entropy(runs: Sequence, dataset, out_dir, *, episodes: int = 20, samples
     eps = [int(e) for e in val[:episodes]]
     labels = list(labels) if labels else [r.path.parent.parent.name for r in runs]
     out_dir = Path(out_dir)
+    settings = {"version": ENTROPY_VERSION, "episodes": eps, "samples": int(samples), "block": int(block),
+                "seed": int(seed), "stride": int(stride), "files": list(dataset.files)[:3],
+                "runs": [{"label": label, "checkpoint": str(r.path), "step": int(r.step),
+                          "config": hashlib.sha256(config_lib.to_json(r.cfg).encode()).hexdigest()[:16]}
+                         for label, r in zip(labels, runs)]}
+    jpath = out_dir / "entropy.json"
+    if jpath.exists() and not force and all((out_dir / f).exists() for f in ("entropy.csv", "entropy.png")):
+        try:
+            old = json.loads(jpath.read_text())
+        except json.JSONDecodeError:
+            old = {}
+        if old.get("settings") == settings:
+            log(f"{out_dir}: entropy complete with these settings; skipping")
+            return old
     rows, curves, summary = [], {}, {}
     for label, r in zip(labels, runs):
         t0 = time.perf_counter()
@@ -198,14 +220,14 @@ def run_entropy(runs: Sequence, dataset, out_dir, *, episodes: int = 20, samples
             f"{summary[label]['wall_s']:.1f} s")
     write_csv(out_dir / "entropy.csv", rows)
     plot(out_dir / "entropy.png", curves)
-    res = {"episodes": eps, "samples": samples, "bins": 100, "stride": stride, "runs": summary,
+    res = {"settings": settings, "episodes": eps, "samples": samples, "bins": 100, "stride": stride, "runs": summary,
            "estimator": "per frame: sum over the 7 action dimensions of the plug-in entropy of "
                         f"{samples} samples binned in 100 equal bins over [-1, 1] (an upper bound of "
                         "the joint binned entropy); chunk: the mean of that over the T_a executed "
                         "actions; mean over episodes aligned on their termination step, 95 % "
                         "percentile bootstrap over episodes"}
-    fileio.write_json_atomic(out_dir / "entropy.json", res)
-    return res
+    fileio.write_json_atomic(jpath, res)
+    return json.loads(json.dumps(fileio.to_jsonable(res)))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -218,11 +240,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=int, default=100, help="Monte-Carlo samples per observation")
     p.add_argument("--block", type=int, default=16, help="timesteps per batched call")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true", help="recompute even if --out holds this result")
 
 
 def run(args: argparse.Namespace) -> int:
     runs = [load_run(r, overrides=args.overrides) for r in args.runs]
     dataset = load_dataset(args.data)
     run_entropy(runs, dataset, args.out, episodes=args.episodes, samples=args.samples, block=args.block,
-                seed=args.seed, stride=args.stride)
+                seed=args.seed, stride=args.stride, force=args.force)
     return 0

@@ -297,7 +297,7 @@ def choose_initial_conditions(outcomes: dict, n: int, primary: Sequence[str] = (
 def paper_films(runs: dict, out_dir: str | os.PathLike, *, n_select: int = 8, n_films: int = 3,
                 stride: int = 2, progress: bool = True, log=print) -> dict:
     """The report's films. runs: label -> LoadedRun (inference overrides applied), first the
-    primary DP, ACT, CFG-DP. Rolls every run out from the n_select SELECTION initial conditions
+    primary DP, ACT, CFG-DP (the three that rank the initial conditions). Rolls every run out from the n_select SELECTION initial conditions
     (recorded as out_dir/<label>/selection_<seed>.mcap, re-renderable with `cfgdp video`),
     picks n_films seeds where the outcomes differ (choose_initial_conditions), and writes
     out_dir/film_seed<seed>.mp4 (side by side, every `stride`-th step), preview.webp (the first
@@ -318,7 +318,7 @@ def paper_films(runs: dict, out_dir: str | os.PathLike, *, n_select: int = 8, n_
             f = write_episode(out_dir / slug / f"selection_{sd}.mcap", ep, overwrite=True)
             outcomes[label][sd], files[label][sd] = outcome_of(ep), f
     t_roll = time.perf_counter() - t0
-    chosen = choose_initial_conditions(outcomes, n_films)
+    chosen = choose_initial_conditions(outcomes, n_films, primary=list(runs)[:3])
     sim_cfg = next(iter(runs.values())).cfg.sim
     films, render_s, views = [], 0.0, 0
     for i, sd in enumerate(chosen):

@@ -136,7 +136,7 @@ def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int 
                 ax.plot(np.arange(T), res.traces["qpos"][i, :T, d], color=f"C{i}", lw=1.2,
                         label=f"seed {seeds[i]}: {int(res.traces['cycles'][i, T - 1])} cycles")
             if r == 0:
-                ax.set_title(pol)
+                ax.set_title(pol, fontsize=9)
                 ax.legend(fontsize=7)
             ax.set_xlabel("control step")
             if j == 0:
@@ -224,13 +224,15 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
             "train_step_s": {n: s for n, s in step_s.values()}}
 
 
-def films_section(root: Path, config: str, rep: Path, *, progress: bool = True, log=print) -> list[str]:
-    """Rollout films of DP | ACT | CFG-DP (+ constant lambda, nocfg) from three SELECTION initial
-    conditions where their outcomes differ (evaluation/film.paper_films) -> rep/films/; returns
-    the report's markdown lines (animated preview embedded, MP4s linked)."""
-    rows = {p: (p, ()) for p in TABLE_POLICIES}
-    rows.update({"cfgdp, constant lambda": ("cfgdp", EXTRA_ROWS["cfgdp, constant lambda"][2]),
-                 "cfgdp-nocfg": ("cfgdp-nocfg", ())})
+def films_section(root: Path, config: str, rep: Path, chosen_ov: tuple = (), *, progress: bool = True,
+                  log=print) -> list[str]:
+    """Rollout films of DP | ACT | CFG-DP with the schedule chosen on the selection set
+    (chosen_ov) | CFG-DP with the paper's schedule | cfgdp-nocfg from three SELECTION initial
+    conditions where their outcomes differ (evaluation/film.paper_films; its first three rows
+    rank them) -> rep/films/; returns the report's markdown lines (animated preview embedded,
+    MP4s linked)."""
+    rows = {"dp": ("dp", ()), "act": ("act", ()), "cfgdp, chosen schedule": ("cfgdp", tuple(chosen_ov)),
+            "cfgdp, paper schedule": ("cfgdp", ()), "cfgdp-nocfg": ("cfgdp-nocfg", ())}
     runs = {label: load_run(run_dir(root, pol, config, 0), overrides=ov) for label, (pol, ov) in rows.items()
             if (run_dir(root, pol, config, 0) / "checkpoints").is_dir()}
     res = film.paper_films(runs, rep / "films", progress=progress, log=log)
@@ -379,7 +381,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
                              for p in table_rows}, max_steps=max_steps,
                             s_t0=trained(cfg_run).guidance.s_t0,
                             title=f"Fig. 4: termination steps (test set, all rollouts of {seeds} seed(s))")
-    runs0 = {p: trained(run_dir(root, p, config, 0)) for p in TABLE_POLICIES}
+    runs0 = {label: trained(run_dir(root, pol, config, 0), ov) for label, (pol, _, ov) in table_rows.items()}
     fig3 = figure3(rep / "fig3_wrist.png", runs0, dataset)
     cmds.append(f"cfgdp ablate-lambda --run {cfg_run} --data {data}")
     abl = ablate_lambda.run_ablation(trained(cfg_run), dataset, cfg_run / "ablate_lambda", progress=progress, log=log)
@@ -434,7 +436,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
              "![fig6](fig6_lambda_max.png)", "",
              f"argmin lambda_max (executed actions): {abl['argmin_lambda_max']:.2f} "
              f"(MSE {abl['argmin_mse_exec']:.4f}); whole horizon: {abl['argmin_lambda_max_horizon']:.2f}.", "",
-             *films_section(root, config, rep, progress=progress, log=log),
+             *films_section(root, config, rep, chosen_ov, progress=progress, log=log),
              "## Appendix: per-seed rows (test set)", "", *per_seed_lines(per_seed),
              "## Commands", "", "```", *cmds, "```", "",
              f"Total wall time of this `cfgdp paper` call: {time.time() - t_start:.0f} s.", ""]
