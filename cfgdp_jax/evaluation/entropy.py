@@ -46,9 +46,9 @@ from cfgdp_jax.evaluation.metrics import bootstrap_interval, histogram_entropy
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.api import check_dataset, load_run
 from cfgdp_jax.policies.normalizer import normalize_batch
+from cfgdp_jax.sim.spec import JOINT_NAMES
 
 ENTROPY_VERSION = 1  # of the estimator and entropy.json; a result of another version is redone
-from cfgdp_jax.sim.spec import JOINT_NAMES
 
 
 def make_entropy_fn(run, samples: int, bins: int = 100):
