@@ -118,6 +118,20 @@ def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
     write_text_atomic(path, json.dumps(to_jsonable(obj), indent=2, sort_keys=True) + "\n")
 
 
+def finished_result(path: str | os.PathLike, settings: dict, needed=()) -> dict | None:
+    """The JSON result at `path` if it was written with these `settings` (its "settings" key)
+    and the files `needed` (names beside it) exist; None if absent, unreadable, of other
+    settings or incomplete (the caller then computes it again)."""
+    path = Path(path)
+    if not path.exists() or not all((path.parent / f).exists() for f in needed):
+        return None
+    try:
+        old = json.loads(path.read_text())
+    except (json.JSONDecodeError, OSError):
+        return None
+    return old if isinstance(old, dict) and old.get("settings") == settings else None
+
+
 def save_figure_atomic(fig, path: str | os.PathLike, dpi: int = 110) -> None:
     with atomic_path(path, ".png") as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")

@@ -286,6 +286,20 @@ def test_entropy_shapes_bounds_and_numpy_reference(tiny_run, dataset, tmp_path, 
     np.testing.assert_allclose(np.asarray(h_chunk), ref.mean(axis=1), atol=1e-5)  # the executed chunk
 
 
+def test_finished_result_needs_the_same_settings_and_its_files(tmp_path):
+    from cfgdp_jax import fileio
+    j = tmp_path / "r.json"
+    assert fileio.finished_result(j, {"a": 1}) is None  # absent
+    fileio.write_json_atomic(j, {"settings": {"a": 1}, "x": 2})
+    assert fileio.finished_result(j, {"a": 1}) == {"settings": {"a": 1}, "x": 2}
+    assert fileio.finished_result(j, {"a": 2}) is None  # other settings
+    assert fileio.finished_result(j, {"a": 1}, ("r.png",)) is None  # a file it needs is missing
+    (tmp_path / "r.png").write_bytes(b"")
+    assert fileio.finished_result(j, {"a": 1}, ("r.png",))["x"] == 2
+    j.write_text('{"settings": {"a": 1}')  # cut short
+    assert fileio.finished_result(j, {"a": 1}, ("r.png",)) is None
+
+
 def test_act_runs_in_the_loop_with_temporal_ensembling(tmp_path, dataset, env, sim_cfg2):
     from cfgdp_jax.policies import normalizer as nz
     from cfgdp_jax.training.train import train_run

@@ -177,14 +177,10 @@ def run_ablation(run, dataset, out_dir, *, trials: int = 10, max_windows: int = 
                 "closed_loop_episodes": int(closed_loop_episodes), "files": list(dataset.files)[:3],
                 "overrides": list(overrides)}
     jpath = out_dir / "ablate_lambda.json"
-    if jpath.exists() and not force:
-        try:
-            old = json.loads(jpath.read_text())
-            if old.get("settings") == settings and (out_dir / "ablate_lambda.png").exists():
-                log(f"{out_dir}: ablation complete with these settings; skipping (--force to redo)")
-                return old
-        except json.JSONDecodeError:
-            pass
+    old = None if force else fileio.finished_result(jpath, settings, ("ablate_lambda.png",))
+    if old is not None:
+        log(f"{out_dir}: ablation complete with these settings; skipping (--force to redo)")
+        return old
     res = ablate(run, dataset, trials=trials, max_windows=max_windows, seed=seed, vmap_budget=vmap_budget)
     closed = {}
     for lm in closed_loop:

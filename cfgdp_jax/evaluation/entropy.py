@@ -193,14 +193,10 @@ def run_entropy(runs: Sequence, dataset, out_dir, *, episodes: int = 20, samples
                           "config": hashlib.sha256(config_lib.to_json(r.cfg).encode()).hexdigest()[:16]}
                          for label, r in zip(labels, runs)]}
     jpath = out_dir / "entropy.json"
-    if jpath.exists() and not force and all((out_dir / f).exists() for f in ("entropy.csv", "entropy.png")):
-        try:
-            old = json.loads(jpath.read_text())
-        except json.JSONDecodeError:
-            old = {}
-        if old.get("settings") == settings:
-            log(f"{out_dir}: entropy complete with these settings; skipping")
-            return old
+    old = None if force else fileio.finished_result(jpath, settings, ("entropy.csv", "entropy.png"))
+    if old is not None:
+        log(f"{out_dir}: entropy complete with these settings; skipping (--force to redo)")
+        return old
     rows, curves, summary = [], {}, {}
     for label, r in zip(labels, runs):
         t0 = time.perf_counter()

@@ -297,9 +297,9 @@ def choose_initial_conditions(outcomes: dict, n: int, primary: Sequence[str] = (
 def paper_films(runs: dict, out_dir: str | os.PathLike, *, n_select: int = 8, n_films: int = 3,
                 stride: int = 2, progress: bool = True, log=print) -> dict:
     """The report's films. runs: label -> LoadedRun (inference overrides applied), first the
-    primary DP, ACT, CFG-DP (the three that rank the initial conditions). Rolls every run out from the n_select SELECTION initial conditions
-    (recorded as out_dir/<label>/selection_<seed>.mcap, re-renderable with `cfgdp video`),
-    picks n_films seeds where the outcomes differ (choose_initial_conditions), and writes
+    primary DP, ACT, CFG-DP (the three that rank the initial conditions). Rolls every run out
+    from the n_select SELECTION initial conditions (recorded as
+    out_dir/<label>/selection_<seed>.mcap, re-renderable with `cfgdp video`), picks n_films seeds where the outcomes differ (choose_initial_conditions), and writes
     out_dir/film_seed<seed>.mp4 (side by side, every `stride`-th step), preview.webp (the first
     film) and film_frame.png. Returns {seeds, chosen, outcomes, films, timing}."""
     out_dir = Path(out_dir)
