@@ -194,9 +194,11 @@ def test_upsample_doubles_and_downsample_halves_length():
 
 
 @pytest.mark.parametrize("kernel,stride,padding,hw", [
-    (3, 1, "SAME", (9, 8)), (3, 2, "SAME", (9, 8)), (4, 2, "SAME", (9, 8)), (7, 2, 3, (9, 8)),
-    (3, 2, 1, (9, 8)), (1, 2, 0, (9, 8)), (3, 1, "VALID", (9, 8)),
-    # small maps take the im2col path
+    # maps of more than IM2COL_MAX_PIXELS_CPU pixels: XLA's convolution
+    (3, 1, "SAME", (17, 16)), (3, 2, "SAME", (17, 16)), (4, 2, "SAME", (17, 16)), (7, 2, 3, (17, 16)),
+    (3, 2, 1, (17, 16)), (1, 2, 0, (17, 16)), (3, 1, "VALID", (17, 16)),
+    # small maps take the im2col path (on the CPU: up to 14x14 pixels, the cpu encoder's layers)
+    (3, 2, 1, (14, 14)), (3, 2, 1, (7, 7)), (3, 1, "SAME", (9, 8)), (1, 1, "VALID", (4, 4)),
     (3, 1, 1, (2, 2)), (3, 2, 1, (4, 5)), (3, 1, "SAME", (3, 2)), (4, 2, "SAME", (5, 3)), (3, 1, "VALID", (3, 4))])
 def test_conv2d_matches_numpy(kernel, stride, padding, hw):
     p = L.conv2d_init(jax.random.PRNGKey(3), 2, 3, kernel)
@@ -249,6 +251,19 @@ def test_group_norm_bfloat16_keeps_float32_statistics():
 def test_mish_relu():
     x = np.linspace(-6, 6, 101)
     _close(L.mish(jnp.asarray(x, jnp.float32)), ref_mish(x), 1e-5)
+    # value and slope over the whole float32 range, against float64 closed forms: no overflow
+    # past the cap, x for large x, ~x e^x for very negative x
+    x = np.concatenate([np.linspace(-120, 120, 4801), [-1e30, -88.0, 19.99, 20.0, 20.01, 44.5, 1e30]])
+    xf = jnp.asarray(x, jnp.float32)
+    x64 = np.asarray(xf, np.float64)
+    sp = np.logaddexp(0.0, x64)
+    sig = np.exp(-np.logaddexp(0.0, -x64))
+    ref_slope = np.tanh(sp) + x64 * sig * (1.0 - np.tanh(sp) ** 2)
+    ref_val = x64 * np.tanh(sp)
+    val, slope = jax.vmap(jax.value_and_grad(L.mish))(xf)
+    assert np.all(np.isfinite(np.asarray(val))) and np.all(np.isfinite(np.asarray(slope)))
+    np.testing.assert_allclose(np.asarray(val, np.float64), ref_val, rtol=2e-6, atol=1e-30)
+    np.testing.assert_allclose(np.asarray(slope, np.float64), ref_slope, rtol=1e-5, atol=1e-6)
     xf = x.astype(np.float32)
     np.testing.assert_array_equal(np.asarray(L.relu(jnp.asarray(xf))), np.maximum(xf, 0))
 
@@ -347,10 +362,15 @@ def test_gradcheck_conv_transpose1d():
               L.conv_transpose1d_init(jax.random.PRNGKey(1), 3, 2, 4), RNG.normal(size=(2, 4, 3)))
 
 
-@pytest.mark.parametrize("hw", [(7, 8), (3, 2)])  # lax conv and im2col paths
+@pytest.mark.parametrize("hw", [(15, 14), (7, 8), (3, 2)])  # lax conv and im2col paths
 def test_gradcheck_conv2d(hw):
     _fd_check(lambda p, x: L.conv2d_apply(p, x, stride=2, padding=1),
               L.conv2d_init(jax.random.PRNGKey(2), 2, 3, 3), RNG.normal(size=(1, *hw, 2)))
+
+
+def test_gradcheck_mish():
+    x = np.concatenate([RNG.normal(size=20) * 4, [-30.0, -5.0, 0.0, 19.5, 20.5, 30.0]])
+    _fd_check(lambda p, x: L.mish(x * p["s"]), {"s": jnp.ones(())}, x)
 
 
 def test_gradcheck_max_pool2d():

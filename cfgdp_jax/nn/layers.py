@@ -343,9 +343,9 @@ def conv2d_apply(p: Params, x: Array, *, stride: int | tuple[int, int] = 1,
     else:
         pad = [tuple(int(v) for v in pr) for pr in padding]
     h, wd = x.shape[1:3]
-    if (kh > 1 or kw > 1) and (h < 2 * kh or wd < 2 * kw):
+    if (kh > 1 or kw > 1) and (h < 2 * kh or wd < 2 * kw or _im2col_on_cpu(h, wd)):
         # XLA's CPU convolution is ~50x slower on maps barely larger than the kernel (ResNet's
-        # 2x2 layer4 maps at 64x64 input); im2col + matmul there.
+        # 2x2 layer4 maps at 64x64 input), and slower than im2col + matmul on small maps.
         y = _conv2d_im2col(x, w.astype(x.dtype), strides, pad)
     else:
         y = lax.conv_general_dilated(x, w.astype(x.dtype), strides, pad,
@@ -353,6 +353,17 @@ def conv2d_apply(p: Params, x: Array, *, stride: int | tuple[int, int] = 1,
     if "b" in p:
         y = y + p["b"].astype(y.dtype)
     return y
+
+
+# On the CPU backend, maps of at most this many pixels go through im2col + one matmul: the
+# `cpu` encoder's 14x14 and 7x7 layers, where it made a training step ~6 % faster than XLA's
+# convolution (its weight gradient is a dilated convolution there; docs/policies.md). Larger
+# maps (the 28x28 first layer, ResNet stages) and other backends keep the convolution.
+IM2COL_MAX_PIXELS_CPU = 14 * 14
+
+
+def _im2col_on_cpu(h: int, w: int) -> bool:
+    return h * w <= IM2COL_MAX_PIXELS_CPU and jax.default_backend() == "cpu"
 
 
 def _conv2d_im2col(x: Array, w: Array, strides: tuple[int, int], pad: Any) -> Array:
@@ -427,9 +438,32 @@ def group_norm_apply(p: Params, x: Array, *, groups: int, eps: float = 1e-5,
     return y.astype(x.dtype)
 
 
+# Mish's closed forms in one exponential: with e = exp(x) and n = e (e + 2),
+# tanh(softplus(x)) = ((1 + e)^2 - 1) / ((1 + e)^2 + 1) = n / (n + 2), and
+# d/dx mish = n / (n + 2) + 4 x e (1 + e) / (n + 2)^2. Past x = 20 tanh(softplus(x)) is 1 in
+# float32 (and n would overflow past ~44), so x is capped there. On the CPU this is ~6 % of a
+# `cpu` training step faster than exp + log1p + tanh and their autodiff (docs/policies.md,
+# "Training speed").
+_MISH_CAP = 20.0
+
+
+@jax.custom_jvp
 def mish(x: Array) -> Array:
-    """Mish: x * tanh(softplus(x))."""
-    return x * jnp.tanh(jax.nn.softplus(x))
+    """Mish: x * tanh(softplus(x)) (computed as x * n / (n + 2), n = e^x (e^x + 2))."""
+    e = jnp.exp(jnp.minimum(x, _MISH_CAP))
+    n = e * (e + 2)
+    return x * (n / (n + 2))
+
+
+@mish.defjvp
+def _mish_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    e = jnp.exp(jnp.minimum(x, _MISH_CAP))
+    n = e * (e + 2)
+    d = n + 2
+    th = n / d
+    slope = jnp.where(x > _MISH_CAP, jnp.ones_like(x), th + 4 * x * e * (1 + e) / (d * d))
+    return x * th, slope * t
 
 
 def relu(x: Array) -> Array:

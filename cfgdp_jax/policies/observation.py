@@ -59,11 +59,17 @@ def downsample(img: jax.Array, factor: int) -> jax.Array:
     is the mean of a factor x factor block (H and W must be multiples of factor)."""
     if factor == 1:
         return img
-    h, w, c = img.shape[-3:]
+    h, w = img.shape[-3:-1]
     if h % factor or w % factor:
         raise ValueError(f"downsample: image {h}x{w} is not a multiple of the factor {factor}")
-    x = img.reshape(img.shape[:-3] + (h // factor, factor, w // factor, factor, c))
-    return jnp.mean(x, axis=(-4, -2), dtype=jnp.promote_types(img.dtype, jnp.float32)).astype(img.dtype)
+    # the sum of the factor**2 strided sub-images: one elementwise pass (a reduction over the
+    # reshaped block axes ran ~7x slower on the CPU; the same values)
+    x = img.astype(jnp.promote_types(img.dtype, jnp.float32))
+    parts = [x[..., i::factor, j::factor, :] for i in range(factor) for j in range(factor)]
+    acc = parts[0]
+    for part in parts[1:]:
+        acc = acc + part
+    return (acc * (1.0 / (factor * factor))).astype(img.dtype)
 
 
 def prepare_images(img: jax.Array, pcfg: PolicyConfig, spec: DataSpec, key: Optional[jax.Array],
