@@ -409,6 +409,10 @@ def test_paper_time_estimate_times_each_config_once_and_keeps_its_compile(datase
     assert est["eval_s"] > 0 and est["other_s"] > 0
     assert est["total_s"] == pytest.approx(est["train_s"] + est["eval_s"] + est["other_s"])
     assert len(lines) == 1 and "min in all" in lines[0]
+    # nothing left to train (a rerun): the evaluations are still estimated and printed
+    again = P.estimate_seconds([], dataset, episodes=N_ENVS, seeds=1, eval_config=cfg, log=lines.append)
+    assert again["train_s"] == 0 and again["eval_s"] > 0 and again["train_step_s"] == {}
+    assert len(lines) == 2 and "training 0.0 min" in lines[1]
     # the warm-up's compiled step is the one the training that follows gets
     added = set(T._COMPILED) - before
     assert len(added) == 1

@@ -163,7 +163,7 @@ WARMUP_STEPS = 10
 
 
 def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selection_episodes: int = 30,
-                     control_episodes: int = 0, log=print) -> dict:
+                     control_episodes: int = 0, eval_config=None, log=print) -> dict:
     """A short timed warm-up on this machine: what `cfgdp paper` will take, in seconds.
 
     todo: (resolved config, steps still to train) per run to train. Per distinct config it
@@ -172,6 +172,8 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
     rollouts with both cameras rendered (the compiled physics step is shared with the
     evaluations), worst case (every evaluation runs to the timeout); one CFG sampling call
     (batch `episodes`) prices the policy calls, the lambda sweeps and the entropy samples.
+    eval_config: the resolved config whose closed loop and sampler are timed when `todo` has no
+    cfgdp run (e.g. every training is finished), so a rerun still prints its estimate.
     Returns {'train_s', 'eval_s', 'other_s', 'total_s', 'train_step_s': {policy: s}}."""
     step_s: dict = {}
     train_s = 0.0
@@ -189,7 +191,7 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
             step_s[key] = (cfg.policy.name, (time.perf_counter() - t0) / WARMUP_STEPS)
             del state
         train_s += steps * step_s[key][1]
-    cfg0 = next((c for c, _ in todo if c.policy.name == "cfgdp"), todo[0][0] if todo else None)
+    cfg0 = next((c for c, _ in todo if c.policy.name == "cfgdp"), eval_config or (todo[0][0] if todo else None))
     if cfg0 is None:
         return {"train_s": 0.0, "eval_s": 0.0, "other_s": 0.0, "total_s": 0.0, "train_step_s": {}}
     env = cached_env(cfg0.sim)
@@ -314,7 +316,9 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
         estimate_seconds([(resolve_config(cfg, ds), cfg.train.num_steps - done)
                           for _, _, cfg, _, done, ds, _, _ in plan if done < cfg.train.num_steps],
                          dataset, episodes=episodes, seeds=seeds, selection_episodes=selection_episodes,
-                         control_episodes=control_episodes if control else 0, log=log)
+                         control_episodes=control_episodes if control else 0,
+                         eval_config=next((resolve_config(cfg, ds) for pol, _, cfg, _, _, ds, _, _ in plan
+                                           if pol == "cfgdp"), None), log=log)
     for pol, k, cfg, rd, done, ds, ds_dir, ov in plan:
         cmds.append(f"cfgdp train --policy {pol} --config {config} --data {ds_dir} "
                     f"--run {rd} --seed {k}" + "".join(f" {o}" for o in ov))
