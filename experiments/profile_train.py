@@ -3,13 +3,14 @@
     .venv/bin/python experiments/profile_train.py [--config cpu] [--steps 10] [--top 25]
         [--out runs/bench/profile_train] [key=value ...]
 
-Builds the step as `cfgdp bench --only train` does (synthetic device-resident episodes of the
-preset's image size), times it, then traces `--steps` steps with `jax.profiler.trace` and sums
-the trace's op events: per op kind (the fusion name without its number: `ynn_fusion`, `dot`,
-`multiply_add_fusion`, ...) and the most expensive single ops, each with its output shape and
-the JAX operation it came from (from the compiled HLO's metadata). Times are CPU-thread time
-summed over the threads that ran the ops, per step; on a 2-core CPU they add up to more than
-the wall time of a step. The raw trace and a JSON of the sums stay in `--out`.
+Builds the step as `cfgdp bench --only train` does (`benchmarks.suite.synthetic_train`:
+synthetic device-resident episodes of the preset's image size), times it, then traces `--steps`
+steps with `jax.profiler.trace` and sums the trace's op events: per op kind (the fusion name
+without its number: `ynn_fusion`, `dot`, `multiply_add_fusion`, ...) and the most expensive
+single ops, each with its output shape and the JAX operation it came from (from the compiled
+HLO's metadata). Times are CPU-thread time summed over the threads that ran the ops, per step;
+on a 2-core CPU they add up to more than the wall time of a step. The raw trace and a JSON of
+the sums stay in `--out`.
 """
 
 from __future__ import annotations
@@ -26,11 +27,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from cfgdp_jax.benchmarks.suite import synthetic_episodes
+from cfgdp_jax.benchmarks.suite import synthetic_train
 from cfgdp_jax.config import get_config
-from cfgdp_jax.data.dataset import dataset_from_episodes
 from cfgdp_jax.fileio import write_json_atomic
-from cfgdp_jax.training.train import make_train, resolve_config
 
 # trace events that are the runtime's bookkeeping around the ops, not ops
 _NOT_OPS = ("ThunkExecutor", "$", "PjitFunction", "CommonPjRt", "ParseArguments", "SlinkyThreadPool",
@@ -53,10 +52,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="runs/bench/profile_train")
     p.add_argument("overrides", nargs="*")
     a = p.parse_args(argv)
-    cfg = get_config(a.config, a.overrides)
-    ds = dataset_from_episodes(synthetic_episodes(4, 60, cfg.sim.image_height, cfg.sim.image_width))
-    cfg = resolve_config(cfg, ds)
-    fns = make_train(cfg, ds)
+    cfg, fns = synthetic_train(get_config(a.config, a.overrides))
     state = fns.init_state()
     for _ in range(5):
         state, m = fns.train_step(state, fns.data)

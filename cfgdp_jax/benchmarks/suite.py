@@ -192,15 +192,21 @@ def _flops(cost) -> float | None:
     return float(f) if f is not None and f > 0 else None
 
 
+def synthetic_train(cfg: Config, *, episodes: int = 4, length: int = 60):
+    """(resolved cfg, make_train's TrainFns) on synthetic device-resident episodes of the
+    preset's image size: the training step that `train` and experiments/profile_train.py time."""
+    ds = dataset_from_episodes(synthetic_episodes(episodes, length, cfg.sim.image_height, cfg.sim.image_width))
+    cfg = resolve_config(cfg, ds)
+    return cfg, make_train(cfg, ds)
+
+
 def train_throughput(cfg: Config, *, steps: int = 30, warmup: int = 3, episodes: int = 4,
                      length: int = 60, peaks: Sequence[dict] = ()) -> list[dict]:
     """Samples/s of `make_train`'s jitted step at the preset's batch and image size, on
     synthetic device-resident episodes (batches gathered and cropped inside the step, as in
     `cfgdp train`). FLOPs per step: XLA's cost analysis of the lowered step (a multiply-add
     counts 2); `mfu` = achieved FLOP/s over the measured matrix-product peak of the dtype."""
-    ds = dataset_from_episodes(synthetic_episodes(episodes, length, cfg.sim.image_height, cfg.sim.image_width))
-    cfg = resolve_config(cfg, ds)
-    fns = make_train(cfg, ds)
+    cfg, fns = synthetic_train(cfg, episodes=episodes, length=length)
     t0 = time.perf_counter()
     state = fns.init_state()
     lowered = fns.train_step.lower(state, fns.data)

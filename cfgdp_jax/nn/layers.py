@@ -441,27 +441,30 @@ def group_norm_apply(p: Params, x: Array, *, groups: int, eps: float = 1e-5,
 # Mish's closed forms in one exponential: with e = exp(x) and n = e (e + 2),
 # tanh(softplus(x)) = ((1 + e)^2 - 1) / ((1 + e)^2 + 1) = n / (n + 2), and
 # d/dx mish = n / (n + 2) + 4 x e (1 + e) / (n + 2)^2. Past x = 20 tanh(softplus(x)) is 1 in
-# float32 (and n would overflow past ~44), so x is capped there. On the CPU this is ~6 % of a
-# `cpu` training step faster than exp + log1p + tanh and their autodiff (docs/policies.md,
+# float32 (and n would overflow past ~44), so x is capped there. On the CPU this makes a `cpu`
+# training step ~4-6 % faster than exp + log1p + tanh and their autodiff (docs/policies.md,
 # "Training speed").
 _MISH_CAP = 20.0
+
+
+def _mish_terms(x: Array) -> tuple[Array, Array, Array]:
+    """(e, n + 2, tanh(softplus(x)) = n / (n + 2)) of the closed forms above."""
+    e = jnp.exp(jnp.minimum(x, _MISH_CAP))
+    n = e * (e + 2)
+    d = n + 2
+    return e, d, n / d
 
 
 @jax.custom_jvp
 def mish(x: Array) -> Array:
     """Mish: x * tanh(softplus(x)) (computed as x * n / (n + 2), n = e^x (e^x + 2))."""
-    e = jnp.exp(jnp.minimum(x, _MISH_CAP))
-    n = e * (e + 2)
-    return x * (n / (n + 2))
+    return x * _mish_terms(x)[2]
 
 
 @mish.defjvp
 def _mish_jvp(primals, tangents):
     (x,), (t,) = primals, tangents
-    e = jnp.exp(jnp.minimum(x, _MISH_CAP))
-    n = e * (e + 2)
-    d = n + 2
-    th = n / d
+    e, d, th = _mish_terms(x)
     slope = jnp.where(x > _MISH_CAP, jnp.ones_like(x), th + 4 * x * e * (1 + e) / (d * d))
     return x * th, slope * t
 
