@@ -6,19 +6,36 @@
 XLA_FLAGS=--xla_cpu_use_fusion_emitters=false: MJX physics on the CPU is ~30x faster without
 XLA's fusion emitters (the training step asks for them back per computation:
 training/train.train_compiler_options). MUJOCO_GL=egl: headless rendering (EGL; Mesa's
-software rasteriser on a machine without a GPU). A value already in the environment wins.
-jax reads XLA_FLAGS when its backend starts and mujoco reads MUJOCO_GL when it is imported, so
-this must run before either (docs/ARCHITECTURE.md, "Entry points").
+software rasteriser on a machine without a GPU).
+JAX_COMPILATION_CACHE_DIR: jax's persistent compilation cache, in the user's cache directory
+($XDG_CACHE_HOME or ~/.cache, then cfgdp_jax/xla), capped at JAX_COMPILATION_CACHE_MAX_SIZE
+bytes (least recently used entries go first). A computation that took >= 1 s to compile is
+stored there, keyed by its HLO, the compile options, XLA_FLAGS, jax's version and the device;
+a later process that builds the same computation (the next seed's training, every evaluation
+of a run, the test suite's repeated MJX models) loads it instead (~20 s saved per training step
+on a 2-core CPU). JAX_ENABLE_COMPILATION_CACHE=false turns it off.
+A value already in the environment wins. jax reads these when it is imported or its backend
+starts and mujoco reads MUJOCO_GL when it is imported, so this must run before either
+(docs/ARCHITECTURE.md, "Entry points").
 """
 
 from __future__ import annotations
 
 import os
 
-ENVIRONMENT_DEFAULTS = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=false", "MUJOCO_GL": "egl"}
+ENVIRONMENT_DEFAULTS = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=false", "MUJOCO_GL": "egl",
+                        "JAX_COMPILATION_CACHE_MAX_SIZE": str(4 * 2**30)}
+
+
+def compilation_cache_dir() -> str:
+    """The default persistent compilation cache: $XDG_CACHE_HOME (or ~/.cache)/cfgdp_jax/xla."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "cfgdp_jax", "xla")
 
 
 def setup_environment() -> None:
-    """Set ENVIRONMENT_DEFAULTS where the environment has no value of its own."""
+    """Set ENVIRONMENT_DEFAULTS and JAX_COMPILATION_CACHE_DIR where the environment has no
+    value of its own."""
     for name, value in ENVIRONMENT_DEFAULTS.items():
         os.environ.setdefault(name, value)
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", compilation_cache_dir())

@@ -206,6 +206,24 @@ def test_stacks_equal_layer_by_layer(data):
                                atol=1e-5)
 
 
+def test_unrolled_and_rolled_stacks_agree(data, monkeypatch):
+    """UNROLL_MAX_LAYERS only changes how the stack's loop is compiled: the same outputs and
+    gradients, dropout included (each layer its own key), unrolled or as a rolled loop."""
+    enc = tf.encoder_init(jax.random.PRNGKey(5), 2, D, F, final_norm=False)
+    x, rng = jnp.asarray(data["kv"]), jax.random.PRNGKey(9)
+
+    def run(p):
+        return tf.encoder_apply(p, x, num_heads=H, dropout_rate=0.3, rng=rng)
+
+    out = {}
+    for n in (0, 2):
+        monkeypatch.setattr(tf, "UNROLL_MAX_LAYERS", n)
+        y, g = jax.value_and_grad(lambda p: jnp.sum(jnp.sin(run(p))))(enc)
+        out[n] = (np.asarray(y), np.concatenate([np.ravel(a) for a in jax.tree_util.tree_leaves(g)]))
+    np.testing.assert_allclose(out[0][0], out[2][0], rtol=1e-6)
+    np.testing.assert_allclose(out[0][1], out[2][1], rtol=1e-4, atol=1e-6)
+
+
 def test_dropout_only_with_key(data):
     p = tf.encoder_layer_init(jax.random.PRNGKey(7), D, F)
     x = jnp.asarray(data["kv"])
@@ -218,6 +236,46 @@ def test_dropout_only_with_key(data):
     y = tf.dropout(jnp.ones((20000,)), 0.3, jax.random.PRNGKey(1))
     assert abs(float(y.mean()) - 1.0) < 0.03
     assert abs(float((y == 0).mean()) - 0.3) < 0.02
+
+
+@pytest.mark.parametrize("rate", [0.1, 0.5, 0.9])
+def test_drop_mask_is_bernoulli(rate):
+    """Every element dropped with probability `rate`, independently: the overall rate, each
+    position's rate over many keys, neighbours and two keys' masks jointly (rate^2), all
+    within 5 binomial standard deviations."""
+    def close(frac, p, n):
+        assert abs(frac - p) < 5 * math.sqrt(p * (1 - p) / n) + 1e-12, (frac, p, n)
+
+    m = np.asarray(tf.drop_mask(jax.random.PRNGKey(3), (256, 64, 64), rate))
+    assert m.dtype == bool and m.shape == (256, 64, 64)
+    close(m.mean(), rate, m.size)
+    flat = m.reshape(-1)
+    close((flat[1:] & flat[:-1]).mean(), rate ** 2, flat.size - 1)  # consecutive indices
+    close((m[:, :, 1:] & m[:, :, :-1]).mean(), rate ** 2, m[:, :, 1:].size)
+    close((m[1:] & m[:-1]).mean(), rate ** 2, m[1:].size)  # 4096 indices apart
+    # one position over 4000 keys: every position's rate, and two keys' masks jointly
+    keys = jax.random.split(jax.random.PRNGKey(4), 4000)
+    ms = np.asarray(jax.vmap(lambda k: tf.drop_mask(k, (8, 16), rate))(keys)).reshape(4000, -1)
+    per_pos = ms.mean(0)
+    assert np.all(np.abs(per_pos - rate) < 5 * math.sqrt(rate * (1 - rate) / 4000)), per_pos
+    close((ms[1:] & ms[:-1]).mean(), rate ** 2, ms[1:].size)
+    # typed keys (ACT's RBG keys) work the same
+    mr = np.asarray(tf.drop_mask(jax.random.key(5, impl="rbg"), (100_000,), rate))
+    close(mr.mean(), rate, mr.size)
+
+
+def test_drop_mask_keys():
+    """A key gives one mask (deterministic, also under jit); another key, another mask."""
+    k = jax.random.PRNGKey(0)
+    a = np.asarray(tf.drop_mask(k, (32, 66, 64), 0.1))
+    b = np.asarray(jax.jit(lambda k: tf.drop_mask(k, (32, 66, 64), 0.1))(k))
+    np.testing.assert_array_equal(a, b)
+    k1, k2 = jax.random.split(k)
+    c, d = (np.asarray(tf.drop_mask(kk, (32, 66, 64), 0.1)) for kk in (k1, k2))
+    assert (a != c).mean() > 0.15 and (c != d).mean() > 0.15  # independent: 2 p (1 - p) = 0.18
+    assert not tf.drop_mask(k, (1000,), 1e-12).any()
+    with pytest.raises(ValueError, match="2\\^32"):
+        tf.drop_mask(k, (2**16, 2**16), 0.1)
 
 
 def test_sinusoidal_1d_matches_formula():

@@ -10,7 +10,9 @@ Conventions
   attention, never to the values, and are passed separately from the content (`pos`).
 - Dropout is applied only when a PRNG key is given (`rng=None` means deterministic).
 - Stacks (`encoder_*`, `decoder_*`) keep the per-layer parameters stacked along a leading
-  axis of size num_layers and run with `lax.scan`, so compile time does not grow with depth.
+  axis of size num_layers and run with `lax.scan`, so compile time does not grow with depth;
+  stacks of at most UNROLL_MAX_LAYERS layers are unrolled (the same computation without the
+  loop's per-iteration copies of the residuals: ~12 % of ACT's `cpu` training step).
 - Linear weights are Xavier-uniform with zero biases, like ACT's `_reset_parameters` (layers.py's
   dense_init uses PyTorch's nn.Linear default instead); they are applied with layers.dense_apply.
 """
@@ -23,6 +25,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from cfgdp_jax.nn.layers import dense_apply
 
@@ -50,13 +53,45 @@ def linear_apply(params: Params, x: Array) -> Array:
     return dense_apply(params, x)
 
 
+_GOLDEN32 = 0x9E3779B9  # odd: i -> i * _GOLDEN32 is a bijection of the 32-bit integers
+
+
+def _fmix32(h: Array) -> Array:
+    """MurmurHash3's 32-bit finaliser: a bijection of uint32 in which every input bit flips
+    each output bit with probability ~1/2."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
+
+
+def drop_mask(rng: Array, shape: tuple[int, ...], rate: float) -> Array:
+    """Boolean mask of `shape`, each element True (dropped) with probability `rate`
+    (to 2^-32), independently of the others.
+
+    Two 32-bit words are drawn from `rng` (a raw or typed key of any implementation); element i
+    of the flattened mask is dropped when fmix32(fmix32(i * phi + w0) ^ w1) < rate * 2^32, a
+    counter-based hash of the element's index as in SplitMix. `jax.random.bernoulli` draws 32
+    random bits per element instead, and on the CPU XLA generates them with a Philox expander
+    that is not vectorised: that was a third of ACT's training step (docs/policies.md,
+    "Training speed"). The hash is a few integer ops per element that XLA fuses into the
+    masking, ~6x cheaper."""
+    n = math.prod(shape)
+    if n >= 2**32:
+        raise ValueError(f"drop_mask: {n} elements in {shape}; at most 2^32 - 1 (32-bit index)")
+    w = jax.random.bits(rng, (2,), jnp.uint32)
+    i = lax.iota(jnp.uint32, n).reshape(shape)
+    h = _fmix32(_fmix32(i * jnp.uint32(_GOLDEN32) + w[0]) ^ w[1])
+    return h < jnp.uint32(min(round(rate * 2**32), 2**32 - 1))
+
+
 def dropout(x: Array, rate: float, rng: Array | None) -> Array:
-    """Inverted dropout: zero each element with probability `rate`, scale the rest by 1/(1-rate).
-    Identity when `rng` is None or `rate` == 0."""
+    """Inverted dropout: zero each element with probability `rate`, scale the rest by 1/(1-rate)
+    (masks from `drop_mask`). Identity when `rng` is None or `rate` == 0."""
     if rng is None or rate <= 0.0:
         return x
-    keep = jax.random.bernoulli(rng, 1.0 - rate, x.shape)
-    return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
+    return jnp.where(drop_mask(rng, x.shape, rate), 0.0, x / (1.0 - rate)).astype(x.dtype)
 
 
 def _split(rng: Array | None, n: int) -> list[Array | None]:
@@ -276,6 +311,17 @@ def decoder_layer_apply(
 # Stacks (lax.scan over stacked layer parameters)
 # ----------------------------------------------------------------------------------------------
 
+# Stacks this deep or shallower run their scan unrolled: the `cpu` ACT's 2-layer encoders and
+# 1-layer decoder. A rolled loop saves each iteration's residuals for the backward pass through
+# dynamic-update-slice copies, which cost more on the CPU than compiling the body twice.
+UNROLL_MAX_LAYERS = 2
+
+
+def _scan_layers(body, carry: Array, layers: Params, rngs: Array | None) -> Array:
+    n = num_stacked_layers({"layers": layers})
+    carry, _ = jax.lax.scan(body, carry, (layers, rngs), unroll=n <= UNROLL_MAX_LAYERS)
+    return carry
+
 
 def _stacked_init(layer_init, key: Array, num_layers: int, *args) -> Params:
     if num_layers < 1:
@@ -322,7 +368,7 @@ def encoder_apply(
                                 dropout_rate=dropout_rate, rng=r)
         return h, None
 
-    x, _ = jax.lax.scan(body, x, (params["layers"], rngs))
+    x = _scan_layers(body, x, params["layers"], rngs)
     if "norm" in params:
         x = layer_norm_apply(params["norm"], x)
     return x
@@ -361,7 +407,7 @@ def decoder_apply(
                                 dropout_rate=dropout_rate, rng=r)
         return h, None
 
-    tgt, _ = jax.lax.scan(body, tgt, (params["layers"], rngs))
+    tgt = _scan_layers(body, tgt, params["layers"], rngs)
     return layer_norm_apply(params["norm"], tgt)
 
 
