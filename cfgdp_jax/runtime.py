@@ -33,9 +33,18 @@ def compilation_cache_dir() -> str:
     return os.path.join(base, "cfgdp_jax", "xla")
 
 
-def setup_environment() -> None:
+# XLA's CPU backend at LLVM -O0: the same XLA programs (the HLO optimisations all run) compiled
+# ~30 % faster into slower kernels, results equal to float32 rounding. For the test suite, which
+# compiles hundreds of small programs and runs each a few times (pytest 812 -> 570 s on a 2-core CPU).
+FAST_COMPILE_XLA_FLAGS = "--xla_backend_optimization_level=0"
+
+
+def setup_environment(*, fast_compile: bool = False) -> None:
     """Set ENVIRONMENT_DEFAULTS and JAX_COMPILATION_CACHE_DIR where the environment has no
-    value of its own."""
+    value of its own; fast_compile=True (tests/conftest.py) adds FAST_COMPILE_XLA_FLAGS to the
+    default XLA_FLAGS (a user's own XLA_FLAGS still win)."""
     for name, value in ENVIRONMENT_DEFAULTS.items():
+        if name == "XLA_FLAGS" and fast_compile:
+            value = f"{value} {FAST_COMPILE_XLA_FLAGS}"
         os.environ.setdefault(name, value)
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", compilation_cache_dir())

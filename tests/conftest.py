@@ -2,10 +2,13 @@
 
 Stable fixture names, for every test module:
     sim_cfg2    SimConfig(image_height=32, image_width=40, cycles=2)   (non-square on purpose)
-    sim_cfg3    the same with cycles=3
     sim_small   dict: {2: 3 rendered scripted episodes of sim_cfg2 (seeds SEEDS2),
-                       3: 2 rendered scripted episodes of sim_cfg3 (seeds SEEDS3),
-                       "cfg2": sim_cfg2, "cfg3": sim_cfg3, "batch": SMALL_BATCH}
+                       "cfg2": sim_cfg2, "batch": SMALL_BATCH}
+    sim_dataset a Dataset of sim_small[2] (episode 2 the validation split)
+    act_runs    {1: run dir of an ACT with one frame (T_o = 1, the original), 2: with the
+                preset's two (T_o = 2)}: TINY, trained 4 steps on sim_dataset through
+                train_run (validation, metrics and a checkpoint every 2 steps)
+TINY: the overrides of the `tiny` preset for the 32x40 images of sim_small.
                 Episodes are data/episode.py dicts (meta.split is None). Generate more with
                 `rollout.generate_episodes(cfg, seeds, batch_size=sim_small["batch"])`: the same
                 batch width reuses the compiled functions (another width recompiles, ~20 s).
@@ -15,13 +18,18 @@ from __future__ import annotations
 
 from cfgdp_jax.runtime import setup_environment
 
-setup_environment()  # the test entry point: before any test module imports jax or mujoco
+# the test entry point: before any test module imports jax or mujoco; XLA compiles at LLVM -O0
+# (runtime.FAST_COMPILE_XLA_FLAGS: the same programs, ~30 % less compile time for the suite)
+setup_environment(fast_compile=True)
 
 import pytest  # noqa: E402
 
 SMALL_BATCH = 4
 SEEDS2 = (0, 1, 2)
-SEEDS3 = (10, 11)
+TINY = ["image_height=32", "image_width=40", "crop_height=28", "crop_width=36", "encoder_channels=8,8",
+        "encoder_dim=8", "down_dims=16", "n_groups=4", "diffusion_step_embed_dim=8", "step_embed_dim=4",
+        "horizon=8", "action_horizon=4", "batch_size=8", "num_steps=20", "checkpoint_every=20",
+        "val_every=0", "log_every=10", "warmup_steps=5", "val_batches=1", "lr=1e-3", "num_inference_steps=4"]
 
 
 @pytest.fixture(scope="session")
@@ -32,20 +40,34 @@ def sim_cfg2():
 
 
 @pytest.fixture(scope="session")
-def sim_cfg3(sim_cfg2):
-    import dataclasses
-
-    return dataclasses.replace(sim_cfg2, cycles=3)
-
-
-@pytest.fixture(scope="session")
-def sim_small(sim_cfg2, sim_cfg3):
+def sim_small(sim_cfg2):
     from cfgdp_jax.sim.rollout import generate_episodes
 
     return {
         2: generate_episodes(sim_cfg2, SEEDS2, render=True, batch_size=SMALL_BATCH),
-        3: generate_episodes(sim_cfg3, SEEDS3, render=True, batch_size=SMALL_BATCH),
         "cfg2": sim_cfg2,
-        "cfg3": sim_cfg3,
         "batch": SMALL_BATCH,
     }
+
+
+@pytest.fixture(scope="session")
+def sim_dataset(sim_small):
+    from cfgdp_jax.data.dataset import dataset_from_episodes
+
+    eps = [dict(ep, meta={**ep["meta"], "split": "val" if i == 2 else "train"}) for i, ep in enumerate(sim_small[2])]
+    return dataset_from_episodes(eps)
+
+
+@pytest.fixture(scope="session")
+def act_runs(tmp_path_factory, sim_dataset):
+    from cfgdp_jax.config import get_config
+    from cfgdp_jax.training.train import train_run
+
+    root = tmp_path_factory.mktemp("act_runs")
+    runs = {}
+    for t_o in (1, 2):
+        cfg = get_config("tiny", TINY + ["policy.name=act", f"policy.obs_horizon={t_o}", "num_steps=4",
+                                         "val_every=2", "checkpoint_every=2", "log_every=2", "warmup_steps=1"])
+        runs[t_o] = root / f"act-to{t_o}"
+        assert train_run(cfg, sim_dataset, runs[t_o], progress=False, log=lambda *a, **k: None) == 0
+    return runs

@@ -388,22 +388,16 @@ def test_span_k_makes_the_weights_span_the_chunk_as_the_originals():
 # ----------------------------------------------------------------------------------------------
 
 
-def test_trains_and_runs_through_generic_loop_and_api(tmp_path):
-    from cfgdp_jax.data.dataset import dataset_from_episodes
+def test_trains_and_runs_through_generic_loop_and_api(act_runs, sim_dataset):
+    """The session's T_o = 1 ACT (tests/conftest.py: 4 steps of train_run, validation and a
+    checkpoint every 2) and the api runner's temporal ensembling by hand."""
+    import json
+
     from cfgdp_jax.policies import api
     from cfgdp_jax.policies import normalizer as nz
-    from cfgdp_jax.training.train import train_run
 
-    ds = dataset_from_episodes([synthetic_episode(24, IMG, IMG, seed=s, split="val" if s == 3 else "train",
-                                                  pattern="square") for s in range(4)])
-    run = tmp_path / "act-run"
-    train = ["train.batch_size=4", "train.val_batches=1", "train.log_every=2",
-             "train.val_every=2", "train.checkpoint_every=2", "train.warmup_steps=1"]
-    logs = []
-    log = lambda *a, **k: logs.append(" ".join(map(str, a)))  # noqa: E731
-    assert train_run(tiny_cfg(*train, "train.num_steps=4"), ds, run, progress=False, log=log) == 0
+    run, ds = act_runs[1], sim_dataset
     assert (run / "checkpoints" / "ckpt_00000004.npz").exists()
-    import json
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows if "val_loss" in r] == [2, 4]
     assert all(np.isfinite(r["val_loss"]) for r in rows if "val_loss" in r)
@@ -436,19 +430,11 @@ def test_trains_and_runs_through_generic_loop_and_api(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def two_frame_run(tmp_path_factory):
-    """A T_o = 2 ACT trained 4 steps through train_run on synthetic episodes, and its frames."""
-    from cfgdp_jax.data.dataset import dataset_from_episodes
-    from cfgdp_jax.training.train import train_run
-
-    ds = dataset_from_episodes([synthetic_episode(24, IMG, IMG, seed=s, split="val" if s == 3 else "train",
-                                                  pattern="square") for s in range(4)])
-    run = tmp_path_factory.mktemp("act2") / "act-to2"
-    cfg = tiny_cfg("policy.obs_horizon=2", "train.batch_size=4", "train.val_batches=1", "train.log_every=2",
-                   "train.val_every=4", "train.checkpoint_every=4", "train.warmup_steps=1", "train.num_steps=4")
-    assert train_run(cfg, ds, run, progress=False, log=lambda *a, **k: None) == 0
+def two_frame_run(act_runs, sim_dataset):
+    """The session's T_o = 2 ACT (tests/conftest.py) and five raw frames of its data."""
+    ds = sim_dataset
     obs = [{"head": ds.head[i], "wrist": ds.wrist[i], "qpos": ds.qpos[i], "timestep": i} for i in range(5)]
-    return run, obs
+    return act_runs[2], obs
 
 
 def chunk_of(loaded, frames):
@@ -466,19 +452,21 @@ def test_two_frame_act_trains_and_runs_chunked_and_ensembled_through_the_api(two
     run, obs = two_frame_run
     loaded = api.load_run(run)
     assert loaded.step == 4 and loaded.policy.obs_horizon == 2 and loaded.cfg.policy.obs_horizon == 2
-    # chunked execution (act.temporal_ensemble=false): T_a = 3 actions per call from chunk[T_o - 1:]
+    # chunked execution (act.temporal_ensemble=false): T_a actions per call from chunk[T_o - 1:]
     chunked = api.with_overrides(loaded, ["act.temporal_ensemble=false"])
     assert chunked.policy.execution == "chunk"
+    ta = chunked.policy.action_horizon
+    assert len(obs) == ta + 1
     runner = api.PolicyRunner(chunked)
     runner.reset()
     a0 = runner.act(obs[0])
-    assert a0.shape == (3, 7)
-    np.testing.assert_allclose(a0, chunk_of(chunked, [obs[0], obs[0]])[1:4], rtol=1e-4, atol=1e-5)
-    for o in obs[1:3]:  # the frames the open-loop steps produce
+    assert a0.shape == (ta, 7)
+    np.testing.assert_allclose(a0, chunk_of(chunked, [obs[0], obs[0]])[1:1 + ta], rtol=1e-4, atol=1e-5)
+    for o in obs[1:ta]:  # the frames the open-loop steps produce
         runner.observe(o)
-    a3 = runner.act(obs[3])  # window: frames 2 and 3
-    np.testing.assert_allclose(a3, chunk_of(chunked, [obs[2], obs[3]])[1:4], rtol=1e-4, atol=1e-5)
-    assert not np.allclose(a3, a0)
+    a_next = runner.act(obs[ta])  # window: frames T_a - 1 and T_a
+    np.testing.assert_allclose(a_next, chunk_of(chunked, [obs[ta - 1], obs[ta]])[1:1 + ta], rtol=1e-4, atol=1e-5)
+    assert not np.allclose(a_next, a0)
     # temporal ensembling with k = 1/16: the chunks from the current frame on (chunk[1:])
     ens = api.with_overrides(loaded, [f"act.ensemble_k={ensembling.span_k(16)}"])
     assert ens.cfg.act.ensemble_k == 0.0625 and ens.policy.execution == "temporal_ensemble"

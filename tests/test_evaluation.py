@@ -14,7 +14,6 @@ import pytest
 
 from cfgdp_jax import cli
 from cfgdp_jax.config import ConfigError, get_config
-from cfgdp_jax.data.dataset import dataset_from_episodes
 from cfgdp_jax.data.mcap_io import read_episode
 from cfgdp_jax.evaluation import ablate_lambda as AL
 from cfgdp_jax.evaluation import entropy as EN
@@ -24,23 +23,15 @@ from cfgdp_jax.evaluation import run_eval
 from cfgdp_jax.policies import api
 from cfgdp_jax.policies.api import load_run, with_overrides
 from cfgdp_jax.sim.rollout import cached_env
+from conftest import TINY
 
-TINY = ["image_height=32", "image_width=40", "crop_height=28", "crop_width=36", "encoder_channels=8,8",
-        "encoder_dim=8", "down_dims=16", "n_groups=4", "diffusion_step_embed_dim=8", "step_embed_dim=4",
-        "horizon=8", "action_horizon=4", "batch_size=8", "num_steps=20", "checkpoint_every=20",
-        "val_every=0", "log_every=10", "warmup_steps=5", "val_batches=1", "lr=1e-3", "num_inference_steps=4"]
 N_ENVS = 4  # every closed loop below: 4 envs (one compile of the control step)
 MAX_STEPS = 24
 
 
 @pytest.fixture(scope="module")
-def dataset(sim_small):
-    eps = []
-    for i, ep in enumerate(sim_small[2]):
-        ep = dict(ep)
-        ep["meta"] = {**ep["meta"], "split": "val" if i == 2 else "train"}
-        eps.append(ep)
-    return dataset_from_episodes(eps)
+def dataset(sim_dataset):
+    return sim_dataset
 
 
 @pytest.fixture(scope="module")
@@ -300,15 +291,11 @@ def test_finished_result_needs_the_same_settings_and_its_files(tmp_path):
     assert fileio.finished_result(j, {"a": 1}, ("r.png",)) is None
 
 
-def test_act_runs_in_the_loop_with_temporal_ensembling(tmp_path, dataset, env, sim_cfg2):
+def test_act_runs_in_the_loop_with_temporal_ensembling(act_runs, env, sim_cfg2):
     from cfgdp_jax.policies import normalizer as nz
-    from cfgdp_jax.training.train import train_run
 
     # the original's single frame (the act default is the preset's T_o = 2, tested below)
-    cfg = get_config("tiny", TINY + ["policy.name=act", "policy.obs_horizon=1", "num_steps=5",
-                                     "checkpoint_every=5"])
-    assert train_run(cfg, dataset, tmp_path / "act", progress=False, log=lambda *a, **k: None) == 0
-    run = load_run(tmp_path / "act")
+    run = load_run(act_runs[1])
     assert run.policy.execution == "temporal_ensemble" and run.policy.obs_horizon == 1
     steps = 5
     res = R.closed_loop(env, R.policy_controller(run), R.eval_seeds(N_ENVS), max_steps=steps,
@@ -326,15 +313,12 @@ def test_act_runs_in_the_loop_with_temporal_ensembling(tmp_path, dataset, env, s
     assert not np.allclose(res.traces["action"][:, 1], res.traces["action"][:, 0])
 
 
-def test_two_frame_act_runs_chunked_in_the_loop(tmp_path, dataset, env):
+def test_two_frame_act_runs_chunked_in_the_loop(act_runs, env):
     """T_o = 2 ACT with act.temporal_ensemble=false: T_a actions per call, chunk[1 : 1 + T_a] of
     the window [frame 0, frame 0] first, then of [frame T_a - 1, frame T_a]."""
     from cfgdp_jax.policies import normalizer as nz
-    from cfgdp_jax.training.train import train_run
 
-    cfg = get_config("tiny", TINY + ["policy.name=act", "num_steps=3", "checkpoint_every=3"])  # T_o = 2: the default
-    assert train_run(cfg, dataset, tmp_path / "act2", progress=False, log=lambda *a, **k: None) == 0
-    run = load_run(tmp_path / "act2", overrides=["act.temporal_ensemble=false"])
+    run = load_run(act_runs[2], overrides=["act.temporal_ensemble=false"])
     assert run.policy.execution == "chunk" and run.policy.obs_horizon == 2
     ta = run.policy.action_horizon
     res = R.closed_loop(env, R.policy_controller(run), R.eval_seeds(N_ENVS), max_steps=2 * ta,

@@ -484,11 +484,12 @@ def test_unet_cond_cache_equals_the_uncached_call(tiny_unet):
     cache = jax.jit(U.unet1d_cond_cache)(params, g)
     assert len(cache["blocks"]) == 3 * 2 + 2 + 2 * 2 and cache["blocks"][0].shape == (3, 2 * 16)
     y = np.asarray(fn(params, x, k, g))
-    yc = np.asarray(jax.jit(lambda p, x, k, c: U.unet1d_apply(p, x, k, None, cond_cache=c))(params, x, k, cache))
+    apply_cached = jax.jit(lambda p, x, k, c: U.unet1d_apply(p, x, k, None, cond_cache=c))
+    yc = np.asarray(apply_cached(params, x, k, cache))
     np.testing.assert_allclose(yc, y, rtol=1e-5, atol=1e-5)
     # and it is the cache that carries the condition: another gc's cache changes the output
-    other = U.unet1d_cond_cache(params, g + 1.0)
-    yo = np.asarray(U.unet1d_apply(params, x, k, None, cond_cache=other))
+    other = jax.jit(U.unet1d_cond_cache)(params, g + 1.0)
+    yo = np.asarray(apply_cached(params, x, k, other))
     assert np.abs(yo - y).mean() > 1e-2 * np.abs(y).mean()
     with pytest.raises(ValueError, match="not both"):
         U.unet1d_apply(params, x, k, g, cond_cache=cache)

@@ -251,8 +251,9 @@ def test_sampler_returns_the_lambda_it_used(policies):
             chunk, lam = pol.sample(params, obs, key, make_guidance(lm, s0, tau))
             ref = lm / (1.0 + np.exp(-(s_last - s0) / tau))
             np.testing.assert_allclose(np.asarray(lam), ref, rtol=1e-5, atol=1e-7, err_msg=name)
+            # two separately compiled programs: equal to float32 rounding (1e-5 over a DDIM chain)
             np.testing.assert_allclose(np.asarray(chunk), np.asarray(pol.sample_lambda(params, obs, key, lam)),
-                                       atol=1e-6, err_msg=name)
+                                       atol=1e-5, err_msg=name)
         chunk, lam = pol.sample(params, obs, key, make_guidance(2.5, 65.0, 7.0, "constant"))
         np.testing.assert_array_equal(np.asarray(lam), np.full(4, 2.5, np.float32))
     for name, want in (("cfgdp-nocfg", 1.0), ("dp", 0.0)):
@@ -272,7 +273,7 @@ def test_nostep_never_reads_s_t_but_cfgdp_does(policies):
     # with its schedule, S_t acts only through lambda
     chunk_a, lam_a = pol.sample(params, obs_a, key, GUIDANCE)
     np.testing.assert_allclose(np.asarray(chunk_a), np.asarray(pol.sample_lambda(params, obs_b, key, lam_a)),
-                               atol=1e-6)
+                               atol=1e-5)  # two compiled programs: float32 rounding
     pol, params = policies["cfgdp"]
     ya = np.asarray(pol.sample_lambda(params, obs_a, key, lam))
     yb = np.asarray(pol.sample_lambda(params, obs_b, key, lam))
@@ -315,7 +316,7 @@ def test_bfloat16_compute_agrees_with_float32():
     for compute_dtype in ("float32", "bfloat16"):
         pol = make_policy(micro_cfg("cfgdp", f"policy.compute_dtype={compute_dtype}"), SPEC)
         params = pol.init(jax.random.PRNGKey(0)) if params is None else params
-        loss, grads = jax.value_and_grad(lambda p: pol.loss(p, batch, jax.random.PRNGKey(2))[0])(params)
+        loss, grads = jax.jit(jax.value_and_grad(lambda p: pol.loss(p, batch, jax.random.PRNGKey(2))[0]))(params)
         a, _ = pol.sample(params, obs, jax.random.PRNGKey(1), GUIDANCE)
         g = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(grads)])
         res[compute_dtype] = (float(loss), g, np.asarray(a), {x.dtype for x in jax.tree_util.tree_leaves(grads)})

@@ -77,16 +77,17 @@ def test_same_seed_same_episode_bitwise_whatever_the_batch(sim_small):
 
 
 def test_cycle_end_steps_statistic(sim_small):
+    """Cycle ends on the simulator's K = 2 episodes (hand-made counters, K up to 3:
+    tests/test_data.py::test_cycle_end_steps_against_loop)."""
     from cfgdp_jax.data.stats import cycle_end_steps, cycle_end_summary
 
-    ends = np.stack([cycle_end_steps(ep["cycles"], 3) for ep in sim_small[3]])
-    assert ends.shape == (2, 3) and np.all(ends > 0) and np.all(np.diff(ends, axis=1) > 0)
-    for ep, e in zip(sim_small[3], ends):
+    ends = np.stack([cycle_end_steps(ep["cycles"], 2) for ep in sim_small[2]])
+    assert ends.shape == (3, 2) and np.all(ends > 0) and np.all(np.diff(ends, axis=1) > 0)
+    for ep, e in zip(sim_small[2], ends):
         for k, s in enumerate(e, 1):
             assert ep["cycles"][s] == k and ep["cycles"][s - 1] == k - 1
-    summ = cycle_end_summary([ep["cycles"] for ep in sim_small[3]], 3)
-    assert summ["per_cycle"]["1"]["max"] < summ["per_cycle"]["2"]["min"] + 50
-    assert summ["gaps"]["1-2"] == summ["per_cycle"]["2"]["min"] - summ["per_cycle"]["1"]["max"]
+    summ = cycle_end_summary([ep["cycles"] for ep in sim_small[2]], 2)
+    assert summ["gaps"]["1-2"] == summ["per_cycle"]["2"]["min"] - summ["per_cycle"]["1"]["max"] > 0
 
 
 # ---------------------------------------------------------------------------------------------
