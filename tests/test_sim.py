@@ -1,4 +1,5 @@
-"""Simulator tests: scripted demos succeed with exactly K cycles, aliasing of the hex head,
+"""Simulator tests: scripted demos succeed with exactly K cycles (K = 2 simulated; the plan for
+K = 1..4), aliasing of the hex head,
 determinism by seed, IK against MuJoCo FK (float64), ratchet and cycle counter, frozen done.
 
 MJX compiles once per session (tests/conftest.py fixtures, one batch width)."""
@@ -13,6 +14,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from cfgdp_jax.config import SimConfig
 from cfgdp_jax.data.episode import ARRAY_FIELDS, validate_episode
 from cfgdp_jax.sim import demonstrator, ik, rollout, scene, spec
 from cfgdp_jax.sim.render import get_renderer
@@ -23,8 +25,29 @@ from cfgdp_jax.sim.render import get_renderer
 # ---------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("K", [2, 3])
-def test_scripted_episodes_succeed_with_exactly_K_cycles(sim_small, K):
+def test_the_plan_strokes_K_times_for_any_K():
+    """Any K (the simulated K = 2 below, K = 1 in tests/test_task_variants.py's control): K
+    forward strokes of one angle, a return after each but the last when final_return is off,
+    and a plan that ends later with every cycle, within max_demo_steps."""
+    pose = jnp.asarray([0.38, -0.12, 0.2], jnp.float32)
+    for final_return in (True, False):
+        ends = []
+        for K in (1, 2, 3, 4):
+            cfg = SimConfig(cycles=K, final_return=final_return)
+            plan = demonstrator.plan_demo(cfg, pose, jax.random.PRNGKey(7))
+            dur = np.asarray(plan.seg_dur)
+            arc = (np.asarray(plan.mode) == demonstrator.MODE_ARC) & (dur > 0)
+            turn = (np.asarray(plan.wb) - np.asarray(plan.wa))[arc]
+            strokes, returns = turn[turn > 0.5], turn[turn < -0.5]
+            assert len(strokes) == K and len(returns) == K - 1 + final_return, (K, final_return)
+            np.testing.assert_allclose(np.abs(np.concatenate([strokes, returns])), strokes[0], rtol=1e-6)
+            ends.append(float(np.asarray(plan.seg_end)[-2]))  # the last segment is the endless rest
+            assert ends[-1] < demonstrator.max_demo_steps(cfg)
+        assert np.all(np.diff(ends) > 0), ends
+
+
+def test_scripted_episodes_succeed_with_exactly_K_cycles(sim_small):
+    K = 2
     cfg = sim_small[f"cfg{K}"]
     for ep in sim_small[K]:
         ep = validate_episode(ep)
