@@ -15,9 +15,10 @@ SEEDS ?= 1
 RUN ?= runs/$(POLICY)-$(CONFIG)-seed$(SEED)
 ARGS ?=
 
-# MJX on the CPU is ~30x faster without XLA's fusion emitters (DESIGN section 2).
-export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
-export MUJOCO_GL ?= egl
+# XLA_FLAGS (MJX on the CPU is ~30x faster without XLA's fusion emitters, DESIGN section 2),
+# MUJOCO_GL=egl and the compilation cache are set by the code itself (cfgdp_jax/runtime.py), so
+# that `cfgdp` and the tests behave the same with or without make; a value in the environment
+# wins there.
 
 .PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda lambda-study entropy probe paper import export serve video
 

@@ -11,9 +11,9 @@ JAX_COMPILATION_CACHE_DIR: jax's persistent compilation cache, in the user's cac
 ($XDG_CACHE_HOME or ~/.cache, then cfgdp_jax/xla), capped at JAX_COMPILATION_CACHE_MAX_SIZE
 bytes (least recently used entries go first). A computation that took >= 1 s to compile is
 stored there, keyed by its HLO, the compile options, XLA_FLAGS, jax's version and the device;
-a later process that builds the same computation (the next seed's training, every evaluation
-of a run, the test suite's repeated MJX models) loads it instead (~20 s saved per training step
-on a 2-core CPU). JAX_ENABLE_COMPILATION_CACHE=false turns it off.
+a later process that builds the same computation (the next seed's training, a resumed run,
+every evaluation of a run) loads it instead: the `cpu` training step's compilation, ~15-30 s on
+a 2-core CPU, becomes ~3-8 s. JAX_ENABLE_COMPILATION_CACHE=false turns it off.
 A value already in the environment wins. jax reads these when it is imported or its backend
 starts and mujoco reads MUJOCO_GL when it is imported, so this must run before either
 (docs/ARCHITECTURE.md, "Entry points").

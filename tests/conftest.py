@@ -4,14 +4,14 @@ Stable fixture names, for every test module:
     sim_cfg2    SimConfig(image_height=32, image_width=40, cycles=2)   (non-square on purpose)
     sim_small   dict: {2: 3 rendered scripted episodes of sim_cfg2 (seeds SEEDS2),
                        "cfg2": sim_cfg2, "batch": SMALL_BATCH}
+                Episodes are data/episode.py dicts (meta.split is None). Generate more with
+                `rollout.generate_episodes(cfg, seeds, batch_size=sim_small["batch"])`: the same
+                batch width reuses the compiled functions (another width recompiles, ~20 s).
     sim_dataset a Dataset of sim_small[2] (episode 2 the validation split)
     act_runs    {1: run dir of an ACT with one frame (T_o = 1, the original), 2: with the
                 preset's two (T_o = 2)}: TINY, trained 4 steps on sim_dataset through
                 train_run (validation, metrics and a checkpoint every 2 steps)
 TINY: the overrides of the `tiny` preset for the 32x40 images of sim_small.
-                Episodes are data/episode.py dicts (meta.split is None). Generate more with
-                `rollout.generate_episodes(cfg, seeds, batch_size=sim_small["batch"])`: the same
-                batch width reuses the compiled functions (another width recompiles, ~20 s).
 """
 
 from __future__ import annotations

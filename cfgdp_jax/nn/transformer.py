@@ -12,7 +12,7 @@ Conventions
 - Stacks (`encoder_*`, `decoder_*`) keep the per-layer parameters stacked along a leading
   axis of size num_layers and run with `lax.scan`, so compile time does not grow with depth;
   stacks of at most UNROLL_MAX_LAYERS layers are unrolled (the same computation without the
-  loop's per-iteration copies of the residuals: ~12 % of ACT's `cpu` training step).
+  loop's per-iteration copies of the residuals: 12-17 % of ACT's `cpu` training step).
 - Linear weights are Xavier-uniform with zero biases, like ACT's `_reset_parameters` (layers.py's
   dense_init uses PyTorch's nn.Linear default instead); they are applied with layers.dense_apply.
 """
