@@ -43,8 +43,8 @@ def setup_environment(*, fast_compile: bool = False) -> None:
     """Set ENVIRONMENT_DEFAULTS and JAX_COMPILATION_CACHE_DIR where the environment has no
     value of its own; fast_compile=True (tests/conftest.py) adds FAST_COMPILE_XLA_FLAGS to the
     default XLA_FLAGS (a user's own XLA_FLAGS still win)."""
-    for name, value in ENVIRONMENT_DEFAULTS.items():
-        if name == "XLA_FLAGS" and fast_compile:
-            value = f"{value} {FAST_COMPILE_XLA_FLAGS}"
+    defaults = dict(ENVIRONMENT_DEFAULTS, JAX_COMPILATION_CACHE_DIR=compilation_cache_dir())
+    if fast_compile:
+        defaults["XLA_FLAGS"] += " " + FAST_COMPILE_XLA_FLAGS
+    for name, value in defaults.items():
         os.environ.setdefault(name, value)
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", compilation_cache_dir())

@@ -317,9 +317,10 @@ def decoder_layer_apply(
 UNROLL_MAX_LAYERS = 2
 
 
-def _scan_layers(body, carry: Array, layers: Params, rngs: Array | None) -> Array:
-    n = num_stacked_layers({"layers": layers})
-    carry, _ = jax.lax.scan(body, carry, (layers, rngs), unroll=n <= UNROLL_MAX_LAYERS)
+def _scan_layers(body, carry: Array, stack: Params, rngs: Array | None) -> Array:
+    """lax.scan of body over the stack's layers (and their keys), unrolled for shallow stacks."""
+    unroll = num_stacked_layers(stack) <= UNROLL_MAX_LAYERS
+    carry, _ = jax.lax.scan(body, carry, (stack["layers"], rngs), unroll=unroll)
     return carry
 
 
@@ -368,7 +369,7 @@ def encoder_apply(
                                 dropout_rate=dropout_rate, rng=r)
         return h, None
 
-    x = _scan_layers(body, x, params["layers"], rngs)
+    x = _scan_layers(body, x, params, rngs)
     if "norm" in params:
         x = layer_norm_apply(params["norm"], x)
     return x
@@ -407,7 +408,7 @@ def decoder_apply(
                                 dropout_rate=dropout_rate, rng=r)
         return h, None
 
-    tgt = _scan_layers(body, tgt, params["layers"], rngs)
+    tgt = _scan_layers(body, tgt, params, rngs)
     return layer_norm_apply(params["norm"], tgt)
 
 
