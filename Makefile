@@ -113,5 +113,8 @@ ENTROPY_RUNS ?= runs/cfgdp-nocfg-$(CONFIG)-seed$(SEED) runs/cfgdp-nostep-$(CONFI
 entropy: setup $(DATA)/dataset.json
 	$(CFGDP) entropy --runs $(ENTROPY_RUNS) --data $(DATA) --out runs/entropy-$(CONFIG)-seed$(SEED) $(ARGS)
 
+# QUICK=1: the shortest job that shows Table I's effect (dp and cfgdp, a 14-setting lambda study,
+# 100 test rollouts a row) -> reports/CONFIG-quick/; its trainings are the whole paper's.
+QUICK ?=
 paper: setup $(DATA)/dataset.json
-	$(CFGDP) paper --config $(CONFIG) --seeds $(SEEDS) --data $(DATA) $(if $(filter command line environment,$(origin EPISODES)),--episodes $(EPISODES)) $(ARGS)
+	$(CFGDP) paper --config $(CONFIG) --seeds $(SEEDS) --data $(DATA) $(if $(filter command line environment,$(origin EPISODES)),--episodes $(EPISODES)) $(if $(filter-out 0,$(QUICK)),--quick) $(ARGS)

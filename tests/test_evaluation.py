@@ -481,3 +481,63 @@ def test_selected_schedule_overrides_reach_the_sampler(tiny_run):
                   "qpos": np.zeros((5, T_o, 7), np.float32), "timestep": np.repeat(s_t[:, None], T_o, 1)}
         _, _, lam = R.policy_controller(run).act(None, window, 0, jax.random.PRNGKey(0))
         np.testing.assert_allclose(lam, ref, rtol=1e-5)
+
+
+def test_paper_scopes_rows_directories_and_work(dataset):
+    """`cfgdp paper`'s scopes: the whole paper keeps the directories it always had (so finished
+    evaluations are reused); --quick trains dp and cfgdp only, has its own evaluation, study and
+    report directories (100 test rollouts never clash with the whole paper's 300), and its
+    estimate counts the work it does; bad --policies are refused naming the flag."""
+    from cfgdp_jax.evaluation import lambda_study as LS
+    from cfgdp_jax.evaluation import paper as P
+
+    chosen = ("policy.lambda_mode=sigmoid", "policy.lambda_max=1.5")
+    full = P.FULL.table_rows(chosen)
+    assert full == {"dp": ("dp", "eval", ()), "act": ("act", "eval", ()),
+                    "cfgdp (paper's schedule)": ("cfgdp", "eval", ()),
+                    "cfgdp (schedule chosen on selection)": ("cfgdp", "eval_selected_lambda", chosen)}
+    assert P.FULL.extra_rows() == P.EXTRA_ROWS and P.FULL.sub("lambda_study") == "lambda_study"
+    assert P.FULL.control_policies() == P.TABLE_POLICIES and P.FULL.entropy()
+    assert P.FULL.report_dir("reports", "cpu") == P.Path("reports/cpu")
+    q = P.QUICK.table_rows(chosen)
+    assert list(q) == ["dp", "cfgdp (paper's schedule)", "cfgdp (schedule chosen on selection)"]
+    assert [d for _, d, _ in q.values()] == ["eval_quick", "eval_quick", "eval_selected_lambda_quick"]
+    assert list(P.QUICK.extra_rows()) == ["cfgdp, constant lambda"]
+    assert P.QUICK.control_policies() == () and not P.QUICK.entropy() and not P.QUICK.lambda_sweep
+    assert P.QUICK.report_dir("reports", "cpu") == P.Path("reports/cpu-quick")
+    assert list(P.film_rows(P.QUICK)) == ["dp", "cfgdp, chosen schedule", "cfgdp, paper schedule"]
+    # the study's grid size is the grid run_study rolls out, on this dataset's S_t0 candidates
+    cand = LS.s_t0_candidates(dataset, 2)
+    for scope in (P.FULL, P.QUICK):
+        grid = LS.grid(cand, taus=scope.study_taus, lambda_max=scope.study_lambda_max)
+        assert scope.study_settings() == len(grid.label)
+    assert {float(t) for t in LS.grid(cand, taus=P.QUICK.study_taus, lambda_max=P.QUICK.study_lambda_max).tau
+            if t < 100} == {1.0}
+    wf, wq = P.work_of(P.FULL), P.work_of(P.QUICK)
+    assert (wf["evals_per_seed"], wf["control_evals"], wf["film_rows"]) == (7, 3, 5)
+    assert (wq["evals_per_seed"], wq["control_evals"], wq["film_rows"]) == (4, 0, 3)
+    assert wq["chunks"] < wf["chunks"] / 50  # no Fig. 6 sweep, no entropy, 14 of 132 study settings
+    # --policies: the rows follow, the report goes beside the others, a bad list is refused
+    sub = P.scope_of(False, "dp,cfgdp,cfgdp-nocfg")
+    assert list(sub.extra_rows()) == ["cfgdp-nocfg", "cfgdp, constant lambda"] and not sub.entropy()
+    assert sub.sub("eval") == "eval" and sub.report_dir("r", "cpu") == P.Path("r/cpu-dp-cfgdp-cfgdp-nocfg")
+    assert sub.control_policies() == ("dp", "cfgdp")
+    assert P.scope_of(True, "dp,cfgdp") is P.QUICK and P.scope_of(False, None) is P.FULL
+    assert P.scope_of(True, "cfgdp,act").report_dir("r", "cpu") == P.Path("r/cpu-quick-cfgdp-act")
+    with pytest.raises(ConfigError, match="--policies=dp,act: must include cfgdp"):
+        P.scope_of(False, "dp,act")
+    with pytest.raises(ConfigError, match="--policies=dp,cfgdpp"):
+        P.scope_of(False, "dp,cfgdpp")
+    with pytest.raises(ConfigError, match="none twice"):
+        P.scope_of(True, "cfgdp,cfgdp")
+
+
+@pytest.mark.parametrize("kw, match", [({"taus": (0.0,)}, "--taus"), ({"taus": ()}, "--taus"),
+                                       ({"lambda_max": (-1.0,)}, "--lambda-max"),
+                                       ({"lambda_max": (float("nan"),)}, "--lambda-max")])
+def test_lambda_study_refuses_a_bad_grid(kw, match, tmp_path):
+    from cfgdp_jax.evaluation import lambda_study as LS
+
+    with pytest.raises(ConfigError, match=match):
+        LS.run_study(None, None, tmp_path / "study", **kw)
+    assert not (tmp_path / "study").exists()

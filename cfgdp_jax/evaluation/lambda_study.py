@@ -170,6 +170,10 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
     their validation MSE and are rolled out by a later call into the same study.json."""
     if episodes < 1 or batch_envs < episodes:
         raise ConfigError(f"--episodes={episodes}, --batch-envs={batch_envs}: need 1 <= episodes <= batch-envs")
+    if not taus or not all(np.isfinite(t) and t > 0 for t in taus):
+        raise ConfigError(f"--taus={' '.join(map(str, taus))}: need one or more finite values > 0 (steps)")
+    if not lambda_max or not all(np.isfinite(v) and v >= 0 for v in lambda_max):
+        raise ConfigError(f"--lambda-max={' '.join(map(str, lambda_max))}: need one or more finite values >= 0")
     out_dir = Path(out_dir)
     cfg = run.cfg
     cand = s_t0_candidates(dataset, cfg.sim.cycles)
@@ -328,6 +332,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-envs", type=int, default=600, help="environments per closed loop")
     p.add_argument("--max-steps", type=int, default=300, help="timeout of the study's rollouts (default 300)")
     p.add_argument("--trials", type=int, default=2, help="sampling keys of the validation MSE")
+    p.add_argument("--taus", type=float, nargs="+", default=TAUS, metavar="TAU",
+                   help=f"the grid's tau values, in steps (default {' '.join(f'{t:g}' for t in TAUS)})")
+    p.add_argument("--lambda-max", type=float, nargs="+", default=LAMBDA_MAX, metavar="L",
+                   help=f"the grid's lambda_max values (default {' '.join(f'{v:g}' for v in LAMBDA_MAX)})")
     p.add_argument("--force", action="store_true", help="redo settings already in study.json")
     p.add_argument("--only", nargs="+", default=(), metavar="PATTERN",
                    help="roll out only the settings whose label matches one of these shell patterns, e.g. "
@@ -340,7 +348,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(args.run) / "lambda_study"
     study = run_study(run_, load_dataset(args.data), out, episodes=args.episodes, batch_envs=args.batch_envs,
                       max_steps=args.max_steps, trials=args.trials, force=args.force, only=args.only,
-                      progress=not args.no_progress)
+                      taus=tuple(args.taus), lambda_max=tuple(args.lambda_max), progress=not args.no_progress)
     for r in best_rows(study):
         sr = r["success_rate"]
         print(f"{100 * sr['value']:5.1f} % [{100 * sr['lo']:.0f}, {100 * sr['hi']:.0f}]  {r['label']}")

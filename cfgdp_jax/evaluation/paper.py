@@ -2,6 +2,12 @@
 
     cfgdp paper --config tiny --seeds 1 [--data data/screw] [--episodes 300]
                 [--selection-episodes 30] [--control-episodes 100 | --no-control]
+                [--quick] [--policies dp,cfgdp,...]
+
+--quick (Scope QUICK): the shortest job that shows Table I's effect, DP against CFG-DP with the
+schedule chosen on the selection set (no ACT, ablations, control, Fig. 5 or 6; a lambda study of
+14 settings; 100 test rollouts a row) -> reports/<config>-quick/REPORT.md. Its trainings are the
+whole paper's, so a later `cfgdp paper` reuses them.
 
 The protocol: three disjoint sets of initial conditions (checked at the start): the demos
 (train/validation), the SELECTION set (PRNGKey(20_000_000 + i)), on which every choice is
@@ -31,6 +37,7 @@ made, and the TEST set (PRNGKey(10_000_000 + i)), which only reports.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -64,6 +71,78 @@ EXTRA_ROWS = {"cfgdp-nocfg": ("cfgdp-nocfg", "eval", ()),
               "cfgdp, constant lambda": ("cfgdp", "eval_lambda_constant", ("policy.lambda_mode=constant",))}
 ENTROPY_POLICIES = ("cfgdp-nocfg", "cfgdp-nostep", "cfgdp")
 WRIST = (4, 5)  # wrist_pitch, wrist_roll (spec.JOINT_NAMES)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scope:
+    """What one `cfgdp paper` trains, studies and reports.
+
+    name: "" for the whole paper; otherwise the suffix of its lambda study
+    (RUN/lambda_study_<name>) and of its test evaluations (RUN/eval_<name>, ...), so that a
+    scope's results never clash with another's (e.g. 100 test rollouts against the whole paper's
+    300) while the trainings are shared. report: the suffix of its report directory
+    (reports/<config>-<report>; "" for reports/<config>). policies: the trained policies (a
+    subset of POLICIES, with cfgdp: the lambda study and the chosen schedule's row need it); the rows, the control, Fig. 5 and the films keep those of
+    them they need. study_taus / study_lambda_max: the lambda study's grid (lambda_study.grid,
+    over all five S_t0 candidates, plus the normalised reading and the constant).
+    lambda_sweep: Fig. 6 (validation MSE against lambda_max). episodes: TEST rollouts per row
+    unless --episodes says otherwise."""
+
+    name: str = ""
+    report: str = ""
+    policies: tuple = POLICIES
+    control: bool = True
+    study_taus: tuple = lambda_study.TAUS
+    study_lambda_max: tuple = lambda_study.LAMBDA_MAX
+    lambda_sweep: bool = True
+    episodes: int = 300
+
+    def __post_init__(self):
+        bad = [p for p in self.policies if p not in POLICIES]
+        if bad or len(set(self.policies)) != len(self.policies):
+            raise ConfigError(f"--policies={','.join(self.policies)}: each one of {', '.join(POLICIES)}, "
+                              "none twice")
+        if "cfgdp" not in self.policies:
+            raise ConfigError(f"--policies={','.join(self.policies)}: must include cfgdp (the lambda study "
+                              "and Table I's chosen schedule are of its run)")
+
+    def sub(self, name: str) -> str:
+        """A run's sub-directory of this scope (eval, lambda_study, ...)."""
+        return f"{name}_{self.name}" if self.name else name
+
+    def report_dir(self, reports_root, config: str) -> Path:
+        return Path(reports_root) / (f"{config}-{self.report}" if self.report else config)
+
+    def table_rows(self, chosen_ov: tuple = ()) -> dict:
+        """Table I's rows: label -> (run's policy, eval sub-directory, inference overrides)."""
+        rows = {"dp": ("dp", "eval", ()), "act": ("act", "eval", ()),
+                "cfgdp (paper's schedule)": ("cfgdp", "eval", ()),
+                "cfgdp (schedule chosen on selection)": ("cfgdp", "eval_selected_lambda", tuple(chosen_ov))}
+        return {label: (p, self.sub(d), ov) for label, (p, d, ov) in rows.items() if p in self.policies}
+
+    def extra_rows(self) -> dict:
+        """The rows beyond the paper (EXTRA_ROWS) whose run this scope trains."""
+        return {label: (p, self.sub(d), ov) for label, (p, d, ov) in EXTRA_ROWS.items() if p in self.policies}
+
+    def control_policies(self) -> tuple:
+        return tuple(p for p in TABLE_POLICIES if p in self.policies) if self.control else ()
+
+    def entropy(self) -> bool:
+        """Fig. 5 compares cfgdp-nocfg, cfgdp-nostep and cfgdp: only when all three are trained."""
+        return all(p in self.policies for p in ENTROPY_POLICIES)
+
+    def study_settings(self) -> int:
+        """The number of settings of the lambda study's grid."""
+        return len(lambda_study.grid({n: 0.0 for n in lambda_study.S_T0_NAMES}, taus=self.study_taus,
+                                     lambda_max=self.study_lambda_max).label)
+
+
+# The whole paper, and the shortest job that shows its Table I's effect: DP against CFG-DP with
+# the schedule chosen on the selection set, one seed, no ACT, ablations or control, a lambda
+# study over tau = 1 and lambda_max in {1.1 (the paper's), 1.5}, 100 test rollouts per row.
+FULL = Scope()
+QUICK = Scope("quick", "quick", policies=("dp", "cfgdp"), control=False, study_taus=(1.0,), study_lambda_max=(1.1, 1.5),
+              lambda_sweep=False, episodes=100)
 
 
 def run_dir(runs_root: Path, policy: str, config: str, seed: int) -> Path:
@@ -149,21 +228,33 @@ def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int 
     return info
 
 
-# How much work `cfgdp paper` does besides training, for the time estimate: closed-loop
-# evaluations per seed (Table I and the rows beyond it), and sampled action chunks of the lambda
-# sweeps (paper schedule + constant: lambdas x 10 trials x <= 256 windows each) and of the
-# entropy curves (3 runs x 4 episodes x ~150 frames x 100 samples).
-EVALS_PER_SEED = len(TABLE_POLICIES) + 1 + len(EXTRA_ROWS)  # + the schedule chosen on selection
-ABLATION_CHUNKS = 22 * 10 * 256 + 132 * 2 * 256  # Fig. 6 sweep + the lambda study's MSE
-ENTROPY_CHUNKS = 3 * 20 * 35 * 100 * 2  # 3 runs x 20 episodes x ~35 frames (stride 4) x 100 samples (x2: batch pad)
-STUDY_SETTINGS, STUDY_MAX_STEPS = 132, 300
-FILM_ROWS, FILM_SEEDS = 5, 8  # films_section: rows rolled out from the selection seeds
+# How much work `cfgdp paper` does besides training, for the time estimate: sampled action
+# chunks of the lambda sweeps (Fig. 6: 22 lambdas x 10 trials x <= 256 windows; the lambda
+# study's MSE: settings x 2 trials x 256 windows) and of the entropy curves (3 runs x 20
+# episodes x ~35 frames (stride 4) x 100 samples, x2: batch pad).
+SWEEP_CHUNKS = 22 * 10 * 256
+STUDY_CHUNKS_PER_SETTING = 2 * 256
+ENTROPY_CHUNKS = 3 * 20 * 35 * 100 * 2
+STUDY_MAX_STEPS = 300
+FILM_SEEDS = 8  # films_section: each film row is rolled out from 8 selection seeds
 FILM_RENDER_S = 75.0  # rendering + encoding the three films, measured on the 2-core CPU (docs/evaluation.md)
 WARMUP_STEPS = 10
 
 
+def work_of(scope: Scope) -> dict:
+    """The scope's work besides training, in the estimate's units: closed-loop evaluations per
+    seed (Table I and the rows beyond it), control evaluations, lambda-study settings, film rows
+    and sampled chunks (lambda sweeps, the study's MSE, entropy)."""
+    settings = scope.study_settings()
+    return {"evals_per_seed": len(scope.table_rows()) + len(scope.extra_rows()),
+            "control_evals": len(scope.control_policies()), "study_settings": settings,
+            "film_rows": len(film_rows(scope)),
+            "chunks": (SWEEP_CHUNKS if scope.lambda_sweep else 0) + settings * STUDY_CHUNKS_PER_SETTING
+            + (ENTROPY_CHUNKS if scope.entropy() else 0)}
+
+
 def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selection_episodes: int = 30,
-                     control_episodes: int = 0, eval_config=None, log=print) -> dict:
+                     control_episodes: int = 0, eval_config=None, scope: Scope = FULL, log=print) -> dict:
     """A short timed warm-up on this machine: what `cfgdp paper` will take, in seconds.
 
     todo: (resolved config, steps still to train) per run to train. Per distinct config it
@@ -212,30 +303,38 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
     call_s = time.perf_counter() - t0
     max_steps = cfg0.sim.max_steps
     one_eval = max_steps * per_step + (max_steps / cfg0.policy.action_horizon) * call_s
-    eval_s = seeds * EVALS_PER_SEED * one_eval
-    eval_s += len(TABLE_POLICIES) * one_eval * control_episodes / episodes  # the control
-    eval_s += one_eval * (STUDY_MAX_STEPS / max_steps) * STUDY_SETTINGS * selection_episodes / episodes
-    eval_s += FILM_ROWS * one_eval * FILM_SEEDS / episodes
-    other_s = (ABLATION_CHUNKS + ENTROPY_CHUNKS) * call_s / episodes + FILM_RENDER_S
+    w = work_of(scope)
+    eval_s = seeds * w["evals_per_seed"] * one_eval
+    eval_s += w["control_evals"] * one_eval * control_episodes / episodes
+    eval_s += one_eval * (STUDY_MAX_STEPS / max_steps) * w["study_settings"] * selection_episodes / episodes
+    eval_s += w["film_rows"] * one_eval * FILM_SEEDS / episodes
+    other_s = w["chunks"] * call_s / episodes + FILM_RENDER_S
     total = train_s + eval_s + other_s
     log(f"time estimate on this machine (timed warm-up): training {train_s / 60:.1f} min ("
         + ", ".join(f"{n} {1e3 * s:.1f} ms/step" for n, s in step_s.values())
-        + f"), closed-loop evaluations and the lambda study <= {eval_s / 60:.1f} min, lambda sweeps, entropy and films ~"
-        f"{other_s / 60:.1f} min: about {total / 60:.0f} min in all")
+        + f"), closed-loop evaluations and the lambda study <= {eval_s / 60:.1f} min, "
+        + ("lambda sweeps, entropy and films" if scope.lambda_sweep or scope.entropy() else "the study's MSE and films")
+        + f" ~{other_s / 60:.1f} min: about {total / 60:.0f} min in all")
     return {"train_s": train_s, "eval_s": eval_s, "other_s": other_s, "total_s": total,
             "train_step_s": {n: s for n, s in step_s.values()}}
 
 
-def films_section(root: Path, config: str, rep: Path, chosen_ov: tuple = (), *, progress: bool = True,
-                  log=print) -> list[str]:
-    """Rollout films of DP | ACT | CFG-DP with the schedule chosen on the selection set
-    (chosen_ov) | CFG-DP with the paper's schedule | cfgdp-nocfg from three SELECTION initial
-    conditions where their outcomes differ (evaluation/film.paper_films; its first three rows
-    rank them) -> rep/films/; returns the report's markdown lines (animated preview embedded,
-    MP4s linked)."""
+def film_rows(scope: Scope, chosen_ov: tuple = ()) -> dict:
+    """The films' rows (label -> (policy, inference overrides)) of the scope's policies: DP | ACT |
+    CFG-DP with the schedule chosen on the selection set | CFG-DP with the paper's schedule |
+    cfgdp-nocfg."""
     rows = {"dp": ("dp", ()), "act": ("act", ()), "cfgdp, chosen schedule": ("cfgdp", tuple(chosen_ov)),
             "cfgdp, paper schedule": ("cfgdp", ()), "cfgdp-nocfg": ("cfgdp-nocfg", ())}
-    runs = {label: load_run(run_dir(root, pol, config, 0), overrides=ov) for label, (pol, ov) in rows.items()
+    return {label: r for label, r in rows.items() if r[0] in scope.policies}
+
+
+def films_section(root: Path, config: str, rep: Path, chosen_ov: tuple = (), *, scope: Scope = FULL,
+                  progress: bool = True, log=print) -> list[str]:
+    """Rollout films of film_rows(scope) from three SELECTION initial conditions where their
+    outcomes differ (evaluation/film.paper_films; its first three rows rank them) -> rep/films/;
+    returns the report's markdown lines (animated preview embedded, MP4s linked)."""
+    runs = {label: load_run(run_dir(root, pol, config, 0), overrides=ov)
+            for label, (pol, ov) in film_rows(scope, chosen_ov).items()
             if (run_dir(root, pol, config, 0) / "checkpoints").is_dir()}
     res = film.paper_films(runs, rep / "films", progress=progress, log=log)
     tm = res["timing"]
@@ -277,14 +376,18 @@ def control_data_dir(data: str) -> str:
     return str(Path(data).with_name(f"{Path(data).name}-{CONTROL_NAME}"))
 
 
-def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_root: str = "runs",
+def run_paper(config: str, seeds: int, data: str, *, episodes: int | None = None, runs_root: str = "runs",
               reports_root: str = "reports", overrides=(), progress: bool = True, estimate: bool = True,
-              selection_episodes: int = 30, control: bool = True, control_episodes: int = 100,
-              log=print) -> Path:
-    """Everything of the experiment section; see the module docstring. episodes: TEST rollouts
-    per trained run; selection_episodes: selection rollouts per setting of the lambda study;
-    control: also train and evaluate TABLE_POLICIES on the control (CONTROL_OVERRIDES, seed 0)."""
+              selection_episodes: int = 30, control: bool | None = None, control_episodes: int = 100,
+              scope: Scope = FULL, log=print) -> Path:
+    """Everything of the experiment section that `scope` holds; see the module docstring.
+    episodes: TEST rollouts per trained run (default: the scope's); selection_episodes:
+    selection rollouts per setting of the lambda study; control: also train and evaluate the
+    scope's TABLE_POLICIES on the control (CONTROL_OVERRIDES, seed 0); default: the scope's."""
     t_start = time.time()
+    episodes = scope.episodes if episodes is None else episodes
+    if control is not None:
+        scope = dataclasses.replace(scope, control=control)
     root = Path(runs_root)
     dataset = load_dataset(data)
     # the protocol: demos, selection and test initial conditions never overlap
@@ -300,23 +403,23 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
         plan.append((pol, k, cfg, rd, done[-1][0] if done else 0, ds, ds_dir, ov))
 
     for k in range(seeds):
-        for pol in POLICIES:
+        for pol in scope.policies:
             add_plan(pol, k, (), run_dir(root, pol, config, k), dataset, data)
     control_ds = None
     control_config = f"{config}-{CONTROL_NAME}"  # the control's runs: runs/<policy>-<config>-control-seed0
-    if control:
+    if scope.control_policies():
         cdata = control_data_dir(data)
         ccfg = config_lib.get_config(config, list(overrides) + list(CONTROL_OVERRIDES))
         cmds.append(f"cfgdp demos --config {config} --data {cdata} {' '.join(CONTROL_OVERRIDES)}")
         make_demos(ccfg, cdata, progress=progress, log=log)
         control_ds = load_dataset(cdata)
-        for pol in TABLE_POLICIES:
+        for pol in scope.control_policies():
             add_plan(pol, 0, CONTROL_OVERRIDES, run_dir(root, pol, control_config, 0), control_ds, cdata)
     if estimate:
         estimate_seconds([(resolve_config(cfg, ds), cfg.train.num_steps - done)
                           for _, _, cfg, _, done, ds, _, _ in plan if done < cfg.train.num_steps],
                          dataset, episodes=episodes, seeds=seeds, selection_episodes=selection_episodes,
-                         control_episodes=control_episodes if control else 0,
+                         control_episodes=control_episodes, scope=scope,
                          eval_config=next((resolve_config(cfg, ds) for pol, _, cfg, _, _, ds, _, _ in plan
                                            if pol == "cfgdp"), None), log=log)
     for pol, k, cfg, rd, done, ds, ds_dir, ov in plan:
@@ -342,17 +445,19 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
     # selection: the lambda study on the SELECTION set (seed 0's cfgdp run); the best dynamic
     # schedule (sigmoid or normalised reading, not the constant) becomes a Table I row
     cfg_run = run_dir(root, "cfgdp", config, 0)
-    cmds.append(f"cfgdp lambda-study --run {cfg_run} --data {data} --episodes {selection_episodes}")
-    study = lambda_study.run_study(trained(cfg_run), dataset, cfg_run / "lambda_study",
-                                   episodes=selection_episodes, progress=progress, log=log)
+    study_dir = cfg_run / scope.sub("lambda_study")
+    cmds.append(f"cfgdp lambda-study --run {cfg_run} --data {data} --episodes {selection_episodes}"
+                + (f" --out {study_dir} --taus {' '.join(f'{t:g}' for t in scope.study_taus)} --lambda-max "
+                   f"{' '.join(f'{v:g}' for v in scope.study_lambda_max)}" if scope != FULL else ""))
+    study = lambda_study.run_study(trained(cfg_run), dataset, study_dir, episodes=selection_episodes,
+                                   taus=scope.study_taus, lambda_max=scope.study_lambda_max,
+                                   progress=progress, log=log)
     dynamic = [r for r in lambda_study.best_rows(study, k=len(study["rows"])) if not r["constant"]]
     chosen = dynamic[0]
     chosen_ov = selected_overrides(chosen)
     log(f"selected on the selection set: {chosen['label']} "
         f"({100 * chosen['success_rate']['value']:.0f} % of {selection_episodes})")
-    table_rows = {"dp": ("dp", "eval", ()), "act": ("act", "eval", ()),
-                  "cfgdp (paper's schedule)": ("cfgdp", "eval", ()),
-                  "cfgdp (schedule chosen on selection)": ("cfgdp", "eval_selected_lambda", chosen_ov)}
+    table_rows = scope.table_rows(chosen_ov)
 
     def evaluate_rows(rows: dict, cfg_name: str = config, n_seeds: int = seeds, n_episodes: int = episodes) -> dict:
         """label -> [metrics.json dict per seed] for rows label -> (policy, eval dir, overrides)."""
@@ -361,24 +466,25 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
             for label, (pol, sub, ov) in rows.items():
                 rd = run_dir(root, pol, cfg_name, k)
                 cmds.append(f"cfgdp eval --run {rd} --episodes {n_episodes} --set test"
-                            + (f" --out {rd / sub} {' '.join(ov)}" if ov else ""))
+                            + (f" --out {rd / sub}" if sub != "eval" else "") + "".join(f" {o}" for o in ov))
                 out[label].append(evaluate(trained(rd, ov), rd / sub, episodes=n_episodes,
                                              overrides=ov, progress=progress, log=log))
         return out
 
     evals = evaluate_rows(table_rows)
-    extra = evaluate_rows(EXTRA_ROWS)
-    ctrl_evals = (evaluate_rows({p: (p, "eval", ()) for p in TABLE_POLICIES}, control_config, 1, control_episodes)
-                  if control else {})
-    rep = Path(reports_root) / config
+    extra = evaluate_rows(scope.extra_rows())
+    ctrl_rows = {p: (p, scope.sub("eval"), ()) for p in scope.control_policies()}
+    ctrl_evals = evaluate_rows(ctrl_rows, control_config, 1, control_episodes) if ctrl_rows else {}
+    rep = scope.report_dir(reports_root, config)
     rep.mkdir(parents=True, exist_ok=True)
     table = pooled_table(evals)
     table_extra = pooled_table(extra)
-    table_ctrl = pooled_table(ctrl_evals) if control else {}
+    table_ctrl = pooled_table(ctrl_evals)
     per_seed = per_seed_summaries({**evals, **extra})
     fileio.write_json_atomic(rep / "table1.json", {"paper": table, "beyond": table_extra, "control": table_ctrl,
                                                    "per_seed": per_seed, "selected": chosen,
-                                                   "protocol": protocol(dataset, episodes, selection_episodes)})
+                                                   "protocol": protocol(dataset, episodes, selection_episodes),
+                                                   "scope": dataclasses.asdict(scope)})
     max_steps = trained(cfg_run).cfg.sim.max_steps
     plot_termination_hist(rep / "fig4_termination.png",
                             {p: np.concatenate([e["per_rollout"]["termination_step"] for e in evals[p]])
@@ -387,24 +493,34 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
                             title=f"Fig. 4: termination steps (test set, all rollouts of {seeds} seed(s))")
     runs0 = {label: trained(run_dir(root, pol, config, 0), ov) for label, (pol, _, ov) in table_rows.items()}
     fig3 = figure3(rep / "fig3_wrist.png", runs0, dataset)
-    cmds.append(f"cfgdp ablate-lambda --run {cfg_run} --data {data}")
-    abl = ablate_lambda.run_ablation(trained(cfg_run), dataset, cfg_run / "ablate_lambda", progress=progress, log=log)
-    ent_runs = [run_dir(root, p, config, 0) for p in ENTROPY_POLICIES]
-    cmds.append(f"cfgdp entropy --runs {' '.join(map(str, ent_runs))} --data {data} --out {rep / 'entropy'}")
-    ent = entropy.run_entropy([trained(r) for r in ent_runs], dataset, rep / "entropy",
-                         labels=list(ENTROPY_POLICIES), log=log)
-    for src, dst in ((cfg_run / "ablate_lambda" / "ablate_lambda.png", rep / "fig6_lambda_max.png"),
-                     (cfg_run / "lambda_study" / "heatmap.png", rep / "fig7_lambda_study.png"),
-                     (rep / "entropy" / "entropy.png", rep / "fig5_entropy.png")):
+    figures = [(study_dir / "heatmap.png", rep / "fig7_lambda_study.png")]
+    abl = ent = None
+    if scope.lambda_sweep:
+        cmds.append(f"cfgdp ablate-lambda --run {cfg_run} --data {data}")
+        abl = ablate_lambda.run_ablation(trained(cfg_run), dataset, cfg_run / "ablate_lambda", progress=progress,
+                                         log=log)
+        figures.append((cfg_run / "ablate_lambda" / "ablate_lambda.png", rep / "fig6_lambda_max.png"))
+    if scope.entropy():
+        ent_runs = [run_dir(root, p, config, 0) for p in ENTROPY_POLICIES]
+        cmds.append(f"cfgdp entropy --runs {' '.join(map(str, ent_runs))} --data {data} --out {rep / 'entropy'}")
+        ent = entropy.run_entropy([trained(r) for r in ent_runs], dataset, rep / "entropy",
+                                  labels=list(ENTROPY_POLICIES), log=log)
+        figures.append((rep / "entropy" / "entropy.png", rep / "fig5_entropy.png"))
+    for src, dst in figures:
         dst.write_bytes(src.read_bytes())
-    text = [f"# CFG-DP reproduction: config `{config}`, {seeds} training seed(s)", "",
+    title = f"# CFG-DP reproduction: config `{config}`, {seeds} training seed(s)"
+    text = [title + (f", the `{scope.name}` scope" if scope.name else ""), "",
+            *scope_lines(scope),
             *protocol_lines(dataset, data, episodes, selection_episodes, seeds),
             "## Table I (test set)", "", table_md(table, seeds),
-            answer_lines(table, table_extra, chosen, seeds),
-            "Beyond the paper (test set): the ablations in closed loop, and cfgdp with a constant "
-            "lambda = lambda_max = 1.1 (the same trained run, `policy.lambda_mode=constant`).", "",
-            table_md(table_extra, seeds)]
-    if control:
+            answer_lines(table, table_extra, chosen, seeds)]
+    if table_extra:
+        ablations = [label for label in table_extra if label in POLICIES]
+        text += ["Beyond the paper (test set): " + (f"the ablations ({', '.join(ablations)}) in closed loop, and "
+                                                    if ablations else "")
+                 + "cfgdp with a constant lambda = lambda_max = 1.1 (the same trained run, "
+                 "`policy.lambda_mode=constant`).", "", table_md(table_extra, seeds)]
+    if ctrl_evals:
         text += ["## The control (one cycle, nothing to count; test set, seed 0)", "",
                  f"The same recipe trained on demos with `{' '.join(CONTROL_OVERRIDES)}` "
                  f"(`{control_data_dir(data)}`: one tighten stroke, released at its top), "
@@ -413,7 +529,9 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
                  table_md(table_ctrl, 1)]
     text += ["## The lambda schedule on the selection set", "",
              f"The paper's formula lambda = lambda_max * sigmoid((S_t - S_t0) / tau) over S_t0 x tau x "
-             f"lambda_max, the normalised reading (S_t / L against 1) and the constant; "
+             f"lambda_max (tau in {{{', '.join(f'{t:g}' for t in scope.study_taus)}}}, lambda_max in "
+             f"{{{', '.join(f'{v:g}' for v in scope.study_lambda_max)}}}), the normalised reading "
+             f"(S_t / L against 1) and the constant; "
              f"{selection_episodes} selection rollouts per setting (max {study['settings']['max_steps']} "
              f"steps), cfgdp seed 0 (`cfgdp lambda-study`). Chosen (best selection success among the "
              f"dynamic schedules, ties by validation MSE): **{chosen['label']}**, "
@@ -423,30 +541,52 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int = 300, runs_r
              "| setting | success | grasped | val MSE |", "| --- | --- | --- | --- |",
              *[f"| {r['label']} | {100 * r['success_rate']['value']:.0f} % | {100 * r['grasp_rate']['value']:.0f} % | "
                f"{r.get('mse_exec', float('nan')):.4f} |" for r in lambda_study.best_rows(study)],
-             "", f"The whole grid: `{cfg_run / 'lambda_study' / 'table.md'}`.", "",
+             "", f"The whole grid: `{study_dir / 'table.md'}`.", "",
              "## Fig. 3: wrist joint trajectories (closed loop from validation initial conditions)", "",
              "![fig3](fig3_wrist.png)", "", "```", json.dumps(fig3), "```", "",
              "## Fig. 4: termination-step distribution (test set, all rollouts of all seeds)", "",
-             "![fig4](fig4_termination.png)", "",
-             "## Fig. 5: conditional entropy H(A_t | O_t) (sum over the 7 dimensions)", "",
-             f"Estimator: {ent['estimator']}; {len(ent['episodes'])} validation episodes, every "
-             f"{ent['stride']}th frame.", "",
-             "![fig5](fig5_entropy.png)", "",
-             "| run | mean H_sum, first action (nats) | last 10 steps | executed chunk | last 10 steps |",
-             "| --- | --- | --- | --- | --- |"]
-    text += [f"| {k} | {v['mean_H_sum']:.3f} | {v['mean_H_sum_last10']:.3f} | {v['mean_H_chunk_sum']:.3f} | "
-             f"{v['mean_H_chunk_sum_last10']:.3f} |" for k, v in ent["runs"].items()]
-    text += ["", "## Fig. 6: validation MSE against lambda_max (the paper's schedule)", "",
-             "![fig6](fig6_lambda_max.png)", "",
-             f"argmin lambda_max (executed actions): {abl['argmin_lambda_max']:.2f} "
-             f"(MSE {abl['argmin_mse_exec']:.4f}); whole horizon: {abl['argmin_lambda_max_horizon']:.2f}.", "",
-             *films_section(root, config, rep, chosen_ov, progress=progress, log=log),
+             "![fig4](fig4_termination.png)", ""]
+    if ent is not None:
+        text += ["## Fig. 5: conditional entropy H(A_t | O_t) (sum over the 7 dimensions)", "",
+                 f"Estimator: {ent['estimator']}; {len(ent['episodes'])} validation episodes, every "
+                 f"{ent['stride']}th frame.", "",
+                 "![fig5](fig5_entropy.png)", "",
+                 "| run | mean H_sum, first action (nats) | last 10 steps | executed chunk | last 10 steps |",
+                 "| --- | --- | --- | --- | --- |"]
+        text += [f"| {k} | {v['mean_H_sum']:.3f} | {v['mean_H_sum_last10']:.3f} | {v['mean_H_chunk_sum']:.3f} | "
+                 f"{v['mean_H_chunk_sum_last10']:.3f} |" for k, v in ent["runs"].items()]
+        text += [""]
+    if abl is not None:
+        text += ["## Fig. 6: validation MSE against lambda_max (the paper's schedule)", "",
+                 "![fig6](fig6_lambda_max.png)", "",
+                 f"argmin lambda_max (executed actions): {abl['argmin_lambda_max']:.2f} "
+                 f"(MSE {abl['argmin_mse_exec']:.4f}); whole horizon: {abl['argmin_lambda_max_horizon']:.2f}.", ""]
+    text += [*films_section(root, config, rep, chosen_ov, scope=scope, progress=progress, log=log),
              "## Appendix: per-seed rows (test set)", "", *per_seed_lines(per_seed),
              "## Commands", "", "```", *cmds, "```", "",
              f"Total wall time of this `cfgdp paper` call: {time.time() - t_start:.0f} s.", ""]
     fileio.write_text_atomic(rep / "REPORT.md", "\n".join(text))
     log(f"report -> {rep / 'REPORT.md'}")
     return rep / "REPORT.md"
+
+
+def scope_lines(scope: Scope) -> list[str]:
+    """What the report leaves out, for a scope other than the whole paper."""
+    if scope == FULL:
+        return []
+    left = [p for p in POLICIES if p not in scope.policies]
+    out = [f"policies not trained: {', '.join(left)}"] if left else []
+    if not scope.control_policies():
+        out.append("the control (one cycle, nothing to count)")
+    if not scope.entropy():
+        out.append("Fig. 5 (needs " + ", ".join(ENTROPY_POLICIES) + ")")
+    if not scope.lambda_sweep:
+        out.append("Fig. 6 (the lambda_max sweep)")
+    grid = scope.study_settings()
+    return [f"Scope `{scope.report or scope.name}`: {', '.join(scope.policies)}; a lambda study of {grid} settings "
+            f"(the whole paper's: {FULL.study_settings()}); {scope.episodes} test rollouts per row by default. "
+            "Left out: " + ("; ".join(out) if out else "nothing") + ". `make paper` without it runs the whole paper "
+            "and reuses these trainings.", ""]
 
 
 def protocol(dataset, episodes: int, selection_episodes: int) -> dict:
@@ -487,8 +627,10 @@ def answer_lines(table: dict, extra: dict, chosen: dict, seeds: int) -> str:
 
     a = sr(table["cfgdp (schedule chosen on selection)"])
     lines = []
-    for name, row in (("dp", table["dp"]), ("cfgdp-nocfg", extra["cfgdp-nocfg"]),
+    for name, row in (("dp", table.get("dp")), ("cfgdp-nocfg", extra.get("cfgdp-nocfg")),
                       ("cfgdp (paper's schedule)", table["cfgdp (paper's schedule)"])):
+        if row is None:  # not trained in this scope
+            continue
         b = sr(row)
         verdict = ("higher, intervals apart" if a[1] > b[2] else "lower, intervals apart" if a[2] < b[1]
                    else "not distinguishable (intervals overlap)")
@@ -514,7 +656,17 @@ def per_seed_lines(per_seed: dict) -> list[str]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, default=1, help="training seeds per policy")
     p.add_argument("--data", default="data/screw")
-    p.add_argument("--episodes", type=int, default=300, help="closed-loop TEST rollouts per trained run")
+    p.add_argument("--quick", action="store_true",
+                   help=f"the shortest job that shows Table I's effect: {', '.join(QUICK.policies)} only, a lambda "
+                        f"study of {QUICK.study_settings()} settings, no control, Fig. 5 or Fig. 6, "
+                        f"{QUICK.episodes} test rollouts per row; report in reports/<config>-{QUICK.name}/")
+    p.add_argument("--policies", default=None, metavar="P,P,...",
+                   help=f"the policies to train and report (default all: {','.join(POLICIES)}; "
+                        f"with --quick: {','.join(QUICK.policies)}); must include cfgdp; the report goes to "
+                        "reports/<config>-[quick-]<policies>/")
+    p.add_argument("--episodes", type=int, default=None,
+                   help=f"closed-loop TEST rollouts per trained run (default {FULL.episodes}; "
+                        f"with --quick {QUICK.episodes})")
     p.add_argument("--selection-episodes", type=int, default=30,
                    help="SELECTION rollouts per setting of the lambda study")
     p.add_argument("--control-episodes", type=int, default=100, help="test rollouts per control run")
@@ -526,11 +678,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="skip the timed warm-up that prints how long the whole job will take")
 
 
+def scope_of(quick: bool = False, policies: str | None = None) -> Scope:
+    """The Scope of the command line: QUICK or FULL, its policies replaced by `policies`
+    ("dp,cfgdp"). Its evaluations are the base scope's (the same settings, so they are shared);
+    its report goes to reports/<config>-[quick-]<policies joined by '-'>, beside the others."""
+    scope = QUICK if quick else FULL
+    if policies is None:
+        return scope
+    pols = tuple(p.strip() for p in policies.split(",") if p.strip())
+    if pols == scope.policies:
+        return scope
+    return dataclasses.replace(scope, report="-".join(filter(None, (scope.report, *pols))), policies=pols)
+
+
 def run(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise ConfigError(f"--seeds={args.seeds}: must be >= 1")
+    if args.episodes is not None and args.episodes < 1:
+        raise ConfigError(f"--episodes={args.episodes}: must be >= 1")
     run_paper(args.config, args.seeds, args.data, episodes=args.episodes, runs_root=args.runs_root,
               reports_root=args.reports_root, overrides=args.overrides, progress=not args.no_progress,
               estimate=not args.no_estimate, selection_episodes=args.selection_episodes,
-              control=not args.no_control, control_episodes=args.control_episodes)
+              control=False if args.no_control else None, control_episodes=args.control_episodes,
+              scope=scope_of(args.quick, args.policies))
     return 0
