@@ -107,11 +107,30 @@ def test_recording_merges_rows_by_what_was_measured(tmp_path):
         return {"bench": bench, "what": what, "config": "paper", "value": value, "unit": "ms p50",
                 "p50_ms": value, "p99_ms": value, "n": 3, "compile_plus_first_call_s": 1.0}
 
+    def on(date, load):
+        return {**MACHINE, "date_utc": date, "loadavg_1min": load}
+
     report.record_result(tmp_path, _result([row("policy", "fp32", 12.0), row("policy", "bf16", 6.0),
-                                            row("act", "act", 1.0)]))
-    path = report.record_result(tmp_path, _result([row("policy", "bf16", 4.0), row("policy", "bf16 [unroll]", 3.0)]))
-    rows = {r["what"]: r["value"] for r in json.loads(path.read_text())["rows"]}
+                                            row("act", "act", 1.0)], machine=on("2026-12-15 00:03", 0.5)))
+    path = report.record_result(tmp_path, {**_result([row("policy", "bf16", 4.0), row("policy", "bf16 [unroll]", 3.0)],
+                                                     machine=on("2026-12-18 05:32", 0.6)),
+                                           "command": ["cfgdp", "bench", "--only", "policy"]})
+    kept = json.loads(path.read_text())
+    rows = {r["what"]: r["value"] for r in kept["rows"]}
     assert rows == {"fp32": 12.0, "act": 1.0, "bf16": 4.0, "bf16 [unroll]": 3.0}
+    # each row keeps when and how it was measured; the header is the latest run's
+    when = {r["what"]: (r["recorded"]["date_utc"], r["recorded"]["loadavg_1min"], r["recorded"]["command"][-1])
+            for r in kept["rows"]}
+    assert when == {"fp32": ("2026-12-15 00:03", 0.5, "bench"), "act": ("2026-12-15 00:03", 0.5, "bench"),
+                    "bf16": ("2026-12-18 05:32", 0.6, "policy"), "bf16 [unroll]": ("2026-12-18 05:32", 0.6, "policy")}
+    assert kept["machine"]["date_utc"] == "2026-12-18 05:32"
+    md = {line.split(" | ")[2]: line for line in report.rows_markdown([kept]).splitlines()[2:]}
+    assert md["fp32"].endswith(", 2026-12-15 |") and md["bf16"].endswith(", 2026-12-18 |")
+    # a third run leaves the stamps of the rows it does not measure alone
+    path = report.record_result(tmp_path, _result([row("act", "act", 2.0)], machine=on("2026-12-19 10:00", 0.1)))
+    kept = {r["what"]: r["recorded"]["date_utc"] for r in json.loads(path.read_text())["rows"]}
+    assert kept == {"fp32": "2026-12-15 00:03", "bf16": "2026-12-18 05:32", "bf16 [unroll]": "2026-12-18 05:32",
+                    "act": "2026-12-19 10:00"}
     path.write_text("{}")  # a kept file that is not a result is refused, not overwritten
     with pytest.raises(ValueError, match=path.name):
         report.record_result(tmp_path, _result([row("act", "act", 2.0)]))

@@ -541,3 +541,50 @@ def test_lambda_study_refuses_a_bad_grid(kw, match, tmp_path):
     with pytest.raises(ConfigError, match=match):
         LS.run_study(None, None, tmp_path / "study", **kw)
     assert not (tmp_path / "study").exists()
+
+
+def test_paper_estimate_leaves_out_what_is_finished(tmp_path):
+    """A rerun's estimate counts only the work still to do: evaluations with a finished
+    metrics.json of the scope's rollout count, lambda-study settings already rolled out, the
+    finished Fig. 6 sweep and Fig. 5 entropy; an evaluation of another count is not finished."""
+    from cfgdp_jax.evaluation import paper as P
+
+    root, reps = tmp_path / "runs", tmp_path / "reports"
+
+    def put_eval(d, n):
+        d.mkdir(parents=True)
+        (d / "metrics.json").write_text(json.dumps({"settings": {"version": run_eval.EVAL_VERSION, "episodes": n}}))
+
+    kw = dict(episodes=300, control_episodes=100, reports_root=reps)
+    none = P.finished_work(root, "cpu", 1, P.FULL, **kw)
+    assert none == {"evals": 0, "control_evals": 0, "study_settings": 0, "study_mse": False,
+                    "lambda_sweep": False, "entropy": False}
+    put_eval(root / "dp-cpu-seed0" / "eval", 300)
+    put_eval(root / "cfgdp-cpu-seed0" / "eval_selected_lambda", 300)
+    put_eval(root / "act-cpu-seed0" / "eval", 100)  # another rollout count: to be redone
+    put_eval(root / "dp-cpu-control-seed0" / "eval", 100)
+    put_eval(root / "dp-cpu-seed0" / "eval_quick", 100)
+    study = root / "cfgdp-cpu-seed0" / "lambda_study"
+    study.mkdir()
+    rows = [{"label": str(i), "mse_exec": 0.1, **({"success_rate": {}} if i < 40 else {})} for i in range(132)]
+    (study / "study.json").write_text(json.dumps({"rows": rows}))
+    (root / "cfgdp-cpu-seed0" / "ablate_lambda").mkdir()
+    (root / "cfgdp-cpu-seed0" / "ablate_lambda" / "ablate_lambda.json").write_text("{}")
+    f = P.finished_work(root, "cpu", 1, P.FULL, **kw)
+    assert f == {"evals": 2, "control_evals": 1, "study_settings": 40, "study_mse": True,
+                 "lambda_sweep": True, "entropy": False}
+    assert P.finished_work(root, "cpu", 1, P.QUICK, **dict(kw, episodes=100))["evals"] == 1
+    (study / "study.json").write_text("{not json")
+    assert P.finished_work(root, "cpu", 1, P.FULL, **kw)["study_settings"] == 0
+    # the seconds: one evaluation 60 s, a sampling call 0.5 s, 600 steps
+    args = (60.0, 0.5, 600)
+    ws = dict(seeds=1, episodes=300, selection_episodes=30, control_episodes=100)
+    e0, o0 = P.work_seconds(*args, **ws, scope=P.FULL)
+    e1, o1 = P.work_seconds(*args, **ws, scope=P.FULL, finished=f)
+    study_s = 60.0 * 0.5 * 30 / 300  # one setting: half the steps, 30 of 300 rollouts
+    assert e0 - e1 == pytest.approx(2 * 60.0 + 60.0 * 100 / 300 + 40 * study_s)
+    assert o0 - o1 == pytest.approx((132 * 2 * 256 + 22 * 10 * 256) * 0.5 / 300)
+    everything = {"evals": 7, "control_evals": 3, "study_settings": 132, "study_mse": True,
+                  "lambda_sweep": True, "entropy": True}
+    e2, o2 = P.work_seconds(*args, **ws, scope=P.FULL, finished=everything)
+    assert e2 == pytest.approx(5 * 60.0 * 8 / 300) and o2 == pytest.approx(P.FILM_RENDER_S)  # the films only

@@ -3,6 +3,9 @@ table of it, and the README's table rebuilt from every recorded JSON (docs/bench
 
 JSON layout: {"format": 1, "machine": timing.machine_info(), "config": preset, "command": argv,
               "rows": [suite rows ...]}
+A kept result (record_result) merges several runs, so each of its rows carries its own
+"recorded": {"date_utc", "loadavg_1min", "command"} of the run that measured it; the header's
+machine facts and command are those of the latest run.
 """
 
 from __future__ import annotations
@@ -68,15 +71,29 @@ def _details(r: dict) -> str:
     return f"median of {r['n']}, p99 {r['p99_ms']:.3f} ms"
 
 
+def recorded(result: dict) -> dict:
+    """The stamp of a run's rows: when it ran, the machine's load then, its command."""
+    m = result.get("machine", {})
+    return {"date_utc": m.get("date_utc"), "loadavg_1min": m.get("loadavg_1min"), "command": result.get("command")}
+
+
+def stamped(result: dict) -> list[dict]:
+    """The result's rows, each with its "recorded" stamp (the result's own where a row has none)."""
+    stamp = recorded(result)
+    return [r if "recorded" in r else {**r, "recorded": stamp} for r in result["rows"]]
+
+
 def rows_markdown(results: Iterable[dict], *, header: bool = True) -> str:
-    """A markdown table of benchmark result files (dicts as written by `write_result`)."""
+    """A markdown table of benchmark result files (dicts as written by `write_result`); each row's
+    details end with the date it was measured on (its "recorded" stamp, else the result's)."""
     lines = ["| machine | preset | measure | number | details |", "| --- | --- | --- | --- | --- |"] if header else []
     for res in results:
         m = machine_label(res["machine"])
-        rows = sorted(res["rows"], key=lambda r: (ORDER.index(r["bench"]) if r["bench"] in ORDER else 99))
+        rows = sorted(stamped(res), key=lambda r: (ORDER.index(r["bench"]) if r["bench"] in ORDER else 99))
         for r in rows:
+            date = (r["recorded"].get("date_utc") or "")[:10]
             lines.append(f"| {m} | {r.get('config') or '-'} | {r['what']} | **{_num(r['value'], r['unit'])}** | "
-                         f"{_details(r)} |")
+                         f"{_details(r)}{f', {date}' if date else ''} |")
     return "\n".join(lines) + "\n"
 
 
@@ -93,15 +110,16 @@ def write_result(out_dir: str | os.PathLike, result: dict) -> Path:
 def record_result(kept_dir: str | os.PathLike, result: dict) -> Path:
     """Merge `result` into the kept result of the same machine and preset in `kept_dir`: its
     rows replace the kept rows with the same (bench, what), the other kept rows stay (so a
-    `--only sim` run does not drop the policy rows); the machine facts become the new ones.
+    `--only sim` run does not drop the policy rows); the machine facts become the new ones,
+    and every row keeps the "recorded" stamp of the run that measured it (`stamped`).
     A kept file that is not a result is refused (ValueError naming it), never overwritten."""
     kept = Path(kept_dir)
     path = kept / f"bench_{slug(result['machine'])}_{result['config']}.json"
-    rows = list(result["rows"])
+    rows = stamped(result)
     if path.exists():
         (old,) = load_results([path])
         new_ids = {(r["bench"], r["what"]) for r in rows}
-        rows = [r for r in old["rows"] if (r["bench"], r["what"]) not in new_ids] + rows
+        rows = [r for r in stamped(old) if (r["bench"], r["what"]) not in new_ids] + rows
     return write_result(kept, {**result, "rows": rows})
 
 

@@ -52,7 +52,7 @@ from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.dataset import load_dataset
 from cfgdp_jax.data.demos import make_demos
 from cfgdp_jax.evaluation import ablate_lambda, entropy, film, lambda_study, metrics, rollout
-from cfgdp_jax.evaluation.run_eval import evaluate, plot_termination_hist
+from cfgdp_jax.evaluation.run_eval import EVAL_VERSION, evaluate, plot_termination_hist
 from cfgdp_jax.evaluation.tables import format_value, markdown_table
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.api import load_run, with_overrides
@@ -253,8 +253,63 @@ def work_of(scope: Scope) -> dict:
             + (ENTROPY_CHUNKS if scope.entropy() else 0)}
 
 
+def _has_eval(out_dir: Path, episodes: int) -> bool:
+    """out_dir holds a finished evaluation of `episodes` rollouts by this evaluation code (for
+    the estimate only: run_eval.is_complete decides what is reused)."""
+    try:
+        st = json.loads((out_dir / "metrics.json").read_text())["settings"]
+        return st["version"] == EVAL_VERSION and st["episodes"] == episodes
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+def finished_work(root: Path, config: str, seeds: int, scope: Scope, *, episodes: int, control_episodes: int,
+                  reports_root) -> dict:
+    """What a rerun of `cfgdp paper` will reuse, in work_of's units, from the files on disk:
+    finished test evaluations (per seed and row; the chosen schedule's row counted when its
+    directory has one), control evaluations, lambda-study settings rolled out and whether their
+    validation MSE is there, and the finished Fig. 6 sweep and Fig. 5 entropy."""
+    rows = {**scope.table_rows(), **scope.extra_rows()}
+    evals = sum(_has_eval(run_dir(root, pol, config, k) / sub, episodes)
+                for k in range(seeds) for pol, sub, _ in rows.values())
+    ctrl = sum(_has_eval(run_dir(root, pol, f"{config}-{CONTROL_NAME}", 0) / scope.sub("eval"), control_episodes)
+               for pol in scope.control_policies())
+    cfg_run = run_dir(root, "cfgdp", config, 0)
+    try:
+        study_rows = json.loads((cfg_run / scope.sub("lambda_study") / "study.json").read_text())["rows"]
+    except (OSError, ValueError, KeyError, TypeError):
+        study_rows = []
+    n = scope.study_settings()
+    return {"evals": evals, "control_evals": ctrl,
+            "study_settings": min(n, sum("success_rate" in r for r in study_rows)),
+            "study_mse": len(study_rows) == n and all("mse_exec" in r for r in study_rows),
+            "lambda_sweep": (cfg_run / "ablate_lambda" / "ablate_lambda.json").exists(),
+            "entropy": (scope.report_dir(reports_root, config) / "entropy" / "entropy.json").exists()}
+
+
+def work_seconds(one_eval: float, call_s: float, max_steps: int, *, seeds: int, episodes: int,
+                 selection_episodes: int, control_episodes: int, scope: Scope = FULL,
+                 finished: dict | None = None) -> tuple[float, float]:
+    """(closed-loop seconds, sampling and film seconds) of the scope's work besides training, less
+    what `finished` (finished_work) names as done. one_eval: one evaluation of `episodes`
+    rollouts to the timeout, max_steps steps; call_s: one sampling call of batch `episodes`."""
+    w = work_of(scope)
+    f = {"evals": 0, "control_evals": 0, "study_settings": 0, "study_mse": False, "lambda_sweep": False,
+         "entropy": False, **(finished or {})}
+    chunks = w["chunks"] - (w["study_settings"] * STUDY_CHUNKS_PER_SETTING if f["study_mse"] else 0)
+    chunks -= SWEEP_CHUNKS if scope.lambda_sweep and f["lambda_sweep"] else 0
+    chunks -= ENTROPY_CHUNKS if scope.entropy() and f["entropy"] else 0
+    eval_s = max(0, seeds * w["evals_per_seed"] - f["evals"]) * one_eval
+    eval_s += max(0, w["control_evals"] - f["control_evals"]) * one_eval * control_episodes / episodes
+    eval_s += (one_eval * (STUDY_MAX_STEPS / max_steps) * max(0, w["study_settings"] - f["study_settings"])
+               * selection_episodes / episodes)
+    eval_s += w["film_rows"] * one_eval * FILM_SEEDS / episodes
+    return eval_s, chunks * call_s / episodes + FILM_RENDER_S
+
+
 def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selection_episodes: int = 30,
-                     control_episodes: int = 0, eval_config=None, scope: Scope = FULL, log=print) -> dict:
+                     control_episodes: int = 0, eval_config=None, scope: Scope = FULL, finished: dict | None = None,
+                     log=print) -> dict:
     """A short timed warm-up on this machine: what `cfgdp paper` will take, in seconds.
 
     todo: (resolved config, steps still to train) per run to train. Per distinct config it
@@ -265,6 +320,7 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
     (batch `episodes`) prices the policy calls, the lambda sweeps and the entropy samples.
     eval_config: the resolved config whose closed loop and sampler are timed when `todo` has no
     cfgdp run (e.g. every training is finished), so a rerun still prints its estimate.
+    finished: finished_work's dict; what it names as done is not counted again.
     Returns {'train_s', 'eval_s', 'other_s', 'total_s', 'train_step_s': {policy: s}}."""
     step_s: dict = {}
     train_s = 0.0
@@ -303,12 +359,9 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
     call_s = time.perf_counter() - t0
     max_steps = cfg0.sim.max_steps
     one_eval = max_steps * per_step + (max_steps / cfg0.policy.action_horizon) * call_s
-    w = work_of(scope)
-    eval_s = seeds * w["evals_per_seed"] * one_eval
-    eval_s += w["control_evals"] * one_eval * control_episodes / episodes
-    eval_s += one_eval * (STUDY_MAX_STEPS / max_steps) * w["study_settings"] * selection_episodes / episodes
-    eval_s += w["film_rows"] * one_eval * FILM_SEEDS / episodes
-    other_s = w["chunks"] * call_s / episodes + FILM_RENDER_S
+    eval_s, other_s = work_seconds(one_eval, call_s, max_steps, seeds=seeds, episodes=episodes,
+                                   selection_episodes=selection_episodes, control_episodes=control_episodes,
+                                   scope=scope, finished=finished)
     total = train_s + eval_s + other_s
     log(f"time estimate on this machine (timed warm-up): training {train_s / 60:.1f} min ("
         + ", ".join(f"{n} {1e3 * s:.1f} ms/step" for n, s in step_s.values())
@@ -420,6 +473,8 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int | None = None
                           for _, _, cfg, _, done, ds, _, _ in plan if done < cfg.train.num_steps],
                          dataset, episodes=episodes, seeds=seeds, selection_episodes=selection_episodes,
                          control_episodes=control_episodes, scope=scope,
+                         finished=finished_work(root, config, seeds, scope, episodes=episodes,
+                                                control_episodes=control_episodes, reports_root=reports_root),
                          eval_config=next((resolve_config(cfg, ds) for pol, _, cfg, _, _, ds, _, _ in plan
                                            if pol == "cfgdp"), None), log=log)
     for pol, k, cfg, rd, done, ds, ds_dir, ov in plan:
