@@ -125,6 +125,26 @@ def test_policy_shapes_and_contract(setup):
                                atol=1e-6)
 
 
+def test_eval_loss_is_the_loss_without_dropout_or_noise(setup):
+    """The validation's eval-mode loss: centre crop, the posterior mean as z, no dropout, so it
+    is the same number with any dropout rate and any key; the training loss is not."""
+    cfg, policy, params = setup
+    batch = make_batch(seed=5)
+    drop = make_policy(tiny_cfg("act.dropout=0.5"), SPEC)  # the same parameter shapes
+    ev = float(policy.eval_loss(params, batch))
+    assert float(drop.eval_loss(params, batch)) == pytest.approx(ev, rel=1e-6)
+    # by hand from the pieces, in evaluation mode
+    obs = {k: v for k, v in batch.items() if k != "action"}
+    imgs = A.window_images(obs, cfg.policy, SPEC, None)
+    mu, logvar = A.posterior(params, batch["qpos"][:, -1], batch["action"], cfg.act, None, None)
+    pred = A.decode(params, imgs, A.window_state(obs, cfg.policy), mu, cfg.act)
+    ref = float(A.masked_l1(pred, batch["action"], None)) + cfg.act.kl_weight * float(A.kl_divergence(mu, logvar))
+    assert ev == pytest.approx(ref, rel=1e-5)
+    t1 = float(drop.loss(params, batch, jax.random.PRNGKey(1))[0])
+    t2 = float(drop.loss(params, batch, jax.random.PRNGKey(2))[0])
+    assert t1 != t2 and abs(t1 - ev) > 1e-4  # masks and noise move the training-mode loss
+
+
 def test_posterior_ignores_padded_steps(setup):
     cfg, _, params = setup
     batch = make_batch(seed=3)
@@ -401,6 +421,10 @@ def test_trains_and_runs_through_generic_loop_and_api(act_runs, sim_dataset):
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows if "val_loss" in r] == [2, 4]
     assert all(np.isfinite(r["val_loss"]) for r in rows if "val_loss" in r)
+    # beside the training-mode loss, the eval-mode one (no dropout, z = mu)
+    assert [r["step"] for r in rows if "val_loss_eval" in r] == [2, 4]
+    assert all(np.isfinite(r["val_loss_eval"]) and r["val_loss_eval"] != r["val_loss"]
+               for r in rows if "val_loss" in r)
     saved = json.loads((run / "config.json").read_text())
     assert saved["policy"]["name"] == "act" and saved["policy"]["obs_horizon"] == 1
 

@@ -134,6 +134,7 @@ def test_train_writes_run_and_loss_falls(ref_run):
     losses = [x["loss"] for x in rows if "loss" in x]
     assert len(losses) == 6 and losses[-1] < losses[0]
     assert any("val_loss" in x and np.isfinite(x["val_loss"]) for x in rows)
+    assert not any("val_loss_eval" in x for x in rows)  # a diffusion policy has no dropout to leave out
     assert all({"step", "lr", "grad_norm", "time"} <= set(x) for x in rows if "loss" in x)
     assert (r / "loss_curve.png").stat().st_size > 1000
 

@@ -238,7 +238,10 @@ ENTROPY_CHUNKS = 3 * 20 * 35 * 100 * 2
 STUDY_MAX_STEPS = 300
 FILM_SEEDS = 8  # films_section: each film row is rolled out from 8 selection seeds
 FILM_RENDER_S = 75.0  # rendering + encoding the three films, measured on the 2-core CPU (docs/evaluation.md)
-WARMUP_STEPS = 10
+# the training step's warm-up: SETTLE_STEPS untimed steps after the compile (the first ones run
+# slower: the estimate read 51 ms a step where the training ran 40), then the median of
+# WARMUP_STEPS timed steps
+SETTLE_STEPS, WARMUP_STEPS = 5, 15
 
 
 def work_of(scope: Scope) -> dict:
@@ -314,8 +317,9 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
 
     todo: (resolved config, steps still to train) per run to train. Per distinct config it
     compiles the training step (kept in train.py's cache, so training reuses the compile) and
-    times WARMUP_STEPS steps; the closed loop is timed by 8 control steps of `episodes` scripted
-    rollouts with both cameras rendered (the compiled physics step is shared with the
+    takes the median of WARMUP_STEPS steps after SETTLE_STEPS; the closed loop is timed by 8
+    control steps of `episodes` scripted rollouts with both cameras rendered (the compiled
+    physics step is shared with the
     evaluations), worst case (every evaluation runs to the timeout); one CFG sampling call
     (batch `episodes`) prices the policy calls, the lambda sweeps and the entropy samples.
     eval_config: the resolved config whose closed loop and sampler are timed when `todo` has no
@@ -331,11 +335,13 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
             state = fns.init_state()
             state, m = fns.train_step(state, fns.data)  # compile
             jax.block_until_ready(m)
-            t0 = time.perf_counter()
-            for _ in range(WARMUP_STEPS):
+            times = []
+            for i in range(SETTLE_STEPS + WARMUP_STEPS):
+                t0 = time.perf_counter()
                 state, m = fns.train_step(state, fns.data)
-            jax.block_until_ready(m)
-            step_s[key] = (cfg.policy.name, (time.perf_counter() - t0) / WARMUP_STEPS)
+                jax.block_until_ready(m)
+                times.append(time.perf_counter() - t0)
+            step_s[key] = (cfg.policy.name, float(np.median(times[SETTLE_STEPS:])))
             del state
         train_s += steps * step_s[key][1]
     cfg0 = next((c for c, _ in todo if c.policy.name == "cfgdp"), eval_config or (todo[0][0] if todo else None))

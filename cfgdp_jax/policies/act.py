@@ -285,13 +285,18 @@ def make_act_policy(cfg: Config, spec: DataSpec) -> Policy:
         # crop offsets, dropout masks and z noise from an RBG key: cheaper to compile and to run
         return act_loss(params, batch, init_key(key), ac, pc, spec, train=True)
 
+    def eval_loss(params: Params, batch: dict) -> Array:
+        """The loss without dropout, crop noise or latent noise (z = mu): a function of the
+        parameters and the batch alone, so validation values compare across runs and code."""
+        return act_loss(params, batch, jax.random.PRNGKey(0), ac, pc, spec, train=False)[0]
+
     def sample(params: Params, obs: dict, key: Array, guidance=None) -> tuple[Array, Array]:
         """(chunk [B, K, 7], lam [B] = 0: ACT has no guidance); deterministic (z = 0)."""
         del key, guidance
         chunk = act_sample(params, obs, ac, pc, spec)
         return chunk, jnp.zeros(chunk.shape[:1], jnp.float32)
 
-    return Policy(name="act", init=init, loss=loss, sample=sample, obs_horizon=pc.obs_horizon,
+    return Policy(name="act", init=init, loss=loss, sample=sample, eval_loss=eval_loss, obs_horizon=pc.obs_horizon,
                   horizon=chunk, action_horizon=pc.action_horizon,
                   execution="temporal_ensemble" if ac.temporal_ensemble else "chunk")
 

@@ -45,6 +45,9 @@ class Policy(NamedTuple):
     Optional extras (None when a policy has no such notion):
     sample_lambda(params, obs, key, lam [B]) -> chunk: CFG sampling with an explicit lambda
     sample_branch(params, obs, key, cond: bool) -> chunk: one branch only (tests, analysis)
+    eval_loss(params, batch) -> scalar: the loss in evaluation mode (no dropout, no crop or
+        latent noise), for a policy whose training loss draws more than its objective's noise
+        (ACT: dropout masks); validation logs it beside the training-mode loss
     """
 
     name: str
@@ -57,3 +60,4 @@ class Policy(NamedTuple):
     execution: str = "chunk"
     sample_lambda: Optional[Callable[..., jax.Array]] = None
     sample_branch: Optional[Callable[..., jax.Array]] = None
+    eval_loss: Optional[Callable[..., jax.Array]] = None

@@ -29,12 +29,15 @@ def plot_loss_curve(metrics_path: str | os.PathLike, out_png: str | os.PathLike)
     rows = read_metrics(metrics_path)
     tr = [(r["step"], r["loss"]) for r in rows if "loss" in r]
     va = [(r["step"], r["val_loss"]) for r in rows if "val_loss" in r]
+    ve = [(r["step"], r["val_loss_eval"]) for r in rows if "val_loss_eval" in r]
     am = [(r["step"], r["val_action_mse"]) for r in rows if "val_action_mse" in r]
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
     if tr:
-        ax.plot(*zip(*tr), label="train loss (eps MSE)", lw=1)
+        ax.plot(*zip(*tr), label="train loss (eps MSE)" if not ve else "train loss", lw=1)
     if va:
-        ax.plot(*zip(*va), "o-", label="val loss (eps MSE, EMA)", ms=3)
+        ax.plot(*zip(*va), "o-", label="val loss (eps MSE, EMA)" if not ve else "val loss (training mode, EMA)", ms=3)
+    if ve:
+        ax.plot(*zip(*ve), "^-", label="val loss (no dropout, EMA)", ms=3)
     if am:
         ax.plot(*zip(*am), "s--", label="val action MSE (DDIM, EMA)", ms=3)
     ax.set_xlabel("step")

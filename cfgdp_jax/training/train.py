@@ -6,7 +6,8 @@ A run directory holds:
     config.json        the resolved config (S_t0 filled in from the train split)
     normalizer.json    the fitted normaliser (also inside every checkpoint)
     checkpoints/       ckpt_<step>.npz: params, EMA params, optimiser state, PRNG key + JSON meta
-    metrics.jsonl      one row per log / validation: step, loss, lr, grad_norm, val_loss, time
+    metrics.jsonl      one row per log / validation: step, loss, lr, grad_norm, val_loss,
+                       val_action_mse (and ACT's val_loss_eval: the loss without dropout), time
     loss_curve.png     training and validation loss against step
 Running the same command again resumes from the newest checkpoint. The data order and every
 random draw are pure functions of (seed, step): step s uses fold_in(PRNGKey(seed), s), so an
@@ -69,7 +70,8 @@ class TrainFns(NamedTuple):
 
     init_state() -> state {'params', 'ema', 'opt', 'step' int32, 'key' uint32[2]}
     train_step(state, data) -> (state, metrics {'loss', 'lr', 'grad_norm'}); jitted, donates state
-    eval_fn(params, data) -> {'val_loss', 'val_action_mse'} on fixed validation windows; jitted
+    eval_fn(params, data) -> {'val_loss', 'val_action_mse'} on fixed validation windows; jitted;
+        for a policy with an eval_loss (ACT) also 'val_loss_eval', the loss in evaluation mode
     data: device-resident arrays (frames, normalised qpos / action, window index tables),
         replicated on every device of `placement`
     placement: the device mesh (training/sharding.py): state and data replicated, the batch
@@ -216,7 +218,9 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
             def one(i):
                 b = gather(d, rows[i])
                 loss, _ = policy.loss(params, b, jax.random.fold_in(ekey, i))
-                return loss
+                if policy.eval_loss is None:
+                    return loss
+                return jnp.stack([loss, policy.eval_loss(params, b)])
 
             losses = jax.lax.map(one, jnp.arange(nb))
             b0 = gather(d, rows[0])
@@ -225,7 +229,10 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
             t0 = pc.obs_horizon - 1
             sl = slice(t0, t0 + pc.action_horizon)
             mse = jnp.mean(jnp.square(pred[:, sl] - b0["action"][:, sl]))
-            return {"val_loss": jnp.mean(losses), "val_action_mse": mse}
+            if policy.eval_loss is None:
+                return {"val_loss": jnp.mean(losses), "val_action_mse": mse}
+            return {"val_loss": jnp.mean(losses[:, 0]), "val_loss_eval": jnp.mean(losses[:, 1]),
+                    "val_action_mse": mse}
 
         eval_fn = jax.jit(eval_fn, compiler_options=train_compiler_options())
 
@@ -422,12 +429,12 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
                     window = []
                 if do_val:
                     v = fns.eval_fn(state["ema"], fns.data)
-                    row = {"step": step, "val_loss": float(v["val_loss"]),
-                           "val_action_mse": float(v["val_action_mse"]), "time": round(elapsed(), 3)}
+                    row = {"step": step, **{k: float(x) for k, x in v.items()}, "time": round(elapsed(), 3)}
                     emit(row)
                     if bar is not None:
                         bar.write(f"step {step}: val_loss {row['val_loss']:.4f} "
-                                  f"val_action_mse {row['val_action_mse']:.4f}")
+                                  + (f"val_loss_eval {row['val_loss_eval']:.4f} " if "val_loss_eval" in row else "")
+                                  + f"val_action_mse {row['val_action_mse']:.4f}")
                 if do_save:
                     if not save():
                         emit({"step": step, "error": "non-finite parameters", "time": elapsed()})
