@@ -82,8 +82,8 @@ class Scope:
     scope's results never clash with another's (e.g. 100 test rollouts against the whole paper's
     300) while the trainings are shared. report: the suffix of its report directory
     (reports/<config>-<report>; "" for reports/<config>). policies: the trained policies (a
-    subset of POLICIES, with cfgdp: the lambda study and the chosen schedule's row need it); the rows, the control, Fig. 5 and the films keep those of
-    them they need. study_taus / study_lambda_max: the lambda study's grid (lambda_study.grid,
+    subset of POLICIES, with cfgdp: the lambda study and the chosen schedule's row need it);
+    the rows, the control, Fig. 5 and the films keep those of them they need. study_taus / study_lambda_max: the lambda study's grid (lambda_study.grid,
     over all five S_t0 candidates, plus the normalised reading and the constant).
     lambda_sweep: Fig. 6 (validation MSE against lambda_max). episodes: TEST rollouts per row
     unless --episodes says otherwise."""
@@ -141,8 +141,8 @@ class Scope:
 # the schedule chosen on the selection set, one seed, no ACT, ablations or control, a lambda
 # study over tau = 1 and lambda_max in {1.1 (the paper's), 1.5}, 100 test rollouts per row.
 FULL = Scope()
-QUICK = Scope("quick", "quick", policies=("dp", "cfgdp"), control=False, study_taus=(1.0,), study_lambda_max=(1.1, 1.5),
-              lambda_sweep=False, episodes=100)
+QUICK = Scope("quick", "quick", policies=("dp", "cfgdp"), control=False, study_taus=(1.0,),
+              study_lambda_max=(1.1, 1.5), lambda_sweep=False, episodes=100)
 
 
 def run_dir(runs_root: Path, policy: str, config: str, seed: int) -> Path:
@@ -319,8 +319,8 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
     compiles the training step (kept in train.py's cache, so training reuses the compile) and
     takes the median of WARMUP_STEPS steps after SETTLE_STEPS; the closed loop is timed by 8
     control steps of `episodes` scripted rollouts with both cameras rendered (the compiled
-    physics step is shared with the
-    evaluations), worst case (every evaluation runs to the timeout); one CFG sampling call
+    physics step is shared with the evaluations), worst case (every evaluation runs to the
+    timeout); one CFG sampling call
     (batch `episodes`) prices the policy calls, the lambda sweeps and the entropy samples.
     eval_config: the resolved config whose closed loop and sampler are timed when `todo` has no
     cfgdp run (e.g. every training is finished), so a rerun still prints its estimate.
@@ -336,7 +336,7 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
             state, m = fns.train_step(state, fns.data)  # compile
             jax.block_until_ready(m)
             times = []
-            for i in range(SETTLE_STEPS + WARMUP_STEPS):
+            for _ in range(SETTLE_STEPS + WARMUP_STEPS):
                 t0 = time.perf_counter()
                 state, m = fns.train_step(state, fns.data)
                 jax.block_until_ready(m)
@@ -509,7 +509,8 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int | None = None
     study_dir = cfg_run / scope.sub("lambda_study")
     cmds.append(f"cfgdp lambda-study --run {cfg_run} --data {data} --episodes {selection_episodes}"
                 + (f" --out {study_dir} --taus {' '.join(f'{t:g}' for t in scope.study_taus)} --lambda-max "
-                   f"{' '.join(f'{v:g}' for v in scope.study_lambda_max)}" if scope != FULL else ""))
+                   f"{' '.join(f'{v:g}' for v in scope.study_lambda_max)}"
+                   if study_dir.name != "lambda_study" or scope.study_settings() != FULL.study_settings() else ""))
     study = lambda_study.run_study(trained(cfg_run), dataset, study_dir, episodes=selection_episodes,
                                    taus=scope.study_taus, lambda_max=scope.study_lambda_max,
                                    progress=progress, log=log)
@@ -570,7 +571,7 @@ def run_paper(config: str, seeds: int, data: str, *, episodes: int | None = None
     for src, dst in figures:
         dst.write_bytes(src.read_bytes())
     title = f"# CFG-DP reproduction: config `{config}`, {seeds} training seed(s)"
-    text = [title + (f", the `{scope.name}` scope" if scope.name else ""), "",
+    text = [title + (f", the `{scope.report}` scope" if scope.report else ""), "",
             *scope_lines(scope),
             *protocol_lines(dataset, data, episodes, selection_episodes, seeds),
             "## Table I (test set)", "", table_md(table, seeds),
@@ -644,10 +645,10 @@ def scope_lines(scope: Scope) -> list[str]:
     if not scope.lambda_sweep:
         out.append("Fig. 6 (the lambda_max sweep)")
     grid = scope.study_settings()
-    return [f"Scope `{scope.report or scope.name}`: {', '.join(scope.policies)}; a lambda study of {grid} settings "
-            f"(the whole paper's: {FULL.study_settings()}); {scope.episodes} test rollouts per row by default. "
-            "Left out: " + ("; ".join(out) if out else "nothing") + ". `make paper` without it runs the whole paper "
-            "and reuses these trainings.", ""]
+    return [f"Scope `{scope.report or scope.name or 'the whole paper'}`: {', '.join(scope.policies)}; a lambda "
+            f"study of {grid} settings (the whole paper's: {FULL.study_settings()}); {scope.episodes} test rollouts "
+            "per row by default. Left out: " + ("; ".join(out) if out else "nothing")
+            + ". The whole paper (`make paper`) reuses these trainings.", ""]
 
 
 def protocol(dataset, episodes: int, selection_episodes: int) -> dict:
