@@ -188,8 +188,8 @@ def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False
     timing = {"check_existing_s": t_check, "simulate_render_s": 0.0, "encode_write_s": 0.0}
     bar = None
     if progress and todo:
-        from tqdm import tqdm
-        bar = tqdm(total=len(todo), desc="demos", unit="ep", file=sys.stderr)
+        from cfgdp_jax.progress import Progress
+        bar = Progress(total=len(todo), desc="demos", unit="ep", file=sys.stderr)
     t_all = time.perf_counter()
     B = cfg.data.batch_envs
     try:

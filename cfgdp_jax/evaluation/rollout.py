@@ -293,8 +293,8 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
     hist = [cur] * T_o
     bar = None
     if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=max_steps, desc=desc, file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
+        from cfgdp_jax.progress import Progress
+        bar = Progress(total=max_steps, desc=desc, file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
     ctrl_state = ctrl.init(N, keys)
     t = 0
     calls = 0

@@ -61,13 +61,13 @@ def write_mp4(path: str | os.PathLike, frames: Iterable[np.ndarray], *, fps: flo
     """Encode uint8 RGB frames (equal size, streamed) to `path` atomically. Returns {path,
     codec, frames, seconds}. H.264 (yuv420p, even size, crf 23) where PyAV gives libx264,
     else OpenCV mp4v."""
-    from tqdm import tqdm
+    from cfgdp_jax.progress import Progress
 
     path = Path(path)
     codec = "h264" if h264_available() else "mp4v"
     t0 = time.perf_counter()
     n = 0
-    bar = tqdm(total=total, desc=desc, unit="frame", file=sys.stderr, disable=not progress,
+    bar = Progress(total=total, desc=desc, unit="frame", file=sys.stderr, disable=not progress,
                dynamic_ncols=True, mininterval=1.0)
     with fileio.atomic_path(path, ".mp4") as tmp:
         out = stream = vw = None

@@ -364,8 +364,8 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
     elapsed = lambda: elapsed0 + time.time() - t_start  # noqa: E731
     bar = None
     if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=tc.num_steps, initial=step, desc=run_dir.name, file=sys.stderr,
+        from cfgdp_jax.progress import Progress
+        bar = Progress(total=tc.num_steps, initial=step, desc=run_dir.name, file=sys.stderr,
                    dynamic_ncols=True, mininterval=1.0)
     window: list[tuple[float, float, float]] = []
     last_good = latest
