@@ -212,9 +212,9 @@ def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False
                 write_episode(episode_path(directory, i), ep, cfg.data.image_format,
                               cfg.data.jpeg_quality, overwrite=True)
                 done[i] = _light(ep)
-                if bar is not None:
-                    bar.update(1)
             timing["encode_write_s"] += time.perf_counter() - t0
+            if bar is not None:  # a batch at a time: the episodes of one batch finish together
+                bar.update(len(idx))
             del eps
     finally:
         if bar is not None:
