@@ -217,22 +217,19 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
 
             def one(i):
                 b = gather(d, rows[i])
-                loss, _ = policy.loss(params, b, jax.random.fold_in(ekey, i))
-                if policy.eval_loss is None:
-                    return loss
-                return jnp.stack([loss, policy.eval_loss(params, b)])
+                out = {"val_loss": policy.loss(params, b, jax.random.fold_in(ekey, i))[0]}
+                if policy.eval_loss is not None:
+                    out["val_loss_eval"] = policy.eval_loss(params, b)
+                return out
 
-            losses = jax.lax.map(one, jnp.arange(nb))
+            losses = jax.lax.map(one, jnp.arange(nb))  # {name: [nb]}
             b0 = gather(d, rows[0])
             obs = {k: v for k, v in b0.items() if k != "action"}
             pred, _ = policy.sample(params, obs, jax.random.fold_in(ekey, 0x5A), guidance)
             t0 = pc.obs_horizon - 1
             sl = slice(t0, t0 + pc.action_horizon)
             mse = jnp.mean(jnp.square(pred[:, sl] - b0["action"][:, sl]))
-            if policy.eval_loss is None:
-                return {"val_loss": jnp.mean(losses), "val_action_mse": mse}
-            return {"val_loss": jnp.mean(losses[:, 0]), "val_loss_eval": jnp.mean(losses[:, 1]),
-                    "val_action_mse": mse}
+            return {**{k: jnp.mean(v) for k, v in losses.items()}, "val_action_mse": mse}
 
         eval_fn = jax.jit(eval_fn, compiler_options=train_compiler_options())
 
