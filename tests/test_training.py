@@ -184,6 +184,22 @@ def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(ref_run, dataset, t
     assert [s for s, _ in ck.list_checkpoints(tmp_path / "nan" / "checkpoints")] == [10]
 
 
+def test_all_finite_finds_one_bad_element_in_any_float_leaf():
+    good = {"a": jnp.ones((3, 4)), "b": {"c": jnp.zeros(5, jnp.bfloat16), "n": jnp.arange(4)},
+            "d": np.float32(2.0)}
+    assert tr.all_finite(good)
+    for path, bad in [(("a",), np.inf), (("b", "c"), np.nan), (("a",), -np.inf)]:
+        tree = jax.tree_util.tree_map(lambda x: x, good)
+        leaf = np.array(tree[path[0]] if len(path) == 1 else tree[path[0]][path[1]])
+        leaf.reshape(-1)[-1] = bad  # the last element of one leaf
+        if len(path) == 1:
+            tree[path[0]] = jnp.asarray(leaf)
+        else:
+            tree[path[0]][path[1]] = jnp.asarray(leaf)
+        assert not tr.all_finite(tree), (path, bad)
+    assert tr.all_finite({"n": jnp.array([2**31 - 1], jnp.int32)})  # integers are never "non-finite"
+
+
 @pytest.mark.parametrize("override, field", [
     ("bogus_key=1", "bogus_key"),
     ("action_horizon=12", "policy.action_horizon"),

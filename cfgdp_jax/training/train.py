@@ -254,8 +254,14 @@ _POLICIES: dict[str, Policy] = {}
 
 
 def all_finite(tree) -> bool:
-    leaves = [x for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
-    return bool(jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])))
+    """Whether every floating-point leaf of `tree` is finite, checked on the host: one transfer
+    and numpy, where per-leaf `jnp` calls compiled a small kernel for each leaf shape the first
+    time (~4 s at a run's first checkpoint on the 2-core CPU)."""
+    for x in jax.tree_util.tree_leaves(jax.device_get(tree)):
+        x = np.asarray(x)
+        if jnp.issubdtype(x.dtype, jnp.floating) and not np.isfinite(x).all():
+            return False
+    return True
 
 
 # ----------------------------------------------------------------------------------------------
@@ -375,10 +381,11 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
 
             def save() -> bool:
                 nonlocal last_good
-                if not all_finite(state["params"]):
+                host = jax.device_get(state)  # one transfer for the check and the file
+                if not all_finite(host["params"]):
                     return False
-                last_good = checkpoint.save_checkpoint(ckpt_dir, step, state, checkpoint_meta(fns, elapsed()),
-                                               keep=tc.keep_checkpoints)
+                last_good = checkpoint.save_checkpoint(ckpt_dir, step, host, checkpoint_meta(fns, elapsed()),
+                                                       keep=tc.keep_checkpoints)
                 return True
 
             pending: list[tuple[int, dict]] = []  # device metrics not yet read back
