@@ -5,6 +5,7 @@ every closed loop here runs 4 environments, so the jitted control step compiles 
 The scripted demonstrator replayed inside the same loop must reproduce its demos and succeed
 (this validates the loop); a controller that holds still must fail (timeouts)."""
 
+import dataclasses
 import json
 
 import cv2
@@ -355,7 +356,8 @@ def test_paper_refuses_a_finished_run_of_other_settings(tiny_run, sim_small, tmp
     shutil.copytree(tiny_run, runs / "dp-tiny-seed0")
     with pytest.raises(ConfigError, match="policy.name"):
         paper.run_paper("tiny", 1, str(data), runs_root=str(runs), reports_root=str(tmp_path / "reports"),
-                        overrides=TINY, progress=False, estimate=False, control=False, log=lambda *a, **k: None)
+                        overrides=TINY, progress=False, estimate=False,
+                        scope=dataclasses.replace(paper.FULL, control=False), log=lambda *a, **k: None)
     assert not (tmp_path / "reports").exists()
 
 
@@ -530,6 +532,14 @@ def test_paper_scopes_rows_directories_and_work(dataset):
         P.scope_of(False, "dp,cfgdpp")
     with pytest.raises(ConfigError, match="none twice"):
         P.scope_of(True, "cfgdp,cfgdp")
+    # --episodes and --no-control change the scope that run_paper reads (and its report line)
+    e = P.scope_of(True, None, episodes=7, no_control=True)
+    assert (e.episodes, e.control, e.name, e.policies) == (7, False, "quick", P.QUICK.policies)
+    assert (P.QUICK.episodes, P.FULL.episodes, P.FULL.control) == (100, 300, True)
+    f = P.scope_of(False, None, no_control=True)
+    assert not f.control and f.control_policies() == () and f.episodes == 300
+    with pytest.raises(ConfigError, match="--episodes=0"):
+        P.scope_of(False, None, episodes=0)
 
 
 @pytest.mark.parametrize("kw, match", [({"taus": (0.0,)}, "--taus"), ({"taus": ()}, "--taus"),

@@ -86,7 +86,7 @@ class Scope:
     the rows, the control, Fig. 5 and the films keep those of them they need. study_taus / study_lambda_max: the lambda study's grid (lambda_study.grid,
     over all five S_t0 candidates, plus the normalised reading and the constant).
     lambda_sweep: Fig. 6 (validation MSE against lambda_max). episodes: TEST rollouts per row
-    unless --episodes says otherwise."""
+    (`cfgdp paper --episodes` replaces it)."""
 
     name: str = ""
     report: str = ""
@@ -435,18 +435,16 @@ def control_data_dir(data: str) -> str:
     return str(Path(data).with_name(f"{Path(data).name}-{CONTROL_NAME}"))
 
 
-def run_paper(config: str, seeds: int, data: str, *, episodes: int | None = None, runs_root: str = "runs",
+def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
               reports_root: str = "reports", overrides=(), progress: bool = True, estimate: bool = True,
-              selection_episodes: int = 30, control: bool | None = None, control_episodes: int = 100,
+              selection_episodes: int = 30, control_episodes: int = 100,
               scope: Scope = FULL, log=print) -> Path:
-    """Everything of the experiment section that `scope` holds; see the module docstring.
-    episodes: TEST rollouts per trained run (default: the scope's); selection_episodes:
-    selection rollouts per setting of the lambda study; control: also train and evaluate the
-    scope's TABLE_POLICIES on the control (CONTROL_OVERRIDES, seed 0); default: the scope's."""
+    """Everything of the experiment section that `scope` holds (its policies, its TEST
+    rollouts per trained run, whether it has the control, ...); see the module docstring.
+    selection_episodes: selection rollouts per setting of the lambda study; control_episodes:
+    test rollouts per control run."""
     t_start = time.time()
-    episodes = scope.episodes if episodes is None else episodes
-    if control is not None:
-        scope = dataclasses.replace(scope, control=control)
+    episodes = scope.episodes
     root = Path(runs_root)
     dataset = load_dataset(data)
     # the protocol: demos, selection and test initial conditions never overlap
@@ -740,11 +738,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="skip the timed warm-up that prints how long the whole job will take")
 
 
-def scope_of(quick: bool = False, policies: str | None = None) -> Scope:
+def scope_of(quick: bool = False, policies: str | None = None, *, episodes: int | None = None,
+             no_control: bool = False) -> Scope:
     """The Scope of the command line: QUICK or FULL, its policies replaced by `policies`
-    ("dp,cfgdp"). Its evaluations are the base scope's (the same settings, so they are shared);
-    its report goes to reports/<config>-[quick-]<policies joined by '-'>, beside the others."""
+    ("dp,cfgdp"), its test rollouts per row by `episodes`, without the control if `no_control`.
+    Its evaluations are the base scope's (the same settings, so they are shared); with other
+    policies its report goes to reports/<config>-[quick-]<policies joined by '-'>, beside the
+    others."""
     scope = QUICK if quick else FULL
+    if episodes is not None:
+        if episodes < 1:
+            raise ConfigError(f"--episodes={episodes}: must be >= 1")
+        scope = dataclasses.replace(scope, episodes=episodes)
+    if no_control:
+        scope = dataclasses.replace(scope, control=False)
     if policies is None:
         return scope
     pols = tuple(p.strip() for p in policies.split(",") if p.strip())
@@ -756,11 +763,9 @@ def scope_of(quick: bool = False, policies: str | None = None) -> Scope:
 def run(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise ConfigError(f"--seeds={args.seeds}: must be >= 1")
-    if args.episodes is not None and args.episodes < 1:
-        raise ConfigError(f"--episodes={args.episodes}: must be >= 1")
-    run_paper(args.config, args.seeds, args.data, episodes=args.episodes, runs_root=args.runs_root,
+    scope = scope_of(args.quick, args.policies, episodes=args.episodes, no_control=args.no_control)
+    run_paper(args.config, args.seeds, args.data, runs_root=args.runs_root,
               reports_root=args.reports_root, overrides=args.overrides, progress=not args.no_progress,
               estimate=not args.no_estimate, selection_episodes=args.selection_episodes,
-              control=False if args.no_control else None, control_episodes=args.control_episodes,
-              scope=scope_of(args.quick, args.policies))
+              control_episodes=args.control_episodes, scope=scope)
     return 0
