@@ -532,6 +532,14 @@ def test_paper_scopes_rows_directories_and_work(dataset):
         P.scope_of(False, "dp,cfgdpp")
     with pytest.raises(ConfigError, match="none twice"):
         P.scope_of(True, "cfgdp,cfgdp")
+    # the report's study command: the defaults' flags left out, any other grid or directory spelled out
+    rd = P.Path("runs/cfgdp-cpu-seed0")
+    assert P.study_command(P.FULL, rd, "d", 30) == "cfgdp lambda-study --run runs/cfgdp-cpu-seed0 --data d --episodes 30"
+    assert P.study_command(P.QUICK, rd, "d", 30).endswith(
+        "--out runs/cfgdp-cpu-seed0/lambda_study_quick --taus 1 --lambda-max 1.1 1.5")
+    same_size = dataclasses.replace(P.FULL, study_taus=(2.0, 5.0, 10.0, 20.0))
+    assert same_size.study_settings() == P.FULL.study_settings()
+    assert "--taus 2 5 10 20 --lambda-max 0.5 1 1.1 1.5 2 3" in P.study_command(same_size, rd, "d", 30)
     # --episodes and --no-control change the scope that run_paper reads (and its report line)
     e = P.scope_of(True, None, episodes=7, no_control=True)
     assert (e.episodes, e.control, e.name, e.policies) == (7, False, "quick", P.QUICK.policies)

@@ -185,18 +185,16 @@ def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(ref_run, dataset, t
 
 
 def test_all_finite_finds_one_bad_element_in_any_float_leaf():
-    good = {"a": jnp.ones((3, 4)), "b": {"c": jnp.zeros(5, jnp.bfloat16), "n": jnp.arange(4)},
-            "d": np.float32(2.0)}
-    assert tr.all_finite(good)
-    for path, bad in [(("a",), np.inf), (("b", "c"), np.nan), (("a",), -np.inf)]:
-        tree = jax.tree_util.tree_map(lambda x: x, good)
-        leaf = np.array(tree[path[0]] if len(path) == 1 else tree[path[0]][path[1]])
-        leaf.reshape(-1)[-1] = bad  # the last element of one leaf
-        if len(path) == 1:
-            tree[path[0]] = jnp.asarray(leaf)
-        else:
-            tree[path[0]][path[1]] = jnp.asarray(leaf)
-        assert not tr.all_finite(tree), (path, bad)
+    def tree(a_last=1.0, c_last=0.0):  # the last element of a float32 and of a bfloat16 leaf
+        a = np.ones((3, 4), np.float32)
+        a[-1, -1] = a_last
+        c = np.zeros(5, jnp.bfloat16)
+        c[-1] = c_last
+        return {"a": jnp.asarray(a), "b": {"c": jnp.asarray(c), "n": jnp.arange(4)}, "d": np.float32(2.0)}
+
+    assert tr.all_finite(tree())
+    for bad in ({"a_last": np.inf}, {"c_last": np.nan}, {"a_last": -np.inf}):
+        assert not tr.all_finite(tree(**bad)), bad
     assert tr.all_finite({"n": jnp.array([2**31 - 1], jnp.int32)})  # integers are never "non-finite"
 
 

@@ -430,6 +430,18 @@ CONTROL_OVERRIDES = ("sim.cycles=1", "sim.final_return=false")
 CONTROL_NAME = "control"
 
 
+def study_command(scope: Scope, cfg_run: Path, data: str, selection_episodes: int) -> str:
+    """The `cfgdp lambda-study` command that reproduces the scope's study: with --out, --taus and
+    --lambda-max where its directory or grid is not the command's default."""
+    cmd = f"cfgdp lambda-study --run {cfg_run} --data {data} --episodes {selection_episodes}"
+    if (scope.sub("lambda_study"), scope.study_taus, scope.study_lambda_max) == (
+            "lambda_study", lambda_study.TAUS, lambda_study.LAMBDA_MAX):
+        return cmd
+    return (f"{cmd} --out {cfg_run / scope.sub('lambda_study')} --taus "
+            f"{' '.join(f'{t:g}' for t in scope.study_taus)} --lambda-max "
+            f"{' '.join(f'{v:g}' for v in scope.study_lambda_max)}")
+
+
 def control_data_dir(data: str) -> str:
     """The control's demos: beside `data`, same settings plus CONTROL_OVERRIDES."""
     return str(Path(data).with_name(f"{Path(data).name}-{CONTROL_NAME}"))
@@ -505,10 +517,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     # schedule (sigmoid or normalised reading, not the constant) becomes a Table I row
     cfg_run = run_dir(root, "cfgdp", config, 0)
     study_dir = cfg_run / scope.sub("lambda_study")
-    cmds.append(f"cfgdp lambda-study --run {cfg_run} --data {data} --episodes {selection_episodes}"
-                + (f" --out {study_dir} --taus {' '.join(f'{t:g}' for t in scope.study_taus)} --lambda-max "
-                   f"{' '.join(f'{v:g}' for v in scope.study_lambda_max)}"
-                   if study_dir.name != "lambda_study" or scope.study_settings() != FULL.study_settings() else ""))
+    cmds.append(study_command(scope, cfg_run, data, selection_episodes))
     study = lambda_study.run_study(trained(cfg_run), dataset, study_dir, episodes=selection_episodes,
                                    taus=scope.study_taus, lambda_max=scope.study_lambda_max,
                                    progress=progress, log=log)
