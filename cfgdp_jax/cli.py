@@ -1,59 +1,637 @@
-"""`cfgdp` command line: one subcommand per make target.
+"""`cfgdp` command line: every subcommand, its arguments and what it runs, in this one module.
 
     cfgdp demos  --config cpu --data data/screw [key=value ...]
     cfgdp train  --policy cfgdp --config cpu --data data/screw --run runs/NAME --seed 0 [key=value ...]
+    cfgdp eval   --run runs/NAME [--episodes 100] [key=value ...]
+    cfgdp config show [--config tiny] [key=value ...]
+    cfgdp --version | cfgdp --log-level debug COMMAND ...
 
-Every subcommand builds its config with `get_config(--config, key=value ...)`; a bad setting
-prints one line naming the field and exits with code 2.
+Two kinds of key=value settings. A command that builds its config from a preset (`reads_config`:
+demos, train, paper, import, video, bench, config show) has `--config PRESET` and applies the
+settings to that preset (config.get_config). A command that loads a trained run (eval, serve,
+lambda-study, ablate-lambda, entropy) has no `--config`: the run's saved config is used, and the
+settings change what inference may change (policies/api.with_overrides). probe and export take
+neither. A bad setting prints one line naming the field and exits with code 2.
+
+The parser is built lazily: `cfgdp --help` imports nothing heavy, and a subcommand's arguments
+(and the library modules they need) are built only when that subcommand is invoked, so the
+library modules hold no command-line code. Logs go to stderr with time and level
+(`--log-level`), progress bars stay tqdm's; stdout carries only a command's own output.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
+import logging
 import sys
+from typing import Callable, NamedTuple
 
-from cfgdp_jax.config import ConfigError
-from cfgdp_jax.data.episode import EpisodeError
+from cfgdp_jax import __version__
 from cfgdp_jax.runtime import setup_environment
 
-# subcommand -> (module, help). The module has `add_arguments(parser)` and `run(args) -> int`.
+_log = logging.getLogger("cfgdp_jax.cli")
+
+DEFAULT_DATA = "data/screw"
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+class Command(NamedTuple):
+    """One subcommand: its one-line help, its arguments (added to its parser), what it runs
+    (args -> exit code) and which key=value settings it takes: "config" (a preset's, with
+    --config), "run" (inference settings of a trained run) or None (no key=value)."""
+
+    help: str
+    arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+    settings: str | None
+
+
+def _config_error():
+    from cfgdp_jax.config import ConfigError
+    return ConfigError
+
+
+# ----------------------------------------------------------------------------------------------
+# Data: demos, import, export
+# ----------------------------------------------------------------------------------------------
+
+
+def _args_demos(p):
+    p.add_argument("--data", default=DEFAULT_DATA, help=f"dataset directory (default {DEFAULT_DATA})")
+    p.add_argument("-n", "--num-episodes", type=int, default=None,
+                   help="episodes to write (same as data.num_episodes=N; default 200)")
+    p.add_argument("--force", action="store_true",
+                   help="regenerate every episode, even over a dataset made with other settings")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _run_demos(args) -> int:
+    import time
+
+    from cfgdp_jax.config import get_config
+    from cfgdp_jax.data.demos import make_demos
+
+    overrides = list(args.overrides)
+    if args.num_episodes is not None:
+        overrides.append(f"data.num_episodes={args.num_episodes}")
+    cfg = get_config(args.config, overrides)
+    t0 = time.perf_counter()
+    s = make_demos(cfg, args.data, force=args.force, progress=not args.no_progress)
+    wall = time.perf_counter() - t0
+    ce = s["cycle_end_steps"]["per_cycle"]
+    ends = ", ".join(f"cycle {k}: {v['mean']:.1f} [{v['min']}, {v['max']}]"
+                     for k, v in ce.items() if v["n"])
+    print(f"{args.data}: {s['num_episodes']} episodes ({s['num_train']} train, {s['num_val']} "
+          f"val; {s['generated']} generated, {s['reused']} reused) in {wall:.1f} s; success "
+          f"{100 * s['success_rate']:.1f}%; cycle ends at S_t {ends}")
+    return 0
+
+
+def _args_import(p):
+    p.add_argument("--input", required=True,
+                   help="a directory of rosbag2 bags (or one bag), or a LeRobot dataset directory")
+    p.add_argument("--mapping", required=True, help="mapping file (.toml or .json; docs/data.md)")
+    p.add_argument("--data", required=True, help="output directory of episode files")
+
+
+def _run_import(args) -> int:
+    from cfgdp_jax.config import get_config
+    from cfgdp_jax.data.importers.command import import_recordings
+    from cfgdp_jax.data.importers.mapping import load_mapping
+
+    mapping = load_mapping(args.mapping)
+    cfg = get_config(args.config, args.overrides)
+    s = import_recordings(args.input, mapping, args.data, cfg)
+    n, f = len(s["written"]), len(s["failed"])
+    eps = s["timing"]["episodes_per_s"]
+    print(f"{args.data}: {n} episodes imported from {args.input} ({mapping.format}) in "
+          f"{s['timing']['import_s']:.1f} s ({eps or 0:.1f} episodes/s), {len(s['kept'])} kept "
+          f"from before, {f} failed; {s.get('num_train', 0)} train / {s.get('num_val', 0)} val")
+    return 1 if f else 0
+
+
+def _args_export(p):
+    p.add_argument("--format", choices=("rosbag2",), default="rosbag2", help="output format (rosbag2)")
+    p.add_argument("--data", default=DEFAULT_DATA,
+                   help="directory of episode_*.mcap (demos) or rollout_*.mcap (an eval directory)")
+    p.add_argument("--out", required=True, help="output directory (one bag per episode)")
+    p.add_argument("--episodes", type=int, nargs="*", default=None,
+                   help="indices of the files to export (default: all)")
+
+
+def _run_export(args) -> int:
+    from pathlib import Path
+
+    from cfgdp_jax.data.export_rosbag2 import MAPPING_NAME, export_directory
+
+    r = export_directory(args.data, args.out, args.episodes)
+    n = len(r["written"])
+    print(f"{args.out}: {n} bags written ({n / max(r['seconds'], 1e-9):.1f} episodes/s), "
+          f"{len(r['skipped'])} kept, {len(r['failed'])} failed; import them back with "
+          f"`cfgdp import --input {args.out} --mapping {Path(args.out) / MAPPING_NAME}`")
+    return 1 if r["failed"] else 0
+
+
+# ----------------------------------------------------------------------------------------------
+# Training
+# ----------------------------------------------------------------------------------------------
+
+
+def _args_train(p):
+    from cfgdp_jax.config import POLICY_NAMES
+
+    p.add_argument("--policy", default=None, help=f"{', '.join(POLICY_NAMES)} (default: the config's policy.name)")
+    p.add_argument("--data", default=DEFAULT_DATA, help="directory of episode_*.mcap files")
+    p.add_argument("--run", default=None, help="run directory (default runs/<policy>-<config>-seed<k>)")
+    p.add_argument("--seed", type=int, default=None, help="training seed (train.seed)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.epilog = sections_help()
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+
+
+def train_config(args):
+    """The config of `cfgdp train`: the preset, --policy and --seed, then the key=value settings."""
+    from cfgdp_jax.config import get_config
+
+    overrides = list(args.overrides)
+    if args.policy is not None:
+        overrides.append(f"policy.name={args.policy}")
+    if args.seed is not None:
+        overrides.append(f"train.seed={args.seed}")
+    return get_config(args.config, overrides)
+
+
+def _run_train(args) -> int:
+    from cfgdp_jax.data.dataset import load_dataset
+    from cfgdp_jax.training.train import train_run
+
+    cfg = train_config(args)
+    dataset = load_dataset(args.data)
+    run_dir = args.run or f"runs/{cfg.policy.name}-{cfg.name}-seed{cfg.train.seed}"
+    return train_run(cfg, dataset, run_dir, progress=not args.no_progress)
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation
+# ----------------------------------------------------------------------------------------------
+
+
+def _args_eval(p):
+    from cfgdp_jax.evaluation.rollout import SEED_SETS
+
+    p.add_argument("--run", required=True, help="run directory (with checkpoints/)")
+    p.add_argument("--out", default=None, help="output directory (default RUN/eval)")
+    p.add_argument("--episodes", type=int, default=100, help="closed-loop rollouts (default 100)")
+    p.add_argument("--record", type=int, default=3, help="rollouts written as MCAP + MP4 (default 3)")
+    p.add_argument("--set", default="test", choices=tuple(SEED_SETS),
+                   help="initial conditions: test (reported; default) or selection (for choosing settings)")
+    p.add_argument("--seed-offset", type=int, default=None,
+                   help="rollout i starts from PRNGKey(offset + i) (default: the first seed of --set)")
+    p.add_argument("--max-steps", type=int, default=None, help="default sim.max_steps")
+    p.add_argument("--sample-seed", type=int, default=0, help="policy sampling seed")
+    p.add_argument("--force", action="store_true", help="redo and overwrite a finished evaluation")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _run_eval(args) -> int:
+    from pathlib import Path
+
+    from cfgdp_jax.evaluation.rollout import SEED_SETS
+    from cfgdp_jax.evaluation.run_eval import evaluate
+    from cfgdp_jax.policies.api import load_run
+
+    run_ = load_run(args.run, overrides=args.overrides)
+    out = Path(args.out) if args.out else Path(args.run) / "eval"
+    offset = SEED_SETS[args.set] if args.seed_offset is None else args.seed_offset
+    evaluate(run_, out, episodes=args.episodes, seed_offset=offset, record=args.record,
+             max_steps=args.max_steps, sample_seed=args.sample_seed, force=args.force,
+             overrides=args.overrides, progress=not args.no_progress)
+    return 0
+
+
+def _args_ablate_lambda(p):
+    p.add_argument("--run", required=True, help="run directory of a CFG policy (cfgdp, cfgdp-nostep)")
+    p.add_argument("--data", default=DEFAULT_DATA, help="dataset directory (its validation split is used)")
+    p.add_argument("--out", default=None, help="output directory (default RUN/ablate_lambda)")
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--windows", type=int, default=256, help="validation windows (at most)")
+    p.add_argument("--seed", type=int, default=0, help="sampling seed of the trials")
+    p.add_argument("--vmap-budget", type=int, default=512, help="windows per vmapped group")
+    p.add_argument("--closed-loop", default="", help="comma-separated lambda_max values to also "
+                   "evaluate in closed loop (e.g. 0,1.1,3)")
+    p.add_argument("--closed-loop-episodes", type=int, default=20)
+    p.add_argument("--force", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _floats(s: str, name: str) -> list[float]:
+    try:
+        return [float(x) for x in s.split(",") if x.strip()]
+    except ValueError:
+        raise _config_error()(f"{name}={s!r}: expected comma-separated numbers") from None
+
+
+def _run_ablate_lambda(args) -> int:
+    from pathlib import Path
+
+    from cfgdp_jax.data.dataset import load_dataset
+    from cfgdp_jax.evaluation.ablate_lambda import run_ablation
+    from cfgdp_jax.policies.api import load_run
+
+    closed_loop = _floats(args.closed_loop, "--closed-loop")
+    run_ = load_run(args.run, overrides=args.overrides)
+    dataset = load_dataset(args.data)
+    out = Path(args.out) if args.out else Path(args.run) / "ablate_lambda"
+    run_ablation(run_, dataset, out, trials=args.trials, max_windows=args.windows, seed=args.seed,
+                 closed_loop=closed_loop, closed_loop_episodes=args.closed_loop_episodes,
+                 vmap_budget=args.vmap_budget, force=args.force, progress=not args.no_progress,
+                 overrides=args.overrides)
+    return 0
+
+
+def _args_lambda_study(p):
+    from cfgdp_jax.evaluation.lambda_study import LAMBDA_MAX, TAUS
+
+    p.add_argument("--run", required=True, help="run directory of a CFG policy (cfgdp)")
+    p.add_argument("--data", default=DEFAULT_DATA, help="the run's dataset (S_t0 candidates, validation MSE)")
+    p.add_argument("--out", default=None, help="output directory (default RUN/lambda_study)")
+    p.add_argument("--episodes", type=int, default=30, help="selection rollouts per setting (default 30)")
+    p.add_argument("--batch-envs", type=int, default=600, help="environments per closed loop")
+    p.add_argument("--max-steps", type=int, default=300, help="timeout of the study's rollouts (default 300)")
+    p.add_argument("--trials", type=int, default=2, help="sampling keys of the validation MSE")
+    p.add_argument("--taus", type=float, nargs="+", default=TAUS, metavar="TAU",
+                   help=f"the grid's tau values, in steps (default {' '.join(f'{t:g}' for t in TAUS)})")
+    p.add_argument("--lambda-max", type=float, nargs="+", default=LAMBDA_MAX, metavar="L",
+                   help=f"the grid's lambda_max values (default {' '.join(f'{v:g}' for v in LAMBDA_MAX)})")
+    p.add_argument("--force", action="store_true", help="redo settings already in study.json")
+    p.add_argument("--only", nargs="+", default=(), metavar="PATTERN",
+                   help="roll out only the settings whose label matches one of these shell patterns, e.g. "
+                        "'constant*' 'sigmoid S_t0=zero* tau=10 *' (the rest later, into the same study.json)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _run_lambda_study(args) -> int:
+    from pathlib import Path
+
+    from cfgdp_jax.data.dataset import load_dataset
+    from cfgdp_jax.evaluation.lambda_study import best_rows, run_study
+    from cfgdp_jax.policies.api import load_run
+
+    run_ = load_run(args.run, overrides=args.overrides)
+    out = Path(args.out) if args.out else Path(args.run) / "lambda_study"
+    study = run_study(run_, load_dataset(args.data), out, episodes=args.episodes, batch_envs=args.batch_envs,
+                      max_steps=args.max_steps, trials=args.trials, force=args.force, only=args.only,
+                      taus=tuple(args.taus), lambda_max=tuple(args.lambda_max), progress=not args.no_progress)
+    for r in best_rows(study):
+        sr = r["success_rate"]
+        print(f"{100 * sr['value']:5.1f} % [{100 * sr['lo']:.0f}, {100 * sr['hi']:.0f}]  {r['label']}")
+    return 0
+
+
+def _args_entropy(p):
+    p.add_argument("--runs", nargs="+", required=True, help="run directories (e.g. cfgdp-nocfg, "
+                   "cfgdp-nostep, cfgdp runs)")
+    p.add_argument("--data", default=DEFAULT_DATA, help="dataset directory (validation split)")
+    p.add_argument("--out", default="runs/entropy", help="output directory (default runs/entropy)")
+    p.add_argument("--episodes", type=int, default=20, help="validation episodes (the first N)")
+    p.add_argument("--stride", type=int, default=4, help="every N-th frame, counted back from the end")
+    p.add_argument("--samples", type=int, default=100, help="Monte-Carlo samples per observation")
+    p.add_argument("--block", type=int, default=16, help="timesteps per batched call")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true", help="recompute even if --out holds this result")
+
+
+def _run_entropy(args) -> int:
+    from cfgdp_jax.data.dataset import load_dataset
+    from cfgdp_jax.evaluation.entropy import run_entropy
+    from cfgdp_jax.policies.api import load_run
+
+    runs = [load_run(r, overrides=args.overrides) for r in args.runs]
+    dataset = load_dataset(args.data)
+    run_entropy(runs, dataset, args.out, episodes=args.episodes, samples=args.samples, block=args.block,
+                seed=args.seed, stride=args.stride, force=args.force)
+    return 0
+
+
+def _args_probe(p):
+    from cfgdp_jax.evaluation.probe import FEATURES, QUESTIONS
+
+    p.add_argument("--data", default=DEFAULT_DATA, help=f"demos directory (default {DEFAULT_DATA})")
+    p.add_argument("--question", choices=QUESTIONS + ("both",), default="both",
+                   help="stroke 1 vs 2, pre-grasp vs post-release, or both (default)")
+    p.add_argument("--features", nargs="+", choices=FEATURES, default=list(FEATURES),
+                   help="feature sets to probe with (default: all four)")
+    p.add_argument("--window", type=int, default=10, help="frames each side of the grasp (grasp question)")
+    p.add_argument("--head", type=int, default=None,
+                   help="only the first HEAD frames of each stroke (stroke question)")
+    p.add_argument("--pixels", type=int, default=8, help="images box-averaged to PIXELS x PIXELS")
+    p.add_argument("--l2", type=float, default=1e-3, help="L2 penalty of the logistic regression")
+
+
+def _run_probe(args) -> int:
+    import json
+
+    from cfgdp_jax.evaluation.probe import probe_directory
+
+    out = probe_directory(args.data, question=args.question, features=args.features, l2=args.l2,
+                          window=args.window, pixels=args.pixels, head=args.head)
+    for key, r in out["results"].items():
+        q, f = key.split("/", 1)
+        _log.info(f"{q:6s} {f:12s} accuracy {100 * r['accuracy']:5.1f}% [{100 * r['lo']:.1f}, "
+                  f"{100 * r['hi']:.1f}] of {r['n']} val frames; chance {100 * r['chance']:.1f}%; "
+                  f"train {100 * r['train_accuracy']:.1f}% of {r['n_train']}")
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+def _args_video(p):
+    from cfgdp_jax.evaluation.film import PRESENT_HEIGHT, PRESENT_WIDTH
+
+    p.add_argument("dir", metavar="RUN_OR_EVAL_DIR", help="run directory (its eval*/ rollouts) or a directory of rollout MCAPs")
+    p.add_argument("--seeds", type=int, nargs="*", default=None, help="rollouts of these initial-condition seeds (default all)")
+    p.add_argument("--out", default=None, help="output directory (default DIR/video)")
+    p.add_argument("--camera", choices=("present", "head", "both"), default="present",
+                   help="third-person view, the head camera, or both side by side")
+    p.add_argument("--height", type=int, default=PRESENT_HEIGHT)
+    p.add_argument("--width", type=int, default=PRESENT_WIDTH)
+    p.add_argument("--stride", type=int, default=1, help="film every stride-th recorded step")
+    p.add_argument("--shadows", action="store_true", help="shadow maps (about 3x slower on a CPU)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _run_video(args) -> int:
+    from pathlib import Path
+
+    from cfgdp_jax.config import get_config
+    from cfgdp_jax.data.mcap_io import read_episode, read_metadata
+    from cfgdp_jax.evaluation.film import find_rollouts, render_film
+
+    if args.height < 16 or args.width < 16:
+        raise _config_error()(f"--height {args.height} / --width {args.width}: must be >= 16")
+    sim_cfg = get_config(args.config, args.overrides).sim
+    files = find_rollouts(args.dir)
+    if args.seeds:
+        want = {int(s) for s in args.seeds}
+        files = [f for f in files if int(read_metadata(f)["episode"]["seed"]) in want]
+        if not files:
+            raise _config_error()(f"{args.dir}: no rollout with seed {', '.join(map(str, sorted(want)))}")
+    out = Path(args.out) if args.out else Path(args.dir) / "video"
+    cams = {"present": ("present",), "head": ("head",), "both": ("present", "head")}[args.camera]
+    root = Path(args.dir)
+    for f in files:
+        ep = read_episode(f)
+        name = f.stem if f.parent == root else f"{f.parent.name}_{f.stem}"  # eval/, eval_*/ apart
+        info = render_film(out / f"{name}.mp4", [ep], sim_cfg, height=args.height, width=args.width,
+                           cameras=cams, shadows=args.shadows, stride=args.stride, cols=1,
+                           progress=not args.no_progress)
+        print(f"{f} -> {info['path']} ({info['frames']} frames, {info['codec']}, {info['outcomes']}, "
+              f"{info['render_fps']:.1f} views/s incl. encoding)")
+    return 0
+
+
+def _args_paper(p):
+    p.add_argument("--seeds", type=int, default=1, help="training seeds per policy")
+    p.add_argument("--data", default=DEFAULT_DATA)
+    p.add_argument("--quick", action="store_true",
+                   help="the shortest job that shows Table I's effect: dp and cfgdp only, a small lambda "
+                        "study, no control, Fig. 5 or Fig. 6, fewer test rollouts per row; report in "
+                        "reports/<config>-quick/")
+    p.add_argument("--policies", default=None, metavar="P,P,...",
+                   help="the policies to train and report (default all; with --quick: dp,cfgdp); must "
+                        "include cfgdp; the report goes to reports/<config>-[quick-]<policies>/")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="closed-loop TEST rollouts per trained run (default: the scope's)")
+    p.add_argument("--selection-episodes", type=int, default=30,
+                   help="SELECTION rollouts per setting of the lambda study")
+    p.add_argument("--control-episodes", type=int, default=100, help="test rollouts per control run")
+    p.add_argument("--no-control", action="store_true", help="skip the control")
+    p.add_argument("--runs-root", default="runs")
+    p.add_argument("--reports-root", default="reports")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-estimate", action="store_true",
+                   help="skip the timed warm-up that prints how long the whole job will take")
+
+
+def _run_paper(args) -> int:
+    from cfgdp_jax.evaluation.paper import run_paper, scope_of
+
+    if args.seeds < 1:
+        raise _config_error()(f"--seeds={args.seeds}: must be >= 1")
+    scope = scope_of(args.quick, args.policies, episodes=args.episodes, no_control=args.no_control)
+    run_paper(args.config, args.seeds, args.data, runs_root=args.runs_root,
+              reports_root=args.reports_root, overrides=args.overrides, progress=not args.no_progress,
+              estimate=not args.no_estimate, selection_episodes=args.selection_episodes,
+              control_episodes=args.control_episodes, scope=scope)
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# Benchmarks, serving, config
+# ----------------------------------------------------------------------------------------------
+
+
+def _args_bench(p):
+    from cfgdp_jax.benchmarks.bench import MEASURES
+
+    p.add_argument("--only", default=",".join(MEASURES),
+                   help=f"comma-separated measures among {', '.join(MEASURES)} (default: all)")
+    p.add_argument("--envs", type=int, nargs="+", default=None,
+                   help="environment counts of the sim measure (default 256 on a CPU, 1024 4096 16384 on a GPU)")
+    p.add_argument("--dtypes", default=None,
+                   help="policy.compute_dtype values of the policy and train measures "
+                        "(default float32 on a CPU, float32,bfloat16 on a GPU)")
+    p.add_argument("--calls", type=int, default=200, help="timed policy calls (after 20 warm-up calls)")
+    p.add_argument("--train-steps", type=int, default=30, help="timed training steps")
+    p.add_argument("--episodes", type=int, default=100, help="rollouts of the rollouts measure (vmapped together, as `cfgdp eval`)")
+    p.add_argument("--run", default=None, help="a trained run for the policy rollouts (default: freshly "
+                   "initialised parameters of --config, which run every rollout to sim.max_steps)")
+    p.add_argument("--out", default="runs/bench", help="folder of the result JSON and table")
+    p.add_argument("--record", default=None, help="also keep the JSON in this folder (e.g. docs/bench)")
+    p.add_argument("--readme", default=None, help="with --record: rebuild this file's benchmark table")
+
+
+def _run_bench(args) -> int:
+    from cfgdp_jax.benchmarks.bench import run_bench
+
+    command = ["cfgdp", "bench", *sys.argv[2:]] if sys.argv[1:2] == ["bench"] else list(sys.argv)
+    return run_bench(args.config, args.overrides, only=args.only, envs=args.envs, dtypes=args.dtypes,
+                     calls=args.calls, train_steps=args.train_steps, episodes=args.episodes, run=args.run,
+                     out=args.out, record=args.record, readme=args.readme, command=command)
+
+
+def _args_serve(p):
+    from cfgdp_jax.serving import protocol
+
+    p.add_argument("--run", required=True, help="run directory (with checkpoints/)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=protocol.DEFAULT_PORT, help=f"port (default {protocol.DEFAULT_PORT})")
+    p.add_argument("--token", default=None,
+                   help=f"shared token clients must send (default: ${protocol.TOKEN_ENV} if set; none otherwise)")
+    p.add_argument("--max-message-bytes", type=int, default=protocol.DEFAULT_MAX_MESSAGE_BYTES,
+                   help=f"largest message accepted; larger ones close the connection (default "
+                        f"{protocol.DEFAULT_MAX_MESSAGE_BYTES})")
+
+
+def _run_serve(args) -> int:
+    from cfgdp_jax.serving.server import serve_run
+
+    return serve_run(args.run, host=args.host, port=args.port, token=args.token,
+                     max_message_bytes=args.max_message_bytes, overrides=args.overrides)
+
+
+def _args_config(p):
+    sub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    show = sub.add_parser("show", help="print the resolved config (JSON) of --config and key=value settings",
+                          description="print the resolved config (JSON) of --config and key=value settings",
+                          epilog=sections_help(), formatter_class=argparse.RawDescriptionHelpFormatter)
+    show.add_argument("--policy", default=None, help="policy.name, as `cfgdp train --policy` (its preset "
+                      "adjustments, e.g. act's optimiser settings, included)")
+    _settings_arguments(show, "config")
+    _log_level_option(show, argparse.SUPPRESS)
+
+
+def _run_config(args) -> int:
+    from cfgdp_jax.config import get_config, to_json
+
+    overrides = list(args.overrides) + ([f"policy.name={args.policy}"] if args.policy else [])
+    print(to_json(get_config(args.config, overrides)))
+    return 0
+
+
+def sections_help() -> str:
+    """The config's sections and their settings, for the --help of the commands that read one."""
+    import dataclasses
+    import textwrap
+
+    from cfgdp_jax.config import Config, PRESETS
+
+    lines = [f"config sections (key=value, e.g. train.num_steps=2000; presets: {', '.join(PRESETS)}; "
+             "`cfgdp config show --config P [key=value ...]` prints every resolved value):"]
+    for f in dataclasses.fields(Config):
+        if not dataclasses.is_dataclass(f.default_factory if f.default_factory is not dataclasses.MISSING else None):
+            continue
+        cls = f.default_factory
+        doc = (cls.__doc__ or "").strip().split("\n")[0]
+        names = " ".join(g.name for g in dataclasses.fields(cls))
+        lines.append(textwrap.fill(f"{f.name}: {doc} {names}" if doc else f"{f.name}: {names}", width=100,
+                                   initial_indent="  ", subsequent_indent="      "))
+    return "\n".join(lines)
+
+
+# subcommand -> Command. The one table of the command line.
 COMMANDS = {
-    "demos": ("cfgdp_jax.data.demos", "simulate the scripted demonstrator and write MCAP episodes"),
-    "train": ("cfgdp_jax.training.train", "train a policy into a run directory (resumes)"),
-    "eval": ("cfgdp_jax.evaluation.evaluate", "closed-loop evaluation of a run (metrics, table, MCAP, MP4)"),
-    "ablate-lambda": ("cfgdp_jax.evaluation.ablate_lambda", "validation MSE against lambda_max (Fig. 6)"),
-    "lambda-study": ("cfgdp_jax.evaluation.lambda_study", "the guidance schedule over a grid, selection set"),
-    "entropy": ("cfgdp_jax.evaluation.entropy", "conditional entropy H(A_t|O_t) over time (Fig. 5)"),
-    "probe": ("cfgdp_jax.evaluation.probe", "linear probes of a demos directory: stroke 1 vs 2, pre-grasp vs post-release"),
-    "paper": ("cfgdp_jax.evaluation.paper", "train, evaluate and ablate everything; write reports/<config>/REPORT.md"),
-    "import": ("cfgdp_jax.data.importers.command", "import a robot's ROS 2 bags or a LeRobot dataset as episode files"),
-    "export": ("cfgdp_jax.data.export_rosbag2", "export episode files (demos, rollouts) as ROS 2 bags"),
-    "video": ("cfgdp_jax.evaluation.film", "re-render recorded rollouts (MCAP) as presentation films (third-person, overlays)"),
-    "bench": ("cfgdp_jax.benchmarks.bench", "benchmarks of this machine: physics, policy latency, training, rollouts"),
-    "serve": ("cfgdp_jax.serving.server", "serve a run to robots: websocket + msgpack (docs/serving.md)"),
+    "demos": Command("simulate the scripted demonstrator and write MCAP episodes", _args_demos, _run_demos, "config"),
+    "train": Command("train a policy into a run directory (resumes)", _args_train, _run_train, "config"),
+    "eval": Command("closed-loop evaluation of a run (metrics, table, MCAP, MP4)", _args_eval, _run_eval, "run"),
+    "ablate-lambda": Command("validation MSE against lambda_max (Fig. 6)", _args_ablate_lambda,
+                             _run_ablate_lambda, "run"),
+    "lambda-study": Command("the guidance schedule over a grid, selection set", _args_lambda_study,
+                            _run_lambda_study, "run"),
+    "entropy": Command("conditional entropy H(A_t|O_t) over time (Fig. 5)", _args_entropy, _run_entropy, "run"),
+    "probe": Command("linear probes of a demos directory: stroke 1 vs 2, pre-grasp vs post-release",
+                     _args_probe, _run_probe, None),
+    "paper": Command("train, evaluate and ablate everything; write reports/<config>/REPORT.md", _args_paper,
+                     _run_paper, "config"),
+    "import": Command("import a robot's ROS 2 bags or a LeRobot dataset as episode files", _args_import,
+                      _run_import, "config"),
+    "export": Command("export episode files (demos, rollouts) as ROS 2 bags", _args_export, _run_export, None),
+    "video": Command("re-render recorded rollouts (MCAP) as presentation films (third-person, overlays)",
+                     _args_video, _run_video, "config"),
+    "bench": Command("benchmarks of this machine: physics, policy latency, training, rollouts", _args_bench,
+                     _run_bench, "config"),
+    "serve": Command("serve a run to robots: websocket + msgpack (docs/serving.md)", _args_serve, _run_serve, "run"),
+    "config": Command("print the resolved config of a preset and key=value settings (`cfgdp config show`)",
+                      _args_config, _run_config, None),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    # the command modules import jax and mujoco: the environment first (runtime.py)
-    setup_environment()
+# ----------------------------------------------------------------------------------------------
+# The parser and main
+# ----------------------------------------------------------------------------------------------
+
+
+def _log_level_option(p: argparse.ArgumentParser, default) -> None:
+    p.add_argument("--log-level", choices=LOG_LEVELS, default=default, type=str.lower,
+                   help="log messages of this level and above on stderr (default info)")
+
+
+def _settings_arguments(p: argparse.ArgumentParser, settings: str | None) -> None:
+    """--config and key=value of a command that reads a preset, key=value of one that loads a run."""
+    if settings == "config":
+        from cfgdp_jax.config import PRESETS
+
+        p.add_argument("--config", default="cpu", choices=tuple(PRESETS), help="preset (default cpu)")
+        p.add_argument("overrides", nargs="*", metavar="key=value", help="config settings")
+    elif settings == "run":
+        p.add_argument("overrides", nargs="*", metavar="key=value",
+                       help="inference settings applied to the run's saved config (e.g. policy.lambda_max=1.5)")
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The `cfgdp` parser. Every subcommand is listed; only `command`'s arguments are built (its
+    defaults may import the library module they come from); command="*" builds them all."""
     p = argparse.ArgumentParser(prog="cfgdp", description=__doc__.split("\n")[0])
-    sub = p.add_subparsers(dest="command", required=True)
-    for name, (module, help_) in COMMANDS.items():
-        sp = sub.add_parser(name, help=help_)
-        sp.add_argument("--config", default="cpu", help="preset: tiny, cpu (default), long, paper")
-        sp.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
-        mod = importlib.import_module(module)  # COMMANDS names modules as strings: one table
-        mod.add_arguments(sp)
-        sp.set_defaults(_module=mod)
+    p.add_argument("--version", action="version", version=f"cfgdp_jax {__version__}")
+    _log_level_option(p, "info")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, cmd in COMMANDS.items():
+        sp = sub.add_parser(name, help=cmd.help, description=cmd.help)
+        if command not in (name, "*"):
+            continue
+        cmd.arguments(sp)
+        _settings_arguments(sp, cmd.settings)
+        _log_level_option(sp, argparse.SUPPRESS)  # also after the subcommand
+        sp.set_defaults(_command=cmd, overrides=[])
     return p
 
 
+def _command_of(argv: list[str]) -> str | None:
+    """The subcommand named in argv (the first word that is one), if any."""
+    return next((a for a in argv if a in COMMANDS), None)
+
+
+def setup_logging(level: str = "info") -> None:
+    """cfgdp_jax's log records -> stderr, with time and level, written through tqdm so that they
+    do not break a progress bar. Idempotent (one handler)."""
+    from tqdm import tqdm
+
+    class _TqdmHandler(logging.Handler):
+        def emit(self, record):
+            try:
+                tqdm.write(self.format(record), file=sys.stderr)
+            except Exception:  # noqa: BLE001 - logging must never raise
+                self.handleError(record)
+
+    root = logging.getLogger("cfgdp_jax")
+    for h in list(root.handlers):
+        if getattr(h, "_cfgdp", False):
+            root.removeHandler(h)
+    h = _TqdmHandler()
+    h._cfgdp = True
+    h.setFormatter(logging.Formatter(LOG_FORMAT, datefmt="%Y-%m-%d %H:%M:%S"))
+    root.addHandler(h)
+    root.setLevel(level.upper())
+    root.propagate = False
+
+
+def _check_overrides(args) -> None:
+    bad = [o for o in args.overrides if "=" not in o]
+    if bad:
+        raise _config_error()(f"{bad[0]!r}: not a key=value setting (e.g. train.num_steps=2000)")
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    setup_environment()  # before a command's arguments or run import jax and mujoco (runtime.py)
+    args = build_parser(_command_of(argv)).parse_args(argv)
+    setup_logging(args.log_level)
+    from cfgdp_jax.config import ConfigError
+    from cfgdp_jax.data.episode import EpisodeError
+
     try:
-        return int(args._module.run(args) or 0)
+        _check_overrides(args)
+        return int(args._command.run(args) or 0)
     except (ConfigError, EpisodeError) as e:
         print(f"cfgdp {args.command}: error: {e}", file=sys.stderr)
         return 2

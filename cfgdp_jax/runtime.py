@@ -21,7 +21,11 @@ starts and mujoco reads MUJOCO_GL when it is imported, so this must run before e
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+import re
+import sys
 
 ENVIRONMENT_DEFAULTS = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=false", "MUJOCO_GL": "egl",
                         "JAX_COMPILATION_CACHE_MAX_SIZE": str(4 * 2**30)}
@@ -48,3 +52,23 @@ def setup_environment(*, fast_compile: bool = False) -> None:
         defaults["XLA_FLAGS"] += " " + FAST_COMPILE_XLA_FLAGS
     for name, value in defaults.items():
         os.environ.setdefault(name, value)
+
+
+# What mujoco.mjx prints on stdout when its optional Warp back-end is not installed ("Failed to
+# import warp: No module named 'warp'", the same for mujoco_warp): not an error here (the JAX
+# back-end is the one used), and stdout belongs to a command's own output.
+MJX_NOTICE = re.compile(r"^Failed to import (mujoco_)?warp\b")
+
+
+@contextlib.contextmanager
+def filtered_stdout(pattern: re.Pattern = MJX_NOTICE):
+    """Run the block with stdout captured, then write back every line that does not match
+    `pattern` (e.g. `with filtered_stdout(): from mujoco import mjx`)."""
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(buf):
+            yield
+    finally:
+        kept = [line for line in buf.getvalue().splitlines(keepends=True) if not pattern.match(line)]
+        if kept:
+            sys.stdout.write("".join(kept))

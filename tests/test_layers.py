@@ -78,9 +78,18 @@ def test_imports_point_down():
                _layer(d) == _layer(m) == 5 and m.split(".")[1] != d.split(".")[1]
                and (m, d) not in SIDEWAYS_OK))]
     assert not bad, bad
-    # evaluation modules use the library (run_eval), never the `cfgdp eval` command module
-    users = [m for m, deps in g.items() if "cfgdp_jax.evaluation.evaluate" in deps and m != "cfgdp_jax.cli"]
-    assert not users, users
+    # the command line lives in cli.py alone: no library module parses arguments or defines a
+    # command (serving/loop.py, a measuring script run with `python -m`, keeps its own main)
+    cli_code = []
+    for name, f in _modules().items():
+        if name in ("cfgdp_jax.cli", "cfgdp_jax.serving.loop"):
+            continue
+        for n in ast.walk(ast.parse(f.read_text())):
+            if isinstance(n, ast.Import) and any(a.name == "argparse" for a in n.names):
+                cli_code.append(f"{name}: imports argparse")
+            if isinstance(n, ast.FunctionDef) and n.name == "add_arguments":
+                cli_code.append(f"{name}: add_arguments")
+    assert not cli_code, cli_code
 
 
 def test_one_atomic_writer_and_one_environment_setup():

@@ -18,9 +18,9 @@ import concurrent.futures as cf
 import dataclasses
 import hashlib
 import json
+import logging
 import multiprocessing
 import os
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -31,6 +31,8 @@ from cfgdp_jax import fileio
 from cfgdp_jax.data.episode import ARRAY_FIELDS, EpisodeError, validate_episode
 from cfgdp_jax.data.mcap_io import read_episode
 from cfgdp_jax.fileio import to_jsonable
+
+_log = logging.getLogger(__name__)
 
 # Bump when the cache layout or the decoding changes: old caches are then ignored and rebuilt.
 CACHE_VERSION = 1
@@ -288,14 +290,14 @@ def load_dataset(directory: str | os.PathLike, *, split: str | None = None,
             try:
                 _save_cache(cache_path, ds, skipped)
             except OSError as e:  # a read-only dataset still loads, just uncached
-                print(f"load_dataset: could not write cache {cache_path}: {e}", file=sys.stderr)
+                _log.warning(f"load_dataset: could not write cache {cache_path}: {e}")
     else:
         ds, skipped = loaded
         if skipped and on_error == "raise":
             raise EpisodeError(skipped[0][1])
     if verbose:
         for _, err in skipped:  # one line per bad file; err starts with the file's path
-            print(f"warning: load_dataset skipped {err}", file=sys.stderr)
+            _log.warning(f"load_dataset skipped {err}")
     ds = dataclasses.replace(ds, skipped=tuple((str(p), str(e)) for p, e in skipped))
     if split is not None:
         idx = ds.episodes_in(split)

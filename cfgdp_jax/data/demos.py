@@ -16,8 +16,8 @@ settings (image size, K, seeds, ...) is refused (exit 2) and left as it is.
 
 from __future__ import annotations
 
-import argparse
 import json
+import logging
 import os
 import sys
 import time
@@ -26,12 +26,14 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from cfgdp_jax.config import Config, ConfigError, get_config, to_dict, with_settings_added_later
+from cfgdp_jax.config import Config, ConfigError, to_dict, with_settings_added_later
 from cfgdp_jax.data.episode import EpisodeError
 from cfgdp_jax import fileio
 from cfgdp_jax.data.mcap_io import read_episode, read_metadata, write_episode
 from cfgdp_jax.data.stats import cycle_end_summary, describe_lengths
 from cfgdp_jax.sim import rollout
+
+_log = logging.getLogger(__name__)
 
 SEED_STRIDE = 100_000  # episode i of dataset seed s uses simulator seed s * SEED_STRIDE + i
 SUMMARY_NAME = "dataset.json"
@@ -142,7 +144,7 @@ def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False
     force); a bad existing episode file is regenerated (atomic overwrite), a good one kept.
     """
     directory = Path(directory)
-    log = log or (lambda s: print(s, file=sys.stderr))
+    log = log or _log.info
     if directory.exists() and not directory.is_dir():
         raise ConfigError(f"--data {directory}: exists and is not a directory")
     directory.mkdir(parents=True, exist_ok=True)
@@ -179,7 +181,7 @@ def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False
             done[i] = _light(ep)
         else:
             if why:
-                log(f"warning: redoing {why}")
+                log(f"redoing {why}")
             todo.append(i)
     t_check = time.perf_counter() - t_check
     if done:
@@ -228,9 +230,9 @@ def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False
                    files=[episode_path(directory, i).name for i in range(n)])
     fileio.write_json_atomic(directory / SUMMARY_NAME, summary)
     if summary["success_rate"] < 1.0:
-        log(f"warning: {summary['num_failed']} of {n} scripted demos failed "
-            f"(episodes {', '.join(map(str, summary['failed_episodes'][:10]))}"
-            f"{', ...' if summary['num_failed'] > 10 else ''})")
+        _log.warning(f"{summary['num_failed']} of {n} scripted demos failed "
+                     f"(episodes {', '.join(map(str, summary['failed_episodes'][:10]))}"
+                     f"{', ...' if summary['num_failed'] > 10 else ''})")
     return summary
 
 
@@ -274,29 +276,3 @@ def summarize(cfg: Config, episodes: Sequence[dict], split: Sequence[str]) -> di
 # ----------------------------------------------------------------------------------------------
 # CLI
 # ----------------------------------------------------------------------------------------------
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", default="data/screw", help="dataset directory (default data/screw)")
-    p.add_argument("-n", "--num-episodes", type=int, default=None,
-                   help="episodes to write (same as data.num_episodes=N; default 200)")
-    p.add_argument("--force", action="store_true",
-                   help="regenerate every episode, even over a dataset made with other settings")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def run(args: argparse.Namespace) -> int:
-    overrides = list(args.overrides)
-    if args.num_episodes is not None:
-        overrides.append(f"data.num_episodes={args.num_episodes}")
-    cfg = get_config(args.config, overrides)
-    t0 = time.perf_counter()
-    s = make_demos(cfg, args.data, force=args.force, progress=not args.no_progress)
-    wall = time.perf_counter() - t0
-    ce = s["cycle_end_steps"]["per_cycle"]
-    ends = ", ".join(f"cycle {k}: {v['mean']:.1f} [{v['min']}, {v['max']}]"
-                     for k, v in ce.items() if v["n"])
-    print(f"{args.data}: {s['num_episodes']} episodes ({s['num_train']} train, {s['num_val']} "
-          f"val; {s['generated']} generated, {s['reused']} reused) in {wall:.1f} s; success "
-          f"{100 * s['success_rate']:.1f}%; cycle ends at S_t {ends}")
-    return 0

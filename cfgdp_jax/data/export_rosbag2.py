@@ -18,9 +18,8 @@ Readable by `rosbags` and by `ros2 bag info` / `ros2 bag play`.
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
+import logging
 import time
 from pathlib import Path
 
@@ -32,6 +31,8 @@ from cfgdp_jax.data.episode import EpisodeError
 from cfgdp_jax.data.importers.rosbag2 import CUSTOM_META_KEY
 from cfgdp_jax.data.mcap_io import NS_PER_STEP, read_episode, read_metadata
 from cfgdp_jax.sim.spec import JOINT_NAMES
+
+_log = logging.getLogger(__name__)
 
 FORMATS = ("rosbag2",)
 MAPPING_NAME = "mapping.toml"
@@ -93,7 +94,7 @@ def export_episode(src: str | Path, bag: str | Path, typestore=None) -> Path:
 
 
 def export_directory(data: str | Path, out: str | Path, episodes: list[int] | None = None,
-                     log=print) -> dict:
+                     log=_log.info) -> dict:
     """Export the episode files of `data` (episode_*.mcap, or rollout_*.mcap of an evaluation)
     into `out`; returns {"written", "skipped", "failed": [(file, reason)], "seconds"}."""
     from rosbags.typesys import Stores, get_typestore
@@ -118,29 +119,9 @@ def export_directory(data: str | Path, out: str | Path, episodes: list[int] | No
             written.append(str(bag))
         except EpisodeError as e:
             failed.append((str(f), str(e)))
-            log(f"warning: not exported: {e}", file=sys.stderr)
+            _log.warning(f"not exported: {e}")
     mapping = out / MAPPING_NAME
     if not mapping.exists():
         fileio.write_text_atomic(mapping, mapping_toml())
     return {"written": written, "skipped": skipped, "failed": failed,
             "seconds": time.perf_counter() - t0}
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--format", choices=FORMATS, default="rosbag2", help="output format (rosbag2)")
-    p.add_argument("--data", default="data/screw",
-                   help="directory of episode_*.mcap (demos) or rollout_*.mcap (an eval directory)")
-    p.add_argument("--out", required=True, help="output directory (one bag per episode)")
-    p.add_argument("--episodes", type=int, nargs="*", default=None,
-                   help="indices of the files to export (default: all)")
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.overrides:
-        print(f"cfgdp export: ignoring config overrides {args.overrides}", file=sys.stderr)
-    r = export_directory(args.data, args.out, args.episodes, log=print)
-    n = len(r["written"])
-    print(f"{args.out}: {n} bags written ({n / max(r['seconds'], 1e-9):.1f} episodes/s), "
-          f"{len(r['skipped'])} kept, {len(r['failed'])} failed; import them back with "
-          f"`cfgdp import --input {args.out} --mapping {Path(args.out) / MAPPING_NAME}`")
-    return 1 if r["failed"] else 0

@@ -22,8 +22,8 @@ Writes RUN/ablate_lambda/ (or --out): ablate_lambda.json, ablate_lambda.png.
 
 from __future__ import annotations
 
-import argparse
 import json
+import logging
 import time
 from pathlib import Path
 from typing import Sequence
@@ -34,12 +34,13 @@ import numpy as np
 
 from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
-from cfgdp_jax.data.dataset import load_dataset
 from cfgdp_jax.data.windows import build_window_index, gather_windows
 from cfgdp_jax.evaluation.run_eval import evaluate
 from cfgdp_jax.plotting import pyplot
-from cfgdp_jax.policies.api import check_dataset, load_run, with_overrides
+from cfgdp_jax.policies.api import check_dataset, with_overrides
 from cfgdp_jax.policies.normalizer import normalize_batch
+
+_log = logging.getLogger(__name__)
 
 ABLATE_VERSION = 1
 
@@ -165,7 +166,7 @@ def plot(path, res: dict, closed: dict | None = None, title: str = "") -> None:
 
 def run_ablation(run, dataset, out_dir, *, trials: int = 10, max_windows: int = 256, seed: int = 0,
                  closed_loop: Sequence[float] = (), closed_loop_episodes: int = 20,
-                 vmap_budget: int = 512, force: bool = False, progress: bool = True, log=print,
+                 vmap_budget: int = 512, force: bool = False, progress: bool = True, log=_log.info,
                  overrides: Sequence[str] = ()) -> dict:
     """ablate() into out_dir (JSON + PNG), plus closed-loop success at the `closed_loop` values
     (`run` with policy.lambda_max=v applied in memory; `overrides` are those `run` was loaded
@@ -198,36 +199,3 @@ def run_ablation(run, dataset, out_dir, *, trials: int = 10, max_windows: int = 
         f"(MSE {res['argmin_mse_exec']:.4f}); whole horizon: {res['argmin_lambda_max_horizon']:.2f}; "
         f"{res['wall_s']:.1f} s -> {out_dir}")
     return json.loads(json.dumps(fileio.to_jsonable(out)))
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--run", required=True, help="run directory of a CFG policy (cfgdp, cfgdp-nostep)")
-    p.add_argument("--data", default="data/screw", help="dataset directory (its validation split is used)")
-    p.add_argument("--out", default=None, help="output directory (default RUN/ablate_lambda)")
-    p.add_argument("--trials", type=int, default=10)
-    p.add_argument("--windows", type=int, default=256, help="validation windows (at most)")
-    p.add_argument("--seed", type=int, default=0, help="sampling seed of the trials")
-    p.add_argument("--vmap-budget", type=int, default=512, help="windows per vmapped group")
-    p.add_argument("--closed-loop", default="", help="comma-separated lambda_max values to also "
-                   "evaluate in closed loop (e.g. 0,1.1,3)")
-    p.add_argument("--closed-loop-episodes", type=int, default=20)
-    p.add_argument("--force", action="store_true")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def _floats(s: str, name: str) -> list[float]:
-    try:
-        return [float(x) for x in s.split(",") if x.strip()]
-    except ValueError:
-        raise ConfigError(f"{name}={s!r}: expected comma-separated numbers") from None
-
-
-def run(args: argparse.Namespace) -> int:
-    run_ = load_run(args.run, overrides=args.overrides)
-    dataset = load_dataset(args.data)
-    out = Path(args.out) if args.out else Path(args.run) / "ablate_lambda"
-    run_ablation(run_, dataset, out, trials=args.trials, max_windows=args.windows, seed=args.seed,
-                 closed_loop=_floats(args.closed_loop, "--closed-loop"),
-                 closed_loop_episodes=args.closed_loop_episodes, vmap_budget=args.vmap_budget,
-                 force=args.force, progress=not args.no_progress, overrides=args.overrides)
-    return 0

@@ -25,10 +25,10 @@ OUT/entropy.json and OUT/entropy.png.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import io
 import json
+import logging
 import time
 from pathlib import Path
 from typing import Sequence
@@ -40,13 +40,14 @@ import numpy as np
 from cfgdp_jax import config as config_lib
 from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
-from cfgdp_jax.data.dataset import load_dataset
 from cfgdp_jax.data.windows import gather_windows
 from cfgdp_jax.evaluation.metrics import bootstrap_interval, histogram_entropy
 from cfgdp_jax.plotting import pyplot
-from cfgdp_jax.policies.api import check_dataset, load_run
+from cfgdp_jax.policies.api import check_dataset
 from cfgdp_jax.policies.normalizer import normalize_batch
 from cfgdp_jax.sim.spec import JOINT_NAMES
+
+_log = logging.getLogger(__name__)
 
 ENTROPY_VERSION = 1  # of the estimator and entropy.json; a result of another version is redone
 
@@ -172,7 +173,7 @@ def plot(path, curves: dict, title: str = "") -> None:
 
 def run_entropy(runs: Sequence, dataset, out_dir, *, episodes: int = 20, samples: int = 100,
                 block: int = 16, seed: int = 0, stride: int = 4, labels: Sequence[str] | None = None,
-                force: bool = False, log=print) -> dict:
+                force: bool = False, log=_log.info) -> dict:
     """Entropy curves of every LoadedRun in `runs` on the same validation episodes -> out_dir
     (entropy.json, .csv, .png). Skipped (the old entropy.json returned) when out_dir holds a
     complete result of the same settings: runs (checkpoint, step, resolved config), episodes,
@@ -224,24 +225,3 @@ def run_entropy(runs: Sequence, dataset, out_dir, *, episodes: int = 20, samples
                         "percentile bootstrap over episodes"}
     fileio.write_json_atomic(jpath, res)
     return json.loads(json.dumps(fileio.to_jsonable(res)))
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--runs", nargs="+", required=True, help="run directories (e.g. cfgdp-nocfg, "
-                   "cfgdp-nostep, cfgdp runs)")
-    p.add_argument("--data", default="data/screw", help="dataset directory (validation split)")
-    p.add_argument("--out", default="runs/entropy", help="output directory (default runs/entropy)")
-    p.add_argument("--episodes", type=int, default=20, help="validation episodes (the first N)")
-    p.add_argument("--stride", type=int, default=4, help="every N-th frame, counted back from the end")
-    p.add_argument("--samples", type=int, default=100, help="Monte-Carlo samples per observation")
-    p.add_argument("--block", type=int, default=16, help="timesteps per batched call")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--force", action="store_true", help="recompute even if --out holds this result")
-
-
-def run(args: argparse.Namespace) -> int:
-    runs = [load_run(r, overrides=args.overrides) for r in args.runs]
-    dataset = load_dataset(args.data)
-    run_entropy(runs, dataset, args.out, episodes=args.episodes, samples=args.samples, block=args.block,
-                seed=args.seed, stride=args.stride, force=args.force)
-    return 0

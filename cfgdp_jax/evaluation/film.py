@@ -19,7 +19,7 @@ frame as PNG.
 
 from __future__ import annotations
 
-import argparse
+import logging
 import os
 import time
 from pathlib import Path
@@ -29,10 +29,9 @@ import cv2
 import jax
 import numpy as np
 
-from cfgdp_jax import config as config_lib
 from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
-from cfgdp_jax.data.mcap_io import read_episode, read_metadata, write_episode
+from cfgdp_jax.data.mcap_io import read_episode, write_episode
 from cfgdp_jax.evaluation import rollout
 from cfgdp_jax.evaluation.metrics import rollout_metrics
 from cfgdp_jax.evaluation.video import write_mp4
@@ -41,6 +40,8 @@ from cfgdp_jax.sim import present, scene
 from cfgdp_jax.sim.present import PresentRenderer
 from cfgdp_jax.sim.rollout import cached_env
 from cfgdp_jax.sim.spec import PHASE_INDEX, PHASES
+
+_log = logging.getLogger(__name__)
 
 PRESENT_HEIGHT, PRESENT_WIDTH = 360, 640
 OUTCOMES = ("success", "premature stop", "repeated cycles", "timeout", "failure")
@@ -295,7 +296,7 @@ def choose_initial_conditions(outcomes: dict, n: int, primary: Sequence[str] = (
 
 
 def paper_films(runs: dict, out_dir: str | os.PathLike, *, n_select: int = 8, n_films: int = 3,
-                stride: int = 2, progress: bool = True, log=print) -> dict:
+                stride: int = 2, progress: bool = True, log=_log.info) -> dict:
     """The report's films. runs: label -> LoadedRun (inference overrides applied), first the
     primary DP, ACT, CFG-DP (the three that rank the initial conditions). Rolls every run out
     from the n_select SELECTION initial conditions (recorded as
@@ -350,40 +351,3 @@ def find_rollouts(directory: str | os.PathLike) -> list[Path]:
     if not files:
         raise ConfigError(f"{d}: no rollout MCAP files (*.mcap here or in eval*/); run `cfgdp eval` first")
     return files
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dir", metavar="RUN_OR_EVAL_DIR", help="run directory (its eval*/ rollouts) or a directory of rollout MCAPs")
-    p.add_argument("--seeds", type=int, nargs="*", default=None, help="rollouts of these initial-condition seeds (default all)")
-    p.add_argument("--out", default=None, help="output directory (default DIR/video)")
-    p.add_argument("--camera", choices=("present", "head", "both"), default="present",
-                   help="third-person view, the head camera, or both side by side")
-    p.add_argument("--height", type=int, default=PRESENT_HEIGHT)
-    p.add_argument("--width", type=int, default=PRESENT_WIDTH)
-    p.add_argument("--stride", type=int, default=1, help="film every stride-th recorded step")
-    p.add_argument("--shadows", action="store_true", help="shadow maps (about 3x slower on a CPU)")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.height < 16 or args.width < 16:
-        raise ConfigError(f"--height {args.height} / --width {args.width}: must be >= 16")
-    files = find_rollouts(args.dir)
-    if args.seeds:
-        want = {int(s) for s in args.seeds}
-        files = [f for f in files if int(read_metadata(f)["episode"]["seed"]) in want]
-        if not files:
-            raise ConfigError(f"{args.dir}: no rollout with seed {', '.join(map(str, sorted(want)))}")
-    sim_cfg = config_lib.get_config(args.config, args.overrides).sim
-    out = Path(args.out) if args.out else Path(args.dir) / "video"
-    cams = {"present": ("present",), "head": ("head",), "both": ("present", "head")}[args.camera]
-    root = Path(args.dir)
-    for f in files:
-        ep = read_episode(f)
-        name = f.stem if f.parent == root else f"{f.parent.name}_{f.stem}"  # eval/, eval_*/ apart
-        info = render_film(out / f"{name}.mp4", [ep], sim_cfg, height=args.height, width=args.width,
-                           cameras=cams, shadows=args.shadows, stride=args.stride, cols=1,
-                           progress=not args.no_progress)
-        print(f"{f} -> {info['path']} ({info['frames']} frames, {info['codec']}, {info['outcomes']}, "
-              f"{info['render_fps']:.1f} views/s incl. encoding)")
-    return 0

@@ -26,9 +26,9 @@ tau x lambda_max), table.md.
 
 from __future__ import annotations
 
-import argparse
 import fnmatch
 import json
+import logging
 import time
 from pathlib import Path
 from typing import NamedTuple, Sequence
@@ -39,14 +39,14 @@ import numpy as np
 
 from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
-from cfgdp_jax.data.dataset import load_dataset
 from cfgdp_jax.data.stats import cycle_end_steps
 from cfgdp_jax.diffusion.guidance import Guidance
 from cfgdp_jax.evaluation import metrics, rollout
 from cfgdp_jax.evaluation.ablate_lambda import validation_windows
 from cfgdp_jax.plotting import pyplot
-from cfgdp_jax.policies.api import load_run
 from cfgdp_jax.sim.rollout import cached_env
+
+_log = logging.getLogger(__name__)
 
 STUDY_VERSION = 1
 LAMBDA_MAX = (0.5, 1.0, 1.1, 1.5, 2.0, 3.0)
@@ -164,7 +164,7 @@ def selected(labels: Sequence[str], only: Sequence[str] = ()) -> list[int]:
 def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 600, max_steps: int = 300,
               trials: int = 2, max_windows: int = 256, sample_seed: int = 0, force: bool = False,
               lambda_max: Sequence[float] = LAMBDA_MAX, taus: Sequence[float] = TAUS,
-              only: Sequence[str] = (), progress: bool = True, log=print) -> dict:
+              only: Sequence[str] = (), progress: bool = True, log=_log.info) -> dict:
     """The grid in closed loop (selection set) and by validation MSE into out_dir. `only`:
     label patterns (`selected`) of the settings to roll out in this call; the others keep
     their validation MSE and are rolled out by a later call into the same study.json."""
@@ -317,39 +317,3 @@ def heatmap(path, study: dict, *, title: str = "") -> None:
     fig.suptitle(title or "lambda study", fontsize=9)
     fileio.save_figure_atomic(fig, path)
     plt.close(fig)
-
-
-# ----------------------------------------------------------------------------------------------
-# Command line
-# ----------------------------------------------------------------------------------------------
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--run", required=True, help="run directory of a CFG policy (cfgdp)")
-    p.add_argument("--data", default="data/screw", help="the run's dataset (S_t0 candidates, validation MSE)")
-    p.add_argument("--out", default=None, help="output directory (default RUN/lambda_study)")
-    p.add_argument("--episodes", type=int, default=30, help="selection rollouts per setting (default 30)")
-    p.add_argument("--batch-envs", type=int, default=600, help="environments per closed loop")
-    p.add_argument("--max-steps", type=int, default=300, help="timeout of the study's rollouts (default 300)")
-    p.add_argument("--trials", type=int, default=2, help="sampling keys of the validation MSE")
-    p.add_argument("--taus", type=float, nargs="+", default=TAUS, metavar="TAU",
-                   help=f"the grid's tau values, in steps (default {' '.join(f'{t:g}' for t in TAUS)})")
-    p.add_argument("--lambda-max", type=float, nargs="+", default=LAMBDA_MAX, metavar="L",
-                   help=f"the grid's lambda_max values (default {' '.join(f'{v:g}' for v in LAMBDA_MAX)})")
-    p.add_argument("--force", action="store_true", help="redo settings already in study.json")
-    p.add_argument("--only", nargs="+", default=(), metavar="PATTERN",
-                   help="roll out only the settings whose label matches one of these shell patterns, e.g. "
-                        "'constant*' 'sigmoid S_t0=zero* tau=10 *' (the rest later, into the same study.json)")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def run(args: argparse.Namespace) -> int:
-    run_ = load_run(args.run, overrides=args.overrides)
-    out = Path(args.out) if args.out else Path(args.run) / "lambda_study"
-    study = run_study(run_, load_dataset(args.data), out, episodes=args.episodes, batch_envs=args.batch_envs,
-                      max_steps=args.max_steps, trials=args.trials, force=args.force, only=args.only,
-                      taus=tuple(args.taus), lambda_max=tuple(args.lambda_max), progress=not args.no_progress)
-    for r in best_rows(study):
-        sr = r["success_rate"]
-        print(f"{100 * sr['value']:5.1f} % [{100 * sr['lo']:.0f}, {100 * sr['hi']:.0f}]  {r['label']}")
-    return 0

@@ -36,9 +36,9 @@ made, and the TEST set (PRNGKey(10_000_000 + i)), which only reports.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
+import logging
 import time
 from pathlib import Path
 
@@ -59,6 +59,8 @@ from cfgdp_jax.policies.api import load_run, with_overrides
 from cfgdp_jax.sim.rollout import cached_env
 from cfgdp_jax.sim.spec import JOINT_NAMES
 from cfgdp_jax.training.train import check_run_settings, make_train, resolve_config, train_run
+
+_log = logging.getLogger(__name__)
 
 POLICIES = ("dp", "act", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep")  # what the paper trains, in report order
 TABLE_POLICIES = ("dp", "act", "cfgdp")
@@ -312,7 +314,7 @@ def work_seconds(one_eval: float, call_s: float, max_steps: int, *, seeds: int, 
 
 def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selection_episodes: int = 30,
                      control_episodes: int = 0, eval_config=None, scope: Scope = FULL, finished: dict | None = None,
-                     log=print) -> dict:
+                     log=_log.info) -> dict:
     """A short timed warm-up on this machine: what `cfgdp paper` will take, in seconds.
 
     todo: (resolved config, steps still to train) per run to train. Per distinct config it
@@ -388,7 +390,7 @@ def film_rows(scope: Scope, chosen_ov: tuple = ()) -> dict:
 
 
 def films_section(root: Path, config: str, rep: Path, chosen_ov: tuple = (), *, scope: Scope = FULL,
-                  progress: bool = True, log=print) -> list[str]:
+                  progress: bool = True, log=_log.info) -> list[str]:
     """Rollout films of film_rows(scope) from three SELECTION initial conditions where their
     outcomes differ (evaluation/film.paper_films; its first three rows rank them) -> rep/films/;
     returns the report's markdown lines (animated preview embedded, MP4s linked)."""
@@ -450,7 +452,7 @@ def control_data_dir(data: str) -> str:
 def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
               reports_root: str = "reports", overrides=(), progress: bool = True, estimate: bool = True,
               selection_episodes: int = 30, control_episodes: int = 100,
-              scope: Scope = FULL, log=print) -> Path:
+              scope: Scope = FULL, log=_log.info) -> Path:
     """Everything of the experiment section that `scope` holds (its policies, its TEST
     rollouts per trained run, whether it has the control, ...); see the module docstring.
     selection_episodes: selection rollouts per setting of the lambda study; control_episodes:
@@ -722,31 +724,6 @@ def per_seed_lines(per_seed: dict) -> list[str]:
     return lines + [""]
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seeds", type=int, default=1, help="training seeds per policy")
-    p.add_argument("--data", default="data/screw")
-    p.add_argument("--quick", action="store_true",
-                   help=f"the shortest job that shows Table I's effect: {', '.join(QUICK.policies)} only, a lambda "
-                        f"study of {QUICK.study_settings()} settings, no control, Fig. 5 or Fig. 6, "
-                        f"{QUICK.episodes} test rollouts per row; report in reports/<config>-{QUICK.name}/")
-    p.add_argument("--policies", default=None, metavar="P,P,...",
-                   help=f"the policies to train and report (default all: {','.join(POLICIES)}; "
-                        f"with --quick: {','.join(QUICK.policies)}); must include cfgdp; the report goes to "
-                        "reports/<config>-[quick-]<policies>/")
-    p.add_argument("--episodes", type=int, default=None,
-                   help=f"closed-loop TEST rollouts per trained run (default {FULL.episodes}; "
-                        f"with --quick {QUICK.episodes})")
-    p.add_argument("--selection-episodes", type=int, default=30,
-                   help="SELECTION rollouts per setting of the lambda study")
-    p.add_argument("--control-episodes", type=int, default=100, help="test rollouts per control run")
-    p.add_argument("--no-control", action="store_true", help="skip the control")
-    p.add_argument("--runs-root", default="runs")
-    p.add_argument("--reports-root", default="reports")
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--no-estimate", action="store_true",
-                   help="skip the timed warm-up that prints how long the whole job will take")
-
-
 def scope_of(quick: bool = False, policies: str | None = None, *, episodes: int | None = None,
              no_control: bool = False) -> Scope:
     """The Scope of the command line: QUICK or FULL, its policies replaced by `policies`
@@ -767,14 +744,3 @@ def scope_of(quick: bool = False, policies: str | None = None, *, episodes: int 
     if pols == scope.policies:
         return scope
     return dataclasses.replace(scope, report="-".join(filter(None, (scope.report, *pols))), policies=pols)
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.seeds < 1:
-        raise ConfigError(f"--seeds={args.seeds}: must be >= 1")
-    scope = scope_of(args.quick, args.policies, episodes=args.episodes, no_control=args.no_control)
-    run_paper(args.config, args.seeds, args.data, runs_root=args.runs_root,
-              reports_root=args.reports_root, overrides=args.overrides, progress=not args.no_progress,
-              estimate=not args.no_estimate, selection_episodes=args.selection_episodes,
-              control_episodes=args.control_episodes, scope=scope)
-    return 0

@@ -40,10 +40,8 @@ demos directory (its dataset.json gives the split) and prints the result as JSON
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
-import sys
 from pathlib import Path
 from typing import NamedTuple, Sequence
 
@@ -282,26 +280,11 @@ def probe_episodes(episodes: Sequence[dict], split: Sequence[str], question: str
     return logistic_probe(x[tr], y[tr], x[~tr], y[~tr], l2, scale=scale)
 
 
-# ----------------------------------------------------------------------------------------------
-# CLI
-# ----------------------------------------------------------------------------------------------
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", default="data/screw", help="demos directory (default data/screw)")
-    p.add_argument("--question", choices=QUESTIONS + ("both",), default="both",
-                   help="stroke 1 vs 2, pre-grasp vs post-release, or both (default)")
-    p.add_argument("--features", nargs="+", choices=FEATURES, default=list(FEATURES),
-                   help="feature sets to probe with (default: all four)")
-    p.add_argument("--window", type=int, default=10, help="frames each side of the grasp (grasp question)")
-    p.add_argument("--head", type=int, default=None,
-                   help="only the first HEAD frames of each stroke (stroke question)")
-    p.add_argument("--pixels", type=int, default=8, help="images box-averaged to PIXELS x PIXELS")
-    p.add_argument("--l2", type=float, default=1e-3, help="L2 penalty of the logistic regression")
-
-
-def run(args: argparse.Namespace) -> int:
-    directory = Path(args.data)
+def probe_directory(data, *, question: str = "both", features: Sequence[str] = FEATURES, l2: float = 1e-3,
+                    window: int = 10, pixels: int = 8, head: int | None = None) -> dict:
+    """The probes of `cfgdp probe` on the demos directory `data` (its dataset.json split): for each
+    question (QUESTIONS, or "both") and feature set, ProbeResult.as_dict() under "question/features"."""
+    directory = Path(data)
     summary_path = directory / "dataset.json"
     try:
         summary = json.loads(summary_path.read_text())
@@ -309,18 +292,13 @@ def run(args: argparse.Namespace) -> int:
         split = ["val" if i in set(summary["split"]["val"]) else "train" for i in range(len(files))]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ConfigError(f"--data {directory}: no readable dataset summary {summary_path} ({e})") from None
-    images = any(f in ("images", "all") for f in args.features)
+    images = any(f in ("images", "all") for f in features)
     eps = [read_episode(directory / f, decode_images=images) for f in files]
-    questions = QUESTIONS if args.question == "both" else (args.question,)
-    out = {"data": str(directory), "episodes": len(eps), "l2": args.l2, "pixels": args.pixels,
-           "window": args.window, "head": args.head, "results": {}}
+    questions = QUESTIONS if question == "both" else (question,)
+    out = {"data": str(directory), "episodes": len(eps), "l2": l2, "pixels": pixels,
+           "window": window, "head": head, "results": {}}
     for q in questions:
-        for f in args.features:
-            r = probe_episodes(eps, split, q, f, l2=args.l2, window=args.window, pixels=args.pixels,
-                               head=args.head)
+        for f in features:
+            r = probe_episodes(eps, split, q, f, l2=l2, window=window, pixels=pixels, head=head)
             out["results"][f"{q}/{f}"] = r.as_dict()
-            print(f"{q:6s} {f:12s} accuracy {100 * r.accuracy:5.1f}% [{100 * r.lo:.1f}, "
-                  f"{100 * r.hi:.1f}] of {r.n} val frames; chance {100 * r.chance:.1f}%; "
-                  f"train {100 * r.train_accuracy:.1f}% of {r.n_train}", file=sys.stderr)
-    print(json.dumps(out, indent=1))
-    return 0
+    return out

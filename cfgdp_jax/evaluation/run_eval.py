@@ -18,6 +18,7 @@ A rerun with the same settings skips; other settings need force=True.
 from __future__ import annotations
 
 import json
+import logging
 import os
 from pathlib import Path
 from typing import Sequence
@@ -34,6 +35,8 @@ from cfgdp_jax.evaluation.video import write_video
 from cfgdp_jax.fileio import save_figure_atomic, savez_atomic, to_jsonable, write_json_atomic, write_text_atomic
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.sim.rollout import cached_env
+
+_log = logging.getLogger(__name__)
 
 EVAL_VERSION = 3  # 2: grasped_ever / grasp_rate / cycles; 3: extra rotation, completion time over all rollouts
 
@@ -120,7 +123,7 @@ def is_complete(out_dir: Path, settings: dict) -> bool | None:
 
 def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offset: int = rollout.EVAL_SEED_BASE,
              record: int = 3, max_steps: int | None = None, sample_seed: int = 0, force: bool = False,
-             overrides: Sequence[str] = (), progress: bool = True, log=print) -> dict:
+             overrides: Sequence[str] = (), progress: bool = True, log=_log.info) -> dict:
     """Closed-loop evaluation of a LoadedRun into out_dir; returns the metrics.json dict."""
     if episodes < 1:
         raise ConfigError(f"--episodes={episodes}: must be >= 1")

@@ -11,14 +11,12 @@ connections (and their pings) while one samples. One log line per connection.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import hmac
 import http
 import itertools
 import logging
 import os
-import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -36,8 +34,7 @@ from cfgdp_jax.serving.session import Session, exec_steps, run_info
 MAX_SEED = 2**31 - 1
 
 
-def _log_stderr(line: str) -> None:
-    print(line, file=sys.stderr, flush=True)
+_log = logging.getLogger(__name__)
 
 
 def _quiet_logger() -> logging.Logger:
@@ -62,7 +59,7 @@ class PolicyServer:
     """The request handling of `cfgdp serve` for one LoadedRun (asyncio; see module doc)."""
 
     def __init__(self, run, *, token: str | None = None, max_message_bytes: int = protocol.DEFAULT_MAX_MESSAGE_BYTES,
-                 log: Callable[[str], None] = _log_stderr):
+                 log: Callable[[str], None] = _log.info):
         self.run = run
         self.token = token or None
         self.max_message_bytes = int(max_message_bytes)
@@ -229,38 +226,30 @@ class BackgroundServer:
 # ----------------------------------------------------------------------------------------------
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--run", required=True, help="run directory (with checkpoints/)")
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    p.add_argument("--port", type=int, default=protocol.DEFAULT_PORT, help=f"port (default {protocol.DEFAULT_PORT})")
-    p.add_argument("--token", default=None,
-                   help=f"shared token clients must send (default: ${protocol.TOKEN_ENV} if set; none otherwise)")
-    p.add_argument("--max-message-bytes", type=int, default=protocol.DEFAULT_MAX_MESSAGE_BYTES,
-                   help=f"largest message accepted; larger ones close the connection (default "
-                        f"{protocol.DEFAULT_MAX_MESSAGE_BYTES})")
-
-
-def run(args: argparse.Namespace) -> int:
-    if not 0 <= args.port <= 65535:
-        raise ConfigError(f"--port={args.port}: must be in [0, 65535]")
-    if args.max_message_bytes < 1024:
-        raise ConfigError(f"--max-message-bytes={args.max_message_bytes}: must be >= 1024")
-    token = args.token if args.token is not None else os.environ.get(protocol.TOKEN_ENV) or None
-    run_ = load_run(args.run, overrides=args.overrides)
-    if args.host not in ("127.0.0.1", "localhost", "::1") and token is None:
-        _log_stderr(f"serve: warning: listening on {args.host} without a token: anyone who reaches "
-                    f"the port can drive the policy (--token or ${protocol.TOKEN_ENV})")
+def serve_run(run_dir, *, host: str = "127.0.0.1", port: int = protocol.DEFAULT_PORT, token: str | None = None,
+              max_message_bytes: int = protocol.DEFAULT_MAX_MESSAGE_BYTES, overrides=()) -> int:
+    """`cfgdp serve`: load the run, warm it up and serve it on host:port until interrupted.
+    token None: $CFGDP_TOKEN (protocol.TOKEN_ENV) if set, else none."""
+    if not 0 <= port <= 65535:
+        raise ConfigError(f"--port={port}: must be in [0, 65535]")
+    if max_message_bytes < 1024:
+        raise ConfigError(f"--max-message-bytes={max_message_bytes}: must be >= 1024")
+    token = token if token is not None else os.environ.get(protocol.TOKEN_ENV) or None
+    run_ = load_run(run_dir, overrides=overrides)
+    if host not in ("127.0.0.1", "localhost", "::1") and token is None:
+        _log.warning(f"serve: listening on {host} without a token: anyone who reaches "
+                     f"the port can drive the policy (--token or ${protocol.TOKEN_ENV})")
     secs = warm_up(run_)
-    srv = PolicyServer(run_, token=token, max_message_bytes=args.max_message_bytes)
+    srv = PolicyServer(run_, token=token, max_message_bytes=max_message_bytes)
 
     async def main():
-        async with srv.serve(args.host, args.port) as s:
-            port = s.sockets[0].getsockname()[1]
-            _log_stderr(f"serve: {run_.policy.name} ({args.run}, step {run_.step}) on ws://{args.host}:{port}; "
-                        f"T_o={srv.info['obs_horizon']}, T_a={exec_steps(run_)}, "
-                        f"{srv.info['image_height']}x{srv.info['image_width']} images, "
-                        f"{srv.info['control_hz']:g} Hz; warm-up {secs:.1f} s; token "
-                        f"{'required' if token else 'off'}")
+        async with srv.serve(host, port) as s:
+            bound = s.sockets[0].getsockname()[1]
+            _log.info(f"serve: {run_.policy.name} ({run_dir}, step {run_.step}) on ws://{host}:{bound}; "
+                      f"T_o={srv.info['obs_horizon']}, T_a={exec_steps(run_)}, "
+                      f"{srv.info['image_height']}x{srv.info['image_width']} images, "
+                      f"{srv.info['control_hz']:g} Hz; warm-up {secs:.1f} s; token "
+                      f"{'required' if token else 'off'}")
             await s.serve_forever()
 
     asyncio.run(main())

@@ -37,10 +37,13 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 
+from cfgdp_jax.runtime import filtered_stdout
 from cfgdp_jax.sim import scene, spec
 from cfgdp_jax.sim.ik import wrap_angle
+
+with filtered_stdout():  # mjx's notice that its optional Warp back-end is absent (runtime.MJX_NOTICE)
+    from mujoco import mjx
 
 COUNT_ANGLE = math.radians(45.0)  # a tighten stroke counts once it passes this (rad)
 REARM_ANGLE = math.radians(45.0)  # the counter re-arms once the wrench comes back this much

@@ -19,8 +19,8 @@ Exit codes: 0 done; 2 bad setting or data (ConfigError / EpisodeError, raised to
 
 from __future__ import annotations
 
-import argparse
 import json
+import logging
 import math
 import os
 import sys
@@ -35,7 +35,6 @@ import numpy as np
 from cfgdp_jax import checkpoint, fileio
 from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import Config, ConfigError
-from cfgdp_jax.data.dataset import load_dataset
 from cfgdp_jax.data.windows import build_window_index, gather_windows, sample_rows
 from cfgdp_jax.diffusion.guidance import Guidance, guidance_from_config
 from cfgdp_jax.optim.adamw import adamw
@@ -46,6 +45,8 @@ from cfgdp_jax.policies import normalizer as norm_lib
 from cfgdp_jax.policies.base import DataSpec, Policy
 from cfgdp_jax.training.plots import plot_loss_curve
 from cfgdp_jax.training.sharding import Placement, make_placement
+
+_log = logging.getLogger(__name__)
 
 EXIT_OK = 0
 EXIT_NONFINITE = 3
@@ -327,7 +328,7 @@ def check_run_settings(cfg: Config, run_dir: str | os.PathLike) -> None:
 
 
 def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: bool = True,
-              log=print) -> int:
+              log=_log.info) -> int:
     """Train `cfg` on `dataset` into `run_dir` (resuming). Returns an exit code (module doc)."""
     run_dir = Path(run_dir)
     cfg = resolve_config(cfg, dataset)
@@ -404,9 +405,9 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
                         loss = float("nan")
                     if not math.isfinite(loss):
                         emit({"step": s_i, "error": "non-finite loss", "time": elapsed()})
-                        log(f"cfgdp train: error: non-finite loss ({loss}) at step {s_i}; training "
-                            f"stopped, last good checkpoint kept: {last_good or 'none'} "
-                            f"(lower train.lr, or check the data)", file=sys.stderr)
+                        _log.error(f"non-finite loss ({loss}) at step {s_i}; training "
+                                   f"stopped, last good checkpoint kept: {last_good or 'none'} "
+                                   f"(lower train.lr, or check the data)")
                         return False
                     window.append((loss, float(m_i["lr"]), float(m_i["grad_norm"])))
                 return True
@@ -435,16 +436,14 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
                     v = fns.eval_fn(state["ema"], fns.data)
                     row = {"step": step, **{k: float(x) for k, x in v.items()}, "time": round(elapsed(), 3)}
                     emit(row)
-                    if bar is not None:
-                        bar.write(f"step {step}: val_loss {row['val_loss']:.4f} "
-                                  + (f"val_loss_eval {row['val_loss_eval']:.4f} " if "val_loss_eval" in row else "")
-                                  + f"val_action_mse {row['val_action_mse']:.4f}")
+                    log(f"step {step}: val_loss {row['val_loss']:.4f} "
+                        + (f"val_loss_eval {row['val_loss_eval']:.4f} " if "val_loss_eval" in row else "")
+                        + f"val_action_mse {row['val_action_mse']:.4f}")
                 if do_save:
                     if not save():
                         emit({"step": step, "error": "non-finite parameters", "time": elapsed()})
-                        log(f"cfgdp train: error: non-finite parameters at step {step}; training "
-                            f"stopped, last good checkpoint kept: {last_good or 'none'}",
-                            file=sys.stderr)
+                        _log.error(f"non-finite parameters at step {step}; training "
+                                   f"stopped, last good checkpoint kept: {last_good or 'none'}")
                         code = EXIT_NONFINITE
                         break
                     _plot(run_dir)
@@ -461,35 +460,4 @@ def _plot(run_dir: Path) -> None:
     try:
         plot_loss_curve(run_dir / "metrics.jsonl", run_dir / "loss_curve.png")
     except Exception as e:  # a figure must never kill a training run
-        print(f"cfgdp train: warning: loss curve not drawn ({e})", file=sys.stderr)
-
-
-# ----------------------------------------------------------------------------------------------
-# Command line
-# ----------------------------------------------------------------------------------------------
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policy", default=None, help=f"{', '.join(config_lib.POLICY_NAMES)} "
-                   "(default: the config's policy.name)")
-    p.add_argument("--data", default="data/screw", help="directory of episode_*.mcap files")
-    p.add_argument("--run", default=None, help="run directory (default runs/<policy>-<config>-seed<k>)")
-    p.add_argument("--seed", type=int, default=None, help="training seed (train.seed)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def config_from_args(args: argparse.Namespace) -> Config:
-    overrides = list(getattr(args, "overrides", []) or [])
-    if args.policy is not None:
-        overrides.append(f"policy.name={args.policy}")
-    if args.seed is not None:
-        overrides.append(f"train.seed={args.seed}")
-    return config_lib.get_config(args.config, overrides)
-
-
-def run(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
-    dataset = load_dataset(args.data)
-    run_dir = args.run or f"runs/{cfg.policy.name}-{cfg.name}-seed{cfg.train.seed}"
-    return train_run(cfg, dataset, run_dir, progress=not args.no_progress,
-                     log=lambda *a, **k: print(*a, **k))
+        _log.warning(f"loss curve not drawn ({e})")

@@ -18,22 +18,23 @@ by input and segment) and numbers new ones after them; every file is written ato
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
+import logging
 import time
 from pathlib import Path
 
 import numpy as np
 
 from cfgdp_jax import fileio
-from cfgdp_jax.config import get_config, to_dict
+from cfgdp_jax.config import to_dict
 from cfgdp_jax.data.demos import SUMMARY_NAME, episode_path, split_assignment, summarize
 from cfgdp_jax.data.episode import EpisodeError
-from cfgdp_jax.data.importers.mapping import Mapping, load_mapping
+from cfgdp_jax.data.importers.mapping import Mapping
 from cfgdp_jax.data.importers.resample import ImportFailure
 from cfgdp_jax.data.importers import lerobot, rosbag2
 from cfgdp_jax.data.mcap_io import read_metadata, write_episode
+
+_log = logging.getLogger(__name__)
 
 SUMMARY_VERSION = 1
 
@@ -81,7 +82,7 @@ def _existing(directory: Path, source: str) -> tuple[dict[str, dict], int]:
 
 
 def import_recordings(input_dir: str | Path, mapping: Mapping, directory: str | Path, cfg,
-                      log=print) -> dict:
+                      log=_log.info) -> dict:
     """Import every input of `input_dir` into `directory`; returns the dataset.json summary."""
     input_dir, directory = Path(input_dir), Path(directory)
     if not input_dir.is_dir():
@@ -104,7 +105,7 @@ def import_recordings(input_dir: str | Path, mapping: Mapping, directory: str | 
         for key, ep in _read(mapping, handle, size):
             if isinstance(ep, ImportFailure):
                 failed.append((key, str(ep)))
-                log(f"warning: not imported: {ep}", file=sys.stderr)
+                _log.warning(f"not imported: {ep}")
                 continue
             origin = ep["meta"].get("origin", {})
             meta = {"seed": origin.get("seed", index),
@@ -123,7 +124,7 @@ def import_recordings(input_dir: str | Path, mapping: Mapping, directory: str | 
                               cfg.data.jpeg_quality)
             except EpisodeError as e:
                 failed.append((key, str(e)))
-                log(f"warning: not imported: {key}: {e}", file=sys.stderr)
+                _log.warning(f"not imported: {key}: {e}")
                 continue
             written.append(path.name)
             existing[key] = {**meta, "length": len(ep["timestep"]), "file": path.name}
@@ -148,22 +149,3 @@ def import_recordings(input_dir: str | Path, mapping: Mapping, directory: str | 
     })
     fileio.write_json_atomic(directory / SUMMARY_NAME, summary)
     return summary
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--input", required=True,
-                   help="a directory of rosbag2 bags (or one bag), or a LeRobot dataset directory")
-    p.add_argument("--mapping", required=True, help="mapping file (.toml or .json; docs/data.md)")
-    p.add_argument("--data", required=True, help="output directory of episode files")
-
-
-def run(args: argparse.Namespace) -> int:
-    mapping = load_mapping(args.mapping)
-    cfg = get_config(args.config, args.overrides)
-    s = import_recordings(args.input, mapping, args.data, cfg, log=print)
-    n, f = len(s["written"]), len(s["failed"])
-    eps = s["timing"]["episodes_per_s"]
-    print(f"{args.data}: {n} episodes imported from {args.input} ({mapping.format}) in "
-          f"{s['timing']['import_s']:.1f} s ({eps or 0:.1f} episodes/s), {len(s['kept'])} kept "
-          f"from before, {f} failed; {s.get('num_train', 0)} train / {s.get('num_val', 0)} val")
-    return 1 if f else 0
