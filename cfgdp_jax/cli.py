@@ -612,7 +612,6 @@ def setup_logging(level: str = "info") -> None:
     h.setFormatter(logging.Formatter(LOG_FORMAT, datefmt="%Y-%m-%d %H:%M:%S"))
     root.addHandler(h)
     root.setLevel(level.upper())
-    root.propagate = False
 
 
 def _check_overrides(args) -> None:

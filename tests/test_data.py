@@ -291,7 +291,7 @@ def make_bad_files(d, good):
             "episode_0105.mcap": "not a readable MCAP"}
 
 
-def test_bad_files_give_clear_errors_and_others_still_load(good_dir, tmp_path, capsys):
+def test_bad_files_give_clear_errors_and_others_still_load(good_dir, tmp_path, caplog):
     src, eps = good_dir
     for p in sorted(src.glob("episode_*.mcap")):
         (tmp_path / p.name).write_bytes(p.read_bytes())
@@ -301,10 +301,11 @@ def test_bad_files_give_clear_errors_and_others_still_load(good_dir, tmp_path, c
             read_episode(tmp_path / name)
         assert str(ei.value).startswith(str(tmp_path / name))
     before = snapshot(tmp_path)
-    capsys.readouterr()
-    ds = load_dataset(tmp_path, cache=False)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == len(expected)  # one line per bad file, naming it
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="cfgdp_jax"):
+        ds = load_dataset(tmp_path, cache=False)
+    err = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(err) == len(expected)  # one warning per bad file, naming it
     for name in expected:
         assert sum(name in line for line in err) == 1
     assert ds.num_episodes == 4 and len(ds.skipped) == len(expected)

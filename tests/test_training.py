@@ -169,17 +169,18 @@ def test_resume_after_sigkill_matches_uninterrupted(ref_run, data_dir, dataset, 
     assert logged == sorted(set(logged)) == [5, 10, 15, 20, 25, 30]  # no duplicated rows
 
 
-def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(ref_run, dataset, tmp_path, monkeypatch, capsys):
+def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(ref_run, dataset, tmp_path, monkeypatch, caplog):
     cfg = get_config("tiny", MICRO + ["policy.name=dp", "lr=1e30"])
     code = tr.train_run(cfg, dataset, tmp_path / "blowup", progress=False)
     assert code == tr.EXIT_NONFINITE == 3
-    assert "non-finite loss" in capsys.readouterr().err
+    assert "non-finite loss" in caplog.text and caplog.records[-1].levelname == "ERROR"
+    caplog.clear()
     assert ck.list_checkpoints(tmp_path / "blowup" / "checkpoints") == []  # nothing bad saved
     monkeypatch.setattr(tr, "_HOOK_NAN_AT", 15)
     code = tr.train_run(get_config("tiny", MICRO + ["policy.name=cfgdp"]), dataset, tmp_path / "nan",
                         progress=False)  # the reference run's config: its compiled step is reused
     assert code == 3
-    err = capsys.readouterr().err
+    err = caplog.text
     assert "step 15" in err and "ckpt_00000010.npz" in err
     assert [s for s, _ in ck.list_checkpoints(tmp_path / "nan" / "checkpoints")] == [10]
 

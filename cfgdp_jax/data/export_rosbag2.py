@@ -119,7 +119,7 @@ def export_directory(data: str | Path, out: str | Path, episodes: list[int] | No
             written.append(str(bag))
         except EpisodeError as e:
             failed.append((str(f), str(e)))
-            _log.warning(f"not exported: {e}")
+            log(f"warning: not exported: {e}")
     mapping = out / MAPPING_NAME
     if not mapping.exists():
         fileio.write_text_atomic(mapping, mapping_toml())

@@ -105,7 +105,7 @@ def import_recordings(input_dir: str | Path, mapping: Mapping, directory: str | 
         for key, ep in _read(mapping, handle, size):
             if isinstance(ep, ImportFailure):
                 failed.append((key, str(ep)))
-                _log.warning(f"not imported: {ep}")
+                log(f"warning: not imported: {ep}")
                 continue
             origin = ep["meta"].get("origin", {})
             meta = {"seed": origin.get("seed", index),
@@ -124,7 +124,7 @@ def import_recordings(input_dir: str | Path, mapping: Mapping, directory: str | 
                               cfg.data.jpeg_quality)
             except EpisodeError as e:
                 failed.append((key, str(e)))
-                _log.warning(f"not imported: {key}: {e}")
+                log(f"warning: not imported: {key}: {e}")
                 continue
             written.append(path.name)
             existing[key] = {**meta, "length": len(ep["timestep"]), "file": path.name}
