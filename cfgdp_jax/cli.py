@@ -204,9 +204,13 @@ def _run_eval(args) -> int:
     run_ = load_run(args.run, overrides=args.overrides)
     out = Path(args.out) if args.out else Path(args.run) / "eval"
     offset = SEED_SETS[args.set] if args.seed_offset is None else args.seed_offset
-    evaluate(run_, out, episodes=args.episodes, seed_offset=offset, record=args.record,
-             max_steps=args.max_steps, sample_seed=args.sample_seed, force=args.force,
-             overrides=args.overrides, progress=not args.no_progress)
+    res = evaluate(run_, out, episodes=args.episodes, seed_offset=offset, record=args.record,
+                   max_steps=args.max_steps, sample_seed=args.sample_seed, force=args.force,
+                   overrides=args.overrides, progress=not args.no_progress)
+    sr = res["summary"]["success_rate"]
+    where = f"the {args.set} set" if args.seed_offset is None else f"seeds from {offset}"
+    print(f"{out}: success {100 * sr['value']:.1f} % [{100 * sr['lo']:.1f}, {100 * sr['hi']:.1f}] over "
+          f"{res['settings']['episodes']} rollouts of {where}; table {out / 'table.md'}")
     return 0
 
 
