@@ -214,6 +214,11 @@ class TrainConfig:
     checkpoint_every: int = 500
     keep_checkpoints: int = 3  # the newest N are kept
     devices: str = "all"  # data parallel over: all local devices, or the first N (training/sharding.py)
+    # experiment tracking (cfgdp_jax/tracking.py): none | tensorboard (RUN/tensorboard/) | wandb
+    # (RUN/wandb/, offline unless WANDB_API_KEY or WANDB_MODE say otherwise); needs the
+    # `tracking` extra
+    tracker: str = "none"
+    tracker_project: str = "cfgdp_jax"  # the wandb project
 
     def validate(self) -> None:
         _positive(self, "batch_size", "num_steps", "lr", "adam_eps", "log_every",
@@ -232,9 +237,16 @@ class TrainConfig:
             raise ConfigError("train.ema_power / train.ema_max: need power > 0, 0 < max < 1")
         if self.val_every < 0:
             raise ConfigError(f"train.val_every={self.val_every}: must be >= 0")
+        if self.tracker not in TRACKERS:
+            raise ConfigError(f"train.tracker={self.tracker!r}: must be one of {', '.join(TRACKERS)}")
+        if not self.tracker_project.strip():
+            raise ConfigError("train.tracker_project: must not be empty")
         d = str(self.devices).strip().lower()
         if d != "all" and not (d.isdigit() and int(d) >= 1):
             raise ConfigError(f"train.devices={self.devices!r}: must be 'all' or a positive device count")
+
+
+TRACKERS = ("none", "tensorboard", "wandb")  # train.tracker (tracking.py)
 
 
 @dataclass(frozen=True)
@@ -326,9 +338,10 @@ GUIDANCE_SETTINGS = ("policy.lambda_max", "policy.lambda_mode", "policy.s_t0", "
 INFERENCE_SETTINGS = GUIDANCE_SETTINGS + ("policy.sampler", "policy.num_inference_steps",
                                           "policy.sampler_unroll", "policy.clip_sample",
                                           "act.temporal_ensemble", "act.ensemble_k")
-# How long and how verbosely training runs: a resumed run accepts a change.
+# How long and how verbosely training runs, and where it is tracked: a resumed run accepts a change.
 BOOKKEEPING_SETTINGS = ("train.num_steps", "train.log_every", "train.val_every",
-                        "train.checkpoint_every", "train.keep_checkpoints", "train.devices")
+                        "train.checkpoint_every", "train.keep_checkpoints", "train.devices",
+                        "train.tracker", "train.tracker_project")
 # The camera size the policy was trained on: a sim.* setting that evaluation cannot change.
 TRAINED_SIM_SETTINGS = ("sim.image_height", "sim.image_width")
 
@@ -572,8 +585,9 @@ def to_json(cfg: Any) -> str:
 
 # Settings added after runs and datasets were written, and the value a saved config (a run's
 # config.json or checkpoint, a dataset summary's fingerprint) without them was made with: the
-# task before the variants was `legacy`, and every cycle had its return stroke.
-ADDED_LATER = {"sim": {"task_variant": "legacy", "final_return": True}}
+# task before the variants was `legacy`, and every cycle had its return stroke; no run was tracked.
+ADDED_LATER = {"sim": {"task_variant": "legacy", "final_return": True},
+               "train": {"tracker": "none", "tracker_project": "cfgdp_jax"}}
 
 
 def with_settings_added_later(saved: Mapping[str, Any]) -> dict:
