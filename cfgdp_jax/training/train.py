@@ -9,6 +9,8 @@ A run directory holds:
     metrics.jsonl      one row per log / validation: step, loss, lr, grad_norm, val_loss,
                        val_action_mse (and ACT's val_loss_eval: the loss without dropout), time
     loss_curve.png     training and validation loss against step
+    tensorboard/, wandb/   train.tracker's copy of the rows and, at each validation, of the
+                       loss curve (cfgdp_jax/tracking.py)
 Running the same command again resumes from the newest checkpoint. The data order and every
 random draw are pure functions of (seed, step): step s uses fold_in(PRNGKey(seed), s), so an
 interrupted and resumed run ends with the same parameters as an uninterrupted one.
@@ -32,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfgdp_jax import checkpoint, fileio
+from cfgdp_jax import checkpoint, fileio, tracking
 from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import Config, ConfigError
 from cfgdp_jax.data.dataset import load_dataset
@@ -331,6 +333,7 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
     """Train `cfg` on `dataset` into `run_dir` (resuming). Returns an exit code (module doc)."""
     run_dir = Path(run_dir)
     cfg = resolve_config(cfg, dataset)
+    tracking.require(cfg.train.tracker)  # a missing package: before any work
     ckpt_dir = run_dir / "checkpoints"
     latest = checkpoint.latest_checkpoint(ckpt_dir)
     norm = None
@@ -363,6 +366,8 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
     step = int(state["step"])
     _rewrite_metrics(metrics_path, _read_metrics(metrics_path, step))
 
+    tracker = tracking.open_tracker(tc.tracker, run_dir, config_lib.to_dict(cfg), resume=latest is not None,
+                                    step=step)
     t_start = time.time()
     elapsed = lambda: elapsed0 + time.time() - t_start  # noqa: E731
     bar = None
@@ -378,6 +383,7 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
             def emit(row: dict) -> None:
                 mf.write(json.dumps(row) + "\n")
                 mf.flush()
+                tracker.log_scalars(row["step"], {k: v for k, v in row.items() if k not in ("step", "time")})
 
             def save() -> bool:
                 nonlocal last_good
@@ -435,6 +441,10 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
                     v = fns.eval_fn(state["ema"], fns.data)
                     row = {"step": step, **{k: float(x) for k, x in v.items()}, "time": round(elapsed(), 3)}
                     emit(row)
+                    if tracker.kind != "none":  # the loss curve so far, as drawn into the run
+                        _plot(run_dir)
+                        if (run_dir / "loss_curve.png").exists():
+                            tracker.log_image(step, "loss_curve", (run_dir / "loss_curve.png").read_bytes())
                     if bar is not None:
                         bar.write(f"step {step}: val_loss {row['val_loss']:.4f} "
                                   + (f"val_loss_eval {row['val_loss_eval']:.4f} " if "val_loss_eval" in row else "")
@@ -451,6 +461,7 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
     finally:
         if bar is not None:
             bar.close()
+        tracker.close()
     _plot(run_dir)
     if code == EXIT_OK:
         log(f"trained {run_dir} to step {step} in {elapsed():.1f} s")
