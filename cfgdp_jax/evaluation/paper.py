@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfgdp_jax import checkpoint, fileio
+from cfgdp_jax import checkpoint, fileio, tracking
 from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.dataset import load_dataset
@@ -541,6 +541,10 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
         return out
 
     evals = evaluate_rows(table_rows)
+    for label, (pol, _, _) in table_rows.items():  # each seed's Table I row, to its run's tracker
+        for k, e in enumerate(evals[label]):
+            tracking.log_run_summary(run_dir(root, pol, config, k), e["summary"], f"table1/{label}",
+                                     step=e["settings"]["checkpoint_step"])
     extra = evaluate_rows(scope.extra_rows())
     ctrl_rows = {p: (p, scope.sub("eval"), ()) for p in scope.control_policies()}
     ctrl_evals = evaluate_rows(ctrl_rows, control_config, 1, control_episodes) if ctrl_rows else {}

@@ -25,6 +25,7 @@ from typing import Sequence
 import jax
 import numpy as np
 
+from cfgdp_jax import tracking
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.mcap_io import write_episode
 from cfgdp_jax.evaluation import metrics
@@ -118,6 +119,14 @@ def is_complete(out_dir: Path, settings: dict) -> bool | None:
     return True if all((out_dir / f).exists() for f in needed) else None
 
 
+def _relative_name(path: Path, root: Path) -> str:
+    """`path` relative to `root` ("eval", "ablate_lambda/closed_loop/lambda_1.1"), else its name."""
+    try:
+        return path.resolve().relative_to(root.resolve()).as_posix()
+    except ValueError:
+        return path.name
+
+
 def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offset: int = rollout.EVAL_SEED_BASE,
              record: int = 3, max_steps: int | None = None, sample_seed: int = 0, force: bool = False,
              overrides: Sequence[str] = (), progress: bool = True, log=print) -> dict:
@@ -173,6 +182,8 @@ def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offse
                            "lambda_at_end": lam_end},
            "latency_ms_per_call": res.timing["policy_s"] * 1e3 / calls}
     write_json_atomic(out_dir / "metrics.json", out)  # last: marks the evaluation complete
+    run_dir = run.path.parent.parent  # RUN/checkpoints/ckpt_*.npz: to the run's tracker, if any
+    tracking.log_run_summary(run_dir, summary, _relative_name(out_dir, run_dir), step=run.step)
     sr = summary["success_rate"]
     log(f"{run.policy.name}: success {100 * sr['value']:.1f} % [{100 * sr['lo']:.1f}, {100 * sr['hi']:.1f}] "
         f"over {episodes} rollouts; {res.timing['total_s']:.1f} s (policy {res.timing['policy_s']:.1f} s, "
