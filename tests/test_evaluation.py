@@ -40,7 +40,7 @@ def tiny_run(tmp_path_factory, dataset):
     from cfgdp_jax.training.train import train_run
 
     run_dir = tmp_path_factory.mktemp("evalrun") / "cfgdp-tiny"
-    cfg = get_config("tiny", TINY + ["policy.name=cfgdp"])
+    cfg = get_config("tiny", TINY + ["policy.name=cfgdp", "train.tracker=tensorboard"])  # evaluations log to it
     assert train_run(cfg, dataset, run_dir, progress=False, log=lambda *a, **k: None) == 0
     return run_dir
 
@@ -102,6 +102,10 @@ def test_eval_writes_metrics_table_figure_mcap_and_mp4(evaluated, tiny_run):
     assert pr["timeout"] == [True] * N_ENVS and pr["termination_step"] == [MAX_STEPS] * N_ENVS
     assert m["summary"]["success_rate"]["value"] == 0.0
     assert "| success rate | 0.0 % |" in (evaluated / "table.md").read_text()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tb = EventAccumulator(str(tiny_run / "tensorboard")).Reload()  # the run's train.tracker
+    assert [(e.step, e.value) for e in tb.Scalars("eval/success_rate")] == [(20, 0.0)]
     img = cv2.imread(str(evaluated / "termination_hist.png"))
     assert img is not None and img.shape[0] > 100
     tr = np.load(evaluated / "traces.npz", allow_pickle=False)
