@@ -597,7 +597,8 @@ def _command_of(argv: list[str]) -> str | None:
 
 def setup_logging(level: str = "info") -> None:
     """cfgdp_jax's log records -> stderr, with time and level, written through tqdm so that they
-    do not break a progress bar. Idempotent (one handler)."""
+    do not break a progress bar; not passed on to the root logger. Idempotent (one handler);
+    reset_logging() undoes it."""
     from tqdm import tqdm
 
     class _TqdmHandler(logging.Handler):
@@ -616,6 +617,16 @@ def setup_logging(level: str = "info") -> None:
     h.setFormatter(logging.Formatter(LOG_FORMAT, datefmt="%Y-%m-%d %H:%M:%S"))
     root.addHandler(h)
     root.setLevel(level.upper())
+    root.propagate = False  # a library's logging.basicConfig() on the root logger would print them twice
+
+
+def reset_logging() -> None:
+    """Undo setup_logging: cfgdp_jax's records go to the root logger again (tests/conftest.py)."""
+    lg = logging.getLogger("cfgdp_jax")
+    for h in [h for h in lg.handlers if getattr(h, "_cfgdp", False)]:
+        lg.removeHandler(h)
+    lg.setLevel(logging.NOTSET)
+    lg.propagate = True
 
 
 def _check_overrides(args) -> None:

@@ -24,6 +24,17 @@ setup_environment(fast_compile=True)
 
 import pytest  # noqa: E402
 
+from cfgdp_jax import cli  # noqa: E402 (imports nothing heavy)
+
+
+@pytest.fixture(autouse=True)
+def _cli_logging_undone():
+    """A test that runs `cli.main` leaves no log handler behind: the next test's library calls
+    log to the root logger, where pytest's caplog reads them."""
+    yield
+    cli.reset_logging()
+
+
 SMALL_BATCH = 4
 SEEDS2 = (0, 1, 2)
 TINY = ["image_height=32", "image_width=40", "crop_height=28", "crop_width=36", "encoder_channels=8,8",

@@ -117,11 +117,11 @@ def test_logs_carry_time_and_level_and_follow_log_level(capsys):
         assert "quiet" not in err and "WARNING cfgdp_jax.x: loud" in err
         ours = [h for h in logging.getLogger("cfgdp_jax").handlers if getattr(h, "_cfgdp", False)]
         assert len(ours) == 1  # set up twice, one handler
-    finally:  # leave logging as the other tests expect it: no handler of ours
-        lg = logging.getLogger("cfgdp_jax")
-        for h in [h for h in lg.handlers if getattr(h, "_cfgdp", False)]:
-            lg.removeHandler(h)
-        lg.setLevel(logging.NOTSET)
+        assert not logging.getLogger("cfgdp_jax").propagate  # never twice, whatever the root logger has
+    finally:
+        cli.reset_logging()
+    assert logging.getLogger("cfgdp_jax").propagate and not [
+        h for h in logging.getLogger("cfgdp_jax").handlers if getattr(h, "_cfgdp", False)]
 
 
 def test_log_level_goes_before_or_after_the_command():
