@@ -20,12 +20,17 @@ ARGS ?=
 # that `cfgdp` and the tests behave the same with or without make; a value in the environment
 # wins there.
 
-.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda lambda-study entropy probe paper import export serve video
+.PHONY: setup check-system test demos bench bench-sim train clean-venv help eval ablate-lambda lambda-study entropy probe paper import export serve video
 
 help:
 	@echo "make setup | test | demos | import | export | train | eval | video | ablate-lambda | lambda-study | entropy | probe | paper | bench | bench-sim | serve  (see README.md)"
 
-$(VENV)/.installed: pyproject.toml
+# The system packages pip cannot install (EGL / GL / GLES loaders, Mesa's software driver, python3's
+# venv module): checked before .venv is built; prints the apt line and stops (exit 2) when one is missing.
+check-system:
+	@PYTHON=$(PYTHON) bash tools/check_system.sh
+
+$(VENV)/.installed: pyproject.toml | check-system
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
 	$(VENV)/bin/pip install -q -e '.[dev]'
