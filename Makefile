@@ -77,9 +77,9 @@ bench-sim: setup
 	$(CFGDP) bench --config $(CONFIG) --only sim $(ARGS)
 
 # The benchmarks of this machine (warm-up, repeats, p50/p99): JSON + table under runs/bench/,
-# kept in docs/bench/ and the README's table rebuilt from every kept result.
+# kept in docs/bench/ and the table of docs/benchmarks.md rebuilt from every kept result.
 bench: setup
-	$(CFGDP) bench --config $(CONFIG) --record docs/bench --readme README.md $(ARGS)
+	$(CFGDP) bench --config $(CONFIG) --record docs/bench --readme docs/benchmarks.md $(ARGS)
 
 train: setup $(DATA)/dataset.json
 	$(CFGDP) train --policy $(POLICY) --config $(CONFIG) --data $(DATA) --run $(RUN) --seed $(SEED) $(ARGS)

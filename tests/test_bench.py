@@ -4,6 +4,7 @@ No timing is asserted: speeds are benchmarks (`make bench`), never test conditio
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -72,6 +73,21 @@ def test_readme_block_is_replaced_and_the_rest_kept(tmp_path):
     with pytest.raises(ValueError, match="PLAIN.md"):
         report.update_readme(plain, res)
     assert plain.read_text() == "no markers\n"
+
+
+def test_make_bench_rebuilds_the_table_of_docs_benchmarks_and_it_is_current(tmp_path):
+    # the file `make bench` passes to --readme holds the block, and the committed table is the one
+    # update_readme writes from the kept results in docs/bench/
+    root = Path(__file__).resolve().parents[1]
+    (line,) = [ln for ln in (root / "Makefile").read_text().splitlines() if "--record docs/bench" in ln]
+    target = line.split("--readme", 1)[1].split()[0]
+    assert target == "docs/benchmarks.md"
+    doc = root / target
+    copy = tmp_path / "benchmarks.md"
+    copy.write_text(doc.read_text())
+    report.update_readme(copy, report.load_results(sorted((root / "docs" / "bench").glob("bench_*.json"))))
+    assert copy.read_text() == doc.read_text()
+    assert "| CPU 2 cores (AMD EPYC) | cpu | cfgdp: DDIM-10 + CFG, batch 1" in doc.read_text()
 
 
 def test_bench_cli_refuses_bad_arguments(capsys):

@@ -3,7 +3,7 @@
     cfgdp bench --config cpu                               # make bench: this CPU
     cfgdp bench --config paper --only peaks,policy,train --dtypes float32,bfloat16   # a GPU
     cfgdp bench --config cpu --only sim --envs 1024 4096 16384
-    cfgdp bench --config cpu --record docs/bench --readme README.md   # keep it, redo the table
+    cfgdp bench --config cpu --record docs/bench --readme docs/benchmarks.md   # keep it, redo the table
 
 Measures (suite.py): peaks (matmul per dtype, copy), sim (physics steps/s per N), policy
 (DDIM + CFG call, batch 1, host -> host, per dtype), act (ACT step), train (samples/s, FLOPs,
@@ -11,7 +11,7 @@ MFU, per dtype), rollouts (closed loop with rendering: scripted and policy). Eve
 warm (compilation timed apart) and the median of many calls, with p99. Writes
 OUT/bench_<machine>_<config>.json and .md; --record also merges the rows into the kept result
 of this machine and preset in a folder (a row replaces the kept row that measured the same
-thing; the others stay) and --readme rebuilds the README's table from all kept results.
+thing; the others stay) and --readme rebuilds the table of a markdown file (docs/benchmarks.md) from all kept results.
 """
 
 from __future__ import annotations
