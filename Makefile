@@ -23,7 +23,7 @@ ARGS ?=
 .PHONY: setup check-system test demos bench bench-sim train clean-venv help eval ablate-lambda lambda-study entropy probe paper import export serve video
 
 help:
-	@echo "make setup | test | demos | import | export | train | eval | video | ablate-lambda | lambda-study | entropy | probe | paper | bench | bench-sim | serve  (see README.md)"
+	@echo "make setup | check-system | test | demos | import | export | train | eval | video | ablate-lambda | lambda-study | entropy | probe | paper | bench | bench-sim | serve | clean-venv  (see docs/usage.md)"
 
 # The system packages pip cannot install (EGL / GL / GLES loaders, Mesa's software driver, python3's
 # venv module): checked before .venv is built; prints the apt line and stops (exit 2) when one is missing.

@@ -1,5 +1,5 @@
 """Benchmark results as files: one JSON per (machine, preset) run of `cfgdp bench`, a markdown
-table of it, and the README's table rebuilt from every recorded JSON (docs/bench/*.json).
+table of it, and the table of docs/benchmarks.md rebuilt from every recorded JSON (docs/bench/*.json).
 
 JSON layout: {"format": 1, "machine": timing.machine_info(), "config": preset, "command": argv,
               "rows": [suite rows ...]}
