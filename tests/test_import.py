@@ -62,7 +62,7 @@ def _mapping(tmp: Path, fmt="rosbag2", **over) -> Path:
 
 
 def write_bag(path: Path, storage: str, *, encoding="rgb8", drop_topic=None, back_in_time=False,
-              rename_joint=None, cmd_type="JointState", marks=()):
+              rename_joint=None, cmd_type="JointState", marks=(), joint_span_ms=None):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -103,6 +103,8 @@ def write_bag(path: Path, storage: str, *, encoding="rgb8", drop_topic=None, bac
         msgs.append((ns + 2_000_000, "/cam/wrist/compressed", Comp.__msgtype__,
                      ts.serialize_cdr(m, Comp.__msgtype__)))
     jt = _ns(JOINT_HZ, int(DURATION_S * JOINT_HZ))
+    if joint_span_ms is not None:  # joint states only in [lo, hi] ms: other topics outlast them
+        jt = jt[(jt >= T0 + joint_span_ms[0] * 1_000_000) & (jt <= T0 + joint_span_ms[1] * 1_000_000)]
     stamps = jt.copy()
     if back_in_time:  # header stamps going back, received in order
         stamps[100], stamps[101] = stamps[101], stamps[100]
@@ -154,12 +156,14 @@ def imported_bags(bags, tmp_path_factory):
     return out, s
 
 
-def _check_against_signals(ep, head_gray=False):
+def _check_against_signals(ep, head_gray=False, joint_span_ms=None):
     """Resampled rows against the known signals, by an independent numpy nearest search."""
     T = len(ep["timestep"])
     cam_h = _ns(CAM_HZ, int(DURATION_S * CAM_HZ), 3_000_000)
     cam_w = _ns(CAM_HZ, int(DURATION_S * CAM_HZ), 11_000_000)
     jt = _ns(JOINT_HZ, int(DURATION_S * JOINT_HZ))
+    if joint_span_ms is not None:
+        jt = jt[(jt >= T0 + joint_span_ms[0] * 1_000_000) & (jt <= T0 + joint_span_ms[1] * 1_000_000)]
     cmd = _ns(CMD_HZ, int(DURATION_S * CMD_HZ), 40_000_000)
     t0 = max(cam_h[0], cam_w[0], jt[0], cmd[0])
     t1 = min(cam_h[-1], cam_w[-1], jt[-1], cmd[-1])
@@ -212,11 +216,14 @@ def test_imported_directory_loads_and_trains_windows(imported_bags):
 def test_segments(bags, tmp_path):
     from cfgdp_jax.data.importers.resample import windows
 
+    from cfgdp_jax.data.importers.resample import OPEN_END as END, OPEN_START as START
+
     t = np.array([0, 10, 20, 100, 110, 300], dtype=np.int64)
-    assert windows(t) == [(0, 301)]
-    assert windows(t, gap_ns=50) == [(0, 100), (100, 300), (300, 301)]
-    assert windows(t, marks=np.array([15, 500])) == [(15, 301)]
-    assert windows(t, gap_ns=50, marks=np.array([5])) == [(5, 100), (100, 300), (300, 301)]
+    assert windows(t) == [(START, END)]
+    assert windows(t, gap_ns=50) == [(START, 100), (100, 300), (300, END)]
+    assert windows(t, marks=np.array([15, 500])) == [(15, END)]
+    assert windows(t, gap_ns=50, marks=np.array([5])) == [(5, 100), (100, 300), (300, END)]
+    assert windows(t, marks=np.array([500])) == []
     write_bag(tmp_path / "bags" / "takes", "mcap", marks=(0.0, 1.2))
     m = load_mapping(_mapping(tmp_path, segments={"topic": "/episode_start"}))
     s = import_recordings(tmp_path / "bags", m, tmp_path / "seg", CFG, log=lambda *a, **k: None)
@@ -229,6 +236,35 @@ def test_segments(bags, tmp_path):
     m2 = parse_mapping({**json.loads(_mapping(tmp_path).read_text()), "segments": {"gap_s": 0.2}})
     s = import_recordings(bags / "run_a", m2, tmp_path / "gap", CFG, log=lambda *a, **k: None)
     assert len(s["written"]) == 1  # the joint states never pause 0.2 s: one episode
+
+
+def test_grid_edges_follow_the_rule_when_other_topics_outlast_the_joint_states(tmp_path):
+    """docs/data.md: the grid t_k = t_0 + k * 100 ms runs from the latest first message of all
+    mapped topics to the earliest last one; T = (t_last - t_0) // 100 ms + 1 rows.
+
+    Topics (ms after T0): head camera 3 + i * 33.3 (i < 75: to 2469.7), wrist 11 + i * 33.3
+    (to 2477.7), /cmd 40 + 100 k (k < 25: 25 control steps, to 2440).
+    ends: joint states 0 .. 2440 ms (both cameras outlast them). t_0 = max(3, 11, 40, 0) = 40,
+        t_last = min(2469.7, 2477.7, 2440, 2440) = 2440: T = (2440 - 40) // 100 + 1 = 25, one
+        row per command. (Cut at the last joint state, the cameras' last frames would be 2436.3
+        and 2411 ms and the grid would end at 2340 ms: 24 rows.)
+    starts: joint states 50 .. 2495 ms (the cameras begin before them). t_0 = max(3, 11, 40,
+        50) = 50, t_last = min(2469.7, 2477.7, 2440, 2495) = 2440: T = (2440 - 50) // 100 + 1
+        = 24 rows from T0 + 50 ms. (Cut at the first joint state, the cameras' first frames
+        would be 69.7 and 77.7 ms and the grid would start at 77.7 ms.)
+    """
+    write_bag(tmp_path / "bags" / "ends", "mcap", joint_span_ms=(0, 2440))
+    write_bag(tmp_path / "bags" / "starts", "mcap", joint_span_ms=(50, 2495))
+    s = import_recordings(tmp_path / "bags", load_mapping(_mapping(tmp_path)), tmp_path / "out",
+                          CFG, log=lambda *a, **k: None)
+    assert s["failed"] == [] and len(s["written"]) == 2
+    ends, starts = (read_episode(tmp_path / "out" / f"episode_{i:04d}.mcap") for i in (0, 1))
+    assert ends["meta"]["import_key"] == "ends" and len(ends["timestep"]) == 25
+    assert ends["meta"]["resample"]["t0_ns"] == T0 + 40_000_000
+    assert starts["meta"]["import_key"] == "starts" and len(starts["timestep"]) == 24
+    assert starts["meta"]["resample"]["t0_ns"] == T0 + 50_000_000
+    _check_against_signals(ends, joint_span_ms=(0, 2440))
+    _check_against_signals(starts, joint_span_ms=(50, 2495))
 
 
 def test_next_state(bags, tmp_path):

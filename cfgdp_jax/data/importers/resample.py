@@ -80,22 +80,33 @@ def select(stream: Stream, grid: np.ndarray, period_ns: int, where: str) -> tupl
     return idx, float(off.max() / 1e6) if off.size else 0.0
 
 
+# The open outer edges of windows(): the first window (without marks) begins, and the last ends,
+# with the recording, not with the joint states (another stream may start before or end after them).
+OPEN_START = int(np.iinfo(np.int64).min)
+OPEN_END = int(np.iinfo(np.int64).max)
+
+
 def windows(times: np.ndarray, gap_ns: int | None = None,
             marks: np.ndarray | None = None) -> list[tuple[int, int]]:
-    """[(start, end)] ns, end exclusive: the recording cut where `times` pauses longer than
-    `gap_ns` and at each time in `marks` (episodes then begin at the marks). One window for the
-    whole recording by default."""
+    """[(start, end)] ns, end exclusive: the recording cut where `times` (the joint states)
+    pauses longer than `gap_ns` and at each time in `marks` (episodes then begin at the marks).
+    One window for the whole recording by default. The first window begins at OPEN_START (at the
+    first mark with marks) and the last ends at OPEN_END, so a stream that outlasts the joint
+    states keeps its messages and the control grid of build_episode runs, as the rule says, to
+    the earliest last message of all streams (here: the joint states' last)."""
     cuts = []
-    first = int(times[0])
+    first = OPEN_START
     if gap_ns is not None and len(times) > 1:
         d = np.diff(times)
         cuts += [int(times[i + 1]) for i in np.flatnonzero(d > gap_ns)]
     if marks is not None:  # episodes begin at the marks: what comes before the first is dropped
         inside = [int(m) for m in marks if times[0] <= m <= times[-1]]
+        if not inside:
+            return []
         cuts += inside
-        first = min(inside) if inside else int(times[-1]) + 1
-    edges = [first] + sorted(c for c in set(cuts) if c > first) + [int(times[-1]) + 1]
-    return [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+        first = min(inside)
+    edges = [first] + sorted(c for c in set(cuts) if c > first) + [OPEN_END]
+    return list(zip(edges[:-1], edges[1:]))
 
 
 def crop(stream: Stream, start: int, end: int) -> Stream | None:
