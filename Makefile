@@ -1,5 +1,5 @@
 # cfgdp_jax: every target depends on the environment (.venv), and the ones that read demos on
-# the demos (written first if DATA has none), so a fresh clone needs only `make paper` (the main
+# the demos (written first if the default DATA has none), so a fresh clone needs only `make paper` (the main
 # job) and `make test`.
 SHELL := /bin/bash
 PYTHON ?= python3
@@ -12,7 +12,11 @@ CONFIG ?= cpu
 DATA ?= data/screw
 SEED ?= 0
 SEEDS ?= 1
-RUN ?= runs/$(POLICY)-$(CONFIG)-seed$(SEED)
+# Runs are named after their data too (runs/cfgdp-cpu-robot-seed0 for DATA=data/robot), except
+# for the default data/screw, whose runs keep the names of `cfgdp paper` and the docs (as
+# `cfgdp train` without --run names them).
+DATA_NAME = $(notdir $(patsubst %/,%,$(DATA)))
+RUN ?= runs/$(POLICY)-$(CONFIG)$(if $(filter screw,$(DATA_NAME)),,-$(DATA_NAME))-seed$(SEED)
 ARGS ?=
 
 # XLA_FLAGS (MJX on the CPU is ~30x faster without XLA's fusion emitters, DESIGN section 2),
@@ -51,9 +55,16 @@ test: setup
 demos: setup
 	$(CFGDP) demos --config $(CONFIG) --data $(DATA) $(ARGS)
 
-# The demos a target reads: written by `cfgdp demos` when DATA has no dataset.json yet.
+# The demos a target reads: written by `cfgdp demos` when DATA has no dataset.json yet, for the
+# default DATA only. Any other DATA without one (a typo, an import that wrote nothing) stops here
+# with one line, writing nothing: `make demos DATA=...` or `make import ...` fill it.
+ifneq ($(filter data/screw data/screw/,$(DATA)),)
 $(DATA)/dataset.json: | setup
 	$(CFGDP) demos --config $(CONFIG) --data $(DATA)
+else
+$(DATA)/dataset.json:
+	$(error $(DATA) has no dataset.json: run make demos or make import)
+endif
 
 # A robot's recordings (INPUT: a directory of ROS 2 bags or a LeRobot dataset; MAPPING: the
 # mapping file, docs/data.md) -> episode files + dataset.json in DATA.

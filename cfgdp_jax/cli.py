@@ -143,7 +143,8 @@ def _args_train(p):
 
     p.add_argument("--policy", default=None, help=f"{', '.join(POLICY_NAMES)} (default: the config's policy.name)")
     p.add_argument("--data", default=DEFAULT_DATA, help="directory of episode_*.mcap files")
-    p.add_argument("--run", default=None, help="run directory (default runs/<policy>-<config>-seed<k>)")
+    p.add_argument("--run", default=None, help="run directory (default runs/<policy>-<config>-seed<k> for "
+                   f"the default --data {DEFAULT_DATA}, runs/<policy>-<config>-<data name>-seed<k> for other data)")
     p.add_argument("--seed", type=int, default=None, help="training seed (train.seed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.epilog = sections_help()
@@ -162,13 +163,24 @@ def train_config(args):
     return get_config(args.config, overrides)
 
 
+def default_run_dir(policy: str, config: str, seed: int, data: str) -> str:
+    """`cfgdp train`'s run directory without --run (the Makefile's RUN default is the same): the
+    data directory's name is part of it, except for the default data (data/screw), whose runs
+    keep the names `cfgdp paper` and the docs use."""
+    import os
+
+    name = os.path.basename(os.path.normpath(data))
+    tag = "" if name == os.path.basename(DEFAULT_DATA) else f"-{name}"
+    return f"runs/{policy}-{config}{tag}-seed{seed}"
+
+
 def _run_train(args) -> int:
     from cfgdp_jax.data.dataset import load_dataset
     from cfgdp_jax.training.train import train_run
 
     cfg = train_config(args)
     dataset = load_dataset(args.data)
-    run_dir = args.run or f"runs/{cfg.policy.name}-{cfg.name}-seed{cfg.train.seed}"
+    run_dir = args.run or default_run_dir(cfg.policy.name, cfg.name, cfg.train.seed, args.data)
     return train_run(cfg, dataset, run_dir, progress=not args.no_progress)
 
 

@@ -73,6 +73,7 @@ class Dataset:
     meta: tuple = ()
     files: tuple = ()
     skipped: tuple = ()  # (file, reason) of each bad file left out by load_dataset
+    fingerprint: dict | None = None  # load_dataset's data_fingerprint of the directory (None in memory)
 
     # -- sizes -------------------------------------------------------------------------------
     @property
@@ -143,7 +144,7 @@ class Dataset:
                        split=self.split[idx].copy(),
                        meta=tuple(self.meta[e] for e in idx) if self.meta else (),
                        files=tuple(self.files[e] for e in idx) if self.files else (),
-                       skipped=self.skipped)
+                       skipped=self.skipped, fingerprint=self.fingerprint)
 
 
 def dataset_from_episodes(episodes: Sequence[dict], files: Sequence[str] | None = None) -> Dataset:
@@ -186,6 +187,37 @@ def dataset_from_episodes(episodes: Sequence[dict], files: Sequence[str] | None 
 def episode_files(directory: str | os.PathLike) -> list[Path]:
     """The `episode_*.mcap` files in `directory`, sorted by name."""
     return sorted(Path(directory).glob(EPISODE_GLOB))
+
+
+# dataset.json keys that a rerun of `cfgdp demos` / `cfgdp import` over the same episodes changes
+# (timings, what this run wrote or kept, the command's bookkeeping settings): not part of the
+# data's fingerprint.
+RERUN_SUMMARY_KEYS = ("timing", "generated", "reused", "written", "kept", "failed", "status", "config")
+
+
+def data_fingerprint(directory: str | os.PathLike, files: Sequence[Path] | None = None) -> dict:
+    """What a training run records of its data (training/train.py): {"directory", "summary_sha256"
+    (of dataset.json without RERUN_SUMMARY_KEYS; None without a dataset.json), "files" (the
+    episode file names), "sha256" (of the summary hash and every file's name and size)}. The
+    same episodes give the same "sha256" after a rerun of the command that wrote them; another
+    dataset, an episode more or less, or a file of another size give another."""
+    directory = Path(directory)
+    files = episode_files(directory) if files is None else list(files)
+    summary_sha = None
+    summary_path = directory / "dataset.json"
+    if summary_path.exists():
+        try:
+            summary = json.loads(summary_path.read_text())
+            summary = {k: v for k, v in summary.items() if k not in RERUN_SUMMARY_KEYS}
+            text = json.dumps(summary, sort_keys=True)
+        except (OSError, ValueError, AttributeError):
+            text = summary_path.read_bytes().decode("utf-8", "replace")
+        summary_sha = hashlib.sha256(text.encode()).hexdigest()
+    h = hashlib.sha256(f"cfgdp-data\n{summary_sha}\n".encode())
+    for f in files:
+        h.update(f"{f.name}\t{f.stat().st_size}\n".encode())
+    return {"directory": str(directory.resolve()), "summary_sha256": summary_sha,
+            "files": [f.name for f in files], "sha256": h.hexdigest()}
 
 
 def _cache_key(files: Sequence[Path]) -> str:
@@ -298,7 +330,8 @@ def load_dataset(directory: str | os.PathLike, *, split: str | None = None,
     if verbose:
         for _, err in skipped:  # one line per bad file; err starts with the file's path
             _log.warning(f"load_dataset skipped {err}")
-    ds = dataclasses.replace(ds, skipped=tuple((str(p), str(e)) for p, e in skipped))
+    ds = dataclasses.replace(ds, skipped=tuple((str(p), str(e)) for p, e in skipped),
+                             fingerprint=data_fingerprint(directory, files))
     if split is not None:
         idx = ds.episodes_in(split)
         if len(idx) == 0:
@@ -309,4 +342,4 @@ def load_dataset(directory: str | os.PathLike, *, split: str | None = None,
 
 
 
-__all__ = ["Dataset", "dataset_from_episodes", "load_dataset", "episode_files"]
+__all__ = ["Dataset", "dataset_from_episodes", "load_dataset", "episode_files", "data_fingerprint"]

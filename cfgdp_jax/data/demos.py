@@ -11,7 +11,10 @@ skips episodes whose file exists and reads back fine, and redoes missing or corr
 `--force` redoes all. `<data>/dataset.json` records the settings (written first, with
 "status": "incomplete") and, at the end, the summary (counts, split, success rate, S_t at
 which each cycle ends, per-stage times). A directory holding a dataset made with other
-settings (image size, K, seeds, ...) is refused (exit 2) and left as it is.
+settings (image size, K, seeds, ...) is refused (exit 2) and left as it is. Demos are written
+only into a new (missing or empty) directory or one that `cfgdp demos` wrote (its dataset.json
+says "writer": "cfgdp demos"); any other directory, an imported one included, is refused with
+--force too, and nothing in it is touched.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ _log = logging.getLogger(__name__)
 SEED_STRIDE = 100_000  # episode i of dataset seed s uses simulator seed s * SEED_STRIDE + i
 SUMMARY_NAME = "dataset.json"
 SUMMARY_VERSION = 1
+WRITER = "cfgdp demos"  # dataset.json's "writer": the directories make_demos may write into
 # data.* settings that change what the episodes are (seeds, split); sim.* all do.
 _DATA_FINGERPRINT = ("num_episodes", "seed", "split_seed", "val_fraction")
 
@@ -66,6 +70,40 @@ def split_assignment(num_episodes: int, val_fraction: float, split_seed: int) ->
 
 def _fingerprint(cfg: Config) -> dict:
     return {"sim": to_dict(cfg.sim), "data": {k: getattr(cfg.data, k) for k in _DATA_FINGERPRINT}}
+
+
+def written_by_demos(summary: dict) -> bool:
+    """Whether a dataset.json (parsed) was written by `cfgdp demos` (its "writer"; a summary from
+    before that field: the demos' "seed_rule" and no importer's "source")."""
+    return summary.get("writer") == WRITER or ("seed_rule" in summary and "source" not in summary)
+
+
+def check_demos_directory(directory: str | os.PathLike) -> None:
+    """Raise ConfigError (naming `directory`) unless `cfgdp demos` may write there: it is missing,
+    empty (hidden entries aside) or holds a dataset.json that `cfgdp demos` wrote."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return  # missing (a path that is a file is refused by make_demos)
+    summary_path = directory / SUMMARY_NAME
+    keep = "use another --data directory for demos (nothing was changed)"
+    if summary_path.exists():
+        try:
+            summary = json.loads(summary_path.read_text())
+            source = summary.get("source")
+        except (OSError, ValueError, AttributeError) as e:
+            raise ConfigError(f"{summary_path}: unreadable dataset summary ({e}); move it away or "
+                              f"{keep}") from None
+        if written_by_demos(summary):
+            return
+        what = (f"episodes imported from {source} (`cfgdp import`)" if source in ("rosbag2", "lerobot")
+                else f"a {SUMMARY_NAME} that `cfgdp demos` did not write")
+        raise ConfigError(f"{directory} holds {what}; {keep}")
+    entries = sorted(p.name for p in directory.iterdir() if not p.name.startswith("."))
+    if entries:
+        raise ConfigError(f"{directory} is not empty ({len(entries)} entries: "
+                          f"{', '.join(entries[:3])}{', ...' if len(entries) > 3 else ''}) and has no "
+                          f"{SUMMARY_NAME} of `cfgdp demos`: demos go into a new or empty directory or "
+                          f"one that `cfgdp demos` wrote; {keep}")
 
 
 def check_compatible(cfg: Config, directory: Path) -> None:
@@ -147,6 +185,7 @@ def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False
     log = log or _log.info
     if directory.exists() and not directory.is_dir():
         raise ConfigError(f"--data {directory}: exists and is not a directory")
+    check_demos_directory(directory)  # with force too: never over another writer's data
     directory.mkdir(parents=True, exist_ok=True)
     if not force:
         check_compatible(cfg, directory)
@@ -162,7 +201,8 @@ def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False
                 f.unlink()
     seeds = episode_seeds(cfg)
     split = split_assignment(n, cfg.data.val_fraction, cfg.data.split_seed)
-    base = {"version": SUMMARY_VERSION, "fingerprint": _fingerprint(cfg),
+    base = {"version": SUMMARY_VERSION, "writer": WRITER, "source": "scripted",
+            "fingerprint": _fingerprint(cfg),
             "config": {"name": cfg.name, "sim": to_dict(cfg.sim), "data": to_dict(cfg.data)},
             "seed_rule": f"episode i uses simulator seed data.seed * {SEED_STRIDE} + i",
             "split_rule": "numpy default_rng(data.split_seed).permutation(n); first "

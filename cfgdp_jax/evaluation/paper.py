@@ -499,7 +499,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
         cmds.append(f"cfgdp train --policy {pol} --config {config} --data {ds_dir} "
                     f"--run {rd} --seed {k}" + "".join(f" {o}" for o in ov))
         if done >= cfg.train.num_steps:
-            check_run_settings(resolve_config(cfg, ds), rd)  # a run of other settings is refused, not reused
+            check_run_settings(resolve_config(cfg, ds), rd, dataset=ds)  # other settings or data: refused, not reused
             log(f"{rd}: trained ({done} steps); reused")
             continue
         code = train_run(cfg, ds, rd, progress=progress, log=log)

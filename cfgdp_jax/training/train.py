@@ -5,6 +5,8 @@
 A run directory holds:
     config.json        the resolved config (S_t0 filled in from the train split)
     normalizer.json    the fitted normaliser (also inside every checkpoint)
+    data.json          the data it was trained on (data/dataset.py data_fingerprint): a resume or
+                       a reuse on other data is refused
     checkpoints/       ckpt_<step>.npz: params, EMA params, optimiser state, PRNG key + JSON meta
     metrics.jsonl      one row per log / validation: step, loss, lr, grad_norm, val_loss,
                        val_action_mse (and ACT's val_loss_eval: the loss without dropout), time
@@ -306,13 +308,16 @@ def _rewrite_metrics(path: Path, rows: list[dict]) -> None:
     fileio.write_lines_atomic(path, (json.dumps(r) for r in rows))
 
 
-def check_run_settings(cfg: Config, run_dir: str | os.PathLike) -> None:
+def check_run_settings(cfg: Config, run_dir: str | os.PathLike, dataset=None) -> None:
     """Refuse (ConfigError naming the fields) a run directory whose saved config.json differs
     from `cfg` (resolved) in a setting that shaped the training; changes of the inference and
     bookkeeping settings (config.INFERENCE_SETTINGS, config.BOOKKEEPING_SETTINGS) are accepted;
     a setting added after the run was started counts as the value it was made with
-    (config.ADDED_LATER). A run without config.json passes."""
+    (config.ADDED_LATER). A run without config.json passes. With `dataset`, a run trained on
+    other data is refused too (check_run_data)."""
     run_dir = Path(run_dir)
+    if dataset is not None:
+        check_run_data(run_dir, getattr(dataset, "fingerprint", None))
     saved_cfg_path = run_dir / "config.json"
     if not saved_cfg_path.exists():
         return
@@ -327,6 +332,30 @@ def check_run_settings(cfg: Config, run_dir: str | os.PathLike) -> None:
                           f"config.INFERENCE_SETTINGS and config.BOOKKEEPING_SETTINGS)")
 
 
+DATA_NAME = "data.json"
+
+
+def check_run_data(run_dir: str | os.PathLike, fingerprint: dict | None) -> None:
+    """Refuse (ConfigError naming both) a run directory whose data.json records other data than
+    `fingerprint` (data/dataset.py data_fingerprint; None: a dataset built in memory, not
+    checked). A run without data.json (from before runs recorded it) passes."""
+    path = Path(run_dir) / DATA_NAME
+    if fingerprint is None or not path.exists():
+        return
+    try:
+        have = json.loads(path.read_text())
+        same = have["sha256"] == fingerprint["sha256"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ConfigError(f"{path}: unreadable record of the run's data ({e})") from None
+    if not same:
+        def what(fp):
+            return (f"{fp.get('directory')} (data fingerprint {str(fp.get('sha256'))[:12]}, "
+                    f"{len(fp.get('files', []))} episode files)")
+        raise ConfigError(f"{run_dir}: the run was trained on {what(have)}, not on "
+                          f"{what(fingerprint)}: resume it on the data it was trained on, or use "
+                          f"a new --run")
+
+
 def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: bool = True,
               log=_log.info) -> int:
     """Train `cfg` on `dataset` into `run_dir` (resuming). Returns an exit code (module doc)."""
@@ -335,8 +364,12 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
     ckpt_dir = run_dir / "checkpoints"
     latest = checkpoint.latest_checkpoint(ckpt_dir)
     norm = None
+    fingerprint = getattr(dataset, "fingerprint", None)
     if latest is not None:
-        check_run_settings(cfg, run_dir)
+        check_run_settings(cfg, run_dir, dataset=dataset)
+        if fingerprint is not None and not (run_dir / DATA_NAME).exists():
+            _log.warning(f"{run_dir}: no record of the data it was trained on (a run from before "
+                         f"runs recorded it); resuming on {fingerprint['directory']} and recording it")
         _, meta0 = checkpoint.read_checkpoint(latest)
         if meta0.get("inference_only"):
             if int(meta0.get("step", 0)) >= cfg.train.num_steps:
@@ -350,6 +383,8 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
     run_dir.mkdir(parents=True, exist_ok=True)
     fileio.write_json_atomic(run_dir / "config.json", config_lib.to_dict(cfg))
     fileio.write_json_atomic(run_dir / "normalizer.json", norm_lib.to_dict(fns.normalizer))
+    if fingerprint is not None:
+        fileio.write_json_atomic(run_dir / DATA_NAME, fingerprint)
     metrics_path = run_dir / "metrics.jsonl"
 
     for stale in ckpt_dir.glob(".ckpt_*") if ckpt_dir.is_dir() else []:
