@@ -74,10 +74,12 @@ import: setup
 	@test -n "$(INPUT)" -a -n "$(MAPPING)" || { echo "make import needs INPUT=<bags or LeRobot dir> MAPPING=<mapping.toml> DATA=<new dir>"; exit 2; }
 	$(CFGDP) import --config $(CONFIG) --input $(INPUT) --mapping $(MAPPING) --data $(DATA) $(ARGS)
 
-# Episode files of DATA (demos, or RUN/eval rollouts) -> one ROS 2 bag each (MCAP storage) in OUT.
-OUT ?= $(DATA)-rosbag2
+# Episode files of DATA (demos, or RUN/eval rollouts) -> OUT: one ROS 2 bag each (MCAP storage),
+# or FORMAT=lerobot: one LeRobot v3.0 dataset (parquet + mp4).
+FORMAT ?= rosbag2
+OUT ?= $(DATA)-$(FORMAT)
 export: setup
-	$(CFGDP) export --format rosbag2 --data $(DATA) --out $(OUT) $(ARGS)
+	$(CFGDP) export --format $(FORMAT) --data $(DATA) --out $(OUT) $(ARGS)
 
 bench-sim: setup
 	$(CFGDP) bench --config $(CONFIG) --only sim $(ARGS)

@@ -112,10 +112,13 @@ def _run_import(args) -> int:
 
 
 def _args_export(p):
-    p.add_argument("--format", choices=("rosbag2",), default="rosbag2", help="output format (rosbag2)")
+    p.add_argument("--format", choices=("rosbag2", "lerobot"), default="rosbag2",
+                   help="output format: rosbag2 (one ROS 2 bag per episode; default) or lerobot (one "
+                        "LeRobot v3.0 dataset)")
     p.add_argument("--data", default=DEFAULT_DATA,
                    help="directory of episode_*.mcap (demos) or rollout_*.mcap (an eval directory)")
-    p.add_argument("--out", required=True, help="output directory (one bag per episode)")
+    p.add_argument("--out", required=True,
+                   help="output directory (rosbag2: one bag per episode; lerobot: a new directory)")
     p.add_argument("--episodes", type=int, nargs="*", default=None,
                    help="indices of the files to export (default: all)")
 
@@ -123,11 +126,14 @@ def _args_export(p):
 def _run_export(args) -> int:
     from pathlib import Path
 
-    from cfgdp_jax.data.export_rosbag2 import MAPPING_NAME, export_directory
+    from cfgdp_jax.data import export_lerobot, export_rosbag2
+    from cfgdp_jax.data.export_rosbag2 import MAPPING_NAME
 
-    r = export_directory(args.data, args.out, args.episodes)
+    module = export_lerobot if args.format == "lerobot" else export_rosbag2
+    r = module.export_directory(args.data, args.out, args.episodes)
     n = len(r["written"])
-    print(f"{args.out}: {n} bags written ({n / max(r['seconds'], 1e-9):.1f} episodes/s), "
+    what = "episodes written as one LeRobot dataset" if args.format == "lerobot" else "bags written"
+    print(f"{args.out}: {n} {what} ({n / max(r['seconds'], 1e-9):.1f} episodes/s), "
           f"{len(r['skipped'])} kept, {len(r['failed'])} failed; import them back with "
           f"`cfgdp import --input {args.out} --mapping {Path(args.out) / MAPPING_NAME}`")
     return 1 if r["failed"] else 0
@@ -547,7 +553,8 @@ COMMANDS = {
                      _run_paper, "config"),
     "import": Command("import a robot's ROS 2 bags or a LeRobot dataset as episode files", _args_import,
                       _run_import, "config"),
-    "export": Command("export episode files (demos, rollouts) as ROS 2 bags", _args_export, _run_export, None),
+    "export": Command("export episode files (demos, rollouts) as ROS 2 bags or a LeRobot dataset", _args_export,
+                      _run_export, None),
     "video": Command("re-render recorded rollouts (MCAP) as presentation films (third-person, overlays)",
                      _args_video, _run_video, "config"),
     "bench": Command("benchmarks of this machine: physics, policy latency, training, rollouts", _args_bench,

@@ -532,3 +532,93 @@ def test_import_and_demos_never_mix(bags, imported_bags, tmp_path):
         check_compatible(CFG, out)
     with pytest.raises(EpisodeError, match="source 'rosbag2'"):  # nor does lerobot go there
         import_recordings(tmp_path, load_mapping(_mapping(tmp_path, "lerobot")), out, CFG)
+
+
+# ----------------------------------------------------------------------------------------------
+# Round trip: episodes -> cfgdp export --format lerobot -> cfgdp import
+# ----------------------------------------------------------------------------------------------
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = np.mean(np.square(a.astype(np.float64) - b.astype(np.float64)))
+    return float("inf") if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
+
+
+@pytest.mark.slow
+def test_roundtrip_export_lerobot_import(sim_small, tmp_path, monkeypatch, capsys):
+    """Three rendered scripted episodes (conftest's sim_small, 32x40) -> `cfgdp export --format
+    lerobot` -> `cfgdp import` with the mapping it wrote: the same rows, joint states and
+    actions bit for bit, seeds and splits kept, images within H.264's loss."""
+    import pyarrow.parquet as pq
+
+    from cfgdp_jax import cli
+
+    from cfgdp_jax.data.episode import ARRAY_FIELDS
+
+    # episode 2 cut to 100 frames: its last timestamp, float32(9.9 s), is 9.8999996 s (below the
+    # frame grid), which must not cost the imported episode its last row
+    eps = [dict(ep) for ep in sim_small[2]]
+    eps[2] = {**{k: v[:100] for k, v in eps[2].items() if k in ARRAY_FIELDS or k in ("head", "wrist")},
+              "meta": {**eps[2]["meta"], "length": 100}}
+    assert float(np.float32(9.9)) < 9.9
+    src = tmp_path / "demos"
+    for i, ep in enumerate(eps):
+        write_episode(src / f"episode_{i:04d}.mcap",
+                      {**ep, "meta": {**ep["meta"], "split": "val" if i == 1 else "train"}})
+    out = tmp_path / "lerobot"
+    monkeypatch.setattr(cli, "COMMANDS", {k: cli.COMMANDS[k] for k in ("export", "import")})
+    assert cli.main(["export", "--format", "lerobot", "--data", str(src), "--out", str(out)]) == 0
+    assert "3 episodes written as one LeRobot dataset" in capsys.readouterr().out
+    info = json.loads((out / "meta" / "info.json").read_text())
+    lengths = [len(ep["timestep"]) for ep in eps]
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 10
+    assert (info["total_episodes"], info["total_frames"]) == (3, sum(lengths))
+    assert info["features"]["observation.state"]["names"] == list(JOINT_NAMES)
+    assert info["features"]["observation.images.head"]["shape"] == [32, 40, 3]
+    for p in ("meta/stats.json", "meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet",
+              "data/chunk-000/file-000.parquet", "mapping.toml",
+              "videos/observation.images.head/chunk-000/file-000.mp4",
+              "videos/observation.images.wrist/chunk-000/file-000.mp4"):
+        assert (out / p).is_file(), p
+    frames = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    assert frames.num_rows == sum(lengths) and frames.column("index").to_pylist() == list(range(sum(lengths)))
+    stats = json.loads((out / "meta" / "stats.json").read_text())
+    qpos = np.concatenate([ep["qpos"] for ep in eps])
+    np.testing.assert_allclose(stats["observation.state"]["mean"], qpos.mean(0), rtol=1e-5, atol=1e-6)
+    assert np.array(stats["observation.images.head"]["mean"]).shape == (3, 1, 1)
+    assert pq.read_table(out / "meta" / "tasks.parquet").column("task_index").to_pylist() == [0]
+
+    cfg = ["--config", "tiny", "image_height=32", "image_width=40", "crop_height=28", "crop_width=36"]
+    back = tmp_path / "back"
+    assert cli.main(["import", "--input", str(out), "--mapping", str(out / "mapping.toml"),
+                     "--data", str(back), *cfg]) == 0
+    for i in range(3):
+        a = read_episode(src / f"episode_{i:04d}.mcap")
+        b = read_episode(back / f"episode_{i:04d}.mcap")
+        assert len(b["timestep"]) == len(a["timestep"]) == lengths[i]  # one row per frame
+        np.testing.assert_array_equal(b["qpos"], a["qpos"])
+        np.testing.assert_array_equal(b["action"], a["action"])
+        assert (b["meta"]["seed"], b["meta"]["split"]) == (a["meta"]["seed"], a["meta"]["split"])
+        assert b["meta"]["source"] == "lerobot" and b["meta"]["origin"]["source_file"] == f"episode_{i:04d}.mcap"
+        for cam in ("head", "wrist"):  # H.264 (yuv444p, crf 18), then JPEG again into the episode file
+            err, psnr = np.abs(a[cam].astype(float) - b[cam]).mean(), _psnr(a[cam], b[cam])
+            assert err < 3.0 and psnr > 32.0, (cam, err, psnr)
+
+    # an existing directory is refused; a failure part way leaves nothing at --out
+    assert cli.main(["export", "--format", "lerobot", "--data", str(src), "--out", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err
+    from cfgdp_jax.data import export_lerobot
+
+    calls = []
+
+    def broken(self, frames):
+        calls.append(1)
+        if len(calls) > 3:
+            raise OSError("disk full")
+        return real_add(self, frames)
+
+    real_add = export_lerobot._Video.add
+    monkeypatch.setattr(export_lerobot._Video, "add", broken)
+    with pytest.raises(OSError, match="disk full"):
+        export_lerobot.export_directory(src, tmp_path / "half")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["back", "demos", "lerobot"]

@@ -93,6 +93,17 @@ def export_episode(src: str | Path, bag: str | Path, typestore=None) -> Path:
     return bag
 
 
+def export_files(data: Path, episodes: list[int] | None = None) -> list[Path]:
+    """The files an export of `data` reads: its episode_*.mcap (demos, imports), else its
+    rollout_*.mcap (an evaluation), sorted; `episodes`: only these indices into that list."""
+    files = sorted(data.glob("episode_*.mcap")) or sorted(data.glob("rollout_*.mcap"))
+    if not files:
+        raise EpisodeError(f"{data}: no episode_*.mcap or rollout_*.mcap files to export")
+    if episodes is not None:
+        files = [files[i] for i in episodes if 0 <= i < len(files)]
+    return files
+
+
 def export_directory(data: str | Path, out: str | Path, episodes: list[int] | None = None,
                      log=_log.info) -> dict:
     """Export the episode files of `data` (episode_*.mcap, or rollout_*.mcap of an evaluation)
@@ -100,11 +111,7 @@ def export_directory(data: str | Path, out: str | Path, episodes: list[int] | No
     from rosbags.typesys import Stores, get_typestore
 
     data, out = Path(data), Path(out)
-    files = sorted(data.glob("episode_*.mcap")) or sorted(data.glob("rollout_*.mcap"))
-    if not files:
-        raise EpisodeError(f"{data}: no episode_*.mcap or rollout_*.mcap files to export")
-    if episodes is not None:
-        files = [files[i] for i in episodes if 0 <= i < len(files)]
+    files = export_files(data, episodes)
     ts = get_typestore(Stores.ROS2_HUMBLE)
     t0 = time.perf_counter()
     written, skipped, failed = [], [], []

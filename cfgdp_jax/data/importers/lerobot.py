@@ -14,7 +14,12 @@ Layouts (by `codebase_version` in meta/info.json):
 The mapping's cameras are video features (observation.images.<name>), joints.state /
 joints.action vector features (observation.state, action) whose `names` in info.json give the
 joint order; `timestamp` (seconds from the episode start) times every frame, and a video frame
-at presentation time p belongs to the frame at timestamp p - from_timestamp.
+at presentation time p belongs to the frame at timestamp p - from_timestamp. A timestamp is a
+float32 (LeRobot's dtype), up to half a float32 step off the frame grid (1.3 s is 1.2999999523):
+it is snapped to k / fps where within LeRobot's sync tolerance (1e-4 s), so that a last frame
+whose time rounds down does not lose the control grid its last row. An episode row's
+"cfgdp/episode" (written by `cfgdp export --format lerobot`) is the episode's own metadata:
+the import keeps its seed and split (meta["origin"]).
 """
 
 from __future__ import annotations
@@ -40,6 +45,19 @@ class EpisodeHandle:
     data_file: Path
     videos: tuple  # ((feature, mp4 path, from_timestamp s, to_timestamp s or None), ...)
     info: dict
+    origin: dict | None = None  # the episode row's "cfgdp/episode" (a cfgdp export), parsed
+
+
+ORIGIN_KEY = "cfgdp/episode"
+SYNC_TOLERANCE_S = 1e-4  # LeRobot's default tolerance_s: timestamps this close to k / fps are k / fps
+
+
+def _origin(row: dict) -> dict | None:
+    try:
+        origin = json.loads(row.get(ORIGIN_KEY) or "null")
+    except (TypeError, ValueError):
+        return None
+    return origin if isinstance(origin, dict) else None
 
 
 def _info(root: Path) -> dict:
@@ -91,7 +109,7 @@ def find_episodes(root: str | Path) -> list[tuple[str, EpisodeHandle]]:
             except (KeyError, IndexError, ValueError) as e:
                 raise ImportFailure(f"{files[0].parent.parent}: episode {r.get('episode_index')}"
                                     f" lacks {e} (v3 episode metadata)") from None
-            out.append((int(r["episode_index"]), int(r["length"]), data, vids))
+            out.append((int(r["episode_index"]), int(r["length"]), data, vids, _origin(r)))
     else:  # v2.x: one file per episode
         path = root / "meta" / "episodes.jsonl"
         try:
@@ -104,8 +122,8 @@ def find_episodes(root: str | Path) -> list[tuple[str, EpisodeHandle]]:
             kw = {"episode_chunk": e // chunk, "episode_index": e}
             vids = tuple((k, root / _fmt(info["video_path"], video_key=k, **kw), 0.0, None)
                          for k in videos)
-            out.append((e, int(r["length"]), root / _fmt(info["data_path"], **kw), vids))
-    return [(f"episode_{e:06d}", EpisodeHandle(root, e, n, d, v, info)) for e, n, d, v in out]
+            out.append((e, int(r["length"]), root / _fmt(info["data_path"], **kw), vids, None))
+    return [(f"episode_{e:06d}", EpisodeHandle(root, e, n, d, v, info, o)) for e, n, d, v, o in out]
 
 
 @functools.lru_cache(maxsize=2)
@@ -208,7 +226,10 @@ def _read(handle: EpisodeHandle, mapping: Mapping, image_size) -> dict:
     if rows.num_rows != handle.length:
         raise ImportFailure(f"{where}: {rows.num_rows} rows, the episode metadata says "
                             f"{handle.length}: the parquet file does not match the metadata")
+    fps = float(handle.info["fps"])
     ts = np.asarray(rows.column("timestamp").to_pylist(), dtype=np.float64)
+    k = np.round(ts * fps)  # float32 seconds -> the frame grid (module docstring)
+    ts = np.where(np.abs(ts - k / fps) < SYNC_TOLERANCE_S, k / fps, ts)
     times = check_times(np.round(ts * 1e9).astype(np.int64), where, "timestamp")
     pos = _vector(handle, rows, mapping.state, mapping.joint_names, where)
     state = Stream(mapping.state, times, lambda idx: (pos[idx], None))
@@ -218,7 +239,6 @@ def _read(handle: EpisodeHandle, mapping: Mapping, image_size) -> dict:
         action = Stream(mapping.action, times, lambda idx: act[idx])
     vids = {k: (p, a, b) for k, p, a, b in handle.videos}
     cams, original = {}, {}
-    fps = float(handle.info["fps"])
     for cam, feature in mapping.cameras.items():
         if feature not in vids:
             raise ImportFailure(f"{handle.root / 'meta' / 'info.json'}: no video feature "
@@ -234,4 +254,6 @@ def _read(handle: EpisodeHandle, mapping: Mapping, image_size) -> dict:
                            lambda idx, fr=frames: [fr[i] for i in idx])
     meta = {"source_file": str(handle.data_file.relative_to(handle.root)),
             "lerobot_episode": handle.index, "image_size_original": original}
+    if handle.origin:
+        meta["origin"] = handle.origin
     return build_episode(cams, state, action, mapping.period_ns, image_size, meta, where)

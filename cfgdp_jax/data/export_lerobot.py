@@ -1,0 +1,262 @@
+"""`cfgdp export --format lerobot`: episode files (demos or rollouts) -> a LeRobot v3.0 dataset.
+
+    cfgdp export --format lerobot --data data/screw --out /tmp/screw_lerobot [--episodes 0 1 2]
+
+Written with pyarrow and PyAV (no torch, no `lerobot` package), in the layout that
+importers/lerobot.py reads (LeRobot's codebase_version v3.0), every episode in one file of each
+kind:
+    meta/info.json                                  fps 10, features, path templates, totals
+    meta/stats.json                                 min / max / mean / std / count per feature
+                                                    (images: per channel, in [0, 1])
+    meta/tasks.parquet                              the one task (index "task", task_index)
+    meta/episodes/chunk-000/file-000.parquet        a row per episode: length, tasks,
+                                                    dataset_from_index / dataset_to_index, the data
+                                                    and video file indices, videos/<key>/
+                                                    from_timestamp / to_timestamp, and
+                                                    "cfgdp/episode" (the episode's metadata, JSON)
+    data/chunk-000/file-000.parquet                 a row per frame: observation.state,
+                                                    observation.velocity, action (float32 [7],
+                                                    named sim.spec.JOINT_NAMES), timestamp (t / 10 s),
+                                                    frame_index, episode_index, index, task_index
+    videos/observation.images.<cam>/chunk-000/file-000.mp4   H.264 (yuv444p, crf 18, a keyframe
+                                                    every 2 frames as LeRobot encodes), the
+                                                    episodes one after another, frame i at i / 10 s
+    mapping.toml                                    the mapping that imports it back (`cfgdp import`)
+The task fields (cycles, bolt angle, grasp, end zone, phase) and a rollout's /policy topic have
+no LeRobot feature and are not exported. The dataset is written into a hidden directory beside
+`out` and renamed into place when complete (fileio.atomic_directory): a half-written export is
+never at `out`, and an existing `out` is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cfgdp_jax import fileio
+from cfgdp_jax.data.episode import EpisodeError
+from cfgdp_jax.data.export_rosbag2 import MAPPING_NAME, export_files
+from cfgdp_jax.data.mcap_io import NS_PER_STEP, read_episode
+from cfgdp_jax.sim.spec import JOINT_NAMES
+
+_log = logging.getLogger(__name__)
+
+CODEBASE_VERSION = "v3.0"
+FPS = 1_000_000_000 // NS_PER_STEP  # 10: one frame per control step
+TASK = "tighten the bolt with the ratchet wrench"
+CAMERAS = ("head", "wrist")
+STATE, VELOCITY, ACTION = "observation.state", "observation.velocity", "action"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
+ORIGIN_KEY = "cfgdp/episode"  # episodes parquet column: the episode's own metadata (JSON)
+# H.264 4:4:4 (no chroma subsampling): on the 64x64 renders 4:2:0 blurs the thin coloured parts
+# (head camera, crf 18: PSNR 29.4 dB, mean abs error 3.6 with yuv420p; 38.3 dB, 1.7 with yuv444p,
+# 12 % larger). Decoded by FFmpeg (PyAV, torchcodec: LeRobot's loaders), not by most browsers.
+# A keyframe every 2 frames, as LeRobot encodes, for random access.
+VIDEO_CODEC, VIDEO_PIX_FMT, VIDEO_CRF, VIDEO_GOP = "libx264", "yuv444p", 18, 2
+
+
+def video_key(cam: str) -> str:
+    return f"observation.images.{cam}"
+
+
+def mapping_toml(control_hz: float = float(FPS)) -> str:
+    """The mapping file that imports an exported dataset back (docs/data.md)."""
+    cams = "\n".join(f'{cam} = "{video_key(cam)}"' for cam in CAMERAS)
+    names = ", ".join(f'"{n}"' for n in JOINT_NAMES)
+    return (f'# Written by `cfgdp export --format lerobot`: imports this dataset back.\n'
+            f'format = "lerobot"\ncontrol_hz = {control_hz:g}\n\n[cameras]\n{cams}\n\n'
+            f'[joints]\nstate = "{STATE}"\naction = "{ACTION}"\nnames = [{names}]\n')
+
+
+class _Moments:
+    """Running min / max / mean / std / count over axis 0 of the arrays added (float64)."""
+
+    def __init__(self):
+        self.n, self.s, self.ss, self.lo, self.hi = 0, 0.0, 0.0, None, None
+
+    def add(self, x: np.ndarray) -> None:
+        x = np.asarray(x, dtype=np.float64)
+        self.n += x.shape[0]
+        self.s = self.s + x.sum(0)
+        self.ss = self.ss + np.square(x).sum(0)
+        lo, hi = x.min(0), x.max(0)
+        self.lo = lo if self.lo is None else np.minimum(self.lo, lo)
+        self.hi = hi if self.hi is None else np.maximum(self.hi, hi)
+
+    def stats(self, shape=None) -> dict:
+        mean = self.s / self.n
+        std = np.sqrt(np.maximum(self.ss / self.n - np.square(mean), 0.0))
+        out = {"min": self.lo, "max": self.hi, "mean": mean, "std": std}
+        out = {k: np.reshape(v, shape).tolist() if shape else np.atleast_1d(v).tolist()
+               for k, v in out.items()}
+        return {**out, "count": [int(self.n)]}
+
+
+class _Video:
+    """One camera's mp4: frames appended at pts 0, 1, 2, ... (time base 1 / FPS)."""
+
+    def __init__(self, path: Path, height: int, width: int):
+        import av
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.container = av.open(str(path), "w", options={"movflags": "faststart"})
+        self.pix_fmt = VIDEO_PIX_FMT
+        s = self.container.add_stream(VIDEO_CODEC, rate=FPS)
+        s.width, s.height, s.pix_fmt = width, height, self.pix_fmt
+        s.options = {"crf": str(VIDEO_CRF), "g": str(VIDEO_GOP)}
+        self.stream, self.frames, self.size = s, 0, (height, width)
+
+    def add(self, frames: np.ndarray) -> None:
+        import av
+
+        for img in frames:
+            fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
+            fr.pts = self.frames
+            self.frames += 1
+            for p in self.stream.encode(fr):
+                self.container.mux(p)
+
+    def close(self) -> None:
+        for p in self.stream.encode():
+            self.container.mux(p)
+        self.container.close()
+
+
+def _feature(shape, dtype, names=None) -> dict:
+    return {"dtype": dtype, "shape": list(shape), "names": names, "fps": FPS}
+
+
+def export_directory(data: str | Path, out: str | Path, episodes: list[int] | None = None,
+                     log=_log.info) -> dict:
+    """Export the episode files of `data` (episode_*.mcap, or rollout_*.mcap of an evaluation)
+    as one LeRobot dataset `out`; returns {"written", "skipped", "failed": [(file, reason)],
+    "seconds", "frames"}. Raises EpisodeError if `out` exists or no file can be read."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    data, out = Path(data), Path(out)
+    if out.exists():
+        raise EpisodeError(f"{out}: exists; export a LeRobot dataset into a new directory "
+                           f"(nothing was changed)")
+    files = export_files(data, episodes)
+    t0 = time.perf_counter()
+    written, failed = [], []
+    cols: dict[str, list] = {k: [] for k in (STATE, VELOCITY, ACTION, "timestamp", "frame_index",
+                                             "episode_index", "index", "task_index")}
+    moments = {k: _Moments() for k in (STATE, VELOCITY, ACTION, "timestamp", "frame_index",
+                                       "episode_index", "index", "task_index",
+                                       *map(video_key, CAMERAS))}
+    rows, videos, start = [], {}, 0
+    with fileio.atomic_directory(out) as tmp:
+        try:
+            for f in files:
+                try:
+                    ep = read_episode(f)
+                except EpisodeError as e:
+                    failed.append((str(f), str(e)))
+                    _log.warning(f"not exported: {e}")
+                    continue
+                T, e = len(ep["timestep"]), len(rows)
+                if not videos:
+                    videos = {cam: _Video(tmp / VIDEO_PATH.format(video_key=video_key(cam), chunk_index=0,
+                                                                  file_index=0), *ep[cam].shape[1:3])
+                              for cam in CAMERAS}
+                for cam in CAMERAS:
+                    if ep[cam].shape[1:3] != videos[cam].size:
+                        failed.append((str(f), f"{f}: {cam} images are {ep[cam].shape[1:3]}, the "
+                                               f"first exported episode's {videos[cam].size}"))
+                        _log.warning(f"not exported: {failed[-1][1]}")
+                        break
+                else:
+                    frame = {STATE: ep["qpos"], VELOCITY: ep["qvel"], ACTION: ep["action"],
+                             "timestamp": (np.arange(T) / FPS).astype(np.float32),
+                             "frame_index": np.arange(T, dtype=np.int64),
+                             "episode_index": np.full(T, e, np.int64),
+                             "index": start + np.arange(T, dtype=np.int64),
+                             "task_index": np.zeros(T, np.int64)}
+                    for k, v in frame.items():
+                        cols[k].append(np.asarray(v))
+                        moments[k].add(np.reshape(v, (T, -1)))
+                    row = {"episode_index": e, "tasks": [TASK], "length": T,
+                           "data/chunk_index": 0, "data/file_index": 0,
+                           "dataset_from_index": start, "dataset_to_index": start + T}
+                    for cam in CAMERAS:
+                        k = video_key(cam)
+                        first = videos[cam].frames
+                        videos[cam].add(ep[cam])
+                        moments[k].add(ep[cam].reshape(-1, 3) / 255.0)
+                        row.update({f"videos/{k}/chunk_index": 0, f"videos/{k}/file_index": 0,
+                                    f"videos/{k}/from_timestamp": first / FPS,
+                                    f"videos/{k}/to_timestamp": (first + T) / FPS})
+                    row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
+                                ORIGIN_KEY: json.dumps(fileio.to_jsonable(
+                                    {**ep["meta"], "source_file": f.name}), sort_keys=True)})
+                    rows.append(row)
+                    written.append(f.name)
+                    start += T
+        finally:
+            for v in videos.values():
+                v.close()
+        if not rows:
+            raise EpisodeError(f"{data}: none of the {len(files)} episode files could be read "
+                               f"(nothing was written)")
+        table = {k: (pa.array(list(np.concatenate(v)), type=pa.list_(pa.float32(), len(JOINT_NAMES)))
+                     if k in (STATE, VELOCITY, ACTION) else pa.array(np.concatenate(v)))
+                 for k, v in cols.items()}
+        (tmp / "data" / "chunk-000").mkdir(parents=True)
+        pq.write_table(pa.table(table), tmp / DATA_PATH.format(chunk_index=0, file_index=0))
+        (tmp / EPISODES_PATH).parent.mkdir(parents=True)
+        pq.write_table(pa.Table.from_pylist(rows), tmp / EPISODES_PATH)
+        _write_tasks(tmp / "meta" / "tasks.parquet", [TASK])
+        H, W = videos["head"].size
+        features = {
+            **{k: _feature((len(JOINT_NAMES),), "float32", list(JOINT_NAMES)) for k in (STATE, VELOCITY, ACTION)},
+            **{video_key(cam): {"dtype": "video", "shape": [*videos[cam].size, 3],
+                                "names": ["height", "width", "channels"],
+                                "info": {"video.height": videos[cam].size[0], "video.width": videos[cam].size[1],
+                                         "video.codec": "h264", "video.pix_fmt": videos[cam].pix_fmt,
+                                         "video.is_depth_map": False, "video.fps": FPS,
+                                         "video.channels": 3, "has_audio": False}}
+               for cam in CAMERAS},
+            "timestamp": _feature((1,), "float32"),
+            **{k: _feature((1,), "int64") for k in ("frame_index", "episode_index", "index", "task_index")},
+        }
+        info = {"codebase_version": CODEBASE_VERSION, "robot_type": "cfgdp_humanoid",
+                "total_episodes": len(rows), "total_frames": start, "total_tasks": 1,
+                "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200,
+                "fps": FPS, "splits": {"train": f"0:{len(rows)}"}, "data_path": DATA_PATH,
+                "video_path": VIDEO_PATH, "features": features}
+        fileio.write_json_atomic(tmp / "meta" / "info.json", info)
+        stats = {k: m.stats((3, 1, 1) if k.startswith("observation.images.") else None)
+                 for k, m in moments.items()}
+        for cam in CAMERAS:  # an image feature counts frames, as LeRobot's stats do
+            stats[video_key(cam)]["count"] = [int(start)]
+        fileio.write_json_atomic(tmp / "meta" / "stats.json", stats)
+        fileio.write_text_atomic(tmp / MAPPING_NAME, mapping_toml())
+    log(f"{out}: {len(rows)} episodes, {start} frames")
+    return {"written": written, "skipped": [], "failed": failed, "frames": start,
+            "seconds": time.perf_counter() - t0}
+
+
+def _write_tasks(path: Path, tasks: list[str]) -> None:
+    """meta/tasks.parquet as LeRobot writes it with pandas: column task_index, index "task"
+    (pandas' schema metadata says so, for readers that use pandas)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks)})
+    pandas_meta = {"index_columns": ["task"], "column_indexes": [
+        {"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
+         "metadata": {"encoding": "UTF-8"}}],
+        "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+                     "numpy_type": "int64", "metadata": None},
+                    {"name": "task", "field_name": "task", "pandas_type": "unicode",
+                     "numpy_type": "object", "metadata": None}],
+        "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.2.3"}
+    pq.write_table(table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)}), path)
