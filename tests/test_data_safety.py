@@ -136,6 +136,15 @@ def test_resume_or_reuse_on_other_data_is_refused(tmp_path):
     assert ds_a.fingerprint["sha256"][:12] in str(e.value) and ds_b.fingerprint["sha256"][:12] in str(e.value)
     with pytest.raises(ConfigError, match="trained on"):  # `cfgdp paper` reusing a finished run
         check_run_settings(resolve_config(cfg, ds_b), run, dataset=ds_b)
+    from cfgdp_jax.evaluation.paper import QUICK, run_paper
+
+    runs = tmp_path / "runs"  # `cfgdp paper --data robot` meeting the run: refused at the plan
+    shutil.copytree(run, runs / "cfgdp-tiny-seed0")
+    with pytest.raises(ConfigError, match="trained on .*screw"):
+        run_paper("tiny", 1, str(b), runs_root=str(runs), reports_root=str(tmp_path / "reports"),
+                  overrides=TINY, progress=False, estimate=False, scope=QUICK, log=lambda *a, **k: None)
+    assert sorted(p.name for p in runs.iterdir()) == ["cfgdp-tiny-seed0"]
+    assert not (tmp_path / "reports").exists()
     assert snapshot(run) == before
     check_run_settings(resolve_config(cfg, ds_a), run, dataset=ds_a)  # its own data: reused
 

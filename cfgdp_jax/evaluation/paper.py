@@ -58,7 +58,7 @@ from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.api import load_run, with_overrides
 from cfgdp_jax.sim.rollout import cached_env
 from cfgdp_jax.sim.spec import JOINT_NAMES
-from cfgdp_jax.training.train import check_run_settings, make_train, resolve_config, train_run
+from cfgdp_jax.training.train import check_run_data, check_run_settings, make_train, resolve_config, train_run
 
 _log = logging.getLogger(__name__)
 
@@ -471,6 +471,8 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     def add_plan(pol, k, ov, rd, ds, ds_dir):
         cfg = config_lib.get_config(config, list(overrides) + list(ov) + [f"policy.name={pol}", f"train.seed={k}"])
         done = checkpoint.list_checkpoints(rd / "checkpoints") if (rd / "checkpoints").is_dir() else []
+        if done:  # a run trained on other data is refused before anything is estimated or trained
+            check_run_data(rd, ds.fingerprint)
         plan.append((pol, k, cfg, rd, done[-1][0] if done else 0, ds, ds_dir, ov))
 
     for k in range(seeds):

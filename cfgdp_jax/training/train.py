@@ -352,8 +352,8 @@ def check_run_data(run_dir: str | os.PathLike, fingerprint: dict | None) -> None
             return (f"{fp.get('directory')} (data fingerprint {str(fp.get('sha256'))[:12]}, "
                     f"{len(fp.get('files', []))} episode files)")
         raise ConfigError(f"{run_dir}: the run was trained on {what(have)}, not on "
-                          f"{what(fingerprint)}: resume it on the data it was trained on, or use "
-                          f"a new --run")
+                          f"{what(fingerprint)}: resume it on the data it was trained on, or train "
+                          f"into another run directory (cfgdp train --run, cfgdp paper --runs-root)")
 
 
 def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: bool = True,
