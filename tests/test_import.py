@@ -585,7 +585,12 @@ def test_roundtrip_export_lerobot_import(sim_small, tmp_path, monkeypatch, capsy
     stats = json.loads((out / "meta" / "stats.json").read_text())
     qpos = np.concatenate([ep["qpos"] for ep in eps])
     np.testing.assert_allclose(stats["observation.state"]["mean"], qpos.mean(0), rtol=1e-5, atol=1e-6)
-    assert np.array(stats["observation.images.head"]["mean"]).shape == (3, 1, 1)
+    heads = np.concatenate([read_episode(src / f"episode_{i:04d}.mcap")["head"] for i in range(3)])
+    head = stats["observation.images.head"]  # per channel in [0, 1], shape [3, 1, 1], frames counted
+    np.testing.assert_allclose(head["mean"], heads.reshape(-1, 3).mean(0)[:, None, None] / 255, rtol=1e-9)
+    np.testing.assert_allclose(head["std"], heads.reshape(-1, 3).std(0)[:, None, None] / 255, rtol=1e-6)
+    np.testing.assert_allclose(head["max"], heads.reshape(-1, 3).max(0)[:, None, None] / 255)
+    assert head["count"] == [sum(lengths)]
     assert pq.read_table(out / "meta" / "tasks.parquet").column("task_index").to_pylist() == [0]
 
     cfg = ["--config", "tiny", "image_height=32", "image_width=40", "crop_height=28", "crop_width=36"]

@@ -89,13 +89,35 @@ class _Moments:
         self.lo = lo if self.lo is None else np.minimum(self.lo, lo)
         self.hi = hi if self.hi is None else np.maximum(self.hi, hi)
 
-    def stats(self, shape=None) -> dict:
+    def stats(self) -> dict:
         mean = self.s / self.n
         std = np.sqrt(np.maximum(self.ss / self.n - np.square(mean), 0.0))
         out = {"min": self.lo, "max": self.hi, "mean": mean, "std": std}
-        out = {k: np.reshape(v, shape).tolist() if shape else np.atleast_1d(v).tolist()
-               for k, v in out.items()}
-        return {**out, "count": [int(self.n)]}
+        return {**{k: np.atleast_1d(v).tolist() for k, v in out.items()}, "count": [int(self.n)]}
+
+
+class _PixelMoments:
+    """The same statistics of uint8 RGB frames, per channel in [0, 1] (shape [3, 1, 1]), from a
+    256-bin histogram per channel (exact, and ~10x faster than float reductions over pixels)."""
+
+    def __init__(self):
+        self.hist, self.frames = np.zeros((3, 256), np.int64), 0
+
+    def add(self, frames: np.ndarray) -> None:
+        self.frames += len(frames)
+        for c in range(3):
+            self.hist[c] += np.bincount(frames[..., c].ravel(), minlength=256)
+
+    def stats(self) -> dict:
+        v = np.arange(256) / 255.0
+        n = self.hist.sum(1)
+        mean = self.hist @ v / n
+        std = np.sqrt(np.maximum(self.hist @ np.square(v) / n - np.square(mean), 0.0))
+        lo = np.array([v[np.flatnonzero(h)[0]] for h in self.hist])
+        hi = np.array([v[np.flatnonzero(h)[-1]] for h in self.hist])
+        out = {k: x.reshape(3, 1, 1).tolist() for k, x in (("min", lo), ("max", hi), ("mean", mean),
+                                                             ("std", std))}
+        return {**out, "count": [int(self.frames)]}  # images count frames, as LeRobot's stats do
 
 
 class _Video:
@@ -149,9 +171,9 @@ def export_directory(data: str | Path, out: str | Path, episodes: list[int] | No
     written, failed = [], []
     cols: dict[str, list] = {k: [] for k in (STATE, VELOCITY, ACTION, "timestamp", "frame_index",
                                              "episode_index", "index", "task_index")}
-    moments = {k: _Moments() for k in (STATE, VELOCITY, ACTION, "timestamp", "frame_index",
-                                       "episode_index", "index", "task_index",
-                                       *map(video_key, CAMERAS))}
+    moments = {**{k: _Moments() for k in (STATE, VELOCITY, ACTION, "timestamp", "frame_index",
+                                          "episode_index", "index", "task_index")},
+               **{video_key(cam): _PixelMoments() for cam in CAMERAS}}
     rows, videos, start = [], {}, 0
     with fileio.atomic_directory(out) as tmp:
         try:
@@ -190,7 +212,7 @@ def export_directory(data: str | Path, out: str | Path, episodes: list[int] | No
                         k = video_key(cam)
                         first = videos[cam].frames
                         videos[cam].add(ep[cam])
-                        moments[k].add(ep[cam].reshape(-1, 3) / 255.0)
+                        moments[k].add(ep[cam])
                         row.update({f"videos/{k}/chunk_index": 0, f"videos/{k}/file_index": 0,
                                     f"videos/{k}/from_timestamp": first / FPS,
                                     f"videos/{k}/to_timestamp": (first + T) / FPS})
@@ -233,10 +255,7 @@ def export_directory(data: str | Path, out: str | Path, episodes: list[int] | No
                 "fps": FPS, "splits": {"train": f"0:{len(rows)}"}, "data_path": DATA_PATH,
                 "video_path": VIDEO_PATH, "features": features}
         fileio.write_json_atomic(tmp / "meta" / "info.json", info)
-        stats = {k: m.stats((3, 1, 1) if k.startswith("observation.images.") else None)
-                 for k, m in moments.items()}
-        for cam in CAMERAS:  # an image feature counts frames, as LeRobot's stats do
-            stats[video_key(cam)]["count"] = [int(start)]
+        stats = {k: m.stats() for k, m in moments.items()}
         fileio.write_json_atomic(tmp / "meta" / "stats.json", stats)
         fileio.write_text_atomic(tmp / MAPPING_NAME, mapping_toml())
     log(f"{out}: {len(rows)} episodes, {start} frames")
