@@ -1,6 +1,6 @@
 # cfgdp_jax: every target depends on the environment (.venv), and the ones that read demos on
-# the demos (written first if the default DATA has none), so a fresh clone needs only `make paper` (the main
-# job) and `make test`.
+# the demos (written first if the default DATA has none), so a fresh clone needs only `make
+# paper` (the main job) and `make test`.
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
@@ -13,8 +13,8 @@ DATA ?= data/screw
 SEED ?= 0
 SEEDS ?= 1
 # Runs are named after their data too (runs/cfgdp-cpu-robot-seed0 for DATA=data/robot), except
-# for the default data/screw, whose runs keep the names of `cfgdp paper` and the docs (as
-# `cfgdp train` without --run names them).
+# for data named screw (the default data/screw), whose runs keep the names of `cfgdp paper` and
+# the docs; `cfgdp train` without --run names them the same way.
 DATA_NAME = $(notdir $(patsubst %/,%,$(DATA)))
 RUN ?= runs/$(POLICY)-$(CONFIG)$(if $(filter screw,$(DATA_NAME)),,-$(DATA_NAME))-seed$(SEED)
 ARGS ?=

@@ -149,8 +149,8 @@ def _args_train(p):
 
     p.add_argument("--policy", default=None, help=f"{', '.join(POLICY_NAMES)} (default: the config's policy.name)")
     p.add_argument("--data", default=DEFAULT_DATA, help="directory of episode_*.mcap files")
-    p.add_argument("--run", default=None, help="run directory (default runs/<policy>-<config>-seed<k> for "
-                   f"the default --data {DEFAULT_DATA}, runs/<policy>-<config>-<data name>-seed<k> for other data)")
+    p.add_argument("--run", default=None, help="run directory (default runs/<policy>-<config>-<data name>-seed<k>, "
+                   f"or runs/<policy>-<config>-seed<k> for data named screw: the default {DEFAULT_DATA})")
     p.add_argument("--seed", type=int, default=None, help="training seed (train.seed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.epilog = sections_help()
@@ -171,8 +171,8 @@ def train_config(args):
 
 def default_run_dir(policy: str, config: str, seed: int, data: str) -> str:
     """`cfgdp train`'s run directory without --run (the Makefile's RUN default is the same): the
-    data directory's name is part of it, except for the default data (data/screw), whose runs
-    keep the names `cfgdp paper` and the docs use."""
+    data directory's name is part of it, except for data named like the default (data/screw),
+    whose runs keep the names `cfgdp paper` and the docs use."""
     import os
 
     name = os.path.basename(os.path.normpath(data))
