@@ -154,11 +154,40 @@ def _feature(shape, dtype, names=None) -> dict:
     return {"dtype": dtype, "shape": list(shape), "names": names, "fps": FPS}
 
 
+def _frame_columns(ep: dict, index: int, start: int) -> dict:
+    """The data parquet's columns of one episode (episode `index`, its first row `start`)."""
+    T = len(ep["timestep"])
+    return {STATE: ep["qpos"], VELOCITY: ep["qvel"], ACTION: ep["action"],
+            "timestamp": (np.arange(T) / FPS).astype(np.float32),
+            "frame_index": np.arange(T, dtype=np.int64), "episode_index": np.full(T, index, np.int64),
+            "index": start + np.arange(T, dtype=np.int64), "task_index": np.zeros(T, np.int64)}
+
+
+def _info(num_episodes: int, num_frames: int, videos: dict) -> dict:
+    """meta/info.json."""
+    vector = _feature((len(JOINT_NAMES),), "float32", list(JOINT_NAMES))
+    features = {STATE: vector, VELOCITY: vector, ACTION: vector}
+    for cam, v in videos.items():
+        (h, w), key = v.size, video_key(cam)
+        features[key] = {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
+                         "info": {"video.height": h, "video.width": w, "video.codec": "h264",
+                                  "video.pix_fmt": v.pix_fmt, "video.is_depth_map": False,
+                                  "video.fps": FPS, "video.channels": 3, "has_audio": False}}
+    features["timestamp"] = _feature((1,), "float32")
+    features.update({k: _feature((1,), "int64") for k in ("frame_index", "episode_index", "index", "task_index")})
+    return {"codebase_version": CODEBASE_VERSION, "robot_type": "cfgdp_humanoid",
+            "total_episodes": num_episodes, "total_frames": num_frames, "total_tasks": 1,
+            "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200,
+            "fps": FPS, "splits": {"train": f"0:{num_episodes}"}, "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH, "features": features}
+
+
 def export_directory(data: str | Path, out: str | Path, episodes: list[int] | None = None,
                      log=_log.info) -> dict:
     """Export the episode files of `data` (episode_*.mcap, or rollout_*.mcap of an evaluation)
     as one LeRobot dataset `out`; returns {"written", "skipped", "failed": [(file, reason)],
-    "seconds", "frames"}. Raises EpisodeError if `out` exists or no file can be read."""
+    "seconds", "frames"}. Raises EpisodeError if `out` exists or no file can be read; a file
+    that cannot be read (or has images of another size than the first) is left out and named."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -169,11 +198,8 @@ def export_directory(data: str | Path, out: str | Path, episodes: list[int] | No
     files = export_files(data, episodes)
     t0 = time.perf_counter()
     written, failed = [], []
-    cols: dict[str, list] = {k: [] for k in (STATE, VELOCITY, ACTION, "timestamp", "frame_index",
-                                             "episode_index", "index", "task_index")}
-    moments = {**{k: _Moments() for k in (STATE, VELOCITY, ACTION, "timestamp", "frame_index",
-                                          "episode_index", "index", "task_index")},
-               **{video_key(cam): _PixelMoments() for cam in CAMERAS}}
+    cols: dict[str, list] = {}
+    moments = {video_key(cam): _PixelMoments() for cam in CAMERAS}
     rows, videos, start = [], {}, 0
     with fileio.atomic_directory(out) as tmp:
         try:
@@ -184,79 +210,54 @@ def export_directory(data: str | Path, out: str | Path, episodes: list[int] | No
                     failed.append((str(f), str(e)))
                     _log.warning(f"not exported: {e}")
                     continue
-                T, e = len(ep["timestep"]), len(rows)
-                if not videos:
+                if not videos:  # the first episode's image sizes are the dataset's
                     videos = {cam: _Video(tmp / VIDEO_PATH.format(video_key=video_key(cam), chunk_index=0,
                                                                   file_index=0), *ep[cam].shape[1:3])
                               for cam in CAMERAS}
+                odd = [cam for cam in CAMERAS if ep[cam].shape[1:3] != videos[cam].size]
+                if odd:
+                    failed.append((str(f), f"{f}: {odd[0]} images are {ep[odd[0]].shape[1:3]}, the "
+                                           f"first exported episode's {videos[odd[0]].size}"))
+                    _log.warning(f"not exported: {failed[-1][1]}")
+                    continue
+                T = len(ep["timestep"])
+                for k, v in _frame_columns(ep, len(rows), start).items():
+                    cols.setdefault(k, []).append(np.asarray(v))
+                    moments.setdefault(k, _Moments()).add(np.reshape(v, (T, -1)))
+                row = {"episode_index": len(rows), "tasks": [TASK], "length": T,
+                       "data/chunk_index": 0, "data/file_index": 0,
+                       "dataset_from_index": start, "dataset_to_index": start + T}
                 for cam in CAMERAS:
-                    if ep[cam].shape[1:3] != videos[cam].size:
-                        failed.append((str(f), f"{f}: {cam} images are {ep[cam].shape[1:3]}, the "
-                                               f"first exported episode's {videos[cam].size}"))
-                        _log.warning(f"not exported: {failed[-1][1]}")
-                        break
-                else:
-                    frame = {STATE: ep["qpos"], VELOCITY: ep["qvel"], ACTION: ep["action"],
-                             "timestamp": (np.arange(T) / FPS).astype(np.float32),
-                             "frame_index": np.arange(T, dtype=np.int64),
-                             "episode_index": np.full(T, e, np.int64),
-                             "index": start + np.arange(T, dtype=np.int64),
-                             "task_index": np.zeros(T, np.int64)}
-                    for k, v in frame.items():
-                        cols[k].append(np.asarray(v))
-                        moments[k].add(np.reshape(v, (T, -1)))
-                    row = {"episode_index": e, "tasks": [TASK], "length": T,
-                           "data/chunk_index": 0, "data/file_index": 0,
-                           "dataset_from_index": start, "dataset_to_index": start + T}
-                    for cam in CAMERAS:
-                        k = video_key(cam)
-                        first = videos[cam].frames
-                        videos[cam].add(ep[cam])
-                        moments[k].add(ep[cam])
-                        row.update({f"videos/{k}/chunk_index": 0, f"videos/{k}/file_index": 0,
-                                    f"videos/{k}/from_timestamp": first / FPS,
-                                    f"videos/{k}/to_timestamp": (first + T) / FPS})
-                    row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
-                                ORIGIN_KEY: json.dumps(fileio.to_jsonable(
-                                    {**ep["meta"], "source_file": f.name}), sort_keys=True)})
-                    rows.append(row)
-                    written.append(f.name)
-                    start += T
+                    k, first = video_key(cam), videos[cam].frames
+                    videos[cam].add(ep[cam])
+                    moments[k].add(ep[cam])
+                    row.update({f"videos/{k}/chunk_index": 0, f"videos/{k}/file_index": 0,
+                                f"videos/{k}/from_timestamp": first / FPS,
+                                f"videos/{k}/to_timestamp": (first + T) / FPS})
+                row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
+                            ORIGIN_KEY: json.dumps(fileio.to_jsonable({**ep["meta"], "source_file": f.name}),
+                                                   sort_keys=True)})
+                rows.append(row)
+                written.append(f.name)
+                start += T
         finally:
             for v in videos.values():
                 v.close()
         if not rows:
             raise EpisodeError(f"{data}: none of the {len(files)} episode files could be read "
                                f"(nothing was written)")
-        table = {k: (pa.array(list(np.concatenate(v)), type=pa.list_(pa.float32(), len(JOINT_NAMES)))
-                     if k in (STATE, VELOCITY, ACTION) else pa.array(np.concatenate(v)))
-                 for k, v in cols.items()}
+        table = {}
+        for k, v in cols.items():
+            a = np.concatenate(v)
+            table[k] = (pa.FixedSizeListArray.from_arrays(pa.array(a.ravel()), a.shape[1]) if a.ndim == 2
+                        else pa.array(a))
         (tmp / "data" / "chunk-000").mkdir(parents=True)
         pq.write_table(pa.table(table), tmp / DATA_PATH.format(chunk_index=0, file_index=0))
         (tmp / EPISODES_PATH).parent.mkdir(parents=True)
         pq.write_table(pa.Table.from_pylist(rows), tmp / EPISODES_PATH)
         _write_tasks(tmp / "meta" / "tasks.parquet", [TASK])
-        H, W = videos["head"].size
-        features = {
-            **{k: _feature((len(JOINT_NAMES),), "float32", list(JOINT_NAMES)) for k in (STATE, VELOCITY, ACTION)},
-            **{video_key(cam): {"dtype": "video", "shape": [*videos[cam].size, 3],
-                                "names": ["height", "width", "channels"],
-                                "info": {"video.height": videos[cam].size[0], "video.width": videos[cam].size[1],
-                                         "video.codec": "h264", "video.pix_fmt": videos[cam].pix_fmt,
-                                         "video.is_depth_map": False, "video.fps": FPS,
-                                         "video.channels": 3, "has_audio": False}}
-               for cam in CAMERAS},
-            "timestamp": _feature((1,), "float32"),
-            **{k: _feature((1,), "int64") for k in ("frame_index", "episode_index", "index", "task_index")},
-        }
-        info = {"codebase_version": CODEBASE_VERSION, "robot_type": "cfgdp_humanoid",
-                "total_episodes": len(rows), "total_frames": start, "total_tasks": 1,
-                "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200,
-                "fps": FPS, "splits": {"train": f"0:{len(rows)}"}, "data_path": DATA_PATH,
-                "video_path": VIDEO_PATH, "features": features}
-        fileio.write_json_atomic(tmp / "meta" / "info.json", info)
-        stats = {k: m.stats() for k, m in moments.items()}
-        fileio.write_json_atomic(tmp / "meta" / "stats.json", stats)
+        fileio.write_json_atomic(tmp / "meta" / "info.json", _info(len(rows), start, videos))
+        fileio.write_json_atomic(tmp / "meta" / "stats.json", {k: m.stats() for k, m in moments.items()})
         fileio.write_text_atomic(tmp / MAPPING_NAME, mapping_toml())
     log(f"{out}: {len(rows)} episodes, {start} frames")
     return {"written": written, "skipped": [], "failed": failed, "frames": start,
