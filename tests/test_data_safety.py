@@ -159,9 +159,10 @@ def test_resume_or_reuse_on_other_data_is_refused(tmp_path):
 # ----------------------------------------------------------------------------------------------
 
 
-def _make(*args, **env):
+def _make(*args):
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL")}  # under `make test`
     return subprocess.run(["make", "--no-print-directory", "-C", str(REPO), *args], capture_output=True,
-                          text=True, timeout=120, env={**os.environ, **env})
+                          text=True, timeout=120, env=env)
 
 
 def test_default_run_names_carry_the_data_name():
