@@ -62,7 +62,7 @@ def _mapping(tmp: Path, fmt="rosbag2", **over) -> Path:
 
 
 def write_bag(path: Path, storage: str, *, encoding="rgb8", drop_topic=None, back_in_time=False,
-              rename_joint=None, cmd_type="JointState", marks=()):
+              rename_joint=None, cmd_type="JointState", marks=(), joint_span_ms=None):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -103,6 +103,8 @@ def write_bag(path: Path, storage: str, *, encoding="rgb8", drop_topic=None, bac
         msgs.append((ns + 2_000_000, "/cam/wrist/compressed", Comp.__msgtype__,
                      ts.serialize_cdr(m, Comp.__msgtype__)))
     jt = _ns(JOINT_HZ, int(DURATION_S * JOINT_HZ))
+    if joint_span_ms is not None:  # joint states only in [lo, hi] ms: other topics outlast them
+        jt = jt[(jt >= T0 + joint_span_ms[0] * 1_000_000) & (jt <= T0 + joint_span_ms[1] * 1_000_000)]
     stamps = jt.copy()
     if back_in_time:  # header stamps going back, received in order
         stamps[100], stamps[101] = stamps[101], stamps[100]
@@ -154,12 +156,14 @@ def imported_bags(bags, tmp_path_factory):
     return out, s
 
 
-def _check_against_signals(ep, head_gray=False):
+def _check_against_signals(ep, head_gray=False, joint_span_ms=None):
     """Resampled rows against the known signals, by an independent numpy nearest search."""
     T = len(ep["timestep"])
     cam_h = _ns(CAM_HZ, int(DURATION_S * CAM_HZ), 3_000_000)
     cam_w = _ns(CAM_HZ, int(DURATION_S * CAM_HZ), 11_000_000)
     jt = _ns(JOINT_HZ, int(DURATION_S * JOINT_HZ))
+    if joint_span_ms is not None:
+        jt = jt[(jt >= T0 + joint_span_ms[0] * 1_000_000) & (jt <= T0 + joint_span_ms[1] * 1_000_000)]
     cmd = _ns(CMD_HZ, int(DURATION_S * CMD_HZ), 40_000_000)
     t0 = max(cam_h[0], cam_w[0], jt[0], cmd[0])
     t1 = min(cam_h[-1], cam_w[-1], jt[-1], cmd[-1])
@@ -212,11 +216,14 @@ def test_imported_directory_loads_and_trains_windows(imported_bags):
 def test_segments(bags, tmp_path):
     from cfgdp_jax.data.importers.resample import windows
 
+    from cfgdp_jax.data.importers.resample import OPEN_END as END, OPEN_START as START
+
     t = np.array([0, 10, 20, 100, 110, 300], dtype=np.int64)
-    assert windows(t) == [(0, 301)]
-    assert windows(t, gap_ns=50) == [(0, 100), (100, 300), (300, 301)]
-    assert windows(t, marks=np.array([15, 500])) == [(15, 301)]
-    assert windows(t, gap_ns=50, marks=np.array([5])) == [(5, 100), (100, 300), (300, 301)]
+    assert windows(t) == [(START, END)]
+    assert windows(t, gap_ns=50) == [(START, 100), (100, 300), (300, END)]
+    assert windows(t, marks=np.array([15, 500])) == [(15, END)]
+    assert windows(t, gap_ns=50, marks=np.array([5])) == [(5, 100), (100, 300), (300, END)]
+    assert windows(t, marks=np.array([500])) == []
     write_bag(tmp_path / "bags" / "takes", "mcap", marks=(0.0, 1.2))
     m = load_mapping(_mapping(tmp_path, segments={"topic": "/episode_start"}))
     s = import_recordings(tmp_path / "bags", m, tmp_path / "seg", CFG, log=lambda *a, **k: None)
@@ -229,6 +236,35 @@ def test_segments(bags, tmp_path):
     m2 = parse_mapping({**json.loads(_mapping(tmp_path).read_text()), "segments": {"gap_s": 0.2}})
     s = import_recordings(bags / "run_a", m2, tmp_path / "gap", CFG, log=lambda *a, **k: None)
     assert len(s["written"]) == 1  # the joint states never pause 0.2 s: one episode
+
+
+def test_grid_edges_follow_the_rule_when_other_topics_outlast_the_joint_states(tmp_path):
+    """docs/data.md: the grid t_k = t_0 + k * 100 ms runs from the latest first message of all
+    mapped topics to the earliest last one; T = (t_last - t_0) // 100 ms + 1 rows.
+
+    Topics (ms after T0): head camera 3 + i * 33.3 (i < 75: to 2469.7), wrist 11 + i * 33.3
+    (to 2477.7), /cmd 40 + 100 k (k < 25: 25 control steps, to 2440).
+    ends: joint states 0 .. 2440 ms (both cameras outlast them). t_0 = max(3, 11, 40, 0) = 40,
+        t_last = min(2469.7, 2477.7, 2440, 2440) = 2440: T = (2440 - 40) // 100 + 1 = 25, one
+        row per command. (Cut at the last joint state, the cameras' last frames would be 2436.3
+        and 2411 ms and the grid would end at 2340 ms: 24 rows.)
+    starts: joint states 50 .. 2495 ms (the cameras begin before them). t_0 = max(3, 11, 40,
+        50) = 50, t_last = min(2469.7, 2477.7, 2440, 2495) = 2440: T = (2440 - 50) // 100 + 1
+        = 24 rows from T0 + 50 ms. (Cut at the first joint state, the cameras' first frames
+        would be 69.7 and 77.7 ms and the grid would start at 77.7 ms.)
+    """
+    write_bag(tmp_path / "bags" / "ends", "mcap", joint_span_ms=(0, 2440))
+    write_bag(tmp_path / "bags" / "starts", "mcap", joint_span_ms=(50, 2495))
+    s = import_recordings(tmp_path / "bags", load_mapping(_mapping(tmp_path)), tmp_path / "out",
+                          CFG, log=lambda *a, **k: None)
+    assert s["failed"] == [] and len(s["written"]) == 2
+    ends, starts = (read_episode(tmp_path / "out" / f"episode_{i:04d}.mcap") for i in (0, 1))
+    assert ends["meta"]["import_key"] == "ends" and len(ends["timestep"]) == 25
+    assert ends["meta"]["resample"]["t0_ns"] == T0 + 40_000_000
+    assert starts["meta"]["import_key"] == "starts" and len(starts["timestep"]) == 24
+    assert starts["meta"]["resample"]["t0_ns"] == T0 + 50_000_000
+    _check_against_signals(ends, joint_span_ms=(0, 2440))
+    _check_against_signals(starts, joint_span_ms=(50, 2495))
 
 
 def test_next_state(bags, tmp_path):
@@ -496,3 +532,98 @@ def test_import_and_demos_never_mix(bags, imported_bags, tmp_path):
         check_compatible(CFG, out)
     with pytest.raises(EpisodeError, match="source 'rosbag2'"):  # nor does lerobot go there
         import_recordings(tmp_path, load_mapping(_mapping(tmp_path, "lerobot")), out, CFG)
+
+
+# ----------------------------------------------------------------------------------------------
+# Round trip: episodes -> cfgdp export --format lerobot -> cfgdp import
+# ----------------------------------------------------------------------------------------------
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = np.mean(np.square(a.astype(np.float64) - b.astype(np.float64)))
+    return float("inf") if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
+
+
+@pytest.mark.slow
+def test_roundtrip_export_lerobot_import(sim_small, tmp_path, monkeypatch, capsys):
+    """Three rendered scripted episodes (conftest's sim_small, 32x40) -> `cfgdp export --format
+    lerobot` -> `cfgdp import` with the mapping it wrote: the same rows, joint states and
+    actions bit for bit, seeds and splits kept, images within H.264's loss."""
+    import pyarrow.parquet as pq
+
+    from cfgdp_jax import cli
+
+    from cfgdp_jax.data.episode import ARRAY_FIELDS
+
+    # episode 2 cut to 100 frames: its last timestamp, float32(9.9 s), is 9.8999996 s (below the
+    # frame grid), which must not cost the imported episode its last row
+    eps = [dict(ep) for ep in sim_small[2]]
+    eps[2] = {**{k: v[:100] for k, v in eps[2].items() if k in ARRAY_FIELDS or k in ("head", "wrist")},
+              "meta": {**eps[2]["meta"], "length": 100}}
+    assert float(np.float32(9.9)) < 9.9
+    src = tmp_path / "demos"
+    for i, ep in enumerate(eps):
+        write_episode(src / f"episode_{i:04d}.mcap",
+                      {**ep, "meta": {**ep["meta"], "split": "val" if i == 1 else "train"}})
+    out = tmp_path / "lerobot"
+    monkeypatch.setattr(cli, "COMMANDS", {k: cli.COMMANDS[k] for k in ("export", "import")})
+    assert cli.main(["export", "--format", "lerobot", "--data", str(src), "--out", str(out)]) == 0
+    assert "3 episodes written as one LeRobot dataset" in capsys.readouterr().out
+    info = json.loads((out / "meta" / "info.json").read_text())
+    lengths = [len(ep["timestep"]) for ep in eps]
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 10
+    assert (info["total_episodes"], info["total_frames"]) == (3, sum(lengths))
+    assert info["features"]["observation.state"]["names"] == list(JOINT_NAMES)
+    assert info["features"]["observation.images.head"]["shape"] == [32, 40, 3]
+    for p in ("meta/stats.json", "meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet",
+              "data/chunk-000/file-000.parquet", "mapping.toml",
+              "videos/observation.images.head/chunk-000/file-000.mp4",
+              "videos/observation.images.wrist/chunk-000/file-000.mp4"):
+        assert (out / p).is_file(), p
+    frames = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    assert frames.num_rows == sum(lengths) and frames.column("index").to_pylist() == list(range(sum(lengths)))
+    stats = json.loads((out / "meta" / "stats.json").read_text())
+    qpos = np.concatenate([ep["qpos"] for ep in eps])
+    np.testing.assert_allclose(stats["observation.state"]["mean"], qpos.mean(0), rtol=1e-5, atol=1e-6)
+    heads = np.concatenate([read_episode(src / f"episode_{i:04d}.mcap")["head"] for i in range(3)])
+    head = stats["observation.images.head"]  # per channel in [0, 1], shape [3, 1, 1], frames counted
+    np.testing.assert_allclose(head["mean"], heads.reshape(-1, 3).mean(0)[:, None, None] / 255, rtol=1e-9)
+    np.testing.assert_allclose(head["std"], heads.reshape(-1, 3).std(0)[:, None, None] / 255, rtol=1e-6)
+    np.testing.assert_allclose(head["max"], heads.reshape(-1, 3).max(0)[:, None, None] / 255)
+    assert head["count"] == [sum(lengths)]
+    assert pq.read_table(out / "meta" / "tasks.parquet").column("task_index").to_pylist() == [0]
+
+    cfg = ["--config", "tiny", "image_height=32", "image_width=40", "crop_height=28", "crop_width=36"]
+    back = tmp_path / "back"
+    assert cli.main(["import", "--input", str(out), "--mapping", str(out / "mapping.toml"),
+                     "--data", str(back), *cfg]) == 0
+    for i in range(3):
+        a = read_episode(src / f"episode_{i:04d}.mcap")
+        b = read_episode(back / f"episode_{i:04d}.mcap")
+        assert len(b["timestep"]) == len(a["timestep"]) == lengths[i]  # one row per frame
+        np.testing.assert_array_equal(b["qpos"], a["qpos"])
+        np.testing.assert_array_equal(b["action"], a["action"])
+        assert (b["meta"]["seed"], b["meta"]["split"]) == (a["meta"]["seed"], a["meta"]["split"])
+        assert b["meta"]["source"] == "lerobot" and b["meta"]["origin"]["source_file"] == f"episode_{i:04d}.mcap"
+        for cam in ("head", "wrist"):  # H.264 (yuv444p, crf 18), then JPEG again into the episode file
+            err, psnr = np.abs(a[cam].astype(float) - b[cam]).mean(), _psnr(a[cam], b[cam])
+            assert err < 3.0 and psnr > 32.0, (cam, err, psnr)
+
+    # an existing directory is refused; a failure part way leaves nothing at --out
+    assert cli.main(["export", "--format", "lerobot", "--data", str(src), "--out", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err
+    from cfgdp_jax.data import export_lerobot
+
+    calls = []
+
+    def broken(self, frames):
+        calls.append(1)
+        if len(calls) > 3:
+            raise OSError("disk full")
+        return real_add(self, frames)
+
+    real_add = export_lerobot._Video.add
+    monkeypatch.setattr(export_lerobot._Video, "add", broken)
+    with pytest.raises(OSError, match="disk full"):
+        export_lerobot.export_directory(src, tmp_path / "half")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["back", "demos", "lerobot"]
