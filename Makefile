@@ -94,7 +94,7 @@ bench-sim: setup
 bench: setup
 	$(CFGDP) bench --config $(CONFIG) --record docs/bench --readme docs/benchmarks.md $(ARGS)
 
-train: setup $(DATA)/dataset.json
+train: $(DATA)/dataset.json setup
 	$(CFGDP) train --policy $(POLICY) --config $(CONFIG) --data $(DATA) --run $(RUN) --seed $(SEED) $(ARGS)
 
 clean-venv:
@@ -115,24 +115,24 @@ eval: setup
 video: setup
 	$(CFGDP) video $(RUN) $(ARGS)
 
-ablate-lambda: setup $(DATA)/dataset.json
+ablate-lambda: $(DATA)/dataset.json setup
 	$(CFGDP) ablate-lambda --run $(RUN) --data $(DATA) $(ARGS)
 
 # The paper's lambda schedule over its grid (S_t0 x tau x lambda_max, normalised, constant) in
 # closed loop on the SELECTION initial conditions, and by validation MSE -> RUN/lambda_study/.
-lambda-study: setup $(DATA)/dataset.json
+lambda-study: $(DATA)/dataset.json setup
 	$(CFGDP) lambda-study --run $(RUN) --data $(DATA) $(ARGS)
 
 # Linear probes of what the observations of DATA alias (stroke 1 vs 2, pre-grasp vs post-release).
-probe: setup $(DATA)/dataset.json
+probe: $(DATA)/dataset.json setup
 	$(CFGDP) probe --data $(DATA) $(ARGS)
 
 ENTROPY_RUNS ?= runs/cfgdp-nocfg-$(CONFIG)-seed$(SEED) runs/cfgdp-nostep-$(CONFIG)-seed$(SEED) runs/cfgdp-$(CONFIG)-seed$(SEED)
-entropy: setup $(DATA)/dataset.json
+entropy: $(DATA)/dataset.json setup
 	$(CFGDP) entropy --runs $(ENTROPY_RUNS) --data $(DATA) --out runs/entropy-$(CONFIG)-seed$(SEED) $(ARGS)
 
 # QUICK=1: the shortest job that shows Table I's effect (dp and cfgdp, a 14-setting lambda study,
 # 100 test rollouts a row) -> reports/CONFIG-quick/; its trainings are the whole paper's.
 QUICK ?=
-paper: setup $(DATA)/dataset.json
+paper: $(DATA)/dataset.json setup
 	$(CFGDP) paper --config $(CONFIG) --seeds $(SEEDS) --data $(DATA) $(if $(filter command line environment,$(origin EPISODES)),--episodes $(EPISODES)) $(if $(filter-out 0,$(QUICK)),--quick) $(ARGS)
