@@ -280,6 +280,31 @@ class ActConfig:
 
 
 @dataclass(frozen=True)
+class ServeConfig:
+    """The safety limits of `cfgdp serve` (docs/serving.md, "Safety"); joint units are rad."""
+
+    # every action is clamped to the train split's action range widened by this much per side
+    action_margin: float = 0.05
+    # and moves at most this fast from the previous action (joint units per second, at the
+    # training data's control rate; 0: no rate limit). The scripted demos peak at 1.65 rad/s.
+    max_joint_speed: float = 3.0
+    # an episode's first action further than this from the robot's qpos (any joint) is refused,
+    # unless the client's reset allows the jump
+    first_action_max_jump: float = 0.25
+    # a connection that sends nothing for this long is closed (seconds; 0: never)
+    idle_timeout_s: float = 30.0
+
+    def validate(self) -> None:
+        for n in ("action_margin", "max_joint_speed", "idle_timeout_s"):
+            v = getattr(self, n)
+            if not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
+                raise ConfigError(f"serve.{n}={v!r}: must be a finite number >= 0")
+        v = self.first_action_max_jump
+        if not (isinstance(v, (int, float)) and v > 0 and v == v):
+            raise ConfigError(f"serve.first_action_max_jump={v!r}: must be a number > 0")
+
+
+@dataclass(frozen=True)
 class Config:
     name: str = "cpu"
     sim: SimConfig = field(default_factory=SimConfig)
@@ -287,6 +312,7 @@ class Config:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     act: ActConfig = field(default_factory=ActConfig)
+    serve: ServeConfig = field(default_factory=ServeConfig)  # runs saved before it: the defaults
 
     def validate(self) -> None:
         for f in fields(self):
@@ -334,8 +360,9 @@ TRAINED_SIM_SETTINGS = ("sim.image_height", "sim.image_width")
 
 
 def is_resumable_change(path: str) -> bool:
-    """Whether a resumed training run accepts a change of the setting `path` (dotted)."""
-    return path in INFERENCE_SETTINGS or path in BOOKKEEPING_SETTINGS
+    """Whether a resumed training run accepts a change of the setting `path` (dotted); the
+    serving limits (serve.*, or the whole section a run saved before it existed lacks) too."""
+    return path in INFERENCE_SETTINGS or path in BOOKKEEPING_SETTINGS or path.split(".", 1)[0] == "serve"
 
 
 def is_training_setting(path: str) -> bool:
@@ -474,7 +501,7 @@ def _positive(obj: Any, *names: str) -> None:
 
 
 _SECTION_NAMES = {"SimConfig": "sim", "DataConfig": "data", "PolicyConfig": "policy",
-                  "TrainConfig": "train", "ActConfig": "act"}
+                  "TrainConfig": "train", "ActConfig": "act", "ServeConfig": "serve"}
 
 
 def _leaf_paths(cfg: Any, prefix: str = "") -> dict[str, tuple[Any, dataclasses.Field]]:

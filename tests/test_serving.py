@@ -14,11 +14,11 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from cfgdp_jax import cli
-from cfgdp_jax.client import PolicyClient, ServerError
+from cfgdp_client import HandshakeError, PolicyClient, ServerError
 from cfgdp_jax.policies.api import load_run
 from cfgdp_jax.serving import loop as L
 from cfgdp_jax.serving import protocol as P
@@ -50,8 +50,9 @@ def observations(run, n, seed):
 
 
 def drive(s, obs, seed):
-    """reset(seed), then act / observe alternately; the act calls' actions and lambdas."""
-    s.reset(seed=seed)
+    """reset(seed) (random qpos: the first action may jump), then act / observe alternately;
+    the act calls' actions and lambdas."""
+    s.reset(seed=seed, allow_jump=True)
     out = []
     for i, o in enumerate(obs):
         if i % 2:
@@ -70,7 +71,7 @@ def assert_same(got, ref):
 
 def test_client_imports_without_jax_or_mujoco():
     code = ("import sys\nfor m in ('jax', 'jaxlib', 'mujoco', 'mujoco.mjx'): sys.modules[m] = None\n"
-            "import cfgdp_jax.client\n"
+            "import cfgdp_client\n"
             "bad = [m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'mujoco') and sys.modules[m]]\n"
             "assert not bad, bad\nprint('ok')")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
@@ -107,6 +108,7 @@ def test_info_and_act_over_the_wire_equal_the_in_process_session(server, run):
         assert (info["image_height"], info["image_width"]) == (32, 40)
         assert info["obs_horizon"] == run.policy.obs_horizon and info["action_horizon"] == run.policy.action_horizon
         assert info["joint_names"] == list(JOINT_NAMES) and info["control_hz"] == run.cfg.sim.control_hz
+        assert info["control_hz_source"] == "data"  # the sim demos' rate, recorded at training
         assert info["config"]["policy"]["name"] == "cfgdp"
         got = drive(c, obs, seed=5)
         assert c.last["timestep"] == 4 and c.last["latency_ms"] > 0 and c.last["policy_ms"] > 0
@@ -133,7 +135,8 @@ def bad_messages(run):
             (act(qpos=np.zeros(6, np.float32)), "obs.qpos: shape"), (act(qpos="abc"), "obs.qpos"),
             (act(timestep=-1), "obs.timestep"), (act(timestep=float("nan")), "obs.timestep"),
             (act(speed=3), "unknown key speed"), (P.pack({"type": "reset", "seed": -1}), "seed"),
-            (P.pack({"type": "reset", "seed": "x"}), "seed"), (P.pack({"type": "info", "id": [1]}), "id"),
+            (P.pack({"type": "reset", "seed": "x"}), "seed"),
+            (P.pack({"type": "reset", "seed": 1, "allow_jump": "yes"}), "allow_jump"), (P.pack({"type": "info", "id": [1]}), "id"),
             (msgpack.packb({"type": "act", "obs": {**{k: v for k, v in good.items() if k != "head"},
                                                    "head": {"__ndarray__": True, "dtype": "|u1", "shape": [H, W, 3],
                                                             "data": b"x"}}}, default=P._default), "data bytes")]
@@ -142,7 +145,7 @@ def bad_messages(run):
 def test_every_bad_input_gets_an_error_reply_and_the_session_goes_on(server, run):
     obs = observations(run, 4, seed=3)
     with connect(server.url) as ws:
-        ws.send(P.pack({"type": "reset", "seed": 9}))
+        ws.send(P.pack({"type": "reset", "seed": 9, "allow_jump": True}))
         assert P.unpack(ws.recv(10))["type"] == "reset"
         ws.send(P.pack({"type": "act", "obs": obs[0], "id": 1}))
         first = P.unpack(ws.recv(10))
@@ -161,7 +164,7 @@ def test_every_bad_input_gets_an_error_reply_and_the_session_goes_on(server, run
             r = P.unpack(ws.recv(10))
             got.append((r["actions"], r["lambda"]))
     ref = Session(run)
-    ref.reset(9)
+    ref.reset(9, allow_jump=True)
     assert_same(got, [(ref.act(o), ref.last["lambda"]) for o in obs])  # bad input left no trace
 
 
@@ -173,6 +176,7 @@ def test_oversized_message_closes_only_that_connection(run):
             ws.recv(10)
         assert e.value.rcvd is not None and e.value.rcvd.code == 1009  # message too big
         with PolicyClient(srv.url) as c:  # the server goes on
+            c.reset(0, allow_jump=True)
             assert c.act(observations(run, 1, 0)[0]).shape == (run.policy.action_horizon, 7)
 
 
@@ -180,9 +184,9 @@ def test_token_is_checked_on_connect(run, monkeypatch):
     lines = []
     with BackgroundServer(run, token="s3cret", log=lines.append) as srv:
         for token in (None, "wrong"):
-            with pytest.raises(InvalidStatus) as e:
+            with pytest.raises(HandshakeError) as e:
                 PolicyClient(srv.url, token=token)
-            assert e.value.response.status_code == 401
+            assert e.value.status_code == 401
         assert sum("refused (missing or wrong token)" in s for s in lines) == 2
         with PolicyClient(srv.url, token="s3cret") as c:
             assert c.info()["policy"] == "cfgdp"
@@ -285,7 +289,7 @@ def test_closed_loop_over_the_wire_equals_the_same_loop_in_process(server, run, 
     kw = dict(obs_horizon=run.policy.obs_horizon, exec_steps=run.policy.action_horizon, max_steps=MAX_STEPS)
     clients = [PolicyClient(server.url) for _ in seeds]
     try:
-        wire = L.run_sessions(env, clients, seeds, **kw)
+        wire = L.run_sessions(env, clients, seeds, allow_jump=True, **kw)
     finally:
         for c in clients:
             c.close()
@@ -297,7 +301,7 @@ def test_closed_loop_over_the_wire_equals_the_same_loop_in_process(server, run, 
             windows.append([float(o["timestep"]) for o in self.runner.history])
             return a
 
-    local = L.run_sessions(env, [Recording(run) for _ in seeds], seeds, **kw)
+    local = L.run_sessions(env, [Recording(run) for _ in seeds], seeds, allow_jump=True, **kw)
     cmp = L.compare(wire, local)
     assert cmp["same_actions"] and cmp["same_success"] and cmp["same_termination"] and cmp["max_action_diff"] == 0
     assert wire[0].traces["action"].shape == (len(seeds), MAX_STEPS + 1, 7)

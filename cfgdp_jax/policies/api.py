@@ -45,7 +45,8 @@ from cfgdp_jax.policies.base import DataSpec, Policy
 class LoadedRun(NamedTuple):
     """A trained policy: config, Policy functions, parameters (EMA or raw), normaliser, spec,
     the guidance schedule it samples with (resolved once from cfg.policy), and the mean train
-    episode length S_t0 was resolved from (None in checkpoints that predate it)."""
+    episode length S_t0 was resolved from and the training data's control rate (rows per second;
+    None in checkpoints that predate them)."""
 
     cfg: Config
     policy: Policy
@@ -56,6 +57,7 @@ class LoadedRun(NamedTuple):
     path: Path
     guidance: Guidance
     train_episode_length: float | None = None
+    data_control_hz: float | None = None
 
 
 def load_run(run_dir: str | Path, *, use_ema: bool = True, checkpoint_path: str | Path | None = None,
@@ -83,9 +85,10 @@ def load_run(run_dir: str | Path, *, use_ema: bool = True, checkpoint_path: str 
     prefix = "ema/" if use_ema and cfg.train.use_ema else "params/"
     params = checkpoint.unflatten_into(template, arrays, prefix=prefix, where=str(path))
     params = inference_params(cfg, jax.tree_util.tree_map(jnp.asarray, params))
-    length = meta.get("train_episode_length")
+    length, hz = meta.get("train_episode_length"), meta.get("data_control_hz")
     run = LoadedRun(cfg, policy, params, norm, spec, int(meta["step"]), path,
-                    guidance_from_config(cfg.policy), None if length is None else float(length))
+                    guidance_from_config(cfg.policy), None if length is None else float(length),
+                    None if hz is None else float(hz))
     return with_overrides(run, overrides)
 
 

@@ -77,6 +77,18 @@ def normalize_action(n: Normalizer, a):
     return a * jnp.asarray(n.action_scale) + jnp.asarray(n.action_offset)
 
 
+def action_range(n: Normalizer) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) float64 [7]: the train split's action [min, max] per dimension, as the affine map
+    holds it (a constant dimension: its constant, twice)."""
+    scale = np.asarray(n.action_scale, np.float64)
+    offset = np.asarray(n.action_offset, np.float64)
+    lo, hi = (-1.0 - offset) / scale, (1.0 - offset) / scale
+    if n.action_fixed is not None:
+        const = -offset / scale
+        lo, hi = np.where(n.action_fixed, const, lo), np.where(n.action_fixed, const, hi)
+    return lo, hi
+
+
 def unnormalize_action(n: Normalizer, a):
     """Inverse of `normalize_action`: [..., 7] normalised -> joint units (dimensions constant in
     the train split return their constant)."""

@@ -3,6 +3,7 @@ the wire, or by in-process Sessions, with evaluation's machinery (evaluation/rol
 
     python -m cfgdp_jax.serving.loop --url ws://127.0.0.1:8765 --episodes 100 [--compare RUN] [--out F.json]
     python -m cfgdp_jax.serving.loop --url ws://127.0.0.1:8765 --latency 300 --compare RUN
+    python -m cfgdp_jax.serving.loop --url ws://127.0.0.1:8765 --chunks 200 --step-ms 20 --prefetch 2
 
 Environment i is driven by its own session (one connection each), reset with seed = its rollout
 seed. Each policy call sends the frames since the previous call: observe() for the older of the
@@ -10,6 +11,8 @@ window's new frames, act() for the newest, so the session's history is the windo
 builds (the last T_o consecutive frames). With --compare RUN the same loop runs in process with
 Sessions of RUN and the per-seed outcomes and action traces are compared. --latency N times
 client.act against the in-process act on the same observations, interleaved (p50 / p99).
+--chunks N times a fixed-rate robot loop (chunk_timing) with synchronous act calls against
+act_async (the next chunk asked for --prefetch steps early).
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import numpy as np  # noqa: E402
 
 from cfgdp_jax import config as config_lib  # noqa: E402
 from cfgdp_jax.benchmarks.timing import summarize_ms  # noqa: E402
-from cfgdp_jax.client import PolicyClient  # noqa: E402
+from cfgdp_client import ChunkRunner, PolicyClient  # noqa: E402
 from cfgdp_jax.evaluation import rollout  # noqa: E402
 from cfgdp_jax.fileio import write_json_atomic  # noqa: E402
 from cfgdp_jax.policies.api import load_run  # noqa: E402
@@ -68,11 +71,13 @@ def session_controller(sessions: Sequence, *, obs_horizon: int, exec_steps: int,
 
 
 def run_sessions(env, sessions: Sequence, seeds: Sequence[int], *, obs_horizon: int, exec_steps: int,
-                 max_steps: int | None = None, progress: bool = False, desc: str = "sessions"):
-    """closed_loop of env with environment i driven by sessions[i], reset with seeds[i] first.
-    Returns (RolloutResult, metrics.RolloutMetrics)."""
+                 max_steps: int | None = None, progress: bool = False, desc: str = "sessions",
+                 allow_jump: bool = False):
+    """closed_loop of env with environment i driven by sessions[i], reset with seeds[i] (and
+    allow_jump: the first action may jump from qpos) first. Returns (RolloutResult,
+    metrics.RolloutMetrics)."""
     for s, seed in zip(sessions, seeds):
-        s.reset(seed=int(seed))
+        s.reset(seed=int(seed), allow_jump=allow_jump)
     ctrl = session_controller(sessions, obs_horizon=obs_horizon, exec_steps=exec_steps, name=desc)
     res = rollout.closed_loop(env, ctrl, seeds, max_steps=max_steps, progress=progress, desc=desc)
     return res, rollout.rollout_metrics_of(res, env.sim_cfg, max_steps)
@@ -112,6 +117,26 @@ def latency(client, session, obs: dict, calls: int, warmup: int = 10) -> dict:
             "wire_adds_p99_ms": round(w["p99_ms"] - l["p99_ms"], 4)}
 
 
+def chunk_timing(client, obs: dict, *, steps: int, step_ms: float, prefetch: int) -> dict:
+    """A robot at a fixed control rate through a ChunkRunner (cfgdp_client/chunks.py): each of
+    `steps` control steps takes its action (waiting for a reply when the chunk ran out before
+    one came), then executes it until step_ms after the step began. prefetch 0: synchronous act
+    calls; k > 0: the next chunk asked for k steps before the current one ends. Returns the
+    step times (p50 / p99 / mean ms), the steps that waited (stalls) and the act calls."""
+    client.reset(0, allow_jump=True)
+    runner = ChunkRunner(client, prefetch)
+    times = []
+    for t in range(steps):
+        t0 = time.perf_counter()
+        runner.step({**obs, "timestep": t})
+        time.sleep(max(0.0, t0 + step_ms / 1e3 - time.perf_counter()))  # the motion of one step
+        times.append(time.perf_counter() - t0)
+    s = summarize_ms(times)
+    return {"prefetch": prefetch, "steps": steps, "step_ms": step_ms, "step_p50_ms": s["p50_ms"],
+            "step_p99_ms": s["p99_ms"], "step_mean_ms": float(np.mean(times) * 1e3), "stalls": runner.stalls,
+            "requests": runner.requests, "skipped_actions": runner.skipped}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m cfgdp_jax.serving.loop", description=__doc__.split("\n")[0])
     p.add_argument("--url", default="ws://127.0.0.1:8765")
@@ -121,13 +146,28 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--compare", default=None, metavar="RUN", help="run in process too and compare")
     p.add_argument("--latency", type=int, default=0, metavar="N", help="time N act calls instead")
+    p.add_argument("--chunks", type=int, default=0, metavar="STEPS",
+                   help="time a fixed-rate robot loop of STEPS steps, synchronous and with act_async, instead")
+    p.add_argument("--step-ms", type=float, default=100.0, help="--chunks: one control step's motion (ms)")
+    p.add_argument("--prefetch", type=int, default=2, help="--chunks: steps before a chunk's end to ask for the next")
+    p.add_argument("--allow-jump", action="store_true", help="reset with allow_jump (an untrained run's first action)")
     p.add_argument("--out", default=None, help="write the result as JSON")
     a = p.parse_args(argv)
     first = PolicyClient(a.url, token=a.token)
     info = first.info()
     cfg = config_lib.from_dict(info["config"])
     out: dict = {"url": a.url, "policy": info["policy"], "step": info["step"]}
-    if a.latency:
+    if a.chunks:
+        rng = np.random.default_rng(0)
+        H, W = info["image_height"], info["image_width"]
+        obs = {"head": rng.integers(0, 256, (H, W, 3), np.uint8), "wrist": rng.integers(0, 256, (H, W, 3), np.uint8),
+               "qpos": np.zeros(7, np.float32)}
+        chunk_timing(first, obs, steps=2 * info["action_horizon"], step_ms=a.step_ms, prefetch=0)  # warm
+        out["chunks"] = [chunk_timing(first, obs, steps=a.chunks, step_ms=a.step_ms, prefetch=k)
+                         for k in (0, a.prefetch, 0, a.prefetch)]  # interleaved: the same load
+        for r in out["chunks"]:
+            print(r)
+    elif a.latency:
         if not a.compare:
             p.error("--latency needs --compare RUN (the in-process reference)")
         rng = np.random.default_rng(0)
@@ -142,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         seeds = rollout.eval_seeds(a.episodes, a.seed_offset)
         env = cached_env(cfg.sim)
         kw = dict(obs_horizon=info["obs_horizon"], exec_steps=info["action_horizon"], max_steps=a.max_steps,
-                  progress=True)
+                  progress=True, allow_jump=a.allow_jump)
         clients = [first] + [PolicyClient(a.url, token=a.token) for _ in seeds[1:]]
         t = time.perf_counter()
         wire = run_sessions(env, clients, seeds, desc="over the wire", **kw)

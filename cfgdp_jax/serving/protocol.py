@@ -1,5 +1,7 @@
 """The wire format of `cfgdp serve` (docs/serving.md): msgpack messages over binary websocket
-frames, numpy arrays as a documented record. numpy + msgpack only (the client imports it).
+frames, numpy arrays as a documented record. numpy + msgpack only. The
+client package has its own copy (clients/python/cfgdp_client/protocol.py; tests/test_client.py
+checks that both write the same bytes).
 
 An array is the map {"__ndarray__": true, "dtype": "<f4", "shape": [T_a, 7], "data": <bytes>}
 (dtype: a little-endian numpy type string of ARRAY_DTYPES; data: the C-order bytes, exactly
@@ -13,7 +15,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-PROTOCOL = "cfgdp-serve/1"
+PROTOCOL = "cfgdp-serve/2"
 TOKEN_ENV = "CFGDP_SERVE_TOKEN"  # the shared token, when --token / token= is not given
 DEFAULT_PORT = 8765
 DEFAULT_MAX_MESSAGE_BYTES = 4 * 1024 * 1024

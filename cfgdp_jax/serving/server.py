@@ -6,7 +6,8 @@ One connection = one episode session (session.Session: its own observation histo
 key and S_t). Requests: info, reset, observe, act; every request gets one reply, an error reply
 when it is bad (the session and the server go on). The policy is compiled (warm-up) before the
 port opens; policy calls run on one worker thread, so the event loop keeps serving the other
-connections (and their pings) while one samples. One log line per connection.
+connections (and their pings) while one samples. A connection that sends nothing for
+serve.idle_timeout_s is closed (code 1000, reason "idle for N s"). One log line per connection.
 """
 
 from __future__ import annotations
@@ -24,12 +25,12 @@ from typing import Callable
 
 import numpy as np
 from websockets.asyncio.server import serve
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, ConnectionClosedOK
 
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.policies.api import load_run
 from cfgdp_jax.serving import protocol
-from cfgdp_jax.serving.session import Session, exec_steps, run_info
+from cfgdp_jax.serving.session import JumpRefused, Session, exec_steps, run_info
 
 MAX_SEED = 2**31 - 1
 
@@ -50,6 +51,7 @@ def warm_up(run) -> float:
     obs = {"head": np.zeros((H, W, 3), np.uint8), "wrist": np.zeros((H, W, 3), np.uint8),
            "qpos": np.zeros(run.spec.qpos_dim, np.float32), "timestep": 0}
     s = Session(run)
+    s.reset(0, allow_jump=True)
     for _ in range(2):
         s.act(obs)
     return time.perf_counter() - t
@@ -61,6 +63,7 @@ class PolicyServer:
     def __init__(self, run, *, token: str | None = None, max_message_bytes: int = protocol.DEFAULT_MAX_MESSAGE_BYTES,
                  log: Callable[[str], None] = _log.info):
         self.run = run
+        self.idle_timeout_s = float(run.cfg.serve.idle_timeout_s) or None
         self.token = token or None
         self.max_message_bytes = int(max_message_bytes)
         self.log = log
@@ -93,16 +96,21 @@ class PolicyServer:
         session = await loop.run_in_executor(self.pool, Session, self.run)
         end = "closed"
         try:
-            async for data in ws:
+            while True:
+                try:
+                    data = await asyncio.wait_for(ws.recv(), self.idle_timeout_s)
+                except asyncio.TimeoutError:
+                    await ws.close(1000, f"idle for {self.idle_timeout_s:g} s")
+                    end = f"closed: idle for {self.idle_timeout_s:g} s"
+                    break
                 counts["messages"] += 1
                 reply = await self._reply(loop, session, data, counts)
                 await ws.send(protocol.pack(reply))
         except ConnectionClosed as e:
-            end = f"connection lost ({_close_text(e)})"
+            end = (f"closed ({_close_text(ws)})" if isinstance(e, ConnectionClosedOK)
+                   else f"connection lost ({_close_text(e)})")
         except Exception as e:  # never takes the server down
             end = f"internal error {type(e).__name__}: {e}"
-        else:
-            end = f"closed ({_close_text(ws)})"
         finally:
             self.connections -= 1
             self.log(f"serve: {peer} session {sid}: {counts['messages']} messages ({counts['act']} act, "
@@ -123,11 +131,13 @@ class PolicyServer:
             if kind == "info":
                 reply = {"type": "info", **self.info}
             elif kind == "reset":
-                seed = msg.get("seed", 0)
+                seed, allow_jump = msg.get("seed", 0), msg.get("allow_jump", False)
                 if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
                     raise protocol.ProtocolError(f"seed: expected an integer in [0, {MAX_SEED}], got {seed!r}")
-                await loop.run_in_executor(self.pool, session.reset, seed)
-                reply = {"type": "reset", "seed": seed}
+                if not isinstance(allow_jump, bool):
+                    raise protocol.ProtocolError(f"allow_jump: expected true or false, got {allow_jump!r}")
+                await loop.run_in_executor(self.pool, session.reset, seed, allow_jump)
+                reply = {"type": "reset", "seed": seed, "allow_jump": allow_jump}
             elif kind == "observe":
                 await loop.run_in_executor(self.pool, session.observe, msg.get("obs"))
                 reply = {"type": "observe"}
@@ -137,6 +147,9 @@ class PolicyServer:
                 actions = await loop.run_in_executor(self.pool, session.act, msg["obs"])
                 counts["act"] += 1
                 reply = {"type": "act", "actions": actions, **session.last}
+        except JumpRefused as e:
+            counts["errors"] += 1
+            reply = {"type": "error", "error": "first_action_jump", "message": str(e)}
         except (protocol.ProtocolError, ConfigError) as e:
             counts["errors"] += 1
             reply = {"type": "error", "error": "bad_request", "message": str(e)}

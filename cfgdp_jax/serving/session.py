@@ -3,6 +3,12 @@ history and sampling key, behind the interface the client has (reset(seed), obse
 
 The server keeps one Session per connection; the closed loop (loop.py) uses Sessions in
 process as the reference the wire must reproduce (same seeds -> the same actions, bit for bit).
+
+Safety (config.ServeConfig, docs/serving.md "Safety"): every action leaves the Session clamped
+to the train split's action range plus serve.action_margin, and to serve.max_joint_speed from
+the action before it (the robot's qpos before an episode's first); an episode's first action
+further than serve.first_action_max_jump from the qpos is refused (JumpRefused) unless the
+reset allowed it.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import numpy as np
 from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.policies import api
+from cfgdp_jax.policies.normalizer import action_range
 from cfgdp_jax.sim.spec import CAMERA_NAMES, JOINT_NAMES
 
 OBS_KEYS = ("head", "wrist", "qpos", "timestep")
@@ -26,16 +33,67 @@ def exec_steps(run: api.LoadedRun) -> int:
     return int(run.policy.action_horizon) if run.policy.execution == "chunk" else 1
 
 
+def control_hz(run: api.LoadedRun) -> tuple[float, str]:
+    """(rate, source): the control rate of the data the run was trained on ("data"), or, for a
+    run whose checkpoint predates recording it, the simulator's config ("sim.control_hz")."""
+    if run.data_control_hz is not None:
+        return float(run.data_control_hz), "data"
+    return float(run.cfg.sim.control_hz), "sim.control_hz"
+
+
+class Limits:
+    """The clamps of a run's served actions (config.ServeConfig): lower / upper [7] (the train
+    split's action range +- serve.action_margin), max_delta [7] per control step (inf: off),
+    first_max_jump."""
+
+    def __init__(self, run: api.LoadedRun):
+        sc = run.cfg.serve
+        lo, hi = action_range(run.normalizer)
+        self.lower = (lo - sc.action_margin).astype(np.float32)
+        self.upper = (hi + sc.action_margin).astype(np.float32)
+        hz, _ = control_hz(run)
+        step = sc.max_joint_speed / hz if sc.max_joint_speed > 0 else np.inf
+        self.max_delta = np.full(run.spec.action_dim, step, np.float32)
+        self.first_max_jump = float(sc.first_action_max_jump)
+
+    def clamp(self, actions: np.ndarray, before: np.ndarray) -> tuple[np.ndarray, int]:
+        """(actions [n, 7] clamped to [lower, upper] and to max_delta from the action before
+        each (before: the one before the first), the number of values changed)."""
+        out = np.empty_like(actions, dtype=np.float32)
+        prev = np.asarray(before, np.float32)
+        for i, a in enumerate(np.asarray(actions, np.float32)):
+            c = np.clip(a, self.lower, self.upper)
+            c = np.clip(c, prev - self.max_delta, prev + self.max_delta)
+            out[i] = c
+            prev = c
+        return out, int(np.sum(out != actions))
+
+
 def run_info(run: api.LoadedRun, protocol: str) -> dict:
     """What a client needs to drive the robot: the `info` reply (docs/serving.md)."""
     cfg = run.cfg
+    hz, hz_source = control_hz(run)
+    lim = Limits(run)
+    ch, cw = cfg.policy.crop_height or run.normalizer.image_height, cfg.policy.crop_width or run.normalizer.image_width
     return {"protocol": protocol, "policy": run.policy.name, "checkpoint": run.path.name,
             "step": int(run.step), "joint_names": list(JOINT_NAMES), "cameras": list(CAMERA_NAMES),
             "image_height": int(run.normalizer.image_height), "image_width": int(run.normalizer.image_width),
+            "image_preprocessing": {"size": [int(run.normalizer.image_height), int(run.normalizer.image_width)],
+                                    "color": "RGB", "dtype": "uint8", "resize": "area_or_linear",
+                                    "server_crop": {"height": int(ch), "width": int(cw), "where": "centre"}},
             "obs_horizon": int(run.policy.obs_horizon), "action_horizon": exec_steps(run),
             "prediction_horizon": int(run.policy.horizon), "execution": run.policy.execution,
-            "control_hz": float(cfg.sim.control_hz), "qpos_dim": int(run.spec.qpos_dim),
-            "action_dim": int(run.spec.action_dim), "config": config_lib.to_dict(cfg)}
+            "control_hz": hz, "control_hz_source": hz_source, "qpos_dim": int(run.spec.qpos_dim),
+            "action_dim": int(run.spec.action_dim),
+            "joint_limits": {"lower": lim.lower.tolist(), "upper": lim.upper.tolist()},
+            "safety": {**config_lib.to_dict(cfg.serve),
+                       "max_delta_per_step": None if not np.isfinite(lim.max_delta[0]) else float(lim.max_delta[0])},
+            "config": config_lib.to_dict(cfg)}
+
+
+class JumpRefused(ValueError):
+    """An episode's first action jumps further from the robot's qpos than
+    serve.first_action_max_jump (the message names the joint)."""
 
 
 def check_observation(run: api.LoadedRun, obs, where: str = "obs") -> dict:
@@ -81,18 +139,22 @@ def check_observation(run: api.LoadedRun, obs, where: str = "obs") -> dict:
 
 
 class Session:
-    """reset(seed) starts an episode (empty history, sampling key PRNGKey(seed)); observe(obs)
-    adds a frame; act(obs) adds it and returns the actions [n, 7] (joint units). `last` holds
-    the last act's S_t, lambda (None without guidance) and policy latency (ms)."""
+    """reset(seed, allow_jump) starts an episode (empty history, sampling key PRNGKey(seed));
+    observe(obs) adds a frame; act(obs) adds it and returns the actions [n, 7] (joint units),
+    clamped (module doc). `last` holds the last act's S_t, lambda (None without guidance),
+    policy latency (ms) and how many action values the clamps changed."""
 
     def __init__(self, run: api.LoadedRun, seed: int = 0):
         self.run = run
+        self.limits = Limits(run)
         self.reset(seed)
 
-    def reset(self, seed: int = 0) -> None:
+    def reset(self, seed: int = 0, allow_jump: bool = False) -> None:
         self.runner = api.PolicyRunner(self.run, jax.random.PRNGKey(int(seed)))
         self.seed = int(seed)
+        self.allow_jump = bool(allow_jump)
         self.last: dict = {}
+        self.sent: tuple[float, np.ndarray] | None = None  # the last act's S_t and clamped actions
 
     def observe(self, obs) -> None:
         self.runner.observe(check_observation(self.run, obs))
@@ -100,7 +162,22 @@ class Session:
     def act(self, obs) -> np.ndarray:
         o = check_observation(self.run, obs)
         a = np.asarray(self.runner.act(o), np.float32)
+        qpos = np.asarray(o["qpos"], np.float32)
+        if self.sent is None:  # the episode's first actions: from where the robot is
+            jump = np.abs(a[0] - qpos)
+            if not self.allow_jump and jump.max() > self.limits.first_max_jump:
+                j = int(np.argmax(jump))
+                raise JumpRefused(f"the episode's first action moves joint {JOINT_NAMES[j]} by {jump[j]:.3f} "
+                                  f"from qpos (serve.first_action_max_jump={self.limits.first_max_jump:g}); "
+                                  f"bring the robot near the start pose or reset with allow_jump")
+            before = qpos
+        else:  # from the previous chunk's action for the step before this chunk's first
+            t0, prev = self.sent
+            k = int(round(o["timestep"] - t0)) - 1
+            before = prev[k] if 0 <= k < len(prev) else prev[-1]
+        out, n_clamped = self.limits.clamp(a, before)
+        self.sent = (float(o["timestep"]), out)
         lam = self.runner.info.get("lambda")
         self.last = {"timestep": o["timestep"], "lambda": None if lam is None else float(lam),
-                     "policy_ms": float(self.runner.info["latency_ms"])}
-        return a
+                     "policy_ms": float(self.runner.info["latency_ms"]), "clamped": n_clamped}
+        return out

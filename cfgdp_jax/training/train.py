@@ -79,6 +79,7 @@ class TrainFns(NamedTuple):
         split over the devices inside train_step
     guidance: the run's guidance schedule (eval_fn samples with it)
     train_episode_length: the mean train episode length S_t0 is resolved from (steps)
+    data_control_hz: the control rate of the data (rows per second; data_control_hz())
     """
 
     init_state: Callable[[], dict]
@@ -92,6 +93,7 @@ class TrainFns(NamedTuple):
     placement: Placement
     guidance: Guidance
     train_episode_length: float
+    data_control_hz: float | None = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -105,6 +107,18 @@ def check_image_size(cfg: Config, dataset, where: str = "dataset") -> None:
         raise ConfigError(f"sim.image_height x sim.image_width = {cfg.sim.image_height}x"
                           f"{cfg.sim.image_width}, but {where} has {h}x{w} images (set "
                           f"image_height={h} image_width={w}, or use matching data)")
+
+
+def data_control_hz(cfg: Config, dataset) -> float:
+    """Rows per second of the dataset's episodes: an import's resampling rate (each episode's
+    meta.resample.control_hz, data/importers), else the simulator's (cfg.sim.control_hz: the
+    scripted demos are written at it). ConfigError when the episodes disagree."""
+    rates = {float(m["resample"]["control_hz"]) for m in dataset.meta
+             if isinstance(m.get("resample"), dict) and "control_hz" in m["resample"]}
+    if len(rates) > 1:
+        raise ConfigError(f"dataset: episodes resampled at different control rates ({sorted(rates)} Hz); "
+                          f"import them again with one control_hz")
+    return rates.pop() if rates else float(cfg.sim.control_hz)
 
 
 def train_episode_length(dataset) -> float:
@@ -179,7 +193,8 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
                             policy.name, [str(d) for d in place.mesh.devices.flat]], sort_keys=True)
     if cache_key in _COMPILED and policy is _COMPILED[cache_key][0]:
         _, init_j, step_j, eval_j = _COMPILED[cache_key]
-        return TrainFns(init_j, step_j, eval_j, data, policy, spec, norm, cfg, place, guidance, mean_length)
+        return TrainFns(init_j, step_j, eval_j, data, policy, spec, norm, cfg, place, guidance, mean_length,
+                        data_control_hz(cfg, dataset))
 
     schedule = (warmup_cosine(tc.lr, min(tc.warmup_steps, tc.num_steps), tc.num_steps)
                 if tc.lr_schedule == "cosine" else linear_warmup(tc.lr, tc.warmup_steps))
@@ -243,7 +258,7 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
     _COMPILED[cache_key] = (policy, init_j, step_j, eval_fn)
     return TrainFns(init_state=init_j, train_step=step_j, eval_fn=eval_fn, data=data, policy=policy,
                     spec=spec, normalizer=norm, cfg=cfg, placement=place, guidance=guidance,
-                    train_episode_length=mean_length)
+                    train_episode_length=mean_length, data_control_hz=data_control_hz(cfg, dataset))
 
 
 # Compiled training functions of recent (config, normaliser) pairs: a resumed or repeated run in
@@ -278,7 +293,7 @@ def state_template(fns: TrainFns):
 def checkpoint_meta(fns: TrainFns, elapsed: float) -> dict:
     return {"config": config_lib.to_dict(fns.cfg), "normalizer": norm_lib.to_dict(fns.normalizer),
             "spec": fns.spec._asdict(), "policy": fns.cfg.policy.name, "elapsed_s": float(elapsed),
-            "train_episode_length": fns.train_episode_length}
+            "train_episode_length": fns.train_episode_length, "data_control_hz": fns.data_control_hz}
 
 
 def restore_state(fns: TrainFns, path: Path) -> tuple[dict, dict]:
