@@ -120,20 +120,23 @@ def latency(client, session, obs: dict, calls: int, warmup: int = 10) -> dict:
 def chunk_timing(client, obs: dict, *, steps: int, step_ms: float, prefetch: int) -> dict:
     """A robot at a fixed control rate through a ChunkRunner (cfgdp_client/chunks.py): each of
     `steps` control steps takes its action (waiting for a reply when the chunk ran out before
-    one came), then executes it until step_ms after the step began. prefetch 0: synchronous act
-    calls; k > 0: the next chunk asked for k steps before the current one ends. Returns the
-    step times (p50 / p99 / mean ms), the steps that waited (stalls) and the act calls."""
+    one came), then executes it for step_ms. prefetch 0: synchronous act calls; k > 0: the next
+    chunk asked for k steps before the current one ends. Returns the step times (p50 / p99 /
+    mean ms), the time spent waiting for replies, the steps that waited (stalls), the act calls."""
     client.reset(0, allow_jump=True)
     runner = ChunkRunner(client, prefetch)
-    times = []
+    times, waits = [], []
     for t in range(steps):
         t0 = time.perf_counter()
         runner.step({**obs, "timestep": t})
-        time.sleep(max(0.0, t0 + step_ms / 1e3 - time.perf_counter()))  # the motion of one step
+        t1 = time.perf_counter()
+        time.sleep(step_ms / 1e3)  # the motion of one step
         times.append(time.perf_counter() - t0)
+        waits.append(t1 - t0)
     s = summarize_ms(times)
     return {"prefetch": prefetch, "steps": steps, "step_ms": step_ms, "step_p50_ms": s["p50_ms"],
-            "step_p99_ms": s["p99_ms"], "step_mean_ms": float(np.mean(times) * 1e3), "stalls": runner.stalls,
+            "step_p99_ms": s["p99_ms"], "step_mean_ms": round(float(np.mean(times) * 1e3), 3),
+            "wait_total_ms": round(float(np.sum(waits) * 1e3), 3), "stalls": runner.stalls,
             "requests": runner.requests, "skipped_actions": runner.skipped}
 
 
