@@ -27,6 +27,7 @@ import numpy as np
 from websockets.asyncio.server import serve
 from websockets.exceptions import ConnectionClosed, ConnectionClosedOK
 
+from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.policies.api import load_run
 from cfgdp_jax.serving import protocol
@@ -261,7 +262,9 @@ def serve_run(run_dir, *, host: str = "127.0.0.1", port: int = protocol.DEFAULT_
             _log.info(f"serve: {run_.policy.name} ({run_dir}, step {run_.step}) on ws://{host}:{bound}; "
                       f"T_o={srv.info['obs_horizon']}, T_a={exec_steps(run_)}, "
                       f"{srv.info['image_height']}x{srv.info['image_width']} images, "
-                      f"{srv.info['control_hz']:g} Hz; warm-up {secs:.1f} s; token "
+                      f"{srv.info['control_hz']:g} Hz ({srv.info['control_hz_source']}); safety "
+                      f"{', '.join(f'{k}={v:g}' for k, v in config_lib.to_dict(run_.cfg.serve).items())}; "
+                      f"warm-up {secs:.1f} s; token "
                       f"{'required' if token else 'off'}")
             await s.serve_forever()
 
