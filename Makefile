@@ -20,12 +20,17 @@ ARGS ?=
 # that `cfgdp` and the tests behave the same with or without make; a value in the environment
 # wins there.
 
-.PHONY: setup test demos bench bench-sim train clean-venv help eval ablate-lambda lambda-study entropy probe paper import export serve video
+.PHONY: setup check-system test demos bench bench-sim train clean-venv help eval ablate-lambda lambda-study entropy probe paper import export serve video
 
 help:
-	@echo "make setup | test | demos | import | export | train | eval | video | ablate-lambda | lambda-study | entropy | probe | paper | bench | bench-sim | serve  (see README.md)"
+	@echo "make setup | check-system | test | demos | import | export | train | eval | video | ablate-lambda | lambda-study | entropy | probe | paper | bench | bench-sim | serve | clean-venv  (see docs/usage.md)"
 
-$(VENV)/.installed: pyproject.toml
+# The system packages pip cannot install (EGL / GL / GLES loaders, Mesa's software driver, python3's
+# venv module): checked before .venv is built; prints the apt line and stops (exit 2) when one is missing.
+check-system:
+	@PYTHON=$(PYTHON) bash tools/check_system.sh
+
+$(VENV)/.installed: pyproject.toml | check-system
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
 	$(VENV)/bin/pip install -q -e '.[dev]'
@@ -72,9 +77,9 @@ bench-sim: setup
 	$(CFGDP) bench --config $(CONFIG) --only sim $(ARGS)
 
 # The benchmarks of this machine (warm-up, repeats, p50/p99): JSON + table under runs/bench/,
-# kept in docs/bench/ and the README's table rebuilt from every kept result.
+# kept in docs/bench/ and the table of docs/benchmarks.md rebuilt from every kept result.
 bench: setup
-	$(CFGDP) bench --config $(CONFIG) --record docs/bench --readme README.md $(ARGS)
+	$(CFGDP) bench --config $(CONFIG) --record docs/bench --readme docs/benchmarks.md $(ARGS)
 
 train: setup $(DATA)/dataset.json
 	$(CFGDP) train --policy $(POLICY) --config $(CONFIG) --data $(DATA) --run $(RUN) --seed $(SEED) $(ARGS)

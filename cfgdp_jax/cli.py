@@ -204,9 +204,13 @@ def _run_eval(args) -> int:
     run_ = load_run(args.run, overrides=args.overrides)
     out = Path(args.out) if args.out else Path(args.run) / "eval"
     offset = SEED_SETS[args.set] if args.seed_offset is None else args.seed_offset
-    evaluate(run_, out, episodes=args.episodes, seed_offset=offset, record=args.record,
-             max_steps=args.max_steps, sample_seed=args.sample_seed, force=args.force,
-             overrides=args.overrides, progress=not args.no_progress)
+    res = evaluate(run_, out, episodes=args.episodes, seed_offset=offset, record=args.record,
+                   max_steps=args.max_steps, sample_seed=args.sample_seed, force=args.force,
+                   overrides=args.overrides, progress=not args.no_progress)
+    sr = res["summary"]["success_rate"]
+    where = f"the {args.set} set" if args.seed_offset is None else f"seeds from {offset}"
+    print(f"{out}: success {100 * sr['value']:.1f} % [{100 * sr['lo']:.1f}, {100 * sr['hi']:.1f}] over "
+          f"{res['settings']['episodes']} rollouts of {where}; table {out / 'table.md'}")
     return 0
 
 
@@ -593,7 +597,8 @@ def _command_of(argv: list[str]) -> str | None:
 
 def setup_logging(level: str = "info") -> None:
     """cfgdp_jax's log records -> stderr, with time and level, written through tqdm so that they
-    do not break a progress bar. Idempotent (one handler)."""
+    do not break a progress bar; not passed on to the root logger. Idempotent (one handler);
+    reset_logging() undoes it."""
     from tqdm import tqdm
 
     class _TqdmHandler(logging.Handler):
@@ -612,7 +617,16 @@ def setup_logging(level: str = "info") -> None:
     h.setFormatter(logging.Formatter(LOG_FORMAT, datefmt="%Y-%m-%d %H:%M:%S"))
     root.addHandler(h)
     root.setLevel(level.upper())
-    root.propagate = False
+    root.propagate = False  # a library's logging.basicConfig() on the root logger would print them twice
+
+
+def reset_logging() -> None:
+    """Undo setup_logging: cfgdp_jax's records go to the root logger again (tests/conftest.py)."""
+    lg = logging.getLogger("cfgdp_jax")
+    for h in [h for h in lg.handlers if getattr(h, "_cfgdp", False)]:
+        lg.removeHandler(h)
+    lg.setLevel(logging.NOTSET)
+    lg.propagate = True
 
 
 def _check_overrides(args) -> None:
