@@ -9,7 +9,8 @@ CFGDP := $(VENV)/bin/cfgdp
 
 POLICY ?= cfgdp
 CONFIG ?= cpu
-DATA ?= data/screw
+# the tiny preset's smoke-test demos (20 episodes, a 20 s timeout) stay apart from the default ones
+DATA ?= $(if $(filter tiny,$(CONFIG)),data/screw-tiny,data/screw)
 SEED ?= 0
 SEEDS ?= 1
 RUN ?= runs/$(POLICY)-$(CONFIG)-seed$(SEED)
