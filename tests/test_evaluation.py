@@ -550,6 +550,49 @@ def test_paper_scopes_rows_directories_and_work(dataset):
         P.scope_of(False, None, episodes=0)
 
 
+def test_paper_tiny_scope_has_every_section_at_small_sizes():
+    """`cfgdp paper --config tiny` (the smoke test) runs the tiny preset's scope: every section
+    of the whole paper (all policies and rows, the control, Figs. 5 and 6, five film rows) at
+    small sizes, in directories of its own; the command line's --episodes, --selection-episodes,
+    --control-episodes, --policies and --no-control still win; its timeout is shorter than the
+    whole paper's and still longer than the longest demo."""
+    from cfgdp_jax.evaluation import paper as P
+    from cfgdp_jax.sim import demonstrator
+
+    T, F = P.TINY, P.FULL
+    assert P.scope_of(config="tiny") is T and P.scope_of(config="cpu") is F
+    assert P.scope_of(True, config="tiny") is P.QUICK
+    # the command line of today builds on FULL without the config: run_paper rebuilds it on TINY
+    assert P.for_config(F, "tiny", selection_episodes=F.selection_episodes, control_episodes=F.control_episodes) == T
+    assert P.for_config(F, "cpu") is F and P.for_config(P.QUICK, "tiny") is P.QUICK
+    # every report section's work is there
+    assert T.policies == P.POLICIES and T.control_policies() == P.TABLE_POLICIES and T.entropy() and T.lambda_sweep
+    assert list(T.table_rows()) == list(F.table_rows()) and list(T.extra_rows()) == list(P.EXTRA_ROWS)
+    assert list(P.film_rows(T)) == list(P.film_rows(F))
+    wt, wf = P.work_of(T), P.work_of(F)
+    assert {k: wt[k] for k in ("evals_per_seed", "control_evals", "film_rows")} == \
+        {k: wf[k] for k in ("evals_per_seed", "control_evals", "film_rows")}
+    assert 0 < wt["study_settings"] <= 14 and 0 < wt["chunks"] < wf["chunks"] / 40
+    # small counts, and apart from any other scope's results
+    assert T.episodes <= 20 and T.selection_episodes <= 10 and T.control_episodes <= 20 and T.films == 1
+    assert T.sub("eval") not in ("eval", P.QUICK.sub("eval"))
+    assert T.report_dir("reports", "tiny") == P.Path("reports/tiny")
+    assert P.scope_lines(T) and "20 test rollouts a row (300)" in P.scope_lines(T)[0]
+    # explicit flags win, with or without the config
+    for s in (P.scope_of(False, None, episodes=7, config="tiny"),
+              P.for_config(P.scope_of(False, None, episodes=7), "tiny")):
+        assert s.episodes == 7 and dataclasses.replace(s, episodes=T.episodes) == T
+    s = P.for_config(P.scope_of(False, "dp,cfgdp", no_control=True), "tiny", selection_episodes=5, control_episodes=3)
+    assert (s.selection_episodes, s.control_episodes, s.control, s.policies) == (5, 3, False, ("dp", "cfgdp"))
+    assert (s.name, s.report, s.study_settings()) == (T.name, "dp-cfgdp", T.study_settings())
+    assert P.scope_of(False, None, config="tiny", selection_episodes=4, control_episodes=6).control_episodes == 6
+    with pytest.raises(ConfigError, match="--selection-episodes=0"):
+        P.for_config(F, "tiny", selection_episodes=0)
+    # the preset: a shorter timeout that every demo still fits in
+    tiny, cpu = get_config("tiny"), get_config("cpu")
+    assert demonstrator.max_demo_steps(tiny.sim) < tiny.sim.max_steps < cpu.sim.max_steps
+
+
 @pytest.mark.parametrize("kw, match", [({"taus": (0.0,)}, "--taus"), ({"taus": ()}, "--taus"),
                                        ({"lambda_max": (-1.0,)}, "--lambda-max"),
                                        ({"lambda_max": (float("nan"),)}, "--lambda-max")])

@@ -86,7 +86,16 @@ class Scope:
     the rows, the control, Fig. 5 and the films keep those of them they need. study_taus / study_lambda_max: the lambda study's grid (lambda_study.grid,
     over all five S_t0 candidates, plus the normalised reading and the constant).
     lambda_sweep: Fig. 6 (validation MSE against lambda_max). episodes: TEST rollouts per row
-    (`cfgdp paper --episodes` replaces it)."""
+    (`cfgdp paper --episodes` replaces it); selection_episodes: SELECTION rollouts per setting of
+    the lambda study; control_episodes: test rollouts per control run.
+    The sizes of the rest: study_trials sampling trials for the study's validation MSE, its
+    closed loops of at most study_batch_envs environments; sweep_trials for Fig. 6's over at
+    most sweep_windows validation windows; Fig. 5 over entropy_episodes validation episodes,
+    entropy_samples sampled chunks a frame; Fig. 3 from fig3_inits validation initial
+    conditions (in closed loops of fig3_width environments, figure3); the films from film_seeds
+    selection initial conditions, `films` of them filmed, every film_stride-th step; the
+    estimate's warm-up times warmup_steps training steps after settle_steps untimed ones.
+    note: the report's sentence on the scope (scope_lines)."""
 
     name: str = ""
     report: str = ""
@@ -96,8 +105,33 @@ class Scope:
     study_lambda_max: tuple = lambda_study.LAMBDA_MAX
     lambda_sweep: bool = True
     episodes: int = 300
+    selection_episodes: int = 30
+    control_episodes: int = 100
+    study_trials: int = 2
+    sweep_windows: int = 256
+    sweep_trials: int = 10
+    entropy_episodes: int = 20
+    entropy_samples: int = 100
+    fig3_inits: int = 3
+    fig3_width: int | None = None
+    study_batch_envs: int = 600
+    film_seeds: int = 8
+    films: int = 3
+    film_stride: int = 2
+    settle_steps: int = 5
+    warmup_steps: int = 15
+    note: str = "The whole paper (`make paper`) reuses these trainings."
 
     def __post_init__(self):
+        for f in ("episodes", "selection_episodes", "control_episodes", "study_trials", "sweep_trials",
+                  "sweep_windows", "entropy_episodes", "fig3_inits", "film_seeds", "films", "film_stride",
+                  "warmup_steps"):
+            if getattr(self, f) < 1:
+                raise ConfigError(f"paper scope {f}={getattr(self, f)}: must be >= 1")
+        if self.entropy_samples < 2 or self.settle_steps < 0 or self.films > self.film_seeds:
+            raise ConfigError(f"paper scope: entropy_samples={self.entropy_samples} must be >= 2, "
+                              f"settle_steps={self.settle_steps} >= 0, films={self.films} <= "
+                              f"film_seeds={self.film_seeds}")
         bad = [p for p in self.policies if p not in POLICIES]
         if bad or len(set(self.policies)) != len(self.policies):
             raise ConfigError(f"--policies={','.join(self.policies)}: each one of {', '.join(POLICIES)}, "
@@ -136,6 +170,14 @@ class Scope:
         return len(lambda_study.grid({n: 0.0 for n in lambda_study.S_T0_NAMES}, taus=self.study_taus,
                                      lambda_max=self.study_lambda_max).label)
 
+    def chunks(self) -> dict:
+        """Sampled action chunks (the estimate's unit) of the Fig. 6 sweep (22 lambdas x trials x
+        windows), of one study setting's validation MSE (trials x lambda_study's 256 windows) and
+        of Fig. 5 (3 runs x episodes x ~ENTROPY_FRAMES frames x samples, x2: batch pad)."""
+        return {"sweep": len(ablate_lambda.lambda_grid()) * self.sweep_trials * self.sweep_windows,
+                "study_per_setting": self.study_trials * STUDY_WINDOWS,
+                "entropy": len(ENTROPY_POLICIES) * self.entropy_episodes * ENTROPY_FRAMES * self.entropy_samples * 2}
+
 
 # The whole paper, and the shortest job that shows its Table I's effect: DP against CFG-DP with
 # the schedule chosen on the selection set, one seed, no ACT, ablations or control, a lambda
@@ -143,6 +185,21 @@ class Scope:
 FULL = Scope()
 QUICK = Scope("quick", "quick", policies=("dp", "cfgdp"), control=False, study_taus=(1.0,),
               study_lambda_max=(1.1, 1.5), lambda_sweep=False, episodes=100)
+# The `tiny` preset's smoke test: every section of the whole paper (all policies, the control,
+# Figs. 3-6, the films) at sizes that run end to end in minutes on a 2-core CPU: QUICK's
+# 14-setting study, a few rollouts a row, one film, Figs. 5 and 6 on few samples. Compiles cost
+# more than rollouts here, so Fig. 3, the study (2 settings x 10 rollouts a loop) and the films'
+# selection rollouts roll out as many environments as a test evaluation, sharing its compiled
+# physics step and policy calls. Its runs are the tiny preset's own (runs/<policy>-tiny-seed<k>),
+# its evaluations in RUN/eval_smoke, ...
+TINY = Scope("smoke", "", study_taus=(1.0,), study_lambda_max=(1.1, 1.5), episodes=20, selection_episodes=10,
+             control_episodes=20, study_trials=1, sweep_trials=2, sweep_windows=32, entropy_episodes=2,
+             entropy_samples=16, fig3_inits=2, fig3_width=20, study_batch_envs=20, film_seeds=20, films=1,
+             film_stride=4, settle_steps=1, warmup_steps=3,
+             note="The `tiny` preset's smoke test of the whole pipeline at small sizes: its numbers show that "
+                  "every step runs, not how the methods compare.")
+# the scope a preset's `cfgdp paper` runs in place of FULL (scope_of, for_config)
+PRESET_SCOPES = {"tiny": TINY}
 
 
 def run_dir(runs_root: Path, policy: str, config: str, seed: int) -> Path:
@@ -192,18 +249,22 @@ def table_md(table: dict, seeds: int) -> str:
     return "\n".join(markdown_table(["policy", *(c[1] for c in cols)], rows)) + "\n"
 
 
-def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int | None = None) -> dict:
+def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int | None = None,
+            width: int | None = None) -> dict:
     """Closed-loop rollouts of each run from the first n_init validation episodes' initial
     conditions (their seeds: the same workpiece pose), wrist joints against time, the demo
-    overlaid. Returns {policy: {"seeds", "cycles", "length"}}."""
+    overlaid. width: roll out that many environments (the last seed repeated, its copies not
+    shown), so that the closed loop's compiled functions are those of evaluations of `width`
+    rollouts. Returns {policy: {"seeds", "cycles", "length"}}."""
     val = dataset.val_episodes()[:n_init]
     seeds = [int(dataset.meta[e]["seed"]) for e in val]
+    loop_seeds = seeds + seeds[-1:] * max(0, (width or 0) - len(seeds))
     plt = pyplot()
     fig, axes = plt.subplots(len(WRIST), len(runs), figsize=(4 * len(runs), 5), squeeze=False, sharey="row")
     info = {}
     for j, (pol, run) in enumerate(runs.items()):
         env = cached_env(run.cfg.sim)
-        res = rollout.closed_loop(env, rollout.policy_controller(run), seeds, max_steps=max_steps)
+        res = rollout.closed_loop(env, rollout.policy_controller(run), loop_seeds, max_steps=max_steps)
         info[pol] = {"seeds": seeds, "cycles": res.traces["cycles"][:, -1].tolist(),
                      "length": [rollout.episode_end(res, i) for i in range(len(seeds))]}
         for r, d in enumerate(WRIST):
@@ -228,20 +289,16 @@ def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int 
     return info
 
 
-# How much work `cfgdp paper` does besides training, for the time estimate: sampled action
-# chunks of the lambda sweeps (Fig. 6: 22 lambdas x 10 trials x <= 256 windows; the lambda
-# study's MSE: settings x 2 trials x 256 windows) and of the entropy curves (3 runs x 20
-# episodes x ~35 frames (stride 4) x 100 samples, x2: batch pad).
-SWEEP_CHUNKS = 22 * 10 * 256
-STUDY_CHUNKS_PER_SETTING = 2 * 256
-ENTROPY_CHUNKS = 3 * 20 * 35 * 100 * 2
+# How much work `cfgdp paper` does besides training, for the time estimate (Scope.chunks):
+# the lambda study's validation windows (lambda_study.run_study's default), the entropy's frames
+# per episode (~145 steps at stride 4), the lambda study's timeout (at most sim.max_steps).
+STUDY_WINDOWS = 256
+ENTROPY_FRAMES = 35
 STUDY_MAX_STEPS = 300
-FILM_SEEDS = 8  # films_section: each film row is rolled out from 8 selection seeds
 FILM_RENDER_S = 75.0  # rendering + encoding the three films, measured on the 2-core CPU (docs/evaluation.md)
-# the training step's warm-up: SETTLE_STEPS untimed steps after the compile (the first ones run
-# slower: the estimate read 51 ms a step where the training ran 40), then the median of
-# WARMUP_STEPS timed steps
-SETTLE_STEPS, WARMUP_STEPS = 5, 15
+# the training step's warm-up (Scope.settle_steps, .warmup_steps): untimed steps after the
+# compile (the first ones run slower: the estimate read 51 ms a step where the training ran 40),
+# then the median of the timed ones
 
 
 def work_of(scope: Scope) -> dict:
@@ -249,11 +306,12 @@ def work_of(scope: Scope) -> dict:
     seed (Table I and the rows beyond it), control evaluations, lambda-study settings, film rows
     and sampled chunks (lambda sweeps, the study's MSE, entropy)."""
     settings = scope.study_settings()
+    c = scope.chunks()
     return {"evals_per_seed": len(scope.table_rows()) + len(scope.extra_rows()),
             "control_evals": len(scope.control_policies()), "study_settings": settings,
             "film_rows": len(film_rows(scope)),
-            "chunks": (SWEEP_CHUNKS if scope.lambda_sweep else 0) + settings * STUDY_CHUNKS_PER_SETTING
-            + (ENTROPY_CHUNKS if scope.entropy() else 0)}
+            "chunks": (c["sweep"] if scope.lambda_sweep else 0) + settings * c["study_per_setting"]
+            + (c["entropy"] if scope.entropy() else 0)}
 
 
 def _has_eval(out_dir: Path, episodes: int) -> bool:
@@ -296,18 +354,18 @@ def work_seconds(one_eval: float, call_s: float, max_steps: int, *, seeds: int, 
     """(closed-loop seconds, sampling and film seconds) of the scope's work besides training, less
     what `finished` (finished_work) names as done. one_eval: one evaluation of `episodes`
     rollouts to the timeout, max_steps steps; call_s: one sampling call of batch `episodes`."""
-    w = work_of(scope)
+    w, c = work_of(scope), scope.chunks()
     f = {"evals": 0, "control_evals": 0, "study_settings": 0, "study_mse": False, "lambda_sweep": False,
          "entropy": False, **(finished or {})}
-    chunks = w["chunks"] - (w["study_settings"] * STUDY_CHUNKS_PER_SETTING if f["study_mse"] else 0)
-    chunks -= SWEEP_CHUNKS if scope.lambda_sweep and f["lambda_sweep"] else 0
-    chunks -= ENTROPY_CHUNKS if scope.entropy() and f["entropy"] else 0
+    chunks = w["chunks"] - (w["study_settings"] * c["study_per_setting"] if f["study_mse"] else 0)
+    chunks -= c["sweep"] if scope.lambda_sweep and f["lambda_sweep"] else 0
+    chunks -= c["entropy"] if scope.entropy() and f["entropy"] else 0
     eval_s = max(0, seeds * w["evals_per_seed"] - f["evals"]) * one_eval
     eval_s += max(0, w["control_evals"] - f["control_evals"]) * one_eval * control_episodes / episodes
-    eval_s += (one_eval * (STUDY_MAX_STEPS / max_steps) * max(0, w["study_settings"] - f["study_settings"])
-               * selection_episodes / episodes)
-    eval_s += w["film_rows"] * one_eval * FILM_SEEDS / episodes
-    return eval_s, chunks * call_s / episodes + FILM_RENDER_S
+    eval_s += (one_eval * (min(STUDY_MAX_STEPS, max_steps) / max_steps)
+               * max(0, w["study_settings"] - f["study_settings"]) * selection_episodes / episodes)
+    eval_s += w["film_rows"] * one_eval * scope.film_seeds / episodes
+    return eval_s, chunks * call_s / episodes + FILM_RENDER_S * scope.films / FULL.films
 
 
 def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selection_episodes: int = 30,
@@ -317,7 +375,7 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
 
     todo: (resolved config, steps still to train) per run to train. Per distinct config it
     compiles the training step (kept in train.py's cache, so training reuses the compile) and
-    takes the median of WARMUP_STEPS steps after SETTLE_STEPS; the closed loop is timed by 8
+    takes the median of scope.warmup_steps steps after scope.settle_steps; the closed loop is timed by 8
     control steps of `episodes` scripted rollouts with both cameras rendered (the compiled
     physics step is shared with the evaluations), worst case (every evaluation runs to the
     timeout); one CFG sampling call
@@ -336,12 +394,12 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
             state, m = fns.train_step(state, fns.data)  # compile
             jax.block_until_ready(m)
             times = []
-            for _ in range(SETTLE_STEPS + WARMUP_STEPS):
+            for _ in range(scope.settle_steps + scope.warmup_steps):
                 t0 = time.perf_counter()
                 state, m = fns.train_step(state, fns.data)
                 jax.block_until_ready(m)
                 times.append(time.perf_counter() - t0)
-            step_s[key] = (cfg.policy.name, float(np.median(times[SETTLE_STEPS:])))
+            step_s[key] = (cfg.policy.name, float(np.median(times[scope.settle_steps:])))
             del state
         train_s += steps * step_s[key][1]
     cfg0 = next((c for c, _ in todo if c.policy.name == "cfgdp"), eval_config or (todo[0][0] if todo else None))
@@ -389,20 +447,23 @@ def film_rows(scope: Scope, chosen_ov: tuple = ()) -> dict:
 
 def films_section(root: Path, config: str, rep: Path, chosen_ov: tuple = (), *, scope: Scope = FULL,
                   progress: bool = True, log=print) -> list[str]:
-    """Rollout films of film_rows(scope) from three SELECTION initial conditions where their
-    outcomes differ (evaluation/film.paper_films; its first three rows rank them) -> rep/films/;
-    returns the report's markdown lines (animated preview embedded, MP4s linked)."""
+    """Rollout films of film_rows(scope) from scope.films of scope.film_seeds SELECTION initial
+    conditions where their outcomes differ (evaluation/film.paper_films; its first three rows
+    rank them) -> rep/films/; returns the report's markdown lines (animated preview embedded,
+    MP4s linked)."""
     runs = {label: load_run(run_dir(root, pol, config, 0), overrides=ov)
             for label, (pol, ov) in film_rows(scope, chosen_ov).items()
             if (run_dir(root, pol, config, 0) / "checkpoints").is_dir()}
-    res = film.paper_films(runs, rep / "films", progress=progress, log=log)
-    tm = res["timing"]
+    res = film.paper_films(runs, rep / "films", n_select=scope.film_seeds, n_films=scope.films,
+                           stride=scope.film_stride, progress=progress, log=log)
+    tm, k = res["timing"], res["stride"]
+    which = {1: "the one", 2: "the two", 3: "the three"}.get(len(res["chosen"]), f"the {len(res['chosen'])}")
     lines = ["## Rollout films", "",
-             f"Side by side, {' | '.join(runs)}, from the same initial condition: the three of "
+             f"Side by side, {' | '.join(runs)}, from the same initial condition: {which} of "
              f"{len(res['seeds'])} selection initial conditions (PRNGKey(20_000_000 + i), disjoint from the "
              "test set above) where the outcomes differ most. Third-person view rendered after the fact "
-             f"from the recorded states (`cfgdp video`), every {res['stride']}nd control step "
-             "(2x real time). Preview (first film):", "",
+             f"from the recorded states (`cfgdp video`), every {k}{ {1: 'st', 2: 'nd', 3: 'rd'}.get(k, 'th')} "
+             f"control step ({k}x real time). Preview (first film):", "",
              "![film preview](films/preview.webp)", "",
              "| initial condition | film | " + " | ".join(runs) + " |", "| --- | --- |" + " --- |" * len(runs)]
     for sd, f in zip(res["chosen"], res["films"]):
@@ -430,10 +491,16 @@ CONTROL_OVERRIDES = ("sim.cycles=1", "sim.final_return=false")
 CONTROL_NAME = "control"
 
 
-def study_command(scope: Scope, cfg_run: Path, data: str, selection_episodes: int) -> str:
-    """The `cfgdp lambda-study` command that reproduces the scope's study: with --out, --taus and
-    --lambda-max where its directory or grid is not the command's default."""
+def study_command(scope: Scope, cfg_run: Path, data: str, selection_episodes: int,
+                  max_steps: int = STUDY_MAX_STEPS) -> str:
+    """The `cfgdp lambda-study` command that reproduces the scope's study: with --max-steps and
+    --trials where they are not the command's defaults, --out, --taus and --lambda-max where its
+    directory or grid is not."""
     cmd = f"cfgdp lambda-study --run {cfg_run} --data {data} --episodes {selection_episodes}"
+    cmd += f" --max-steps {max_steps}" if max_steps != STUDY_MAX_STEPS else ""
+    cmd += f" --trials {scope.study_trials}" if scope.study_trials != FULL.study_trials else ""
+    batch = max(scope.study_batch_envs, selection_episodes)
+    cmd += f" --batch-envs {batch}" if batch != FULL.study_batch_envs else ""
     if (scope.sub("lambda_study"), scope.study_taus, scope.study_lambda_max) == (
             "lambda_study", lambda_study.TAUS, lambda_study.LAMBDA_MAX):
         return cmd
@@ -449,19 +516,21 @@ def control_data_dir(data: str) -> str:
 
 def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
               reports_root: str = "reports", overrides=(), progress: bool = True, estimate: bool = True,
-              selection_episodes: int = 30, control_episodes: int = 100,
+              selection_episodes: int | None = None, control_episodes: int | None = None,
               scope: Scope = FULL, log=print) -> Path:
     """Everything of the experiment section that `scope` holds (its policies, its TEST
     rollouts per trained run, whether it has the control, ...); see the module docstring.
-    selection_episodes: selection rollouts per setting of the lambda study; control_episodes:
-    test rollouts per control run."""
+    The scope is for_config(scope, config): a preset of PRESET_SCOPES runs its own scope in
+    place of FULL. selection_episodes (selection rollouts per setting of the lambda study) and
+    control_episodes (test rollouts per control run) replace the scope's when given."""
     t_start = time.time()
-    episodes = scope.episodes
+    scope = for_config(scope, config, selection_episodes=selection_episodes, control_episodes=control_episodes)
+    episodes, selection_episodes, control_episodes = scope.episodes, scope.selection_episodes, scope.control_episodes
     root = Path(runs_root)
     dataset = load_dataset(data)
     # the protocol: demos, selection and test initial conditions never overlap
     rollout.check_disjoint({"demos": rollout.dataset_seeds(dataset),
-                      "selection": rollout.seed_set("selection", max(selection_episodes, FILM_SEEDS)),
+                      "selection": rollout.seed_set("selection", max(selection_episodes, scope.film_seeds)),
                       "test": rollout.seed_set("test", episodes)})
     cmds = []
     plan = []  # (policy, seed, config, run dir, steps already trained, dataset, its dir, overrides)
@@ -517,9 +586,12 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     # schedule (sigmoid or normalised reading, not the constant) becomes a Table I row
     cfg_run = run_dir(root, "cfgdp", config, 0)
     study_dir = cfg_run / scope.sub("lambda_study")
-    cmds.append(study_command(scope, cfg_run, data, selection_episodes))
+    study_max_steps = min(STUDY_MAX_STEPS, trained(cfg_run).cfg.sim.max_steps)
+    cmds.append(study_command(scope, cfg_run, data, selection_episodes, max_steps=study_max_steps))
     study = lambda_study.run_study(trained(cfg_run), dataset, study_dir, episodes=selection_episodes,
                                    taus=scope.study_taus, lambda_max=scope.study_lambda_max,
+                                   trials=scope.study_trials, max_steps=study_max_steps,
+                                   batch_envs=max(scope.study_batch_envs, selection_episodes),
                                    progress=progress, log=log)
     dynamic = [r for r in lambda_study.best_rows(study, k=len(study["rows"])) if not r["constant"]]
     chosen = dynamic[0]
@@ -561,18 +633,25 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                             s_t0=trained(cfg_run).guidance.s_t0,
                             title=f"Fig. 4: termination steps (test set, all rollouts of {seeds} seed(s))")
     runs0 = {label: trained(run_dir(root, pol, config, 0), ov) for label, (pol, _, ov) in table_rows.items()}
-    fig3 = figure3(rep / "fig3_wrist.png", runs0, dataset)
+    fig3 = figure3(rep / "fig3_wrist.png", runs0, dataset, n_init=scope.fig3_inits, width=scope.fig3_width)
     figures = [(study_dir / "heatmap.png", rep / "fig7_lambda_study.png")]
     abl = ent = None
     if scope.lambda_sweep:
-        cmds.append(f"cfgdp ablate-lambda --run {cfg_run} --data {data}")
-        abl = ablate_lambda.run_ablation(trained(cfg_run), dataset, cfg_run / "ablate_lambda", progress=progress,
-                                         log=log)
+        cmds.append(f"cfgdp ablate-lambda --run {cfg_run} --data {data}"
+                    + ("" if (scope.sweep_trials, scope.sweep_windows) == (FULL.sweep_trials, FULL.sweep_windows)
+                       else f" --trials {scope.sweep_trials} --windows {scope.sweep_windows}"))
+        abl = ablate_lambda.run_ablation(trained(cfg_run), dataset, cfg_run / "ablate_lambda",
+                                         trials=scope.sweep_trials, max_windows=scope.sweep_windows,
+                                         progress=progress, log=log)
         figures.append((cfg_run / "ablate_lambda" / "ablate_lambda.png", rep / "fig6_lambda_max.png"))
     if scope.entropy():
         ent_runs = [run_dir(root, p, config, 0) for p in ENTROPY_POLICIES]
-        cmds.append(f"cfgdp entropy --runs {' '.join(map(str, ent_runs))} --data {data} --out {rep / 'entropy'}")
+        cmds.append(f"cfgdp entropy --runs {' '.join(map(str, ent_runs))} --data {data} --out {rep / 'entropy'}"
+                    + ("" if (scope.entropy_episodes, scope.entropy_samples) == (FULL.entropy_episodes,
+                                                                                 FULL.entropy_samples)
+                       else f" --episodes {scope.entropy_episodes} --samples {scope.entropy_samples}"))
         ent = entropy.run_entropy([trained(r) for r in ent_runs], dataset, rep / "entropy",
+                                  episodes=scope.entropy_episodes, samples=scope.entropy_samples,
                                   labels=list(ENTROPY_POLICIES), log=log)
         figures.append((rep / "entropy" / "entropy.png", rep / "fig5_entropy.png"))
     for src, dst in figures:
@@ -580,7 +659,8 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     title = f"# CFG-DP reproduction: config `{config}`, {seeds} training seed(s)"
     text = [title + (f", the `{scope.report}` scope" if scope.report else ""), "",
             *scope_lines(scope),
-            *protocol_lines(dataset, data, episodes, selection_episodes, seeds),
+            *protocol_lines(dataset, data, episodes, selection_episodes, seeds,
+                            timeout_s=max_steps / trained(cfg_run).cfg.sim.control_hz),
             "## Table I (test set)", "", table_md(table, seeds),
             answer_lines(table, table_extra, chosen, seeds)]
     if table_extra:
@@ -652,10 +732,22 @@ def scope_lines(scope: Scope) -> list[str]:
     if not scope.lambda_sweep:
         out.append("Fig. 6 (the lambda_max sweep)")
     grid = scope.study_settings()
+    sizes = [f"{getattr(scope, k)} {what} ({getattr(FULL, k)})" for k, what in SIZES.items()
+             if getattr(scope, k) != getattr(FULL, k)]
     return [f"Scope `{scope.report or scope.name or 'the whole paper'}`: {', '.join(scope.policies)}; a lambda "
-            f"study of {grid} settings (the whole paper's: {FULL.study_settings()}); {scope.episodes} test rollouts "
-            "per row by default. Left out: " + ("; ".join(out) if out else "nothing")
-            + ". The whole paper (`make paper`) reuses these trainings.", ""]
+            f"study of {grid} settings (the whole paper's: {FULL.study_settings()}); "
+            + (f"sizes (the whole paper's in brackets): {', '.join(sizes)}" if sizes else
+               f"{scope.episodes} test rollouts per row by default")
+            + ". Left out: " + ("; ".join(out) if out else "nothing") + ". " + scope.note, ""]
+
+
+# The Scope's sizes the report names where they are not the whole paper's (scope_lines).
+SIZES = {"episodes": "test rollouts a row", "selection_episodes": "selection rollouts a study setting",
+         "control_episodes": "test rollouts a control run", "study_trials": "validation-MSE trials a study setting",
+         "sweep_trials": "Fig. 6 trials", "sweep_windows": "Fig. 6 validation windows",
+         "entropy_episodes": "Fig. 5 validation episodes", "entropy_samples": "Fig. 5 samples a frame",
+         "fig3_inits": "Fig. 3 initial conditions", "films": "films", "film_seeds": "film candidate initial conditions",
+         "film_stride": "film frame stride"}
 
 
 def protocol(dataset, episodes: int, selection_episodes: int) -> dict:
@@ -666,7 +758,8 @@ def protocol(dataset, episodes: int, selection_episodes: int) -> dict:
             "test": {"first_seed": rollout.SEED_SETS["test"], "per_run": episodes}}
 
 
-def protocol_lines(dataset, data: str, episodes: int, selection_episodes: int, seeds: int) -> list[str]:
+def protocol_lines(dataset, data: str, episodes: int, selection_episodes: int, seeds: int,
+                   timeout_s: float = 60.0) -> list[str]:
     pr = protocol(dataset, episodes, selection_episodes)
     d = pr["demos"]
     return ["Protocol: three disjoint sets of initial conditions (checked at the start of the run).", "",
@@ -681,7 +774,7 @@ def protocol_lines(dataset, data: str, episodes: int, selection_episodes: int, s
             + ("over seeds and rollouts (two-stage bootstrap: seeds, then rollouts; "
                "metrics.hierarchical_bootstrap), the range over seeds in brackets after it" if seeds > 1 else
                "over rollouts (Wilson for rates, percentile bootstrap for means)")
-            + ". Completion time is over ALL rollouts, a timeout counted at the limit (60 s) and the "
+            + f". Completion time is over ALL rollouts, a timeout counted at the limit ({timeout_s:g} s) and the "
             "timeouts listed apart; 'extra rotation' is the bolt turned beyond K strokes / 60 deg, so "
             "strokes that stop short of the 45 deg count show (a demo of the default task scores ~0, "
             "of the `legacy` task ~0.06: its strokes turn the bolt ~61.8 deg).", ""]
@@ -748,17 +841,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def scope_of(quick: bool = False, policies: str | None = None, *, episodes: int | None = None,
-             no_control: bool = False) -> Scope:
-    """The Scope of the command line: QUICK or FULL, its policies replaced by `policies`
-    ("dp,cfgdp"), its test rollouts per row by `episodes`, without the control if `no_control`.
+             no_control: bool = False, config: str | None = None, selection_episodes: int | None = None,
+             control_episodes: int | None = None) -> Scope:
+    """The Scope of the command line: QUICK, or the preset's (PRESET_SCOPES[config], e.g. TINY)
+    or FULL, its policies replaced by `policies` ("dp,cfgdp"), its test rollouts per row by
+    `episodes` (and selection_episodes, control_episodes), without the control if `no_control`.
     Its evaluations are the base scope's (the same settings, so they are shared); with other
     policies its report goes to reports/<config>-[quick-]<policies joined by '-'>, beside the
     others."""
-    scope = QUICK if quick else FULL
-    if episodes is not None:
-        if episodes < 1:
-            raise ConfigError(f"--episodes={episodes}: must be >= 1")
-        scope = dataclasses.replace(scope, episodes=episodes)
+    scope = QUICK if quick else PRESET_SCOPES.get(config, FULL)
+    counts = {"episodes": episodes, "selection_episodes": selection_episodes, "control_episodes": control_episodes}
+    for k, v in counts.items():
+        if v is not None and v < 1:
+            raise ConfigError(f"--{k.replace('_', '-')}={v}: must be >= 1")
+    if any(v is not None for v in counts.values()):
+        scope = dataclasses.replace(scope, **{k: v for k, v in counts.items() if v is not None})
     if no_control:
         scope = dataclasses.replace(scope, control=False)
     if policies is None:
@@ -767,6 +864,29 @@ def scope_of(quick: bool = False, policies: str | None = None, *, episodes: int 
     if pols == scope.policies:
         return scope
     return dataclasses.replace(scope, report="-".join(filter(None, (scope.report, *pols))), policies=pols)
+
+
+def for_config(scope: Scope, config: str, *, selection_episodes: int | None = None,
+               control_episodes: int | None = None) -> Scope:
+    """The scope run_paper runs for `config`: for a preset with a scope of its own
+    (PRESET_SCOPES), a scope built on FULL (scope_of without the config) is rebuilt on the
+    preset's, keeping what differs from FULL (its policies and report, --episodes, --no-control);
+    then selection_episodes and control_episodes replace the scope's where given. While that
+    rebuild happens, a value equal to FULL's (what a command line passes for a flag left out:
+    --episodes 300, --selection-episodes 30, --control-episodes 100) reads as not given; a
+    command line that passes its config to scope_of and None for the flags it was not given
+    has no such case."""
+    base = PRESET_SCOPES.get(config)
+    rebuild = base is not None and scope.name == FULL.name
+    if rebuild:
+        scope = dataclasses.replace(base, **{f.name: getattr(scope, f.name) for f in dataclasses.fields(Scope)
+                                              if getattr(scope, f.name) != getattr(FULL, f.name)})
+    given = {k: v for k, v in (("selection_episodes", selection_episodes), ("control_episodes", control_episodes))
+             if v is not None and not (rebuild and v == getattr(FULL, k))}
+    for k, v in given.items():
+        if v < 1:
+            raise ConfigError(f"--{k.replace('_', '-')}={v}: must be >= 1")
+    return dataclasses.replace(scope, **given) if given else scope
 
 
 def run(args: argparse.Namespace) -> int:
