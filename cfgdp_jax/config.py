@@ -383,16 +383,16 @@ def _preset_cpu() -> Config:
 
 def _preset_tiny() -> Config:
     # Same task and image size as `cpu`, so `tiny` trains on the default demos too; models and
-    # training lengths shrink (in their sections), and for the smoke test (`make paper
-    # CONFIG=tiny`, its own demos in data/screw-tiny): 20 demos, and a 20 s timeout (the demos
-    # take 130-160 steps; barely trained policies mostly run to the timeout).
+    # training lengths shrink (in their sections: 100 steps, one validation), and for the smoke
+    # test (`make paper CONFIG=tiny`, its own demos in data/screw-tiny): 20 demos, and a 20 s
+    # timeout (the demos take 130-160 steps; barely trained policies run to the timeout).
     return Config(
         name="tiny",
         sim=SimConfig(max_steps=200),
         data=DataConfig(num_episodes=20, batch_envs=20),
         policy=PolicyConfig(encoder_dim=16, encoder_channels=(16, 16, 32), down_dims=(16, 32), n_groups=4,
                             diffusion_step_embed_dim=16, step_embed_dim=8),
-        train=TrainConfig(batch_size=16, num_steps=200, lr=1e-3, warmup_steps=20, log_every=10,
+        train=TrainConfig(batch_size=16, num_steps=100, lr=1e-3, warmup_steps=10, log_every=10,
                           val_every=100, val_batches=2, checkpoint_every=50),
         act=ActConfig(hidden_dim=32, num_heads=4, dim_feedforward=64, enc_layers=1, dec_layers=1,
                       cvae_layers=1, latent_dim=8),

@@ -200,7 +200,7 @@ def test_control_demos_success_and_rollout_metrics(tmp_path, sim_cfg2):
 
     cfg = get_config("tiny", [*paper.CONTROL_OVERRIDES, "sim.image_height=32", "sim.image_width=40",
                               "policy.crop_height=0", "policy.crop_width=0",
-                              "data.num_episodes=3", "data.batch_envs=4"])
+                              "data.num_episodes=3", "data.batch_envs=4", f"sim.max_steps={cfg1.max_steps}"])
     assert cfg.sim == cfg1
     summary = demos.make_demos(cfg, tmp_path / "k1", generate=lambda *a, **k: [dict(e) for e in eps],
                                progress=False, log=lambda s: None)
