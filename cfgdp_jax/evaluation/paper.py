@@ -9,6 +9,10 @@ schedule chosen on the selection set (no ACT, ablations, control, Fig. 5 or 6; a
 14 settings; 100 test rollouts a row) -> reports/<config>-quick/REPORT.md. Its trainings are the
 whole paper's, so a later `cfgdp paper` reuses them.
 
+--config tiny (Scope TINY, PRESET_SCOPES): the smoke test, every section of the whole paper at
+small sizes (20 test rollouts a row, a 14-setting study, one film, ...; docs/evaluation.md,
+"The tiny smoke scope") -> reports/tiny/REPORT.md.
+
 The protocol: three disjoint sets of initial conditions (checked at the start): the demos
 (train/validation), the SELECTION set (PRNGKey(20_000_000 + i)), on which every choice is
 made, and the TEST set (PRNGKey(10_000_000 + i)), which only reports.
@@ -373,7 +377,8 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
                      log=print) -> dict:
     """A short timed warm-up on this machine: what `cfgdp paper` will take, in seconds.
 
-    todo: (resolved config, steps still to train) per run to train. Per distinct config it
+    todo: (resolved config, steps still to train[, its dataset]) per run to train (the dataset
+    defaults to `dataset`: the control's runs train on their own). Per distinct config it
     compiles the training step (kept in train.py's cache, so training reuses the compile) and
     takes the median of scope.warmup_steps steps after scope.settle_steps; the closed loop is timed by 8
     control steps of `episodes` scripted rollouts with both cameras rendered (the compiled
@@ -386,10 +391,10 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
     Returns {'train_s', 'eval_s', 'other_s', 'total_s', 'train_step_s': {policy: s}}."""
     step_s: dict = {}
     train_s = 0.0
-    for cfg, steps in todo:
+    for cfg, steps, *ds in todo:
         key = config_lib.to_json(cfg)
         if key not in step_s:
-            fns = make_train(cfg, dataset)
+            fns = make_train(cfg, ds[0] if ds else dataset)
             state = fns.init_state()
             state, m = fns.train_step(state, fns.data)  # compile
             jax.block_until_ready(m)
@@ -402,7 +407,7 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
             step_s[key] = (cfg.policy.name, float(np.median(times[scope.settle_steps:])))
             del state
         train_s += steps * step_s[key][1]
-    cfg0 = next((c for c, _ in todo if c.policy.name == "cfgdp"), eval_config or (todo[0][0] if todo else None))
+    cfg0 = next((t[0] for t in todo if t[0].policy.name == "cfgdp"), eval_config or (todo[0][0] if todo else None))
     if cfg0 is None:
         return {"train_s": 0.0, "eval_s": 0.0, "other_s": 0.0, "total_s": 0.0, "train_step_s": {}}
     env = cached_env(cfg0.sim)
@@ -554,7 +559,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
         for pol in scope.control_policies():
             add_plan(pol, 0, CONTROL_OVERRIDES, run_dir(root, pol, control_config, 0), control_ds, cdata)
     if estimate:
-        estimate_seconds([(resolve_config(cfg, ds), cfg.train.num_steps - done)
+        estimate_seconds([(resolve_config(cfg, ds), cfg.train.num_steps - done, ds)
                           for _, _, cfg, _, done, ds, _, _ in plan if done < cfg.train.num_steps],
                          dataset, episodes=episodes, seeds=seeds, selection_episodes=selection_episodes,
                          control_episodes=control_episodes, scope=scope,
