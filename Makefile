@@ -9,14 +9,15 @@ CFGDP := $(VENV)/bin/cfgdp
 
 POLICY ?= cfgdp
 CONFIG ?= cpu
-DATA ?= data/screw
+# the tiny preset's smoke-test demos (20 episodes, a 20 s timeout) stay apart from the default ones
+DATA ?= $(if $(filter tiny,$(CONFIG)),data/screw-tiny,data/screw)
 SEED ?= 0
 SEEDS ?= 1
 # Runs are named after their data too (runs/cfgdp-cpu-robot-seed0 for DATA=data/robot), except
-# for data named screw (the default data/screw), whose runs keep the names of `cfgdp paper` and
-# the docs; `cfgdp train` without --run names them the same way.
+# for a preset's default data (data/screw, data/screw-tiny), whose runs keep the names of `cfgdp
+# paper` and the docs; `cfgdp train` without --run names them the same way (cli.default_run_dir).
 DATA_NAME = $(notdir $(patsubst %/,%,$(DATA)))
-RUN ?= runs/$(POLICY)-$(CONFIG)$(if $(filter screw,$(DATA_NAME)),,-$(DATA_NAME))-seed$(SEED)
+RUN ?= runs/$(POLICY)-$(CONFIG)$(if $(filter screw screw-tiny,$(DATA_NAME)),,-$(DATA_NAME))-seed$(SEED)
 ARGS ?=
 
 # XLA_FLAGS (MJX on the CPU is ~30x faster without XLA's fusion emitters, DESIGN section 2),
@@ -63,7 +64,7 @@ demos: setup
 # The demos a target reads: written by `cfgdp demos` when DATA has no dataset.json yet, for the
 # default DATA only. Any other DATA without one (a typo, an import that wrote nothing) stops here
 # with one line, writing nothing: `make demos DATA=...` or `make import ...` fill it.
-ifneq ($(filter data/screw data/screw/,$(DATA)),)
+ifneq ($(filter data/screw data/screw/ data/screw-tiny data/screw-tiny/,$(DATA)),)
 $(DATA)/dataset.json: | setup
 	$(CFGDP) demos --config $(CONFIG) --data $(DATA)
 else

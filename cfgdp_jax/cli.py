@@ -32,6 +32,14 @@ from cfgdp_jax.runtime import setup_environment
 _log = logging.getLogger("cfgdp_jax.cli")
 
 DEFAULT_DATA = "data/screw"
+# the demos a preset reads when --data is not given (the Makefile's DATA default is the same):
+# the tiny preset's smoke-test demos (20 episodes, a 20 s timeout) stay apart from the default
+PRESET_DATA = {"tiny": "data/screw-tiny"}
+
+
+def default_data(config: str) -> str:
+    """The demos directory of preset `config` without --data."""
+    return PRESET_DATA.get(config, DEFAULT_DATA)
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
@@ -58,7 +66,8 @@ def _config_error():
 
 
 def _args_demos(p):
-    p.add_argument("--data", default=DEFAULT_DATA, help=f"dataset directory (default {DEFAULT_DATA})")
+    p.add_argument("--data", default=None, help=f"dataset directory (default {DEFAULT_DATA}; "
+                   f"{PRESET_DATA['tiny']} with --config tiny)")
     p.add_argument("-n", "--num-episodes", type=int, default=None,
                    help="episodes to write (same as data.num_episodes=N; default 200)")
     p.add_argument("--force", action="store_true",
@@ -76,6 +85,7 @@ def _run_demos(args) -> int:
     if args.num_episodes is not None:
         overrides.append(f"data.num_episodes={args.num_episodes}")
     cfg = get_config(args.config, overrides)
+    args.data = args.data or default_data(args.config)
     t0 = time.perf_counter()
     s = make_demos(cfg, args.data, force=args.force, progress=not args.no_progress)
     wall = time.perf_counter() - t0
@@ -148,9 +158,10 @@ def _args_train(p):
     from cfgdp_jax.config import POLICY_NAMES
 
     p.add_argument("--policy", default=None, help=f"{', '.join(POLICY_NAMES)} (default: the config's policy.name)")
-    p.add_argument("--data", default=DEFAULT_DATA, help="directory of episode_*.mcap files")
+    p.add_argument("--data", default=None, help=f"directory of episode_*.mcap files (default {DEFAULT_DATA}; "
+                   f"{PRESET_DATA['tiny']} with --config tiny)")
     p.add_argument("--run", default=None, help="run directory (default runs/<policy>-<config>-<data name>-seed<k>, "
-                   f"or runs/<policy>-<config>-seed<k> for data named screw: the default {DEFAULT_DATA})")
+                   "or runs/<policy>-<config>-seed<k> for a preset's default data)")
     p.add_argument("--seed", type=int, default=None, help="training seed (train.seed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.epilog = sections_help()
@@ -171,12 +182,13 @@ def train_config(args):
 
 def default_run_dir(policy: str, config: str, seed: int, data: str) -> str:
     """`cfgdp train`'s run directory without --run (the Makefile's RUN default is the same): the
-    data directory's name is part of it, except for data named like the default (data/screw),
-    whose runs keep the names `cfgdp paper` and the docs use."""
+    data directory's name is part of it, except for data named like a preset's default
+    (data/screw, data/screw-tiny), whose runs keep the names `cfgdp paper` and the docs use."""
     import os
 
     name = os.path.basename(os.path.normpath(data))
-    tag = "" if name == os.path.basename(DEFAULT_DATA) else f"-{name}"
+    defaults = {os.path.basename(d) for d in (DEFAULT_DATA, *PRESET_DATA.values())}
+    tag = "" if name in defaults else f"-{name}"
     return f"runs/{policy}-{config}{tag}-seed{seed}"
 
 
@@ -185,6 +197,7 @@ def _run_train(args) -> int:
     from cfgdp_jax.training.train import train_run
 
     cfg = train_config(args)
+    args.data = args.data or default_data(args.config)
     dataset = load_dataset(args.data)
     run_dir = args.run or default_run_dir(cfg.policy.name, cfg.name, cfg.train.seed, args.data)
     return train_run(cfg, dataset, run_dir, progress=not args.no_progress)
@@ -414,7 +427,8 @@ def _run_video(args) -> int:
 
 def _args_paper(p):
     p.add_argument("--seeds", type=int, default=1, help="training seeds per policy")
-    p.add_argument("--data", default=DEFAULT_DATA)
+    p.add_argument("--data", default=None, help=f"the demos (default {DEFAULT_DATA}; {PRESET_DATA['tiny']} "
+                   "with --config tiny); the control's go beside them, in DATA-control")
     p.add_argument("--quick", action="store_true",
                    help="the shortest job that shows Table I's effect: dp and cfgdp only, a small lambda "
                         "study, no control, Fig. 5 or Fig. 6, fewer test rollouts per row; report in "
@@ -424,9 +438,10 @@ def _args_paper(p):
                         "include cfgdp; the report goes to reports/<config>-[quick-]<policies>/")
     p.add_argument("--episodes", type=int, default=None,
                    help="closed-loop TEST rollouts per trained run (default: the scope's)")
-    p.add_argument("--selection-episodes", type=int, default=30,
-                   help="SELECTION rollouts per setting of the lambda study")
-    p.add_argument("--control-episodes", type=int, default=100, help="test rollouts per control run")
+    p.add_argument("--selection-episodes", type=int, default=None,
+                   help="SELECTION rollouts per setting of the lambda study (default: the scope's)")
+    p.add_argument("--control-episodes", type=int, default=None,
+                   help="test rollouts per control run (default: the scope's)")
     p.add_argument("--no-control", action="store_true", help="skip the control")
     p.add_argument("--runs-root", default="runs")
     p.add_argument("--reports-root", default="reports")
@@ -440,11 +455,12 @@ def _run_paper(args) -> int:
 
     if args.seeds < 1:
         raise _config_error()(f"--seeds={args.seeds}: must be >= 1")
-    scope = scope_of(args.quick, args.policies, episodes=args.episodes, no_control=args.no_control)
-    run_paper(args.config, args.seeds, args.data, runs_root=args.runs_root,
+    scope = scope_of(args.quick, args.policies, episodes=args.episodes, no_control=args.no_control,
+                     config=args.config, selection_episodes=args.selection_episodes,
+                     control_episodes=args.control_episodes)
+    run_paper(args.config, args.seeds, args.data or default_data(args.config), runs_root=args.runs_root,
               reports_root=args.reports_root, overrides=args.overrides, progress=not args.no_progress,
-              estimate=not args.no_estimate, selection_episodes=args.selection_episodes,
-              control_episodes=args.control_episodes, scope=scope)
+              estimate=not args.no_estimate, scope=scope)
     return 0
 
 
