@@ -430,7 +430,9 @@ def _preset_tiny() -> Config:
         name="tiny",
         sim=SimConfig(max_steps=200),
         data=DataConfig(num_episodes=20, batch_envs=20),
-        policy=PolicyConfig(encoder_dim=16, encoder_channels=(16, 16, 32), down_dims=(16, 32), n_groups=4,
+        # one U-Net level: the smoke test is bound by XLA compiles, and a second level costs ~1/3
+        # more compile time of every diffusion program (train step, validation, sampling)
+        policy=PolicyConfig(encoder_dim=16, encoder_channels=(16, 16, 32), down_dims=(16,), n_groups=4,
                             diffusion_step_embed_dim=16, step_embed_dim=8),
         train=TrainConfig(batch_size=16, num_steps=100, lr=1e-3, warmup_steps=10, log_every=10,
                           val_every=100, val_batches=2, checkpoint_every=50),

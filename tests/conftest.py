@@ -40,7 +40,8 @@ SEEDS2 = (0, 1, 2)
 TINY = ["image_height=32", "image_width=40", "crop_height=28", "crop_width=36", "encoder_channels=8,8",
         "encoder_dim=8", "down_dims=16", "n_groups=4", "diffusion_step_embed_dim=8", "step_embed_dim=4",
         "horizon=8", "action_horizon=4", "batch_size=8", "num_steps=20", "checkpoint_every=20",
-        "val_every=0", "log_every=10", "warmup_steps=5", "val_batches=1", "lr=1e-3", "num_inference_steps=4"]
+        "val_every=0", "log_every=10", "warmup_steps=5", "val_batches=1", "lr=1e-3", "num_inference_steps=4",
+        "sim.max_steps=600"]  # sim_cfg2's timeout (the tiny preset's is 200), so runs and the env share compiles
 
 
 @pytest.fixture(scope="session")

@@ -102,7 +102,7 @@ def test_client_package_is_python38_clean_and_imports_only_its_dependencies():
 def test_preprocess_image_equals_the_import_resize(hw, size):
     info = {"image_height": size[0], "image_width": size[1],
             "image_preprocessing": {"size": list(size), "resize": "area_or_linear"}}
-    for seed in range(3):
+    for seed in range(3 if hw[0] * hw[1] <= 128 * 160 else 1):  # the numpy fallback is slow on big images
         img = np.random.default_rng(seed).integers(0, 256, (*hw, 3), np.uint8)
         ref = import_resize(img, *size)
         np.testing.assert_array_equal(preprocess_image(img, info, use_cv2=True), ref)  # bit-equal with OpenCV
