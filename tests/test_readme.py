@@ -4,7 +4,7 @@ a front page; docs/usage.md and `make help` name every target and variable of th
 A number in the README carries its source right after it, as an HTML comment that renders as
 nothing: `<!-- source: docs/results/FILE.json#key.path -->` (a list index or a row selector as
 `rows[bench=policy]`). A table is preceded by `<!-- source: FILE.json -->`; its rows are the
-file's `table` entries by name. `TODO-LEAD` in place of a number means the file holds null
+file's `table` entries by name. `NOT MEASURED` in place of a number means the file holds null
 there: fill in both at once."""
 
 from __future__ import annotations
@@ -111,8 +111,8 @@ def test_every_cited_number_is_the_one_in_its_file():
                 continue
             value = _resolve(json.loads((ROOT / path).read_text()), key)
             before = line[: m.start()].replace("*", "").rstrip(" :")
-            if before.endswith("TODO-LEAD"):
-                assert value is None, f"README says TODO-LEAD but {path}#{key} is {value!r}: fill in the README"
+            if before.endswith("NOT MEASURED"):
+                assert value is None, f"README says NOT MEASURED but {path}#{key} is {value!r}: fill in the README"
                 continue
             assert value is not None, f"{path}#{key} is null: the README prints a number for it"
             expected = _formatted(key, value)
