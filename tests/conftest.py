@@ -35,6 +35,28 @@ def _cli_logging_undone():
     cli.reset_logging()
 
 
+def older_run(run, dest, drop: dict, ignore: str):
+    """A copy of the run directory `run` in `dest` as code from before the settings `drop`
+    ({"sim": ("task_variant", ...)}) existed wrote it: they are removed from config.json and from
+    the config inside its latest checkpoint (files matching the pattern `ignore` not copied)."""
+    import json
+    import shutil
+
+    from cfgdp_jax import checkpoint, fileio
+
+    shutil.copytree(run, dest, ignore=shutil.ignore_patterns(ignore))
+    saved = json.loads((dest / "config.json").read_text())
+    ck = checkpoint.latest_checkpoint(dest / "checkpoints")
+    arrays, meta = checkpoint.read_checkpoint(ck)
+    for c in (saved, meta["config"]):
+        for section, keys in drop.items():
+            for k in keys:
+                c[section].pop(k)
+    (dest / "config.json").write_text(json.dumps(saved))
+    fileio.savez_atomic(ck, compressed=False, **arrays, **{checkpoint.META_KEY: checkpoint._meta_array(meta)})
+    return dest
+
+
 SMALL_BATCH = 4
 SEEDS2 = (0, 1, 2)
 TINY = ["image_height=32", "image_width=40", "crop_height=28", "crop_width=36", "encoder_channels=8,8",

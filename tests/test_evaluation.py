@@ -24,7 +24,7 @@ from cfgdp_jax.evaluation import run_eval
 from cfgdp_jax.policies import api
 from cfgdp_jax.policies.api import load_run, with_overrides
 from cfgdp_jax.sim.rollout import cached_env
-from conftest import TINY
+from conftest import TINY, older_run
 
 N_ENVS = 4  # every closed loop below: 4 envs (one compile of the control step)
 MAX_STEPS = 24
@@ -146,21 +146,10 @@ def test_a_run_from_before_the_task_settings_is_the_legacy_task_with_the_return(
     legacy task, every cycle with its return: it loads as that task, and the reuse check of
     `cfgdp paper` accepts it for that task only."""
     import dataclasses
-    import shutil
 
-    from cfgdp_jax import checkpoint, fileio
     from cfgdp_jax.training.train import check_run_settings
 
-    old = tmp_path / "old-run"
-    shutil.copytree(tiny_run, old, ignore=shutil.ignore_patterns("eval*"))
-    saved = json.loads((old / "config.json").read_text())
-    ck = checkpoint.latest_checkpoint(old / "checkpoints")
-    arrays, meta = checkpoint.read_checkpoint(ck)
-    for c in (saved, meta["config"]):
-        for k in ("task_variant", "final_return"):
-            c["sim"].pop(k)
-    (old / "config.json").write_text(json.dumps(saved))
-    fileio.savez_atomic(ck, compressed=False, **arrays, **{checkpoint.META_KEY: checkpoint._meta_array(meta)})
+    old = older_run(tiny_run, tmp_path / "old-run", {"sim": ("task_variant", "final_return")}, "eval*")
 
     cfg = load_run(old).cfg
     assert (cfg.sim.task_variant, cfg.sim.final_return) == ("legacy", True)

@@ -15,7 +15,7 @@ import pytest
 from cfgdp_jax import tracking
 from cfgdp_jax.config import ConfigError, get_config
 from cfgdp_jax.training.train import train_run
-from conftest import TINY
+from conftest import TINY, older_run
 
 # 20 steps: a metrics row every 5, validation (and the loss-curve image) at 10 and 20
 TRACKED = TINY + ["policy.name=cfgdp", "num_steps=20", "log_every=5", "val_every=10"]
@@ -87,21 +87,10 @@ def test_evaluation_summary_reaches_the_runs_tensorboard(tb_run):
 
 
 def test_a_run_from_before_the_tracker_setting_loads_untracked_and_resumes_with_one(tb_run, tmp_path):
-    import shutil
-
-    from cfgdp_jax import checkpoint, fileio
     from cfgdp_jax.policies.api import load_run
     from cfgdp_jax.training.train import check_run_settings
 
-    old = tmp_path / "old-run"
-    shutil.copytree(tb_run, old, ignore=shutil.ignore_patterns("tensorboard"))
-    saved = json.loads((old / "config.json").read_text())
-    ck = checkpoint.latest_checkpoint(old / "checkpoints")
-    arrays, meta = checkpoint.read_checkpoint(ck)
-    for c in (saved, meta["config"]):
-        del c["train"]["tracker"], c["train"]["tracker_project"]
-    (old / "config.json").write_text(json.dumps(saved))
-    fileio.savez_atomic(ck, compressed=False, **arrays, **{checkpoint.META_KEY: checkpoint._meta_array(meta)})
+    old = older_run(tb_run, tmp_path / "old-run", {"train": ("tracker", "tracker_project")}, "tensorboard")
     cfg = load_run(old).cfg
     assert (cfg.train.tracker, cfg.train.tracker_project) == ("none", "cfgdp_jax")
     assert not tracking.log_run_summary(old, {"success_rate": {"value": 1.0}}, "eval", step=20)
