@@ -27,6 +27,7 @@ import sys
 from typing import Callable, NamedTuple
 
 from cfgdp_jax import __version__
+from cfgdp_jax.config import ConfigError  # stdlib only: --help stays light
 from cfgdp_jax.runtime import setup_environment
 
 _log = logging.getLogger("cfgdp_jax.cli")
@@ -53,11 +54,6 @@ class Command(NamedTuple):
     arguments: Callable[[argparse.ArgumentParser], None]
     run: Callable[[argparse.Namespace], int]
     settings: str | None
-
-
-def _config_error():
-    from cfgdp_jax.config import ConfigError
-    return ConfigError
 
 
 # ----------------------------------------------------------------------------------------------
@@ -264,7 +260,7 @@ def _floats(s: str, name: str) -> list[float]:
     try:
         return [float(x) for x in s.split(",") if x.strip()]
     except ValueError:
-        raise _config_error()(f"{name}={s!r}: expected comma-separated numbers") from None
+        raise ConfigError(f"{name}={s!r}: expected comma-separated numbers") from None
 
 
 def _run_ablate_lambda(args) -> int:
@@ -403,14 +399,14 @@ def _run_video(args) -> int:
     from cfgdp_jax.evaluation.film import find_rollouts, render_film
 
     if args.height < 16 or args.width < 16:
-        raise _config_error()(f"--height {args.height} / --width {args.width}: must be >= 16")
+        raise ConfigError(f"--height {args.height} / --width {args.width}: must be >= 16")
     sim_cfg = get_config(args.config, args.overrides).sim
     files = find_rollouts(args.dir)
     if args.seeds:
         want = {int(s) for s in args.seeds}
         files = [f for f in files if int(read_metadata(f)["episode"]["seed"]) in want]
         if not files:
-            raise _config_error()(f"{args.dir}: no rollout with seed {', '.join(map(str, sorted(want)))}")
+            raise ConfigError(f"{args.dir}: no rollout with seed {', '.join(map(str, sorted(want)))}")
     out = Path(args.out) if args.out else Path(args.dir) / "video"
     cams = {"present": ("present",), "head": ("head",), "both": ("present", "head")}[args.camera]
     root = Path(args.dir)
@@ -454,7 +450,7 @@ def _run_paper(args) -> int:
     from cfgdp_jax.evaluation.paper import run_paper, scope_of
 
     if args.seeds < 1:
-        raise _config_error()(f"--seeds={args.seeds}: must be >= 1")
+        raise ConfigError(f"--seeds={args.seeds}: must be >= 1")
     scope = scope_of(args.quick, args.policies, episodes=args.episodes, no_control=args.no_control,
                      config=args.config, selection_episodes=args.selection_episodes,
                      control_episodes=args.control_episodes)
@@ -667,7 +663,7 @@ def reset_logging() -> None:
 def _check_overrides(args) -> None:
     bad = [o for o in args.overrides if "=" not in o]
     if bad:
-        raise _config_error()(f"{bad[0]!r}: not a key=value setting (e.g. train.num_steps=2000)")
+        raise ConfigError(f"{bad[0]!r}: not a key=value setting (e.g. train.num_steps=2000)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -675,7 +671,6 @@ def main(argv: list[str] | None = None) -> int:
     setup_environment()  # before a command's arguments or run import jax and mujoco (runtime.py)
     args = build_parser(_command_of(argv)).parse_args(argv)
     setup_logging(args.log_level)
-    from cfgdp_jax.config import ConfigError
     from cfgdp_jax.data.episode import EpisodeError
 
     try:

@@ -40,6 +40,7 @@ import numpy as np
 from cfgdp_jax import fileio
 from cfgdp_jax.data.episode import EpisodeError
 from cfgdp_jax.data.export_rosbag2 import MAPPING_NAME, export_files
+from cfgdp_jax.data.importers.lerobot import ORIGIN_KEY  # the episodes column the importer reads back
 from cfgdp_jax.data.mcap_io import NS_PER_STEP, read_episode
 from cfgdp_jax.sim.spec import JOINT_NAMES
 
@@ -53,7 +54,6 @@ STATE, VELOCITY, ACTION = "observation.state", "observation.velocity", "action"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
-ORIGIN_KEY = "cfgdp/episode"  # episodes parquet column: the episode's own metadata (JSON)
 # H.264 4:4:4 (no chroma subsampling): on the 64x64 renders 4:2:0 blurs the thin coloured parts
 # (head camera, crf 18: PSNR 29.4 dB, mean abs error 3.6 with yuv420p; 38.3 dB, 1.7 with yuv444p,
 # 12 % larger). Decoded by FFmpeg (PyAV, torchcodec: LeRobot's loaders), not by most browsers.

@@ -87,7 +87,7 @@ def run_info(run: api.LoadedRun, protocol: str) -> dict:
             "action_dim": int(run.spec.action_dim),
             "joint_limits": {"lower": lim.lower.tolist(), "upper": lim.upper.tolist()},
             "safety": {**config_lib.to_dict(cfg.serve),
-                       "max_delta_per_step": cfg.serve.max_joint_speed / hz if cfg.serve.max_joint_speed > 0 else None},
+                       "max_delta_per_step": float(lim.max_delta[0]) if np.isfinite(lim.max_delta[0]) else None},
             "config": config_lib.to_dict(cfg)}
 
 

@@ -175,6 +175,7 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
         policy = _POLICIES.get(config_lib.to_json(cfg)) or make_policy(cfg, spec)
         _POLICIES[config_lib.to_json(cfg)] = policy
     norm = normalizer or fit_dataset_normalizer(dataset)
+    hz = data_control_hz(cfg, dataset)
     pad_before, pad_after = pc.obs_horizon - 1, pc.action_horizon - 1
     idx = {s: build_window_index(dataset.episode_ends, dataset.split == s, horizon=pc.horizon,
                                  pad_before=pad_before, pad_after=pad_after) for s in ("train", "val")}
@@ -197,8 +198,7 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
                             policy.name, [str(d) for d in place.mesh.devices.flat]], sort_keys=True)
     if cache_key in _COMPILED and policy is _COMPILED[cache_key][0]:
         _, init_j, step_j, eval_j = _COMPILED[cache_key]
-        return TrainFns(init_j, step_j, eval_j, data, policy, spec, norm, cfg, place, guidance, mean_length,
-                        data_control_hz(cfg, dataset))
+        return TrainFns(init_j, step_j, eval_j, data, policy, spec, norm, cfg, place, guidance, mean_length, hz)
 
     schedule = (warmup_cosine(tc.lr, min(tc.warmup_steps, tc.num_steps), tc.num_steps)
                 if tc.lr_schedule == "cosine" else linear_warmup(tc.lr, tc.warmup_steps))
@@ -262,7 +262,7 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
     _COMPILED[cache_key] = (policy, init_j, step_j, eval_fn)
     return TrainFns(init_state=init_j, train_step=step_j, eval_fn=eval_fn, data=data, policy=policy,
                     spec=spec, normalizer=norm, cfg=cfg, placement=place, guidance=guidance,
-                    train_episode_length=mean_length, data_control_hz=data_control_hz(cfg, dataset))
+                    train_episode_length=mean_length, data_control_hz=hz)
 
 
 # Compiled training functions of recent (config, normaliser) pairs: a resumed or repeated run in
