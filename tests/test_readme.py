@@ -183,3 +183,6 @@ def test_usage_and_make_help_name_every_target_and_variable():
     assert out.returncode == 0, out.stderr
     listed = set(re.findall(r"[a-z][a-z-]+", out.stdout.split("(")[0])) - {"make"}
     assert listed == set(phony) - {"help"}, f"make help vs the Makefile's targets: {listed ^ (set(phony) - {'help'})}"
+    table = _readme().split("The make targets", 1)[1].split("\n\n## ", 1)[0]  # the README's target table
+    in_readme = set(re.findall(r"`([a-z][a-z-]+)`", table))
+    assert set(phony) <= in_readme, f"README's make targets lack {set(phony) - in_readme}"
