@@ -173,7 +173,7 @@ def test_overridden_guidance_is_the_lambda_the_closed_loop_samples_with(tiny_run
     key = jax.random.PRNGKey(0)
     base = R.closed_loop(env, R.policy_controller(run), seeds, max_steps=MAX_STEPS, key=key)
     act_fn = api.batched_act(run)
-    compiled = act_fn._cache_size()
+    compiled = act_fn.program._cache_size()
     q = np.minimum((np.arange(MAX_STEPS + 1) // T_a) * T_a, (MAX_STEPS - 1) // T_a * T_a)  # S_t of the call
     mixed = False
     for ov, ref in ((["policy.lambda_max=3.5", "policy.tau=6"], 3.5 / (1.0 + np.exp(-(q - s_t0) / 6.0))),
@@ -189,7 +189,8 @@ def test_overridden_guidance_is_the_lambda_the_closed_loop_samples_with(tiny_run
             assert np.abs(res.traces["action"] - base.traces["action"]).max() > 1e-4  # lambda reached the mix
             mixed = True
     assert mixed
-    assert api.batched_act(sub) is act_fn and act_fn._cache_size() == compiled  # nothing recompiled
+    # nothing recompiled
+    assert api.batched_act(sub).program is act_fn.program and act_fn.program._cache_size() == compiled
     const = with_overrides(run, ["policy.lambda_mode=constant", "policy.lambda_max=2.25"])
     res = R.closed_loop(env, R.policy_controller(const), seeds, max_steps=MAX_STEPS, key=key)
     np.testing.assert_array_equal(res.traces["lam"], np.full((N_ENVS, MAX_STEPS + 1), 2.25, np.float32))
@@ -204,6 +205,44 @@ def test_overridden_guidance_is_the_lambda_the_closed_loop_samples_with(tiny_run
         with_overrides(run, ["sim.image_height=64"])
     with pytest.raises(ConfigError, match="s_t0_fraction"):  # a checkpoint without the mean length
         with_overrides(run._replace(train_episode_length=None), ["policy.s_t0_fraction=0.5"])
+
+
+def test_runs_of_one_recipe_share_the_compiled_act_with_their_own_normaliser(tiny_run, dataset):
+    """Two runs of one architecture (here: the same run with other parameters and another
+    normaliser, one action dimension held constant) run one shared jitted program, and each
+    gets exactly what a program of its own (make_batched_act) returns: its own normaliser and
+    parameters are used, not the first run's."""
+    from cfgdp_jax.policies import normalizer as N
+
+    run = load_run(tiny_run)
+    n = run.normalizer
+    fixed = np.zeros(len(n.action_scale), bool)
+    fixed[3] = True
+    other = run._replace(params=jax.tree_util.tree_map(lambda x: x * 0.9, run.params),
+                         normalizer=n._replace(qpos_scale=np.asarray(n.qpos_scale) * 1.3,
+                                               action_scale=np.asarray(n.action_scale) * 0.7,
+                                               action_offset=np.asarray(n.action_offset) + 0.05,
+                                               action_fixed=fixed))
+    w = {c: np.repeat(np.asarray(getattr(dataset, c)[:2])[None], 2, 0) for c in ("head", "wrist")}
+    w.update(qpos=np.repeat(np.asarray(dataset.qpos[:2], np.float32)[None], 2, 0),
+             timestep=np.asarray([[0, 1], [40, 41]], np.float32))
+    key = jax.random.PRNGKey(3)
+    a, b = api.batched_act(run), api.batched_act(other)
+    assert a.program is b.program
+    for r, fn in ((run, a), (other, b)):
+        got, lam = fn(r.params, w, key, r.guidance)
+        want, want_lam = api.make_batched_act(r)(r.params, w, key, r.guidance)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        np.testing.assert_array_equal(np.asarray(lam), np.asarray(want_lam))
+    got_a = np.asarray(a(run.params, w, key, run.guidance)[0])
+    got_b = np.asarray(b(other.params, w, key, other.guidance)[0])
+    assert np.abs(got_a - got_b).max() > 1e-3
+    # the held dimension returns the train split's constant, as the host-side inverse says
+    const = -np.asarray(other.normalizer.action_offset, np.float64) / np.asarray(other.normalizer.action_scale)
+    np.testing.assert_allclose(got_b[..., 3], const[3], rtol=1e-6)
+    host = N.unnormalize_action(other.normalizer, np.zeros((1, 7), np.float32))
+    np.testing.assert_allclose(np.asarray(host)[0, 3], const[3], rtol=1e-6)
+    assert np.ptp(got_a[..., 3]) > 0  # (the first run's dimension 3 is not held)
 
 
 def test_ablate_lambda_shapes_and_lambda_zero_is_the_unconditional_branch(tiny_run, dataset, tmp_path):
@@ -559,18 +598,25 @@ def test_paper_tiny_scope_has_every_section_at_small_sizes():
     assert P.for_config(F, "tiny", selection_episodes=F.selection_episodes, control_episodes=F.control_episodes) == T
     assert P.for_config(F, "cpu") is F and P.for_config(P.QUICK, "tiny") is P.QUICK
     # every report section's work is there
-    assert T.policies == P.POLICIES and T.control_policies() == P.TABLE_POLICIES and T.entropy() and T.lambda_sweep
+    assert T.policies == P.POLICIES and T.entropy() and T.lambda_sweep
     assert list(T.table_rows()) == list(F.table_rows()) and list(T.extra_rows()) == list(P.EXTRA_ROWS)
     assert list(P.film_rows(T)) == list(P.film_rows(F))
     wt, wf = P.work_of(T), P.work_of(F)
-    assert {k: wt[k] for k in ("evals_per_seed", "control_evals", "film_rows")} == \
-        {k: wf[k] for k in ("evals_per_seed", "control_evals", "film_rows")}
+    assert {k: wt[k] for k in ("evals_per_seed", "film_rows")} == {k: wf[k] for k in ("evals_per_seed", "film_rows")}
+    # the control's section, with its cfgdp row only (the report names the rows left out)
+    assert T.control_policies() == ("cfgdp",) and F.control_policies() == P.TABLE_POLICIES and wt["control_evals"] == 1
+    assert "the control's dp, act row(s)" in P.scope_lines(T)[0]
     assert 0 < wt["study_settings"] <= 14 and 0 < wt["chunks"] < wf["chunks"] / 40
     # small counts, and apart from any other scope's results
-    assert T.episodes <= 20 and T.selection_episodes <= 10 and T.control_episodes <= 20 and T.films == 1
+    assert T.episodes <= 21 and T.selection_episodes <= 10 and T.control_episodes <= 21 and T.films == 1
+    # one width of closed loop (one compile of the physics step and of each policy call): the
+    # evaluations, the control's, Fig. 3, the films' selection rollouts and every study loop
+    per_loop = T.study_batch_envs // T.selection_episodes
+    assert T.study_settings() % per_loop == 0 and per_loop * T.selection_episodes == T.episodes
+    assert T.episodes == T.control_episodes == T.fig3_width == T.film_seeds
     assert T.sub("eval") not in ("eval", P.QUICK.sub("eval"))
     assert T.report_dir("reports", "tiny") == P.Path("reports/tiny")
-    assert P.scope_lines(T) and "20 test rollouts a row (300)" in P.scope_lines(T)[0]
+    assert P.scope_lines(T) and "21 test rollouts a row (300)" in P.scope_lines(T)[0]
     # explicit flags win, with or without the config
     for s in (P.scope_of(False, None, episodes=7, config="tiny"),
               P.for_config(P.scope_of(False, None, episodes=7), "tiny")):

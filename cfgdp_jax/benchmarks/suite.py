@@ -35,7 +35,7 @@ from cfgdp_jax.evaluation import rollout
 from cfgdp_jax.nn.layers import count_params
 from cfgdp_jax.policies import ensembling, make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
-from cfgdp_jax.policies.api import LoadedRun, inference_params, load_run, make_batched_act
+from cfgdp_jax.policies.api import LoadedRun, inference_params, load_run, make_batched_act, traced_normalizer
 from cfgdp_jax.sim import scene
 from cfgdp_jax.sim.env import make_env
 from cfgdp_jax.training.train import data_spec, make_train, resolve_config
@@ -166,11 +166,12 @@ def act_latency(cfg: Config, *, steps: int = 300, warmup: int = 20) -> list[dict
     freshly initialised parameters of cfg."""
     run = _fresh_run(cfg)
     init_fn, step_fn = ensembling.make_batched_ensemble_step(run)
+    norm = traced_normalizer(run.normalizer)
     wins = _raw_windows(run, 1)
     box = [init_fn(1)]
 
     def call(i):
-        box[0], a, _ = step_fn(run.params, wins[i % 4], box[0], jax.random.PRNGKey(i), run.guidance)
+        box[0], a, _ = step_fn(run.params, norm, wins[i % 4], box[0], jax.random.PRNGKey(i), run.guidance)
         return np.asarray(a)
 
     first, t = time_calls(call, warmup=warmup, repeats=steps, sync=lambda x: x)

@@ -59,7 +59,7 @@ from cfgdp_jax.evaluation import ablate_lambda, entropy, film, lambda_study, met
 from cfgdp_jax.evaluation.run_eval import EVAL_VERSION, evaluate, plot_termination_hist
 from cfgdp_jax.evaluation.tables import format_value, markdown_table
 from cfgdp_jax.plotting import pyplot
-from cfgdp_jax.policies.api import load_run, with_overrides
+from cfgdp_jax.policies.api import LoadedRun, batched_act, inference_params, load_run, with_overrides
 from cfgdp_jax.sim.rollout import cached_env
 from cfgdp_jax.sim.spec import JOINT_NAMES
 from cfgdp_jax.training.train import check_run_data, check_run_settings, make_train, resolve_config, train_run
@@ -89,11 +89,13 @@ class Scope:
     300) while the trainings are shared. report: the suffix of its report directory
     (reports/<config>-<report>; "" for reports/<config>). policies: the trained policies (a
     subset of POLICIES, with cfgdp: the lambda study and the chosen schedule's row need it);
-    the rows, the control, Fig. 5 and the films keep those of them they need. study_taus / study_lambda_max: the lambda study's grid (lambda_study.grid,
+    the rows, the control, Fig. 5 and the films keep those of them they need; control_rows:
+    the policies the control trains (of TABLE_POLICIES, those in `policies`). study_taus / study_lambda_max: the lambda study's grid (lambda_study.grid,
     over all five S_t0 candidates, plus the normalised reading and the constant).
     lambda_sweep: Fig. 6 (validation MSE against lambda_max). episodes: TEST rollouts per row
     (`cfgdp paper --episodes` replaces it); selection_episodes: SELECTION rollouts per setting of
-    the lambda study; control_episodes: test rollouts per control run.
+    the lambda study; control_episodes: test rollouts per control run; record: the first
+    rollouts of each evaluation kept as MCAP + MP4.
     The sizes of the rest: study_trials sampling trials for the study's validation MSE, its
     closed loops of at most study_batch_envs environments; sweep_trials for Fig. 6's over at
     most sweep_windows validation windows; Fig. 5 over entropy_episodes validation episodes,
@@ -107,12 +109,14 @@ class Scope:
     report: str = ""
     policies: tuple = POLICIES
     control: bool = True
+    control_rows: tuple = TABLE_POLICIES
     study_taus: tuple = lambda_study.TAUS
     study_lambda_max: tuple = lambda_study.LAMBDA_MAX
     lambda_sweep: bool = True
     episodes: int = 300
     selection_episodes: int = 30
     control_episodes: int = 100
+    record: int = 3
     study_trials: int = 2
     sweep_windows: int = 256
     sweep_trials: int = 10
@@ -134,9 +138,9 @@ class Scope:
                   "warmup_steps"):
             if getattr(self, f) < 1:
                 raise ConfigError(f"paper scope {f}={getattr(self, f)}: must be >= 1")
-        if self.entropy_samples < 2 or self.settle_steps < 0 or self.films > self.film_seeds:
+        if self.entropy_samples < 2 or self.settle_steps < 0 or self.record < 0 or self.films > self.film_seeds:
             raise ConfigError(f"paper scope: entropy_samples={self.entropy_samples} must be >= 2, "
-                              f"settle_steps={self.settle_steps} >= 0, films={self.films} <= "
+                              f"settle_steps={self.settle_steps} >= 0, record={self.record} >= 0, films={self.films} <= "
                               f"film_seeds={self.film_seeds}")
         bad = [p for p in self.policies if p not in POLICIES]
         if bad or len(set(self.policies)) != len(self.policies):
@@ -165,7 +169,8 @@ class Scope:
         return {label: (p, self.sub(d), ov) for label, (p, d, ov) in EXTRA_ROWS.items() if p in self.policies}
 
     def control_policies(self) -> tuple:
-        return tuple(p for p in TABLE_POLICIES if p in self.policies) if self.control else ()
+        """The policies trained and evaluated on the control: control_rows' that the scope trains."""
+        return tuple(p for p in self.control_rows if p in self.policies) if self.control else ()
 
     def entropy(self) -> bool:
         """Fig. 5 compares cfgdp-nocfg, cfgdp-nostep and cfgdp: only when all three are trained."""
@@ -191,17 +196,18 @@ class Scope:
 FULL = Scope()
 QUICK = Scope("quick", "quick", policies=("dp", "cfgdp"), control=False, study_taus=(1.0,),
               study_lambda_max=(1.1, 1.5), lambda_sweep=False, episodes=100)
-# The `tiny` preset's smoke test: every section of the whole paper (all policies, the control,
-# Figs. 3-6, the films) at sizes that run end to end in minutes on a 2-core CPU: QUICK's
-# 14-setting study, a few rollouts a row, one film, Figs. 5 and 6 on few samples. Compiles cost
-# more than rollouts here, so Fig. 3, the study (2 settings x 10 rollouts a loop) and the films'
-# selection rollouts roll out as many environments as a test evaluation, sharing its compiled
-# physics step and policy calls. Its runs are the tiny preset's own (runs/<policy>-tiny-seed<k>),
+# The `tiny` preset's smoke test: every section of the whole paper (all policies, the control
+# with its cfgdp row, Figs. 3-6, the films) at sizes that run end to end in minutes on a 2-core
+# CPU: QUICK's 14-setting study, a few rollouts a row, one film, Figs. 5 and 6 on few samples.
+# Compiles cost more than rollouts here, so every closed loop rolls out 21 environments: a test
+# evaluation (of a row or of the control), Fig. 3, the films' selection rollouts and the study
+# (7 settings x 3 rollouts a loop, two loops) share one compiled physics step per task and one
+# compiled policy call per architecture (policies/api.shared_fn). Its runs are the tiny preset's own (runs/<policy>-tiny-seed<k>),
 # its evaluations in RUN/eval_smoke, ...
-TINY = Scope("smoke", "", study_taus=(1.0,), study_lambda_max=(1.1, 1.5), episodes=20, selection_episodes=10,
-             control_episodes=20, study_trials=1, sweep_trials=2, sweep_windows=32, entropy_episodes=2,
-             entropy_samples=16, fig3_inits=2, fig3_width=20, study_batch_envs=20, film_seeds=20, films=1,
-             film_stride=4, settle_steps=1, warmup_steps=3,
+TINY = Scope("smoke", "", control_rows=("cfgdp",), study_taus=(1.0,), study_lambda_max=(1.1, 1.5), episodes=21,
+             selection_episodes=3, control_episodes=21, record=1, study_trials=1, sweep_trials=2, sweep_windows=32,
+             entropy_episodes=2, entropy_samples=16, fig3_inits=2, fig3_width=21, study_batch_envs=21, film_seeds=21,
+             films=1, film_stride=4, settle_steps=1, warmup_steps=3,
              note="The `tiny` preset's smoke test of the whole pipeline at small sizes: its numbers show that "
                   "every step runs, not how the methods compare.")
 # the scope a preset's `cfgdp paper` runs in place of FULL (scope_of, for_config)
@@ -418,15 +424,22 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
     rollout.closed_loop(env, ctrl, seeds_, max_steps=2)  # compile
     res = rollout.closed_loop(env, ctrl, seeds_, max_steps=8)
     per_step = (res.timing["physics_s"] + res.timing["render_s"]) / 8
+    # one policy call of the closed loop: the evaluations' own shared program (api.batched_act)
+    # on an observation window of their dtypes, so its compile is the evaluations' first
+    # (parameters on the host first: a loaded run's are uncommitted arrays, and jit compiles
+    # again for arguments placed otherwise, as the training state is)
     fns = make_train(cfg0, dataset)
-    policy, params = fns.policy, fns.init_state()["params"]
-    obs = {"head": jnp.zeros((episodes, policy.obs_horizon, cfg0.sim.image_height, cfg0.sim.image_width, 3)),
-           "qpos": jnp.zeros((episodes, policy.obs_horizon, 7)),
-           "timestep": jnp.zeros((episodes, policy.obs_horizon))}
-    obs["wrist"] = obs["head"]
-    jax.block_until_ready(policy.sample(params, obs, jax.random.PRNGKey(0), fns.guidance))  # compile
+    params = jax.tree_util.tree_map(jnp.asarray, jax.device_get(fns.init_state()["params"]))
+    run = LoadedRun(fns.cfg, fns.policy, inference_params(fns.cfg, params), fns.normalizer, fns.spec, 0,
+                    Path("."), fns.guidance)
+    T_o, (H, W) = fns.policy.obs_horizon, (cfg0.sim.image_height, cfg0.sim.image_width)
+    obs = {"head": np.zeros((episodes, T_o, H, W, 3), np.uint8), "wrist": np.zeros((episodes, T_o, H, W, 3), np.uint8),
+           "qpos": np.zeros((episodes, T_o, fns.spec.qpos_dim), np.float32),
+           "timestep": np.zeros((episodes, T_o), np.float32)}
+    act = batched_act(run)
+    jax.block_until_ready(act(run.params, obs, jax.random.PRNGKey(0), run.guidance))  # compile
     t0 = time.perf_counter()
-    jax.block_until_ready(policy.sample(params, obs, jax.random.PRNGKey(1), fns.guidance))
+    jax.block_until_ready(act(run.params, obs, jax.random.PRNGKey(1), run.guidance))
     call_s = time.perf_counter() - t0
     max_steps = cfg0.sim.max_steps
     one_eval = max_steps * per_step + (max_steps / cfg0.policy.action_horizon) * call_s
@@ -616,9 +629,11 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
             for label, (pol, sub, ov) in rows.items():
                 rd = run_dir(root, pol, cfg_name, k)
                 cmds.append(f"cfgdp eval --run {rd} --episodes {n_episodes} --set test"
-                            + (f" --out {rd / sub}" if sub != "eval" else "") + "".join(f" {o}" for o in ov))
-                out[label].append(evaluate(trained(rd, ov), rd / sub, episodes=n_episodes,
-                                             overrides=ov, progress=progress, log=log))
+                            + (f" --out {rd / sub}" if sub != "eval" else "")
+                            + (f" --record {scope.record}" if scope.record != FULL.record else "")
+                            + "".join(f" {o}" for o in ov))
+                out[label].append(evaluate(trained(rd, ov), rd / sub, episodes=n_episodes, record=scope.record,
+                                           overrides=ov, progress=progress, log=log))
         return out
 
     evals = evaluate_rows(table_rows)
@@ -740,6 +755,10 @@ def scope_lines(scope: Scope) -> list[str]:
     out = [f"policies not trained: {', '.join(left)}"] if left else []
     if not scope.control_policies():
         out.append("the control (one cycle, nothing to count)")
+    else:
+        rows = [p for p in TABLE_POLICIES if p in scope.policies and p not in scope.control_policies()]
+        if rows:
+            out.append(f"the control's {', '.join(rows)} row(s)")
     if not scope.entropy():
         out.append("Fig. 5 (needs " + ", ".join(ENTROPY_POLICIES) + ")")
     if not scope.lambda_sweep:
@@ -756,7 +775,8 @@ def scope_lines(scope: Scope) -> list[str]:
 
 # The Scope's sizes the report names where they are not the whole paper's (scope_lines).
 SIZES = {"episodes": "test rollouts a row", "selection_episodes": "selection rollouts a study setting",
-         "control_episodes": "test rollouts a control run", "study_trials": "validation-MSE trials a study setting",
+         "control_episodes": "test rollouts a control run", "record": "recorded rollouts an evaluation",
+         "study_trials": "validation-MSE trials a study setting",
          "sweep_trials": "Fig. 6 trials", "sweep_windows": "Fig. 6 validation windows",
          "entropy_episodes": "Fig. 5 validation episodes", "entropy_samples": "Fig. 5 samples a frame",
          "fig3_inits": "Fig. 3 initial conditions", "films": "films", "film_seeds": "film candidate initial conditions",

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cfgdp_jax.evaluation.metrics import rollout_metrics
-from cfgdp_jax.policies import api, ensembling
+from cfgdp_jax.policies import api
 from cfgdp_jax.sim import demonstrator
 from cfgdp_jax.sim import rollout as sim_rollout
 from cfgdp_jax.sim.env import Env
@@ -179,8 +179,7 @@ def policy_controller(run) -> Controller:
     """
     pol = run.policy
     if pol.execution == "temporal_ensemble":
-        init_fn, step_fn = api.shared_fn(run, "ensemble_step",
-                                         lambda: ensembling.make_batched_ensemble_step(run))
+        init_fn, step_fn = api.batched_ensemble_step(run)
 
         def act(ens, window, t, key):
             ens, a, lam = step_fn(run.params, window, ens, key, run.guidance)

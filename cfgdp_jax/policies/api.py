@@ -23,6 +23,7 @@ lambda_max, S_t0 or tau compiles nothing.
 
 from __future__ import annotations
 
+import json
 import time
 from collections import deque
 from pathlib import Path
@@ -155,43 +156,85 @@ def check_obs_window(run: LoadedRun, obs: dict, where: str = "observation") -> N
 
 
 def make_batched_act(run: LoadedRun) -> Callable:
-    """Jitted fn(params, obs_window_batch, key, guidance) -> (actions [B, T_a, 7] joint units,
-    lam [B] the guidance factor used).
+    """fn(params, obs_window_batch, key, guidance) -> (actions [B, T_a, 7] joint units, lam [B]
+    the guidance factor used), one jitted program of its own (batched_act shares it).
 
     obs_window_batch (raw): head, wrist uint8 [B, T_o, H, W, 3]; qpos float [B, T_o, 7];
     timestep int or float [B, T_o]. guidance: a Guidance (run.guidance, or any other values:
     traced, so they compile nothing new).
     """
-    pol, norm = run.policy, run.normalizer
+    return _bind(_batched_act_program(run), run)
+
+
+def _batched_act_program(run: LoadedRun) -> Callable:
+    """The jitted fn(params, norm, obs_window_batch, key, guidance) of make_batched_act: the
+    normaliser is an argument (traced_normalizer), so runs of one architecture share it."""
+    pol = run.policy
     t0 = pol.obs_horizon - 1
     ta = pol.action_horizon
 
-    def act(params, w, key, guidance):
+    def act(params, norm, w, key, guidance):
         chunk, lam = pol.sample(params, norm_lib.normalize_batch(norm, w), key, guidance)
         return norm_lib.unnormalize_action(norm, chunk[:, t0:t0 + ta]), lam
 
     return jax.jit(act)
 
 
+def _bind(program: Callable, run: LoadedRun) -> Callable:
+    """program(params, norm, *rest) with the run's normaliser bound: fn(params, *rest)."""
+    norm = traced_normalizer(run.normalizer)
+
+    def fn(params, *rest):
+        return program(params, norm, *rest)
+
+    fn.program = program  # the shared jitted function (tests count its compiles)
+    return fn
+
+
+def traced_normalizer(norm: norm_lib.Normalizer) -> norm_lib.Normalizer:
+    """The normaliser as a jitted program's argument: float32 device arrays and an action_fixed
+    mask ([7] bool, all False for none), so every run's normaliser has one structure."""
+    fixed = np.zeros(len(norm.action_scale), bool) if norm.action_fixed is None else np.asarray(norm.action_fixed)
+    return norm._replace(**{f: jnp.asarray(np.asarray(getattr(norm, f)), jnp.float32)
+                            for f in ("qpos_scale", "qpos_offset", "action_scale", "action_offset")},
+                         action_fixed=jnp.asarray(fixed))
+
+
+def program_key(run: LoadedRun) -> str:
+    """What a run's compiled inference programs depend on: the policy's architecture and
+    sampler (policy.* but the guidance values, act.*) and its DataSpec. Runs with equal keys
+    (the same recipe on other demos, other seeds, other guidance values) run the same
+    programs with their own parameters and normalisers."""
+    d = config_lib.to_dict(run.cfg)
+    policy = {k: v for k, v in d["policy"].items() if f"policy.{k}" not in config_lib.GUIDANCE_SETTINGS}
+    return json.dumps([policy, d.get("act"), run.spec._asdict()], sort_keys=True, default=str)
+
+
 _SHARED: dict = {}
 
 
 def shared_fn(run: LoadedRun, name: str, make: Callable[[], Any]) -> Any:
-    """make() once per (Policy, normaliser) and name: the runners of one run (e.g. one per
-    connection of `cfgdp serve`), and the same run with other guidance values
-    (with_overrides), share their jitted functions, so they compile nothing new."""
-    key = (id(run.policy), id(run.normalizer), name)
-    hit = _SHARED.get(key)
-    if hit is not None and hit[0] is run.policy and hit[1] is run.normalizer:
-        return hit[2]
-    fn = make()
-    _SHARED[key] = (run.policy, run.normalizer, fn)  # keeps them alive so their ids are not reused
-    return fn
+    """make() once per program_key and name: the runners of one run (e.g. one per connection
+    of `cfgdp serve`), the same run with other guidance values (with_overrides) and runs of
+    one recipe (seeds, the control's demos) share their jitted functions, so they compile
+    nothing new. What make() returns must take the parameters, normaliser and guidance as
+    arguments: the first run's Policy serves the others (equal keys, equal functions)."""
+    key = (program_key(run), name)
+    if key not in _SHARED:
+        _SHARED[key] = make()
+    return _SHARED[key]
 
 
 def batched_act(run: LoadedRun) -> Callable:
-    """make_batched_act(run), shared (shared_fn)."""
-    return shared_fn(run, "batched_act", lambda: make_batched_act(run))
+    """make_batched_act(run), its jitted program shared (shared_fn)."""
+    return _bind(shared_fn(run, "batched_act", lambda: _batched_act_program(run)), run)
+
+
+def batched_ensemble_step(run: LoadedRun) -> tuple[Callable, Callable]:
+    """ensembling.make_batched_ensemble_step(run), its program shared (shared_fn), the run's
+    normaliser bound: (init_fn(B), step_fn(params, obs_window_batch, ens, key, guidance))."""
+    init_fn, step_fn = shared_fn(run, "ensemble_step", lambda: ensembling.make_batched_ensemble_step(run))
+    return init_fn, _bind(step_fn, run)
 
 
 class ChunkExecutor:
@@ -222,8 +265,7 @@ class TemporalEnsembleExecutor:
 
     def __init__(self, run: LoadedRun, key: jax.Array):
         self.run = run
-        self._init, self._step = shared_fn(run, "ensemble_step",
-                                           lambda: ensembling.make_batched_ensemble_step(run))
+        self._init, self._step = batched_ensemble_step(run)
         self._key = key
         self.last_lambda = None
         self.reset()

@@ -101,13 +101,14 @@ def make_batched_ensemble_step(run: Any) -> tuple[Callable[[int], EnsembleState]
     """For a loaded run (policies/api.LoadedRun) of a policy with execution "temporal_ensemble":
 
     init_fn(B) -> EnsembleState batched over B environments (leading axis B);
-    step_fn(params, obs_window_batch, ens, key, guidance) -> (ens, actions [B, 7] in joint
-    units, lam [B]), jitted. obs_window_batch is raw, as api.make_batched_act takes it (uint8
+    step_fn(params, norm, obs_window_batch, ens, key, guidance) -> (ens, actions [B, 7] in
+    joint units, lam [B]), jitted; norm: the run's normaliser as an argument
+    (api.traced_normalizer), so runs of one architecture share the program. obs_window_batch is raw, as api.make_batched_act takes it (uint8
     images [B, T_o, H, W, 3], qpos [B, T_o, 7] joint units, timestep [B, T_o]). The policy is
     queried every step. A chunk's index T_o - 1 is the current frame's action (base.py), so the
     buffer holds chunk[T_o - 1:], horizon - T_o + 1 steps from the current frame on.
     """
-    pol, norm = run.policy, run.normalizer
+    pol = run.policy
     k = float(getattr(getattr(run.cfg, "act", None), "ensemble_k", DEFAULT_K))
     t0 = pol.obs_horizon - 1
     horizon, a_dim = pol.horizon - t0, run.spec.action_dim
@@ -116,7 +117,7 @@ def make_batched_ensemble_step(run: Any) -> tuple[Callable[[int], EnsembleState]
         one = init(horizon, a_dim)
         return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), one)
 
-    def step_fn(params, window: dict, ens: EnsembleState, key: Array, guidance):
+    def step_fn(params, norm, window: dict, ens: EnsembleState, key: Array, guidance):
         chunks, lam = pol.sample(params, norm_lib.normalize_batch(norm, window), key, guidance)
         ens, a = jax.vmap(lambda s, c: step(s, c, k=k))(ens, chunks[:, t0:])
         return ens, norm_lib.unnormalize_action(norm, a), lam

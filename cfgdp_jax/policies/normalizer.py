@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -93,7 +94,13 @@ def unnormalize_action(n: Normalizer, a):
     """Inverse of `normalize_action`: [..., 7] normalised -> joint units (dimensions constant in
     the train split return their constant)."""
     out = (a - jnp.asarray(n.action_offset)) / jnp.asarray(n.action_scale)
-    if n.action_fixed is not None and np.any(n.action_fixed):
+    if n.action_fixed is None:
+        return out
+    if isinstance(n.action_fixed, jax.Array) and isinstance(n.action_offset, jax.Array):
+        # an argument of a jitted program (policies/api.traced_normalizer): traced arrays
+        const = -jnp.asarray(n.action_offset) / jnp.asarray(n.action_scale)
+        return jnp.where(n.action_fixed, const.astype(out.dtype), out)
+    if np.any(n.action_fixed):
         const = -np.asarray(n.action_offset) / np.asarray(n.action_scale)
         out = jnp.where(jnp.asarray(n.action_fixed), jnp.asarray(const, out.dtype), out)
     return out
