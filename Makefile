@@ -112,7 +112,7 @@ eval: setup
 	$(CFGDP) eval --run $(RUN) --episodes $(EPISODES) $(ARGS)
 
 # Presentation films (third-person, 640x360, overlays) of RUN's recorded rollouts (RUN/eval*/*.mcap,
-# or any directory of rollout MCAPs as RUN) -> RUN/video/; ARGS="--seeds 10000000 --camera both".
+# or any directory of rollout MCAPs as RUN) -> RUN/video/; ARGS="--seeds 30000000 --camera both".
 video: setup
 	$(CFGDP) video $(RUN) $(ARGS)
 

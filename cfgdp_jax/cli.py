@@ -208,11 +208,14 @@ def _args_eval(p):
     from cfgdp_jax.evaluation.rollout import SEED_SETS
 
     p.add_argument("--run", required=True, help="run directory (with checkpoints/)")
-    p.add_argument("--out", default=None, help="output directory (default RUN/eval)")
+    p.add_argument("--out", default=None, help="output directory (default RUN/eval; RUN/eval_SET for --set "
+                   "selection or dev)")
     p.add_argument("--episodes", type=int, default=100, help="closed-loop rollouts (default 100)")
     p.add_argument("--record", type=int, default=3, help="rollouts written as MCAP + MP4 (default 3)")
     p.add_argument("--set", default="test", choices=tuple(SEED_SETS),
-                   help="initial conditions: test (reported; default) or selection (for choosing settings)")
+                   help="initial conditions: test (reported; default), selection (for choosing settings) or "
+                        "dev (the former test range 10_000_000 + i, seen while the project was developed: "
+                        "for debugging)")
     p.add_argument("--seed-offset", type=int, default=None,
                    help="rollout i starts from PRNGKey(offset + i) (default: the first seed of --set)")
     p.add_argument("--max-steps", type=int, default=None, help="default sim.max_steps")
@@ -229,7 +232,7 @@ def _run_eval(args) -> int:
     from cfgdp_jax.policies.api import load_run
 
     run_ = load_run(args.run, overrides=args.overrides)
-    out = Path(args.out) if args.out else Path(args.run) / "eval"
+    out = Path(args.out) if args.out else Path(args.run) / ("eval" if args.set == "test" else f"eval_{args.set}")
     offset = SEED_SETS[args.set] if args.seed_offset is None else args.seed_offset
     res = evaluate(run_, out, episodes=args.episodes, seed_offset=offset, record=args.record,
                    max_steps=args.max_steps, sample_seed=args.sample_seed, force=args.force,

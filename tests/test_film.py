@@ -92,7 +92,7 @@ def test_outcomes_and_the_choice_of_initial_conditions(recorded):
     # other primary rows rank otherwise: seed 1 now differs among them (nocfg succeeds), as seed 4 does
     assert F.choose_initial_conditions(out, 3, primary=("dp", "act", "cfgdp-nocfg")) == [3, 1, 4]
     assert R.selection_seeds(2) == [R.SELECTION_SEED_BASE, R.SELECTION_SEED_BASE + 1]
-    assert R.SELECTION_SEED_BASE >= R.EVAL_SEED_BASE + 10_000_000 // 2  # disjoint from test seeds
+    assert R.SELECTION_SEED_BASE + R.SEED_RANGE <= R.EVAL_SEED_BASE  # disjoint from the test seeds
 
 
 def _decode(path):

@@ -1,6 +1,6 @@
 """Presentation films of recorded rollouts (MCAP), rendered after the fact (docs/evaluation.md).
 
-    cfgdp video RUN_OR_EVAL_DIR [--seeds 10000000 ...] [--camera present|head|both] [--out DIR]
+    cfgdp video RUN_OR_EVAL_DIR [--seeds 30000000 ...] [--camera present|head|both] [--out DIR]
 
 Each recorded state (qpos, workpiece pose, bolt and wrench angle: the `/scene` topic of
 rollout files; older files get the wrench angle rebuilt from the joints) is set on the

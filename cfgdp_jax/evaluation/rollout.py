@@ -17,9 +17,12 @@ ACT's temporal ensembling):
 It stops once every environment is done (rest in the end-zone, or timeout) or at max_steps.
 
 Initial conditions: rollout i starts from PRNGKey(seed_i), split exactly as the scripted demos
-split theirs (sim/rollout.init_episode: pose key, demonstrator key). Evaluation seeds are
-EVAL_SEED_BASE + i, disjoint from the demos' data.seed * 100000 + i for data.seed < 100;
-selection seeds (SELECTION_SEED_BASE + i) serve choices such as the films' initial conditions.
+split theirs (sim/rollout.init_episode: pose key, demonstrator key). Three closed-loop sets
+(SEED_SETS), each a range of 10,000,000 seeds, disjoint from each other and from the demos'
+data.seed * 100000 + i for data.seed < 100 (all below 10,000,000): test (EVAL_SEED_BASE + i,
+30,000,000 on: every reported number), selection (SELECTION_SEED_BASE + i: every choice, e.g.
+the lambda schedule and the films' initial conditions) and dev (DEV_SEED_BASE + i: the former
+test range, seen while the project was developed; for debugging only).
 """
 
 from __future__ import annotations
@@ -39,11 +42,18 @@ from cfgdp_jax.sim import rollout as sim_rollout
 from cfgdp_jax.sim.env import Env
 from cfgdp_jax.sim.render import get_renderer
 
-EVAL_SEED_BASE = 10_000_000  # rollout i of an evaluation starts from PRNGKey(EVAL_SEED_BASE + i)
-# The selection set: initial conditions for choices made on rollouts (which ones the report's
-# films show), disjoint from the demos (< 10_000_000) and from the test range above; never
-# used for a reported metric.
+# The test set: rollout i of a reported evaluation starts from PRNGKey(EVAL_SEED_BASE + i).
+# Nothing is chosen or debugged on it.
+EVAL_SEED_BASE = 30_000_000
+# The selection set: initial conditions for choices made on rollouts (the lambda schedule, which
+# ones the report's films show), disjoint from the demos (< 10_000_000) and from the test range
+# above; never used for a reported metric.
 SELECTION_SEED_BASE = 20_000_000
+# The dev set: the test range of the project's first evaluations (10_000_000 + i), looked at
+# while it was developed (the normaliser, DDIM, ACT's T_o, the control's design). Results
+# recorded on it stay readable (`cfgdp eval --set dev`); for debugging, never reported.
+DEV_SEED_BASE = 10_000_000
+SEED_RANGE = 10_000_000  # each set's seeds lie in [base, base + SEED_RANGE)
 
 # Per-frame traces kept for every environment (frame t = the observation at S_t = t).
 TRACE_FIELDS = ("qpos", "qvel", "timestep", "cycles", "bolt_angle", "grasped", "in_end_zone",
@@ -60,15 +70,17 @@ def selection_seeds(n: int) -> list[int]:
     return eval_seeds(n, SELECTION_SEED_BASE)
 
 
-# The two closed-loop sets of initial conditions: every setting that is chosen (lambda
-# schedule, checkpoint, variant) is chosen on `selection`; `test` only reports.
-SEED_SETS = {"test": EVAL_SEED_BASE, "selection": SELECTION_SEED_BASE}
+# The closed-loop sets of initial conditions: every setting that is chosen (lambda schedule,
+# checkpoint, variant) is chosen on `selection`; `test` only reports; `dev` is for debugging.
+SEED_SETS = {"test": EVAL_SEED_BASE, "selection": SELECTION_SEED_BASE, "dev": DEV_SEED_BASE}
 
 
 def seed_set(name: str, n: int) -> list[int]:
-    """The first n seeds of the named set (SEED_SETS)."""
+    """The first n seeds of the named set (SEED_SETS); n may not run past its range."""
     if name not in SEED_SETS:
         raise ValueError(f"seed set {name!r}: unknown (choose from {', '.join(SEED_SETS)})")
+    if int(n) > SEED_RANGE:
+        raise ValueError(f"seed set {name!r}: {n} seeds run past its range of {SEED_RANGE:_}")
     return eval_seeds(n, SEED_SETS[name])
 
 

@@ -145,7 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--url", default="ws://127.0.0.1:8765")
     p.add_argument("--token", default=None, help="default $CFGDP_SERVE_TOKEN")
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--seed-offset", type=int, default=rollout.EVAL_SEED_BASE)
+    p.add_argument("--seed-offset", type=int, default=rollout.DEV_SEED_BASE,
+                   help="rollout i starts from PRNGKey(offset + i) (default: the dev set, 10_000_000 + i)")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--compare", default=None, metavar="RUN", help="run in process too and compare")
     p.add_argument("--latency", type=int, default=0, metavar="N", help="time N act calls instead")
