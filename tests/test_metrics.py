@@ -7,9 +7,13 @@ from cfgdp_jax.evaluation.metrics import (
     bootstrap_interval,
     hierarchical_bootstrap,
     histogram_entropy,
+    memoryless_ceiling,
+    paired_difference,
     rollout_metrics,
     summarize,
     summarize_seeds,
+    t_interval,
+    t_quantile_975,
     wilson_interval,
 )
 from cfgdp_jax.sim.spec import PHASE_INDEX
@@ -223,11 +227,114 @@ def test_demo_selection_and_test_seed_sets_are_disjoint():
     assert demos[0] == 0 and len(demos) == 200
     sets = {"demos": demos, "selection": R.seed_set("selection", 100_000), "test": R.seed_set("test", 100_000)}
     R.check_disjoint(sets)  # the defaults never overlap
-    assert R.seed_set("test", 2) == [10_000_000, 10_000_001] and R.seed_set("selection", 1) == [20_000_000]
-    # a dataset seed of 100 puts the demos on the test range: refused, naming both sets
+    assert R.seed_set("test", 2) == [30_000_000, 30_000_001] and R.seed_set("selection", 1) == [20_000_000]
+    assert R.seed_set("dev", 1) == [10_000_000]  # the former test range, readable as the dev set
+    R.check_disjoint({**sets, "dev": R.seed_set("dev", 100_000)})
+    # the demos stay below every closed-loop range: data.seed 100 reaches the dev range, 300 the test range
+    with pytest.raises(ValueError, match="demos and dev"):
+        R.check_disjoint({**sets, "dev": R.seed_set("dev", 300),
+                          "demos": episode_seeds(get_config("cpu", ["data.seed=100"]))})
     with pytest.raises(ValueError, match="demos and test"):
-        R.check_disjoint({**sets, "demos": episode_seeds(get_config("cpu", ["data.seed=100"]))})
+        R.check_disjoint({**sets, "demos": episode_seeds(get_config("cpu", ["data.seed=300"]))})
+    # every set holds 10_000_000 seeds, so no set runs into the next
+    for a, b in (("dev", "selection"), ("selection", "test")):
+        assert R.SEED_SETS[a] + R.SEED_RANGE <= R.SEED_SETS[b]
+    with pytest.raises(ValueError, match="past its range"):
+        R.seed_set("selection", R.SEED_RANGE + 1)
     with pytest.raises(ValueError, match="selection and test"):
         R.check_disjoint({"selection": R.seed_set("selection", 3), "test": R.eval_seeds(3, 20_000_002)})
     with pytest.raises(ValueError, match="unknown"):
         R.seed_set("train", 3)
+
+
+def test_at_least_k_success_counts_extra_cycles_but_not_fewer_or_no_retraction():
+    """"At least K cycles, then retracted": K or more cycles, released, rested in the end-zone."""
+    m = _metrics(_trace(2, True, 45), _trace(3, True, 55), _trace(4, True, 59), _trace(1, True, 35),
+                 _trace(3, False, None), _trace(2, True, None))
+    np.testing.assert_array_equal(m.success, [True, False, False, False, False, False])
+    np.testing.assert_array_equal(m.success_at_least, [True, True, True, False, False, False])
+    assert not (m.success_at_least & m.premature_stop).any()  # fewer than K never counts
+    s = summarize(m)
+    assert s["success_at_least_rate"]["count"] == 3 and s["success_rate"]["count"] == 1
+    # still grasping at the end (never released) is no success of either kind
+    cycles, done, grasped, zone, phase = _trace(3, True, 55)
+    grasped = np.ones_like(grasped)
+    m2 = rollout_metrics(cycles, done, grasped, zone, phase, required_cycles=K, max_steps=600)
+    assert not m2.success_at_least[0] and not m2.success[0]
+
+
+@pytest.mark.parametrize("k", range(0, 7))
+def test_memoryless_ceiling_is_the_brute_force_maximum(k):
+    """K^K / (K+1)^(K+1) against p (1 - p)^K maximised over a fine grid of p, and against a
+    simulated memoryless policy at its best p."""
+    p = np.linspace(0.0, 1.0, 200_001)
+    brute = (p * (1 - p) ** k).max()
+    assert memoryless_ceiling(k) == pytest.approx(brute, abs=1e-9)
+    assert p[(p * (1 - p) ** k).argmax()] == pytest.approx(1 / (k + 1), abs=1e-5)
+    # a policy stopping with probability p at each of K + 1 look-alike states succeeds when it
+    # first stops at the (K + 1)-th
+    rng = np.random.default_rng(k)
+    first_stop = rng.geometric(1 / (k + 1), size=400_000)  # 1-based index of the first stop
+    assert np.mean(first_stop == k + 1) == pytest.approx(memoryless_ceiling(k), abs=4e-3)
+
+
+def test_memoryless_ceiling_values():
+    assert memoryless_ceiling(1) == 0.25 and memoryless_ceiling(2) == pytest.approx(4 / 27)
+    assert round(100 * memoryless_ceiling(2), 1) == 14.8 and memoryless_ceiling(0) == 1.0
+    with pytest.raises(ValueError):
+        memoryless_ceiling(-1)
+
+
+def test_t_interval_against_scipy_and_by_hand():
+    st = pytest.importorskip("scipy.stats")
+    for df in (1, 2, 3, 5, 10, 29, 30, 31, 40, 60, 200):
+        assert t_quantile_975(df) == pytest.approx(st.t.ppf(0.975, df), abs=2e-4)
+    x = np.array([0.95, 0.97, 0.93])
+    lo, hi = t_interval(x)
+    half = 4.3027 * x.std(ddof=1) / np.sqrt(3)
+    assert (lo, hi) == pytest.approx((x.mean() - half, x.mean() + half))
+    assert all(np.isnan(t_interval([1.0])))
+    s = summarize_seeds([rollout_metrics(*[np.stack(a) for a in zip(*[_trace(2, True, 45)] * n + [_trace(3, True, 55)] * (4 - n))],
+                                         required_cycles=K, max_steps=600) for n in (1, 2, 3)])
+    per = np.array([0.25, 0.5, 0.75])
+    assert (s["success_rate"]["t_lo"], s["success_rate"]["t_hi"]) == pytest.approx(t_interval(per))
+    assert s["success_at_least_rate"]["value"] == 1.0  # three cycles are at least two
+
+
+def test_paired_difference_against_a_direct_computation():
+    rng = np.random.default_rng(0)
+    n = 50
+    seeds = np.arange(1000, 1000 + n)
+    pose = rng.normal(size=n)  # a pose effect both rows share
+    a = pose + 0.3 + 0.1 * rng.normal(size=n)
+    b = pose + 0.1 * rng.normal(size=n)
+    perm = rng.permutation(n)  # row b lists its rollouts in another order: paired by seed, not by index
+    d = paired_difference([seeds], [a], [seeds[perm]], [b[perm]], num_resamples=4000, seed=7)
+    assert d["diff"] == pytest.approx(np.mean(a - b)) and d["n"] == n and d["seeds"] == 1
+    # one training seed: the percentile bootstrap of the mean of a - b over the poses, draw for draw
+    r = np.random.default_rng(7)
+    means = (a - b)[r.integers(0, n, (4000, n))].mean(axis=1)
+    assert (d["lo"], d["hi"]) == pytest.approx(tuple(np.quantile(means, [0.025, 0.975])))
+    assert d["t_lo"] is None
+    # pairing removes the shared pose effect: far narrower than unpaired intervals
+    lo_a, hi_a = bootstrap_interval(a)
+    assert d["hi"] - d["lo"] < 0.3 * (hi_a - lo_a)
+    # several training seeds: poses and seeds resampled, the same pose draw for every seed
+    S = 3
+    A = [pose + 0.3 + 0.1 * s + 0.1 * rng.normal(size=n) for s in range(S)]
+    B = [pose + 0.1 * rng.normal(size=n) for _ in range(S)]
+    d3 = paired_difference([seeds] * S, A, [seeds] * S, B, num_resamples=2000, seed=3)
+    D = np.stack(A) - np.stack(B)
+    assert d3["diff"] == pytest.approx(D.mean()) and d3["per_seed"] == pytest.approx(D.mean(axis=1).tolist())
+    r = np.random.default_rng(3)
+    ip, isd = r.integers(0, n, (2000, n)), r.integers(0, S, (2000, S))
+    direct = np.array([D[isd[j]][:, ip[j]].mean() for j in range(2000)])
+    assert (d3["lo"], d3["hi"]) == pytest.approx(tuple(np.quantile(direct, [0.025, 0.975])))
+    assert (d3["t_lo"], d3["t_hi"]) == pytest.approx(t_interval(D.mean(axis=1)))
+    # only the poses both rows hold are paired; none in common, or a seed count that differs: refused
+    part = paired_difference([seeds[:30]], [a[:30]], [seeds[10:]], [b[10:]], num_resamples=100)
+    assert part["n"] == 20 and part["diff"] == pytest.approx(np.mean(a[10:30] - b[10:30]))
+    with pytest.raises(ValueError, match="share no initial condition"):
+        paired_difference([seeds[:10]], [a[:10]], [seeds[10:]], [b[10:]])
+    with pytest.raises(ValueError, match="same training seeds"):
+        paired_difference([seeds] * 2, [a, a], [seeds], [b])

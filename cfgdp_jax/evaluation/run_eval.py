@@ -39,7 +39,9 @@ from cfgdp_jax.sim.rollout import cached_env
 
 _log = logging.getLogger(__name__)
 
-EVAL_VERSION = 3  # 2: grasped_ever / grasp_rate / cycles; 3: extra rotation, completion time over all rollouts
+# 2: grasped_ever / grasp_rate / cycles; 3: extra rotation, completion time over all rollouts;
+# 4: success at least K (per rollout), the test range moved to 30_000_000 + i
+EVAL_VERSION = 4
 
 
 # ----------------------------------------------------------------------------------------------
@@ -56,7 +58,8 @@ def _cells(entry: dict, pct: bool = False, unit: str = "") -> list[str]:
 
 def table_markdown(summary: dict, title: str) -> str:
     """The summary (metrics.summarize) as a markdown table with 95 % intervals."""
-    rows = [("success rate", _cells(summary["success_rate"], pct=True)),
+    rows = [("success rate (exactly K cycles)", _cells(summary["success_rate"], pct=True)),
+            ("success rate (at least K cycles, then retracted)", _cells(summary["success_at_least_rate"], pct=True)),
             ("repetitive actions (cycles beyond K)", _cells(summary["repetitive_actions"])),
             ("repetitive actions (extra bolt rotation / 60 deg)", _cells(summary["repetitive_rotation"])),
             ("premature stops", _cells(summary["premature_stop_rate"], pct=True)),
@@ -180,7 +183,7 @@ def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offse
                            "repetitive": m.repetitive, "premature_stop": m.premature_stop,
                            "timeout": m.timeout, "termination_step": m.termination_step,
                            "completion_time_s": m.completion_time_s, "grasped_ever": m.grasped_ever,
-                           "extra_rotation": m.extra_rotation,
+                           "extra_rotation": m.extra_rotation, "success_at_least": m.success_at_least,
                            "env_success": tr["success"][np.arange(episodes), ends - 1],
                            "lambda_at_end": lam_end},
            "latency_ms_per_call": res.timing["policy_s"] * 1e3 / calls}
