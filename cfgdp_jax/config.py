@@ -274,10 +274,18 @@ class ActConfig:
     # ensembling decay (the original's 0.01 at 50 Hz over 100 steps); 1 / policy.horizon = 0.0625
     # spans the 16-step chunk as the original's spans its 100 (ensembling.span_k, docs/act.md)
     ensemble_k: float = 0.01
+    # S_t (the timestep count) as one more input token of the transformer encoder (a training
+    # setting: its own parameters); the paper's `act-step` row (docs/act.md)
+    step_token: bool = False
+    # z at inference: zero (the prior's mean, the original: deterministic) | prior (drawn from
+    # N(0, I) at every policy call: stochastic); an inference setting of the same trained run
+    z_mode: str = "zero"
 
     def validate(self) -> None:
         _positive(self, "hidden_dim", "num_heads", "dim_feedforward", "enc_layers",
                   "dec_layers", "cvae_layers", "latent_dim")
+        if self.z_mode not in ACT_Z_MODES:
+            raise ConfigError(f"act.z_mode={self.z_mode!r}: must be one of {', '.join(ACT_Z_MODES)}")
         if self.hidden_dim % self.num_heads:
             raise ConfigError(f"act.hidden_dim={self.hidden_dim}: must be divisible by "
                               f"act.num_heads={self.num_heads}")
@@ -289,6 +297,9 @@ class ActConfig:
             raise ConfigError(f"act.dropout={self.dropout}: must be in [0, 1)")
         if self.ensemble_k < 0:
             raise ConfigError(f"act.ensemble_k={self.ensemble_k}: must be >= 0")
+
+
+ACT_Z_MODES = ("zero", "prior")  # act.z_mode
 
 
 @dataclass(frozen=True)
@@ -363,7 +374,7 @@ GUIDANCE_SETTINGS = ("policy.lambda_max", "policy.lambda_mode", "policy.s_t0", "
 # training run and an evaluation both accept a change. The others rebuild the policy.
 INFERENCE_SETTINGS = GUIDANCE_SETTINGS + ("policy.sampler", "policy.num_inference_steps",
                                           "policy.sampler_unroll", "policy.clip_sample",
-                                          "act.temporal_ensemble", "act.ensemble_k")
+                                          "act.temporal_ensemble", "act.ensemble_k", "act.z_mode")
 # How long and how verbosely training runs, and where it is tracked: a resumed run accepts a change.
 BOOKKEEPING_SETTINGS = ("train.num_steps", "train.log_every", "train.val_every",
                         "train.checkpoint_every", "train.keep_checkpoints", "train.devices",
@@ -618,9 +629,11 @@ def to_json(cfg: Any) -> str:
 
 # Settings added after runs and datasets were written, and the value a saved config (a run's
 # config.json or checkpoint, a dataset summary's fingerprint) without them was made with: the
-# task before the variants was `legacy`, and every cycle had its return stroke; no run was tracked.
+# task before the variants was `legacy`, and every cycle had its return stroke; no run was tracked;
+# ACT had no step token and sampled with z = 0.
 ADDED_LATER = {"sim": {"task_variant": "legacy", "final_return": True},
-               "train": {"tracker": "none", "tracker_project": "cfgdp_jax"}}
+               "train": {"tracker": "none", "tracker_project": "cfgdp_jax"},
+               "act": {"step_token": False, "z_mode": "zero"}}
 
 
 def with_settings_added_later(saved: Mapping[str, Any]) -> dict:

@@ -505,3 +505,82 @@ def test_two_frame_act_trains_and_runs_chunked_and_ensembled_through_the_api(two
     w = np.array([1.0, math.exp(-0.0625), math.exp(-0.125)])
     want = (w[0] * c0[3] + w[1] * c1[2] + w[2] * c2[1]) / w.sum()
     np.testing.assert_allclose(acts[2][0], want, rtol=1e-4, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------------------------
+# Beyond the original: S_t as an input token (act.step_token), z drawn from the prior (act.z_mode)
+# ----------------------------------------------------------------------------------------------
+
+
+def test_step_token_reads_s_t_and_without_it_s_t_is_ignored(setup):
+    cfg0, pol0, params0 = setup
+    cfg1 = tiny_cfg("act.dropout=0.0", "act.step_token=true")
+    pol1 = make_policy(cfg1, SPEC)
+    params1 = pol1.init(jax.random.PRNGKey(0))
+    assert params1["step_proj"]["w"].shape == (1, 32) and params1["step_pos"]["embedding"].shape == (1, 32)
+    assert "step_proj" not in params0 and "step_pos" not in params0
+    # the token's parameters are drawn after the others: the rest are the run without it
+    for k in params0:
+        for a, b in zip(jax.tree_util.tree_leaves(params0[k]), jax.tree_util.tree_leaves(params1[k])):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    obs = {k: v for k, v in make_batch().items() if k != "action"}
+    later = dict(obs, timestep=obs["timestep"] + 40.0)
+    s0 = jax.jit(lambda o: pol0.sample(params0, o, None, None)[0])
+    s1 = jax.jit(lambda o: pol1.sample(params1, o, None, None)[0])
+    assert np.abs(np.asarray(s1(later)) - np.asarray(s1(obs))).max() > 1e-4  # S_t changes the chunk
+    assert np.abs(np.asarray(s0(later)) - np.asarray(s0(obs))).max() == 0.0  # off: S_t is not read
+    # only S_t of the current frame is the token's input
+    two = tiny_cfg("act.dropout=0.0", "act.step_token=true", "policy.obs_horizon=2")
+    pol2 = make_policy(two, SPEC)
+    p2 = pol2.init(jax.random.PRNGKey(0))
+    o2 = two_frame_obs()
+    base = np.asarray(pol2.sample(p2, o2, None, None)[0])
+    assert np.abs(np.asarray(pol2.sample(p2, dict(o2, timestep=o2["timestep"].at[:, 0].add(40.0)), None, None)[0])
+                  - base).max() == 0.0
+    assert np.abs(np.asarray(pol2.sample(p2, dict(o2, timestep=o2["timestep"].at[:, 1].add(40.0)), None, None)[0])
+                  - base).max() > 1e-4
+    # it trains: the loss reads S_t and its gradient reaches the token
+    batch = make_batch()
+    g = jax.grad(lambda p: pol1.loss(p, batch, jax.random.PRNGKey(1))[0])(params1)
+    assert float(jnp.abs(g["step_proj"]["w"]).max()) > 0 and float(jnp.abs(g["step_pos"]["embedding"]).max()) > 0
+
+
+def test_z_from_the_prior_is_stochastic_and_z_zero_is_deterministic(setup):
+    cfg0, pol0, params0 = setup
+    with pytest.raises(ConfigError, match="act.z_mode"):
+        tiny_cfg("act.z_mode=normal")
+    polp = make_policy(tiny_cfg("act.dropout=0.0", "act.z_mode=prior"), SPEC)
+    obs = {k: v for k, v in make_batch().items() if k != "action"}
+    k1, k2 = jax.random.PRNGKey(1), jax.random.PRNGKey(2)
+    z0 = [np.asarray(pol0.sample(params0, obs, k, None)[0]) for k in (k1, k2)]
+    zp = [np.asarray(polp.sample(params0, obs, k, None)[0]) for k in (k1, k1, k2)]  # the same parameters
+    np.testing.assert_array_equal(z0[0], z0[1])  # z = 0: the key plays no part
+    np.testing.assert_array_equal(zp[0], zp[1])  # the same key, the same draw
+    assert np.abs(zp[0] - zp[2]).max() > 1e-4  # another key, another chunk
+    assert np.abs(zp[0] - z0[0]).max() > 1e-4  # not the z = 0 chunk
+    # one draw per row: identical observations in two rows get different chunks
+    same = {k: jnp.repeat(v[:1], 2, axis=0) for k, v in obs.items()}
+    c = np.asarray(polp.sample(params0, same, k1, None)[0])
+    assert np.abs(c[0] - c[1]).max() > 1e-4
+    with pytest.raises(ValueError, match="z_mode=prior"):
+        polp.sample(params0, obs, None, None)
+
+
+def test_z_mode_is_an_inference_setting_of_a_trained_act_and_the_step_token_is_not(act_runs):
+    from cfgdp_jax.policies import api
+
+    run = api.load_run(act_runs[2])
+    assert run.cfg.act.z_mode == "zero" and not run.cfg.act.step_token
+    prior = api.with_overrides(run, ["act.z_mode=prior"])
+    T_o, H, W = run.policy.obs_horizon, run.cfg.sim.image_height, run.cfg.sim.image_width
+    rng = np.random.default_rng(0)
+    w = {"head": rng.integers(0, 255, (3, T_o, H, W, 3), dtype=np.uint8),
+         "wrist": rng.integers(0, 255, (3, T_o, H, W, 3), dtype=np.uint8),
+         "qpos": np.zeros((3, T_o, 7), np.float32),
+         "timestep": np.zeros((3, T_o), np.float32)}
+    acts = {name: [np.asarray(api.make_batched_act(r)(r.params, w, jax.random.PRNGKey(s), r.guidance)[0])
+                   for s in (0, 1)] for name, r in (("zero", run), ("prior", prior))}
+    np.testing.assert_array_equal(acts["zero"][0], acts["zero"][1])
+    assert np.abs(acts["prior"][0] - acts["prior"][1]).max() > 0
+    with pytest.raises(ConfigError, match="act.step_token: a training setting"):
+        api.with_overrides(run, ["act.step_token=true"])

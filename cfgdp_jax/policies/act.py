@@ -16,13 +16,17 @@ Observation: the last T_o = policy.obs_horizon frames (the presets' T_o = 2; the
     is dense(state_vector(qpos window)): the current qpos, then its changes between the frames.
 Transformer encoder over [dense(z), dense(state), image tokens (frame-major: frame 0 head,
     frame 0 wrist, frame 1 head, ...)] with positions [learned, learned, sine 2-D, ...]
-    (`enc_layers`).
+    (`enc_layers`). act.step_token (beyond the original; the paper's `act-step` row) adds one
+    token after the state token: dense(S_t / s_scale) of the current frame (s_scale as the
+    diffusion policies' step embedding), with a learned position of its own.
 Decoder: K learned queries (query_embed, zero targets) attend the memory (`dec_layers`, final
     layer norm); dense -> K actions of 7 (normalised joint targets).
 Chunk: K = policy.horizon actions from the first observed frame on (the windows' convention,
     base.py): action index T_o - 1 is the current frame's (index 0 for T_o = 1).
 Loss: masked L1 between predicted and demonstrated chunk + kl_weight * KL(q(z|.) || N(0, I)),
-    KL summed over latent dims, averaged over the batch (as the reference). Inference: z = 0.
+    KL summed over latent dims, averaged over the batch (as the reference). Inference: z = 0
+    (act.z_mode=zero, the original: deterministic), or z drawn from the prior N(0, I) at every
+    call (act.z_mode=prior: stochastic, one draw per batch row).
 
 All functions are pure; `make_act_policy(cfg, spec)` closes over the config and returns the
 `Policy` (base.py) with obs_horizon T_o and execution "temporal_ensemble" (ensembling.py,
@@ -112,6 +116,10 @@ def act_init(key: Array, acfg: ActConfig, pcfg: PolicyConfig, spec: DataSpec, ch
     }
     if obs_horizon > 1:  # drawn last: T_o = 1 keeps the parameters of the original layout
         params["frame_embed"] = transformer.learned_position_init(next(k), obs_horizon, d)
+    if acfg.step_token:  # after those: a run without the token keeps its parameters
+        k_proj, k_pos = jax.random.split(next(k))
+        params["step_proj"] = transformer.linear_init(k_proj, 1, d)
+        params["step_pos"] = transformer.learned_position_init(k_pos, 1, d)
     return params
 
 
@@ -148,9 +156,11 @@ def posterior(params: Params, qpos: Array, actions: Array, acfg: ActConfig,
 
 
 def decode(params: Params, images: Array, state: Array, z: Array, acfg: ActConfig,
-           rng: Array | None = None) -> Array:
+           rng: Array | None = None, step: Array | None = None) -> Array:
     """The CVAE decoder (the policy): images [B, T_o, n_cams, h, w, 3] (cropped, [-1, 1]),
-    state [B, T_o * 7] (state_vector), z [B, latent_dim] -> normalised action chunk [B, K, 7]."""
+    state [B, T_o * 7] (state_vector), z [B, latent_dim] -> normalised action chunk [B, K, 7].
+    step [B]: S_t / s_scale of the current frame, read by the parameters of act.step_token
+    (and required by them)."""
     b, t_o, n_cams = images.shape[:3]
     d = acfg.hidden_dim
     fmap = backbone_apply(params["backbone"], images.reshape((b * t_o * n_cams,) + images.shape[3:]))
@@ -164,10 +174,16 @@ def decode(params: Params, images: Array, state: Array, z: Array, acfg: ActConfi
         feats = feats + params["frame_embed"]["embedding"][None, :, None, :]
     feats = feats.reshape(b, t_o * n_cams * fh * fw, d)
     img_pos = jnp.asarray(transformer.sine_position_2d(fh, fw, d)).reshape(fh * fw, d)
-    pos = jnp.concatenate([params["additional_pos"]["embedding"]]
-                          + [img_pos] * (t_o * n_cams), axis=0)[None]  # [1, 2 + T_o n_cams h w, D]
+    extra_pos, extra = [], []
+    if "step_proj" in params:  # the S_t token, after the state token
+        if step is None:
+            raise ValueError("act decode: the parameters have a step token (act.step_token); pass step")
+        extra_pos = [params["step_pos"]["embedding"]]
+        extra = [dense_apply(params["step_proj"], step.astype(jnp.float32)[:, None])[:, None]]
+    pos = jnp.concatenate([params["additional_pos"]["embedding"]] + extra_pos
+                          + [img_pos] * (t_o * n_cams), axis=0)[None]  # [1, 2 (+1) + T_o n_cams h w, D]
     src = jnp.concatenate([dense_apply(params["latent_out_proj"], z)[:, None],
-                           dense_apply(params["qpos_proj"], state)[:, None], feats], axis=1)
+                           dense_apply(params["qpos_proj"], state)[:, None], *extra, feats], axis=1)
     r_enc, r_dec = (None, None) if rng is None else tuple(jax.random.split(rng))
     memory = transformer.encoder_apply(params["encoder"], src, pos, num_heads=acfg.num_heads,
                               pre_norm=acfg.pre_norm, dropout_rate=acfg.dropout, rng=r_enc)
@@ -219,6 +235,14 @@ def window_state(obs: dict, pcfg: PolicyConfig) -> Array:
     return state_vector(obs["qpos"][:, -t_o:])
 
 
+def window_step(obs: dict, acfg: ActConfig, spec: DataSpec) -> Array | None:
+    """The step token's input, S_t / s_scale of the window's current frame [B] (act.step_token),
+    else None."""
+    if not acfg.step_token:
+        return None
+    return obs["timestep"][:, -1].astype(jnp.float32) / spec.s_scale
+
+
 def act_loss(params: Params, batch: dict, key: Array, acfg: ActConfig, pcfg: PolicyConfig,
              spec: DataSpec, *, train: bool = True) -> tuple[Array, dict]:
     """L1 + kl_weight * KL on a normalised batch (base.py), chunk = batch['action'] [B, K, 7];
@@ -231,7 +255,8 @@ def act_loss(params: Params, batch: dict, key: Array, acfg: ActConfig, pcfg: Pol
     images = window_images(batch, pcfg, spec, k_crop if train else None)
     mu, logvar = posterior(params, qpos, actions, acfg, is_pad, k_cvae if train else None)
     z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(k_z, mu.shape) if train else mu
-    pred = decode(params, images, window_state(batch, pcfg), z, acfg, k_dec if train else None)
+    pred = decode(params, images, window_state(batch, pcfg), z, acfg, k_dec if train else None,
+                  step=window_step(batch, acfg, spec))
     l1 = masked_l1(pred, actions, is_pad)
     kl = kl_divergence(mu, logvar)
     loss = l1 + acfg.kl_weight * kl
@@ -239,12 +264,19 @@ def act_loss(params: Params, batch: dict, key: Array, acfg: ActConfig, pcfg: Pol
 
 
 def act_sample(params: Params, obs: dict, acfg: ActConfig, pcfg: PolicyConfig,
-               spec: DataSpec) -> Array:
-    """Inference: z = 0 (the prior mean), centre crop, no dropout -> chunk [B, K, 7]."""
+               spec: DataSpec, key: Array | None = None) -> Array:
+    """Inference: centre crop, no dropout, z = 0 (the prior mean; act.z_mode=zero) or z ~ N(0, I)
+    drawn from `key`, one draw per row (act.z_mode=prior) -> chunk [B, K, 7]."""
     state = window_state(obs, pcfg)
     images = window_images(obs, pcfg, spec, None)
-    z = jnp.zeros((state.shape[0], acfg.latent_dim), jnp.float32)
-    return decode(params, images, state, z, acfg)
+    shape = (state.shape[0], acfg.latent_dim)
+    if acfg.z_mode == "prior":
+        if key is None:
+            raise ValueError("act: act.z_mode=prior draws z from the sampling key; pass one")
+        z = jax.random.normal(key, shape, jnp.float32)
+    else:
+        z = jnp.zeros(shape, jnp.float32)
+    return decode(params, images, state, z, acfg, step=window_step(obs, acfg, spec))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -291,9 +323,10 @@ def make_act_policy(cfg: Config, spec: DataSpec) -> Policy:
         return act_loss(params, batch, jax.random.PRNGKey(0), ac, pc, spec, train=False)[0]
 
     def sample(params: Params, obs: dict, key: Array, guidance=None) -> tuple[Array, Array]:
-        """(chunk [B, K, 7], lam [B] = 0: ACT has no guidance); deterministic (z = 0)."""
-        del key, guidance
-        chunk = act_sample(params, obs, ac, pc, spec)
+        """(chunk [B, K, 7], lam [B] = 0: ACT has no guidance); deterministic with z = 0 (the
+        key unused), drawn from `key` with act.z_mode=prior."""
+        del guidance
+        chunk = act_sample(params, obs, ac, pc, spec, key if ac.z_mode == "prior" else None)
         return chunk, jnp.zeros(chunk.shape[:1], jnp.float32)
 
     return Policy(name="act", init=init, loss=loss, sample=sample, eval_loss=eval_loss, obs_horizon=pc.obs_horizon,
@@ -303,5 +336,5 @@ def make_act_policy(cfg: Config, spec: DataSpec) -> Policy:
 
 __all__: list[str] = ["make_act_policy", "act_init", "posterior", "decode", "kl_divergence",
                       "masked_l1", "act_loss", "act_sample", "backbone_init", "backbone_apply",
-                      "feature_map_shape", "window_images", "window_state", "state_vector",
+                      "feature_map_shape", "window_images", "window_state", "window_step", "state_vector",
                       "init_key"]
