@@ -101,7 +101,10 @@ def test_eval_writes_metrics_table_figure_mcap_and_mp4(evaluated, tiny_run):
     # a 20-step policy cannot finish in 24 steps: every rollout times out, with consistent metrics
     assert pr["timeout"] == [True] * N_ENVS and pr["termination_step"] == [MAX_STEPS] * N_ENVS
     assert m["summary"]["success_rate"]["value"] == 0.0
-    assert "| success rate | 0.0 % |" in (evaluated / "table.md").read_text()
+    table = (evaluated / "table.md").read_text()
+    assert "| success rate (exactly K cycles) | 0.0 % |" in table
+    assert "| success rate (at least K cycles, then retracted) | 0.0 % |" in table
+    assert pr["success_at_least"] == [False] * N_ENVS
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     tb = EventAccumulator(str(tiny_run / "tensorboard")).Reload()  # the run's train.tracker
@@ -138,6 +141,11 @@ def test_eval_rerun_skips_and_other_settings_need_force(evaluated, tiny_run, cap
     assert cli.main(args + ["--episodes", "3"]) == 2
     assert "--force" in capsys.readouterr().err
     assert cli.main(args + ["--episodes", "3", "policy.down_dims=32"]) == 2  # not an inference setting
+    assert (evaluated / "metrics.json").stat().st_mtime_ns == mtime
+    # the dev set (the former test range) is readable, beside the test set's results
+    assert cli.main(args + ["--episodes", str(N_ENVS), "--set", "dev", "--record", "0"]) == 0
+    dev = json.loads((tiny_run / "eval_dev" / "metrics.json").read_text())
+    assert dev["per_rollout"]["seed"] == [R.DEV_SEED_BASE + i for i in range(N_ENVS)] == [10_000_000 + i for i in range(N_ENVS)]
     assert (evaluated / "metrics.json").stat().st_mtime_ns == mtime
 
 
@@ -453,6 +461,17 @@ def test_lambda_study_settings_reach_each_environment_and_resume(tiny_run, datas
     assert all(np.isfinite(r["mse_exec"]) for r in out["rows"])
     assert len({round(r["mse_exec"], 9) for r in out["rows"]}) > 1  # the setting changes the samples
     assert out["settings"]["seed_set"] == "selection" and out["settings"]["first_seed"] == R.SELECTION_SEED_BASE
+    # where the decisions fall, by hand from the train demos: the first frame held, the cycle ends
+    grasp = [np.flatnonzero(np.asarray(dataset.grasped[dataset.episode_slice(int(e))]))[0]
+             for e in dataset.train_episodes()]
+    dec = out["decisions"]
+    assert dec["grasp"] == pytest.approx(np.mean(grasp)) and dec["first"] == dec["grasp"]
+    assert dec["cycle ends"] == pytest.approx(ends[:, :2].mean(axis=0).tolist())
+    for r in out["rows"]:
+        lam = _np_sigmoid_lambda(dec["grasp"], r["lambda_max"], r["s_t0"], r["tau"], r["constant"])
+        assert r["lambda_at_grasp"] == pytest.approx(float(lam), rel=1e-6, abs=1e-12)
+        assert r["schedule_class"] == ("dynamic" if lam <= 0.9 * r["lambda_max"] else "constant-like")
+    assert {r["label"]: r["schedule_class"] for r in out["rows"]}["constant lambda_max=1.1"] == "constant-like"
     assert (tmp_path / "study" / "heatmap.png").exists() and (tmp_path / "study" / "table.md").exists()
     logs.clear()
     again = LS.run_study(run, dataset, tmp_path / "study", episodes=N_ENVS, batch_envs=N_ENVS, max_steps=MAX_STEPS,
@@ -462,6 +481,40 @@ def test_lambda_study_settings_reach_each_environment_and_resume(tiny_run, datas
     with pytest.raises(ConfigError, match="other settings"):  # never overwritten silently
         LS.run_study(run, dataset, tmp_path / "study", episodes=2, batch_envs=N_ENVS, max_steps=MAX_STEPS,
                      lambda_max=(1.1,), taus=(1.0,), progress=False, log=logs.append)
+
+
+def test_dynamic_or_constant_like_on_hand_made_schedules():
+    """A schedule is dynamic only if lambda at the first decision (the grasp) is at most 0.9
+    lambda_max: S_t0 = 0, tau = 1 is lambda_max / 2 at S_t = 0 but lambda_max at every decision."""
+    from cfgdp_jax.evaluation import lambda_study as LS
+
+    dec = {"first": 40.0, "grasp": 40.0, "cycle ends": [75.0, 110.0]}
+    cls = lambda lm, s0, tau, const=False: LS.schedule_at_decisions(lm, s0, tau, const, dec)  # noqa: E731
+    zero = cls(1.5, 0.0, 1.0)
+    assert zero["schedule_class"] == "constant-like" and zero["lambda_at_grasp"] == pytest.approx(1.5)
+    assert LS.schedule_lambda(0.0, 1.5, 0.0, 1.0, False) == pytest.approx(0.75)  # "dynamic" only before the grasp
+    paper = cls(1.1, 133.0, 1.0)  # the paper's S_t0 = the mean episode length
+    assert paper["schedule_class"] == "dynamic" and paper["lambda_at_grasp"] < 1e-30
+    assert paper["lambda_at_cycle_ends"] == pytest.approx(_np_sigmoid_lambda([75.0, 110.0], 1.1, 133.0, 1.0, False))
+    assert cls(2.0, 40.0, 5.0)["lambda_at_grasp"] == pytest.approx(1.0)  # half way at S_t0
+    assert cls(2.0, 40.0, 5.0)["schedule_class"] == "dynamic"
+    assert cls(2.0, 0.0, 1.0, True)["schedule_class"] == "constant-like"  # a constant is constant
+    # the boundary: lambda = 0.9 lambda_max exactly at the grasp is dynamic, a little later S_t0 is not
+    edge = 40.0 - 10.0 * np.log(9.0)
+    assert cls(1.0, edge, 10.0)["lambda_at_grasp"] == pytest.approx(0.9)
+    assert cls(1.0, edge, 10.0)["schedule_class"] == "dynamic"
+    assert cls(1.0, edge - 0.5, 10.0)["schedule_class"] == "constant-like"
+    assert LS.classify_schedule(0.0, 0.0) == "constant-like"  # lambda_max = 0: nothing varies
+    # the selection prefers the best truly dynamic schedule over a constant-like one of higher success
+    def row(label, sr, const=False, klass="dynamic", mse=0.1):
+        return {"label": label, "constant": const, "schedule_class": klass, "success_rate": {"value": sr},
+                "mse_exec": mse}
+    study = {"rows": [row("const", 1.0, True, "constant-like"), row("S_t0=0", 0.97, klass="constant-like"),
+                      row("late", 0.9), row("later", 0.9, mse=0.05), row("bad", 0.2)]}
+    chosen, best = LS.choose_schedule(study)
+    assert chosen["label"] == "later" and best["label"] == "S_t0=0"  # ties by validation MSE
+    chosen, best = LS.choose_schedule({"rows": study["rows"][:2]})  # nothing dynamic: the best, said so
+    assert chosen is best and chosen["schedule_class"] == "constant-like"
 
 
 def test_selected_schedule_overrides_reach_the_sampler(tiny_run):
@@ -492,12 +545,24 @@ def test_paper_scopes_rows_directories_and_work(dataset):
                     "cfgdp (paper's schedule)": ("cfgdp", "eval", ()),
                     "cfgdp (schedule chosen on selection)": ("cfgdp", "eval_selected_lambda", chosen)}
     assert P.FULL.extra_rows() == P.EXTRA_ROWS and P.FULL.sub("lambda_study") == "lambda_study"
+    # the constant row runs at the chosen schedule's lambda_max, in a directory of that value
+    ex = P.FULL.extra_rows(chosen)
+    assert ex[P.CONSTANT_ROW] == ("cfgdp", "eval_lambda_constant_1.5", ("policy.lambda_mode=constant",
+                                                                         "policy.lambda_max=1.5"))
+    assert ex["act (z ~ prior)"] == ("act", "eval_z_prior", ("act.z_mode=prior",))
+    assert ex["act + S_t (act-step)"] == ("act-step", "eval", ())
+    # act-step is ACT with the step token, trained in runs/act-step-<config>-seed<k>
+    assert P.policy_settings("act-step") == ("policy.name=act", "act.step_token=true")
+    assert P.policy_settings("dp") == ("policy.name=dp",)
+    assert P.train_flags("act-step") == "--policy act act.step_token=true" and P.train_flags("dp") == "--policy dp"
+    cfg = get_config("tiny", list(P.policy_settings("act-step")))
+    assert cfg.policy.name == "act" and cfg.act.step_token and cfg.train.weight_decay == 1e-4  # ACT's preset
     assert P.FULL.control_policies() == P.TABLE_POLICIES and P.FULL.entropy()
     assert P.FULL.report_dir("reports", "cpu") == P.Path("reports/cpu")
     q = P.QUICK.table_rows(chosen)
     assert list(q) == ["dp", "cfgdp (paper's schedule)", "cfgdp (schedule chosen on selection)"]
     assert [d for _, d, _ in q.values()] == ["eval_quick", "eval_quick", "eval_selected_lambda_quick"]
-    assert list(P.QUICK.extra_rows()) == ["cfgdp, constant lambda"]
+    assert list(P.QUICK.extra_rows()) == [P.CONSTANT_ROW]
     assert P.QUICK.control_policies() == () and not P.QUICK.entropy() and not P.QUICK.lambda_sweep
     assert P.QUICK.report_dir("reports", "cpu") == P.Path("reports/cpu-quick")
     assert list(P.film_rows(P.QUICK)) == ["dp", "cfgdp, chosen schedule", "cfgdp, paper schedule"]
@@ -509,12 +574,12 @@ def test_paper_scopes_rows_directories_and_work(dataset):
     assert {float(t) for t in LS.grid(cand, taus=P.QUICK.study_taus, lambda_max=P.QUICK.study_lambda_max).tau
             if t < 100} == {1.0}
     wf, wq = P.work_of(P.FULL), P.work_of(P.QUICK)
-    assert (wf["evals_per_seed"], wf["control_evals"], wf["film_rows"]) == (7, 3, 5)
+    assert (wf["evals_per_seed"], wf["control_evals"], wf["film_rows"]) == (9, 3, 5)
     assert (wq["evals_per_seed"], wq["control_evals"], wq["film_rows"]) == (4, 0, 3)
     assert wq["chunks"] < wf["chunks"] / 50  # no Fig. 6 sweep, no entropy, 14 of 132 study settings
     # --policies: the rows follow, the report goes beside the others, a bad list is refused
     sub = P.scope_of(False, "dp,cfgdp,cfgdp-nocfg")
-    assert list(sub.extra_rows()) == ["cfgdp-nocfg", "cfgdp, constant lambda"] and not sub.entropy()
+    assert list(sub.extra_rows()) == ["cfgdp-nocfg", P.CONSTANT_ROW] and not sub.entropy()
     assert sub.sub("eval") == "eval" and sub.report_dir("r", "cpu") == P.Path("r/cpu-dp-cfgdp-cfgdp-nocfg")
     assert sub.control_policies() == ("dp", "cfgdp")
     assert P.scope_of(True, "dp,cfgdp") is P.QUICK and P.scope_of(False, None) is P.FULL
@@ -558,13 +623,17 @@ def test_paper_tiny_scope_has_every_section_at_small_sizes():
     # the command line of today builds on FULL without the config: run_paper rebuilds it on TINY
     assert P.for_config(F, "tiny", selection_episodes=F.selection_episodes, control_episodes=F.control_episodes) == T
     assert P.for_config(F, "cpu") is F and P.for_config(P.QUICK, "tiny") is P.QUICK
-    # every report section's work is there
-    assert T.policies == P.POLICIES and T.control_policies() == P.TABLE_POLICIES and T.entropy() and T.lambda_sweep
-    assert list(T.table_rows()) == list(F.table_rows()) and list(T.extra_rows()) == list(P.EXTRA_ROWS)
+    # every report section's work is there, but no training of its own for act-step (left out,
+    # and said so) and one closed-loop row more than before the ACT rows: act with z ~ prior
+    assert T.policies == tuple(p for p in P.POLICIES if p != "act-step")
+    assert T.control_policies() == P.TABLE_POLICIES and T.entropy() and T.lambda_sweep
+    assert list(T.table_rows()) == list(F.table_rows())
+    assert list(T.extra_rows()) == [r for r in P.EXTRA_ROWS if r != "act + S_t (act-step)"]
+    assert "act (z ~ prior)" in T.extra_rows() and "policies not trained: act-step" in P.scope_lines(T)[0]
     assert list(P.film_rows(T)) == list(P.film_rows(F))
     wt, wf = P.work_of(T), P.work_of(F)
-    assert {k: wt[k] for k in ("evals_per_seed", "control_evals", "film_rows")} == \
-        {k: wf[k] for k in ("evals_per_seed", "control_evals", "film_rows")}
+    assert {k: wt[k] for k in ("control_evals", "film_rows")} == {k: wf[k] for k in ("control_evals", "film_rows")}
+    assert wt["evals_per_seed"] == wf["evals_per_seed"] - 1 == 4 + 4
     assert 0 < wt["study_settings"] <= 14 and 0 < wt["chunks"] < wf["chunks"] / 40
     # small counts, and apart from any other scope's results
     assert T.episodes <= 20 and T.selection_episodes <= 10 and T.control_episodes <= 20 and T.films == 1
@@ -638,7 +707,62 @@ def test_paper_estimate_leaves_out_what_is_finished(tmp_path):
     study_s = 60.0 * 0.5 * 30 / 300  # one setting: half the steps, 30 of 300 rollouts
     assert e0 - e1 == pytest.approx(2 * 60.0 + 60.0 * 100 / 300 + 40 * study_s)
     assert o0 - o1 == pytest.approx((132 * 2 * 256 + 22 * 10 * 256) * 0.5 / 300)
-    everything = {"evals": 7, "control_evals": 3, "study_settings": 132, "study_mse": True,
+    everything = {"evals": 9, "control_evals": 3, "study_settings": 132, "study_mse": True,
                   "lambda_sweep": True, "entropy": True}
     e2, o2 = P.work_seconds(*args, **ws, scope=P.FULL, finished=everything)
     assert e2 == pytest.approx(5 * 60.0 * 8 / 300) and o2 == pytest.approx(P.FILM_RENDER_S)  # the films only
+
+
+def test_paper_paired_rows_ceiling_and_schedule_lines():
+    """REPORT.md's pieces beyond Table I on hand-made evaluations: each row against dp and
+    cfgdp-nocfg on the same poses (paired by rollout seed, in any order), the t interval with
+    several seeds, the memoryless ceiling beside dp, the schedules' class at the decisions."""
+    from cfgdp_jax.diffusion.guidance import make_guidance
+    from cfgdp_jax.evaluation import metrics as M
+    from cfgdp_jax.evaluation import paper as P
+
+    rng = np.random.default_rng(0)
+    seeds = list(range(30_000_000, 30_000_040))
+
+    def ev(p_success, order):
+        s = (rng.random(40) < p_success)
+        sd = [seeds[i] for i in order]
+        return {"per_rollout": {"seed": sd, "success": [bool(s[i]) for i in order],
+                                "success_at_least": [bool(s[i]) or i % 2 == 0 for i in order]}}
+
+    evals = {"dp": [ev(0.15, range(40)), ev(0.15, range(40))],
+             "cfgdp-nocfg": [ev(0.95, range(39, -1, -1)), ev(0.95, range(40))],
+             "cfgdp (chosen)": [ev(0.95, rng.permutation(40)), ev(0.9, range(40))]}
+    paired = P.paired_table(evals)
+    assert set(paired["dp"]) == {"cfgdp-nocfg"} and set(paired["cfgdp (chosen)"]) == {"dp", "cfgdp-nocfg"}
+    d = paired["cfgdp (chosen)"]["dp"]["success"]
+
+    def by_seed(e):
+        return np.array([dict(zip(e["per_rollout"]["seed"], e["per_rollout"]["success"]))[s] for s in seeds], float)
+
+    direct = np.mean([by_seed(a) - by_seed(b) for a, b in zip(evals["cfgdp (chosen)"], evals["dp"])])
+    assert d["diff"] == pytest.approx(direct) and d["seeds"] == 2 and d["lo"] < d["diff"] < d["hi"]
+    assert d["t_lo"] is not None
+    md = P.paired_md(paired, 2)
+    assert "vs dp (exactly K)" in md and "vs cfgdp-nocfg (at least K)" in md and " t [" in md
+    # the ceiling beside dp
+    table = {"dp": {"success_rate": {"value": 0.16, "lo": 0.127, "hi": 0.194}}}
+    line = P.ceiling_lines(M.memoryless_ceiling(2), 2, table["dp"])[0]
+    assert "14.8 %" in line and "dp: 16.0 % [12.7, 19.4]" in line
+    assert P.ceiling_lines(None, 1, table["dp"]) == []  # the control: no look-alike states
+    # the schedules at the decisions
+    dec = {"grasp": 40.0, "grasp_min": 35.0, "grasp_max": 46.0, "first": 40.0, "cycle ends": [75.0, 110.0]}
+
+    class _Run:
+        def __init__(self, g):
+            self.guidance = g
+
+    runs = {"paper": _Run(make_guidance(1.1, 133.0, 1.0)), "S_t0=0": _Run(make_guidance(1.5, 0.0, 1.0)),
+            "constant": _Run(make_guidance(1.5, 0.0, 1.0, "constant"))}
+    chosen = {"label": "late", "schedule_class": "dynamic"}
+    best = {"label": "S_t0=0", "schedule_class": "constant-like", "success_rate": {"value": 1.0},
+            "lambda_at_grasp": 1.5}
+    text = "\n".join(P.schedule_lines(runs, dec, chosen, best))
+    assert "| paper | lambda_max 1.1, S_t0 133.0, tau 1 | 0.00 |" in text and text.count("constant-like") >= 3
+    assert "| S_t0=0 | lambda_max 1.5, S_t0 0.0, tau 1 | 1.50 | 1.50, 1.50 | constant-like |" in text
+    assert "the best truly dynamic one" in text

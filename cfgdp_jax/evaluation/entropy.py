@@ -43,7 +43,7 @@ from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.windows import gather_windows
 from cfgdp_jax.evaluation.metrics import bootstrap_interval, histogram_entropy
 from cfgdp_jax.plotting import pyplot
-from cfgdp_jax.policies.api import check_dataset
+from cfgdp_jax.policies.api import check_dataset, shared_fn
 from cfgdp_jax.policies.normalizer import normalize_batch
 from cfgdp_jax.sim.spec import JOINT_NAMES
 
@@ -53,9 +53,16 @@ ENTROPY_VERSION = 1  # of the estimator and entropy.json; a result of another ve
 
 
 def make_entropy_fn(run, samples: int, bins: int = 100):
-    """Jitted fn(params, obs [B] normalised, key) -> (entropy of the first action [B, 7],
-    entropy of the executed chunk [B, 7] (mean over its T_a actions), both nats, and the
-    executed chunks [samples, B, T_a, 7]) with `samples` Monte-Carlo samples per window."""
+    """fn(params, obs [B] normalised, key) -> (entropy of the first action [B, 7], entropy of
+    the executed chunk [B, 7] (mean over its T_a actions), both nats, and the executed chunks
+    [samples, B, T_a, 7]) with `samples` Monte-Carlo samples per window, under the run's
+    guidance. The jitted function takes the guidance as an argument and is shared by the runs
+    that differ only in it (policies/api.shared_fn): another schedule compiles nothing."""
+    inner = shared_fn(run, f"entropy/{int(samples)}/{int(bins)}", lambda: _entropy_fn(run, samples, bins))
+    return lambda params, obs, key: inner(params, obs, key, run.guidance)
+
+
+def _entropy_fn(run, samples: int, bins: int):
     pol = run.policy
     i0 = pol.obs_horizon - 1
     ta = pol.action_horizon
@@ -63,9 +70,9 @@ def make_entropy_fn(run, samples: int, bins: int = 100):
     fixed = jnp.asarray(np.zeros(len(JOINT_NAMES), bool) if fixed is None else np.asarray(fixed, bool))
 
     @jax.jit
-    def fn(params, obs, key):
+    def fn(params, obs, key, guidance):
         keys = jax.random.split(key, samples)
-        chunk = jax.vmap(lambda k: pol.sample(params, obs, k, run.guidance)[0][:, i0:i0 + ta])(keys)  # [S, B, T_a, 7]
+        chunk = jax.vmap(lambda k: pol.sample(params, obs, k, guidance)[0][:, i0:i0 + ta])(keys)  # [S, B, T_a, 7]
         h = histogram_entropy(jnp.moveaxis(chunk, 0, 2), bins=bins, low=-1.0, high=1.0)  # [B, T_a, 7]
         # a dimension that is constant in the demos is executed as that constant whatever the
         # network outputs (normalizer.action_fixed): its action entropy is 0

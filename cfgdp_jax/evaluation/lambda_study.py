@@ -20,6 +20,13 @@ executed actions (the paper's Fig. 6 metric) for every setting, with the same sa
 for all settings (common random numbers). Resumable: study.json is rewritten after every
 closed-loop batch and a rerun continues with the settings not yet done.
 
+Dynamic or constant-like: each setting's lambda at the task's decisions in S_t (the train
+demos' mean grasp step, the first frame the handle is held, and their mean cycle ends;
+`decision_steps`). A schedule counts as dynamic only if lambda at the first decision (the
+grasp) is at most DYNAMIC_FRACTION x lambda_max; otherwise it is constant-like, however its
+formula reads: the schedule S_t0 = 0, tau = 1 is lambda_max / 2 at S_t = 0 and lambda_max from a
+few steps on, so every decision is taken at lambda_max (`classify_schedule`).
+
 Writes RUN/lambda_study/ (or --out): study.json, heatmap.png (success and MSE per S_t0 panel,
 tau x lambda_max), table.md.
 """
@@ -83,6 +90,51 @@ def s_t0_candidates(dataset, required_cycles: int) -> dict:
     ends = np.stack(ends)
     return dict(zip(S_T0_NAMES, (0.0, float(ends[:, 0].min()), float(ends[:, 0].mean()),
                                  float(ends[:, -1].mean()), float(np.mean(length)))))
+
+
+def decision_steps(dataset, required_cycles: int) -> dict:
+    """Where the task's decisions fall in S_t, from the train episodes that reach K cycles:
+    {"grasp": the mean first frame with the handle held (the settled grasp, where a policy
+    first chooses between a stroke and the release), "grasp_min", "grasp_max", "cycle ends":
+    the mean S_t of each cycle end k = 1..K (data/stats.cycle_end_steps), "first": the grasp}."""
+    grasp, ends = [], []
+    for e in dataset.train_episodes():
+        sl = dataset.episode_slice(int(e))
+        k = cycle_end_steps(np.asarray(dataset.cycles[sl]), required_cycles)
+        held = np.flatnonzero(np.asarray(dataset.grasped[sl], bool))
+        if (k >= 0).all() and held.size:
+            grasp.append(float(held[0]))
+            ends.append(k)
+    if not grasp:
+        raise ConfigError(f"dataset: no train episode grasps and reaches {required_cycles} cycles (sim.cycles?)")
+    g = np.asarray(grasp)
+    return {"grasp": float(g.mean()), "grasp_min": float(g.min()), "grasp_max": float(g.max()),
+            "cycle ends": [float(v) for v in np.stack(ends).mean(axis=0)], "first": float(g.mean())}
+
+
+# A schedule is dynamic only if lambda at the first decision is at most this fraction of lambda_max.
+DYNAMIC_FRACTION = 0.9
+
+
+def schedule_lambda(s_t, lambda_max: float, s_t0: float, tau: float, constant: bool) -> np.ndarray:
+    """lambda(S_t) of one setting (float64; the formula of diffusion/guidance.guidance_lambda)."""
+    s = np.asarray(s_t, np.float64)
+    if constant:
+        return np.full(s.shape, float(lambda_max))
+    return float(lambda_max) / (1.0 + np.exp(-(s - float(s_t0)) / float(tau)))
+
+
+def classify_schedule(lam_first: float, lambda_max: float, fraction: float = DYNAMIC_FRACTION) -> str:
+    """"dynamic" if lambda at the first decision is at most `fraction` x lambda_max (and
+    lambda_max > 0), else "constant-like"."""
+    return "dynamic" if lambda_max > 0 and lam_first <= fraction * lambda_max + 1e-12 else "constant-like"
+
+
+def schedule_at_decisions(lambda_max: float, s_t0: float, tau: float, constant: bool, decisions: dict) -> dict:
+    """{"lambda_at_grasp", "lambda_at_cycle_ends": [K], "schedule_class"} of one setting."""
+    lam = schedule_lambda([decisions["first"], *decisions["cycle ends"]], lambda_max, s_t0, tau, constant)
+    return {"lambda_at_grasp": float(lam[0]), "lambda_at_cycle_ends": [float(v) for v in lam[1:]],
+            "schedule_class": classify_schedule(float(lam[0]), float(lambda_max))}
 
 
 def grid(s_t0: dict, *, lambda_max: Sequence[float] = LAMBDA_MAX, taus: Sequence[float] = TAUS) -> Settings:
@@ -177,6 +229,7 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
     out_dir = Path(out_dir)
     cfg = run.cfg
     cand = s_t0_candidates(dataset, cfg.sim.cycles)
+    decisions = decision_steps(dataset, cfg.sim.cycles)
     settings = grid(cand, lambda_max=lambda_max, taus=taus)
     P = len(settings.label)
     seeds = rollout.seed_set("selection", episodes)
@@ -211,11 +264,14 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
         rows[lab].update(family=settings.family[i], lambda_max=float(settings.lambda_max[i]),
                          s_t0=float(settings.s_t0[i]), tau=float(settings.tau[i]),
                          constant=bool(settings.constant[i]))
+        rows[lab].update(schedule_at_decisions(float(settings.lambda_max[i]), float(settings.s_t0[i]),
+                                               float(settings.tau[i]), bool(settings.constant[i]), decisions))
         if mse is not None:
             rows[lab].update(mse_exec=float(mse[i].mean()), mse_exec_std=float(mse[i].std()))
 
     def save():
-        fileio.write_json_atomic(jpath, {"settings": study_settings, "rows": [rows[lab] for lab in settings.label]})
+        fileio.write_json_atomic(jpath, {"settings": study_settings, "decisions": decisions,
+                                         "rows": [rows[lab] for lab in settings.label]})
 
     save()
     env = cached_env(cfg.sim)
@@ -238,7 +294,7 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
         save()
         log(f"lambda study: {b0 + len(idx)}/{len(todo)} settings, {len(idx) * episodes} rollouts in "
             f"{time.perf_counter() - t0:.0f} s")
-    out = {"settings": study_settings, "rows": [rows[lab] for lab in settings.label]}
+    out = {"settings": study_settings, "decisions": decisions, "rows": [rows[lab] for lab in settings.label]}
     heatmap(out_dir / "heatmap.png", out, title=f"{run.policy.name} ({run.path.parent.parent.name}, step {run.step})")
     fileio.write_text_atomic(out_dir / "table.md", table_markdown(out))
     return out
@@ -250,20 +306,32 @@ def best_rows(study: dict, k: int = 5) -> list[dict]:
     return sorted(rows, key=lambda r: (-r["success_rate"]["value"], r.get("mse_exec", np.inf)))[:k]
 
 
+def choose_schedule(study: dict) -> tuple[dict, dict]:
+    """(chosen, best): `best` is the non-constant setting (sigmoid or normalised reading) of
+    highest selection success (best_rows' order); `chosen` is the first of them that is truly
+    dynamic (schedule_class), or `best` itself when none is (then constant-like)."""
+    ranked = [r for r in best_rows(study, k=len(study["rows"])) if not r["constant"]]
+    if not ranked:
+        raise ConfigError("lambda study: no sigmoid or normalised setting was rolled out")
+    dynamic = [r for r in ranked if r.get("schedule_class") == "dynamic"]
+    return (dynamic or ranked)[0], ranked[0]
+
+
 def table_markdown(study: dict) -> str:
     st = study["settings"]
     lines = [f"Closed loop: {st['episodes']} selection rollouts per setting (max {st['max_steps']} steps); "
              f"validation MSE of the executed actions, {st['trials']} trials. S_t0 candidates (steps): "
              + ", ".join(f"{k} {v:.1f}" for k, v in st["s_t0_candidates"].items()), "",
-             "| setting | success | grasped | repetitive | premature stops | val MSE |",
-             "| --- | --- | --- | --- | --- | --- |"]
+             "| setting | success | grasped | repetitive | premature stops | val MSE | lambda at the grasp | class |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in study["rows"]:
         if "success_rate" not in r:
             continue
         sr, g = r["success_rate"], r["grasp_rate"]
         lines.append(f"| {r['label']} | {100 * sr['value']:.0f} % [{100 * sr['lo']:.0f}, {100 * sr['hi']:.0f}] | "
                      f"{100 * g['value']:.0f} % | {r['repetitive_actions']['value']:.2f} | "
-                     f"{100 * r['premature_stop_rate']['value']:.0f} % | {r.get('mse_exec', float('nan')):.4f} |")
+                     f"{100 * r['premature_stop_rate']['value']:.0f} % | {r.get('mse_exec', float('nan')):.4f} | "
+                     f"{r.get('lambda_at_grasp', float('nan')):.2f} | {r.get('schedule_class', 'n/a')} |")
     return "\n".join(lines) + "\n"
 
 

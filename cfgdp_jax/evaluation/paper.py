@@ -13,9 +13,11 @@ whole paper's, so a later `cfgdp paper` reuses them.
 small sizes (20 test rollouts a row, a 14-setting study, one film, ...; docs/evaluation.md,
 "The tiny smoke scope") -> reports/tiny/REPORT.md.
 
-The protocol: three disjoint sets of initial conditions (checked at the start): the demos
-(train/validation), the SELECTION set (PRNGKey(20_000_000 + i)), on which every choice is
-made, and the TEST set (PRNGKey(10_000_000 + i)), which only reports.
+The protocol: three disjoint sets of initial conditions (checked at the start, with the dev
+set): the demos (train/validation), the SELECTION set (PRNGKey(20_000_000 + i)), on which every
+choice is made, and the TEST set (PRNGKey(30_000_000 + i)), which only reports. The dev set
+(PRNGKey(10_000_000 + i), the former test range, seen while the project was developed) plays
+no part in it.
 
 1. Trains, for each seed k < --seeds and each policy of POLICIES, runs/<policy>-<config>-seed<k>
    (training/train.train_run: resumes, so a finished run is reused when its settings are the
@@ -24,8 +26,10 @@ made, and the TEST set (PRNGKey(10_000_000 + i)), which only reports.
    at its top, so no decision state looks like another; demos in <data>-control, written if
    missing) as runs/<policy>-<config>-control-seed0.
 2. Selection: the lambda study (evaluation/lambda_study.py) of the cfgdp run of seed 0 on the
-   selection set; the dynamic schedule (sigmoid or normalised reading) with the best selection
-   success becomes the Table I row "cfgdp (schedule chosen on selection)".
+   selection set; the truly dynamic schedule (sigmoid or normalised reading, lambda at the
+   first decision <= 0.9 lambda_max: lambda_study.choose_schedule) with the best selection
+   success becomes the Table I row "cfgdp (schedule chosen on selection)", and a constant
+   lambda at its lambda_max a row beyond the paper.
 3. Test: `cfgdp eval` (reused when complete) of every Table I row and of the rows beyond it
    (EXTRA_ROWS) for every seed, --episodes test rollouts each; the control runs.
 4. Figures: Fig. 3 (wrist joints of closed-loop rollouts from validation initial conditions,
@@ -34,8 +38,12 @@ made, and the TEST set (PRNGKey(10_000_000 + i)), which only reports.
    executed chunk, bootstrap bands), Fig. 6 (validation MSE against lambda_max, the paper's
    schedule), the lambda-study heat-map, the films (selection initial conditions).
 5. REPORT.md: the protocol, Table I (per metric the mean over seeds and a 95 % interval over
-   seeds and rollouts, metrics.summarize_seeds), the answer to the paper's comparison, the
-   rows beyond the paper, the control, per-seed rows in an appendix, the commands.
+   seeds and rollouts, metrics.summarize_seeds; with several seeds the over-seed t interval
+   too), success exactly K and at least K, completion time over all rollouts and over the
+   successes, the memoryless ceiling beside DP, the answer to the paper's comparison, the rows
+   beyond the paper, paired differences of every row against dp and cfgdp-nocfg on the same
+   test poses, each schedule's lambda at the decisions, the control, per-seed rows in an
+   appendix, the commands.
 """
 
 from __future__ import annotations
@@ -66,16 +74,42 @@ from cfgdp_jax.training.train import check_run_data, check_run_settings, make_tr
 
 _log = logging.getLogger(__name__)
 
-POLICIES = ("dp", "act", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep")  # what the paper trains, in report order
+# what the paper trains, in report order (act-step beyond the paper: ACT with S_t as an input token)
+POLICIES = ("dp", "act", "act-step", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep")
 TABLE_POLICIES = ("dp", "act", "cfgdp")
-# Beyond the paper: Table I rows for the ablations and for the lambda schedule (label -> (run's
+# The settings that train a paper policy whose name is not a policy.name of its own.
+POLICY_SETTINGS = {"act-step": ("policy.name=act", "act.step_token=true")}
+
+
+def policy_settings(pol: str) -> tuple[str, ...]:
+    """The key=value settings that train the paper's policy `pol` (its policy.name, and for
+    act-step the step token)."""
+    return POLICY_SETTINGS.get(pol, (f"policy.name={pol}",))
+
+
+def train_flags(pol: str) -> str:
+    """`--policy NAME[ settings]` of the `cfgdp train` command that trains the paper's `pol`."""
+    sets = policy_settings(pol)
+    name = next(o.split("=", 1)[1] for o in sets if o.startswith("policy.name="))
+    return f"--policy {name}" + "".join(f" {o}" for o in sets if not o.startswith("policy.name="))
+
+
+# Beyond the paper: Table I rows for the ablations, the lambda schedule and ACT (label -> (run's
 # policy, eval sub-directory, inference overrides)). With the paper's sigmoid and S_t0 = mean
 # episode length, lambda ~ 0 until the end, so "cfgdp" acts as its unconditional branch early;
-# constant lambda = lambda_max gives the step condition its weight at every step.
+# a constant lambda at the chosen schedule's lambda_max (Scope.extra_rows adds it) gives the step
+# condition that weight at every step: dynamic against constant at the same lambda_max. ACT + S_t
+# and ACT with z drawn from the prior tell ACT's failure from its determinism.
+CONSTANT_ROW = "cfgdp, constant lambda (chosen lambda_max)"
 EXTRA_ROWS = {"cfgdp-nocfg": ("cfgdp-nocfg", "eval", ()),
               "cfgdp-nostep": ("cfgdp-nostep", "eval", ()),
-              "cfgdp, constant lambda": ("cfgdp", "eval_lambda_constant", ("policy.lambda_mode=constant",))}
+              CONSTANT_ROW: ("cfgdp", "eval_lambda_constant", ("policy.lambda_mode=constant",)),
+              "act + S_t (act-step)": ("act-step", "eval", ()),
+              "act (z ~ prior)": ("act", "eval_z_prior", ("act.z_mode=prior",))}
+# the rows paired differences are taken against (paired_table)
+REFERENCE_ROWS = ("dp", "cfgdp-nocfg")
 ENTROPY_POLICIES = ("cfgdp-nocfg", "cfgdp-nostep", "cfgdp")
+ENTROPY_CHOSEN = "cfgdp (chosen schedule)"  # Fig. 5's fourth curve: the cfgdp run under the chosen schedule
 WRIST = (4, 5)  # wrist_pitch, wrist_roll (spec.JOINT_NAMES)
 
 
@@ -160,15 +194,27 @@ class Scope:
                 "cfgdp (schedule chosen on selection)": ("cfgdp", "eval_selected_lambda", tuple(chosen_ov))}
         return {label: (p, self.sub(d), ov) for label, (p, d, ov) in rows.items() if p in self.policies}
 
-    def extra_rows(self) -> dict:
-        """The rows beyond the paper (EXTRA_ROWS) whose run this scope trains."""
-        return {label: (p, self.sub(d), ov) for label, (p, d, ov) in EXTRA_ROWS.items() if p in self.policies}
+    def extra_rows(self, chosen_ov: tuple = ()) -> dict:
+        """The rows beyond the paper (EXTRA_ROWS) whose run this scope trains; the constant row at
+        the lambda_max of the chosen schedule's overrides (the run's own without them), in a
+        directory of that value."""
+        out = {}
+        for label, (p, d, ov) in EXTRA_ROWS.items():
+            if p not in self.policies:
+                continue
+            if label == CONSTANT_ROW:
+                lm = [o for o in chosen_ov if o.startswith("policy.lambda_max=")]
+                if lm:
+                    ov, d = ov + (lm[-1],), f"{d}_{lm[-1].split('=', 1)[1]}"
+            out[label] = (p, self.sub(d), ov)
+        return out
 
     def control_policies(self) -> tuple:
         return tuple(p for p in TABLE_POLICIES if p in self.policies) if self.control else ()
 
     def entropy(self) -> bool:
-        """Fig. 5 compares cfgdp-nocfg, cfgdp-nostep and cfgdp: only when all three are trained."""
+        """Fig. 5 compares cfgdp-nocfg, cfgdp-nostep and cfgdp (the paper's schedule and the chosen
+        one): only when all three are trained."""
         return all(p in self.policies for p in ENTROPY_POLICIES)
 
     def study_settings(self) -> int:
@@ -179,10 +225,12 @@ class Scope:
     def chunks(self) -> dict:
         """Sampled action chunks (the estimate's unit) of the Fig. 6 sweep (22 lambdas x trials x
         windows), of one study setting's validation MSE (trials x lambda_study's 256 windows) and
-        of Fig. 5 (3 runs x episodes x ~ENTROPY_FRAMES frames x samples, x2: batch pad)."""
+        of Fig. 5 (3 runs and the chosen schedule x episodes x ~ENTROPY_FRAMES frames x samples,
+        x2: batch pad)."""
         return {"sweep": len(ablate_lambda.lambda_grid()) * self.sweep_trials * self.sweep_windows,
                 "study_per_setting": self.study_trials * STUDY_WINDOWS,
-                "entropy": len(ENTROPY_POLICIES) * self.entropy_episodes * ENTROPY_FRAMES * self.entropy_samples * 2}
+                "entropy": (len(ENTROPY_POLICIES) + 1) * self.entropy_episodes * ENTROPY_FRAMES
+                * self.entropy_samples * 2}
 
 
 # The whole paper, and the shortest job that shows its Table I's effect: DP against CFG-DP with
@@ -197,8 +245,9 @@ QUICK = Scope("quick", "quick", policies=("dp", "cfgdp"), control=False, study_t
 # more than rollouts here, so Fig. 3, the study (2 settings x 10 rollouts a loop) and the films'
 # selection rollouts roll out as many environments as a test evaluation, sharing its compiled
 # physics step and policy calls. Its runs are the tiny preset's own (runs/<policy>-tiny-seed<k>),
-# its evaluations in RUN/eval_smoke, ...
-TINY = Scope("smoke", "", study_taus=(1.0,), study_lambda_max=(1.1, 1.5), episodes=20, selection_episodes=10,
+# its evaluations in RUN/eval_smoke, ... It leaves out act-step (a training of its own) and so
+# costs one closed-loop row more than before the ACT rows (act with z ~ prior).
+TINY = Scope("smoke", "", policies=tuple(p for p in POLICIES if p != "act-step"), study_taus=(1.0,), study_lambda_max=(1.1, 1.5), episodes=20, selection_episodes=10,
              control_episodes=20, study_trials=1, sweep_trials=2, sweep_windows=32, entropy_episodes=2,
              entropy_samples=16, fig3_inits=2, fig3_width=20, study_batch_envs=20, film_seeds=20, films=1,
              film_stride=4, settle_steps=1, warmup_steps=3,
@@ -217,7 +266,7 @@ def metrics_of(e: dict) -> metrics.RolloutMetrics:
     pr = e["per_rollout"]
     m = metrics.RolloutMetrics(*[np.asarray(pr[k]) for k in metrics.RolloutMetrics._fields])
     return m._replace(**{k: getattr(m, k).astype(bool) for k in
-                         ("success", "premature_stop", "timeout", "grasped_ever")},
+                         ("success", "premature_stop", "timeout", "grasped_ever", "success_at_least")},
                       extra_rotation=np.asarray(pr["extra_rotation"], np.float64))
 
 
@@ -233,9 +282,13 @@ def per_seed_summaries(evals: dict) -> dict:
 
 
 def table_md(table: dict, seeds: int) -> str:
-    cols = [("success_rate", "success rate", True), ("repetitive_actions", "repetitive actions", False),
+    cols = [("success_rate", "success (exactly K)", True),
+            ("success_at_least_rate", "success (at least K, then retracted)", True),
+            ("repetitive_actions", "repetitive actions", False),
             ("repetitive_rotation", "extra rotation / 60 deg", False),
-            ("completion_time_s", "completion time (s)", False), ("premature_stop_rate", "premature stops", True),
+            ("completion_time_s", "completion time, all rollouts (s)", False),
+            ("completion_time_success_s", "completion time, successes (s)", False),
+            ("premature_stop_rate", "premature stops", True),
             ("timeout_rate", "timeouts", True), ("grasp_rate", "grasped", True),
             ("cycles", "cycles counted", False)]
     rows = []
@@ -248,11 +301,83 @@ def table_md(table: dict, seeds: int) -> str:
                 continue
             f = lambda x: format_value(x, pct)  # noqa: E731
             c = f"{f(v['value'])} [{f(v['lo'])}, {f(v['hi'])}]"
+            if seeds > 1 and v.get("t_lo") is not None:
+                c += f" t [{f(v['t_lo'])}, {f(v['t_hi'])}]"
             if seeds > 1:
                 c += f" (seeds {f(v['seed_min'])}-{f(v['seed_max'])})"
             cells.append(c)
         rows.append([pol, *cells])
     return "\n".join(markdown_table(["policy", *(c[1] for c in cols)], rows)) + "\n"
+
+
+# the success metrics paired_table compares (per_rollout field, column name)
+PAIRED_METRICS = (("success", "exactly K"), ("success_at_least", "at least K"))
+
+
+def paired_table(evals: dict, refs=REFERENCE_ROWS) -> dict:
+    """label -> {ref: {metric: metrics.paired_difference}} for every row of evals (label ->
+    [metrics.json dict per training seed]) against each reference row present (dp, cfgdp-nocfg):
+    the difference in success on the same test poses, paired by rollout seed."""
+    out = {}
+    for label, per_seed in evals.items():
+        row = {}
+        for ref in refs:
+            if ref not in evals or ref == label or len(evals[ref]) != len(per_seed):
+                continue
+            row[ref] = {k: metrics.paired_difference(
+                [e["per_rollout"]["seed"] for e in per_seed], [np.asarray(e["per_rollout"][k], np.float64) for e in per_seed],
+                [e["per_rollout"]["seed"] for e in evals[ref]],
+                [np.asarray(e["per_rollout"][k], np.float64) for e in evals[ref]]) for k, _ in PAIRED_METRICS}
+        out[label] = row
+    return out
+
+
+def paired_md(paired: dict, seeds: int) -> str:
+    """The paired differences as a markdown table (points of success, 95 % intervals)."""
+    refs = [r for r in REFERENCE_ROWS if any(r in v for v in paired.values())]
+    header = ["row"] + [f"vs {r} ({name})" for r in refs for _, name in PAIRED_METRICS]
+    rows = []
+    for label, row in paired.items():
+        cells = [label]
+        for r in refs:
+            for k, _ in PAIRED_METRICS:
+                d = row.get(r, {}).get(k)
+                if d is None:
+                    cells.append("-")
+                    continue
+                c = f"{100 * d['diff']:+.1f} [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]"
+                if seeds > 1 and d["t_lo"] is not None:
+                    c += f" t [{100 * d['t_lo']:+.1f}, {100 * d['t_hi']:+.1f}]"
+                cells.append(c)
+        rows.append(cells)
+    return "\n".join(markdown_table(header, rows)) + "\n"
+
+
+def schedule_lines(runs: dict, decisions: dict, chosen: dict, best: dict) -> list[str]:
+    """Each cfgdp row's lambda at the decisions (the grasp, the cycle ends) and its class
+    (lambda_study.classify_schedule), and how the chosen schedule was picked."""
+    lines = [f"Where the decisions fall (train demos, means): the grasp at S_t = {decisions['grasp']:.1f} "
+             f"({decisions['grasp_min']:.0f}-{decisions['grasp_max']:.0f}), the cycle ends at "
+             + ", ".join(f"{v:.1f}" for v in decisions["cycle ends"])
+             + f". A schedule counts as dynamic only if lambda at the first decision (the grasp) is "
+             f"<= {lambda_study.DYNAMIC_FRACTION:g} lambda_max; otherwise it is constant-like.", "",
+             "| row | schedule | lambda at the grasp | lambda at the cycle ends | class |", "| --- | --- | --- | --- | --- |"]
+    for label, run in runs.items():
+        g = run.guidance
+        const = g.mode == "constant"
+        at = lambda_study.schedule_at_decisions(float(g.lambda_max), float(g.s_t0), float(g.tau), const, decisions)
+        sched = (f"constant {float(g.lambda_max):g}" if const else
+                 f"lambda_max {float(g.lambda_max):g}, S_t0 {float(g.s_t0):.1f}, tau {float(g.tau):g}")
+        lines.append(f"| {label} | {sched} | {at['lambda_at_grasp']:.2f} | "
+                     + ", ".join(f"{v:.2f}" for v in at["lambda_at_cycle_ends"]) + f" | {at['schedule_class']} |")
+    lines.append("")
+    if chosen is not best:
+        lines += [f"The best schedule on the selection set by its formula, **{best['label']}** "
+                  f"({100 * best['success_rate']['value']:.0f} %), is constant-like (lambda {best['lambda_at_grasp']:.2f} "
+                  f"at the grasp): the chosen row is the best truly dynamic one.", ""]
+    elif chosen.get("schedule_class") != "dynamic":
+        lines += ["No schedule of the study is truly dynamic: the chosen row is constant-like.", ""]
+    return lines
 
 
 def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int | None = None,
@@ -336,17 +461,23 @@ def finished_work(root: Path, config: str, seeds: int, scope: Scope, *, episodes
     finished test evaluations (per seed and row; the chosen schedule's row counted when its
     directory has one), control evaluations, lambda-study settings rolled out and whether their
     validation MSE is there, and the finished Fig. 6 sweep and Fig. 5 entropy."""
-    rows = {**scope.table_rows(), **scope.extra_rows()}
-    evals = sum(_has_eval(run_dir(root, pol, config, k) / sub, episodes)
-                for k in range(seeds) for pol, sub, _ in rows.values())
-    ctrl = sum(_has_eval(run_dir(root, pol, f"{config}-{CONTROL_NAME}", 0) / scope.sub("eval"), control_episodes)
-               for pol in scope.control_policies())
     cfg_run = run_dir(root, "cfgdp", config, 0)
     try:
         study_rows = json.loads((cfg_run / scope.sub("lambda_study") / "study.json").read_text())["rows"]
     except (OSError, ValueError, KeyError, TypeError):
         study_rows = []
     n = scope.study_settings()
+    chosen_ov: tuple = ()
+    if len(study_rows) == n and all("success_rate" in r for r in study_rows):  # the constant row's directory
+        try:
+            chosen_ov = selected_overrides(lambda_study.choose_schedule({"rows": study_rows})[0])
+        except (ConfigError, KeyError, TypeError):
+            chosen_ov = ()
+    rows = {**scope.table_rows(), **scope.extra_rows(chosen_ov)}
+    evals = sum(_has_eval(run_dir(root, pol, config, k) / sub, episodes)
+                for k in range(seeds) for pol, sub, _ in rows.values())
+    ctrl = sum(_has_eval(run_dir(root, pol, f"{config}-{CONTROL_NAME}", 0) / scope.sub("eval"), control_episodes)
+               for pol in scope.control_policies())
     return {"evals": evals, "control_evals": ctrl,
             "study_settings": min(n, sum("success_rate" in r for r in study_rows)),
             "study_mse": len(study_rows) == n and all("mse_exec" in r for r in study_rows),
@@ -537,13 +668,14 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     dataset = load_dataset(data)
     # the protocol: demos, selection and test initial conditions never overlap
     rollout.check_disjoint({"demos": rollout.dataset_seeds(dataset),
-                      "selection": rollout.seed_set("selection", max(selection_episodes, scope.film_seeds)),
-                      "test": rollout.seed_set("test", episodes)})
+                            "selection": rollout.seed_set("selection", max(selection_episodes, scope.film_seeds)),
+                            "test": rollout.seed_set("test", max(episodes, control_episodes)),
+                            "dev": rollout.seed_set("dev", max(episodes, control_episodes))})
     cmds = []
     plan = []  # (policy, seed, config, run dir, steps already trained, dataset, its dir, overrides)
 
     def add_plan(pol, k, ov, rd, ds, ds_dir):
-        cfg = config_lib.get_config(config, list(overrides) + list(ov) + [f"policy.name={pol}", f"train.seed={k}"])
+        cfg = config_lib.get_config(config, list(overrides) + list(ov) + [*policy_settings(pol), f"train.seed={k}"])
         done = checkpoint.list_checkpoints(rd / "checkpoints") if (rd / "checkpoints").is_dir() else []
         if done:  # a run trained on other data is refused before anything is estimated or trained
             check_run_data(rd, ds.fingerprint)
@@ -572,7 +704,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                          eval_config=next((resolve_config(cfg, ds) for pol, _, cfg, _, _, ds, _, _ in plan
                                            if pol == "cfgdp"), None), log=log)
     for pol, k, cfg, rd, done, ds, ds_dir, ov in plan:
-        cmds.append(f"cfgdp train --policy {pol} --config {config} --data {ds_dir} "
+        cmds.append(f"cfgdp train {train_flags(pol)} --config {config} --data {ds_dir} "
                     f"--run {rd} --seed {k}" + "".join(f" {o}" for o in ov))
         if done >= cfg.train.num_steps:
             check_run_settings(resolve_config(cfg, ds), rd, dataset=ds)  # other settings or data: refused, not reused
@@ -591,8 +723,9 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
             loaded[rd] = load_run(rd)
         return with_overrides(loaded[rd], ov) if ov else loaded[rd]
 
-    # selection: the lambda study on the SELECTION set (seed 0's cfgdp run); the best dynamic
-    # schedule (sigmoid or normalised reading, not the constant) becomes a Table I row
+    # selection: the lambda study on the SELECTION set (seed 0's cfgdp run); the best truly
+    # dynamic schedule (sigmoid or normalised reading whose lambda at the first decision is at
+    # most 0.9 lambda_max; the best constant-like one if none is) becomes a Table I row
     cfg_run = run_dir(root, "cfgdp", config, 0)
     study_dir = cfg_run / scope.sub("lambda_study")
     study_max_steps = min(STUDY_MAX_STEPS, trained(cfg_run).cfg.sim.max_steps)
@@ -602,11 +735,10 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                                    trials=scope.study_trials, max_steps=study_max_steps,
                                    batch_envs=max(scope.study_batch_envs, selection_episodes),
                                    progress=progress, log=log)
-    dynamic = [r for r in lambda_study.best_rows(study, k=len(study["rows"])) if not r["constant"]]
-    chosen = dynamic[0]
+    chosen, best = lambda_study.choose_schedule(study)
     chosen_ov = selected_overrides(chosen)
-    log(f"selected on the selection set: {chosen['label']} "
-        f"({100 * chosen['success_rate']['value']:.0f} % of {selection_episodes})")
+    log(f"selected on the selection set: {chosen['label']} ({chosen['schedule_class']}; "
+        f"{100 * chosen['success_rate']['value']:.0f} % of {selection_episodes})")
     table_rows = scope.table_rows(chosen_ov)
 
     def evaluate_rows(rows: dict, cfg_name: str = config, n_seeds: int = seeds, n_episodes: int = episodes) -> dict:
@@ -626,7 +758,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
         for k, e in enumerate(evals[label]):
             tracking.log_run_summary(run_dir(root, pol, config, k), e["summary"], f"table1/{label}",
                                      step=e["settings"]["checkpoint_step"])
-    extra = evaluate_rows(scope.extra_rows())
+    extra = evaluate_rows(scope.extra_rows(chosen_ov))
     ctrl_rows = {p: (p, scope.sub("eval"), ()) for p in scope.control_policies()}
     ctrl_evals = evaluate_rows(ctrl_rows, control_config, 1, control_episodes) if ctrl_rows else {}
     rep = scope.report_dir(reports_root, config)
@@ -635,8 +767,13 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     table_extra = pooled_table(extra)
     table_ctrl = pooled_table(ctrl_evals)
     per_seed = per_seed_summaries({**evals, **extra})
+    paired = paired_table({**evals, **extra})
+    K = trained(cfg_run).cfg.sim.cycles
+    ceiling = metrics.memoryless_ceiling(K) if trained(cfg_run).cfg.sim.final_return else None
     fileio.write_json_atomic(rep / "table1.json", {"paper": table, "beyond": table_extra, "control": table_ctrl,
-                                                   "per_seed": per_seed, "selected": chosen,
+                                                   "per_seed": per_seed, "paired": paired,
+                                                   "memoryless_ceiling": ceiling, "selected": chosen,
+                                                   "best_by_formula": best, "decisions": study["decisions"],
                                                    "protocol": protocol(dataset, episodes, selection_episodes),
                                                    "scope": dataclasses.asdict(scope)})
     max_steps = trained(cfg_run).cfg.sim.max_steps
@@ -659,13 +796,15 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
         figures.append((cfg_run / "ablate_lambda" / "ablate_lambda.png", rep / "fig6_lambda_max.png"))
     if scope.entropy():
         ent_runs = [run_dir(root, p, config, 0) for p in ENTROPY_POLICIES]
-        cmds.append(f"cfgdp entropy --runs {' '.join(map(str, ent_runs))} --data {data} --out {rep / 'entropy'}"
-                    + ("" if (scope.entropy_episodes, scope.entropy_samples) == (FULL.entropy_episodes,
-                                                                                 FULL.entropy_samples)
-                       else f" --episodes {scope.entropy_episodes} --samples {scope.entropy_samples}"))
-        ent = entropy.run_entropy([trained(r) for r in ent_runs], dataset, rep / "entropy",
-                                  episodes=scope.entropy_episodes, samples=scope.entropy_samples,
-                                  labels=list(ENTROPY_POLICIES), log=log)
+        sizes = ("" if (scope.entropy_episodes, scope.entropy_samples) == (FULL.entropy_episodes, FULL.entropy_samples)
+                 else f" --episodes {scope.entropy_episodes} --samples {scope.entropy_samples}")
+        cmds.append(f"cfgdp entropy --runs {' '.join(map(str, ent_runs))} --data {data} --out {rep / 'entropy'}" + sizes)
+        # and cfgdp under the chosen schedule (the same numbers as in the one call below)
+        cmds.append(f"cfgdp entropy --runs {cfg_run} --data {data} --out {rep / 'entropy_chosen'}" + sizes
+                    + "".join(f" {o}" for o in chosen_ov))
+        ent = entropy.run_entropy([trained(r) for r in ent_runs] + [trained(cfg_run, chosen_ov)], dataset,
+                                  rep / "entropy", episodes=scope.entropy_episodes, samples=scope.entropy_samples,
+                                  labels=list(ENTROPY_POLICIES) + [ENTROPY_CHOSEN], log=log)
         figures.append((rep / "entropy" / "entropy.png", rep / "fig5_entropy.png"))
     for src, dst in figures:
         dst.write_bytes(src.read_bytes())
@@ -675,13 +814,22 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
             *protocol_lines(dataset, data, episodes, selection_episodes, seeds,
                             timeout_s=max_steps / trained(cfg_run).cfg.sim.control_hz),
             "## Table I (test set)", "", table_md(table, seeds),
+            *ceiling_lines(ceiling, K, table.get("dp")),
             answer_lines(table, table_extra, chosen, seeds)]
     if table_extra:
-        ablations = [label for label in table_extra if label in POLICIES]
-        text += ["Beyond the paper (test set): " + (f"the ablations ({', '.join(ablations)}) in closed loop, and "
-                                                    if ablations else "")
-                 + "cfgdp with a constant lambda = lambda_max = 1.1 (the same trained run, "
-                 "`policy.lambda_mode=constant`).", "", table_md(table_extra, seeds)]
+        text += ["Beyond the paper (test set): " + beyond_sentence(table_extra, chosen), "",
+                 table_md(table_extra, seeds)]
+    if any(paired.values()):
+        text += ["### Paired differences (test set)", "",
+                 "Each row minus dp and minus cfgdp-nocfg in success (points), on the same test poses (paired "
+                 "by rollout seed; training seed k of one row against training seed k of the other); 95 % "
+                 "percentile bootstrap over the poses" + (" and the training seeds, then the t interval over "
+                                                          "the per-seed differences" if seeds > 1 else "")
+                 + " (metrics.paired_difference).", "", paired_md(paired, seeds)]
+    sched_runs = {label: trained(run_dir(root, pol, config, 0), ov)
+                  for label, (pol, _, ov) in {**table_rows, **scope.extra_rows(chosen_ov)}.items() if pol == "cfgdp"}
+    text += ["### The schedules at the decisions", "",
+             *schedule_lines(sched_runs, study["decisions"], chosen, best)]
     if ctrl_evals:
         text += ["## The control (one cycle, nothing to count; test set, seed 0)", "",
                  f"The same recipe trained on demos with `{' '.join(CONTROL_OVERRIDES)}` "
@@ -696,13 +844,16 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
              f"(S_t / L against 1) and the constant; "
              f"{selection_episodes} selection rollouts per setting (max {study['settings']['max_steps']} "
              f"steps), cfgdp seed 0 (`cfgdp lambda-study`). Chosen (best selection success among the "
-             f"dynamic schedules, ties by validation MSE): **{chosen['label']}**, "
+             f"truly dynamic schedules, lambda at the grasp <= {lambda_study.DYNAMIC_FRACTION:g} lambda_max; "
+             f"ties by validation MSE): **{chosen['label']}** ({chosen['schedule_class']}), "
              f"{100 * chosen['success_rate']['value']:.0f} % [{100 * chosen['success_rate']['lo']:.0f}, "
              f"{100 * chosen['success_rate']['hi']:.0f}] on the selection set.", "",
              "![fig7](fig7_lambda_study.png)", "", "Best five settings (selection set):", "",
-             "| setting | success | grasped | val MSE |", "| --- | --- | --- | --- |",
+             "| setting | success | grasped | val MSE | lambda at the grasp | class |",
+             "| --- | --- | --- | --- | --- | --- |",
              *[f"| {r['label']} | {100 * r['success_rate']['value']:.0f} % | {100 * r['grasp_rate']['value']:.0f} % | "
-               f"{r.get('mse_exec', float('nan')):.4f} |" for r in lambda_study.best_rows(study)],
+               f"{r.get('mse_exec', float('nan')):.4f} | {r['lambda_at_grasp']:.2f} | {r['schedule_class']} |"
+               for r in lambda_study.best_rows(study)],
              "", f"The whole grid: `{study_dir / 'table.md'}`.", "",
              "## Fig. 3: wrist joint trajectories (closed loop from validation initial conditions)", "",
              "![fig3](fig3_wrist.png)", "", "```", json.dumps(fig3), "```", "",
@@ -768,7 +919,8 @@ def protocol(dataset, episodes: int, selection_episodes: int) -> dict:
     return {"demos": {"episodes": dataset.num_episodes, "seed_min": min(seeds) if seeds else None,
                       "seed_max": max(seeds) if seeds else None},
             "selection": {"first_seed": rollout.SEED_SETS["selection"], "per_setting": selection_episodes},
-            "test": {"first_seed": rollout.SEED_SETS["test"], "per_run": episodes}}
+            "test": {"first_seed": rollout.SEED_SETS["test"], "per_run": episodes},
+            "dev": {"first_seed": rollout.SEED_SETS["dev"], "used": False}}
 
 
 def protocol_lines(dataset, data: str, episodes: int, selection_episodes: int, seeds: int,
@@ -782,13 +934,17 @@ def protocol_lines(dataset, data: str, episodes: int, selection_episodes: int, s
             f"(here the lambda schedule, {selection_episodes} rollouts per setting; the films' initial "
             "conditions) is chosen on it;",
             f"- test: PRNGKey({pr['test']['first_seed']:_} + i), {episodes} rollouts per trained run; "
-            "only reported, nothing is chosen on it.", "",
+            "only reported, nothing is chosen on it (a fresh range: the former test range "
+            f"PRNGKey({rollout.DEV_SEED_BASE:_} + i), looked at while the project was developed, is now the "
+            "dev set and plays no part here).", "",
             f"Table cells: the mean over {seeds} training seed(s) and a 95 % interval "
             + ("over seeds and rollouts (two-stage bootstrap: seeds, then rollouts; "
-               "metrics.hierarchical_bootstrap), the range over seeds in brackets after it" if seeds > 1 else
+               "metrics.hierarchical_bootstrap), then `t [..]`, the Student-t interval over the per-seed "
+               "values (the seeds as the only unit), and the range over seeds in brackets" if seeds > 1 else
                "over rollouts (Wilson for rates, percentile bootstrap for means)")
-            + f". Completion time is over ALL rollouts, a timeout counted at the limit ({timeout_s:g} s) and the "
-            "timeouts listed apart; 'extra rotation' is the bolt turned beyond K strokes / 60 deg, so "
+            + ". Success counts exactly K cycles (the paper's), and also at least K cycles, then released "
+            f"and retracted. Completion time is over ALL rollouts, a timeout counted at the limit ({timeout_s:g} s) "
+            "and the timeouts listed apart, and over the successes alone; 'extra rotation' is the bolt turned beyond K strokes / 60 deg, so "
             "strokes that stop short of the 45 deg count show (a demo of the default task scores ~0, "
             "of the `legacy` task ~0.06: its strokes turn the bolt ~61.8 deg).", ""]
 
@@ -816,13 +972,45 @@ def answer_lines(table: dict, extra: dict, chosen: dict, seeds: int) -> str:
             "success, against " + "; ".join(lines) + ".\n")
 
 
+def ceiling_lines(ceiling: float | None, k: int, dp_row: dict | None) -> list[str]:
+    """The memoryless ceiling beside DP (metrics.memoryless_ceiling; tasks with the return
+    stroke, where the K + 1 decision states look alike)."""
+    if ceiling is None:
+        return []
+    line = (f"**The memoryless ceiling** (K = {k}): a policy without memory or S_t that must choose \"again or "
+            f"stop\" at K + 1 look-alike states succeeds at most K^K / (K+1)^(K+1) = {100 * ceiling:.1f} %")
+    if dp_row is not None:
+        v = dp_row["success_rate"]
+        line += f"; dp: {100 * v['value']:.1f} % [{100 * v['lo']:.1f}, {100 * v['hi']:.1f}]"
+    return [line + ".", ""]
+
+
+def beyond_sentence(extra: dict, chosen: dict) -> str:
+    """What the rows beyond the paper are."""
+    parts = []
+    ablations = [label for label in extra if label in POLICIES]
+    if ablations:
+        parts.append(f"the ablations ({', '.join(ablations)}) in closed loop")
+    if CONSTANT_ROW in extra:
+        parts.append(f"cfgdp with a constant lambda = {chosen['lambda_max']:g}, the chosen schedule's lambda_max "
+                     "(the same trained run, `policy.lambda_mode=constant`): dynamic against constant at the same "
+                     "lambda_max")
+    if "act + S_t (act-step)" in extra:
+        parts.append("ACT with S_t as an input token (`act.step_token=true`, its own training)")
+    if "act (z ~ prior)" in extra:
+        parts.append("the act run with z drawn from the prior N(0, I) at every call (`act.z_mode=prior`): "
+                     "stochastic where act (z = 0) is deterministic")
+    return "; ".join(parts) + "."
+
+
 def per_seed_lines(per_seed: dict) -> list[str]:
-    lines = ["| row | seed | success | repetitive | extra rotation | completion time (s) | premature stops | timeouts |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| row | seed | success | success, at least K | repetitive | extra rotation | completion time (s) | "
+             "premature stops | timeouts |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for label, rows in per_seed.items():
         for k, r in enumerate(rows):
             f = lambda e, pct=False: "n/a" if e["value"] is None else (f"{100 * e['value']:.1f} %" if pct else f"{e['value']:.2f}")
-            lines.append(f"| {label} | {k} | {f(r['success_rate'], True)} | {f(r['repetitive_actions'])} | "
+            lines.append(f"| {label} | {k} | {f(r['success_rate'], True)} | {f(r['success_at_least_rate'], True)} | "
+                         f"{f(r['repetitive_actions'])} | "
                          f"{f(r['repetitive_rotation'])} | {f(r['completion_time_s'])} | "
                          f"{f(r['premature_stop_rate'], True)} | {f(r['timeout_rate'], True)} |")
     return lines + [""]
