@@ -766,3 +766,15 @@ def test_paper_paired_rows_ceiling_and_schedule_lines():
     assert "| paper | lambda_max 1.1, S_t0 133.0, tau 1 | 0.00 |" in text and text.count("constant-like") >= 3
     assert "| S_t0=0 | lambda_max 1.5, S_t0 0.0, tau 1 | 1.50 | 1.50, 1.50 | constant-like |" in text
     assert "the best truly dynamic one" in text
+    # the answer reads the paired interval where there is one, the rows' own intervals where not
+    row = lambda v, lo, hi: {"success_rate": {"value": v, "lo": lo, "hi": hi}}  # noqa: E731
+    tab = {"dp": row(0.16, 0.13, 0.19), "cfgdp (paper's schedule)": row(0.13, 0.10, 0.17),
+           "cfgdp (schedule chosen on selection)": row(0.966, 0.94, 0.98)}
+    ext = {"cfgdp-nocfg": row(0.963, 0.94, 0.98), P.CONSTANT_ROW: row(0.95, 0.92, 0.97)}
+    pr = {"cfgdp (schedule chosen on selection)": {
+        "cfgdp-nocfg": {"success": {"diff": 0.003, "lo": -0.01, "hi": 0.017}},
+        P.CONSTANT_ROW: {"success": {"diff": 0.016, "lo": 0.002, "hi": 0.03}}}}
+    ans = P.answer_lines(tab, ext, {"label": "late", "schedule_class": "dynamic"}, 3, pr)
+    assert "cfgdp-nocfg 96.3 % [94.0, 98.0]: not distinguishable (the paired interval holds 0)" in ans
+    assert f"{P.CONSTANT_ROW} 95.0 % [92.0, 97.0]: higher (paired interval above 0) (+1.6 points" in ans
+    assert "dp 16.0 % [13.0, 19.0]: higher, intervals apart (+80.6 points)" in ans and "(late, dynamic)" in ans

@@ -768,10 +768,16 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     table_ctrl = pooled_table(ctrl_evals)
     per_seed = per_seed_summaries({**evals, **extra})
     paired = paired_table({**evals, **extra})
+    chosen_label = "cfgdp (schedule chosen on selection)"
+    # the chosen schedule against the paper's and the constant at its lambda_max, on the same poses
+    vs_schedules = paired_table({k: v for k, v in {**evals, **extra}.items()
+                                 if k in (chosen_label, "cfgdp (paper's schedule)", CONSTANT_ROW)},
+                                refs=("cfgdp (paper's schedule)", CONSTANT_ROW)).get(chosen_label, {})
     K = trained(cfg_run).cfg.sim.cycles
     ceiling = metrics.memoryless_ceiling(K) if trained(cfg_run).cfg.sim.final_return else None
     fileio.write_json_atomic(rep / "table1.json", {"paper": table, "beyond": table_extra, "control": table_ctrl,
                                                    "per_seed": per_seed, "paired": paired,
+                                                   "paired_schedules": vs_schedules,
                                                    "memoryless_ceiling": ceiling, "selected": chosen,
                                                    "best_by_formula": best, "decisions": study["decisions"],
                                                    "protocol": protocol(dataset, episodes, selection_episodes),
@@ -815,7 +821,8 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                             timeout_s=max_steps / trained(cfg_run).cfg.sim.control_hz),
             "## Table I (test set)", "", table_md(table, seeds),
             *ceiling_lines(ceiling, K, table.get("dp")),
-            answer_lines(table, table_extra, chosen, seeds)]
+            answer_lines(table, table_extra, chosen, seeds,
+                         {chosen_label: {**paired.get(chosen_label, {}), **vs_schedules}})]
     if table_extra:
         text += ["Beyond the paper (test set): " + beyond_sentence(table_extra, chosen), "",
                  table_md(table_extra, seeds)]
@@ -949,26 +956,38 @@ def protocol_lines(dataset, data: str, episodes: int, selection_episodes: int, s
             "of the `legacy` task ~0.06: its strokes turn the bolt ~61.8 deg).", ""]
 
 
-def answer_lines(table: dict, extra: dict, chosen: dict, seeds: int) -> str:
+def answer_lines(table: dict, extra: dict, chosen: dict, seeds: int, paired: dict | None = None) -> str:
     """The paper's comparison, answered from the test set: does CFG-DP with the schedule chosen
-    on the selection set beat cfgdp-nocfg and DP?"""
+    on the selection set beat cfgdp-nocfg and DP, the paper's schedule and the constant at its
+    lambda_max? paired: row -> {other row: {"success": metrics.paired_difference}} of the chosen
+    row (paired_table, plus the paper's schedule and the constant); where a pair is there the
+    verdict reads its interval (on the same poses), else the rows' own intervals."""
     def sr(row):
         v = row["success_rate"]
         return v["value"], v["lo"], v["hi"]
 
     a = sr(table["cfgdp (schedule chosen on selection)"])
+    mine = (paired or {}).get("cfgdp (schedule chosen on selection)", {})
     lines = []
     for name, row in (("dp", table.get("dp")), ("cfgdp-nocfg", extra.get("cfgdp-nocfg")),
-                      ("cfgdp (paper's schedule)", table["cfgdp (paper's schedule)"])):
+                      ("cfgdp (paper's schedule)", table["cfgdp (paper's schedule)"]),
+                      (CONSTANT_ROW, extra.get(CONSTANT_ROW))):
         if row is None:  # not trained in this scope
             continue
         b = sr(row)
-        verdict = ("higher, intervals apart" if a[1] > b[2] else "lower, intervals apart" if a[2] < b[1]
-                   else "not distinguishable (intervals overlap)")
-        lines.append(f"{name} {100 * b[0]:.1f} % [{100 * b[1]:.1f}, {100 * b[2]:.1f}]: {verdict} "
-                     f"({100 * (a[0] - b[0]):+.1f} points)")
-    return ("**The paper's comparison on the test set.** CFG-DP with the dynamic schedule chosen on the "
-            f"selection set ({chosen['label']}): {100 * a[0]:.1f} % [{100 * a[1]:.1f}, {100 * a[2]:.1f}] "
+        d = mine.get(name, {}).get("success")
+        if d is not None:
+            verdict = ("higher (paired interval above 0)" if d["lo"] > 0 else "lower (paired interval below 0)"
+                       if d["hi"] < 0 else "not distinguishable (the paired interval holds 0)")
+            diff = f"{100 * d['diff']:+.1f} points, paired [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]"
+        else:
+            verdict = ("higher, intervals apart" if a[1] > b[2] else "lower, intervals apart" if a[2] < b[1]
+                       else "not distinguishable (intervals overlap)")
+            diff = f"{100 * (a[0] - b[0]):+.1f} points"
+        lines.append(f"{name} {100 * b[0]:.1f} % [{100 * b[1]:.1f}, {100 * b[2]:.1f}]: {verdict} ({diff})")
+    return ("**The paper's comparison on the test set.** CFG-DP with the schedule chosen on the "
+            f"selection set ({chosen['label']}, {chosen.get('schedule_class', 'dynamic')}): "
+            f"{100 * a[0]:.1f} % [{100 * a[1]:.1f}, {100 * a[2]:.1f}] "
             "success, against " + "; ".join(lines) + ".\n")
 
 
