@@ -50,10 +50,25 @@ class SimConfig:
     # the last cycle's return stroke: false ends the episode's strokes at the top of the last
     # tighten stroke and releases there (with cycles=1: the control with nothing to count)
     final_return: bool = True
+    # Test-time perturbations of the clock (evaluation only; the demos refuse them, docs/sim.md,
+    # "Clock perturbations"): the arm is held still for hold_steps control steps while S_t counts
+    # on, once, from the step the grasp engages (hold_at=0, before cycle 1) or the step cycle
+    # hold_at is counted (1..K); arm_speed < 1 makes the arm slower (its joint targets move that
+    # fraction of the way to the commanded ones each control step).
+    hold_steps: int = 0
+    hold_at: int = 0
+    arm_speed: float = 1.0
 
     def validate(self) -> None:
         _positive(self, "image_height", "image_width", "cycles", "control_hz", "substeps",
                   "max_steps", "rest_steps", "solver_iterations", "ls_iterations")
+        if self.hold_steps < 0:
+            raise ConfigError(f"sim.hold_steps={self.hold_steps}: must be >= 0")
+        if not 0 <= self.hold_at <= self.cycles:
+            raise ConfigError(f"sim.hold_at={self.hold_at}: must be in [0, sim.cycles={self.cycles}] "
+                              "(0: at the grasp, k: once cycle k is counted)")
+        if not 0.0 < self.arm_speed <= 1.0:
+            raise ConfigError(f"sim.arm_speed={self.arm_speed}: must be in (0, 1]")
         if self.task_variant not in TASK_VARIANTS:
             raise ConfigError(f"sim.task_variant={self.task_variant!r}: must be one of "
                               f"{', '.join(TASK_VARIANTS)}")

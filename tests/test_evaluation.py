@@ -84,6 +84,51 @@ def test_a_controller_that_holds_still_times_out(env, sim_cfg2):
     assert res.traces["qpos"].shape == (N_ENVS, MAX_STEPS + 1, 7)
 
 
+def test_the_clock_perturbation_holds_the_arm_exactly_while_S_t_counts_on(env, sim_cfg2):
+    """sim.hold_steps / sim.hold_at (per rollout through env_params, one compile): from the step
+    the grasp engages (hold_at 0) or the step cycle k is counted (hold_at k) the arm, the tool and
+    the task stand exactly still for hold_steps control steps while S_t counts on; before it the
+    rollout is bit for bit the unperturbed one, after it the arm moves again; hold_steps 0 changes
+    nothing."""
+    from cfgdp_jax.sim.env import EnvParams
+
+    seeds = [0, 1, 2, R.EVAL_SEED_BASE]
+    ctrl = R.scripted_controller(env, exec_steps=4)
+    base = R.closed_loop(env, ctrl, seeds, max_steps=120)
+    d = env.default_params
+    holds = [(0, 0), (12, 0), (7, 1), (12, 2)]  # (hold_steps, hold_at) per rollout
+    params = EnvParams(*[np.full(4, np.asarray(x)) for x in d])._replace(
+        hold_steps=np.asarray([h for h, _ in holds], np.int32), hold_at=np.asarray([a for _, a in holds], np.int32))
+    res = R.closed_loop(env, ctrl, seeds, max_steps=120, env_params=params)
+    tb, tr = base.traces, res.traces
+    for k in ("qpos", "cycles", "bolt_angle", "grasped", "timestep"):
+        np.testing.assert_array_equal(tr[k][0], tb[k][0])  # hold_steps 0: the same rollout
+    for i, (n, at) in enumerate(holds[1:], start=1):
+        g = tb["grasped"][i]
+        f = int(np.argmax(g & ~np.roll(g, 1))) if at == 0 else int(np.argmax(tb["cycles"][i] == at))
+        assert 0 < f and (at > 0 or tb["cycles"][i, f] == 0)
+        for k in ("qpos", "cycles", "bolt_angle", "grasped"):
+            np.testing.assert_array_equal(tr[k][i, :f + 1], tb[k][i, :f + 1])  # the same until it starts
+            for j in range(1, n + 1):
+                np.testing.assert_array_equal(tr[k][i, f + j], tr[k][i, f])  # exactly still
+        np.testing.assert_array_equal(tr["timestep"][i], np.arange(tr["timestep"].shape[1]))  # the clock runs
+        assert np.abs(tr["qpos"][i, f + n + 2] - tr["qpos"][i, f]).max() > 1e-4  # and the arm moves again
+    with pytest.raises(ValueError, match="leading axis of 4"):
+        R.closed_loop(env, ctrl, seeds, max_steps=8, env_params=d)
+
+
+def test_clock_perturbation_settings_are_checked_and_refused_for_demos(tmp_path):
+    from cfgdp_jax.data.demos import make_demos
+
+    for bad, match in (("sim.hold_steps=-1", "sim.hold_steps"), ("sim.hold_at=3", "sim.hold_at"),
+                       ("sim.arm_speed=0", "sim.arm_speed"), ("sim.arm_speed=1.5", "sim.arm_speed")):
+        with pytest.raises(ConfigError, match=match):
+            get_config("tiny", [bad])
+    with pytest.raises(ConfigError, match="evaluation only"):
+        make_demos(get_config("tiny", ["sim.hold_steps=10"]), tmp_path / "d")
+    assert not (tmp_path / "d").exists()
+
+
 @pytest.fixture(scope="module")
 def evaluated(tiny_run):
     out = tiny_run / "eval"

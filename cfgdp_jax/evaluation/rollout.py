@@ -153,7 +153,8 @@ def _snapshot(env: Env, state) -> dict:
 
 
 def _env_fns(env: Env):
-    """(init(keys [N, 2]) -> (state, snap), step(state, actions [N, 7]) -> (state, snap)), jitted.
+    """(init(keys [N, 2], params: EnvParams [N]) -> (state, snap), step(state, actions [N, 7]) ->
+    (state, snap)), jitted.
 
     One compiled control step serves every controller (chunks of T_a steps are T_a calls: the
     dispatch costs far less than the physics), so DP, CFG-DP and ACT share one compile."""
@@ -161,9 +162,9 @@ def _env_fns(env: Env):
     if hit is not None and hit[0] is env:
         return hit[1]
 
-    def init_one(k):
+    def init_one(k, params):
         k_pose, _ = jax.random.split(k)  # as sim/rollout.init_episode
-        s = env.reset(k_pose)
+        s = env.reset(k_pose, params)
         return s, _snapshot(env, s)
 
     def step(state, actions):
@@ -248,12 +249,14 @@ def _render(renderer, snap: dict, rows: np.ndarray) -> dict:
 
 
 def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: int | None = None,
-                record: Sequence[int] = (), key: jax.Array | None = None,
+                record: Sequence[int] = (), key: jax.Array | None = None, env_params=None,
                 progress: bool = False, desc: str = "rollout") -> RolloutResult:
     """Roll `ctrl` out from the initial conditions PRNGKey(seed) for `seeds` (N rollouts, all
     vmapped together). Returns a RolloutResult over S = min(max_steps, last done step) + 1
     frames. `record`: rollout indices whose every frame is rendered (for MCAP / MP4).
-    `key`: sampling key of the policy (call c uses fold_in(key, c))."""
+    `key`: sampling key of the policy (call c uses fold_in(key, c)). env_params: the rollouts'
+    task settings (sim/env.EnvParams with a leading axis N, e.g. a clock perturbation that
+    differs across them: traced, so it compiles nothing new; default: the env's own)."""
     seeds = np.asarray([int(s) for s in seeds], np.int64)
     N = len(seeds)
     if N == 0:
@@ -271,7 +274,11 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
     timing = {"policy_s": 0.0, "physics_s": 0.0, "render_s": 0.0, "calls": 0}
     t_start = time.perf_counter()
 
-    state, snap0 = init(keys)
+    if env_params is None:
+        env_params = jax.tree.map(lambda x: jnp.broadcast_to(x, (N,) + jnp.shape(x)), env.default_params)
+    elif any(np.shape(x)[:1] != (N,) for x in jax.tree_util.tree_leaves(env_params)):
+        raise ValueError(f"closed_loop: env_params need a leading axis of {N} (one per seed)")
+    state, snap0 = init(keys, env_params)
     snap0 = jax.device_get(snap0)
     frames = [{k: np.asarray(snap0[k]) for k in TRACE_FIELDS}]  # one dict [N, ...] per frame
     render_in = [{k: np.asarray(snap0["render_" + k]) for k in ("qpos", "mocap_pos", "mocap_quat")}]

@@ -60,6 +60,9 @@ class EnvParams(NamedTuple):
     required_cycles: jax.Array  # int32, K
     max_steps: jax.Array  # int32, timeout in control steps
     rest_steps: jax.Array  # int32, control steps of rest in the end-zone that end the episode
+    hold_steps: jax.Array  # int32, the clock perturbation's length (0: none; sim.hold_steps)
+    hold_at: jax.Array  # int32, when it starts: 0 at the grasp, k once cycle k is counted
+    arm_speed: jax.Array  # f32, fraction of the way the joint targets move a step (1: as commanded)
 
 
 class TaskState(NamedTuple):
@@ -78,6 +81,8 @@ class TaskState(NamedTuple):
     phase: jax.Array  # int32, index into spec.PHASES
     done: jax.Array  # bool
     success: jax.Array  # bool
+    hold_left: jax.Array  # int32, control steps the arm is still held for (clock perturbation)
+    hold_done: jax.Array  # bool, the perturbation has started (it happens once)
 
 
 class EnvState(NamedTuple):
@@ -146,7 +151,8 @@ def make_env(sim_cfg) -> Env:
     hand_closed = HAND_CLOSED_FRAC * scene.HAND_CLOSED
     hand_open = HAND_OPEN_FRAC * scene.HAND_CLOSED
     default_params = EnvParams(jnp.int32(sim_cfg.cycles), jnp.int32(sim_cfg.max_steps),
-                               jnp.int32(sim_cfg.rest_steps))
+                               jnp.int32(sim_cfg.rest_steps), jnp.int32(sim_cfg.hold_steps),
+                               jnp.int32(sim_cfg.hold_at), jnp.float32(sim_cfg.arm_speed))
     xy_r = float(sim_cfg.workpiece_xy_range)
     yaw_r = math.radians(sim_cfg.workpiece_yaw_range_deg)
 
@@ -176,7 +182,8 @@ def make_env(sim_cfg) -> Env:
         task = TaskState(bolt_angle=f0, wrench_angle=f0, grasp_offset=f0, stroke_low=f0, stroke_high=f0,
                          armed=jnp.bool_(True), cycles=i0, grasped=b0, ever_grasped=b0, rest_count=i0,
                          grip_prev=d.site_xpos[grip_id], in_end_zone=b0,
-                         phase=jnp.int32(spec.PHASE_INDEX["reach"]), done=b0, success=b0)
+                         phase=jnp.int32(spec.PHASE_INDEX["reach"]), done=b0, success=b0,
+                         hold_left=i0, hold_done=b0)
         return EnvState(d, task, i0, pose, params)
 
     def reset(key, params=None):
@@ -187,9 +194,12 @@ def make_env(sim_cfg) -> Env:
 
     def step(state: EnvState, action) -> EnvState:
         action = jnp.clip(jnp.asarray(action, jnp.float32), ctrl_lo, ctrl_hi)
+        p = state.params
+        slow = state.data.ctrl + p.arm_speed * (action - state.data.ctrl)
+        action = jnp.where(p.arm_speed < 1.0, slow, action)
         d = physics(state.data.replace(ctrl=action))
         d = d.replace(site_xpos=mjx.kinematics(mx, d).site_xpos)  # sites at the new qpos
-        tk, p, pose = state.task, state.params, state.pose
+        tk, pose = state.task, state.pose
         grip = d.site_xpos[grip_id]
         hq = d.qpos[6]
         # kinematic wrench: follows the grip site's angle while grasped (unwrapped, no jumps)
@@ -227,9 +237,21 @@ def make_env(sim_cfg) -> Env:
                                               jnp.where(ever, spec.PHASE_INDEX["retract"], spec.PHASE_INDEX["reach"]))))
         mpos, mquat = mocap_for(pose, w, bolt, m.nmocap)
         d = d.replace(mocap_pos=mpos, mocap_quat=mquat)
+        # the clock perturbation starts once: at the grasp (hold_at 0, no cycle yet) or as cycle
+        # hold_at is counted
+        start = ((p.hold_at == 0) & engage & (tk.cycles == 0)) | ((p.hold_at >= 1) & count & (cycles == p.hold_at))
+        start = start & ~tk.hold_done & (p.hold_steps > 0)
         task = TaskState(bolt, w, offset, low, high, armed, cycles, grasped, ever, rest_count, grip, in_zone,
-                         phase.astype(jnp.int32), done, success)
+                         phase.astype(jnp.int32), done, success, jnp.where(start, p.hold_steps, 0),
+                         tk.hold_done | start)
         new = EnvState(d, task, t, pose, p)
+        # while held: the arm, the tool and the task stand still (the physics is not stepped) and
+        # only S_t counts on, to the timeout
+        held_done = t >= p.max_steps
+        held = state._replace(timestep=t, task=tk._replace(
+            hold_left=tk.hold_left - 1, done=held_done,
+            phase=jnp.where(held_done, spec.PHASE_INDEX["done"], tk.phase).astype(jnp.int32)))
+        new = jax.tree.map(lambda h, nw: jnp.where(tk.hold_left > 0, h, nw), held, new)
         frozen = state.task.done
         return jax.tree.map(lambda old, nw: jnp.where(frozen, old, nw), state, new)
 
