@@ -348,6 +348,53 @@ def _run_entropy(args) -> int:
     return 0
 
 
+def _args_clock_study(p):
+    from cfgdp_jax.evaluation.rollout import SEED_SETS
+
+    p.add_argument("--runs", nargs="+", required=True, help="run directories (a row each)")
+    p.add_argument("--labels", nargs="+", default=None, help="the rows' names (default: the runs' names)")
+    p.add_argument("--out", default="runs/clock_study", help="output directory (default runs/clock_study)")
+    p.add_argument("--episodes", type=int, default=100, help="rollouts per row and condition (default 100)")
+    p.add_argument("--set", default="test", choices=tuple(SEED_SETS), help="initial conditions (default test)")
+    p.add_argument("--holds", nargs="+", type=int, default=None, metavar="D",
+                   help="hold lengths d (control steps), each at the grasp and after cycle 1 (default 10 20 40)")
+    p.add_argument("--arm-speeds", nargs="*", type=float, default=None, metavar="S",
+                   help="slower arms (default 0.7 0.5)")
+    p.add_argument("--max-steps", type=int, default=None, help="default sim.max_steps")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _run_clock_study(args) -> int:
+    from pathlib import Path
+
+    from cfgdp_jax.config import ConfigError
+    from cfgdp_jax.evaluation import clock_study as CS
+    from cfgdp_jax.evaluation.rollout import SEED_SETS
+    from cfgdp_jax.policies.api import load_run
+
+    labels = args.labels or [Path(r).name for r in args.runs]
+    if len(labels) != len(args.runs) or len(set(labels)) != len(labels):
+        raise ConfigError(f"--labels: one distinct label per run ({len(args.runs)} runs, got {labels})")
+    if args.episodes < 1:
+        raise ConfigError(f"--episodes={args.episodes}: must be >= 1")
+    conditions = CS.CONDITIONS
+    if args.holds is not None or args.arm_speeds is not None:
+        holds = (10, 20, 40) if args.holds is None else tuple(args.holds)
+        speeds = (0.7, 0.5) if args.arm_speeds is None else tuple(args.arm_speeds)
+        if any(d < 1 for d in holds) or any(not 0 < v < 1 for v in speeds):
+            raise ConfigError(f"--holds {holds} must be >= 1, --arm-speeds {speeds} in (0, 1)")
+        conditions = (CS.Condition(), *(CS.Condition(d, k) for k in (0, 1) for d in holds),
+                      *(CS.Condition(arm_speed=v) for v in speeds))
+    rows = {lab: load_run(r, overrides=args.overrides) for lab, r in zip(labels, args.runs)}
+    study = CS.run_clock_study(rows, args.out, episodes=args.episodes, conditions=conditions,
+                               seed_offset=SEED_SETS[args.set], max_steps=args.max_steps,
+                               progress=not args.no_progress)
+    for lab, row in study["rows"].items():
+        print(lab + ": " + ", ".join(f"{c} {100 * v['success_rate']['value']:.0f} %"
+                                     for c, v in row["conditions"].items()))
+    return 0
+
+
 def _args_probe(p):
     from cfgdp_jax.evaluation.probe import FEATURES, QUESTIONS
 
@@ -566,6 +613,8 @@ COMMANDS = {
     "lambda-study": Command("the guidance schedule over a grid, selection set", _args_lambda_study,
                             _run_lambda_study, "run"),
     "entropy": Command("conditional entropy H(A_t|O_t) over time (Fig. 5)", _args_entropy, _run_entropy, "run"),
+    "clock-study": Command("trained runs with the clock perturbed at test time (arm held while S_t counts on)",
+                           _args_clock_study, _run_clock_study, "run"),
     "probe": Command("linear probes of a demos directory: stroke 1 vs 2, pre-grasp vs post-release",
                      _args_probe, _run_probe, None),
     "paper": Command("train, evaluate and ablate everything; write reports/<config>/REPORT.md", _args_paper,
