@@ -504,8 +504,11 @@ def test_lerobot_joint_missing_from_info(tmp_path):
 def test_mapping_errors_name_the_key(tmp_path):
     good = json.loads(_mapping(tmp_path).read_text())
     for bad, word in ((dict(good, format="rosbag1"), "format"),
-                      (dict(good, cameras={"head": "/a"}), "cameras"),
-                      (dict(good, joints={**good["joints"], "names": ROBOT_JOINTS[:5]}), "joints.names"),
+                      (dict(good, cameras={}), "cameras"),
+                      (dict(good, cameras={"qpos": "/a"}), "reserved"),
+                      (dict(good, cameras={"front": {"topic": "/a", "height": 0}}), "cameras.front.height"),
+                      (dict(good, joints={**good["joints"], "names": ROBOT_JOINTS[:5] * 2}), "joints.names"),
+                      (dict(good, joints={**good["joints"], "units": ["rad"]}), "joints.units"),
                       (dict(good, control_hz=0), "control_hz"),
                       (dict(good, colour="red"), "unknown key")):
         with pytest.raises(MappingError, match=word):

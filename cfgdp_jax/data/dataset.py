@@ -28,7 +28,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from cfgdp_jax import fileio
-from cfgdp_jax.data.episode import ARRAY_FIELDS, EpisodeError, validate_episode
+from cfgdp_jax.data.episode import FRAME_FIELDS, EpisodeError, validate_episode
+from cfgdp_jax.data.features import RobotFeatures, episode_features
 from cfgdp_jax.data.mcap_io import read_episode
 from cfgdp_jax.fileio import to_jsonable
 
@@ -45,9 +46,10 @@ SPLITS = ("train", "val")
 class Dataset:
     """Episodes concatenated over frames. N = total frames, E = episodes, H x W = image size.
 
-    head, wrist   uint8   [N, H, W, 3]  RGB
-    qpos, qvel    float32 [N, 7]        joint positions (rad; hand in its own units) / velocities
-    action        float32 [N, 7]        commanded joint targets at each frame
+    images        {camera: uint8 [N, H, W, 3]} RGB, one entry per camera of `features`, in
+                  its order (also readable as attributes: ds.head for the simulator's data)
+    qpos, qvel    float32 [N, J]        joint positions (features.joint_units) / velocities
+    action        float32 [N, A]        commanded joint targets at each frame
     timestep      int32   [N]           S_t, restarting at 0 in every episode
     cycles        int32   [N]; bolt_angle float32 [N] (rad); grasped, in_end_zone bool [N];
     phase         int32   [N]           index into sim.spec.PHASES
@@ -55,10 +57,10 @@ class Dataset:
     split         <U5     [E]           "train" or "val" per episode
     meta          tuple of E dicts      each episode's metadata (seed, workpiece_pose, ...)
     files         tuple of E str        source file per episode ("" for in-memory episodes)
+    features      data/features.RobotFeatures: joints, actions, cameras, control rate
     """
 
-    head: np.ndarray
-    wrist: np.ndarray
+    images: dict
     qpos: np.ndarray
     qvel: np.ndarray
     action: np.ndarray
@@ -74,6 +76,22 @@ class Dataset:
     files: tuple = ()
     skipped: tuple = ()  # (file, reason) of each bad file left out by load_dataset
     fingerprint: dict | None = None  # load_dataset's data_fingerprint of the directory (None in memory)
+    features: RobotFeatures | None = None
+
+    def __getattr__(self, name: str):
+        """A camera's images by its name (ds.head), as the frame arrays are attributes."""
+        images = self.__dict__.get("images")
+        if images is not None and name in images:
+            return images[name]
+        raise AttributeError(f"{type(self).__name__} has no attribute or camera {name!r}")
+
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        return tuple(self.images)
+
+    def arrays(self) -> dict:
+        """{camera: images, qpos, action, timestep}: what training windows are cut from."""
+        return {**self.images, "qpos": self.qpos, "action": self.action, "timestep": self.timestep}
 
     # -- sizes -------------------------------------------------------------------------------
     @property
@@ -96,8 +114,8 @@ class Dataset:
 
     @property
     def image_shape(self) -> tuple[int, int]:
-        """(H, W) of the camera images."""
-        return tuple(int(s) for s in self.head.shape[1:3])
+        """(H, W) of the first camera's images."""
+        return tuple(int(s) for s in next(iter(self.images.values())).shape[1:3])
 
     @property
     def success(self) -> np.ndarray:
@@ -127,8 +145,10 @@ class Dataset:
     def episode(self, e: int) -> dict:
         """Episode `e` as an episode dict (views into the frame arrays, plus its meta)."""
         s = self.episode_slice(e)
-        ep = {k: getattr(self, k)[s] for k in ARRAY_FIELDS}
+        ep = {**{c: v[s] for c, v in self.images.items()}, **{k: getattr(self, k)[s] for k in FRAME_FIELDS}}
         ep["meta"] = dict(self.meta[e]) if self.meta else {}
+        if self.features is not None:
+            ep["features"] = self.features
         return ep
 
     def select(self, episodes: Iterable[int]) -> "Dataset":
@@ -139,8 +159,9 @@ class Dataset:
         rows = np.concatenate([np.arange(self.episode_slice(e).start, self.episode_slice(e).stop)
                                for e in idx])
         lengths = self.episode_lengths[idx]
-        kw = {k: getattr(self, k)[rows] for k in ARRAY_FIELDS}
-        return Dataset(**kw, episode_ends=np.cumsum(lengths).astype(np.int64),
+        kw = {k: getattr(self, k)[rows] for k in FRAME_FIELDS}
+        return Dataset(images={c: v[rows] for c, v in self.images.items()}, **kw,
+                       features=self.features, episode_ends=np.cumsum(lengths).astype(np.int64),
                        split=self.split[idx].copy(),
                        meta=tuple(self.meta[e] for e in idx) if self.meta else (),
                        files=tuple(self.files[e] for e in idx) if self.files else (),
@@ -150,7 +171,8 @@ class Dataset:
 def dataset_from_episodes(episodes: Sequence[dict], files: Sequence[str] | None = None) -> Dataset:
     """Concatenate episode dicts (the contract in data/episode.py) into a Dataset.
 
-    Each episode is validated; all must share the image size. The split of episode e is
+    Each episode is validated; all must share the features (joints, cameras, image sizes,
+    control rate; data/features.py). The split of episode e is
     `ep["meta"]["split"]` ("train" / "val"). `files` optionally names the source of each episode.
     """
     if len(episodes) == 0:
@@ -163,17 +185,19 @@ def dataset_from_episodes(episodes: Sequence[dict], files: Sequence[str] | None 
         if split not in SPLITS:
             raise EpisodeError(f"{where}: meta.split={split!r}, expected 'train' or 'val'")
         eps.append(ep)
-    shape0 = eps[0]["head"].shape[1:]
+    feats = eps[0]["features"]
     for i, ep in enumerate(eps):
-        for cam in ("head", "wrist"):
-            if ep[cam].shape[1:] != shape0:
-                where = files[i] if files else f"episode {i}"
-                raise EpisodeError(f"{where}: {cam} images are {ep[cam].shape[1:3]}, "
-                                   f"other episodes have {shape0[:2]}")
+        diff = ep["features"].differences(feats)
+        if diff:
+            where = files[i] if files else f"episode {i}"
+            raise EpisodeError(f"{where}: its features differ from the other episodes' "
+                               f"({'; '.join(diff)})")
     kw = {k: np.concatenate([ep[k] for ep in eps]).astype(dtype, copy=False)
-          for k, dtype in ARRAY_FIELDS.items()}
+          for k, dtype in FRAME_FIELDS.items()}
+    images = {c: np.concatenate([ep[c] for ep in eps]).astype(np.uint8, copy=False)
+              for c in feats.camera_names}
     lengths = np.array([len(ep["timestep"]) for ep in eps], dtype=np.int64)
-    return Dataset(**kw, episode_ends=np.cumsum(lengths),
+    return Dataset(images=images, **kw, features=feats, episode_ends=np.cumsum(lengths),
                    split=np.array([ep["meta"]["split"] for ep in eps], dtype="<U5"),
                    meta=tuple(to_jsonable(ep["meta"]) for ep in eps),
                    files=tuple(files) if files else ("",) * len(eps))
@@ -209,6 +233,8 @@ def data_fingerprint(directory: str | os.PathLike, files: Sequence[Path] | None 
         try:
             summary = json.loads(summary_path.read_text())
             summary = {k: v for k, v in summary.items() if k not in RERUN_SUMMARY_KEYS}
+            if _default_features(summary):  # what the summary read as without them
+                summary.pop("features")
             text = json.dumps(summary, sort_keys=True)
         except (OSError, ValueError, AttributeError):
             text = summary_path.read_bytes().decode("utf-8", "replace")
@@ -218,6 +244,32 @@ def data_fingerprint(directory: str | os.PathLike, files: Sequence[Path] | None 
         h.update(f"{f.name}\t{f.stat().st_size}\n".encode())
     return {"directory": str(directory.resolve()), "summary_sha256": summary_sha,
             "files": [f.name for f in files], "sha256": h.hexdigest()}
+
+
+def _default_features(summary: dict) -> bool:
+    """Whether a dataset.json's features are the simulator's at its config (what a summary from
+    before the features reads as): they leave the data's fingerprint as it was."""
+    from cfgdp_jax.data.features import FeaturesError, simulator_features
+
+    f, sim = summary.get("features"), (summary.get("config") or {}).get("sim") or {}
+    try:
+        return f is not None and RobotFeatures.from_json(f) == simulator_features(
+            sim["image_height"], sim["image_width"], sim.get("control_hz", 10))
+    except (FeaturesError, KeyError, TypeError):
+        return False
+
+
+def summary_features(directory: str | os.PathLike) -> RobotFeatures | None:
+    """The features `directory/dataset.json` declares (None: no dataset.json, or one from before
+    the features); FeaturesError names the file and the field."""
+    path = Path(directory) / "dataset.json"
+    try:
+        summary = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(summary, dict) or "features" not in summary:
+        return None
+    return RobotFeatures.from_json(summary["features"], where=f"{path}: features")
 
 
 def _cache_key(files: Sequence[Path]) -> str:
@@ -247,11 +299,11 @@ def _read_all(paths: list[str], workers: int) -> list[tuple[str, dict | None, st
 
 def _save_cache(path: Path, ds: Dataset, skipped: list[tuple[str, str]]) -> None:
     """Write the cache atomically (fileio.savez_atomic)."""
-    arrays = {k: getattr(ds, k) for k in ARRAY_FIELDS}
+    arrays = {**ds.images, **{k: getattr(ds, k) for k in FRAME_FIELDS}}
     arrays["episode_ends"] = ds.episode_ends
     arrays["split"] = ds.split
     side = {"version": CACHE_VERSION, "meta": list(ds.meta), "files": list(ds.files),
-            "skipped": skipped}
+            "skipped": skipped, "features": ds.features.to_json()}
     arrays["json"] = np.array(json.dumps(side))
     fileio.savez_atomic(path, compressed=False, **arrays)
     for old in path.parent.glob("dataset-*.npz"):  # drop caches of earlier directory states
@@ -271,8 +323,12 @@ def _load_cache(path: Path) -> tuple[Dataset, list[tuple[str, str]]] | None:
             side = json.loads(str(z["json"][()]))
             if side.get("version") != CACHE_VERSION:
                 return None
-            kw = {k: z[k] for k in ARRAY_FIELDS}
-            ds = Dataset(**kw, episode_ends=z["episode_ends"].astype(np.int64),
+            kw = {k: z[k] for k in FRAME_FIELDS}
+            # a cache from before the features: the simulator's cameras
+            feats = (RobotFeatures.from_json(side["features"], str(path)) if "features" in side
+                     else episode_features(z))
+            ds = Dataset(images={c: z[c] for c in feats.camera_names}, **kw, features=feats,
+                         episode_ends=z["episode_ends"].astype(np.int64),
                          split=z["split"].astype("<U5"), meta=tuple(side["meta"]),
                          files=tuple(side["files"]))
         if len(ds.meta) != ds.num_episodes or ds.num_frames != len(ds.timestep):
@@ -327,6 +383,10 @@ def load_dataset(directory: str | os.PathLike, *, split: str | None = None,
         ds, skipped = loaded
         if skipped and on_error == "raise":
             raise EpisodeError(skipped[0][1])
+    declared = summary_features(directory)
+    if declared is not None and ds.features.differences(declared):
+        raise EpisodeError(f"{directory / 'dataset.json'}: its features differ from the episode files' "
+                           f"({'; '.join(declared.differences(ds.features))})")
     if verbose:
         for _, err in skipped:  # one line per bad file; err starts with the file's path
             _log.warning(f"load_dataset skipped {err}")
@@ -342,4 +402,5 @@ def load_dataset(directory: str | os.PathLike, *, split: str | None = None,
 
 
 
-__all__ = ["Dataset", "dataset_from_episodes", "load_dataset", "episode_files", "data_fingerprint"]
+__all__ = ["Dataset", "dataset_from_episodes", "load_dataset", "episode_files", "data_fingerprint",
+           "summary_features"]

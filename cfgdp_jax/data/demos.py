@@ -31,6 +31,7 @@ import numpy as np
 
 from cfgdp_jax.config import Config, ConfigError, to_dict, with_settings_added_later
 from cfgdp_jax.data.episode import EpisodeError
+from cfgdp_jax.data.features import config_features
 from cfgdp_jax import fileio
 from cfgdp_jax.data.mcap_io import read_episode, read_metadata, write_episode
 from cfgdp_jax.data.stats import cycle_end_summary, describe_lengths
@@ -160,9 +161,10 @@ def _existing_ok(path: Path, seed: int, split: str, cfg: Config) -> tuple[dict |
     m = ep["meta"]
     if int(m["seed"]) != int(seed) or m["split"] != split:
         return None, f"{path}: seed/split {m['seed']}/{m['split']}, expected {seed}/{split}"
-    if ep["head"].shape[1:3] != (cfg.sim.image_height, cfg.sim.image_width):
-        return None, f"{path}: images are {ep['head'].shape[1:3]}, expected " \
-                     f"{(cfg.sim.image_height, cfg.sim.image_width)}"
+    for cam in ep["features"].camera_names:
+        if ep[cam].shape[1:3] != (cfg.sim.image_height, cfg.sim.image_width):
+            return None, f"{path}: images are {ep[cam].shape[1:3]}, expected " \
+                         f"{(cfg.sim.image_height, cfg.sim.image_width)}"
     return ep, None
 
 
@@ -202,7 +204,7 @@ def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False
     seeds = episode_seeds(cfg)
     split = split_assignment(n, cfg.data.val_fraction, cfg.data.split_seed)
     base = {"version": SUMMARY_VERSION, "writer": WRITER, "source": "scripted",
-            "fingerprint": _fingerprint(cfg),
+            "fingerprint": _fingerprint(cfg), "features": config_features(cfg).to_json(),
             "config": {"name": cfg.name, "sim": to_dict(cfg.sim), "data": to_dict(cfg.data)},
             "seed_rule": f"episode i uses simulator seed data.seed * {SEED_STRIDE} + i",
             "split_rule": "numpy default_rng(data.split_seed).permutation(n); first "
@@ -250,7 +252,7 @@ def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False
                             required_cycles=int(meta.get("required_cycles", cfg.sim.cycles)),
                             length=int(len(ep["timestep"])))
                 meta.setdefault("source", "scripted")
-                ep = {**ep, "meta": meta}
+                ep = {**ep, "meta": meta, "features": config_features(cfg)}
                 write_episode(episode_path(directory, i), ep, cfg.data.image_format,
                               cfg.data.jpeg_quality, overwrite=True)
                 done[i] = _light(ep)

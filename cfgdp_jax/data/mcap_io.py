@@ -34,7 +34,8 @@ from cfgdp_jax import fileio
 from cfgdp_jax.data import schemas
 from cfgdp_jax.fileio import to_jsonable
 from cfgdp_jax.data.episode import META_FIELDS, POLICY_FIELDS, SCENE_FIELDS, EpisodeError, validate_episode
-from cfgdp_jax.sim.spec import JOINT_NAMES, NUM_JOINTS, PHASES
+from cfgdp_jax.data.features import RobotFeatures, simulator_features
+from cfgdp_jax.sim.spec import PHASES
 
 FORMAT_VERSION = 1
 NS_PER_STEP = 100_000_000  # 10 Hz control: log time of frame t is t * NS_PER_STEP
@@ -46,8 +47,15 @@ class EpisodeExistsError(EpisodeError, FileExistsError):
     """write_episode would overwrite an existing file (pass overwrite=True to allow it)."""
 
 
-def _stamp(t: int) -> dict:
-    ns = t * NS_PER_STEP
+def step_ns(t: int, control_hz: float = 10.0) -> int:
+    """Log time (ns) of frame t at `control_hz` (10 Hz: t * NS_PER_STEP exactly)."""
+    if control_hz == 10.0:
+        return t * NS_PER_STEP
+    return int(round(t * 1e9 / control_hz))
+
+
+def _stamp(t: int, control_hz: float = 10.0) -> dict:
+    ns = step_ns(t, control_hz)
     return {"sec": ns // _NS_PER_SEC, "nsec": ns % _NS_PER_SEC}
 
 
@@ -119,12 +127,15 @@ def write_episode(path: str | os.PathLike, ep: dict, image_format: str = "jpeg",
 
 def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
     T = len(ep["timestep"])
-    H, W = ep["head"].shape[1:3]
+    feats: RobotFeatures = ep["features"]
+    hz = feats.control_hz
+    cams = {c: schemas.camera_topic(c) for c in feats.camera_names}
+    H, W = ep[feats.camera_names[0]].shape[1:3]
     w = Writer(f, compression=CompressionType.ZSTD)
     w.start(profile="", library=LIBRARY)
     schema_ids = {}
     policy = ep.get("policy")
-    topics = dict(schemas.TOPICS)
+    topics = {**{t: schemas.CAMERA_SCHEMA for t in cams.values()}, **schemas.FRAME_TOPICS}
     topics.update({t: n for t, n in schemas.OPTIONAL_TOPICS.items() if ep.get(schemas.OPTIONAL_FIELDS[t]) is not None})
     for name in sorted(set(topics.values())):
         schema_ids[name] = w.register_schema(name=name, encoding=schemas.SCHEMA_ENCODING,
@@ -138,11 +149,12 @@ def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
     w.add_metadata("episode", {k: json.dumps(v) for k, v in meta.items()})
     w.add_metadata("cfgdp", {
         "format_version": json.dumps(FORMAT_VERSION),
-        "joint_names": json.dumps(list(JOINT_NAMES)),
+        "joint_names": json.dumps(list(feats.joint_names)),
         "phases": json.dumps(list(PHASES)),
         "image_height": json.dumps(int(H)),
         "image_width": json.dumps(int(W)),
         "image_format": json.dumps(image_format),
+        "features": json.dumps(feats.to_json()),
     })
     # float32 -> exact float64 -> Python float; repr of it parses back to the same float32.
     qpos = ep["qpos"].astype(np.float64).tolist()
@@ -161,21 +173,21 @@ def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
         wrench = scene["wrench_angle"].astype(np.float64).tolist()
 
     def put(topic: str, t: int, msg: dict) -> None:
-        ns = t * NS_PER_STEP
+        ns = step_ns(t, hz)
         w.add_message(channel_id=chan[topic], log_time=ns, publish_time=ns, sequence=t,
                       data=json.dumps(msg, allow_nan=False, separators=(",", ":")).encode())
 
     for t in range(T):
-        stamp = _stamp(t)
-        for cam, topic in schemas.CAMERA_TOPICS.items():
+        stamp = _stamp(t, hz)
+        for cam, topic in cams.items():
             data = encode_image(ep[cam][t], image_format, jpeg_quality)
             put(topic, t, {"timestamp": stamp, "frame_id": cam, "format": image_format,
                            "data": base64.b64encode(data).decode("ascii")})
         put("/joint_states", t, {"timestamp": stamp, "joints": [
             {"name": n, "position": qpos[t][j], "velocity": qvel[t][j]}
-            for j, n in enumerate(JOINT_NAMES)]})
+            for j, n in enumerate(feats.joint_names)]})
         put("/action", t, {"timestamp": stamp, "joints": [
-            {"name": n, "position": act[t][j]} for j, n in enumerate(JOINT_NAMES)]})
+            {"name": n, "position": act[t][j]} for j, n in enumerate(feats.action_names)]})
         put("/timestep", t, {"timestamp": stamp, "count": t})
         put("/task", t, {"timestamp": stamp, "cycles": cycles[t], "bolt_angle": bolt[t],
                          "grasped": grasped[t], "in_end_zone": inzone[t], "phase": phase[t]})
@@ -221,12 +233,15 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
     Raises EpisodeError (message starting with the path, naming the topic) on any defect.
     """
     path = Path(path)
-    wanted = {**schemas.TOPICS, **schemas.OPTIONAL_TOPICS}
     raw: dict[str, list[tuple[int, bytes]]] = {}
     try:
         with open(path, "rb") as f:
             reader = make_reader(f, validate_crcs=True)
             metas = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
+            feats = _file_features(path, dict(metas).get("cfgdp"))
+            cams = {c: schemas.camera_topic(c) for c in feats.camera_names}
+            required = {**{t: schemas.CAMERA_SCHEMA for t in cams.values()}, **schemas.FRAME_TOPICS}
+            wanted = {**required, **schemas.OPTIONAL_TOPICS}
             # File order (the writer's order; log times are checked below): the log-time
             # merge of the mcap reader costs ~40% of the read time.
             for schema, channel, message in reader.iter_messages(log_time_order=False):
@@ -261,7 +276,7 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
     missing = [k for k in META_FIELDS if k not in meta]
     if missing:
         raise EpisodeError(f"{path}: metadata record 'episode' lacks {', '.join(missing)}")
-    for topic in schemas.TOPICS:
+    for topic in required:
         if topic not in raw:
             raise EpisodeError(f"{path}: missing topic {topic}")
 
@@ -295,7 +310,7 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
     if int(meta["length"]) != T:
         raise EpisodeError(f"{path}: metadata says length {meta['length']} but topic /timestep "
                            f"has {T} messages (truncated file?)")
-    expect_ns = np.arange(T, dtype=np.int64) * NS_PER_STEP
+    expect_ns = np.array([step_ns(t, feats.control_hz) for t in range(T)], dtype=np.int64)
     present = [t for t in wanted if t in raw]
     for topic in present:
         times = np.array([lt for lt, _ in raw[topic]], dtype=np.int64)
@@ -303,18 +318,18 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
             raise EpisodeError(f"{path}: topic {topic} has {len(times)} messages, "
                                f"expected {T} (one per S_t)")
         if not np.array_equal(times, expect_ns):
-            raise EpisodeError(f"{path}: topic {topic}: log times are not t * 100 ms")
+            raise EpisodeError(f"{path}: topic {topic}: log times are not t / {feats.control_hz:g} s")
 
     ep: dict[str, Any] = {"timestep": np.arange(T, dtype=np.int32)}
 
-    def joints(topic: str, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    def joints(topic: str, keys: tuple[str, ...], names: tuple[str, ...]) -> dict[str, np.ndarray]:
         msgs = parse(topic)
-        out = {k: np.empty((T, NUM_JOINTS), dtype=np.float64) for k in keys}
+        out = {k: np.empty((T, len(names)), dtype=np.float64) for k in keys}
         for i, m in enumerate(msgs):
             js = m.get("joints")
-            if not isinstance(js, list) or [j.get("name") for j in js] != list(JOINT_NAMES):
+            if not isinstance(js, list) or [j.get("name") for j in js] != list(names):
                 raise EpisodeError(f"{path}: topic {topic}: message {i} must list the joints "
-                                   f"{', '.join(JOINT_NAMES)} in order")
+                                   f"{', '.join(names)} in order")
             for k in keys:
                 try:
                     out[k][i] = [j[k] for j in js]
@@ -323,9 +338,9 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
                                        f"joint {k}") from None
         return {k: v.astype(np.float32) for k, v in out.items()}
 
-    js = joints("/joint_states", ("position", "velocity"))
+    js = joints("/joint_states", ("position", "velocity"), feats.joint_names)
     ep["qpos"], ep["qvel"] = js["position"], js["velocity"]
-    ep["action"] = joints("/action", ("position",))["position"]
+    ep["action"] = joints("/action", ("position",), feats.action_names)["position"]
 
     task = parse("/task")
     try:
@@ -338,7 +353,7 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
     except (TypeError, ValueError) as e:
         raise EpisodeError(f"{path}: topic /task: a field has the wrong type ({e})") from None
 
-    for cam, topic in schemas.CAMERA_TOPICS.items():
+    for cam, topic in cams.items():
         msgs = parse(topic)
         blobs = []
         for i, m in enumerate(msgs):
@@ -376,9 +391,27 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
             raise EpisodeError(f"{path}: topic {topic}: a field has the wrong type ({e})") from None
     ep["meta"] = meta
     if not decode_images:
+        ep["features"] = feats
         return ep
+    if "features" in (dict(metas).get("cfgdp") or {}):
+        ep["features"] = feats
     return validate_episode(ep, where=str(path))
 
 
+def _file_features(path: Path, record: dict | None) -> RobotFeatures:
+    """The features of a file's `cfgdp` record; a file from before them: the simulator's (the
+    image sizes, checked later, from the record or 1 x 1 until the images are decoded)."""
+    record = record or {}
+    if "features" not in record:
+        h = int(json.loads(record.get("image_height", "1")))
+        w = int(json.loads(record.get("image_width", "1")))
+        return simulator_features(h, w)
+    try:
+        d = json.loads(record["features"])
+    except json.JSONDecodeError as e:
+        raise EpisodeError(f"{path}: metadata record 'cfgdp' holds bad JSON in features ({e})") from None
+    return RobotFeatures.from_json(d, where=f"{path}: metadata record 'cfgdp' features")
+
+
 __all__ = ["write_episode", "read_episode", "read_metadata", "encode_image", "decode_image",
-           "EpisodeExistsError", "FORMAT_VERSION", "NS_PER_STEP"]
+           "EpisodeExistsError", "FORMAT_VERSION", "NS_PER_STEP", "step_ns"]

@@ -206,7 +206,15 @@ TOPICS: dict[str, str] = {
 }
 OPTIONAL_TOPICS: dict[str, str] = {"/policy": "cfgdp.PolicyInfo", "/scene": "cfgdp.SceneState"}
 OPTIONAL_FIELDS = {"/policy": "policy", "/scene": "scene"}  # optional topic -> episode key
-CAMERA_TOPICS = {"head": "/camera/head/image", "wrist": "/camera/wrist/image"}
+CAMERA_TOPICS = {"head": "/camera/head/image", "wrist": "/camera/wrist/image"}  # the simulator's
+CAMERA_SCHEMA = "foxglove.CompressedImage"
+# the topics besides the cameras' (one `camera_topic(name)` per camera of the episode's features)
+FRAME_TOPICS: dict[str, str] = {t: n for t, n in TOPICS.items() if t not in CAMERA_TOPICS.values()}
+
+
+def camera_topic(name: str) -> str:
+    """The topic of camera `name`'s images: /camera/<name>/image."""
+    return f"/camera/{name}/image"
 
 for _name, _data in SCHEMAS.items():  # the schema name must equal the title exactly
     assert json.loads(_data)["title"] == _name, _name

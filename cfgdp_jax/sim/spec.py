@@ -11,6 +11,7 @@ JOINT_NAMES = (
     "hand",
 )
 NUM_JOINTS = len(JOINT_NAMES)
+JOINT_UNITS = ("rad",) * 6 + ("m",)  # the hand is a slide joint (0 open .. 0.025 closed)
 
 CAMERA_NAMES = ("head", "wrist")
 

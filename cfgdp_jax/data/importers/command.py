@@ -3,8 +3,9 @@
     cfgdp import --input recordings/ --mapping robot.toml --data data/robot [--config cpu]
 
 Reads every input (a rosbag2 directory, or a LeRobot dataset's episodes) with the mapping
-file (mapping.py), resamples it to the control rate (resample.py), resizes the images to the
-preset's `sim.image_height` x `sim.image_width` and writes `<data>/episode_NNNN.mcap` with the
+file (mapping.py), resamples it to the control rate (resample.py), resizes the images to each
+camera's stored size (the mapping's, default the preset's `sim.image_height` x
+`sim.image_width`) and writes `<data>/episode_NNNN.mcap` with the
 project's episode writer, then `<data>/dataset.json` (source, input, mapping, resampling,
 counts, split, failures, timings). Train / validation split: by input (all segments of a bag
 share it) with `split.val_fraction` and `split.seed` of the mapping, like `cfgdp demos`; a bag
@@ -27,6 +28,7 @@ import numpy as np
 
 from cfgdp_jax import fileio
 from cfgdp_jax.config import to_dict
+from cfgdp_jax.data.dataset import summary_features
 from cfgdp_jax.data.demos import SUMMARY_NAME, episode_path, split_assignment, summarize
 from cfgdp_jax.data.episode import EpisodeError
 from cfgdp_jax.data.importers.mapping import Mapping
@@ -46,10 +48,10 @@ def _inputs(mapping: Mapping, root: Path) -> list[tuple[str, object]]:
     return lerobot.find_episodes(root)
 
 
-def _read(mapping: Mapping, handle, image_size):
+def _read(mapping: Mapping, handle, features):
     if mapping.format == "rosbag2":
-        return rosbag2.read_bag(handle, mapping, image_size)
-    return lerobot.read_episode(handle, mapping, image_size)
+        return rosbag2.read_bag(handle, mapping, features)
+    return lerobot.read_episode(handle, mapping, features)
 
 
 def _existing(directory: Path, source: str) -> tuple[dict[str, dict], int]:
@@ -87,7 +89,13 @@ def import_recordings(input_dir: str | Path, mapping: Mapping, directory: str | 
     input_dir, directory = Path(input_dir), Path(directory)
     if not input_dir.is_dir():
         raise EpisodeError(f"{input_dir}: not a directory")
+    features = mapping.features(cfg)
     existing, index = _existing(directory, mapping.format)  # refuse a wrong directory first
+    have = summary_features(directory)
+    if have is not None and have.differences(features):
+        raise EpisodeError(f"{directory / SUMMARY_NAME}: holds another robot's data "
+                           f"({'; '.join(have.differences(features))}: 'here' the directory, 'there' "
+                           f"{mapping.path}); import into another --data directory (nothing was changed)")
     inputs = _inputs(mapping, input_dir)
     if not inputs:
         raise EpisodeError(f"{input_dir}: no {mapping.format} inputs found"
@@ -95,14 +103,13 @@ def import_recordings(input_dir: str | Path, mapping: Mapping, directory: str | 
                               if mapping.format == "rosbag2" else ""))
     directory.mkdir(parents=True, exist_ok=True)
     split = split_assignment(len(inputs), mapping.val_fraction, mapping.split_seed)
-    size = (cfg.sim.image_height, cfg.sim.image_width)
     t0 = time.perf_counter()
     written, kept, failed = [], [], []
     for (name, handle), sp in zip(inputs, split):
         if name in existing or any(k.startswith(name + "#") for k in existing):
             kept += [k for k in existing if k == name or k.startswith(name + "#")]
             continue
-        for key, ep in _read(mapping, handle, size):
+        for key, ep in _read(mapping, handle, features):
             if isinstance(ep, ImportFailure):
                 failed.append((key, str(ep)))
                 log(f"warning: not imported: {ep}")
@@ -140,7 +147,9 @@ def import_recordings(input_dir: str | Path, mapping: Mapping, directory: str | 
         "resampling": {"control_hz": mapping.control_hz, "method": "nearest sample by timestamp",
                        "grid": "t_k = t_0 + k / control_hz from the latest first sample of all "
                                "streams to the earliest last one; S_t = k",
-                       "image_size": list(size), "image_resize": "OpenCV INTER_AREA"},
+                       "image_size": {c.name: [c.height, c.width] for c in features.cameras},
+                       "image_resize": "OpenCV INTER_AREA"},
+        "features": features.to_json(),
         "config": {"name": cfg.name, "sim": to_dict(cfg.sim), "data": to_dict(cfg.data)},
         "files": [m["file"] for m in metas], "written": written, "kept": kept,
         "failed": [{"input": k, "reason": r} for k, r in failed],

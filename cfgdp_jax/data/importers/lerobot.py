@@ -199,16 +199,16 @@ def _frames(path: Path, start: float, end: float | None, size, where: str, featu
     return np.asarray(times), frames, orig
 
 
-def read_episode(handle: EpisodeHandle, mapping: Mapping, image_size: tuple[int, int]
+def read_episode(handle: EpisodeHandle, mapping: Mapping, features
                  ) -> Iterator[tuple[str, dict | ImportFailure]]:
     key = f"episode_{handle.index:06d}"
     try:
-        yield key, _read(handle, mapping, image_size)
+        yield key, _read(handle, mapping, features)
     except ImportFailure as e:
         yield key, e
 
 
-def _read(handle: EpisodeHandle, mapping: Mapping, image_size) -> dict:
+def _read(handle: EpisodeHandle, mapping: Mapping, features) -> dict:
     import pyarrow.compute as pc
 
     where = f"{handle.data_file} (episode {handle.index})"
@@ -235,7 +235,7 @@ def _read(handle: EpisodeHandle, mapping: Mapping, image_size) -> dict:
     state = Stream(mapping.state, times, lambda idx: (pos[idx], None))
     action = None
     if mapping.action != NEXT_STATE:
-        act = _vector(handle, rows, mapping.action, mapping.joint_names, where)
+        act = _vector(handle, rows, mapping.action, mapping.action_names or mapping.joint_names, where)
         action = Stream(mapping.action, times, lambda idx: act[idx])
     vids = {k: (p, a, b) for k, p, a, b in handle.videos}
     cams, original = {}, {}
@@ -244,7 +244,8 @@ def _read(handle: EpisodeHandle, mapping: Mapping, image_size) -> dict:
             raise ImportFailure(f"{handle.root / 'meta' / 'info.json'}: no video feature "
                                 f"{feature!r} (camera {cam}; it has {', '.join(vids) or 'none'})")
         path, a, b = vids[feature]
-        vt, frames, orig = _frames(path, a, b, image_size, where, feature)
+        c = features.camera(cam)
+        vt, frames, orig = _frames(path, a, b, (c.height, c.width), where, feature)
         if len(frames) < handle.length or (len(vt) and vt[-1] < ts[-1] - 1.5 / fps):
             raise ImportFailure(f"{path}: feature {feature}: {len(frames)} video frames for the "
                                 f"{handle.length} of episode {handle.index}: truncated video?")
@@ -256,4 +257,4 @@ def _read(handle: EpisodeHandle, mapping: Mapping, image_size) -> dict:
             "lerobot_episode": handle.index, "image_size_original": original}
     if handle.origin:
         meta["origin"] = handle.origin
-    return build_episode(cams, state, action, mapping.period_ns, image_size, meta, where)
+    return build_episode(cams, state, action, mapping.period_ns, features, meta, where)

@@ -6,8 +6,8 @@ last one (so every stream has data on all of it): t_k = t_0 + k * period, k = 0 
 S_t = k. Each row takes, per stream, the sample nearest in time to t_k (so a joint value is a
 recorded value, exactly, and its time is within half a stream period of t_k); a stream with no
 sample within one control period of some t_k (a dropped stretch) is refused, naming it.
-Images are resized to the preset's size with OpenCV (INTER_AREA), after selection, so only
-the T selected frames are decoded.
+Images are resized to each camera's stored size (the features') with OpenCV (INTER_AREA),
+after selection, so only the T selected frames are decoded.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from cfgdp_jax.data.episode import EpisodeError
-from cfgdp_jax.sim.spec import NUM_JOINTS
+from cfgdp_jax.data.features import RobotFeatures
 
 
 class ImportFailure(EpisodeError):
@@ -126,12 +126,13 @@ def resize(img: np.ndarray, height: int, width: int) -> np.ndarray:
 
 
 def build_episode(cameras: dict[str, Stream], state: Stream, action: Stream | None,
-                  period_ns: int, image_size: tuple[int, int], meta: dict, where: str) -> dict:
-    """An episode dict (data/episode.py) from the streams of one recording.
+                  period_ns: int, features: RobotFeatures, meta: dict, where: str) -> dict:
+    """An episode dict (data/episode.py) of `features` from the streams of one recording.
 
-    cameras: project camera -> Stream of uint8 RGB images (any size) via get(idx) -> list.
-    state: Stream whose get(idx) -> (positions [k, 7], velocities [k, 7] or None).
-    action: Stream whose get(idx) -> [k, 7] commanded targets, or None for "next joint
+    cameras: camera -> Stream of uint8 RGB images (any size) via get(idx) -> list; resized to
+        the camera's stored size in `features`.
+    state: Stream whose get(idx) -> (positions [k, J], velocities [k, J] or None).
+    action: Stream whose get(idx) -> [k, A] commanded targets, or None for "next joint
         state" (action[t] = qpos[t + 1], the last row repeating its own).
     The task fields (cycles, bolt_angle, grasped, in_end_zone, phase) are not recorded by a
     robot: they are zero / False. meta gets `resample` (rate, grid start, largest offsets) and
@@ -143,17 +144,17 @@ def build_episode(cameras: dict[str, Stream], state: Stream, action: Stream | No
     offsets: dict[str, float] = {}
     idx_state, offsets[state.name] = select(state, grid, period_ns, where)
     pos, vel = state.get(idx_state)
-    qpos = np.asarray(pos, dtype=np.float32).reshape(T, NUM_JOINTS)
+    qpos = np.asarray(pos, dtype=np.float32).reshape(T, features.qpos_dim)
     if vel is None:  # no velocities recorded: central differences of the resampled positions
         qvel = (np.gradient(qpos.astype(np.float64), axis=0) * (1e9 / period_ns)
                 if T > 1 else np.zeros_like(qpos)).astype(np.float32)
     else:
-        qvel = np.asarray(vel, dtype=np.float32).reshape(T, NUM_JOINTS)
+        qvel = np.asarray(vel, dtype=np.float32).reshape(T, features.qpos_dim)
     if action is None:
         act = np.concatenate([qpos[1:], qpos[-1:]], axis=0)
     else:
         idx_act, offsets[action.name] = select(action, grid, period_ns, where)
-        act = np.asarray(action.get(idx_act), dtype=np.float32).reshape(T, NUM_JOINTS)
+        act = np.asarray(action.get(idx_act), dtype=np.float32).reshape(T, features.action_dim)
     for name, a in (("joint state", qpos), ("joint velocity", qvel), ("action", act)):
         if not np.all(np.isfinite(a)):
             raise ImportFailure(f"{where}: {name} has non-finite values")
@@ -161,13 +162,14 @@ def build_episode(cameras: dict[str, Stream], state: Stream, action: Stream | No
           "cycles": np.zeros(T, np.int32), "bolt_angle": np.zeros(T, np.float32),
           "grasped": np.zeros(T, bool), "in_end_zone": np.zeros(T, bool),
           "phase": np.zeros(T, np.int32)}
-    H, W = image_size
     original = dict(meta.get("image_size_original", {}))  # readers that resize while decoding
     for cam, s in cameras.items():
         idx, offsets[s.name] = select(s, grid, period_ns, where)
         frames = s.get(idx)
         original.setdefault(cam, [int(frames[0].shape[0]), int(frames[0].shape[1])])
-        ep[cam] = np.stack([resize(f, H, W) for f in frames])
+        c = features.camera(cam)
+        ep[cam] = np.stack([resize(f, c.height, c.width) for f in frames])
+    ep["features"] = features
     ep["meta"] = {**meta, "length": T, "image_size_original": original,
                   "resample": {"control_hz": 1e9 / period_ns, "method": "nearest sample",
                                "t0_ns": int(grid[0]), "max_offset_ms": offsets}}

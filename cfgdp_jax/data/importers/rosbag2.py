@@ -154,7 +154,7 @@ def _read_topics(bag: Path, topics: set[str], where: str):
     return out, custom
 
 
-def read_bag(bag: str | Path, mapping: Mapping, image_size: tuple[int, int]
+def read_bag(bag: str | Path, mapping: Mapping, features
              ) -> Iterator[tuple[str, dict | ImportFailure]]:
     """Yield (key, episode dict or ImportFailure) for each segment of `bag` (key: the bag's name,
     plus `#k` for segment k when the mapping splits bags). A bag-wide failure yields one
@@ -194,7 +194,7 @@ def read_bag(bag: str | Path, mapping: Mapping, image_size: tuple[int, int]
             if origin:
                 meta["origin"] = origin
             yield key, build_episode(cam_s, cut[len(cams)], cut[-1] if action is not None else None,
-                                     mapping.period_ns, image_size, meta, w)
+                                     mapping.period_ns, features, meta, w)
         except ImportFailure as e:
             yield key, e
 
@@ -226,7 +226,8 @@ def _make_streams(bag: Path, mapping: Mapping, topics: set[str], where: str):
     action = None
     if mapping.action != NEXT_STATE:
         msgtype, _, msgs = data[mapping.action]
-        apos, _ = _joint_rows(msgs, msgtype, mapping.joint_names, where, mapping.action, False)
+        apos, _ = _joint_rows(msgs, msgtype, mapping.action_names or mapping.joint_names, where,
+                              mapping.action, False)
         action = Stream(mapping.action, times_of(mapping.action), lambda idx: apos[idx])
     marks = times_of(mapping.segment_topic) if mapping.segment_topic else None
     return (cams, state, action, marks), custom
