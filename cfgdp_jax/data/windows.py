@@ -55,9 +55,10 @@ def window_frames(rows, horizon: int):
 def gather_windows(data: Mapping[str, jax.Array], rows, *, obs_horizon: int, horizon: int) -> dict:
     """Gather a raw (un-normalised) batch for window rows [B, 3].
 
-    data: head, wrist [N, H, W, 3] (any dtype), qpos [N, 7], action [N, 7], timestep [N].
-    Returns head, wrist [B, T_o, H, W, 3], qpos [B, T_o, 7], timestep float32 [B, T_o] (raw S_t),
-    action [B, horizon, 7], action_is_pad bool [B, horizon] (True for frames after the episode's
+    data: one [N, H, W, 3] array per camera (any dtype; every 4-D array of `data` is a camera),
+    qpos [N, J], action [N, A], timestep [N] (other arrays, e.g. index tables, are ignored).
+    Returns each camera [B, T_o, H, W, 3], qpos [B, T_o, J], timestep float32 [B, T_o] (raw S_t),
+    action [B, horizon, A], action_is_pad bool [B, horizon] (True for frames after the episode's
     end, which repeat its last action; Diffusion Policy ignores it, ACT masks its L1 with it).
     """
     idx = window_frames(rows, horizon)
@@ -65,8 +66,7 @@ def gather_windows(data: Mapping[str, jax.Array], rows, *, obs_horizon: int, hor
     after_end = rows[:, 2:3] + jnp.arange(horizon, dtype=rows.dtype)[None] > rows[:, 1:2]
     return {
         "action_is_pad": after_end,
-        "head": data["head"][obs_idx],
-        "wrist": data["wrist"][obs_idx],
+        **{k: v[obs_idx] for k, v in data.items() if k not in ("qpos", "action", "timestep") and v.ndim == 4},
         "qpos": data["qpos"][obs_idx],
         "timestep": data["timestep"][obs_idx].astype(jnp.float32),
         "action": data["action"][idx],

@@ -64,7 +64,7 @@ def validation_windows(run, dataset, *, max_windows: int = 256) -> tuple[dict, n
     if len(index) == 0:
         raise ConfigError("dataset: validation episodes are shorter than one window")
     pick = np.unique(np.linspace(0, len(index) - 1, min(int(max_windows), len(index))).round().astype(int))
-    data = {k: jnp.asarray(getattr(ds, k)) for k in ("head", "wrist", "qpos", "action", "timestep")}
+    data = {k: jnp.asarray(v) for k, v in ds.arrays().items()}
     raw = gather_windows(data, jnp.asarray(index[pick]), obs_horizon=pol.obs_horizon, horizon=pol.horizon)
     batch = normalize_batch(run.normalizer, raw)
     target = np.asarray(batch.pop("action"), np.float32)

@@ -43,9 +43,9 @@ from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.windows import gather_windows
 from cfgdp_jax.evaluation.metrics import bootstrap_interval, histogram_entropy
 from cfgdp_jax.plotting import pyplot
+from cfgdp_jax.policies import api
 from cfgdp_jax.policies.api import check_dataset
 from cfgdp_jax.policies.normalizer import normalize_batch
-from cfgdp_jax.sim.spec import JOINT_NAMES
 
 _log = logging.getLogger(__name__)
 
@@ -60,7 +60,7 @@ def make_entropy_fn(run, samples: int, bins: int = 100):
     i0 = pol.obs_horizon - 1
     ta = pol.action_horizon
     fixed = run.normalizer.action_fixed
-    fixed = jnp.asarray(np.zeros(len(JOINT_NAMES), bool) if fixed is None else np.asarray(fixed, bool))
+    fixed = jnp.asarray(np.zeros(run.spec.action_dim, bool) if fixed is None else np.asarray(fixed, bool))
 
     @jax.jit
     def fn(params, obs, key):
@@ -81,7 +81,7 @@ def episode_windows(run, dataset, e: int) -> dict:
     T = sl.stop - sl.start
     T_o = run.policy.obs_horizon
     rows = np.stack([np.full(T, sl.start), np.full(T, sl.stop - 1), np.arange(T) + sl.start - (T_o - 1)], 1)
-    data = {k: jnp.asarray(getattr(dataset, k)[sl.start:sl.stop]) for k in ("head", "wrist", "qpos", "action", "timestep")}
+    data = {k: jnp.asarray(v[sl.start:sl.stop]) for k, v in dataset.arrays().items()}
     rows = rows - sl.start
     raw = gather_windows(data, jnp.asarray(rows, jnp.int32), obs_horizon=T_o, horizon=T_o)
     b = normalize_batch(run.normalizer, raw)
@@ -136,9 +136,9 @@ def aligned_mean(per_episode: list[dict], field: str = "H", band: bool = False):
     return steps, mean, cnt, lo, hi
 
 
-def write_csv(path, rows: list[tuple[str, str, dict]]) -> None:
+def write_csv(path, rows: list[tuple[str, str, dict]], action_names) -> None:
     buf = io.StringIO()
-    dims = [f"H_{n}" for n in JOINT_NAMES]
+    dims = [f"H_{n}" for n in action_names]
     buf.write(",".join(["run", "policy", "episode", "t", "t_rel", *dims, "H_sum", "H_chunk_sum"]) + "\n")
     for label, policy, p in rows:
         for i in range(len(p["t"])):
@@ -215,7 +215,7 @@ def run_entropy(runs: Sequence, dataset, out_dir, *, episodes: int = 20, samples
         log(f"{label}: mean summed entropy {summary[label]['mean_H_sum']:.3f} nats (chunk "
             f"{summary[label]['mean_H_chunk_sum']:.3f}; last 10 steps {summary[label]['mean_H_sum_last10']:.3f}); "
             f"{summary[label]['wall_s']:.1f} s")
-    write_csv(out_dir / "entropy.csv", rows)
+    write_csv(out_dir / "entropy.csv", rows, api.run_features(runs[0]).action_names)
     plot(out_dir / "entropy.png", curves)
     res = {"settings": settings, "episodes": eps, "samples": samples, "bins": 100, "stride": stride, "runs": summary,
            "estimator": "per frame: sum over the 7 action dimensions of the plug-in entropy of "

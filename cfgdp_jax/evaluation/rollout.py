@@ -33,11 +33,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from cfgdp_jax.evaluation.metrics import rollout_metrics
+from cfgdp_jax.config import ConfigError
 from cfgdp_jax.policies import api, ensembling
 from cfgdp_jax.sim import demonstrator
 from cfgdp_jax.sim import rollout as sim_rollout
 from cfgdp_jax.sim.env import Env
 from cfgdp_jax.sim.render import get_renderer
+from cfgdp_jax.sim.spec import CAMERA_NAMES
 
 EVAL_SEED_BASE = 10_000_000  # rollout i of an evaluation starts from PRNGKey(EVAL_SEED_BASE + i)
 # The selection set: initial conditions for choices made on rollouts (which ones the report's
@@ -168,6 +170,19 @@ def _env_fns(env: Env):
 # ----------------------------------------------------------------------------------------------
 
 
+def check_simulator_features(run) -> None:
+    """ConfigError, naming the run and what differs, unless the run's training data have the
+    simulator's features (its joints, actions, cameras and image sizes at the run's sim.*, and
+    its control rate): the closed loop drives the simulated robot."""
+    from cfgdp_jax.data.features import config_features
+
+    diff = api.run_features(run).differences(config_features(run.cfg))
+    if diff:
+        raise ConfigError(f"{run.path}: trained on another robot's data ({'; '.join(diff)}; 'here' the "
+                          f"run, 'there' the simulator): the closed loop in the simulator needs the "
+                          f"simulator's features; serve this run to its robot (cfgdp serve)")
+
+
 def policy_controller(run) -> Controller:
     """A trained policy (policies/api.LoadedRun) as a Controller.
 
@@ -176,7 +191,10 @@ def policy_controller(run) -> Controller:
     guidance (run.guidance, an argument of the shared jitted function: runs that differ only in
     guidance values compile once) and return the lambda the sampler used (0 for DP and ACT,
     which are unguided; 1 for cfgdp-nocfg).
+    A run trained on another robot's data (features other than the simulator's) is refused
+    (check_simulator_features).
     """
+    check_simulator_features(run)
     pol = run.policy
     if pol.execution == "temporal_ensemble":
         init_fn, step_fn = api.shared_fn(run, "ensemble_step",
@@ -267,7 +285,7 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
     actions_l, lam_l, lat_l = [], [], []
     # images of the last T_o frames (all envs), and every frame of the recorded envs
     hist: list[dict] = []
-    rec_imgs = {i: {"head": [], "wrist": []} for i in record}
+    rec_imgs = {i: {c: [] for c in CAMERA_NAMES} for i in record}
     all_rows = np.arange(N)
 
     def render_frame(fi: int, prev: dict | None, live: np.ndarray) -> dict | None:
@@ -275,16 +293,16 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
         if renderer is None:
             return None
         t0 = time.perf_counter()
-        img = ({c: np.zeros((N, H, W, 3), np.uint8) for c in ("head", "wrist")} if prev is None
+        img = ({c: np.zeros((N, H, W, 3), np.uint8) for c in CAMERA_NAMES} if prev is None
                else {c: prev[c].copy() for c in prev})
         need = rows if ctrl.needs_images else np.asarray([r for r in rows if r in rec_imgs], np.int64)
         need = np.union1d(need, np.asarray(record, np.int64)).astype(np.int64)
         if need.size:
             out = renderer.render({k: v[need] for k, v in render_in[fi].items()})
-            for c in ("head", "wrist"):
+            for c in CAMERA_NAMES:
                 img[c][need] = out[c]
         for i in record:
-            for c in ("head", "wrist"):
+            for c in CAMERA_NAMES:
                 rec_imgs[i][c].append(img[c][i].copy())
         timing["render_s"] += time.perf_counter() - t0
         return img
@@ -307,7 +325,7 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
         window = {"qpos": np.stack([frames[i]["qpos"] for i in idx], 1).astype(np.float32),
                   "timestep": np.stack([frames[i]["timestep"] for i in idx], 1).astype(np.float32)}
         if ctrl.needs_images:
-            for c in ("head", "wrist"):
+            for c in CAMERA_NAMES:
                 window[c] = np.stack([h[c] for h in hist], 1)
         t0 = time.perf_counter()
         ctrl_state, acts, lam = ctrl.act(ctrl_state, window, t, jax.random.fold_in(key, calls))
@@ -385,7 +403,7 @@ def rollout_episodes(res: RolloutResult, sim_cfg, *, source: str, split: str = "
                                      pose=res.pose[i])
         T = ep["meta"]["length"]
         ep["meta"]["rested"] = bool(tr["rested"][i, T - 1])
-        ep["head"], ep["wrist"] = imgs["head"][:T], imgs["wrist"][:T]
+        ep.update({c: imgs[c][:T] for c in CAMERA_NAMES})
         ep["policy"] = {"lambda": tr["lam"][i, :T], "latency_ms": tr["latency_ms"][i, :T]}
         ep["scene"] = {"wrench_angle": tr["wrench_angle"][i, :T]}
         eps.append(ep)

@@ -41,8 +41,7 @@ from cfgdp_jax.nn import encoders
 from cfgdp_jax.nn import transformer
 from cfgdp_jax.nn.layers import dense_apply
 from cfgdp_jax.policies import observation
-from cfgdp_jax.policies.base import DataSpec, Policy
-from cfgdp_jax.sim.spec import CAMERA_NAMES
+from cfgdp_jax.policies.base import DataSpec, Policy, spec_cameras
 
 Array = jax.Array
 Params = dict[str, Any]
@@ -196,17 +195,19 @@ def masked_l1(pred: Array, target: Array, is_pad: Array | None = None) -> Array:
 
 
 def window_images(obs: dict, pcfg: PolicyConfig, spec: DataSpec, key: Array | None) -> Array:
-    """The last T_o = policy.obs_horizon frames of both cameras, cropped:
+    """The last T_o = policy.obs_horizon frames of every camera, cropped:
     [B, T_o, n_cams, ch, cw, 3]. key given: random crop (one offset per sample and camera,
     shared by the frames, so the motion between them is kept); None: centre crop."""
     t_o = pcfg.obs_horizon
-    keys = [None] * len(CAMERA_NAMES) if key is None else list(jax.random.split(key, len(CAMERA_NAMES)))
+    cams = spec_cameras(spec)
+    keys = [None] * len(cams) if key is None else list(jax.random.split(key, len(cams)))
     out = []
-    for cam, k in zip(CAMERA_NAMES, keys):
+    for c, k in zip(cams, keys):
+        cam = c.name
         if obs[cam].shape[1] < t_o:
             raise ValueError(f"act: {cam} window holds {obs[cam].shape[1]} frames, "
                              f"policy.obs_horizon={t_o} needs {t_o}")
-        out.append(observation.prepare_images(obs[cam][:, -t_o:], pcfg, spec, k, f"act: {cam}"))
+        out.append(observation.prepare_images(obs[cam][:, -t_o:], pcfg, spec, k, f"act: {cam}", c))
     return jnp.stack(out, axis=2).astype(jnp.float32)  # [B, T_o, n_cams, h, w, 3]
 
 
@@ -277,6 +278,10 @@ def make_act_policy(cfg: Config, spec: DataSpec) -> Policy:
     if ac.hidden_dim % 2 or ac.hidden_dim % ac.num_heads:
         raise ConfigError(f"act.hidden_dim={ac.hidden_dim}: must be even and divisible by "
                           f"act.num_heads={ac.num_heads}")
+    shapes = {c.name: observation.encoder_image_shape(pc, spec, c) for c in spec_cameras(spec)}
+    if len(set(shapes.values())) > 1:  # one backbone over all cameras' images, stacked
+        raise ConfigError(f"act: the cameras' encoder inputs differ ({shapes}); act shares one "
+                          f"backbone, so give every camera the same policy crop / input size")
 
     # jitted, and drawn from an RBG key: ~50 threefry draws take ~20 s to compile on this CPU
     init = jax.jit(lambda key: act_init(init_key(key), ac, pc, spec, chunk, pc.obs_horizon))

@@ -2,10 +2,11 @@
 
     runner = load_policy("runs/cfgdp-cpu-seed0")
     runner.reset()
-    actions = runner.act({"head": img, "wrist": img, "qpos": q, "timestep": t})   # [T_a, 7]
+    actions = runner.act({"head": img, "wrist": img, "qpos": q, "timestep": t})   # [T_a, A]
 
-Observations are raw: head, wrist uint8 [H, W, 3]; qpos float [7] (joint units); timestep int
-S_t. Actions come back in joint units. The runner keeps the last T_o observations (at reset
+Observations are raw: one uint8 [H, W, 3] image per camera of the run's features (the
+simulator's: head, wrist); qpos float [J] (joint units); timestep int S_t. Actions [n, A] come
+back in joint units. The runner keeps the last T_o observations (at reset
 the first observation is repeated, matching the training windows' padding).
 
 Execution modes (base.Policy.execution) pick an executor from EXECUTORS:
@@ -39,7 +40,8 @@ from cfgdp_jax.diffusion.guidance import Guidance, guidance_from_config
 from cfgdp_jax.policies import ensembling, make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
 from cfgdp_jax.policies.observation import cast_params, compute_dtype
-from cfgdp_jax.policies.base import DataSpec, Policy
+from cfgdp_jax.data.features import RobotFeatures, config_features
+from cfgdp_jax.policies.base import DataSpec, Policy, spec_cameras
 
 
 class LoadedRun(NamedTuple):
@@ -58,6 +60,13 @@ class LoadedRun(NamedTuple):
     guidance: Guidance
     train_episode_length: float | None = None
     data_control_hz: float | None = None
+    features: RobotFeatures | None = None  # the training data's (None: the simulator's, run_features)
+
+
+def run_features(run: "LoadedRun") -> RobotFeatures:
+    """The features of the data a run was trained on: the checkpoint's, or, for a checkpoint
+    from before them, the simulator's at the run's config."""
+    return run.features if run.features is not None else config_features(run.cfg)
 
 
 def load_run(run_dir: str | Path, *, use_ema: bool = True, checkpoint_path: str | Path | None = None,
@@ -73,11 +82,15 @@ def load_run(run_dir: str | Path, *, use_ema: bool = True, checkpoint_path: str 
         cfg = config_lib.from_dict(config_lib.with_settings_added_later(meta["config"]))
         cfg.validate()
         # checkpoints written before S_t0 moved to the config carry it in the spec too
-        spec = DataSpec(**{k: v for k, v in meta["spec"].items() if k in DataSpec._fields})
+        spec = DataSpec(**{k: v for k, v in meta["spec"].items() if k in DataSpec._fields and k != "cameras"})
         norm = norm_lib.from_dict(meta["normalizer"], where=f"{path}: normalizer")
+        features = (RobotFeatures.from_json(meta["features"], where=f"{path}: features")
+                    if meta.get("features") is not None else None)
     except (KeyError, TypeError) as e:
         raise ConfigError(f"{path}: incomplete checkpoint metadata ({e!r})") from None
-    if (norm.image_height, norm.image_width) != (cfg.sim.image_height, cfg.sim.image_width):
+    if features is not None:
+        spec = spec._replace(cameras=tuple(features.cameras))
+    if features is None and (norm.image_height, norm.image_width) != (cfg.sim.image_height, cfg.sim.image_width):
         raise ConfigError(f"{path}: normaliser image size {norm.image_height}x{norm.image_width} "
                           f"differs from sim.image_height x sim.image_width in its config")
     policy = make_policy(cfg, spec)
@@ -88,7 +101,7 @@ def load_run(run_dir: str | Path, *, use_ema: bool = True, checkpoint_path: str 
     length, hz = meta.get("train_episode_length"), meta.get("data_control_hz")
     run = LoadedRun(cfg, policy, params, norm, spec, int(meta["step"]), path,
                     guidance_from_config(cfg.policy), None if length is None else float(length),
-                    None if hz is None else float(hz))
+                    None if hz is None else float(hz), features)
     return with_overrides(run, overrides)
 
 
@@ -142,11 +155,16 @@ def inference_params(cfg, params):
 
 
 def check_obs_window(run: LoadedRun, obs: dict, where: str = "observation") -> None:
-    """Raise ConfigError naming the field when an observation (window) does not fit the run."""
-    for cam in ("head", "wrist"):
-        if cam not in obs:
-            raise ConfigError(f"{where}: missing field {cam}")
-        norm_lib.check_image_size(run.normalizer, np.shape(obs[cam]), f"{where}.{cam}")
+    """Raise ConfigError naming the field when an observation (window) does not fit the run:
+    one image per camera of the run's features at its stored size, qpos of its joints."""
+    for c in spec_cameras(run.spec):
+        if c.name not in obs:
+            raise ConfigError(f"{where}: missing field {c.name} (the run's cameras: "
+                              f"{', '.join(x.name for x in spec_cameras(run.spec))})")
+        shape = np.shape(obs[c.name])
+        if tuple(shape[-3:-1]) != (c.height, c.width) or shape[-1:] != (3,):
+            raise ConfigError(f"{where}.{c.name}: image is {'x'.join(map(str, shape[-3:]))} but the "
+                              f"policy was trained on {c.height}x{c.width}x3 (RGB) images of camera {c.name}")
     for k in ("qpos", "timestep"):
         if k not in obs:
             raise ConfigError(f"{where}: missing field {k}")
@@ -270,10 +288,9 @@ class PolicyRunner:
         produce, so that the next act's window holds the last T_o consecutive frames (as the
         training windows and evaluation's closed loop) rather than the last T_o act calls'."""
         check_obs_window(self.run, observation)
-        obs = {"head": np.asarray(observation["head"], np.uint8),
-               "wrist": np.asarray(observation["wrist"], np.uint8),
-               "qpos": np.asarray(observation["qpos"], np.float32).reshape(-1),
-               "timestep": np.float32(observation["timestep"])}
+        obs = {c.name: np.asarray(observation[c.name], np.uint8) for c in spec_cameras(self.run.spec)}
+        obs.update(qpos=np.asarray(observation["qpos"], np.float32).reshape(-1),
+                   timestep=np.float32(observation["timestep"]))
         if not self.history:
             for _ in range(self.history.maxlen):  # pad by repeating the first observation
                 self.history.append(obs)
@@ -297,8 +314,15 @@ def load_policy(run_dir: str | Path, *, use_ema: bool = True, key: jax.Array | N
 
 
 def check_dataset(run: LoadedRun, dataset, where: str = "dataset") -> None:
-    """ConfigError naming the field when `dataset`'s images do not match the run's training size
-    (e.g. evaluating a 64x64 run on a 96x96 dataset)."""
+    """ConfigError naming the field when `dataset`'s features (joints, cameras, image sizes) do
+    not match the run's training data (e.g. evaluating a 64x64 run on a 96x96 dataset)."""
+    if dataset.features is not None and run.features is not None:
+        diff = dataset.features.differences(run.features)
+        diff = [d for d in diff if not d.startswith("control_hz")]
+        if diff:
+            raise ConfigError(f"{where}: its features differ from those {run.path} was trained on "
+                              f"({'; '.join(diff)}; 'here' the dataset, 'there' the run)")
+        return
     h, w = dataset.image_shape
     if (h, w) != (run.normalizer.image_height, run.normalizer.image_width):
         raise ConfigError(f"{where}: images are {h}x{w} but {run.path} was trained on "

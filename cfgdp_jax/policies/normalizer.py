@@ -9,7 +9,9 @@ dimension the demonstrations never move must not reach the robot (with the unit 
 be +-0.1-0.3 rad of upper-arm roll, several centimetres at the hand). The qpos of such a joint gets the same
 centred unit scale: its train range is only tracking jitter, and min-max scaling it (x400)
 made the policy hypersensitive to it and out of distribution in closed loop. Images go from uint8 [0, 255] to float32 [-1, 1]. The fitted
-statistics are a JSON-able dict stored with every checkpoint.
+statistics are a JSON-able dict stored with every checkpoint. The normaliser also names the
+cameras whose images a batch holds (`cameras`, the data's features; () in checkpoints from
+before them: the simulator's).
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ RANGE_EPS = 1e-4  # joint units (rad); smaller ranges are treated as constant
 
 
 class Normalizer(NamedTuple):
-    """Per-dimension affine maps x_n = x * scale + offset for `qpos` and `action` ([7] each)."""
+    """Per-dimension affine maps x_n = x * scale + offset for `qpos` [J] and `action` [A];
+    image_height x image_width: the first camera's size; cameras: the cameras' names."""
 
     qpos_scale: np.ndarray
     qpos_offset: np.ndarray
@@ -33,7 +36,17 @@ class Normalizer(NamedTuple):
     action_offset: np.ndarray
     image_height: int
     image_width: int
-    action_fixed: np.ndarray | None = None  # bool [7]: constant in the train split (None: none)
+    action_fixed: np.ndarray | None = None  # bool [A]: constant in the train split (None: none)
+    cameras: tuple = ()  # camera names of a batch; (): the simulator's
+
+
+def camera_names(n: Normalizer) -> tuple[str, ...]:
+    """The cameras whose images normalize_batch maps (the simulator's for an older normaliser)."""
+    if n.cameras:
+        return tuple(n.cameras)
+    from cfgdp_jax.sim.spec import CAMERA_NAMES
+
+    return tuple(CAMERA_NAMES)
 
 
 def _affine(lo: np.ndarray, hi: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -47,8 +60,9 @@ def _affine(lo: np.ndarray, hi: np.ndarray, eps: float) -> tuple[np.ndarray, np.
 
 
 def fit_normalizer(qpos: np.ndarray, action: np.ndarray, image_hw: tuple[int, int],
-                   *, range_eps: float = RANGE_EPS) -> Normalizer:
-    """Fit on train-split rows: qpos, action float [N, D] (joint units); image_hw = (H, W) px."""
+                   *, range_eps: float = RANGE_EPS, cameras: tuple = ()) -> Normalizer:
+    """Fit on train-split rows: qpos, action float [N, D] (joint units); image_hw = (H, W) px
+    of the first camera; cameras: the camera names (() : the simulator's)."""
     qpos = np.asarray(qpos)
     action = np.asarray(action)
     if qpos.ndim != 2 or action.ndim != 2 or len(qpos) == 0 or len(action) == 0:
@@ -64,7 +78,7 @@ def fit_normalizer(qpos: np.ndarray, action: np.ndarray, image_hw: tuple[int, in
         q_hi = np.where(fixed, q_lo, q_hi)
     qs, qo = _affine(q_lo, q_hi, range_eps)
     as_, ao = _affine(action.min(0), action.max(0), range_eps)
-    return Normalizer(qs, qo, as_, ao, int(image_hw[0]), int(image_hw[1]), fixed)
+    return Normalizer(qs, qo, as_, ao, int(image_hw[0]), int(image_hw[1]), fixed, tuple(cameras))
 
 
 def normalize_qpos(n: Normalizer, q):
@@ -109,9 +123,9 @@ def normalize_batch(n: Normalizer, raw: Mapping[str, Any]) -> dict:
     (policies/base.py): images and qpos to [-1, 1], timestep float32 (raw S_t); `action`
     (training windows) normalised, `action_is_pad` passed through. The one normalisation of
     policy inputs, shared by training, evaluation and the runners of policies/api.py."""
-    out = {"head": normalize_image(raw["head"]), "wrist": normalize_image(raw["wrist"]),
-           "qpos": normalize_qpos(n, jnp.asarray(raw["qpos"], jnp.float32)),
-           "timestep": jnp.asarray(raw["timestep"], jnp.float32)}
+    out = {c: normalize_image(raw[c]) for c in camera_names(n)}
+    out.update({"qpos": normalize_qpos(n, jnp.asarray(raw["qpos"], jnp.float32)),
+                "timestep": jnp.asarray(raw["timestep"], jnp.float32)})
     if "action" in raw:
         out["action"] = normalize_action(n, raw["action"])
     if "action_is_pad" in raw:
@@ -129,6 +143,7 @@ def to_dict(n: Normalizer) -> dict[str, Any]:
         "image_width": int(n.image_width),
         "action_fixed": [bool(x) for x in (n.action_fixed if n.action_fixed is not None
                                            else np.zeros(len(n.action_scale), bool))],
+        **({"cameras": list(n.cameras)} if n.cameras else {}),
     }
 
 
@@ -138,6 +153,7 @@ def from_dict(d: Mapping[str, Any], where: str = "normalizer") -> Normalizer:
                ("qpos_scale", "qpos_offset", "action_scale", "action_offset")}
         h, w = int(d["image_height"]), int(d["image_width"])
         fixed = np.asarray(d.get("action_fixed", [False] * len(vec["action_scale"])), dtype=bool)
+        cameras = tuple(str(c) for c in d.get("cameras", ()))
     except (KeyError, TypeError, ValueError) as e:
         raise ConfigError(f"{where}: malformed normaliser ({e!r})") from None
     for k, v in vec.items():
@@ -146,7 +162,7 @@ def from_dict(d: Mapping[str, Any], where: str = "normalizer") -> Normalizer:
     if fixed.shape != vec["action_scale"].shape:
         raise ConfigError(f"{where}: field action_fixed must have one entry per action dimension")
     return Normalizer(vec["qpos_scale"], vec["qpos_offset"], vec["action_scale"],
-                      vec["action_offset"], h, w, fixed)
+                      vec["action_offset"], h, w, fixed, cameras)
 
 
 def check_image_size(n: Normalizer, shape: tuple[int, ...], where: str) -> None:

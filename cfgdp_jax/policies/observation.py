@@ -3,8 +3,9 @@
 Per frame: each camera image is cropped (random crop while training, centre crop at inference;
 one crop offset per sample and camera, shared by the T_o frames of the window so the motion
 between them is preserved), encoded by that camera's own encoder (separate parameters per
-camera, like the reference's per-key obs encoders), and the features of both cameras are
-concatenated with the normalised joint state: F = 2 * D + 7 per frame.
+camera, like the reference's per-key obs encoders), and the features of all cameras (the
+data's, DataSpec.cameras) are concatenated with the normalised joint state:
+F = n_cameras * D + J per frame (the simulator: 2 * D + 7).
 
 S_t (cfgdp variants) is embedded separately, `step_features`, by one linear layer applied to
 S_t / s_scale (s_scale = sim.max_steps, so the input lies in [0, 1]) into `step_embed_dim`
@@ -24,8 +25,7 @@ import jax.numpy as jnp
 from cfgdp_jax.config import PolicyConfig
 from cfgdp_jax.nn.encoders import resnet18_gn_apply, resnet18_gn_init, small_cnn_apply, small_cnn_init
 from cfgdp_jax.nn.layers import dense_apply, dense_init
-from cfgdp_jax.policies.base import DataSpec, Params
-from cfgdp_jax.sim.spec import CAMERA_NAMES
+from cfgdp_jax.policies.base import DataSpec, Params, spec_cameras
 
 STEP_MODES = ("embed", "token", "null")
 
@@ -39,18 +39,44 @@ def encoder_out_dim(pcfg: PolicyConfig) -> int:
 
 def frame_dim(pcfg: PolicyConfig, spec: DataSpec) -> int:
     """F, the per-frame width without the step embedding: cameras + joint state."""
-    return len(CAMERA_NAMES) * encoder_out_dim(pcfg) + spec.qpos_dim
+    return len(spec_cameras(spec)) * encoder_out_dim(pcfg) + spec.qpos_dim
 
 
-def crop_shape(pcfg: PolicyConfig, spec: DataSpec) -> tuple[int, int]:
-    """(h, w) of the crop in camera pixels; 0 in the config means the full image."""
-    return (pcfg.crop_height or spec.image_height, pcfg.crop_width or spec.image_width)
+def _camera(spec: DataSpec, camera):
+    cams = spec_cameras(spec)
+    if camera is None:
+        return cams[0]
+    if isinstance(camera, str):
+        return next(c for c in cams if c.name == camera)
+    return camera
 
 
-def encoder_image_shape(pcfg: PolicyConfig, spec: DataSpec) -> tuple[int, int]:
-    """(h, w) of what the encoder sees: the crop, downsampled by policy.image_downsample."""
-    ch, cw = crop_shape(pcfg, spec)
-    f = pcfg.image_downsample
+def crop_shape(pcfg: PolicyConfig, spec: DataSpec, camera=None) -> tuple[int, int]:
+    """(h, w) of a camera's crop in its pixels (the first camera's by default): the camera's own
+    crop if its features give one, else policy.crop_height x crop_width (0: the full image)."""
+    c = _camera(spec, camera)
+    if c.crop is not None:
+        return tuple(c.crop)
+    ch, cw = pcfg.crop_height or c.height, pcfg.crop_width or c.width
+    if ch > c.height or cw > c.width:
+        raise ValueError(f"policy.crop_height x crop_width = {ch}x{cw}: larger than camera {c.name}'s "
+                         f"{c.height}x{c.width} images")
+    return ch, cw
+
+
+def downsample_factor(pcfg: PolicyConfig, spec: DataSpec, camera=None) -> int:
+    """The box-downsampling factor from a camera's crop to its encoder input: the camera's own
+    input size if its features give one, else policy.image_downsample."""
+    c = _camera(spec, camera)
+    if c.input is None:
+        return pcfg.image_downsample
+    return crop_shape(pcfg, spec, c)[0] // c.input[0]
+
+
+def encoder_image_shape(pcfg: PolicyConfig, spec: DataSpec, camera=None) -> tuple[int, int]:
+    """(h, w) of what a camera's encoder sees: the crop, downsampled (downsample_factor)."""
+    ch, cw = crop_shape(pcfg, spec, camera)
+    f = downsample_factor(pcfg, spec, camera)
     return ch // f, cw // f
 
 
@@ -73,17 +99,19 @@ def downsample(img: jax.Array, factor: int) -> jax.Array:
 
 
 def prepare_images(img: jax.Array, pcfg: PolicyConfig, spec: DataSpec, key: Optional[jax.Array],
-                   where: str) -> jax.Array:
-    """Camera images [B, T, H, W, 3] (in [-1, 1]) -> what the encoder sees [B, T, h, w, 3]:
+                   where: str, camera=None) -> jax.Array:
+    """A camera's images [B, T, H, W, 3] (in [-1, 1]) -> what its encoder sees [B, T, h, w, 3]:
     size check (the error names `where`), random crop (key given: training) or centre crop
-    (key None: inference), then policy.image_downsample. One path for every policy, so training
-    and inference see the same pixels."""
-    if img.shape[-3:-1] != (spec.image_height, spec.image_width):
+    (key None: inference), then the downsampling (downsample_factor). One path for every
+    policy, so training and inference see the same pixels. camera: its CameraFeature or name
+    (default: the first)."""
+    c = _camera(spec, camera)
+    if img.shape[-3:-1] != (c.height, c.width):
         raise ValueError(f"{where} images are {img.shape[-3:-1]}, the policy expects "
-                         f"{(spec.image_height, spec.image_width)}")
-    ch, cw = crop_shape(pcfg, spec)
+                         f"{(c.height, c.width)}")
+    ch, cw = crop_shape(pcfg, spec, c)
     img = random_crop(key, img, ch, cw) if key is not None else center_crop(img, ch, cw)
-    return downsample(img, pcfg.image_downsample)
+    return downsample(img, downsample_factor(pcfg, spec, c))
 
 
 def _encoder_init(key, pcfg: PolicyConfig) -> Params:
@@ -102,10 +130,12 @@ def _encoder_apply(pcfg: PolicyConfig, p: Params, x: jax.Array) -> jax.Array:
 def obs_init(key: jax.Array, pcfg: PolicyConfig, spec: DataSpec, *, step: bool) -> Params:
     """Encoder params per camera; with step=True also the S_t embedding, null and token.
 
-    {'head': enc, 'wrist': enc[, 'step': dense(1 -> E), 'null': [E], 'token': [E]]}
+    {<camera>: enc for each camera[, 'step': dense(1 -> E), 'null': [E], 'token': [E]]}
+    (the simulator's: {'head': enc, 'wrist': enc, ...})
     """
-    keys = jax.random.split(key, len(CAMERA_NAMES) + 3)
-    p = {cam: _encoder_init(k, pcfg) for cam, k in zip(CAMERA_NAMES, keys)}
+    cams = [c.name for c in spec_cameras(spec)]
+    keys = jax.random.split(key, len(cams) + 3)
+    p = {cam: _encoder_init(k, pcfg) for cam, k in zip(cams, keys)}
     if step:
         e = pcfg.step_embed_dim
         p["step"] = dense_init(keys[-3], 1, e)
@@ -147,15 +177,16 @@ def cast_params(params: Params, dtype) -> Params:
 
 def encode_frames(params: Params, obs: dict, pcfg: PolicyConfig, spec: DataSpec, *,
                   key: Optional[jax.Array] = None) -> jax.Array:
-    """Per-frame features [B, T_o, F] from obs (head, wrist [B, T_o, H, W, 3] in [-1, 1], qpos).
+    """Per-frame features [B, T_o, F] from obs (each camera [B, T_o, H, W, 3] in [-1, 1], qpos).
 
     key given: training (random crop); key None: inference (centre crop).
     """
     feats = []
-    keys = jax.random.split(key, len(CAMERA_NAMES)) if key is not None else [None] * len(CAMERA_NAMES)
-    for cam, k in zip(CAMERA_NAMES, keys):
-        img = prepare_images(obs[cam], pcfg, spec, k, f"encode_frames: {cam}")
-        feats.append(_encoder_apply(pcfg, params[cam], img.astype(compute_dtype(pcfg))))
+    cams = spec_cameras(spec)
+    keys = jax.random.split(key, len(cams)) if key is not None else [None] * len(cams)
+    for cam, k in zip(cams, keys):
+        img = prepare_images(obs[cam.name], pcfg, spec, k, f"encode_frames: {cam.name}", cam)
+        feats.append(_encoder_apply(pcfg, params[cam.name], img.astype(compute_dtype(pcfg))))
     feats.append(obs["qpos"].astype(jnp.float32))
     return jnp.concatenate([f.astype(jnp.float32) for f in feats], axis=-1)
 

@@ -30,12 +30,13 @@ import numpy as np  # noqa: E402
 
 from cfgdp_jax import config as config_lib  # noqa: E402
 from cfgdp_jax.benchmarks.timing import summarize_ms  # noqa: E402
-from cfgdp_client import ChunkRunner, PolicyClient  # noqa: E402
+from cfgdp_client import ChunkRunner, PolicyClient, blank_observation  # noqa: E402
 from cfgdp_jax.evaluation import rollout  # noqa: E402
 from cfgdp_jax.fileio import write_json_atomic  # noqa: E402
 from cfgdp_jax.policies.api import load_run  # noqa: E402
 from cfgdp_jax.serving.session import Session  # noqa: E402
 from cfgdp_jax.sim.rollout import cached_env  # noqa: E402
+from cfgdp_jax.sim.spec import NUM_JOINTS  # noqa: E402
 
 
 def session_controller(sessions: Sequence, *, obs_horizon: int, exec_steps: int, name: str = "sessions"):
@@ -48,7 +49,8 @@ def session_controller(sessions: Sequence, *, obs_horizon: int, exec_steps: int,
     def init(N, keys):
         if N != len(sessions):
             raise ValueError(f"{name}: {N} environments, {len(sessions)} sessions")
-        return {"last_t": np.full(N, -1.0), "actions": np.zeros((N, n, 7), np.float32),
+        # the simulator's actions: this loop drives the simulated robot
+        return {"last_t": np.full(N, -1.0), "actions": np.zeros((N, n, NUM_JOINTS), np.float32),
                 "lam": np.zeros(N, np.float32)}
 
     def act(st, window, t, key):
@@ -56,8 +58,8 @@ def session_controller(sessions: Sequence, *, obs_horizon: int, exec_steps: int,
             ts = window["timestep"][i]
             if ts[-1] <= st["last_t"][i]:
                 continue  # done: the frozen state repeats
-            frame = lambda j: {"head": window["head"][i, j], "wrist": window["wrist"][i, j],
-                               "qpos": window["qpos"][i, j], "timestep": int(ts[j])}
+            frame = lambda j: {**{k: v[i, j] for k, v in window.items() if k != "timestep"},
+                               "timestep": int(ts[j])}
             if t > 0:
                 for j in range(T_o - new, T_o - 1):
                     s.observe(frame(j))
@@ -161,10 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = config_lib.from_dict(info["config"])
     out: dict = {"url": a.url, "policy": info["policy"], "step": info["step"]}
     if a.chunks:
-        rng = np.random.default_rng(0)
-        H, W = info["image_height"], info["image_width"]
-        obs = {"head": rng.integers(0, 256, (H, W, 3), np.uint8), "wrist": rng.integers(0, 256, (H, W, 3), np.uint8),
-               "qpos": np.zeros(7, np.float32)}
+        obs = blank_observation(info, rng=np.random.default_rng(0))
+        del obs["timestep"]
         chunk_timing(first, obs, steps=2 * info["action_horizon"], step_ms=a.step_ms, prefetch=0)  # warm
         out["chunks"] = [chunk_timing(first, obs, steps=a.chunks, step_ms=a.step_ms, prefetch=k)
                          for k in (0, a.prefetch, 0, a.prefetch)]  # interleaved: the same load
@@ -174,9 +174,8 @@ def main(argv: list[str] | None = None) -> int:
         if not a.compare:
             p.error("--latency needs --compare RUN (the in-process reference)")
         rng = np.random.default_rng(0)
-        H, W = info["image_height"], info["image_width"]
-        obs = {"head": rng.integers(0, 256, (H, W, 3), np.uint8), "wrist": rng.integers(0, 256, (H, W, 3), np.uint8),
-               "qpos": rng.uniform(-1, 1, 7).astype(np.float32), "timestep": 40}
+        obs = blank_observation(info, timestep=40, rng=rng)
+        obs["qpos"] = rng.uniform(-1, 1, info["qpos_dim"]).astype(np.float32)
         local = Session(load_run(a.compare))
         first.reset(0)
         out["latency"] = latency(first, local, obs, a.latency)

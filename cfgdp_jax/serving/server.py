@@ -30,6 +30,7 @@ from websockets.exceptions import ConnectionClosed, ConnectionClosedOK
 from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.policies.api import load_run
+from cfgdp_jax.policies.base import spec_cameras
 from cfgdp_jax.serving import protocol
 from cfgdp_jax.serving.session import JumpRefused, Session, exec_steps, run_info
 
@@ -48,9 +49,8 @@ def _quiet_logger() -> logging.Logger:
 def warm_up(run) -> float:
     """Compile the policy with a dummy observation; returns the seconds."""
     t = time.perf_counter()
-    H, W = run.normalizer.image_height, run.normalizer.image_width
-    obs = {"head": np.zeros((H, W, 3), np.uint8), "wrist": np.zeros((H, W, 3), np.uint8),
-           "qpos": np.zeros(run.spec.qpos_dim, np.float32), "timestep": 0}
+    obs = {c.name: np.zeros((c.height, c.width, 3), np.uint8) for c in spec_cameras(run.spec)}
+    obs.update(qpos=np.zeros(run.spec.qpos_dim, np.float32), timestep=0)
     s = Session(run)
     s.reset(0, allow_jump=True)
     for _ in range(2):
@@ -261,7 +261,8 @@ def serve_run(run_dir, *, host: str = "127.0.0.1", port: int = protocol.DEFAULT_
             bound = s.sockets[0].getsockname()[1]
             _log.info(f"serve: {run_.policy.name} ({run_dir}, step {run_.step}) on ws://{host}:{bound}; "
                       f"T_o={srv.info['obs_horizon']}, T_a={exec_steps(run_)}, "
-                      f"{srv.info['image_height']}x{srv.info['image_width']} images, "
+                      f"cameras {', '.join(f'{c} {v[0]}x{v[1]}' for c, v in ((c, i['size']) for c, i in srv.info['cameras_info'].items()))}, "
+                      f"{srv.info['qpos_dim']} joints, {srv.info['action_dim']} actions, "
                       f"{srv.info['control_hz']:g} Hz ({srv.info['control_hz_source']}); safety "
                       f"{', '.join(f'{k}={v:g}' for k, v in config_lib.to_dict(run_.cfg.serve).items())}; "
                       f"warm-up {secs:.1f} s; token "

@@ -22,10 +22,13 @@ import numpy as np
 from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.policies import api
+from cfgdp_jax.policies.base import spec_cameras
 from cfgdp_jax.policies.normalizer import action_range
-from cfgdp_jax.sim.spec import CAMERA_NAMES, JOINT_NAMES
 
-OBS_KEYS = ("head", "wrist", "qpos", "timestep")
+
+def obs_keys(run: api.LoadedRun) -> tuple[str, ...]:
+    """The keys of an observation: the run's cameras, qpos, timestep."""
+    return (*api.run_features(run).camera_names, "qpos", "timestep")
 
 
 def exec_steps(run: api.LoadedRun) -> int:
@@ -34,10 +37,13 @@ def exec_steps(run: api.LoadedRun) -> int:
 
 
 def control_hz(run: api.LoadedRun) -> tuple[float, str]:
-    """(rate, source): the control rate of the data the run was trained on ("data"), or, for a
-    run whose checkpoint predates recording it, the simulator's config ("sim.control_hz")."""
+    """(rate, source): the control rate of the data the run was trained on ("data": the
+    checkpoint's data_control_hz, else its features'), or, for a run whose checkpoint predates
+    recording either, the simulator's config ("sim.control_hz")."""
     if run.data_control_hz is not None:
         return float(run.data_control_hz), "data"
+    if run.features is not None:
+        return float(run.features.control_hz), "data"
     return float(run.cfg.sim.control_hz), "sim.control_hz"
 
 
@@ -70,17 +76,30 @@ class Limits:
 
 
 def run_info(run: api.LoadedRun, protocol: str) -> dict:
-    """What a client needs to drive the robot: the `info` reply (docs/serving.md)."""
+    """What a client needs to drive the robot: the `info` reply (docs/serving.md). `features`:
+    the training data's (data/features.py JSON: joints, actions, cameras with their sizes,
+    fps); image_height / image_width / image_preprocessing: the first camera's (`cameras_info`:
+    each camera's)."""
+    from cfgdp_jax.policies import observation
+
     cfg = run.cfg
     hz, hz_source = control_hz(run)
     lim = Limits(run)
-    ch, cw = cfg.policy.crop_height or run.normalizer.image_height, cfg.policy.crop_width or run.normalizer.image_width
+    feats = api.run_features(run)
+    cams = {}
+    for c in spec_cameras(run.spec):
+        ch, cw = observation.crop_shape(cfg.policy, run.spec, c)
+        cams[c.name] = {"size": [int(c.height), int(c.width)], "color": "RGB", "dtype": "uint8",
+                        "resize": "area_or_linear",
+                        "server_crop": {"height": int(ch), "width": int(cw), "where": "centre"},
+                        "encoder_input": list(observation.encoder_image_shape(cfg.policy, run.spec, c))}
+    first = next(iter(cams.values()))
     return {"protocol": protocol, "policy": run.policy.name, "checkpoint": run.path.name,
-            "step": int(run.step), "joint_names": list(JOINT_NAMES), "cameras": list(CAMERA_NAMES),
-            "image_height": int(run.normalizer.image_height), "image_width": int(run.normalizer.image_width),
-            "image_preprocessing": {"size": [int(run.normalizer.image_height), int(run.normalizer.image_width)],
-                                    "color": "RGB", "dtype": "uint8", "resize": "area_or_linear",
-                                    "server_crop": {"height": int(ch), "width": int(cw), "where": "centre"}},
+            "step": int(run.step), "joint_names": list(feats.joint_names), "action_names": list(feats.action_names),
+            "cameras": list(cams), "features": feats.to_json(),
+            "image_height": first["size"][0], "image_width": first["size"][1],
+            "image_preprocessing": {k: v for k, v in first.items() if k != "encoder_input"},
+            "cameras_info": cams,
             "obs_horizon": int(run.policy.obs_horizon), "action_horizon": exec_steps(run),
             "prediction_horizon": int(run.policy.horizon), "execution": run.policy.execution,
             "control_hz": hz, "control_hz_source": hz_source, "qpos_dim": int(run.spec.qpos_dim),
@@ -98,18 +117,20 @@ class JumpRefused(ValueError):
 
 def check_observation(run: api.LoadedRun, obs, where: str = "obs") -> dict:
     """The observation of a message, checked strictly (no silent casts): a map of exactly
-    head, wrist (uint8 [H, W, 3] at the run's image size), qpos (7 finite numbers) and
-    timestep (a finite number >= 0). Raises ConfigError naming the field."""
+    the run's cameras (each uint8 [H, W, 3] at its stored size), qpos (one finite number per
+    joint) and timestep (a finite number >= 0). Raises ConfigError naming the field."""
+    keys = obs_keys(run)
+    joint_names = api.run_features(run).joint_names
     if not isinstance(obs, dict):
-        raise ConfigError(f"{where}: expected a map with keys {', '.join(OBS_KEYS)}, got {type(obs).__name__}")
-    missing = [k for k in OBS_KEYS if k not in obs]
+        raise ConfigError(f"{where}: expected a map with keys {', '.join(keys)}, got {type(obs).__name__}")
+    missing = [k for k in keys if k not in obs]
     if missing:
         raise ConfigError(f"{where}: missing key {', '.join(missing)}")
-    extra = sorted(str(k) for k in obs if k not in OBS_KEYS)
+    extra = sorted(str(k) for k in obs if k not in keys)
     if extra:
-        raise ConfigError(f"{where}: unknown key {', '.join(extra)} (expected {', '.join(OBS_KEYS)})")
-    H, W = run.normalizer.image_height, run.normalizer.image_width
-    for cam in CAMERA_NAMES:
+        raise ConfigError(f"{where}: unknown key {', '.join(extra)} (expected {', '.join(keys)})")
+    for c in spec_cameras(run.spec):
+        cam, H, W = c.name, c.height, c.width
         img = obs[cam]
         if not isinstance(img, np.ndarray):
             raise ConfigError(f"{where}.{cam}: expected a uint8 array [{H}, {W}, 3], got {type(img).__name__}")
@@ -126,15 +147,15 @@ def check_observation(run: api.LoadedRun, obs, where: str = "obs") -> dict:
     if q.shape != (run.spec.qpos_dim,):
         raise ConfigError(f"{where}.qpos: shape {list(q.shape)}, expected [{run.spec.qpos_dim}]")
     if not np.all(np.isfinite(q)):
-        bad = [JOINT_NAMES[i] if i < len(JOINT_NAMES) else str(i) for i in np.flatnonzero(~np.isfinite(q))]
+        bad = [joint_names[i] if i < len(joint_names) else str(i) for i in np.flatnonzero(~np.isfinite(q))]
         raise ConfigError(f"{where}.qpos: non-finite value for joint {', '.join(bad)}")
     t = obs["timestep"]
     if isinstance(t, np.ndarray) and t.shape == ():
         t = t.item()
     if isinstance(t, bool) or not isinstance(t, (Integral, Real)) or not math.isfinite(t) or t < 0:
         raise ConfigError(f"{where}.timestep: expected S_t, a finite number >= 0, got {t!r}")
-    out = {"head": obs["head"], "wrist": obs["wrist"], "qpos": q, "timestep": t}
-    api.check_obs_window(run, out, where)  # the image size against the run's normaliser
+    out = {**{c: obs[c] for c in keys[:-2]}, "qpos": q, "timestep": t}
+    api.check_obs_window(run, out, where)  # the image sizes against the run's cameras
     return out
 
 
@@ -163,11 +184,14 @@ class Session:
         o = check_observation(self.run, obs)
         a = np.asarray(self.runner.act(o), np.float32)
         qpos = np.asarray(o["qpos"], np.float32)
-        if self.sent is None:  # the episode's first actions: from where the robot is
+        names = api.run_features(self.run).action_names
+        if self.sent is None and a.shape[-1] != qpos.shape[-1]:  # actions of other joints than qpos
+            before = a[0]
+        elif self.sent is None:  # the episode's first actions: from where the robot is
             jump = np.abs(a[0] - qpos)
             if not self.allow_jump and jump.max() > self.limits.first_max_jump:
                 j = int(np.argmax(jump))
-                raise JumpRefused(f"the episode's first action moves joint {JOINT_NAMES[j]} by {jump[j]:.3f} "
+                raise JumpRefused(f"the episode's first action moves joint {names[j]} by {jump[j]:.3f} "
                                   f"from qpos (serve.first_action_max_jump={self.limits.first_max_jump:g}); "
                                   f"bring the robot near the start pose or reset with allow_jump")
             before = qpos

@@ -46,7 +46,8 @@ from cfgdp_jax.optim.ema import ema_decay, ema_init, ema_update
 from cfgdp_jax.optim.schedules import linear_warmup, warmup_cosine
 from cfgdp_jax.policies import make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
-from cfgdp_jax.policies.base import DataSpec, Policy
+from cfgdp_jax.data.features import RobotFeatures, config_features, is_simulator
+from cfgdp_jax.policies.base import DataSpec, Policy, spec_from_features, spec_json
 from cfgdp_jax.training.plots import plot_loss_curve
 from cfgdp_jax.training.sharding import Placement, make_placement
 
@@ -98,6 +99,7 @@ class TrainFns(NamedTuple):
     guidance: Guidance
     train_episode_length: float
     data_control_hz: float | None = None
+    features: RobotFeatures | None = None  # the data's (data/features.py); the checkpoint stores them
 
 
 # ----------------------------------------------------------------------------------------------
@@ -106,6 +108,10 @@ class TrainFns(NamedTuple):
 
 
 def check_image_size(cfg: Config, dataset, where: str = "dataset") -> None:
+    """The simulator's data must have the config's image size (sim.image_height x width: the
+    closed loop renders at it); another robot's cameras have the sizes its features declare."""
+    if dataset.features is not None and not is_simulator(dataset.features):
+        return
     h, w = dataset.image_shape
     if (h, w) != (cfg.sim.image_height, cfg.sim.image_width):
         raise ConfigError(f"sim.image_height x sim.image_width = {cfg.sim.image_height}x"
@@ -143,16 +149,16 @@ def resolve_config(cfg: Config, dataset) -> Config:
     return cfg
 
 
-def data_spec(cfg: Config) -> DataSpec:
-    """DataSpec of a config."""
-    return DataSpec(image_height=cfg.sim.image_height, image_width=cfg.sim.image_width,
-                    s_scale=float(cfg.sim.max_steps))
+def data_spec(cfg: Config, features: RobotFeatures | None = None) -> DataSpec:
+    """DataSpec of a config and the data's features (None: the simulator's at the config's size)."""
+    return spec_from_features(features or config_features(cfg), float(cfg.sim.max_steps))
 
 
 def fit_dataset_normalizer(dataset) -> norm_lib.Normalizer:
     rows = np.concatenate([np.arange(dataset.episode_slice(e).start, dataset.episode_slice(e).stop)
                            for e in dataset.train_episodes()])
-    return norm_lib.fit_normalizer(dataset.qpos[rows], dataset.action[rows], dataset.image_shape)
+    return norm_lib.fit_normalizer(dataset.qpos[rows], dataset.action[rows], dataset.image_shape,
+                                   cameras=dataset.camera_names)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -165,15 +171,17 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
     """Build the jitted training functions for a resolved config (resolve_config) and a Dataset."""
     check_image_size(cfg, dataset)
     pc, tc = cfg.policy, cfg.train
-    spec = data_spec(cfg)
+    features = dataset.features or config_features(cfg)
+    spec = data_spec(cfg, features)
     guidance = guidance_from_config(pc)
     mean_length = train_episode_length(dataset)
     if policy is None:
         # one Policy (and so one set of compiled functions) per config, reused by later calls
         if len(_POLICIES) > 2 * _CACHE_SIZE:
             _POLICIES.clear()
-        policy = _POLICIES.get(config_lib.to_json(cfg)) or make_policy(cfg, spec)
-        _POLICIES[config_lib.to_json(cfg)] = policy
+        pkey = json.dumps([config_lib.to_json(cfg), features.to_json()])
+        policy = _POLICIES.get(pkey) or make_policy(cfg, spec)
+        _POLICIES[pkey] = policy
     norm = normalizer or fit_dataset_normalizer(dataset)
     hz = data_control_hz(cfg, dataset)
     pad_before, pad_after = pc.obs_horizon - 1, pc.action_horizon - 1
@@ -183,8 +191,7 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
         raise ConfigError(f"policy.horizon={pc.horizon}: no training windows (episodes too short?)")
     place = make_placement(tc.devices, tc.batch_size)
     data = {
-        "head": dataset.head, "wrist": dataset.wrist, "qpos": dataset.qpos, "action": dataset.action,
-        "timestep": dataset.timestep, "train_index": idx["train"],
+        **dataset.arrays(), "train_index": idx["train"],
     }
     n_val = len(idx["val"])
     if n_val:
@@ -198,7 +205,8 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
                             policy.name, [str(d) for d in place.mesh.devices.flat]], sort_keys=True)
     if cache_key in _COMPILED and policy is _COMPILED[cache_key][0]:
         _, init_j, step_j, eval_j = _COMPILED[cache_key]
-        return TrainFns(init_j, step_j, eval_j, data, policy, spec, norm, cfg, place, guidance, mean_length, hz)
+        return TrainFns(init_j, step_j, eval_j, data, policy, spec, norm, cfg, place, guidance, mean_length, hz,
+                        features)
 
     schedule = (warmup_cosine(tc.lr, min(tc.warmup_steps, tc.num_steps), tc.num_steps)
                 if tc.lr_schedule == "cosine" else linear_warmup(tc.lr, tc.warmup_steps))
@@ -262,7 +270,7 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
     _COMPILED[cache_key] = (policy, init_j, step_j, eval_fn)
     return TrainFns(init_state=init_j, train_step=step_j, eval_fn=eval_fn, data=data, policy=policy,
                     spec=spec, normalizer=norm, cfg=cfg, placement=place, guidance=guidance,
-                    train_episode_length=mean_length, data_control_hz=hz)
+                    train_episode_length=mean_length, data_control_hz=hz, features=features)
 
 
 # Compiled training functions of recent (config, normaliser) pairs: a resumed or repeated run in
@@ -296,7 +304,8 @@ def state_template(fns: TrainFns):
 
 def checkpoint_meta(fns: TrainFns, elapsed: float) -> dict:
     return {"config": config_lib.to_dict(fns.cfg), "normalizer": norm_lib.to_dict(fns.normalizer),
-            "spec": fns.spec._asdict(), "policy": fns.cfg.policy.name, "elapsed_s": float(elapsed),
+            "spec": spec_json(fns.spec), "features": (fns.features or config_features(fns.cfg)).to_json(),
+            "policy": fns.cfg.policy.name, "elapsed_s": float(elapsed),
             "train_episode_length": fns.train_episode_length, "data_control_hz": fns.data_control_hz}
 
 

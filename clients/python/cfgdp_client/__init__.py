@@ -5,9 +5,11 @@ from __future__ import annotations
 
 from cfgdp_client.chunks import ChunkRunner
 from cfgdp_client.client import HandshakeError, PendingAct, PolicyClient, ServerError
+from cfgdp_client.features import blank_observation, camera_sizes, check_observation, robot_features
 from cfgdp_client.images import preprocess_image
 from cfgdp_client.protocol import PROTOCOL, ProtocolError, pack, unpack
 
 __version__ = "0.2.0"
 __all__ = ["PolicyClient", "PendingAct", "ServerError", "HandshakeError", "ProtocolError", "ChunkRunner",
-           "preprocess_image", "pack", "unpack", "PROTOCOL"]
+           "preprocess_image", "pack", "unpack", "PROTOCOL", "blank_observation", "camera_sizes",
+           "check_observation", "robot_features"]

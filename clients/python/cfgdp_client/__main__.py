@@ -12,7 +12,7 @@ import msgpack
 import numpy as np
 import websockets
 
-from cfgdp_client import ChunkRunner, PolicyClient, __version__
+from cfgdp_client import ChunkRunner, PolicyClient, __version__, blank_observation, camera_sizes
 
 
 def main(argv=None) -> int:
@@ -27,11 +27,11 @@ def main(argv=None) -> int:
     with PolicyClient(a.url, token=a.token, timeout=a.timeout) as c:
         info = c.info()
         print(f"{info['protocol']}: {info['policy']} step {info['step']}, T_o={info['obs_horizon']} "
-              f"T_a={info['action_horizon']}, {info['image_height']}x{info['image_width']}, "
+              f"T_a={info['action_horizon']}, cameras "
+              f"{', '.join(f'{c} {h}x{w}' for c, (h, w) in camera_sizes(info).items())}, "
+              f"{info['qpos_dim']} joints, {info['action_dim']} actions, "
               f"{info['control_hz']:g} Hz ({info.get('control_hz_source')})")
-        H, W = info["image_height"], info["image_width"]
-        obs = {"head": np.zeros((H, W, 3), np.uint8), "wrist": np.zeros((H, W, 3), np.uint8),
-               "qpos": np.zeros(info["qpos_dim"], np.float32), "timestep": 0}
+        obs = blank_observation(info)
         c.reset(0, allow_jump=True)
         t = time.perf_counter()
         actions = c.act(obs)

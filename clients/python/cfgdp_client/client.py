@@ -21,6 +21,7 @@ from typing import Any, Dict, Optional
 import numpy as np
 
 from cfgdp_client.protocol import DEFAULT_MAX_MESSAGE_BYTES, PROTOCOL, TOKEN_ENV, ProtocolError, pack, unpack
+from cfgdp_client.features import check_observation
 
 try:  # websockets >= 13
     from websockets.asyncio.client import connect as _ws_connect
@@ -179,7 +180,8 @@ class PolicyClient:
         return self._call(self._request(msg))
 
     def info(self) -> dict:
-        """The served run: policy, joint_names, cameras, image_height/width, image_preprocessing,
+        """The served run: policy, features (joints, actions, cameras with their image sizes, fps:
+        cfgdp_client.robot_features), joint_names, cameras, image_height/width, image_preprocessing,
         obs_horizon (T_o), action_horizon (T_a), control_hz (the training data's rate),
         joint_limits, safety, config, ... (cached after the first call)."""
         if self._info is None:
@@ -196,23 +198,32 @@ class PolicyClient:
         first_action_jump) unless allow_jump is True."""
         self.request({"type": "reset", "seed": int(seed), "allow_jump": bool(allow_jump)})
 
+    def _checked(self, obs: dict) -> dict:
+        """obs as sent; checked against the served run's features (cameras, image sizes, qpos
+        length: ValueError naming the field) once info() has been asked for."""
+        o = _obs(obs)
+        if self._info is not None and "features" in self._info:
+            check_observation(self._info, o)
+        return o
+
     def observe(self, obs: dict) -> None:
         """Add a frame to the session's history without asking for actions."""
-        self.request({"type": "observe", "obs": _obs(obs)})
+        self.request({"type": "observe", "obs": self._checked(obs)})
 
     def observe_async(self, obs: dict) -> "concurrent.futures.Future":
         """observe() without waiting for the reply (a future of it; requests keep their order)."""
-        return self._submit(self._request({"type": "observe", "obs": _obs(obs)}))
+        return self._submit(self._request({"type": "observe", "obs": self._checked(obs)}))
 
     def act(self, obs: dict) -> np.ndarray:
-        """The actions to execute from obs' S_t on: float32 [n, 7] joint targets (n = T_a for
-        diffusion policies), clamped by the server to its joint limits and rate."""
+        """The actions to execute from obs' S_t on: float32 [n, A] joint targets (n = T_a for
+        diffusion policies, A = info()["action_dim"]), clamped by the server to its joint
+        limits and rate."""
         return self.act_async(obs).result()
 
     def act_async(self, obs: dict) -> PendingAct:
         """Ask for actions now, take them later (PendingAct.result()): the next chunk is sampled
         while the robot still executes the current one (docs/serving.md, "Asynchronous")."""
-        o = _obs(obs)
+        o = self._checked(obs)
         return PendingAct(self, self._submit(self._request({"type": "act", "obs": o})), o.get("timestep"))
 
     # -- closing ----------------------------------------------------------------------------------

@@ -21,20 +21,29 @@ except ImportError:  # pragma: no cover - tested by passing use_cv2=False
     cv2 = None
 
 
-def target_size(info: dict) -> Tuple[int, int]:
-    """(height, width) the server wants, from an info reply."""
-    pre = info.get("image_preprocessing") or {}
+def _preprocessing(info: dict, camera: Optional[str]) -> dict:
+    if camera is not None and camera in (info.get("cameras_info") or {}):
+        return info["cameras_info"][camera]
+    if camera is not None and camera not in info.get("cameras", [camera]):
+        raise ValueError(f"camera {camera!r}: the served run has cameras {', '.join(info['cameras'])}")
+    return info.get("image_preprocessing") or {}
+
+
+def target_size(info: dict, camera: Optional[str] = None) -> Tuple[int, int]:
+    """(height, width) the server wants for `camera` (default: the first), from an info reply."""
+    pre = _preprocessing(info, camera)
     size = pre.get("size") or [info["image_height"], info["image_width"]]
     return int(size[0]), int(size[1])
 
 
-def preprocess_image(img, info: dict, use_cv2: Optional[bool] = None) -> np.ndarray:
-    """uint8 RGB [h, w, 3] (any size) -> uint8 [H, W, 3] at the served size, resized as the
-    training data were (module doc). A BGR frame (OpenCV's order) must be converted first."""
-    pre = info.get("image_preprocessing") or {}
+def preprocess_image(img, info: dict, use_cv2: Optional[bool] = None, camera: Optional[str] = None) -> np.ndarray:
+    """uint8 RGB [h, w, 3] (any size) -> uint8 [H, W, 3] at the served size of `camera` (default:
+    the first; cameras may differ in size), resized as the training data were (module doc). A
+    BGR frame (OpenCV's order) must be converted first."""
+    pre = _preprocessing(info, camera)
     if pre.get("resize", "area_or_linear") != "area_or_linear":
         raise ValueError(f"image_preprocessing.resize={pre.get('resize')!r}: unknown to this client")
-    H, W = target_size(info)
+    H, W = target_size(info, camera)
     return resize(img, H, W, use_cv2=use_cv2)
 
 
