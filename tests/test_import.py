@@ -61,8 +61,15 @@ def _mapping(tmp: Path, fmt="rosbag2", **over) -> Path:
 # ----------------------------------------------------------------------------------------------
 
 
+BAG_CAMERAS = {"head": ("raw", 96, 80), "wrist": ("jpeg", 48, 64)}  # camera: (kind, h, w)
+
+
 def write_bag(path: Path, storage: str, *, encoding="rgb8", drop_topic=None, back_in_time=False,
-              rename_joint=None, cmd_type="JointState", marks=(), joint_span_ms=None):
+              rename_joint=None, cmd_type="JointState", marks=(), joint_span_ms=None,
+              joints=ROBOT_JOINTS, cameras=BAG_CAMERAS, duration_s=DURATION_S):
+    """A bag of the known signals: the joint states of `joints` (plus a "torso" joint, in
+    another order), a command for them, and per camera of `cameras` a raw (/cam/<c>/image_raw,
+    `encoding`) or JPEG (/cam/<c>/compressed) stream at CAM_HZ."""
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -79,30 +86,34 @@ def write_bag(path: Path, storage: str, *, encoding="rgb8", drop_topic=None, bac
 
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     # the recording lists one extra joint, in another order than the project's
-    names = ["torso"] + ROBOT_JOINTS[::-1]
+    joints = list(joints)
+    names = ["torso"] + joints[::-1]
     if rename_joint:
         names = [rename_joint[1] if n == rename_joint[0] else n for n in names]
-    col = {n: (ROBOT_JOINTS.index(n) if n in ROBOT_JOINTS else 9) for n in names}
+    col = {n: (joints.index(n) if n in joints else 9) for n in names}
     msgs = []  # (log ns, topic, type, cdr bytes)
-    n_cam = int(DURATION_S * CAM_HZ)
-    for i, ns in enumerate(_ns(CAM_HZ, n_cam, 3_000_000)):
-        px = _cam_value(i, "head")
-        if encoding == "mono8":
-            data, step = np.full((96, 80), px[0], np.uint8), 80
+    n_cam = int(duration_s * CAM_HZ)
+    for cam, (kind, h, w) in cameras.items():
+        if kind == "raw":
+            for i, ns in enumerate(_ns(CAM_HZ, n_cam, 3_000_000)):
+                px = _cam_value(i, cam)
+                if encoding == "mono8":
+                    data, step = np.full((h, w), px[0], np.uint8), w
+                else:
+                    rgb = np.broadcast_to(px, (h, w, 3))
+                    data, step = (rgb[..., ::-1] if encoding == "bgr8" else rgb), 3 * w
+                m = Image(header=hdr(ns), height=h, width=w, encoding=encoding, is_bigendian=0,
+                          step=step, data=np.ascontiguousarray(data).reshape(-1))
+                msgs.append((ns + 1_000_000, f"/cam/{cam}/image_raw", Image.__msgtype__,
+                             ts.serialize_cdr(m, Image.__msgtype__)))
         else:
-            rgb = np.broadcast_to(px, (96, 80, 3))
-            data, step = (rgb[..., ::-1] if encoding == "bgr8" else rgb), 240
-        m = Image(header=hdr(ns), height=96, width=80, encoding=encoding, is_bigendian=0,
-                  step=step, data=np.ascontiguousarray(data).reshape(-1))
-        msgs.append((ns + 1_000_000, "/cam/head/image_raw", Image.__msgtype__,
-                     ts.serialize_cdr(m, Image.__msgtype__)))
-    for i, ns in enumerate(_ns(CAM_HZ, n_cam, 11_000_000)):
-        bgr = np.ascontiguousarray(np.broadcast_to(_cam_value(i, "wrist")[::-1], (48, 64, 3)))
-        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
-        m = Comp(header=hdr(ns), format="jpeg", data=buf.reshape(-1))
-        msgs.append((ns + 2_000_000, "/cam/wrist/compressed", Comp.__msgtype__,
-                     ts.serialize_cdr(m, Comp.__msgtype__)))
-    jt = _ns(JOINT_HZ, int(DURATION_S * JOINT_HZ))
+            for i, ns in enumerate(_ns(CAM_HZ, n_cam, 11_000_000)):
+                bgr = np.ascontiguousarray(np.broadcast_to(_cam_value(i, cam)[::-1], (h, w, 3)))
+                ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
+                m = Comp(header=hdr(ns), format="jpeg", data=buf.reshape(-1))
+                msgs.append((ns + 2_000_000, f"/cam/{cam}/compressed", Comp.__msgtype__,
+                             ts.serialize_cdr(m, Comp.__msgtype__)))
+    jt = _ns(JOINT_HZ, int(duration_s * JOINT_HZ))
     if joint_span_ms is not None:  # joint states only in [lo, hi] ms: other topics outlast them
         jt = jt[(jt >= T0 + joint_span_ms[0] * 1_000_000) & (jt <= T0 + joint_span_ms[1] * 1_000_000)]
     stamps = jt.copy()
@@ -113,10 +124,10 @@ def write_bag(path: Path, storage: str, *, encoding="rgb8", drop_topic=None, bac
         m = JS(header=hdr(st), name=names, position=pos, velocity=np.cos(pos),
                effort=np.zeros(0))
         msgs.append((ns, "/joint_states", JS.__msgtype__, ts.serialize_cdr(m, JS.__msgtype__)))
-    for ns in _ns(CMD_HZ, int(DURATION_S * CMD_HZ), 40_000_000):
-        vals = np.array([_joint_value(ns, j) + 0.5 for j in range(7)])
+    for ns in _ns(CMD_HZ, int(duration_s * CMD_HZ), 40_000_000):
+        vals = np.array([_joint_value(ns, j) + 0.5 for j in range(len(joints))])
         if cmd_type == "JointState":
-            m = JS(header=hdr(ns), name=list(ROBOT_JOINTS), position=vals, velocity=np.zeros(0),
+            m = JS(header=hdr(ns), name=list(joints), position=vals, velocity=np.zeros(0),
                    effort=np.zeros(0))
             typ = JS.__msgtype__
         else:
@@ -344,36 +355,44 @@ def _write_mp4(path: Path, frames: list[np.ndarray]):
             c.mux(p)
 
 
-def write_lerobot(root: Path, *, bad_shape=False, truncate_video=False, version="v3.0"):
+LR_CAMERAS = {"head": (96, 128), "wrist": (72, 96)}  # camera: (h, w)
+
+
+def write_lerobot(root: Path, *, bad_shape=False, truncate_video=False, version="v3.0",
+                  joints=ROBOT_JOINTS, cameras=LR_CAMERAS, lengths=None):
+    """A LeRobot dataset of the known signals: observation.state / action of `joints` (plus a
+    "torso" joint, in another order) and a video feature observation.images.<c> per camera."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    names = ["torso"] + ROBOT_JOINTS[::-1]
-    col = [ROBOT_JOINTS.index(n) if n in ROBOT_JOINTS else 9 for n in names]
-    rows, frames, ep_rows, start, t_start = [], {"head": [], "wrist": []}, [], 0, 0.0
-    for e, n in enumerate(LR_LENGTHS):
+    joints = list(joints)
+    lengths = lengths or LR_LENGTHS
+    names = ["torso"] + joints[::-1]
+    col = [joints.index(n) if n in joints else 9 for n in names]
+    rows, frames, ep_rows, start, t_start = [], {c: [] for c in cameras}, [], 0, 0.0
+    for e, n in enumerate(lengths):
         for i in range(n):
             ns = T0 + int(round(i * 1e9 / LR_FPS))
             st = [float(np.float32(_joint_value(ns, c))) for c in col]
             rows.append({"observation.state": st[:-1] if bad_shape else st,
                          "action": [v + 0.5 for v in st], "timestamp": np.float32(i / LR_FPS),
                          "frame_index": i, "episode_index": e, "index": start + i, "task_index": 0})
-            for cam, (h, w) in (("head", (96, 128)), ("wrist", (72, 96))):
+            for cam, (h, w) in cameras.items():
                 frames[cam].append(np.ascontiguousarray(np.broadcast_to(
                     _cam_value(start + i, cam), (h, w, 3))))
         ep_rows.append({"episode_index": e, "length": n, "data/chunk_index": 0, "data/file_index": 0,
                         "dataset_from_index": start, "dataset_to_index": start + n,
-                        **{f"videos/observation.images.{cam}/{k}": v for cam in ("head", "wrist")
+                        **{f"videos/observation.images.{cam}/{k}": v for cam in cameras
                            for k, v in (("chunk_index", 0), ("file_index", 0),
                                         ("from_timestamp", t_start),
                                         ("to_timestamp", t_start + n / LR_FPS))}})
         start += n
         t_start += n / LR_FPS
-    feats = {"observation.state": {"dtype": "float32", "shape": [8], "names": names},
-             "action": {"dtype": "float32", "shape": [8], "names": names},
+    feats = {"observation.state": {"dtype": "float32", "shape": [len(names)], "names": names},
+             "action": {"dtype": "float32", "shape": [len(names)], "names": names},
              **{f"observation.images.{cam}": {"dtype": "video", "shape": [h, w, 3],
                                               "names": ["height", "width", "channels"]}
-                for cam, (h, w) in (("head", (96, 128)), ("wrist", (72, 96)))},
+                for cam, (h, w) in cameras.items()},
              "timestamp": {"dtype": "float32", "shape": [1]}}
     if version == "v2.1":  # one parquet and one mp4 per episode, meta/episodes.jsonl
         (root / "meta").mkdir(parents=True)
@@ -382,13 +401,13 @@ def write_lerobot(root: Path, *, bad_shape=False, truncate_video=False, version=
             "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
             "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"}))
         (root / "meta" / "episodes.jsonl").write_text("".join(
-            json.dumps({"episode_index": e, "length": n}) + "\n" for e, n in enumerate(LR_LENGTHS)))
+            json.dumps({"episode_index": e, "length": n}) + "\n" for e, n in enumerate(lengths)))
         (root / "data" / "chunk-000").mkdir(parents=True)
         a = 0
-        for e, n in enumerate(LR_LENGTHS):
+        for e, n in enumerate(lengths):
             pq.write_table(pa.Table.from_pylist(rows[a:a + n]),
                            root / f"data/chunk-000/episode_{e:06d}.parquet")
-            for cam in ("head", "wrist"):
+            for cam in cameras:
                 _write_mp4(root / f"videos/chunk-000/observation.images.{cam}/episode_{e:06d}.mp4",
                            frames[cam][a:a + n])
             a += n
@@ -398,11 +417,11 @@ def write_lerobot(root: Path, *, bad_shape=False, truncate_video=False, version=
         "codebase_version": "v3.0", "fps": LR_FPS, "features": feats,
         "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
         "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
-        "total_episodes": len(LR_LENGTHS), "total_frames": start}))
+        "total_episodes": len(lengths), "total_frames": start}))
     pq.write_table(pa.Table.from_pylist(ep_rows), root / "meta/episodes/chunk-000/file-000.parquet")
     (root / "data" / "chunk-000").mkdir(parents=True)
     pq.write_table(pa.Table.from_pylist(rows), root / "data/chunk-000/file-000.parquet")
-    for cam in ("head", "wrist"):
+    for cam in cameras:
         p = root / f"videos/observation.images.{cam}/chunk-000/file-000.mp4"
         _write_mp4(p, frames[cam])
         if truncate_video:

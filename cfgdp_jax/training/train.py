@@ -128,6 +128,8 @@ def data_control_hz(cfg: Config, dataset) -> float:
     if len(rates) > 1:
         raise ConfigError(f"dataset: episodes resampled at different control rates ({sorted(rates)} Hz); "
                           f"import them again with one control_hz")
+    if rates and dataset.features is not None and abs(dataset.features.control_hz - min(rates)) < 1e-6 * min(rates):
+        return dataset.features.control_hz  # the rate as declared (30, not 1e9 / 33_333_333 ns)
     return rates.pop() if rates else float(cfg.sim.control_hz)
 
 
