@@ -36,6 +36,7 @@ from cfgdp_jax.nn.layers import count_params
 from cfgdp_jax.policies import ensembling, make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
 from cfgdp_jax.policies.api import LoadedRun, inference_params, load_run, make_batched_act
+from cfgdp_jax.policies.base import spec_cameras
 from cfgdp_jax.sim import scene
 from cfgdp_jax.sim.env import make_env
 from cfgdp_jax.training.train import data_spec, make_train, resolve_config
@@ -126,18 +127,19 @@ def _fresh_run(cfg: Config):
         cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, s_t0=100.0))
     spec = data_spec(cfg)
     pol = make_policy(cfg, spec)
-    ones = np.array([[-1.0] * 7, [1.0] * 7])
-    norm = norm_lib.fit_normalizer(ones, ones, (spec.image_height, spec.image_width))
+    ones = np.array([[-1.0] * spec.qpos_dim, [1.0] * spec.qpos_dim])
+    norm = norm_lib.fit_normalizer(ones, ones, (spec.image_height, spec.image_width),
+                                   cameras=tuple(c.name for c in spec.cameras))
     return LoadedRun(cfg, pol, inference_params(cfg, pol.init(jax.random.PRNGKey(0))), norm, spec, 0, Path("-"),
                      guidance_from_config(cfg.policy))
 
 
 def _raw_windows(run, batch: int, count: int = 4) -> list[dict]:
-    h, w, t_o = run.spec.image_height, run.spec.image_width, run.policy.obs_horizon
+    t_o = run.policy.obs_horizon
     rng = np.random.default_rng(0)
-    return [{"head": rng.integers(0, 255, (batch, t_o, h, w, 3), dtype=np.uint8),
-             "wrist": rng.integers(0, 255, (batch, t_o, h, w, 3), dtype=np.uint8),
-             "qpos": rng.uniform(-1, 1, (batch, t_o, 7)).astype(np.float32),
+    return [{**{c.name: rng.integers(0, 255, (batch, t_o, c.height, c.width, 3), dtype=np.uint8)
+                for c in spec_cameras(run.spec)},
+             "qpos": rng.uniform(-1, 1, (batch, t_o, run.spec.qpos_dim)).astype(np.float32),
              "timestep": np.tile(np.arange(t_o, dtype=np.float32) + 40 * i, (batch, 1))}
             for i in range(count)]
 

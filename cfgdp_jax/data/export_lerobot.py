@@ -16,7 +16,7 @@ kind:
                                                     "cfgdp/episode" (the episode's metadata, JSON)
     data/chunk-000/file-000.parquet                 a row per frame: observation.state,
                                                     observation.velocity, action (float32 [7],
-                                                    named sim.spec.JOINT_NAMES), timestamp (t / 10 s),
+                                                    named by the features' joints), timestamp (t / fps),
                                                     frame_index, episode_index, index, task_index
     videos/observation.images.<cam>/chunk-000/file-000.mp4   H.264 (yuv444p, crf 18, a keyframe
                                                     every 2 frames as LeRobot encodes), the
@@ -41,15 +41,14 @@ from cfgdp_jax import fileio
 from cfgdp_jax.data.episode import EpisodeError
 from cfgdp_jax.data.export_rosbag2 import MAPPING_NAME, export_files
 from cfgdp_jax.data.importers.lerobot import ORIGIN_KEY  # the episodes column the importer reads back
-from cfgdp_jax.data.mcap_io import NS_PER_STEP, read_episode
-from cfgdp_jax.sim.spec import JOINT_NAMES
+from cfgdp_jax.data.features import RobotFeatures, simulator_features
+from cfgdp_jax.data.importers.mapping import mapping_toml as _mapping_toml
+from cfgdp_jax.data.mcap_io import read_episode
 
 _log = logging.getLogger(__name__)
 
 CODEBASE_VERSION = "v3.0"
-FPS = 1_000_000_000 // NS_PER_STEP  # 10: one frame per control step
 TASK = "tighten the bolt with the ratchet wrench"
-CAMERAS = ("head", "wrist")
 STATE, VELOCITY, ACTION = "observation.state", "observation.velocity", "action"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
@@ -65,13 +64,18 @@ def video_key(cam: str) -> str:
     return f"observation.images.{cam}"
 
 
-def mapping_toml(control_hz: float = float(FPS)) -> str:
-    """The mapping file that imports an exported dataset back (docs/data.md)."""
-    cams = "\n".join(f'{cam} = "{video_key(cam)}"' for cam in CAMERAS)
-    names = ", ".join(f'"{n}"' for n in JOINT_NAMES)
-    return (f'# Written by `cfgdp export --format lerobot`: imports this dataset back.\n'
-            f'format = "lerobot"\ncontrol_hz = {control_hz:g}\n\n[cameras]\n{cams}\n\n'
-            f'[joints]\nstate = "{STATE}"\naction = "{ACTION}"\nnames = [{names}]\n')
+def mapping_toml(features: RobotFeatures | None = None) -> str:
+    """The mapping file that imports an exported dataset of `features` back (docs/data.md;
+    None: the simulator's at 64 x 64)."""
+    features = features or simulator_features(64, 64)
+    return _mapping_toml("lerobot", features, {c: video_key(c) for c in features.camera_names}, STATE, ACTION,
+                         "Written by `cfgdp export --format lerobot`: imports this dataset back.")
+
+
+def _fps(features: RobotFeatures):
+    """LeRobot's fps: an int when the rate is whole (10), else the float."""
+    hz = features.control_hz
+    return int(hz) if float(hz).is_integer() else hz
 
 
 class _Moments:
@@ -121,15 +125,17 @@ class _PixelMoments:
 
 
 class _Video:
-    """One camera's mp4: frames appended at pts 0, 1, 2, ... (time base 1 / FPS)."""
+    """One camera's mp4: frames appended at pts 0, 1, 2, ... (time base 1 / fps)."""
 
-    def __init__(self, path: Path, height: int, width: int):
+    def __init__(self, path: Path, height: int, width: int, fps=10):
+        from fractions import Fraction
+
         import av
 
         path.parent.mkdir(parents=True, exist_ok=True)
         self.container = av.open(str(path), "w", options={"movflags": "faststart"})
         self.pix_fmt = VIDEO_PIX_FMT
-        s = self.container.add_stream(VIDEO_CODEC, rate=FPS)
+        s = self.container.add_stream(VIDEO_CODEC, rate=Fraction(fps).limit_denominator(1001))
         s.width, s.height, s.pix_fmt = width, height, self.pix_fmt
         s.options = {"crf": str(VIDEO_CRF), "g": str(VIDEO_GOP)}
         self.stream, self.frames, self.size = s, 0, (height, width)
@@ -150,35 +156,37 @@ class _Video:
         self.container.close()
 
 
-def _feature(shape, dtype, names=None) -> dict:
-    return {"dtype": dtype, "shape": list(shape), "names": names, "fps": FPS}
+def _feature(shape, dtype, names=None, fps=10) -> dict:
+    return {"dtype": dtype, "shape": list(shape), "names": names, "fps": fps}
 
 
-def _frame_columns(ep: dict, index: int, start: int) -> dict:
+def _frame_columns(ep: dict, index: int, start: int, fps=10) -> dict:
     """The data parquet's columns of one episode (episode `index`, its first row `start`)."""
     T = len(ep["timestep"])
     return {STATE: ep["qpos"], VELOCITY: ep["qvel"], ACTION: ep["action"],
-            "timestamp": (np.arange(T) / FPS).astype(np.float32),
+            "timestamp": (np.arange(T) / fps).astype(np.float32),
             "frame_index": np.arange(T, dtype=np.int64), "episode_index": np.full(T, index, np.int64),
             "index": start + np.arange(T, dtype=np.int64), "task_index": np.zeros(T, np.int64)}
 
 
-def _info(num_episodes: int, num_frames: int, videos: dict) -> dict:
+def _info(num_episodes: int, num_frames: int, videos: dict, feats: RobotFeatures) -> dict:
     """meta/info.json."""
-    vector = _feature((len(JOINT_NAMES),), "float32", list(JOINT_NAMES))
-    features = {STATE: vector, VELOCITY: vector, ACTION: vector}
+    fps = _fps(feats)
+    vector = _feature((feats.qpos_dim,), "float32", list(feats.joint_names), fps)
+    features = {STATE: vector, VELOCITY: vector,
+                ACTION: _feature((feats.action_dim,), "float32", list(feats.action_names), fps)}
     for cam, v in videos.items():
         (h, w), key = v.size, video_key(cam)
         features[key] = {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
                          "info": {"video.height": h, "video.width": w, "video.codec": "h264",
                                   "video.pix_fmt": v.pix_fmt, "video.is_depth_map": False,
-                                  "video.fps": FPS, "video.channels": 3, "has_audio": False}}
-    features["timestamp"] = _feature((1,), "float32")
-    features.update({k: _feature((1,), "int64") for k in ("frame_index", "episode_index", "index", "task_index")})
+                                  "video.fps": fps, "video.channels": 3, "has_audio": False}}
+    features["timestamp"] = _feature((1,), "float32", fps=fps)
+    features.update({k: _feature((1,), "int64", fps=fps) for k in ("frame_index", "episode_index", "index", "task_index")})
     return {"codebase_version": CODEBASE_VERSION, "robot_type": "cfgdp_humanoid",
             "total_episodes": num_episodes, "total_frames": num_frames, "total_tasks": 1,
             "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200,
-            "fps": FPS, "splits": {"train": f"0:{num_episodes}"}, "data_path": DATA_PATH,
+            "fps": fps, "splits": {"train": f"0:{num_episodes}"}, "data_path": DATA_PATH,
             "video_path": VIDEO_PATH, "features": features}
 
 
@@ -199,8 +207,8 @@ def export_directory(data: str | Path, out: str | Path, episodes: list[int] | No
     t0 = time.perf_counter()
     written, failed = [], []
     cols: dict[str, list] = {}
-    moments = {video_key(cam): _PixelMoments() for cam in CAMERAS}
-    rows, videos, start = [], {}, 0
+    moments: dict = {}
+    rows, videos, start, feats = [], {}, 0, None
     with fileio.atomic_directory(out) as tmp:
         try:
             for f in files:
@@ -210,30 +218,38 @@ def export_directory(data: str | Path, out: str | Path, episodes: list[int] | No
                     failed.append((str(f), str(e)))
                     _log.warning(f"not exported: {e}")
                     continue
-                if not videos:  # the first episode's image sizes are the dataset's
+                if feats is None:  # the first episode's features (cameras, image sizes) are the dataset's
+                    feats = ep["features"]
                     videos = {cam: _Video(tmp / VIDEO_PATH.format(video_key=video_key(cam), chunk_index=0,
-                                                                  file_index=0), *ep[cam].shape[1:3])
-                              for cam in CAMERAS}
-                odd = [cam for cam in CAMERAS if ep[cam].shape[1:3] != videos[cam].size]
+                                                                  file_index=0), *ep[cam].shape[1:3], _fps(feats))
+                              for cam in feats.camera_names}
+                    moments.update({video_key(cam): _PixelMoments() for cam in feats.camera_names})
+                diff = ep["features"].differences(feats)
+                if diff:
+                    failed.append((str(f), f"{f}: its features differ from the first exported episode's "
+                                           f"({'; '.join(diff)})"))
+                    _log.warning(f"not exported: {failed[-1][1]}")
+                    continue
+                odd = [cam for cam in feats.camera_names if ep[cam].shape[1:3] != videos[cam].size]
                 if odd:
                     failed.append((str(f), f"{f}: {odd[0]} images are {ep[odd[0]].shape[1:3]}, the "
                                            f"first exported episode's {videos[odd[0]].size}"))
                     _log.warning(f"not exported: {failed[-1][1]}")
                     continue
                 T = len(ep["timestep"])
-                for k, v in _frame_columns(ep, len(rows), start).items():
+                for k, v in _frame_columns(ep, len(rows), start, feats.control_hz).items():
                     cols.setdefault(k, []).append(np.asarray(v))
                     moments.setdefault(k, _Moments()).add(np.reshape(v, (T, -1)))
                 row = {"episode_index": len(rows), "tasks": [TASK], "length": T,
                        "data/chunk_index": 0, "data/file_index": 0,
                        "dataset_from_index": start, "dataset_to_index": start + T}
-                for cam in CAMERAS:
+                for cam in feats.camera_names:
                     k, first = video_key(cam), videos[cam].frames
                     videos[cam].add(ep[cam])
                     moments[k].add(ep[cam])
                     row.update({f"videos/{k}/chunk_index": 0, f"videos/{k}/file_index": 0,
-                                f"videos/{k}/from_timestamp": first / FPS,
-                                f"videos/{k}/to_timestamp": (first + T) / FPS})
+                                f"videos/{k}/from_timestamp": first / feats.control_hz,
+                                f"videos/{k}/to_timestamp": (first + T) / feats.control_hz})
                 row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
                             ORIGIN_KEY: json.dumps(fileio.to_jsonable({**ep["meta"], "source_file": f.name}),
                                                    sort_keys=True)})
@@ -256,9 +272,9 @@ def export_directory(data: str | Path, out: str | Path, episodes: list[int] | No
         (tmp / EPISODES_PATH).parent.mkdir(parents=True)
         pq.write_table(pa.Table.from_pylist(rows), tmp / EPISODES_PATH)
         _write_tasks(tmp / "meta" / "tasks.parquet", [TASK])
-        fileio.write_json_atomic(tmp / "meta" / "info.json", _info(len(rows), start, videos))
+        fileio.write_json_atomic(tmp / "meta" / "info.json", _info(len(rows), start, videos, feats))
         fileio.write_json_atomic(tmp / "meta" / "stats.json", {k: m.stats() for k, m in moments.items()})
-        fileio.write_text_atomic(tmp / MAPPING_NAME, mapping_toml())
+        fileio.write_text_atomic(tmp / MAPPING_NAME, mapping_toml(feats))
     log(f"{out}: {len(rows)} episodes, {start} frames")
     return {"written": written, "skipped": [], "failed": failed, "frames": start,
             "seconds": time.perf_counter() - t0}

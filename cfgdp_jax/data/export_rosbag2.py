@@ -28,9 +28,10 @@ import numpy as np
 from cfgdp_jax import fileio
 from cfgdp_jax.data import schemas
 from cfgdp_jax.data.episode import EpisodeError
+from cfgdp_jax.data.features import RobotFeatures, simulator_features
+from cfgdp_jax.data.importers.mapping import mapping_toml as _mapping_toml
 from cfgdp_jax.data.importers.rosbag2 import CUSTOM_META_KEY
-from cfgdp_jax.data.mcap_io import NS_PER_STEP, read_episode, read_metadata
-from cfgdp_jax.sim.spec import JOINT_NAMES
+from cfgdp_jax.data.mcap_io import read_episode, read_metadata, step_ns
 
 _log = logging.getLogger(__name__)
 
@@ -38,14 +39,13 @@ FORMATS = ("rosbag2",)
 MAPPING_NAME = "mapping.toml"
 
 
-def mapping_toml(control_hz: float = 10.0) -> str:
-    """The mapping file that imports exported bags back (docs/data.md)."""
-    cams = "\n".join(f'{cam} = "{topic}"' for cam, topic in schemas.CAMERA_TOPICS.items())
-    names = ", ".join(f'"{n}"' for n in JOINT_NAMES)
-    return (f'# Written by `cfgdp export --format rosbag2`: imports these bags back.\n'
-            f'format = "rosbag2"\ncontrol_hz = {control_hz:g}\ntime = "header"\n\n'
-            f'[cameras]\n{cams}\n\n[joints]\nstate = "/joint_states"\naction = "/action"\n'
-            f'names = [{names}]\n')
+def mapping_toml(features: RobotFeatures | None = None) -> str:
+    """The mapping file that imports exported bags of `features` back (docs/data.md; None: the
+    simulator's at 64 x 64)."""
+    features = features or simulator_features(64, 64)
+    return _mapping_toml("rosbag2", features, {c: schemas.camera_topic(c) for c in features.camera_names},
+                         "/joint_states", "/action", "Written by `cfgdp export --format rosbag2`: imports "
+                         "these bags back.", time="header")
 
 
 def export_episode(src: str | Path, bag: str | Path, typestore=None) -> Path:
@@ -65,29 +65,31 @@ def export_episode(src: str | Path, bag: str | Path, typestore=None) -> Path:
     Header = ts.types["std_msgs/msg/Header"]
     Compressed = ts.types["sensor_msgs/msg/CompressedImage"]
     JointState = ts.types["sensor_msgs/msg/JointState"]
-    names = list(JOINT_NAMES)
+    feats = ep["features"]
+    cams = {c: schemas.camera_topic(c) for c in feats.camera_names}
+    names, act_names = list(feats.joint_names), list(feats.action_names)
     empty = np.zeros(0, dtype=np.float64)
     with fileio.atomic_directory(bag) as tmp:
         with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as w:
             w.set_custom_data(CUSTOM_META_KEY, json.dumps(fileio.to_jsonable(ep["meta"])))
             conn = {topic: w.add_connection(topic, Compressed.__msgtype__, typestore=ts)
-                    for topic in schemas.CAMERA_TOPICS.values()}
+                    for topic in cams.values()}
             for topic in ("/joint_states", "/action"):
                 conn[topic] = w.add_connection(topic, JointState.__msgtype__, typestore=ts)
             qpos = ep["qpos"].astype(np.float64)
             qvel = ep["qvel"].astype(np.float64)
             act = ep["action"].astype(np.float64)
             for t in range(T):
-                ns = t * NS_PER_STEP
+                ns = step_ns(t, feats.control_hz)
                 stamp = Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
-                for cam, topic in schemas.CAMERA_TOPICS.items():
+                for cam, topic in cams.items():
                     msg = Compressed(header=Header(stamp=stamp, frame_id=cam), format=fmt,
                                      data=np.frombuffer(ep[cam][t], dtype=np.uint8))
                     w.write(conn[topic], ns, ts.serialize_cdr(msg, Compressed.__msgtype__))
                 js = JointState(header=Header(stamp=stamp, frame_id=""), name=names,
                                 position=qpos[t], velocity=qvel[t], effort=empty)
                 w.write(conn["/joint_states"], ns, ts.serialize_cdr(js, JointState.__msgtype__))
-                cmd = JointState(header=Header(stamp=stamp, frame_id=""), name=names,
+                cmd = JointState(header=Header(stamp=stamp, frame_id=""), name=act_names,
                                  position=act[t], velocity=empty, effort=empty)
                 w.write(conn["/action"], ns, ts.serialize_cdr(cmd, JointState.__msgtype__))
     return bag
@@ -129,6 +131,7 @@ def export_directory(data: str | Path, out: str | Path, episodes: list[int] | No
             log(f"warning: not exported: {e}")
     mapping = out / MAPPING_NAME
     if not mapping.exists():
-        fileio.write_text_atomic(mapping, mapping_toml())
+        fileio.write_text_atomic(mapping, mapping_toml(read_episode(files[0], decode_images=False)["features"]
+                                                       if files else None))
     return {"written": written, "skipped": skipped, "failed": failed,
             "seconds": time.perf_counter() - t0}

@@ -48,6 +48,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from cfgdp_jax.config import ConfigError
+from cfgdp_jax.data.features import episode_features
 from cfgdp_jax.data.mcap_io import read_episode
 from cfgdp_jax.evaluation.metrics import wilson_interval
 from cfgdp_jax.policies.normalizer import RANGE_EPS
@@ -199,7 +200,7 @@ def frame_features(ep: dict, idx: np.ndarray, features: str = "qpos+change",
     prev = np.maximum(idx - 1, 0)
     parts = []
     if features in ("images", "all"):
-        for cam in ("head", "wrist"):
+        for cam in episode_features(ep).camera_names:
             im = np.asarray(ep[cam])
             if im.ndim != 4 or im.shape[1] == 0:
                 raise ValueError(f"features={features!r}: episode has no {cam} images "

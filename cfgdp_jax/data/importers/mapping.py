@@ -226,6 +226,30 @@ class _SizeCheck:  # a stand-in preset for parse_mapping's check (sizes given ar
 _SIZE_CHECK = _SizeCheck()
 
 
+def mapping_toml(fmt: str, features: RobotFeatures, sources: dict, state: str, action: str,
+                 header: str, time: str | None = None) -> str:
+    """The text of a mapping file that imports data of `features` back: each camera from
+    sources[camera] (a topic / feature) at its stored size (and its policy crop / input size),
+    the joints and actions by name with their units, at the features' control rate."""
+    q = lambda xs: ", ".join(json.dumps(str(x)) for x in xs)  # noqa: E731
+    key = "topic" if fmt == "rosbag2" else "feature"
+    lines = [f"# {header}", f'format = "{fmt}"', f"control_hz = {features.control_hz:g}"]
+    if time:
+        lines.append(f'time = "{time}"')
+    lines += ["", "[joints]", f'state = "{state}"', f'action = "{action}"',
+              f"names = [{q(features.joint_names)}]", f"units = [{q(features.joint_units)}]"]
+    if features.action_names != features.joint_names:
+        lines += [f"action_names = [{q(features.action_names)}]", f"action_units = [{q(features.action_units)}]"]
+    for c in features.cameras:
+        lines += ["", f"[cameras.{c.name}]", f'{key} = "{sources[c.name]}"', f"height = {c.height}",
+                  f"width = {c.width}"]
+        if c.crop is not None:
+            lines.append(f"crop = [{c.crop[0]}, {c.crop[1]}]")
+        if c.input is not None:
+            lines.append(f"input = [{c.input[0]}, {c.input[1]}]")
+    return "\n".join(lines) + "\n"
+
+
 def load_mapping(path: str | Path) -> Mapping:
     """Read a `.toml` or `.json` mapping file."""
     path = Path(path)
