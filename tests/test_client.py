@@ -327,7 +327,7 @@ def test_info_reports_the_training_data_rate_and_old_runs_fall_back_to_the_sim(r
         {"height": 28, "width": 36, "where": "centre"}
     assert info["joint_names"] == list(JOINT_NAMES) and set(info["safety"]) >= {
         "action_margin", "max_joint_speed", "first_action_max_jump", "idle_timeout_s", "max_delta_per_step"}
-    old = run._replace(data_control_hz=None)  # a checkpoint from before the rate was recorded
+    old = run._replace(data_control_hz=None, features=None)  # a checkpoint from before the rate was recorded
     assert run_info(old, SP.PROTOCOL)["control_hz_source"] == "sim.control_hz"
     fast = run._replace(data_control_hz=50.0)  # e.g. an import resampled at 50 Hz
     i50 = run_info(fast, SP.PROTOCOL)

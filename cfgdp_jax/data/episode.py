@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from cfgdp_jax.data.errors import EpisodeError
+from cfgdp_jax.data.features import episode_features
 from cfgdp_jax.sim.spec import CAMERA_NAMES
 
 # the per-frame arrays besides the camera images
@@ -58,16 +60,12 @@ SCENE_FIELDS = ("wrench_angle",)  # optional ep["scene"] arrays, float32 [T]
 META_FIELDS = ("seed", "workpiece_pose", "required_cycles", "length", "success", "split", "source")
 
 
-class EpisodeError(ValueError):
-    """An episode that breaks the contract above; the message names the field (and file)."""
 
 
 def validate_episode(ep: dict, where: str = "episode") -> dict:
     """Check shapes, dtypes and S_t against the episode's features (data/features.py;
     the simulator's when it has none); return `ep` with arrays cast to the contract's dtypes
     and `features` a RobotFeatures."""
-    from cfgdp_jax.data.features import episode_features  # features.py imports this module
-
     feats = episode_features(ep, where)
     cams = feats.camera_names
     missing = [k for k in (*cams, *FRAME_FIELDS) if k not in ep]

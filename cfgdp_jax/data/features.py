@@ -38,7 +38,7 @@ import re
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from cfgdp_jax.data.episode import EpisodeError
+from cfgdp_jax.data.errors import EpisodeError
 from cfgdp_jax.sim import spec as sim_spec
 
 FEATURES_VERSION = 1

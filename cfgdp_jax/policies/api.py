@@ -40,7 +40,7 @@ from cfgdp_jax.diffusion.guidance import Guidance, guidance_from_config
 from cfgdp_jax.policies import ensembling, make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
 from cfgdp_jax.policies.observation import cast_params, compute_dtype
-from cfgdp_jax.data.features import RobotFeatures, config_features
+from cfgdp_jax.data.features import RobotFeatures, config_features, is_simulator
 from cfgdp_jax.policies.base import DataSpec, Policy, spec_cameras
 
 
@@ -163,8 +163,9 @@ def check_obs_window(run: LoadedRun, obs: dict, where: str = "observation") -> N
                               f"{', '.join(x.name for x in spec_cameras(run.spec))})")
         shape = np.shape(obs[c.name])
         if tuple(shape[-3:-1]) != (c.height, c.width) or shape[-1:] != (3,):
+            sim = " (sim.image_height x sim.image_width)" if is_simulator(run_features(run)) else ""
             raise ConfigError(f"{where}.{c.name}: image is {'x'.join(map(str, shape[-3:]))} but the "
-                              f"policy was trained on {c.height}x{c.width}x3 (RGB) images of camera {c.name}")
+                              f"policy was trained on {c.height}x{c.width}x3 (RGB) images of camera {c.name}{sim}")
     for k in ("qpos", "timestep"):
         if k not in obs:
             raise ConfigError(f"{where}: missing field {k}")
