@@ -121,3 +121,68 @@ def test_served_run_acts_with_the_robots_action_size(trained):
             c.act(wrong)
     with pytest.raises(ConfigError, match="the closed loop in the simulator needs the simulator's features"):
         check_simulator_features(run)
+
+
+# -- the features themselves: JSON, validation, data from before them ------------------------------
+
+def test_features_round_trip_and_bad_fields_are_named():
+    from cfgdp_jax.data.features import CameraFeature, FeaturesError
+
+    f = RobotFeatures(tuple(ARM), tuple(ARM), (CameraFeature("front", 48, 64, (44, 60), (22, 30)),), 30.0,
+                      ("rad",) * 5 + ("m",))
+    assert RobotFeatures.from_json(json.loads(json.dumps(f.to_json()))) == f.validate()
+    assert f.action_units == f.joint_units and f.qpos_dim == f.action_dim == 6
+    d = f.to_json()
+    for bad, words in (({**d, "observation.images.front": {**d["observation.images.front"], "shape": [0, 64, 3]}},
+                        "observation.images.front.shape: height=0"),
+                       ({**d, "observation.images.front": {**d["observation.images.front"], "policy_crop": [50, 60]}},
+                        "observation.images.front.policy_crop"),
+                       ({**d, "observation.images.front": {**d["observation.images.front"], "policy_input": [20, 30]}},
+                        "policy_input"),
+                       ({**d, "observation.images.qpos": d["observation.images.front"]}, "reserved"),
+                       ({k: v for k, v in d.items() if not k.startswith("observation.images.")}, "at least one camera"),
+                       ({**d, "action": {**d["action"], "names": ARM[:3] * 2}}, "action.names: lists a joint twice"),
+                       ({**d, "fps": 0}, "fps"), ({**d, "colour": 1}, "unknown key")):
+        with pytest.raises(FeaturesError, match=words) as e:
+            RobotFeatures.from_json(bad, where="data/x/dataset.json")
+        assert str(e.value).startswith("data/x/dataset.json: ")
+
+
+def test_files_and_summaries_from_before_the_features_read_as_the_simulators(tmp_path, monkeypatch):
+    from cfgdp_jax.data import mcap_io
+    from cfgdp_jax.data.dataset import data_fingerprint
+    from cfgdp_jax.data.features import config_features, simulator_features
+    from cfgdp_jax.data.synthetic import synthetic_episodes
+    from cfgdp_jax.config import get_config
+
+    add = mcap_io.Writer.add_metadata  # an old writer: no features in the cfgdp record
+    monkeypatch.setattr(mcap_io.Writer, "add_metadata", lambda self, name, data: add(
+        self, name, {k: v for k, v in data.items() if k != "features"}))
+    for i, ep in enumerate(synthetic_episodes(2, 12, 16, 20)):
+        mcap_io.write_episode(tmp_path / f"episode_{i:04d}.mcap", ep)
+    monkeypatch.undo()
+    assert "features" not in mcap_io.read_metadata(tmp_path / "episode_0000.mcap")["cfgdp"]
+    ds = load_dataset(tmp_path, verbose=False, cache=False)
+    assert ds.features == simulator_features(16, 20) and ds.camera_names == ("head", "wrist")
+    cfg = get_config("tiny", ["sim.image_height=16", "sim.image_width=20", "crop_height=12", "crop_width=16"])
+    summary = {"config": {"sim": {"image_height": 16, "image_width": 20, "control_hz": 10}}, "num_episodes": 2}
+    (tmp_path / "dataset.json").write_text(json.dumps(summary))
+    before = data_fingerprint(tmp_path)["sha256"]
+    (tmp_path / "dataset.json").write_text(json.dumps({**summary, "features": config_features(cfg).to_json()}))
+    assert data_fingerprint(tmp_path)["sha256"] == before  # the features it read as: the same data
+    other = RobotFeatures.from_json({**config_features(cfg).to_json(), "fps": 30})
+    (tmp_path / "dataset.json").write_text(json.dumps({**summary, "features": other.to_json()}))
+    assert data_fingerprint(tmp_path)["sha256"] != before
+    with pytest.raises(Exception, match="dataset.json: its features differ from the episode files'.*control_hz"):
+        load_dataset(tmp_path, verbose=False, cache=False)
+
+
+def test_a_mapping_with_any_cameras_and_joints_gives_their_features(tmp_path):
+    from cfgdp_jax.config import get_config
+    from cfgdp_jax.data.importers.mapping import load_mapping
+
+    m = load_mapping(_mapping(tmp_path / "m.json", "rosbag2", "bimanual14"))
+    f = m.features(get_config("tiny", TINY[2:6]))
+    assert f.camera_names == ("high", "left_wrist", "right_wrist") and f.qpos_dim == 14
+    assert [(c.height, c.width, c.crop, c.input) for c in f.cameras] == [
+        (32, 40, None, None), (24, 32, (20, 28), (10, 14)), (24, 32, (20, 28), (10, 14))]

@@ -231,9 +231,9 @@ def data_fingerprint(directory: str | os.PathLike, files: Sequence[Path] | None 
     summary_path = directory / "dataset.json"
     if summary_path.exists():
         try:
-            summary = json.loads(summary_path.read_text())
-            summary = {k: v for k, v in summary.items() if k not in RERUN_SUMMARY_KEYS}
-            if _default_features(summary):  # what the summary read as without them
+            full = json.loads(summary_path.read_text())
+            summary = {k: v for k, v in full.items() if k not in RERUN_SUMMARY_KEYS}
+            if _default_features(full):  # what the summary read as without them
                 summary.pop("features")
             text = json.dumps(summary, sort_keys=True)
         except (OSError, ValueError, AttributeError):
