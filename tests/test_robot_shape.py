@@ -123,6 +123,14 @@ def test_served_run_acts_with_the_robots_action_size(trained):
         check_simulator_features(run)
 
 
+def test_cfgdp_eval_refuses_another_robots_run(trained, capsys):
+    robot, _, _, run_dir = trained
+    assert cli.main(["eval", "--run", str(run_dir), "--episodes", "1", "--out", str(run_dir / "eval")]) == 2
+    err = capsys.readouterr().err
+    assert "trained on another robot's data" in err and "cameras" in err
+    assert not (run_dir / "eval").exists()
+
+
 # -- the features themselves: JSON, validation, data from before them ------------------------------
 
 def test_features_round_trip_and_bad_fields_are_named():

@@ -138,6 +138,7 @@ def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offse
         raise ConfigError(f"--episodes={episodes}: must be >= 1")
     if record < 0:
         raise ConfigError(f"--record={record}: must be >= 0")
+    rollout.check_simulator_features(run)  # the closed loop drives the simulated robot
     cfg = run.cfg
     max_steps = int(max_steps or cfg.sim.max_steps)
     if max_steps < 1:
