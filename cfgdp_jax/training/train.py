@@ -39,6 +39,7 @@ import numpy as np
 from cfgdp_jax import checkpoint, fileio, tracking
 from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import Config, ConfigError
+from cfgdp_jax.data.features import RobotFeatures, config_features, is_simulator
 from cfgdp_jax.data.windows import build_window_index, gather_windows, sample_rows
 from cfgdp_jax.diffusion.guidance import Guidance, guidance_from_config
 from cfgdp_jax.optim.adamw import adamw
@@ -46,7 +47,6 @@ from cfgdp_jax.optim.ema import ema_decay, ema_init, ema_update
 from cfgdp_jax.optim.schedules import linear_warmup, warmup_cosine
 from cfgdp_jax.policies import make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
-from cfgdp_jax.data.features import RobotFeatures, config_features, is_simulator
 from cfgdp_jax.policies.base import DataSpec, Policy, spec_from_features, spec_json
 from cfgdp_jax.training.plots import plot_loss_curve
 from cfgdp_jax.training.sharding import Placement, make_placement

@@ -81,13 +81,16 @@ class Mapping:
     def period_ns(self) -> int:
         return int(round(1e9 / self.control_hz))
 
-    def features(self, cfg) -> RobotFeatures:
+    def features(self, cfg=None) -> RobotFeatures:
         """The imported dataset's features: these joints and cameras, at control_hz; a camera's
-        stored size defaults to the preset's sim.image_height x sim.image_width."""
+        stored size defaults to the preset's sim.image_height x sim.image_width (cfg None: to the
+        smallest the mapping's own crop / input allow, to check what the file gives)."""
         cams = []
         for cam in self.cameras:
             g = self.camera_shapes.get(cam, {})
-            cams.append(CameraFeature(cam, g.get("height", cfg.sim.image_height), g.get("width", cfg.sim.image_width),
+            least = g.get("crop") or g.get("input") or (1, 1)
+            h, w = (cfg.sim.image_height, cfg.sim.image_width) if cfg is not None else least
+            cams.append(CameraFeature(cam, g.get("height", h), g.get("width", w),
                                       None if g.get("crop") is None else tuple(g["crop"]),
                                       None if g.get("input") is None else tuple(g["input"])))
         try:
@@ -214,16 +217,8 @@ def parse_mapping(raw: dict, where: str = "mapping") -> Mapping:
                    time=time_src, gap_s=None if gap is None else float(gap),
                    segment_topic=seg.get("topic") or None, val_fraction=float(vf),
                    split_seed=int(split.get("seed", 0)), meta=dict(meta), path=where)
-    m.features(_SIZE_CHECK)  # camera names, crops, units: refused here, naming the file
+    m.features()  # camera names, the sizes and crops given, units: refused here, naming the file
     return m
-
-
-class _SizeCheck:  # a stand-in preset for parse_mapping's check (sizes given are checked as given)
-    class sim:
-        image_height = image_width = 4096
-
-
-_SIZE_CHECK = _SizeCheck()
 
 
 def mapping_toml(fmt: str, features: RobotFeatures, sources: dict, state: str, action: str,
