@@ -68,6 +68,7 @@ from cfgdp_jax.evaluation.run_eval import EVAL_VERSION, evaluate, plot_terminati
 from cfgdp_jax.evaluation.tables import format_value, markdown_table
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.api import LoadedRun, batched_act, inference_params, load_run, with_overrides
+from cfgdp_jax.policies.base import spec_cameras
 from cfgdp_jax.sim.rollout import cached_env
 from cfgdp_jax.sim.spec import JOINT_NAMES
 from cfgdp_jax.training.train import check_run_data, check_run_settings, make_train, resolve_config, train_run
@@ -564,10 +565,10 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
     params = jax.tree_util.tree_map(jnp.asarray, jax.device_get(fns.init_state()["params"]))
     run = LoadedRun(fns.cfg, fns.policy, inference_params(fns.cfg, params), fns.normalizer, fns.spec, 0,
                     Path("."), fns.guidance)
-    T_o, (H, W) = fns.policy.obs_horizon, (cfg0.sim.image_height, cfg0.sim.image_width)
-    obs = {"head": np.zeros((episodes, T_o, H, W, 3), np.uint8), "wrist": np.zeros((episodes, T_o, H, W, 3), np.uint8),
-           "qpos": np.zeros((episodes, T_o, fns.spec.qpos_dim), np.float32),
-           "timestep": np.zeros((episodes, T_o), np.float32)}
+    T_o = fns.policy.obs_horizon
+    obs = {c.name: np.zeros((episodes, T_o, c.height, c.width, 3), np.uint8) for c in spec_cameras(fns.spec)}
+    obs.update(qpos=np.zeros((episodes, T_o, fns.spec.qpos_dim), np.float32),
+               timestep=np.zeros((episodes, T_o), np.float32))
     act = batched_act(run)
     jax.block_until_ready(act(run.params, obs, jax.random.PRNGKey(0), run.guidance))  # compile
     t0 = time.perf_counter()
