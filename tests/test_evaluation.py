@@ -117,6 +117,55 @@ def test_the_clock_perturbation_holds_the_arm_exactly_while_S_t_counts_on(env, s
         R.closed_loop(env, ctrl, seeds, max_steps=8, env_params=d)
 
 
+def test_clock_study_rolls_every_condition_in_one_loop_and_reuses_finished_rows(tiny_run, env, tmp_path,
+                                                                              monkeypatch):
+    """cfgdp clock-study's library: one closed loop per row with the conditions' task settings
+    per rollout (condition c: rollouts c * episodes ...), the same initial conditions under every
+    condition, a summary per condition; a rerun with the same settings rolls nothing out, other
+    conditions redo the row."""
+    from cfgdp_jax.evaluation import clock_study as CS
+
+    run = load_run(tiny_run)
+    conds = (CS.Condition(), CS.Condition(12, 0))
+    params = CS.condition_params(env, conds, 2)
+    np.testing.assert_array_equal(params.hold_steps, [0, 0, 12, 12])
+    np.testing.assert_array_equal(params.hold_at, [0, 0, 0, 0])
+    np.testing.assert_array_equal(params.required_cycles, np.full(4, env.default_params.required_cycles))
+    with pytest.raises(ValueError, match="hold_at"):
+        CS.condition_params(env, (CS.Condition(5, 9),), 2)
+    calls = []
+    real = R.closed_loop
+
+    def spy(*a, **k):
+        calls.append((list(a[2]), np.asarray(k["env_params"].hold_steps)))
+        return real(*a, **k)
+
+    monkeypatch.setattr(R, "closed_loop", spy)
+    out = tmp_path / "clock"
+    study = CS.run_clock_study({"cfgdp": run}, out, episodes=2, conditions=conds, max_steps=MAX_STEPS,
+                               progress=False)
+    assert len(calls) == 1 and calls[0][0] == R.eval_seeds(2) * 2
+    np.testing.assert_array_equal(calls[0][1], [0, 0, 12, 12])
+    row = study["rows"]["cfgdp"]
+    assert list(row["conditions"]) == ["none", "held 12 at the grasp"] == study["conditions"]
+    assert all(c["success_rate"]["n"] == 2 for c in row["conditions"].values())
+    assert np.shape(row["success"]) == (2, 2) and (out / "clock_study.png").exists()
+    assert json.loads((out / "clock_study.json").read_text())["rows"]["cfgdp"]["settings"] == row["settings"]
+    CS.run_clock_study({"cfgdp": run}, out, episodes=2, conditions=conds, max_steps=MAX_STEPS, progress=False)
+    assert len(calls) == 1  # finished: reused
+    CS.run_clock_study({"cfgdp": run}, out, episodes=2, conditions=(CS.Condition(), CS.Condition(12, 1)),
+                       max_steps=MAX_STEPS, progress=False)
+    assert len(calls) == 2  # other conditions: redone
+    assert CS.Condition(20, 1).label == "held 20 at cycle 1" and CS.Condition(arm_speed=0.5).label == "arm speed 0.5"
+
+
+def test_clock_study_command_checks_its_arguments(tiny_run, capsys):
+    assert cli.main(["clock-study", "--runs", str(tiny_run), "--labels", "a", "b"]) == 2
+    assert "--labels" in capsys.readouterr().err
+    assert cli.main(["clock-study", "--runs", str(tiny_run), "--holds", "0"]) == 2
+    assert "--holds" in capsys.readouterr().err
+
+
 def test_clock_perturbation_settings_are_checked_and_refused_for_demos(tmp_path):
     from cfgdp_jax.data.demos import make_demos
 
