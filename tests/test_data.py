@@ -429,6 +429,27 @@ def test_cycle_end_steps_against_loop():
                                    "min": 1, "max": 2}
     assert s["per_cycle"]["2"]["n"] == 2 and s["missing"]["2"] == 1
     assert s["gaps"]["1-2"] == 1 and s["overlap_fraction"]["1-2"] == 0.0
+    assert s["overlap_coefficient"]["1-2"] == 0.0 and s["step_threshold_accuracy"]["1-2"] == 1.0
+
+
+def test_decision_overlap_on_hand_made_cycle_ends():
+    """The overlap of two decisions' S_t (where cycle 1 and cycle 2 end), by hand: disjoint
+    ranges share nothing and a threshold on S_t tells them apart; the same sample is all
+    overlap and S_t tells nothing; a partial overlap counts the shared mass."""
+    from cfgdp_jax.data.stats import overlap_coefficient, step_threshold_accuracy
+
+    assert overlap_coefficient([40, 45, 50], [70, 75]) == 0.0
+    assert step_threshold_accuracy([40, 45, 50], [70, 75]) == 1.0
+    assert overlap_coefficient([40, 45, 50], [50, 45, 40]) == pytest.approx(1.0)
+    assert step_threshold_accuracy([40, 45, 50], [40, 45, 50]) == 0.5
+    # a: 50 % at 10, 50 % at 20; b: 25 % at 20, 75 % at 30 -> shared min(0.5, 0.25) at 20
+    assert overlap_coefficient([10, 20], [20, 30, 30, 30]) == pytest.approx(0.25)
+    # the best threshold is 21..30: all of a below it, 3/4 of b from it on -> (1 + 0.75) / 2
+    assert step_threshold_accuracy([10, 20], [20, 30, 30, 30]) == pytest.approx(0.875)
+    # reversed order (the later decision earlier in S_t) is no cue for "before: a" -> 0.5 floor
+    assert step_threshold_accuracy([70, 75], [40, 45]) == 0.5
+    with pytest.raises(ValueError):
+        overlap_coefficient([], [1])
 
 
 # ----------------------------------------------------------------------------------------------

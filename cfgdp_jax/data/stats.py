@@ -53,6 +53,7 @@ def cycle_end_summary(cycles_per_episode: Iterable[np.ndarray], num_cycles: int)
         col = ends[:, k]
         per[str(k + 1)] = _describe(col[col >= 0])
         missing[str(k + 1)] = int((col < 0).sum())
+    ovl, acc = {}, {}
     for k in range(num_cycles - 1):
         a, b = ends[:, k], ends[:, k + 1]
         a, b = a[a >= 0], b[b >= 0]
@@ -60,9 +61,39 @@ def cycle_end_summary(cycles_per_episode: Iterable[np.ndarray], num_cycles: int)
         if a.size and b.size:
             gaps[key] = int(b.min() - a.max())
             overlap[key] = float((a >= b.min()).mean())
+            ovl[key], acc[key] = overlap_coefficient(a, b), step_threshold_accuracy(a, b)
         else:
-            gaps[key], overlap[key] = None, None
-    return {"per_cycle": per, "missing": missing, "gaps": gaps, "overlap_fraction": overlap}
+            gaps[key], overlap[key], ovl[key], acc[key] = None, None, None, None
+    return {"per_cycle": per, "missing": missing, "gaps": gaps, "overlap_fraction": overlap,
+            "overlap_coefficient": ovl, "step_threshold_accuracy": acc}
+
+
+def overlap_coefficient(a: Sequence[int], b: Sequence[int]) -> float:
+    """How much two samples of S_t (integer control steps; e.g. where cycle k and cycle k + 1
+    end over the demos) share: sum over t of min(p_a(t), p_b(t)) of their empirical
+    distributions. 0: disjoint ranges (S_t alone tells the two decisions apart); 1: the same
+    distribution (S_t says nothing)."""
+    a, b = np.asarray(a, np.int64).ravel(), np.asarray(b, np.int64).ravel()
+    if a.size == 0 or b.size == 0:
+        raise ValueError("overlap_coefficient: needs two non-empty samples")
+    lo = min(a.min(), b.min())
+    n = int(max(a.max(), b.max()) - lo + 1)
+    pa = np.bincount(a - lo, minlength=n) / a.size
+    pb = np.bincount(b - lo, minlength=n) / b.size
+    return float(np.minimum(pa, pb).sum())
+
+
+def step_threshold_accuracy(a: Sequence[int], b: Sequence[int]) -> float:
+    """The best balanced accuracy with which a rule on S_t alone ("before a threshold: a,
+    from it on: b") tells a sample of the earlier decision (a) from the later one (b): 1 when
+    every a < every b, 0.5 when S_t carries nothing. The cue a policy that reads only S_t has."""
+    a, b = np.asarray(a, np.int64).ravel(), np.asarray(b, np.int64).ravel()
+    if a.size == 0 or b.size == 0:
+        raise ValueError("step_threshold_accuracy: needs two non-empty samples")
+    thr = np.unique(np.concatenate([a, b, [max(a.max(), b.max()) + 1]]))
+    tpr = (a[None, :] < thr[:, None]).mean(1)  # a called a
+    tnr = (b[None, :] >= thr[:, None]).mean(1)  # b called b
+    return float(max(0.5, np.max((tpr + tnr) / 2)))
 
 
 def episode_cycles(dataset) -> list[np.ndarray]:
