@@ -38,6 +38,7 @@ from cfgdp_jax.data.windows import build_window_index, gather_windows
 from cfgdp_jax.evaluation.run_eval import evaluate
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.api import check_dataset, with_overrides
+from cfgdp_jax.policies.base import executed_slice
 from cfgdp_jax.policies.normalizer import normalize_batch
 
 _log = logging.getLogger(__name__)
@@ -118,9 +119,9 @@ def ablate(run, dataset, *, trials: int = 10, max_windows: int = 256, lambdas: S
                                                                  *target.shape[1:])
     wall = time.perf_counter() - t0
     pol = run.policy
-    s0, s1 = pol.obs_horizon - 1, pol.obs_horizon - 1 + pol.action_horizon
+    ex = executed_slice(pol.obs_horizon, pol.action_horizon)
     err = (chunks.astype(np.float64) - target[None, None].astype(np.float64)) ** 2
-    mse_exec = err[:, :, :, s0:s1].mean(axis=(2, 3, 4))  # [L, trials]
+    mse_exec = err[:, :, :, ex].mean(axis=(2, 3, 4))  # [L, trials]
     mse_hor = err.mean(axis=(2, 3, 4))
     best = int(np.argmin(mse_exec.mean(1)))
     return {"lambda_max": lams, "mse_exec": mse_exec, "mse_horizon": mse_hor,

@@ -45,6 +45,7 @@ from cfgdp_jax.evaluation.metrics import bootstrap_interval, histogram_entropy
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies import api
 from cfgdp_jax.policies.api import check_dataset, shared_fn
+from cfgdp_jax.policies.base import executed_slice
 from cfgdp_jax.policies.normalizer import normalize_batch
 
 _log = logging.getLogger(__name__)
@@ -68,13 +69,12 @@ def _entropy_fn(run, samples: int, bins: int):
     """The jitted program of make_entropy_fn: the run's held dimensions (`fixed`, its
     normaliser's action_fixed) are an argument, as shared_fn asks."""
     pol = run.policy
-    i0 = pol.obs_horizon - 1
-    ta = pol.action_horizon
+    ex = executed_slice(pol.obs_horizon, pol.action_horizon)
 
     @jax.jit
     def fn(params, fixed, obs, key, guidance):
         keys = jax.random.split(key, samples)
-        chunk = jax.vmap(lambda k: pol.sample(params, obs, k, guidance)[0][:, i0:i0 + ta])(keys)  # [S, B, T_a, 7]
+        chunk = jax.vmap(lambda k: pol.sample(params, obs, k, guidance)[0][:, ex])(keys)  # [S, B, T_a, 7]
         h = histogram_entropy(jnp.moveaxis(chunk, 0, 2), bins=bins, low=-1.0, high=1.0)  # [B, T_a, 7]
         # a dimension that is constant in the demos is executed as that constant whatever the
         # network outputs (normalizer.action_fixed): its action entropy is 0

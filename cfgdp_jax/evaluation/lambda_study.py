@@ -51,6 +51,7 @@ from cfgdp_jax.diffusion.guidance import Guidance
 from cfgdp_jax.evaluation import metrics, rollout
 from cfgdp_jax.evaluation.ablate_lambda import validation_windows
 from cfgdp_jax.plotting import pyplot
+from cfgdp_jax.policies.base import executed_slice
 from cfgdp_jax.sim.rollout import cached_env
 
 _log = logging.getLogger(__name__)
@@ -181,14 +182,14 @@ def validation_mse(run, dataset, settings: Settings, *, trials: int = 2, max_win
     sampling keys for every setting. One jitted lax.map over the settings."""
     obs, target = validation_windows(run, dataset, max_windows=max_windows)
     pol = run.policy
-    s0, s1 = pol.obs_horizon - 1, pol.obs_horizon - 1 + pol.action_horizon
-    tgt = jnp.asarray(target[:, s0:s1])
+    ex = executed_slice(pol.obs_horizon, pol.action_horizon)
+    tgt = jnp.asarray(target[:, ex])
 
     @jax.jit
     def fn(params, keys, grid: Guidance):
         def one(g):
             g = Guidance(g[0], g[1], g[2], "sigmoid")
-            return jax.vmap(lambda k: jnp.mean(jnp.square(pol.sample(params, obs, k, g)[0][:, s0:s1] - tgt)))(keys)
+            return jax.vmap(lambda k: jnp.mean(jnp.square(pol.sample(params, obs, k, g)[0][:, ex] - tgt)))(keys)
         return jax.lax.map(one, jnp.stack([grid.lambda_max, grid.s_t0, grid.tau], 1))
 
     keys = jax.random.split(jax.random.PRNGKey(seed), trials)

@@ -42,7 +42,7 @@ from cfgdp_jax.policies import ensembling, make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
 from cfgdp_jax.policies.observation import cast_params, compute_dtype
 from cfgdp_jax.data.features import RobotFeatures, config_features, is_simulator
-from cfgdp_jax.policies.base import DataSpec, Policy, spec_cameras
+from cfgdp_jax.policies.base import DataSpec, Policy, executed_slice, spec_cameras
 
 
 class LoadedRun(NamedTuple):
@@ -190,15 +190,14 @@ def _batched_act_program(run: LoadedRun) -> Callable:
     the normaliser's arrays are an argument (normalizer.device_arrays), so runs of one
     architecture share it."""
     pol = run.policy
-    t0 = pol.obs_horizon - 1
-    ta = pol.action_horizon
+    ex = executed_slice(pol.obs_horizon, pol.action_horizon)
 
     norm0 = run.normalizer  # its static fields (cameras, image size): equal for every run of the key
 
     def act(params, arrays, w, key, guidance):
         norm = norm_lib.with_arrays(norm0, arrays)
         chunk, lam = pol.sample(params, norm_lib.normalize_batch(norm, w), key, guidance)
-        return norm_lib.unnormalize_action(norm, chunk[:, t0:t0 + ta]), lam
+        return norm_lib.unnormalize_action(norm, chunk[:, ex]), lam
 
     return jax.jit(act)
 

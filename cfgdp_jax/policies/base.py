@@ -88,3 +88,9 @@ class Policy(NamedTuple):
     sample_lambda: Optional[Callable[..., jax.Array]] = None
     sample_branch: Optional[Callable[..., jax.Array]] = None
     eval_loss: Optional[Callable[..., jax.Array]] = None
+
+
+def executed_slice(obs_horizon: int, action_horizon: int) -> slice:
+    """The executed actions of a predicted chunk: chunk[T_o - 1 : T_o - 1 + T_a] (index T_o - 1
+    is the current frame's action). The one place the project writes it."""
+    return slice(int(obs_horizon) - 1, int(obs_horizon) - 1 + int(action_horizon))

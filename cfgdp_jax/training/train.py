@@ -47,7 +47,7 @@ from cfgdp_jax.optim.ema import ema_decay, ema_init, ema_update
 from cfgdp_jax.optim.schedules import linear_warmup, warmup_cosine
 from cfgdp_jax.policies import make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
-from cfgdp_jax.policies.base import DataSpec, Policy, spec_from_features, spec_json
+from cfgdp_jax.policies.base import DataSpec, Policy, executed_slice, spec_from_features, spec_json
 from cfgdp_jax.training.plots import plot_loss_curve
 from cfgdp_jax.training.sharding import Placement, make_placement
 
@@ -256,8 +256,7 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
             b0 = gather(d, rows[0])
             obs = {k: v for k, v in b0.items() if k != "action"}
             pred, _ = policy.sample(params, obs, jax.random.fold_in(ekey, 0x5A), guidance)
-            t0 = pc.obs_horizon - 1
-            sl = slice(t0, t0 + pc.action_horizon)
+            sl = executed_slice(pc.obs_horizon, pc.action_horizon)
             mse = jnp.mean(jnp.square(pred[:, sl] - b0["action"][:, sl]))
             return {**{k: jnp.mean(v) for k, v in losses.items()}, "val_action_mse": mse}
 
