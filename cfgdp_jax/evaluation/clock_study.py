@@ -12,7 +12,8 @@ condition, so the rows and the conditions are paired by pose), which compiles no
 condition. No new training: the runs are the default task's.
 
 Results go to out_dir/clock_study.json (rewritten atomically after every row; a row already
-there with the same settings is kept) and out_dir/clock_study.png (success against d, a panel
+there with the same settings is kept, and so are the rows of other labels under the same
+conditions, so several calls build one study) and out_dir/clock_study.png (success against d, a panel
 per hold point, a line per row, the memoryless ceiling drawn).
 """
 
@@ -99,7 +100,12 @@ def run_clock_study(rows: Mapping[str, object], out_dir, *, episodes: int = 100,
         old = json.loads(path.read_text()) if path.exists() else {"rows": {}}
     except (OSError, ValueError):  # unreadable: every row is redone, the file rewritten whole
         old = {"rows": {}}
-    study = {"conditions": [c.label for c in conditions], "rows": {}}
+    # rows of earlier calls under the same conditions and episodes stay (one study, built by
+    # several calls, e.g. one per set of inference settings); the others are dropped
+    kept = {k: v for k, v in old.get("rows", {}).items() if k not in rows and isinstance(v, dict)
+            and v.get("settings", {}).get("conditions") == [c._asdict() for c in conditions]
+            and v["settings"].get("episodes") == int(episodes) and v["settings"].get("seed_offset") == int(seed_offset)}
+    study = {"conditions": [c.label for c in conditions], "rows": dict(kept)}
     seeds = rollout.eval_seeds(episodes, seed_offset) * len(conditions)
     for label, run in rows.items():
         env = cached_env(run.cfg.sim)
