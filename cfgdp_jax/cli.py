@@ -189,12 +189,19 @@ def default_run_dir(policy: str, config: str, seed: int, data: str) -> str:
 
 
 def _run_train(args) -> int:
-    from cfgdp_jax.data.dataset import load_dataset
-    from cfgdp_jax.training.train import train_run
+    from cfgdp_jax import distributed
 
     cfg = train_config(args)
+    if cfg.train.processes > 1 and not distributed.launched():  # train.processes=N: N of this command
+        return distributed.launch_local(args.argv, cfg.train.processes)
+    try:
+        distributed.initialize(cfg.train.distributed)
+    except ValueError as e:
+        raise ConfigError(f"train.distributed=auto: {e}") from None
+    from cfgdp_jax.training.train import load_training_data, train_run
+
     args.data = args.data or default_data(args.config)
-    dataset = load_dataset(args.data)
+    dataset = load_training_data(args.data, cfg.train)
     run_dir = args.run or default_run_dir(cfg.policy.name, cfg.name, cfg.train.seed, args.data)
     return train_run(cfg, dataset, run_dir, progress=not args.no_progress)
 
@@ -670,6 +677,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     setup_environment()  # before a command's arguments or run import jax and mujoco (runtime.py)
     args = build_parser(_command_of(argv)).parse_args(argv)
+    args.argv = argv  # `train train.processes=N` runs the same command line N times
     setup_logging(args.log_level)
     from cfgdp_jax.data.episode import EpisodeError
 

@@ -214,6 +214,14 @@ class TrainConfig:
     checkpoint_every: int = 500
     keep_checkpoints: int = 3  # the newest N are kept
     devices: str = "all"  # data parallel over: all local devices, or the first N (training/sharding.py)
+    # several processes (docs/distributed.md): auto (jax.distributed from the environment: SLURM,
+    # Open MPI or CFGDP_COORDINATOR / CFGDP_NUM_PROCESSES / CFGDP_PROCESS_ID; one process when
+    # none is set) | off; processes=N launches N local processes on 127.0.0.1; data_shards: the
+    # train episodes in N blocks, each batch takes batch_size/N windows of each block and each
+    # process holds only its blocks (0: one block per process)
+    distributed: str = "auto"
+    processes: int = 1
+    data_shards: int = 0
     # experiment tracking (cfgdp_jax/tracking.py): none | tensorboard (RUN/tensorboard/) | wandb
     # (RUN/wandb/, offline unless WANDB_API_KEY or WANDB_MODE say otherwise); needs the
     # `tracking` extra
@@ -244,6 +252,17 @@ class TrainConfig:
         d = str(self.devices).strip().lower()
         if d != "all" and not (d.isdigit() and int(d) >= 1):
             raise ConfigError(f"train.devices={self.devices!r}: must be 'all' or a positive device count")
+        if self.distributed not in ("auto", "off"):
+            raise ConfigError(f"train.distributed={self.distributed!r}: must be auto or off")
+        if self.processes < 1:
+            raise ConfigError(f"train.processes={self.processes}: must be >= 1")
+        if self.processes > 1 and self.distributed == "off":
+            raise ConfigError(f"train.processes={self.processes} needs train.distributed=auto")
+        if self.data_shards < 0:
+            raise ConfigError(f"train.data_shards={self.data_shards}: must be >= 0 (0: one per process)")
+        if self.data_shards and self.batch_size % self.data_shards:
+            raise ConfigError(f"train.batch_size={self.batch_size}: must be divisible by "
+                              f"train.data_shards={self.data_shards}")
 
 
 TRACKERS = ("none", "tensorboard", "wandb")  # train.tracker (tracking.py)
@@ -367,7 +386,8 @@ INFERENCE_SETTINGS = GUIDANCE_SETTINGS + ("policy.sampler", "policy.num_inferenc
 # How long and how verbosely training runs, and where it is tracked: a resumed run accepts a change.
 BOOKKEEPING_SETTINGS = ("train.num_steps", "train.log_every", "train.val_every",
                         "train.checkpoint_every", "train.keep_checkpoints", "train.devices",
-                        "train.tracker", "train.tracker_project")
+                        "train.tracker", "train.tracker_project", "train.distributed",
+                        "train.processes", "train.data_shards")
 # The camera size the policy was trained on: a sim.* setting that evaluation cannot change.
 TRAINED_SIM_SETTINGS = ("sim.image_height", "sim.image_width")
 

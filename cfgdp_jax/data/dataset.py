@@ -282,15 +282,24 @@ def _load_cache(path: Path) -> tuple[Dataset, list[tuple[str, str]]] | None:
         return None
 
 
+def shard_blocks(num: int, shards: int) -> list[np.ndarray]:
+    """Positions 0..num-1 in `shards` contiguous blocks of near-equal size (the first blocks one
+    larger), as np.array_split: the episode files of each data shard (training/train.py)."""
+    return np.array_split(np.arange(num, dtype=np.int64), shards)
+
+
 def load_dataset(directory: str | os.PathLike, *, split: str | None = None,
                  on_error: str = "skip", cache: bool = True, workers: int = 1,
-                 verbose: bool = True) -> Dataset:
+                 verbose: bool = True, files: Sequence[int] | None = None) -> Dataset:
     """Load every `episode_*.mcap` in `directory` into one Dataset.
 
     split: None (all episodes) or "train" / "val" (only those episodes).
     on_error: "skip" (a bad file is left out with one warning line naming it and the reason;
         the other episodes still load) or "raise" (the first bad file raises EpisodeError).
     cache: read / write the decoded arrays under `<directory>/.cache/dataset-<key>.npz`.
+    files: positions in `episode_files(directory)` to load, the others are not read (one
+        process's share of a multi-process training run); no cache. The fingerprint is still
+        the whole directory's.
     workers: processes decoding files. 1 (default): in-process. > 1: a `spawn` process pool
         (for >= 8 files), which re-imports the `__main__` module in each worker, so a script
         calling this must guard its top level with `if __name__ == "__main__":` (the `cfgdp`
@@ -304,13 +313,17 @@ def load_dataset(directory: str | os.PathLike, *, split: str | None = None,
     directory = Path(directory)
     if not directory.is_dir():
         raise EpisodeError(f"{directory}: not a directory")
+    share = files
     files = episode_files(directory)
     if not files:
         raise EpisodeError(f"{directory}: no {EPISODE_GLOB} files")
     cache_path = directory / CACHE_DIRNAME / f"dataset-{_cache_key(files)}.npz"
+    if share is not None:
+        cache = False
     loaded = _load_cache(cache_path) if cache else None
     if loaded is None:
-        results = _read_all([str(f) for f in files], workers)
+        results = _read_all([str(f) for f in (files if share is None else [files[int(i)] for i in share])],
+                            workers)
         good = [(p, ep) for p, ep, err in results if err is None]
         skipped = [(p, err) for p, ep, err in results if err is not None]
         if skipped and on_error == "raise":
@@ -342,4 +355,5 @@ def load_dataset(directory: str | os.PathLike, *, split: str | None = None,
 
 
 
-__all__ = ["Dataset", "dataset_from_episodes", "load_dataset", "episode_files", "data_fingerprint"]
+__all__ = ["Dataset", "dataset_from_episodes", "load_dataset", "episode_files", "data_fingerprint",
+           "shard_blocks"]

@@ -7,8 +7,11 @@ device's share of the forward and backward pass and all-reduces the gradients. T
 same function on one device (a mesh of one, where the constraint is a no-op) and on many.
 
 `train.devices` chooses the devices: `all` (every local device; the default), or a count `N`
-(the first N). One host only: checkpoints and logs are written from host memory by the one
-process, so several hosts (`jax.distributed`) would need a process-0 writer first.
+(the first N). With several processes (cfgdp_jax/distributed.py) the mesh spans the chosen
+devices of every process, in process order, so process p's devices hold rows
+[p B / P, (p + 1) B / P) of a batch of B: each process gathers that share from the episodes it
+holds (`local_batch`, over `local_mesh`) and `assemble_batch` makes the global array of it
+without a copy. The training state stays replicated on every device of every process.
 """
 
 from __future__ import annotations
@@ -42,6 +45,33 @@ class Placement(NamedTuple):
         """Inside jit: split every leaf of `tree` along its leading (batch) axis."""
         return jax.lax.with_sharding_constraint(tree, self.batch)
 
+    # -- several processes ---------------------------------------------------------------------
+    @property
+    def local_mesh(self) -> Mesh:
+        """This process's devices of the mesh, in mesh order (the whole mesh on one process)."""
+        me = jax.process_index()
+        return Mesh(np.array([d for d in self.mesh.devices.flat if d.process_index == me]), (AXIS,))
+
+    @property
+    def local_replicated(self) -> NamedSharding:
+        return NamedSharding(self.local_mesh, P())
+
+    @property
+    def local_batch(self) -> NamedSharding:
+        return NamedSharding(self.local_mesh, P(AXIS))
+
+    def assemble_batch(self, tree: Any) -> Any:
+        """This process's share of a batch (leaves split by `local_batch`) -> the global batch
+        (split by `batch`), from the same device buffers."""
+        n = jax.process_count()
+
+        def one(x):
+            shape = (x.shape[0] * n, *x.shape[1:])
+            return jax.make_array_from_single_device_arrays(
+                shape, self.batch, [s.data for s in x.addressable_shards])
+
+        return jax.tree_util.tree_map(one, tree)
+
 
 def select_devices(spec: str) -> list:
     """The devices named by `train.devices` ("all" or a positive count)."""
@@ -63,6 +93,11 @@ def select_devices(spec: str) -> list:
 
 def make_placement(spec: str, batch_size: int) -> Placement:
     devices = select_devices(spec)
+    if jax.process_count() > 1:  # the same count of every process (each runs this with one spec)
+        n = len(devices)
+        by_process = sorted({d.process_index for d in jax.devices()})
+        devices = [d for p in by_process
+                   for d in sorted((d for d in jax.devices() if d.process_index == p), key=lambda d: d.id)[:n]]
     if batch_size % len(devices):
         raise ConfigError(f"train.batch_size={batch_size}: must be divisible by the {len(devices)} "
                           f"devices of train.devices={spec} (each device takes an equal share)")

@@ -36,9 +36,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfgdp_jax import checkpoint, fileio, tracking
+from cfgdp_jax import checkpoint, distributed, fileio, tracking
 from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import Config, ConfigError
+from cfgdp_jax.data.dataset import episode_files, load_dataset, shard_blocks
 from cfgdp_jax.data.windows import build_window_index, gather_windows, sample_rows
 from cfgdp_jax.diffusion.guidance import Guidance, guidance_from_config
 from cfgdp_jax.optim.adamw import adamw
@@ -98,6 +99,9 @@ class TrainFns(NamedTuple):
     guidance: Guidance
     train_episode_length: float
     data_control_hz: float | None = None
+    # data shards (make_train_sharded): local_batch(data, step) -> the global batch of the step,
+    # which train_step(state, batch) then takes in place of the data
+    local_batch: Callable[[dict, int], dict] | None = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -133,12 +137,13 @@ def train_episode_length(dataset) -> float:
     return float(np.mean(dataset.episode_lengths[tr]))
 
 
-def resolve_config(cfg: Config, dataset) -> Config:
-    """Fill policy.s_t0 from the train split (s_t0_fraction x mean train episode length)."""
+def resolve_config(cfg: Config, dataset, *, mean_length: float | None = None) -> Config:
+    """Fill policy.s_t0 from the train split (s_t0_fraction x mean train episode length;
+    mean_length: that length, when `dataset` is one process's share of the data)."""
     check_image_size(cfg, dataset)
     if cfg.policy.s_t0 is None:
-        cfg = config_lib.apply_overrides(
-            cfg, {"policy.s_t0": cfg.policy.s_t0_fraction * train_episode_length(dataset)})
+        length = train_episode_length(dataset) if mean_length is None else mean_length
+        cfg = config_lib.apply_overrides(cfg, {"policy.s_t0": cfg.policy.s_t0_fraction * length})
     cfg.validate()
     return cfg
 
@@ -200,58 +205,25 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
         _, init_j, step_j, eval_j = _COMPILED[cache_key]
         return TrainFns(init_j, step_j, eval_j, data, policy, spec, norm, cfg, place, guidance, mean_length, hz)
 
-    schedule = (warmup_cosine(tc.lr, min(tc.warmup_steps, tc.num_steps), tc.num_steps)
-                if tc.lr_schedule == "cosine" else linear_warmup(tc.lr, tc.warmup_steps))
-    opt = adamw(schedule, b1=tc.betas[0], b2=tc.betas[1], eps=tc.adam_eps,
-                weight_decay=tc.weight_decay, clip_norm=tc.grad_clip or None)
+    opt = _optimizer(tc)
     gather = lambda d, rows: norm_lib.normalize_batch(  # noqa: E731
         norm, gather_windows(d, rows, obs_horizon=pc.obs_horizon, horizon=pc.horizon))
 
-    def init_state() -> dict:
-        root = jax.random.PRNGKey(tc.seed)
-        params = policy.init(jax.random.fold_in(root, 0x1A17))
-        return {"params": params, "ema": ema_init(params), "opt": opt.init(params),
-                "step": jnp.zeros((), jnp.int32), "key": jax.random.fold_in(root, 0x7EA1)}
+    init_state = _initializer(policy, opt, tc)
+    apply_batch = _batch_update(policy, opt, tc)
 
     def train_step(state: dict, d: dict) -> tuple[dict, dict]:
         step = state["step"]
         k_batch, k_loss = jax.random.split(jax.random.fold_in(state["key"], step))
         # the batch is split over the devices (a no-op on one); XLA all-reduces the gradients
         batch = place.constrain_batch(gather(d, sample_rows(d["train_index"], k_batch, tc.batch_size)))
-        (loss, aux), grads = jax.value_and_grad(policy.loss, has_aux=True)(state["params"], batch, k_loss)
-        params, opt_state, stats = opt.update(grads, state["opt"], state["params"])
-        ema = (ema_update(state["ema"], params, ema_decay(step, power=tc.ema_power, max_value=tc.ema_max))
-               if tc.use_ema else params)
-        new = {"params": params, "ema": ema, "opt": opt_state, "step": step + 1, "key": state["key"]}
-        return new, {"loss": loss, "lr": stats["lr"], "grad_norm": stats["grad_norm"]}
+        return apply_batch(state, batch, k_loss)
 
     eval_fn = None
     if n_val:
-        n_rows = int(data["val_rows"].shape[0])
-        nb = max(1, n_rows // tc.batch_size)
-        bsz = n_rows // nb
-
-        def eval_fn(params, d: dict) -> dict:
-            rows = d["val_rows"][: nb * bsz].reshape(nb, bsz, 3)
-            ekey = jax.random.PRNGKey(0xE7A1)
-
-            def one(i):
-                b = gather(d, rows[i])
-                out = {"val_loss": policy.loss(params, b, jax.random.fold_in(ekey, i))[0]}
-                if policy.eval_loss is not None:
-                    out["val_loss_eval"] = policy.eval_loss(params, b)
-                return out
-
-            losses = jax.lax.map(one, jnp.arange(nb))  # {name: [nb]}
-            b0 = gather(d, rows[0])
-            obs = {k: v for k, v in b0.items() if k != "action"}
-            pred, _ = policy.sample(params, obs, jax.random.fold_in(ekey, 0x5A), guidance)
-            t0 = pc.obs_horizon - 1
-            sl = slice(t0, t0 + pc.action_horizon)
-            mse = jnp.mean(jnp.square(pred[:, sl] - b0["action"][:, sl]))
-            return {**{k: jnp.mean(v) for k, v in losses.items()}, "val_action_mse": mse}
-
-        eval_fn = jax.jit(eval_fn, compiler_options=train_compiler_options())
+        eval_fn = jax.jit(_validation(policy, gather, guidance, pc, int(data["val_rows"].shape[0]),
+                                      tc.batch_size, "val_rows"),
+                          compiler_options=train_compiler_options())
 
     rep = place.replicated
     init_j = jax.jit(init_state, out_shardings=rep)
@@ -265,12 +237,278 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
                     train_episode_length=mean_length, data_control_hz=hz)
 
 
+def _optimizer(tc):
+    schedule = (warmup_cosine(tc.lr, min(tc.warmup_steps, tc.num_steps), tc.num_steps)
+                if tc.lr_schedule == "cosine" else linear_warmup(tc.lr, tc.warmup_steps))
+    return adamw(schedule, b1=tc.betas[0], b2=tc.betas[1], eps=tc.adam_eps,
+                 weight_decay=tc.weight_decay, clip_norm=tc.grad_clip or None)
+
+
+def _state_key(seed: int):
+    """The PRNG key of a training state: step s draws from fold_in(key, s)."""
+    return jax.random.fold_in(jax.random.PRNGKey(seed), 0x7EA1)
+
+
+def _initializer(policy: Policy, opt, tc) -> Callable[[], dict]:
+    def init_state() -> dict:
+        root = jax.random.PRNGKey(tc.seed)
+        params = policy.init(jax.random.fold_in(root, 0x1A17))
+        return {"params": params, "ema": ema_init(params), "opt": opt.init(params),
+                "step": jnp.zeros((), jnp.int32), "key": _state_key(tc.seed)}
+
+    return init_state
+
+
+def _batch_update(policy: Policy, opt, tc) -> Callable:
+    """(state, batch, loss key) -> (state, metrics): one optimiser step on a gathered batch."""
+
+    def apply_batch(state: dict, batch: dict, k_loss) -> tuple[dict, dict]:
+        step = state["step"]
+        (loss, aux), grads = jax.value_and_grad(policy.loss, has_aux=True)(state["params"], batch, k_loss)
+        params, opt_state, stats = opt.update(grads, state["opt"], state["params"])
+        ema = (ema_update(state["ema"], params, ema_decay(step, power=tc.ema_power, max_value=tc.ema_max))
+               if tc.use_ema else params)
+        new = {"params": params, "ema": ema, "opt": opt_state, "step": step + 1, "key": state["key"]}
+        return new, {"loss": loss, "lr": stats["lr"], "grad_norm": stats["grad_norm"]}
+
+    return apply_batch
+
+
+def _validation(policy: Policy, gather, guidance, pc, n_rows: int, batch_size: int, rows_name: str):
+    """(params, data) -> {'val_loss', ['val_loss_eval'], 'val_action_mse'} over the n_rows fixed
+    validation windows data[rows_name], in batches of about batch_size."""
+    nb = max(1, n_rows // batch_size)
+    bsz = n_rows // nb
+
+    def eval_fn(params, d: dict) -> dict:
+        rows = d[rows_name][: nb * bsz].reshape(nb, bsz, 3)
+        ekey = jax.random.PRNGKey(0xE7A1)
+
+        def one(i):
+            b = gather(d, rows[i])
+            out = {"val_loss": policy.loss(params, b, jax.random.fold_in(ekey, i))[0]}
+            if policy.eval_loss is not None:
+                out["val_loss_eval"] = policy.eval_loss(params, b)
+            return out
+
+        losses = jax.lax.map(one, jnp.arange(nb))  # {name: [nb]}
+        b0 = gather(d, rows[0])
+        obs = {k: v for k, v in b0.items() if k != "action"}
+        pred, _ = policy.sample(params, obs, jax.random.fold_in(ekey, 0x5A), guidance)
+        t0 = pc.obs_horizon - 1
+        sl = slice(t0, t0 + pc.action_horizon)
+        mse = jnp.mean(jnp.square(pred[:, sl] - b0["action"][:, sl]))
+        return {**{k: jnp.mean(v) for k, v in losses.items()}, "val_action_mse": mse}
+
+    eval_fn.windows = (nb * bsz, bsz)  # what the loss and the action MSE average over
+    return eval_fn
+
+
 # Compiled training functions of recent (config, normaliser) pairs: a resumed or repeated run in
 # the same process (tests, sweeps) does not compile again. Data arrays are arguments, not
 # constants, so only their shapes matter (part of the key).
 _CACHE_SIZE = 8  # `cfgdp paper` warms up five policies first (evaluation/paper.py)
 _COMPILED: dict[str, tuple] = {}
 _POLICIES: dict[str, Policy] = {}
+
+
+# ----------------------------------------------------------------------------------------------
+# Data shards: several processes, each holding only its share of the episodes
+# ----------------------------------------------------------------------------------------------
+#
+# With S data shards (train.data_shards, or one per process), the episode files (sorted by name)
+# are cut into S contiguous blocks (data/dataset.shard_blocks), each batch of B windows is S
+# parts of B / S, part s drawn from block s's train windows with fold_in(k_batch, s), and the
+# validation windows are picked per block and averaged over the blocks by window count. Process p
+# of P holds blocks [p S / P, (p + 1) S / P) and gathers rows [p B / P, (p + 1) B / P) of the
+# batch. The draws depend on S alone, so one process with train.data_shards=S trains exactly
+# what P processes with S shards train (to float rounding of the all-reduce). S = 1 on one
+# process is make_train above.
+
+
+class DataShare(NamedTuple):
+    """This process's part of the data (its shards' episodes) and what is needed of all of it."""
+
+    dataset: Any  # Dataset of the episodes of this process's shards
+    num_shards: int
+    shard_ids: tuple[int, ...]  # this process's shards
+    shard_episodes: tuple[np.ndarray, ...]  # per own shard: its episodes' indices in `dataset`
+    train_episode_length: float  # the mean train episode length over all shards
+    qpos_range: np.ndarray  # [2, D] min and max of qpos over every train frame of all shards
+    action_range: np.ndarray  # [2, D] the same of the actions
+    control_hz: float
+
+
+def num_data_shards(tc) -> int:
+    """S of train.data_shards (0: one per process); ConfigError when it does not fit."""
+    n_proc = distributed.process_count()
+    s = tc.data_shards or n_proc
+    if s % n_proc:
+        raise ConfigError(f"train.data_shards={tc.data_shards}: must be a multiple of the {n_proc} processes")
+    if tc.batch_size % s:
+        raise ConfigError(f"train.batch_size={tc.batch_size}: must be divisible by the {s} data shards")
+    return s
+
+
+def uses_data_shards(tc) -> bool:
+    return distributed.process_count() > 1 or num_data_shards(tc) > 1
+
+
+def own_shards(num_shards: int) -> range:
+    per = num_shards // distributed.process_count()
+    return range(distributed.process_index() * per, (distributed.process_index() + 1) * per)
+
+
+def load_training_data(directory: str | os.PathLike, tc):
+    """The Dataset `cfgdp train` trains on: the whole directory, or with data shards only the
+    episode files of this process's shards (the others are never read)."""
+    if not uses_data_shards(tc):
+        return load_dataset(directory)
+    s = num_data_shards(tc)
+    blocks = shard_blocks(len(episode_files(directory)), s)
+    mine = np.concatenate([blocks[i] for i in own_shards(s)])
+    if len(mine) == 0:
+        raise ConfigError(f"{directory}: {len(episode_files(directory))} episode files for "
+                          f"{s} data shards; use fewer (train.data_shards, train.processes)")
+    return load_dataset(directory, files=mine)
+
+
+def data_share(cfg: Config, dataset) -> DataShare:
+    """This process's shards of `dataset` (the whole data, or the share load_training_data
+    read) and the statistics of all shards (gathered from every process)."""
+    s = num_data_shards(cfg.train)
+    fp = getattr(dataset, "fingerprint", None)
+    if fp is not None and dataset.files and all(dataset.files):
+        where = {name: i for i, name in enumerate(fp["files"])}
+        pos = np.array([where[f] for f in dataset.files], np.int64)
+        total = len(fp["files"])
+    else:  # in memory: episode e is file e
+        pos, total = np.arange(dataset.num_episodes, dtype=np.int64), dataset.num_episodes
+    first = np.array([b[0] if len(b) else total for b in shard_blocks(total, s)])
+    shard_of = np.searchsorted(first, pos, side="right") - 1
+    mine = tuple(own_shards(s))
+    keep = np.flatnonzero(np.isin(shard_of, mine))
+    local = dataset if len(keep) == dataset.num_episodes else (dataset.select(keep) if len(keep) else None)
+    shard_of = shard_of[keep]
+    d = dataset.qpos.shape[1], dataset.action.shape[1]
+    stats = np.full(4 + 2 * sum(d) + len(mine), np.nan)  # len sum, count, hz, #rates, ranges, per shard #train
+    stats[4:4 + 2 * sum(d)] = np.concatenate([np.full(d[0], np.inf), np.full(d[0], -np.inf),
+                                              np.full(d[1], np.inf), np.full(d[1], -np.inf)])
+    stats[0:2] = 0.0
+    stats[4 + 2 * sum(d):] = 0
+    if local is not None:
+        tr = local.train_episodes()
+        stats[0], stats[1] = float(np.sum(local.episode_lengths[tr])), float(len(tr))
+        rates = {float(m["resample"]["control_hz"]) for m in local.meta
+                 if isinstance(m.get("resample"), dict) and "control_hz" in m["resample"]}
+        stats[2], stats[3] = (rates.pop(), 1) if len(rates) == 1 else (np.nan, len(rates))
+        if len(tr):
+            rows = np.concatenate([np.arange(local.episode_slice(e).start, local.episode_slice(e).stop) for e in tr])
+            q, a = local.qpos[rows], local.action[rows]
+            stats[4:4 + 2 * sum(d)] = np.concatenate([q.min(0), q.max(0), a.min(0), a.max(0)])
+        for k, sid in enumerate(mine):
+            stats[4 + 2 * sum(d) + k] = np.sum(local.split[shard_of == sid] == "train")
+    g = distributed.allgather(stats)  # [P, n]: every process raises the same errors below
+    empty = np.flatnonzero(g[:, 4 + 2 * sum(d):].reshape(-1) == 0)  # shard ids in process order
+    if len(empty):
+        raise ConfigError(f"train.data_shards: {s} shards of {total} episode files leave shard(s) "
+                          f"{', '.join(map(str, empty))} without train episodes; use fewer shards")
+    if (g[:, 3] > 1).any() or len({x for x in g[:, 2] if np.isfinite(x)}) > 1:
+        raise ConfigError("dataset: episodes resampled at different control rates; import them again "
+                          "with one control_hz")
+    hz = next((float(x) for x in g[:, 2] if np.isfinite(x)), float(cfg.sim.control_hz))
+    r = g[:, 4:4 + 2 * sum(d)]
+    lo_q, hi_q = r[:, :d[0]].min(0), r[:, d[0]:2 * d[0]].max(0)
+    lo_a, hi_a = r[:, 2 * d[0]:2 * d[0] + d[1]].min(0), r[:, 2 * d[0] + d[1]:].max(0)
+    dt = dataset.qpos.dtype
+    return DataShare(dataset=local, num_shards=s, shard_ids=mine,
+                     shard_episodes=tuple(np.flatnonzero(shard_of == sid) for sid in mine),
+                     train_episode_length=float(g[:, 0].sum() / g[:, 1].sum()),
+                     qpos_range=np.stack([lo_q, hi_q]).astype(dt),
+                     action_range=np.stack([lo_a, hi_a]).astype(dataset.action.dtype), control_hz=hz)
+
+
+def make_train_sharded(cfg: Config, share: DataShare, *, normalizer: norm_lib.Normalizer | None = None) -> TrainFns:
+    """make_train over data shards (the section's comment): the same TrainFns, with
+    local_batch(data, step) gathering this process's part of the step's batch."""
+    ds = share.dataset
+    check_image_size(cfg, ds)
+    pc, tc = cfg.policy, cfg.train
+    spec = data_spec(cfg)
+    guidance = guidance_from_config(pc)
+    policy = make_policy(cfg, spec)
+    norm = normalizer or norm_lib.fit_normalizer(share.qpos_range, share.action_range, ds.image_shape)
+    place = make_placement(tc.devices, tc.batch_size)
+    s, part = share.num_shards, tc.batch_size // share.num_shards
+    pad_before, pad_after = pc.obs_horizon - 1, pc.action_horizon - 1
+    data = {"head": ds.head, "wrist": ds.wrist, "qpos": ds.qpos, "action": ds.action, "timestep": ds.timestep}
+    n_val = []
+    for k, eps in enumerate(share.shard_episodes):
+        in_shard = np.isin(np.arange(ds.num_episodes), eps)
+        idx = {x: build_window_index(ds.episode_ends, in_shard & (ds.split == x), horizon=pc.horizon,
+                                     pad_before=pad_before, pad_after=pad_after) for x in ("train", "val")}
+        if len(idx["train"]) == 0:
+            raise ConfigError(f"policy.horizon={pc.horizon}: no training windows in data shard "
+                              f"{share.shard_ids[k]} (episodes too short?)")
+        data[f"train_index_{k}"] = idx["train"]
+        m = min(len(idx["val"]), tc.val_batches * part)
+        if m:
+            data[f"val_rows_{k}"] = idx["val"][np.linspace(0, len(idx["val"]) - 1, m).round().astype(np.int64)]
+        n_val.append(m)
+    any_val = bool(distributed.allgather(np.array([sum(n_val)]))[:, 0].sum())
+    data = jax.device_put({k: np.asarray(v) for k, v in data.items()}, place.local_replicated)
+
+    opt = _optimizer(tc)
+    gather = lambda d, rows: norm_lib.normalize_batch(  # noqa: E731
+        norm, gather_windows(d, rows, obs_horizon=pc.obs_horizon, horizon=pc.horizon))
+    apply_batch = _batch_update(policy, opt, tc)
+    init_state = _initializer(policy, opt, tc)
+
+    def local_batch(d: dict, step) -> dict:
+        k_batch, _ = jax.random.split(jax.random.fold_in(_state_key(tc.seed), step))
+        rows = jnp.concatenate([sample_rows(d[f"train_index_{k}"], jax.random.fold_in(k_batch, sid), part)
+                                for k, sid in enumerate(share.shard_ids)])
+        return gather(d, rows)
+
+    def train_step(state: dict, batch: dict) -> tuple[dict, dict]:
+        _, k_loss = jax.random.split(jax.random.fold_in(state["key"], state["step"]))
+        return apply_batch(state, place.constrain_batch(batch), k_loss)
+
+    rep = place.replicated
+    local_j = jax.jit(local_batch, out_shardings=place.local_batch)
+    init_j = jax.jit(init_state, out_shardings=rep)
+    step_j = jax.jit(train_step, donate_argnums=0, in_shardings=(rep, place.batch), out_shardings=(rep, rep),
+                     compiler_options=train_compiler_options())
+
+    eval_fn = None
+    if any_val:
+        evals = {k: _validation(policy, gather, guidance, pc, m, part, f"val_rows_{k}")
+                 for k, m in enumerate(n_val) if m}
+        windows = {k: f.windows for k, f in evals.items()}
+        evals = {k: jax.jit(f, compiler_options=train_compiler_options()) for k, f in evals.items()}
+        names = ["val_loss"] + (["val_loss_eval"] if policy.eval_loss is not None else []) + ["val_action_mse"]
+
+        def eval_fn(params, d: dict) -> dict:
+            """Every process evaluates its shards on its own devices; the shards' results are
+            averaged (weights: windows evaluated) over all processes."""
+            local = jax.device_put(jax.tree_util.tree_map(lambda x: x.addressable_data(0), params),
+                                   place.local_replicated)
+            out = np.zeros((len(n_val), 2 * len(names)))
+            for k, f in evals.items():
+                v = jax.device_get(f(local, d))
+                n_loss, n_mse = windows[k]
+                out[k] = [float(v[x]) for x in names] + [n_mse if x == "val_action_mse" else n_loss for x in names]
+            g = distributed.allgather(out).reshape(-1, 2 * len(names))
+            vals, w = g[:, :len(names)], g[:, len(names):]
+            return {x: float((vals[:, i] * w[:, i]).sum() / w[:, i].sum()) for i, x in enumerate(names)}
+
+    def local_batch_of(d: dict, step: int) -> dict:
+        return place.assemble_batch(local_j(d, np.int32(step)))
+
+    return TrainFns(init_state=init_j, train_step=step_j, eval_fn=eval_fn, data=data, policy=policy,
+                    spec=spec, normalizer=norm, cfg=cfg, placement=place, guidance=guidance,
+                    train_episode_length=share.train_episode_length, data_control_hz=share.control_hz,
+                    local_batch=local_batch_of)
 
 
 def all_finite(tree) -> bool:
@@ -377,7 +615,16 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
               log=_log.info) -> int:
     """Train `cfg` on `dataset` into `run_dir` (resuming). Returns an exit code (module doc)."""
     run_dir = Path(run_dir)
-    cfg = resolve_config(cfg, dataset)
+    share = data_share(cfg, dataset) if uses_data_shards(cfg.train) else None
+    writer = distributed.is_writer()  # process 0 writes the run's files; the others only compute
+    if share is not None:
+        names = [Path(f).name for f in share.dataset.files if f] or [f"{share.dataset.num_episodes} episodes"]
+        _log.info(f"process {distributed.process_index()} of {distributed.process_count()}: data shards "
+                  f"{', '.join(map(str, share.shard_ids))} of {share.num_shards}, {share.dataset.num_episodes} "
+                  f"episodes ({', '.join(names)})")
+    if not writer:
+        progress, log = False, (lambda *a, **k: None)
+    cfg = resolve_config(cfg, dataset, mean_length=share and share.train_episode_length)
     tracking.require(cfg.train.tracker)  # a missing package: before any work
     ckpt_dir = run_dir / "checkpoints"
     latest = checkpoint.latest_checkpoint(ckpt_dir)
@@ -396,17 +643,18 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
             raise ConfigError(f"{latest}: an inference-only export (EMA parameters, no optimiser "
                               f"state); training cannot resume from it: use a new --run")
         norm = norm_lib.from_dict(meta0["normalizer"], where=f"{latest}: normalizer")
-    fns = make_train(cfg, dataset, normalizer=norm)
+    fns = (make_train(cfg, dataset, normalizer=norm) if share is None
+           else make_train_sharded(cfg, share, normalizer=norm))
     tc = cfg.train
-    run_dir.mkdir(parents=True, exist_ok=True)
-    fileio.write_json_atomic(run_dir / "config.json", config_lib.to_dict(cfg))
-    fileio.write_json_atomic(run_dir / "normalizer.json", norm_lib.to_dict(fns.normalizer))
-    if fingerprint is not None:
-        fileio.write_json_atomic(run_dir / DATA_NAME, fingerprint)
     metrics_path = run_dir / "metrics.jsonl"
-
-    for stale in ckpt_dir.glob(".ckpt_*") if ckpt_dir.is_dir() else []:
-        stale.unlink()  # temp files (fileio.atomic_path) of a run killed while writing a checkpoint
+    if writer:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        fileio.write_json_atomic(run_dir / "config.json", config_lib.to_dict(cfg))
+        fileio.write_json_atomic(run_dir / "normalizer.json", norm_lib.to_dict(fns.normalizer))
+        if fingerprint is not None:
+            fileio.write_json_atomic(run_dir / DATA_NAME, fingerprint)
+        for stale in ckpt_dir.glob(".ckpt_*") if ckpt_dir.is_dir() else []:
+            stale.unlink()  # temp files (fileio.atomic_path) of a run killed while writing a checkpoint
     elapsed0 = 0.0
     if latest is not None:
         state, meta = restore_state(fns, latest)
@@ -414,10 +662,11 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
         log(f"resuming {run_dir} from {latest.name} (step {int(state['step'])})")
     else:
         state = fns.init_state()
-    step = int(state["step"])
-    _rewrite_metrics(metrics_path, _read_metrics(metrics_path, step))
+    step = int(distributed.fetch(state["step"]))
+    if writer:
+        _rewrite_metrics(metrics_path, _read_metrics(metrics_path, step))
 
-    tracker = tracking.open_tracker(tc.tracker, run_dir, config_lib.to_dict(cfg), resume=latest is not None,
+    tracker = tracking.open_tracker(tc.tracker if writer else "none", run_dir, config_lib.to_dict(cfg), resume=latest is not None,
                                     step=step)
     t_start = time.time()
     elapsed = lambda: elapsed0 + time.time() - t_start  # noqa: E731
@@ -430,7 +679,7 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
     last_good = latest
     code = EXIT_OK
     try:
-        with open(metrics_path, "a") as mf:
+        with open(metrics_path if writer else os.devnull, "a") as mf:
             def emit(row: dict) -> None:
                 mf.write(json.dumps(row) + "\n")
                 mf.flush()
@@ -438,11 +687,12 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
 
             def save() -> bool:
                 nonlocal last_good
-                host = jax.device_get(state)  # one transfer for the check and the file
+                host = distributed.fetch(state)  # one transfer for the check and the file
                 if not all_finite(host["params"]):
                     return False
-                last_good = checkpoint.save_checkpoint(ckpt_dir, step, host, checkpoint_meta(fns, elapsed()),
-                                                       keep=tc.keep_checkpoints)
+                if writer:
+                    last_good = checkpoint.save_checkpoint(ckpt_dir, step, host, checkpoint_meta(fns, elapsed()),
+                                                           keep=tc.keep_checkpoints)
                 return True
 
             pending: list[tuple[int, dict]] = []  # device metrics not yet read back
@@ -451,7 +701,7 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
                 """Read the pending steps' metrics back (one host sync per log interval, so
                 the device runs ahead of the host); False at the first non-finite loss."""
                 nonlocal window
-                rows = jax.device_get(pending)
+                rows = distributed.fetch(pending)
                 pending.clear()
                 if bar is not None:  # finished steps only: the rate and ETA are the device's
                     bar.update(len(rows))
@@ -469,7 +719,10 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
                 return True
 
             while step < tc.num_steps:
-                state, m = fns.train_step(state, fns.data)
+                if fns.local_batch is None:
+                    state, m = fns.train_step(state, fns.data)
+                else:
+                    state, m = fns.train_step(state, fns.local_batch(fns.data, step))
                 step += 1
                 pending.append((step, m))
                 if _HOOK_DELAY_S:
@@ -492,7 +745,7 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
                     v = fns.eval_fn(state["ema"], fns.data)
                     row = {"step": step, **{k: float(x) for k, x in v.items()}, "time": round(elapsed(), 3)}
                     emit(row)
-                    if tracker.kind != "none":  # the loss curve so far, as drawn into the run
+                    if writer and tracker.kind != "none":  # the loss curve so far, as drawn into the run
                         _plot(run_dir)
                         if (run_dir / "loss_curve.png").exists():
                             tracker.log_image(step, "loss_curve", (run_dir / "loss_curve.png").read_bytes())
@@ -506,12 +759,14 @@ def train_run(cfg: Config, dataset, run_dir: str | os.PathLike, *, progress: boo
                                    f"stopped, last good checkpoint kept: {last_good or 'none'}")
                         code = EXIT_NONFINITE
                         break
-                    _plot(run_dir)
+                    if writer:
+                        _plot(run_dir)
     finally:
         if bar is not None:
             bar.close()
         tracker.close()
-    _plot(run_dir)
+    if writer:
+        _plot(run_dir)
     if code == EXIT_OK:
         log(f"trained {run_dir} to step {step} in {elapsed():.1f} s")
     return code
