@@ -306,12 +306,25 @@ def _args_lambda_study(p):
     p.add_argument("--only", nargs="+", default=(), metavar="PATTERN",
                    help="roll out only the settings whose label matches one of these shell patterns, e.g. "
                         "'constant*' 'sigmoid S_t0=zero* tau=10 *' (the rest later, into the same study.json)")
+    p.add_argument("--processes", type=int, default=1,
+                   help="split the closed loops over N local processes (docs/distributed.md); under SLURM or "
+                        "Open MPI the study spreads over the job's processes by itself")
     p.add_argument("--no-progress", action="store_true")
 
 
 def _run_lambda_study(args) -> int:
     from pathlib import Path
 
+    from cfgdp_jax import distributed
+
+    if args.processes < 1:
+        raise ConfigError(f"--processes={args.processes}: must be >= 1")
+    if args.processes > 1 and not distributed.launched():
+        return distributed.launch_local(args.argv, args.processes)
+    try:
+        distributed.initialize("auto")
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     from cfgdp_jax.data.dataset import load_dataset
     from cfgdp_jax.evaluation.lambda_study import best_rows, run_study
     from cfgdp_jax.policies.api import load_run
@@ -321,7 +334,7 @@ def _run_lambda_study(args) -> int:
     study = run_study(run_, load_dataset(args.data), out, episodes=args.episodes, batch_envs=args.batch_envs,
                       max_steps=args.max_steps, trials=args.trials, force=args.force, only=args.only,
                       taus=tuple(args.taus), lambda_max=tuple(args.lambda_max), progress=not args.no_progress)
-    for r in best_rows(study):
+    for r in best_rows(study) if distributed.is_writer() else ():
         sr = r["success_rate"]
         print(f"{100 * sr['value']:5.1f} % [{100 * sr['lo']:.0f}, {100 * sr['hi']:.0f}]  {r['label']}")
     return 0

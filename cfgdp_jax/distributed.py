@@ -142,7 +142,32 @@ def allgather(x):
         return x[None]
     from jax.experimental import multihost_utils
 
-    return np.asarray(multihost_utils.process_allgather(x, tiled=False))
+    # as bytes: jax (without x64) would turn float64 / int64 into 32 bits on the way
+    raw = np.ascontiguousarray(x).reshape(-1).view(np.uint8)
+    g = np.asarray(multihost_utils.process_allgather(raw, tiled=False))
+    return np.ascontiguousarray(g).view(x.dtype).reshape(len(g), *x.shape)
+
+
+def allgather_json(obj) -> list:
+    """Every process's JSON-able `obj`, in process order (floats round-trip exactly)."""
+    import json
+
+    import numpy as np
+
+    if process_count() == 1:
+        return [obj]
+    raw = np.frombuffer(json.dumps(obj).encode(), np.uint8)
+    n = allgather(np.array([len(raw)], np.int64))[:, 0]
+    g = allgather(np.concatenate([raw, np.zeros(int(n.max()) - len(raw), np.uint8)]))
+    return [json.loads(g[i, :n[i]].tobytes().decode()) for i in range(len(g))]
+
+
+def barrier(name: str) -> None:
+    """Wait until every process got here (a no-op on one)."""
+    if process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
 
 
 def fetch(tree):

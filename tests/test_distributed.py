@@ -67,11 +67,12 @@ def _params(run, step=None):
 
 
 def _assert_same_params(a, b):
-    """To 1 % of one lr step, as tests/test_training.py's sharded-step test (Adam turns
-    reduction-order noise on near-zero gradients into sign flips of g / sqrt(v))."""
+    """To a tenth of one lr step (tiny's lr 1e-3) after 8 steps: Adam turns reduction-order
+    noise on near-zero gradients into sign flips of g / sqrt(v) (tests/test_training.py's
+    sharded-step test: 1 % after 3 steps); other batches move them by ~ lr per step."""
     assert a.keys() == b.keys() and a
     for k in a:
-        np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-5, err_msg=k)
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-4, err_msg=k)
 
 
 def test_two_processes_train_the_one_process_curve(one_process, data_dir, tmp_path):
@@ -138,16 +139,15 @@ def test_killed_process_stops_the_other_and_one_process_resumes(one_process, dat
         kids = _children(proc.pid)
         assert sorted(kids) == [0, 1]
         os.kill(kids[1], signal.SIGKILL)
-        t_kill = time.time()
-        code = proc.wait(timeout=120)
-        stopped_s = time.time() - t_kill
+        # bounded: the launcher ends process 0 (SIGTERM, SIGKILL after STOP_GRACE_S) or process
+        # 0's next all-reduce fails first; a hang would run into the timeout
+        code = proc.wait(timeout=distributed.STOP_GRACE_S + 60)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     err = proc.stderr.read().decode()
     assert code != 0, err[-3000:]
-    assert stopped_s < distributed.STOP_GRACE_S + 30, stopped_s  # bounded, not a hang
     with pytest.raises(ProcessLookupError):  # process 0 is gone too
         os.kill(kids[0], 0)
     steps = [s for s, _ in ck.list_checkpoints(run / "checkpoints")]

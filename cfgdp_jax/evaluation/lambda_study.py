@@ -20,6 +20,11 @@ executed actions (the paper's Fig. 6 metric) for every setting, with the same sa
 for all settings (common random numbers). Resumable: study.json is rewritten after every
 closed-loop batch and a rerun continues with the settings not yet done.
 
+Several processes (cfgdp_jax/distributed.py; `cfgdp lambda-study --processes N`, or SLURM):
+process p takes every P-th closed-loop batch (the same batches, seeds and sampling key as one
+process) and a contiguous share of the settings' validation MSE; the results are gathered
+after every round of P batches and process 0 writes the files. study.json is the one process's.
+
 Writes RUN/lambda_study/ (or --out): study.json, heatmap.png (success and MSE per S_t0 panel,
 tau x lambda_max), table.md.
 """
@@ -37,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfgdp_jax import fileio
+from cfgdp_jax import distributed, fileio
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.stats import cycle_end_steps
 from cfgdp_jax.diffusion.guidance import Guidance
@@ -198,13 +203,20 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
             raise ConfigError(f"{jpath}: holds a study with other settings; pass --force to overwrite it "
                               "(or --out for another directory)")
         done = {r["label"]: r for r in old["rows"]}
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if distributed.is_writer():
+        out_dir.mkdir(parents=True, exist_ok=True)
     todo = [i for i in selected(settings.label, only)
             if settings.label[i] not in done or "success_rate" not in done[settings.label[i]]]
     mse = None
+    writer, n_proc, me = distributed.is_writer(), distributed.process_count(), distributed.process_index()
+    if not writer:
+        log = lambda *a, **k: None  # noqa: E731
     if any("mse_exec" not in done.get(lab, {}) for lab in settings.label):
         t0 = time.perf_counter()
-        mse = validation_mse(run, dataset, settings, trials=trials, max_windows=max_windows, seed=sample_seed)
+        share = np.array_split(np.arange(P), n_proc)[me]  # settings are independent (lax.map)
+        part = (validation_mse(run, dataset, _take(settings, share), trials=trials, max_windows=max_windows,
+                               seed=sample_seed).tolist() if len(share) else [])
+        mse = np.asarray([row for got in distributed.allgather_json(part) for row in got], np.float64)
         log(f"validation MSE of {P} settings x {trials} trials: {time.perf_counter() - t0:.0f} s")
     rows = {lab: dict(done.get(lab, {"label": lab})) for lab in settings.label}
     for i, lab in enumerate(settings.label):
@@ -215,32 +227,42 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
             rows[lab].update(mse_exec=float(mse[i].mean()), mse_exec_std=float(mse[i].std()))
 
     def save():
-        fileio.write_json_atomic(jpath, {"settings": study_settings, "rows": [rows[lab] for lab in settings.label]})
+        if writer:
+            fileio.write_json_atomic(jpath, {"settings": study_settings, "rows": [rows[lab] for lab in settings.label]})
 
     save()
     env = cached_env(cfg.sim)
     per_batch = max(1, batch_envs // episodes)
-    for b0 in range(0, len(todo), per_batch):
-        idx = todo[b0:b0 + per_batch]
-        sub = _take(settings, np.repeat(idx, episodes))
+    batches = [todo[b0:b0 + per_batch] for b0 in range(0, len(todo), per_batch)]
+    for r0 in range(0, len(batches), n_proc):  # a round: batch r0 + p on process p
         t0 = time.perf_counter()
-        res = rollout.closed_loop(env, grid_controller(run, sub), seeds * len(idx), max_steps=max_steps,
-                                   key=jax.random.PRNGKey(sample_seed), progress=progress,
-                                   desc=f"lambda study {b0 + len(idx)}/{len(todo)}")
-        m = rollout.rollout_metrics_of(res, cfg.sim, max_steps)
-        for j, i in enumerate(idx):
-            sl = slice(j * episodes, (j + 1) * episodes)
-            mi = metrics.RolloutMetrics(*[np.asarray(f)[sl] for f in m])
-            s = metrics.summarize(mi)
-            rows[settings.label[i]].update({k: s[k] for k in ("success_rate", "grasp_rate", "repetitive_actions",
-                                                               "repetitive_rotation", "premature_stop_rate",
-                                                               "timeout_rate", "completion_time_s")})
+        got = {}
+        if r0 + me < len(batches):
+            idx = batches[r0 + me]
+            sub = _take(settings, np.repeat(idx, episodes))
+            res = rollout.closed_loop(env, grid_controller(run, sub), seeds * len(idx), max_steps=max_steps,
+                                       key=jax.random.PRNGKey(sample_seed), progress=progress and writer,
+                                       desc=f"lambda study {sum(map(len, batches[:r0 + me + 1]))}/{len(todo)}")
+            m = rollout.rollout_metrics_of(res, cfg.sim, max_steps)
+            for j, i in enumerate(idx):
+                sl = slice(j * episodes, (j + 1) * episodes)
+                mi = metrics.RolloutMetrics(*[np.asarray(f)[sl] for f in m])
+                s = metrics.summarize(mi)
+                got[settings.label[i]] = {k: s[k] for k in ("success_rate", "grasp_rate", "repetitive_actions",
+                                                            "repetitive_rotation", "premature_stop_rate",
+                                                            "timeout_rate", "completion_time_s")}
+        for part in distributed.allgather_json(got):
+            for lab, v in part.items():
+                rows[lab].update(v)
         save()
-        log(f"lambda study: {b0 + len(idx)}/{len(todo)} settings, {len(idx) * episodes} rollouts in "
-            f"{time.perf_counter() - t0:.0f} s")
+        n_done = sum(map(len, batches[:r0 + n_proc]))
+        log(f"lambda study: {n_done}/{len(todo)} settings, "
+            f"{sum(map(len, batches[r0:r0 + n_proc])) * episodes} rollouts in {time.perf_counter() - t0:.0f} s")
     out = {"settings": study_settings, "rows": [rows[lab] for lab in settings.label]}
-    heatmap(out_dir / "heatmap.png", out, title=f"{run.policy.name} ({run.path.parent.parent.name}, step {run.step})")
-    fileio.write_text_atomic(out_dir / "table.md", table_markdown(out))
+    if writer:
+        heatmap(out_dir / "heatmap.png", out,
+                title=f"{run.policy.name} ({run.path.parent.parent.name}, step {run.step})")
+        fileio.write_text_atomic(out_dir / "table.md", table_markdown(out))
     return out
 
 
