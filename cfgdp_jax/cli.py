@@ -694,15 +694,27 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.log_level)
     from cfgdp_jax.data.episode import EpisodeError
 
+    from cfgdp_jax import distributed
+
     try:
         _check_overrides(args)
-        return int(args._command.run(args) or 0)
+        code = int(args._command.run(args) or 0)
     except (ConfigError, EpisodeError) as e:
         print(f"cfgdp {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        code = 2
     except KeyboardInterrupt:
         print(f"cfgdp {args.command}: interrupted", file=sys.stderr)
-        return 130
+        code = 130
+    except BaseException:
+        if not distributed.started():
+            raise
+        import traceback
+
+        traceback.print_exc()
+        code = 1
+    if code and distributed.started():  # one of several processes: the others must see it end
+        distributed.exit_now(code)
+    return code
 
 
 if __name__ == "__main__":

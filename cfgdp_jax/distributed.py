@@ -41,7 +41,7 @@ ENV_NUM_PROCESSES = "CFGDP_NUM_PROCESSES"
 ENV_PROCESS_ID = "CFGDP_PROCESS_ID"
 HEARTBEAT_TIMEOUT_S = 30  # a process silent this long counts as dead (jax's default: 100 s)
 INIT_TIMEOUT_S = 300  # how long process 0 waits for the others to join
-STOP_GRACE_S = 10.0  # launch_local: SIGTERM, then SIGKILL after this long
+STOP_GRACE_S = 5.0  # launch_local: SIGTERM (jax.distributed takes it as a preemption notice), then SIGKILL
 
 
 class Cluster(NamedTuple):
@@ -113,6 +113,20 @@ def initialize(mode: str = "auto", env: Mapping[str, str] | None = None) -> bool
     _log.info(f"jax.distributed ({cluster.source}): process {jax.process_index()} of "
               f"{jax.process_count()}, {jax.local_device_count()} local / {jax.device_count()} devices")
     return True
+
+
+def started() -> bool:
+    """Whether initialize() started jax.distributed in this process."""
+    return _STARTED is not None
+
+
+def exit_now(code: int) -> None:
+    """End this process of a multi-process run with `code` at once. A normal exit waits in
+    jax.distributed's shutdown barrier for the other processes (up to 5 min), while they wait
+    for this one in their next collective: after an error, the others should see it die."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def process_index() -> int:

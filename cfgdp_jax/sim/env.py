@@ -131,7 +131,9 @@ def make_env(sim_cfg) -> Env:
     """Build the MuJoCo / MJX models for `sim_cfg` and the env's pure functions."""
     sim_cfg.validate()
     m = scene.load_model(sim_cfg)
-    mx = mjx.put_model(m)
+    # this process's device: mjx's default, jax.devices()[0], is process 0's in a multi-process run
+    device = jax.local_devices()[0]
+    mx = mjx.put_model(m, device=device)
     grip_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "grip")
     ctrl_lo = jnp.asarray(m.actuator_ctrlrange[:, 0], jnp.float32)
     ctrl_hi = jnp.asarray(m.actuator_ctrlrange[:, 1], jnp.float32)
@@ -168,7 +170,7 @@ def make_env(sim_cfg) -> Env:
     def reset_to(pose, params=None):
         params = default_params if params is None else params
         pose = jnp.asarray(pose, jnp.float32)
-        d = mjx.make_data(mx)
+        d = mjx.make_data(mx, device=device)
         f0, b0, i0 = jnp.float32(0.0), jnp.bool_(False), jnp.int32(0)
         mpos, mquat = mocap_for(pose, f0, f0, m.nmocap)
         d = d.replace(qpos=d.qpos.at[:7].set(home), ctrl=home, mocap_pos=mpos, mocap_quat=mquat)

@@ -17,6 +17,10 @@ Running the same command again resumes from the newest checkpoint. The data orde
 random draw are pure functions of (seed, step): step s uses fold_in(PRNGKey(seed), s), so an
 interrupted and resumed run ends with the same parameters as an uninterrupted one.
 
+Several processes (train.distributed, train.processes, train.data_shards; docs/distributed.md):
+each process holds the episodes of its data shards (load_training_data, data_share), gathers
+its part of every batch (make_train_sharded) and process 0 alone writes the run directory.
+
 Exit codes: 0 done; 2 bad setting or data (ConfigError / EpisodeError, raised to the CLI);
 3 non-finite loss or parameters (training stops, the last good checkpoint is kept).
 """
