@@ -192,6 +192,27 @@ def test_cluster_from_env_and_settings():
                       _six_episodes())
 
 
+def test_data_shares_read_their_files_and_know_the_whole_data(data_dir):
+    """Each process's share (here both shares, read apart on one process) gives the normaliser,
+    S_t0 length and control rate of the whole data, and a share reads only its files."""
+    from cfgdp_jax.data.dataset import shard_blocks
+    from cfgdp_jax.policies import normalizer as nl
+
+    whole = load_dataset(data_dir, verbose=False)
+    cfg = get_config("tiny", MICRO + ["train.data_shards=2"])
+    share = tr.data_share(cfg, whole)
+    assert [list(e) for e in share.shard_episodes] == [[0, 1, 2], [3, 4, 5]] and share.shard_ids == (0, 1)
+    assert share.train_episode_length == tr.train_episode_length(whole)
+    assert share.control_hz == tr.data_control_hz(cfg, whole)
+    assert nl.to_dict(nl.fit_normalizer(share.qpos_range, share.action_range, whole.image_shape)) == \
+        nl.to_dict(tr.fit_dataset_normalizer(whole))
+    assert [b.tolist() for b in shard_blocks(7, 3)] == [[0, 1, 2], [3, 4], [5, 6]]
+    part = load_dataset(data_dir, files=[3, 4, 5], verbose=False)
+    assert part.files == ("episode_0003.mcap", "episode_0004.mcap", "episode_0005.mcap")
+    assert part.fingerprint == whole.fingerprint  # the run records the whole directory
+    np.testing.assert_array_equal(part.head, whole.head[whole.episode_slice(3).start:])
+
+
 def _six_episodes():
     from cfgdp_jax.data.dataset import dataset_from_episodes
 

@@ -394,42 +394,39 @@ def data_share(cfg: Config, dataset) -> DataShare:
     keep = np.flatnonzero(np.isin(shard_of, mine))
     local = dataset if len(keep) == dataset.num_episodes else (dataset.select(keep) if len(keep) else None)
     shard_of = shard_of[keep]
-    d = dataset.qpos.shape[1], dataset.action.shape[1]
-    stats = np.full(4 + 2 * sum(d) + len(mine), np.nan)  # len sum, count, hz, #rates, ranges, per shard #train
-    stats[4:4 + 2 * sum(d)] = np.concatenate([np.full(d[0], np.inf), np.full(d[0], -np.inf),
-                                              np.full(d[1], np.inf), np.full(d[1], -np.inf)])
-    stats[0:2] = 0.0
-    stats[4 + 2 * sum(d):] = 0
+    # what every process knows of its shards, gathered (JSON: floats exact); all raise alike below
+    mine_stats = {"length_sum": 0, "train_episodes": 0, "rates": [], "ranges": None,
+                  "train_per_shard": [0] * len(mine)}
     if local is not None:
         tr = local.train_episodes()
-        stats[0], stats[1] = float(np.sum(local.episode_lengths[tr])), float(len(tr))
-        rates = {float(m["resample"]["control_hz"]) for m in local.meta
-                 if isinstance(m.get("resample"), dict) and "control_hz" in m["resample"]}
-        stats[2], stats[3] = (rates.pop(), 1) if len(rates) == 1 else (np.nan, len(rates))
+        mine_stats["length_sum"] = int(np.sum(local.episode_lengths[tr]))
+        mine_stats["train_episodes"] = int(len(tr))
+        mine_stats["rates"] = sorted({float(m["resample"]["control_hz"]) for m in local.meta
+                                      if isinstance(m.get("resample"), dict) and "control_hz" in m["resample"]})
         if len(tr):
             rows = np.concatenate([np.arange(local.episode_slice(e).start, local.episode_slice(e).stop) for e in tr])
             q, a = local.qpos[rows], local.action[rows]
-            stats[4:4 + 2 * sum(d)] = np.concatenate([q.min(0), q.max(0), a.min(0), a.max(0)])
-        for k, sid in enumerate(mine):
-            stats[4 + 2 * sum(d) + k] = np.sum(local.split[shard_of == sid] == "train")
-    g = distributed.allgather(stats)  # [P, n]: every process raises the same errors below
-    empty = np.flatnonzero(g[:, 4 + 2 * sum(d):].reshape(-1) == 0)  # shard ids in process order
-    if len(empty):
+            mine_stats["ranges"] = [x.tolist() for x in (q.min(0), q.max(0), a.min(0), a.max(0))]
+        mine_stats["train_per_shard"] = [int(np.sum(local.split[shard_of == sid] == "train")) for sid in mine]
+    every = distributed.allgather_json(mine_stats)
+    empty = [sid for sid, n in enumerate(n for g in every for n in g["train_per_shard"]) if n == 0]
+    if empty:
         raise ConfigError(f"train.data_shards: {s} shards of {total} episode files leave shard(s) "
                           f"{', '.join(map(str, empty))} without train episodes; use fewer shards")
-    if (g[:, 3] > 1).any() or len({x for x in g[:, 2] if np.isfinite(x)}) > 1:
-        raise ConfigError("dataset: episodes resampled at different control rates; import them again "
-                          "with one control_hz")
-    hz = next((float(x) for x in g[:, 2] if np.isfinite(x)), float(cfg.sim.control_hz))
-    r = g[:, 4:4 + 2 * sum(d)]
-    lo_q, hi_q = r[:, :d[0]].min(0), r[:, d[0]:2 * d[0]].max(0)
-    lo_a, hi_a = r[:, 2 * d[0]:2 * d[0] + d[1]].min(0), r[:, 2 * d[0] + d[1]:].max(0)
-    dt = dataset.qpos.dtype
+    rates = sorted({r for g in every for r in g["rates"]})
+    if len(rates) > 1:
+        raise ConfigError(f"dataset: episodes resampled at different control rates ({rates} Hz); "
+                          f"import them again with one control_hz")
+    ranges = [np.asarray(g["ranges"], np.float64) for g in every if g["ranges"] is not None]
+    lo_q, hi_q = np.min([r[0] for r in ranges], 0), np.max([r[1] for r in ranges], 0)
+    lo_a, hi_a = np.min([r[2] for r in ranges], 0), np.max([r[3] for r in ranges], 0)
     return DataShare(dataset=local, num_shards=s, shard_ids=mine,
                      shard_episodes=tuple(np.flatnonzero(shard_of == sid) for sid in mine),
-                     train_episode_length=float(g[:, 0].sum() / g[:, 1].sum()),
-                     qpos_range=np.stack([lo_q, hi_q]).astype(dt),
-                     action_range=np.stack([lo_a, hi_a]).astype(dataset.action.dtype), control_hz=hz)
+                     train_episode_length=float(sum(g["length_sum"] for g in every)
+                                                / sum(g["train_episodes"] for g in every)),
+                     qpos_range=np.stack([lo_q, hi_q]).astype(dataset.qpos.dtype),
+                     action_range=np.stack([lo_a, hi_a]).astype(dataset.action.dtype),
+                     control_hz=rates[0] if rates else float(cfg.sim.control_hz))
 
 
 def make_train_sharded(cfg: Config, share: DataShare, *, normalizer: norm_lib.Normalizer | None = None) -> TrainFns:
