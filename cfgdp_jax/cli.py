@@ -225,11 +225,33 @@ def _args_eval(p):
     p.add_argument("--max-steps", type=int, default=None, help="default sim.max_steps")
     p.add_argument("--sample-seed", type=int, default=0, help="policy sampling seed")
     p.add_argument("--force", action="store_true", help="redo and overwrite a finished evaluation")
+    p.add_argument("--processes", type=int, default=1,
+                   help="spread the rollouts over N local processes (docs/distributed.md); under SLURM or "
+                        "Open MPI over the job's processes by itself")
     p.add_argument("--no-progress", action="store_true")
+
+
+def _start_processes(args) -> int | None:
+    """--processes N: this command as N local processes (their exit code); else jax.distributed
+    from the environment, when it names several processes (None: go on in this process)."""
+    from cfgdp_jax import distributed
+
+    if args.processes < 1:
+        raise ConfigError(f"--processes={args.processes}: must be >= 1")
+    if args.processes > 1 and not distributed.launched():
+        return distributed.launch_local(args.argv, args.processes)
+    try:
+        distributed.initialize("auto")
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    return None
 
 
 def _run_eval(args) -> int:
     from pathlib import Path
+
+    if (code := _start_processes(args)) is not None:
+        return code
 
     from cfgdp_jax.evaluation.rollout import SEED_SETS
     from cfgdp_jax.evaluation.run_eval import evaluate
@@ -243,8 +265,11 @@ def _run_eval(args) -> int:
                    overrides=args.overrides, progress=not args.no_progress)
     sr = res["summary"]["success_rate"]
     where = f"the {args.set} set" if args.seed_offset is None else f"seeds from {offset}"
-    print(f"{out}: success {100 * sr['value']:.1f} % [{100 * sr['lo']:.1f}, {100 * sr['hi']:.1f}] over "
-          f"{res['settings']['episodes']} rollouts of {where}; table {out / 'table.md'}")
+    from cfgdp_jax import distributed
+
+    if distributed.is_writer():
+        print(f"{out}: success {100 * sr['value']:.1f} % [{100 * sr['lo']:.1f}, {100 * sr['hi']:.1f}] over "
+              f"{res['settings']['episodes']} rollouts of {where}; table {out / 'table.md'}")
     return 0
 
 
@@ -317,14 +342,8 @@ def _run_lambda_study(args) -> int:
 
     from cfgdp_jax import distributed
 
-    if args.processes < 1:
-        raise ConfigError(f"--processes={args.processes}: must be >= 1")
-    if args.processes > 1 and not distributed.launched():
-        return distributed.launch_local(args.argv, args.processes)
-    try:
-        distributed.initialize("auto")
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
+    if (code := _start_processes(args)) is not None:
+        return code
     from cfgdp_jax.data.dataset import load_dataset
     from cfgdp_jax.evaluation.lambda_study import best_rows, run_study
     from cfgdp_jax.policies.api import load_run

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cfgdp_jax import distributed
 from cfgdp_jax.evaluation.metrics import rollout_metrics
 from cfgdp_jax.policies import api, ensembling
 from cfgdp_jax.sim import demonstrator
@@ -238,12 +239,37 @@ def _render(renderer, snap: dict, rows: np.ndarray) -> dict:
 
 def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: int | None = None,
                 record: Sequence[int] = (), key: jax.Array | None = None,
-                progress: bool = False, desc: str = "rollout") -> RolloutResult:
+                progress: bool = False, desc: str = "rollout", spread: bool = False) -> RolloutResult:
     """Roll `ctrl` out from the initial conditions PRNGKey(seed) for `seeds` (N rollouts, all
     vmapped together). Returns a RolloutResult over S = min(max_steps, last done step) + 1
     frames. `record`: rollout indices whose every frame is rendered (for MCAP / MP4).
-    `key`: sampling key of the policy (call c uses fold_in(key, c))."""
+    `key`: sampling key of the policy (call c uses fold_in(key, c)).
+    spread: with several processes (cfgdp_jax/distributed.py; every process calls this alike),
+    each steps the physics and renders for a contiguous share of the rollouts, and before each
+    policy call the observation windows of all N are gathered, so every process samples the
+    whole batch as one process would (a rollout does not depend on the batch it is in); every
+    process returns the whole result (its timing is its own)."""
     seeds = np.asarray([int(s) for s in seeds], np.int64)
+    N_all = len(seeds)
+    spread = spread and distributed.process_count() > 1
+    if spread and N_all < distributed.process_count():
+        raise ValueError(f"closed_loop: {N_all} rollouts for {distributed.process_count()} processes")
+    shares = np.array_split(np.arange(N_all), distributed.process_count() if spread else 1)
+    mine = shares[distributed.process_index() if spread else 0]
+
+    def gather(x):  # [len(mine), ...] of this process -> [N_all, ...] of all, in rollout order
+        if not spread:
+            return x
+        x = np.asarray(x)
+        width = max(len(sh) for sh in shares)
+        pad = np.zeros((width - len(x), *x.shape[1:]), x.dtype)
+        g = distributed.allgather(np.concatenate([x, pad]))
+        return np.concatenate([g[p, :len(sh)] for p, sh in enumerate(shares)])
+
+    keys_all = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds]) if spread else None
+    record_all = sorted({int(i) for i in record if 0 <= int(i) < N_all})
+    record = [i - int(mine[0]) for i in record_all if i in set(mine.tolist())] if spread else record
+    seeds_all, seeds = seeds, seeds[mine]
     N = len(seeds)
     if N == 0:
         raise ValueError("closed_loop: no seeds")
@@ -295,11 +321,11 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
     if progress:
         from cfgdp_jax.progress import Progress
         bar = Progress(total=max_steps, desc=desc, file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
-    ctrl_state = ctrl.init(N, keys)
+    ctrl_state = ctrl.init(N_all, keys_all) if spread else ctrl.init(N, keys)
     t = 0
     calls = 0
     while t < max_steps:
-        done_now = np.asarray(frames[t]["done"], bool)
+        done_now = gather(np.asarray(frames[t]["done"], bool))
         if done_now.all():
             break
         # 1. the observation window: frames t - T_o + 1 .. t (clipped at 0)
@@ -309,14 +335,18 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
         if ctrl.needs_images:
             for c in ("head", "wrist"):
                 window[c] = np.stack([h[c] for h in hist], 1)
+        if spread:
+            window = {k: gather(v) for k, v in window.items()}
         t0 = time.perf_counter()
         ctrl_state, acts, lam = ctrl.act(ctrl_state, window, t, jax.random.fold_in(key, calls))
         acts = np.asarray(acts, np.float32)
         lat = (time.perf_counter() - t0) * 1e3
         timing["policy_s"] += lat / 1e3
         calls += 1
-        if acts.shape != (N, n, acts.shape[-1]):
-            raise ValueError(f"controller {ctrl.name}: returned actions {acts.shape}, expected [{N}, {n}, 7]")
+        if acts.shape != (N_all, n, acts.shape[-1]):
+            raise ValueError(f"controller {ctrl.name}: returned actions {acts.shape}, expected [{N_all}, {n}, 7]")
+        if spread:
+            acts, lam = acts[mine], np.asarray(lam)[mine]
         # 2. n control steps of all environments
         t0 = time.perf_counter()
         for j in range(n):
@@ -357,6 +387,14 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
     pose = np.asarray(jax.device_get(state.pose), np.float32)
     timing["calls"] = calls
     timing["total_s"] = time.perf_counter() - t_start
+    if spread:  # every process: the whole result
+        traces = {k: gather(v) for k, v in traces.items()}
+        pose = gather(pose)
+        local = {i + int(mine[0]): v for i, v in images.items()}
+        frame = (S, H, W, 3)
+        images = {i: {c: distributed.allgather(local[i][c] if i in local else np.zeros(frame, np.uint8))[
+            next(p for p, sh in enumerate(shares) if i in sh)] for c in ("head", "wrist")} for i in record_all}
+        seeds = seeds_all
     return RolloutResult(seeds, pose, traces, images, timing)
 
 

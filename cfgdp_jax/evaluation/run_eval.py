@@ -26,7 +26,7 @@ from typing import Sequence
 import jax
 import numpy as np
 
-from cfgdp_jax import tracking
+from cfgdp_jax import distributed, tracking
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.mcap_io import write_episode
 from cfgdp_jax.evaluation import metrics
@@ -130,6 +130,20 @@ def _relative_name(path: Path, root: Path) -> str:
         return path.name
 
 
+def _metrics_json(settings, summary, res, m, tr, ends, episodes) -> dict:
+    lam_end = tr["lam"][np.arange(episodes), ends - 1]
+    calls = max(1, res.timing["calls"])
+    return {"settings": settings, "summary": summary, "timing": res.timing,
+            "per_rollout": {"seed": res.seeds, "cycles": m.cycles, "success": m.success,
+                            "repetitive": m.repetitive, "premature_stop": m.premature_stop,
+                            "timeout": m.timeout, "termination_step": m.termination_step,
+                            "completion_time_s": m.completion_time_s, "grasped_ever": m.grasped_ever,
+                            "extra_rotation": m.extra_rotation,
+                            "env_success": tr["success"][np.arange(episodes), ends - 1],
+                            "lambda_at_end": lam_end},
+            "latency_ms_per_call": res.timing["policy_s"] * 1e3 / calls}
+
+
 def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offset: int = rollout.EVAL_SEED_BASE,
              record: int = 3, max_steps: int | None = None, sample_seed: int = 0, force: bool = False,
              overrides: Sequence[str] = (), progress: bool = True, log=_log.info) -> dict:
@@ -154,14 +168,18 @@ def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offse
     env = cached_env(cfg.sim)
     ctrl = rollout.policy_controller(run)
     seeds = rollout.eval_seeds(episodes, seed_offset)
+    # several processes: the rollouts spread over them (rollout.closed_loop), process 0 writes
+    writer = distributed.is_writer()
     res = rollout.closed_loop(env, ctrl, seeds, max_steps=max_steps, record=range(min(record, episodes)),
-                        key=jax.random.PRNGKey(sample_seed), progress=progress,
-                        desc=f"eval {run.policy.name}")
+                        key=jax.random.PRNGKey(sample_seed), progress=progress and writer,
+                        desc=f"eval {run.policy.name}", spread=True)
     m = rollout.rollout_metrics_of(res, cfg.sim, max_steps)
     summary = metrics.summarize(m)
-    out_dir.mkdir(parents=True, exist_ok=True)
     tr = res.traces
     ends = np.array([rollout.episode_end(res, i) for i in range(episodes)])
+    if not writer:
+        return json.loads(json.dumps(to_jsonable(_metrics_json(settings, summary, res, m, tr, ends, episodes))))
+    out_dir.mkdir(parents=True, exist_ok=True)
     savez_atomic(out_dir / "traces.npz", seeds=res.seeds, pose=res.pose, episode_length=ends,
                  **{k: tr[k] for k in ("qpos", "action", "timestep", "cycles", "bolt_angle", "grasped",
                                         "in_end_zone", "phase", "done", "rested", "lam", "latency_ms")})
@@ -173,17 +191,7 @@ def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offse
     write_text_atomic(out_dir / "table.md", table_markdown(summary, title))
     plot_termination_hist(out_dir / "termination_hist.png", {run.policy.name: m.termination_step},
                           max_steps=max_steps, s_t0=run.guidance.s_t0 or None, title=title)
-    lam_end = tr["lam"][np.arange(episodes), ends - 1]
-    calls = max(1, res.timing["calls"])
-    out = {"settings": settings, "summary": summary, "timing": res.timing,
-           "per_rollout": {"seed": res.seeds, "cycles": m.cycles, "success": m.success,
-                           "repetitive": m.repetitive, "premature_stop": m.premature_stop,
-                           "timeout": m.timeout, "termination_step": m.termination_step,
-                           "completion_time_s": m.completion_time_s, "grasped_ever": m.grasped_ever,
-                           "extra_rotation": m.extra_rotation,
-                           "env_success": tr["success"][np.arange(episodes), ends - 1],
-                           "lambda_at_end": lam_end},
-           "latency_ms_per_call": res.timing["policy_s"] * 1e3 / calls}
+    out = _metrics_json(settings, summary, res, m, tr, ends, episodes)
     write_json_atomic(out_dir / "metrics.json", out)  # last: marks the evaluation complete
     run_dir = run.path.parent.parent  # RUN/checkpoints/ckpt_*.npz: to the run's tracker, if any
     tracking.log_run_summary(run_dir, summary, _relative_name(out_dir, run_dir), step=run.step)
