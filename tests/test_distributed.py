@@ -204,7 +204,8 @@ def test_data_shares_read_their_files_and_know_the_whole_data(data_dir):
     assert [list(e) for e in share.shard_episodes] == [[0, 1, 2], [3, 4, 5]] and share.shard_ids == (0, 1)
     assert share.train_episode_length == tr.train_episode_length(whole)
     assert share.control_hz == tr.data_control_hz(cfg, whole)
-    assert nl.to_dict(nl.fit_normalizer(share.qpos_range, share.action_range, whole.image_shape)) == \
+    assert nl.to_dict(nl.fit_normalizer(share.qpos_range, share.action_range, whole.image_shape,
+                                        cameras=whole.camera_names)) == \
         nl.to_dict(tr.fit_dataset_normalizer(whole))
     assert [b.tolist() for b in shard_blocks(7, 3)] == [[0, 1, 2], [3, 4], [5, 6]]
     part = load_dataset(data_dir, files=[3, 4, 5], verbose=False)

@@ -43,9 +43,9 @@ from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.windows import gather_windows
 from cfgdp_jax.evaluation.metrics import bootstrap_interval, histogram_entropy
 from cfgdp_jax.plotting import pyplot
-from cfgdp_jax.policies.api import check_dataset
+from cfgdp_jax.policies import api
+from cfgdp_jax.policies.api import check_dataset, shared_fn
 from cfgdp_jax.policies.normalizer import normalize_batch
-from cfgdp_jax.sim.spec import JOINT_NAMES
 
 _log = logging.getLogger(__name__)
 
@@ -53,19 +53,28 @@ ENTROPY_VERSION = 1  # of the estimator and entropy.json; a result of another ve
 
 
 def make_entropy_fn(run, samples: int, bins: int = 100):
-    """Jitted fn(params, obs [B] normalised, key) -> (entropy of the first action [B, 7],
-    entropy of the executed chunk [B, 7] (mean over its T_a actions), both nats, and the
-    executed chunks [samples, B, T_a, 7]) with `samples` Monte-Carlo samples per window."""
+    """fn(params, obs [B] normalised, key) -> (entropy of the first action [B, 7], entropy of
+    the executed chunk [B, 7] (mean over its T_a actions), both nats, and the executed chunks
+    [samples, B, T_a, 7]) with `samples` Monte-Carlo samples per window, under the run's
+    guidance. The jitted function takes the guidance as an argument and is shared by the runs
+    that differ only in it (policies/api.shared_fn): another schedule compiles nothing."""
+    inner = shared_fn(run, f"entropy/{int(samples)}/{int(bins)}", lambda: _entropy_fn(run, samples, bins))
+    fixed = run.normalizer.action_fixed
+    fixed = jnp.asarray(np.zeros(run.spec.action_dim, bool) if fixed is None else np.asarray(fixed, bool))
+    return lambda params, obs, key: inner(params, fixed, obs, key, run.guidance)
+
+
+def _entropy_fn(run, samples: int, bins: int):
+    """The jitted program of make_entropy_fn: the run's held dimensions (`fixed`, its
+    normaliser's action_fixed) are an argument, as shared_fn asks."""
     pol = run.policy
     i0 = pol.obs_horizon - 1
     ta = pol.action_horizon
-    fixed = run.normalizer.action_fixed
-    fixed = jnp.asarray(np.zeros(len(JOINT_NAMES), bool) if fixed is None else np.asarray(fixed, bool))
 
     @jax.jit
-    def fn(params, obs, key):
+    def fn(params, fixed, obs, key, guidance):
         keys = jax.random.split(key, samples)
-        chunk = jax.vmap(lambda k: pol.sample(params, obs, k, run.guidance)[0][:, i0:i0 + ta])(keys)  # [S, B, T_a, 7]
+        chunk = jax.vmap(lambda k: pol.sample(params, obs, k, guidance)[0][:, i0:i0 + ta])(keys)  # [S, B, T_a, 7]
         h = histogram_entropy(jnp.moveaxis(chunk, 0, 2), bins=bins, low=-1.0, high=1.0)  # [B, T_a, 7]
         # a dimension that is constant in the demos is executed as that constant whatever the
         # network outputs (normalizer.action_fixed): its action entropy is 0
@@ -81,7 +90,7 @@ def episode_windows(run, dataset, e: int) -> dict:
     T = sl.stop - sl.start
     T_o = run.policy.obs_horizon
     rows = np.stack([np.full(T, sl.start), np.full(T, sl.stop - 1), np.arange(T) + sl.start - (T_o - 1)], 1)
-    data = {k: jnp.asarray(getattr(dataset, k)[sl.start:sl.stop]) for k in ("head", "wrist", "qpos", "action", "timestep")}
+    data = {k: jnp.asarray(v[sl.start:sl.stop]) for k, v in dataset.arrays().items()}
     rows = rows - sl.start
     raw = gather_windows(data, jnp.asarray(rows, jnp.int32), obs_horizon=T_o, horizon=T_o)
     b = normalize_batch(run.normalizer, raw)
@@ -136,9 +145,9 @@ def aligned_mean(per_episode: list[dict], field: str = "H", band: bool = False):
     return steps, mean, cnt, lo, hi
 
 
-def write_csv(path, rows: list[tuple[str, str, dict]]) -> None:
+def write_csv(path, rows: list[tuple[str, str, dict]], action_names) -> None:
     buf = io.StringIO()
-    dims = [f"H_{n}" for n in JOINT_NAMES]
+    dims = [f"H_{n}" for n in action_names]
     buf.write(",".join(["run", "policy", "episode", "t", "t_rel", *dims, "H_sum", "H_chunk_sum"]) + "\n")
     for label, policy, p in rows:
         for i in range(len(p["t"])):
@@ -215,7 +224,7 @@ def run_entropy(runs: Sequence, dataset, out_dir, *, episodes: int = 20, samples
         log(f"{label}: mean summed entropy {summary[label]['mean_H_sum']:.3f} nats (chunk "
             f"{summary[label]['mean_H_chunk_sum']:.3f}; last 10 steps {summary[label]['mean_H_sum_last10']:.3f}); "
             f"{summary[label]['wall_s']:.1f} s")
-    write_csv(out_dir / "entropy.csv", rows)
+    write_csv(out_dir / "entropy.csv", rows, api.run_features(runs[0]).action_names)
     plot(out_dir / "entropy.png", curves)
     res = {"settings": settings, "episodes": eps, "samples": samples, "bins": 100, "stride": stride, "runs": summary,
            "estimator": "per frame: sum over the 7 action dimensions of the plug-in entropy of "

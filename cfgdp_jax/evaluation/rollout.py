@@ -17,9 +17,12 @@ ACT's temporal ensembling):
 It stops once every environment is done (rest in the end-zone, or timeout) or at max_steps.
 
 Initial conditions: rollout i starts from PRNGKey(seed_i), split exactly as the scripted demos
-split theirs (sim/rollout.init_episode: pose key, demonstrator key). Evaluation seeds are
-EVAL_SEED_BASE + i, disjoint from the demos' data.seed * 100000 + i for data.seed < 100;
-selection seeds (SELECTION_SEED_BASE + i) serve choices such as the films' initial conditions.
+split theirs (sim/rollout.init_episode: pose key, demonstrator key). Three closed-loop sets
+(SEED_SETS), each a range of 10,000,000 seeds, disjoint from each other and from the demos'
+data.seed * 100000 + i for data.seed < 100 (all below 10,000,000): test (EVAL_SEED_BASE + i,
+30,000,000 on: every reported number), selection (SELECTION_SEED_BASE + i: every choice, e.g.
+the lambda schedule and the films' initial conditions) and dev (DEV_SEED_BASE + i: the former
+test range, seen while the project was developed; for debugging only).
 """
 
 from __future__ import annotations
@@ -34,17 +37,26 @@ import numpy as np
 
 from cfgdp_jax import distributed
 from cfgdp_jax.evaluation.metrics import rollout_metrics
-from cfgdp_jax.policies import api, ensembling
+from cfgdp_jax.config import ConfigError
+from cfgdp_jax.policies import api
 from cfgdp_jax.sim import demonstrator
 from cfgdp_jax.sim import rollout as sim_rollout
 from cfgdp_jax.sim.env import Env
 from cfgdp_jax.sim.render import get_renderer
+from cfgdp_jax.sim.spec import CAMERA_NAMES
 
-EVAL_SEED_BASE = 10_000_000  # rollout i of an evaluation starts from PRNGKey(EVAL_SEED_BASE + i)
-# The selection set: initial conditions for choices made on rollouts (which ones the report's
-# films show), disjoint from the demos (< 10_000_000) and from the test range above; never
-# used for a reported metric.
+# The test set: rollout i of a reported evaluation starts from PRNGKey(EVAL_SEED_BASE + i).
+# Nothing is chosen or debugged on it.
+EVAL_SEED_BASE = 30_000_000
+# The selection set: initial conditions for choices made on rollouts (the lambda schedule, which
+# ones the report's films show), disjoint from the demos (< 10_000_000) and from the test range
+# above; never used for a reported metric.
 SELECTION_SEED_BASE = 20_000_000
+# The dev set: the test range of the project's first evaluations (10_000_000 + i), looked at
+# while it was developed (the normaliser, DDIM, ACT's T_o, the control's design). Results
+# recorded on it stay readable (`cfgdp eval --set dev`); for debugging, never reported.
+DEV_SEED_BASE = 10_000_000
+SEED_RANGE = 10_000_000  # each set's seeds lie in [base, base + SEED_RANGE)
 
 # Per-frame traces kept for every environment (frame t = the observation at S_t = t).
 TRACE_FIELDS = ("qpos", "qvel", "timestep", "cycles", "bolt_angle", "grasped", "in_end_zone",
@@ -61,15 +73,17 @@ def selection_seeds(n: int) -> list[int]:
     return eval_seeds(n, SELECTION_SEED_BASE)
 
 
-# The two closed-loop sets of initial conditions: every setting that is chosen (lambda
-# schedule, checkpoint, variant) is chosen on `selection`; `test` only reports.
-SEED_SETS = {"test": EVAL_SEED_BASE, "selection": SELECTION_SEED_BASE}
+# The closed-loop sets of initial conditions: every setting that is chosen (lambda schedule,
+# checkpoint, variant) is chosen on `selection`; `test` only reports; `dev` is for debugging.
+SEED_SETS = {"test": EVAL_SEED_BASE, "selection": SELECTION_SEED_BASE, "dev": DEV_SEED_BASE}
 
 
 def seed_set(name: str, n: int) -> list[int]:
-    """The first n seeds of the named set (SEED_SETS)."""
+    """The first n seeds of the named set (SEED_SETS); n may not run past its range."""
     if name not in SEED_SETS:
         raise ValueError(f"seed set {name!r}: unknown (choose from {', '.join(SEED_SETS)})")
+    if int(n) > SEED_RANGE:
+        raise ValueError(f"seed set {name!r}: {n} seeds run past its range of {SEED_RANGE:_}")
     return eval_seeds(n, SEED_SETS[name])
 
 
@@ -142,7 +156,8 @@ def _snapshot(env: Env, state) -> dict:
 
 
 def _env_fns(env: Env):
-    """(init(keys [N, 2]) -> (state, snap), step(state, actions [N, 7]) -> (state, snap)), jitted.
+    """(init(keys [N, 2], params: EnvParams [N]) -> (state, snap), step(state, actions [N, 7]) ->
+    (state, snap)), jitted.
 
     One compiled control step serves every controller (chunks of T_a steps are T_a calls: the
     dispatch costs far less than the physics), so DP, CFG-DP and ACT share one compile."""
@@ -150,9 +165,9 @@ def _env_fns(env: Env):
     if hit is not None and hit[0] is env:
         return hit[1]
 
-    def init_one(k):
+    def init_one(k, params):
         k_pose, _ = jax.random.split(k)  # as sim/rollout.init_episode
-        s = env.reset(k_pose)
+        s = env.reset(k_pose, params)
         return s, _snapshot(env, s)
 
     def step(state, actions):
@@ -169,6 +184,19 @@ def _env_fns(env: Env):
 # ----------------------------------------------------------------------------------------------
 
 
+def check_simulator_features(run) -> None:
+    """ConfigError, naming the run and what differs, unless the run's training data have the
+    simulator's features (its joints, actions, cameras and image sizes at the run's sim.*, and
+    its control rate): the closed loop drives the simulated robot."""
+    from cfgdp_jax.data.features import config_features
+
+    diff = api.run_features(run).differences(config_features(run.cfg))
+    if diff:
+        raise ConfigError(f"{run.path}: trained on another robot's data ({'; '.join(diff)}; 'here' the "
+                          f"run, 'there' the simulator): the closed loop in the simulator needs the "
+                          f"simulator's features; serve this run to its robot (cfgdp serve)")
+
+
 def policy_controller(run) -> Controller:
     """A trained policy (policies/api.LoadedRun) as a Controller.
 
@@ -177,11 +205,13 @@ def policy_controller(run) -> Controller:
     guidance (run.guidance, an argument of the shared jitted function: runs that differ only in
     guidance values compile once) and return the lambda the sampler used (0 for DP and ACT,
     which are unguided; 1 for cfgdp-nocfg).
+    A run trained on another robot's data (features other than the simulator's) is refused
+    (check_simulator_features).
     """
+    check_simulator_features(run)
     pol = run.policy
     if pol.execution == "temporal_ensemble":
-        init_fn, step_fn = api.shared_fn(run, "ensemble_step",
-                                         lambda: ensembling.make_batched_ensemble_step(run))
+        init_fn, step_fn = api.batched_ensemble_step(run)
 
         def act(ens, window, t, key):
             ens, a, lam = step_fn(run.params, window, ens, key, run.guidance)
@@ -238,12 +268,14 @@ def _render(renderer, snap: dict, rows: np.ndarray) -> dict:
 
 
 def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: int | None = None,
-                record: Sequence[int] = (), key: jax.Array | None = None,
+                record: Sequence[int] = (), key: jax.Array | None = None, env_params=None,
                 progress: bool = False, desc: str = "rollout", spread: bool = False) -> RolloutResult:
     """Roll `ctrl` out from the initial conditions PRNGKey(seed) for `seeds` (N rollouts, all
     vmapped together). Returns a RolloutResult over S = min(max_steps, last done step) + 1
     frames. `record`: rollout indices whose every frame is rendered (for MCAP / MP4).
-    `key`: sampling key of the policy (call c uses fold_in(key, c)).
+    `key`: sampling key of the policy (call c uses fold_in(key, c)). env_params: the rollouts'
+    task settings (sim/env.EnvParams with a leading axis N, e.g. a clock perturbation that
+    differs across them: traced, so it compiles nothing new; default: the env's own).
     spread: with several processes (cfgdp_jax/distributed.py; every process calls this alike),
     each steps the physics and renders for a contiguous share of the rollouts, and before each
     policy call the observation windows of all N are gathered, so every process samples the
@@ -286,14 +318,22 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
     timing = {"policy_s": 0.0, "physics_s": 0.0, "render_s": 0.0, "calls": 0}
     t_start = time.perf_counter()
 
-    state, snap0 = init(keys)
+    if spread and env_params is not None:
+        if any(np.shape(x)[:1] != (N_all,) for x in jax.tree_util.tree_leaves(env_params)):
+            raise ValueError(f"closed_loop: env_params need a leading axis of {N_all} (one per seed)")
+        env_params = jax.tree.map(lambda x: x[mine], env_params)  # this process's rollouts
+    if env_params is None:
+        env_params = jax.tree.map(lambda x: jnp.broadcast_to(x, (N,) + jnp.shape(x)), env.default_params)
+    elif any(np.shape(x)[:1] != (N,) for x in jax.tree_util.tree_leaves(env_params)):
+        raise ValueError(f"closed_loop: env_params need a leading axis of {N} (one per seed)")
+    state, snap0 = init(keys, env_params)
     snap0 = jax.device_get(snap0)
     frames = [{k: np.asarray(snap0[k]) for k in TRACE_FIELDS}]  # one dict [N, ...] per frame
     render_in = [{k: np.asarray(snap0["render_" + k]) for k in ("qpos", "mocap_pos", "mocap_quat")}]
     actions_l, lam_l, lat_l = [], [], []
     # images of the last T_o frames (all envs), and every frame of the recorded envs
     hist: list[dict] = []
-    rec_imgs = {i: {"head": [], "wrist": []} for i in record}
+    rec_imgs = {i: {c: [] for c in CAMERA_NAMES} for i in record}
     all_rows = np.arange(N)
 
     def render_frame(fi: int, prev: dict | None, live: np.ndarray) -> dict | None:
@@ -301,16 +341,16 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
         if renderer is None:
             return None
         t0 = time.perf_counter()
-        img = ({c: np.zeros((N, H, W, 3), np.uint8) for c in ("head", "wrist")} if prev is None
+        img = ({c: np.zeros((N, H, W, 3), np.uint8) for c in CAMERA_NAMES} if prev is None
                else {c: prev[c].copy() for c in prev})
         need = rows if ctrl.needs_images else np.asarray([r for r in rows if r in rec_imgs], np.int64)
         need = np.union1d(need, np.asarray(record, np.int64)).astype(np.int64)
         if need.size:
             out = renderer.render({k: v[need] for k, v in render_in[fi].items()})
-            for c in ("head", "wrist"):
+            for c in CAMERA_NAMES:
                 img[c][need] = out[c]
         for i in record:
-            for c in ("head", "wrist"):
+            for c in CAMERA_NAMES:
                 rec_imgs[i][c].append(img[c][i].copy())
         timing["render_s"] += time.perf_counter() - t0
         return img
@@ -333,7 +373,7 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
         window = {"qpos": np.stack([frames[i]["qpos"] for i in idx], 1).astype(np.float32),
                   "timestep": np.stack([frames[i]["timestep"] for i in idx], 1).astype(np.float32)}
         if ctrl.needs_images:
-            for c in ("head", "wrist"):
+            for c in CAMERA_NAMES:
                 window[c] = np.stack([h[c] for h in hist], 1)
         if spread:
             window = {k: gather(v) for k, v in window.items()}
@@ -423,7 +463,7 @@ def rollout_episodes(res: RolloutResult, sim_cfg, *, source: str, split: str = "
                                      pose=res.pose[i])
         T = ep["meta"]["length"]
         ep["meta"]["rested"] = bool(tr["rested"][i, T - 1])
-        ep["head"], ep["wrist"] = imgs["head"][:T], imgs["wrist"][:T]
+        ep.update({c: imgs[c][:T] for c in CAMERA_NAMES})
         ep["policy"] = {"lambda": tr["lam"][i, :T], "latency_ms": tr["latency_ms"][i, :T]}
         ep["scene"] = {"wrench_angle": tr["wrench_angle"][i, :T]}
         eps.append(ep)

@@ -44,6 +44,7 @@ from cfgdp_jax import checkpoint, distributed, fileio, tracking
 from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import Config, ConfigError
 from cfgdp_jax.data.dataset import episode_files, load_dataset, shard_blocks
+from cfgdp_jax.data.features import RobotFeatures, config_features, is_simulator
 from cfgdp_jax.data.windows import build_window_index, gather_windows, sample_rows
 from cfgdp_jax.diffusion.guidance import Guidance, guidance_from_config
 from cfgdp_jax.optim.adamw import adamw
@@ -51,7 +52,7 @@ from cfgdp_jax.optim.ema import ema_decay, ema_init, ema_update
 from cfgdp_jax.optim.schedules import linear_warmup, warmup_cosine
 from cfgdp_jax.policies import make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
-from cfgdp_jax.policies.base import DataSpec, Policy
+from cfgdp_jax.policies.base import DataSpec, Policy, spec_from_features, spec_json
 from cfgdp_jax.training.plots import plot_loss_curve
 from cfgdp_jax.training.sharding import Placement, make_placement
 
@@ -103,6 +104,7 @@ class TrainFns(NamedTuple):
     guidance: Guidance
     train_episode_length: float
     data_control_hz: float | None = None
+    features: RobotFeatures | None = None  # the data's (data/features.py); the checkpoint stores them
     # data shards (make_train_sharded): local_batch(data, step) -> the global batch of the step,
     # which train_step(state, batch) then takes in place of the data
     local_batch: Callable[[dict, int], dict] | None = None
@@ -114,6 +116,10 @@ class TrainFns(NamedTuple):
 
 
 def check_image_size(cfg: Config, dataset, where: str = "dataset") -> None:
+    """The simulator's data must have the config's image size (sim.image_height x width: the
+    closed loop renders at it); another robot's cameras have the sizes its features declare."""
+    if dataset.features is not None and not is_simulator(dataset.features):
+        return
     h, w = dataset.image_shape
     if (h, w) != (cfg.sim.image_height, cfg.sim.image_width):
         raise ConfigError(f"sim.image_height x sim.image_width = {cfg.sim.image_height}x"
@@ -130,6 +136,8 @@ def data_control_hz(cfg: Config, dataset) -> float:
     if len(rates) > 1:
         raise ConfigError(f"dataset: episodes resampled at different control rates ({sorted(rates)} Hz); "
                           f"import them again with one control_hz")
+    if rates and dataset.features is not None and abs(dataset.features.control_hz - min(rates)) < 1e-6 * min(rates):
+        return dataset.features.control_hz  # the rate as declared (30, not 1e9 / 33_333_333 ns)
     return rates.pop() if rates else float(cfg.sim.control_hz)
 
 
@@ -152,16 +160,16 @@ def resolve_config(cfg: Config, dataset, *, mean_length: float | None = None) ->
     return cfg
 
 
-def data_spec(cfg: Config) -> DataSpec:
-    """DataSpec of a config."""
-    return DataSpec(image_height=cfg.sim.image_height, image_width=cfg.sim.image_width,
-                    s_scale=float(cfg.sim.max_steps))
+def data_spec(cfg: Config, features: RobotFeatures | None = None) -> DataSpec:
+    """DataSpec of a config and the data's features (None: the simulator's at the config's size)."""
+    return spec_from_features(features or config_features(cfg), float(cfg.sim.max_steps))
 
 
 def fit_dataset_normalizer(dataset) -> norm_lib.Normalizer:
     rows = np.concatenate([np.arange(dataset.episode_slice(e).start, dataset.episode_slice(e).stop)
                            for e in dataset.train_episodes()])
-    return norm_lib.fit_normalizer(dataset.qpos[rows], dataset.action[rows], dataset.image_shape)
+    return norm_lib.fit_normalizer(dataset.qpos[rows], dataset.action[rows], dataset.image_shape,
+                                   cameras=dataset.camera_names)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -174,15 +182,17 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
     """Build the jitted training functions for a resolved config (resolve_config) and a Dataset."""
     check_image_size(cfg, dataset)
     pc, tc = cfg.policy, cfg.train
-    spec = data_spec(cfg)
+    features = dataset.features or config_features(cfg)
+    spec = data_spec(cfg, features)
     guidance = guidance_from_config(pc)
     mean_length = train_episode_length(dataset)
     if policy is None:
         # one Policy (and so one set of compiled functions) per config, reused by later calls
         if len(_POLICIES) > 2 * _CACHE_SIZE:
             _POLICIES.clear()
-        policy = _POLICIES.get(config_lib.to_json(cfg)) or make_policy(cfg, spec)
-        _POLICIES[config_lib.to_json(cfg)] = policy
+        pkey = json.dumps([config_lib.to_json(cfg), features.to_json()])
+        policy = _POLICIES.get(pkey) or make_policy(cfg, spec)
+        _POLICIES[pkey] = policy
     norm = normalizer or fit_dataset_normalizer(dataset)
     hz = data_control_hz(cfg, dataset)
     pad_before, pad_after = pc.obs_horizon - 1, pc.action_horizon - 1
@@ -192,8 +202,7 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
         raise ConfigError(f"policy.horizon={pc.horizon}: no training windows (episodes too short?)")
     place = make_placement(tc.devices, tc.batch_size)
     data = {
-        "head": dataset.head, "wrist": dataset.wrist, "qpos": dataset.qpos, "action": dataset.action,
-        "timestep": dataset.timestep, "train_index": idx["train"],
+        **dataset.arrays(), "train_index": idx["train"],
     }
     n_val = len(idx["val"])
     if n_val:
@@ -207,7 +216,8 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
                             policy.name, [str(d) for d in place.mesh.devices.flat]], sort_keys=True)
     if cache_key in _COMPILED and policy is _COMPILED[cache_key][0]:
         _, init_j, step_j, eval_j = _COMPILED[cache_key]
-        return TrainFns(init_j, step_j, eval_j, data, policy, spec, norm, cfg, place, guidance, mean_length, hz)
+        return TrainFns(init_j, step_j, eval_j, data, policy, spec, norm, cfg, place, guidance, mean_length, hz,
+                        features)
 
     opt = _optimizer(tc)
     gather = lambda d, rows: norm_lib.normalize_batch(  # noqa: E731
@@ -238,7 +248,7 @@ def make_train(cfg: Config, dataset, *, policy: Policy | None = None,
     _COMPILED[cache_key] = (policy, init_j, step_j, eval_fn)
     return TrainFns(init_state=init_j, train_step=step_j, eval_fn=eval_fn, data=data, policy=policy,
                     spec=spec, normalizer=norm, cfg=cfg, placement=place, guidance=guidance,
-                    train_episode_length=mean_length, data_control_hz=hz)
+                    train_episode_length=mean_length, data_control_hz=hz, features=features)
 
 
 def _optimizer(tc):
@@ -426,7 +436,13 @@ def data_share(cfg: Config, dataset) -> DataShare:
                                                 / sum(g["train_episodes"] for g in every)),
                      qpos_range=np.stack([lo_q, hi_q]).astype(dataset.qpos.dtype),
                      action_range=np.stack([lo_a, hi_a]).astype(dataset.action.dtype),
-                     control_hz=rates[0] if rates else float(cfg.sim.control_hz))
+                     control_hz=_declared_rate(dataset, rates[0]) if rates else float(cfg.sim.control_hz))
+
+
+def _declared_rate(dataset, rate: float) -> float:
+    """The features' control rate where it is the resampling rate (data_control_hz)."""
+    f = dataset.features
+    return f.control_hz if f is not None and abs(f.control_hz - rate) < 1e-6 * rate else rate
 
 
 def make_train_sharded(cfg: Config, share: DataShare, *, normalizer: norm_lib.Normalizer | None = None) -> TrainFns:
@@ -435,14 +451,16 @@ def make_train_sharded(cfg: Config, share: DataShare, *, normalizer: norm_lib.No
     ds = share.dataset
     check_image_size(cfg, ds)
     pc, tc = cfg.policy, cfg.train
-    spec = data_spec(cfg)
+    features = ds.features or config_features(cfg)
+    spec = data_spec(cfg, features)
     guidance = guidance_from_config(pc)
     policy = make_policy(cfg, spec)
-    norm = normalizer or norm_lib.fit_normalizer(share.qpos_range, share.action_range, ds.image_shape)
+    norm = normalizer or norm_lib.fit_normalizer(share.qpos_range, share.action_range, ds.image_shape,
+                                                 cameras=ds.camera_names)
     place = make_placement(tc.devices, tc.batch_size)
     s, part = share.num_shards, tc.batch_size // share.num_shards
     pad_before, pad_after = pc.obs_horizon - 1, pc.action_horizon - 1
-    data = {"head": ds.head, "wrist": ds.wrist, "qpos": ds.qpos, "action": ds.action, "timestep": ds.timestep}
+    data = dict(ds.arrays())
     n_val = []
     for k, eps in enumerate(share.shard_episodes):
         in_shard = np.isin(np.arange(ds.num_episodes), eps)
@@ -509,7 +527,7 @@ def make_train_sharded(cfg: Config, share: DataShare, *, normalizer: norm_lib.No
     return TrainFns(init_state=init_j, train_step=step_j, eval_fn=eval_fn, data=data, policy=policy,
                     spec=spec, normalizer=norm, cfg=cfg, placement=place, guidance=guidance,
                     train_episode_length=share.train_episode_length, data_control_hz=share.control_hz,
-                    local_batch=local_batch_of)
+                    features=features, local_batch=local_batch_of)
 
 
 def all_finite(tree) -> bool:
@@ -535,7 +553,8 @@ def state_template(fns: TrainFns):
 
 def checkpoint_meta(fns: TrainFns, elapsed: float) -> dict:
     return {"config": config_lib.to_dict(fns.cfg), "normalizer": norm_lib.to_dict(fns.normalizer),
-            "spec": fns.spec._asdict(), "policy": fns.cfg.policy.name, "elapsed_s": float(elapsed),
+            "spec": spec_json(fns.spec), "features": (fns.features or config_features(fns.cfg)).to_json(),
+            "policy": fns.cfg.policy.name, "elapsed_s": float(elapsed),
             "train_episode_length": fns.train_episode_length, "data_control_hz": fns.data_control_hz}
 
 
