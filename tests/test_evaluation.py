@@ -868,3 +868,32 @@ def test_paper_paired_rows_ceiling_and_schedule_lines():
     assert "cfgdp-nocfg 96.3 % [94.0, 98.0]: not distinguishable (the paired interval holds 0)" in ans
     assert f"{P.CONSTANT_ROW} 95.0 % [92.0, 97.0]: higher (paired interval above 0) (+1.6 points" in ans
     assert "dp 16.0 % [13.0, 19.0]: higher, intervals apart (+80.6 points)" in ans and "(late, dynamic)" in ans
+
+
+def test_eval_spread_over_two_processes_is_the_one_process_eval(tiny_run, tmp_path):
+    """`cfgdp eval --processes 2`: each process steps and renders its share of the rollouts
+    (rollout 2 and 3 on process 1, which also records one), every policy call samples the whole
+    gathered batch: the traces, metrics and recorded episodes are those of one process."""
+    import subprocess
+    import sys
+
+    one = run_eval.evaluate(load_run(tiny_run), tmp_path / "one", episodes=N_ENVS, record=3,
+                            max_steps=MAX_STEPS, progress=False)
+    proc = subprocess.run([sys.executable, "-m", "cfgdp_jax.cli", "eval", "--run", str(tiny_run),
+                           "--episodes", str(N_ENVS), "--record", "3", "--max-steps", str(MAX_STEPS),
+                           "--no-progress", "--processes", "2", "--out", str(tmp_path / "two")],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert proc.stdout.count("success") == 1  # process 0 alone reports (and writes)
+    two = json.loads((tmp_path / "two" / "metrics.json").read_text())
+    assert two["summary"] == json.loads(json.dumps(one["summary"]))
+    assert two["per_rollout"] == json.loads(json.dumps(one["per_rollout"]))
+    a, b = np.load(tmp_path / "one" / "traces.npz"), np.load(tmp_path / "two" / "traces.npz")
+    for k in a.files:
+        if k != "latency_ms":  # wall time
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert np.abs(np.diff(a["qpos"], axis=1)).max() > 0  # the arms moved
+    for i in range(3):
+        ea, eb = (read_episode(tmp_path / d / f"rollout_{i:03d}.mcap") for d in ("one", "two"))
+        for k in ("head", "wrist", "qpos", "action"):
+            np.testing.assert_array_equal(ea[k], eb[k], err_msg=f"rollout {i} {k}")
