@@ -189,12 +189,19 @@ def default_run_dir(policy: str, config: str, seed: int, data: str) -> str:
 
 
 def _run_train(args) -> int:
-    from cfgdp_jax.data.dataset import load_dataset
-    from cfgdp_jax.training.train import train_run
+    from cfgdp_jax import distributed
 
     cfg = train_config(args)
+    if cfg.train.processes > 1 and not distributed.launched():  # train.processes=N: N of this command
+        return distributed.launch_local(args.argv, cfg.train.processes)
+    try:
+        distributed.initialize(cfg.train.distributed)
+    except ValueError as e:
+        raise ConfigError(f"train.distributed=auto: {e}") from None
+    from cfgdp_jax.training.train import load_training_data, train_run
+
     args.data = args.data or default_data(args.config)
-    dataset = load_dataset(args.data)
+    dataset = load_training_data(args.data, cfg.train)
     run_dir = args.run or default_run_dir(cfg.policy.name, cfg.name, cfg.train.seed, args.data)
     return train_run(cfg, dataset, run_dir, progress=not args.no_progress)
 
@@ -221,11 +228,33 @@ def _args_eval(p):
     p.add_argument("--max-steps", type=int, default=None, help="default sim.max_steps")
     p.add_argument("--sample-seed", type=int, default=0, help="policy sampling seed")
     p.add_argument("--force", action="store_true", help="redo and overwrite a finished evaluation")
+    p.add_argument("--processes", type=int, default=1,
+                   help="spread the rollouts over N local processes (docs/distributed.md); under SLURM or "
+                        "Open MPI over the job's processes by itself")
     p.add_argument("--no-progress", action="store_true")
+
+
+def _start_processes(args) -> int | None:
+    """--processes N: this command as N local processes (their exit code); else jax.distributed
+    from the environment, when it names several processes (None: go on in this process)."""
+    from cfgdp_jax import distributed
+
+    if args.processes < 1:
+        raise ConfigError(f"--processes={args.processes}: must be >= 1")
+    if args.processes > 1 and not distributed.launched():
+        return distributed.launch_local(args.argv, args.processes)
+    try:
+        distributed.initialize("auto")
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    return None
 
 
 def _run_eval(args) -> int:
     from pathlib import Path
+
+    if (code := _start_processes(args)) is not None:
+        return code
 
     from cfgdp_jax.evaluation.rollout import SEED_SETS
     from cfgdp_jax.evaluation.run_eval import evaluate
@@ -239,8 +268,11 @@ def _run_eval(args) -> int:
                    overrides=args.overrides, progress=not args.no_progress)
     sr = res["summary"]["success_rate"]
     where = f"the {args.set} set" if args.seed_offset is None else f"seeds from {offset}"
-    print(f"{out}: success {100 * sr['value']:.1f} % [{100 * sr['lo']:.1f}, {100 * sr['hi']:.1f}] over "
-          f"{res['settings']['episodes']} rollouts of {where}; table {out / 'table.md'}")
+    from cfgdp_jax import distributed
+
+    if distributed.is_writer():
+        print(f"{out}: success {100 * sr['value']:.1f} % [{100 * sr['lo']:.1f}, {100 * sr['hi']:.1f}] over "
+              f"{res['settings']['episodes']} rollouts of {where}; table {out / 'table.md'}")
     return 0
 
 
@@ -302,12 +334,19 @@ def _args_lambda_study(p):
     p.add_argument("--only", nargs="+", default=(), metavar="PATTERN",
                    help="roll out only the settings whose label matches one of these shell patterns, e.g. "
                         "'constant*' 'sigmoid S_t0=zero* tau=10 *' (the rest later, into the same study.json)")
+    p.add_argument("--processes", type=int, default=1,
+                   help="split the closed loops over N local processes (docs/distributed.md); under SLURM or "
+                        "Open MPI the study spreads over the job's processes by itself")
     p.add_argument("--no-progress", action="store_true")
 
 
 def _run_lambda_study(args) -> int:
     from pathlib import Path
 
+    from cfgdp_jax import distributed
+
+    if (code := _start_processes(args)) is not None:
+        return code
     from cfgdp_jax.data.dataset import load_dataset
     from cfgdp_jax.evaluation.lambda_study import best_rows, run_study
     from cfgdp_jax.policies.api import load_run
@@ -317,7 +356,7 @@ def _run_lambda_study(args) -> int:
     study = run_study(run_, load_dataset(args.data), out, episodes=args.episodes, batch_envs=args.batch_envs,
                       max_steps=args.max_steps, trials=args.trials, force=args.force, only=args.only,
                       taus=tuple(args.taus), lambda_max=tuple(args.lambda_max), progress=not args.no_progress)
-    for r in best_rows(study):
+    for r in best_rows(study) if distributed.is_writer() else ():
         sr = r["success_rate"]
         print(f"{100 * sr['value']:5.1f} % [{100 * sr['lo']:.0f}, {100 * sr['hi']:.0f}]  {r['label']}")
     return 0
@@ -722,18 +761,31 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     setup_environment()  # before a command's arguments or run import jax and mujoco (runtime.py)
     args = build_parser(_command_of(argv)).parse_args(argv)
+    args.argv = argv  # `train train.processes=N` runs the same command line N times
     setup_logging(args.log_level)
     from cfgdp_jax.data.episode import EpisodeError
 
+    from cfgdp_jax import distributed
+
     try:
         _check_overrides(args)
-        return int(args._command.run(args) or 0)
+        code = int(args._command.run(args) or 0)
     except (ConfigError, EpisodeError) as e:
         print(f"cfgdp {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        code = 2
     except KeyboardInterrupt:
         print(f"cfgdp {args.command}: interrupted", file=sys.stderr)
-        return 130
+        code = 130
+    except BaseException:
+        if not distributed.started():
+            raise
+        import traceback
+
+        traceback.print_exc()
+        code = 1
+    if code and distributed.started():  # one of several processes: the others must see it end
+        distributed.exit_now(code)
+    return code
 
 
 if __name__ == "__main__":
