@@ -457,7 +457,7 @@ def make_train_sharded(cfg: Config, share: DataShare, *, normalizer: norm_lib.No
     norm = normalizer or norm_lib.fit_normalizer(share.qpos_range, share.action_range, ds.image_shape,
                                                  cameras=ds.camera_names)
     place = make_placement(tc.devices, tc.batch_size)
-    s, part = share.num_shards, tc.batch_size // share.num_shards
+    part = tc.batch_size // share.num_shards
     pad_before, pad_after = pc.obs_horizon - 1, pc.action_horizon - 1
     data = dict(ds.arrays())
     n_val = []
