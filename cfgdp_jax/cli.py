@@ -528,6 +528,9 @@ def _args_paper(p):
     p.add_argument("--control-episodes", type=int, default=None,
                    help="test rollouts per control run (default: the scope's)")
     p.add_argument("--no-control", action="store_true", help="skip the control")
+    p.add_argument("--eval-processes", type=int, default=1, metavar="N",
+                   help="run each test evaluation and the lambda study over N local processes, which split "
+                        "the rollouts (docs/distributed.md); training stays in one process (default 1)")
     p.add_argument("--runs-root", default="runs")
     p.add_argument("--reports-root", default="reports")
     p.add_argument("--no-progress", action="store_true")
@@ -545,7 +548,7 @@ def _run_paper(args) -> int:
                      control_episodes=args.control_episodes)
     run_paper(args.config, args.seeds, args.data or default_data(args.config), runs_root=args.runs_root,
               reports_root=args.reports_root, overrides=args.overrides, progress=not args.no_progress,
-              estimate=not args.no_estimate, scope=scope)
+              estimate=not args.no_estimate, scope=scope, eval_processes=args.eval_processes)
     return 0
 
 

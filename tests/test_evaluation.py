@@ -926,6 +926,31 @@ def test_paper_paired_rows_ceiling_and_schedule_lines():
     assert "dp 16.0 % [13.0, 19.0]: higher, intervals apart (+80.6 points)" in ans and "(late, dynamic)" in ans
 
 
+def test_paper_spreads_its_evaluations_and_study_through_the_commands(tmp_path, monkeypatch):
+    """`cfgdp paper --eval-processes N` hands each test evaluation and the lambda study to
+    `cfgdp eval` / `cfgdp lambda-study` over N processes (whose results equal one process's,
+    the test below): their command lines carry the report's settings, and a failed command
+    stops the report naming it."""
+    from cfgdp_jax.evaluation import paper as P
+
+    ns = cli.build_parser("eval").parse_args(P.eval_argv(tmp_path / "r", tmp_path / "r/eval_x", 21, 1,
+                                                         ("policy.lambda_max=1.5",)))
+    assert (ns.run, ns.out, ns.episodes, ns.set, ns.record) == (str(tmp_path / "r"), str(tmp_path / "r/eval_x"),
+                                                                21, "test", 1)
+    assert ns.overrides == ["policy.lambda_max=1.5"] and ns.no_progress
+    ns = cli.build_parser("lambda-study").parse_args(P.study_argv(P.TINY, tmp_path / "c", "data/d", 3, 200))
+    assert (ns.episodes, ns.max_steps, ns.trials, ns.batch_envs) == (3, 200, 1, 21)
+    assert (ns.out, tuple(ns.taus), tuple(ns.lambda_max)) == (str(tmp_path / "c" / "lambda_study_smoke"), (1.0,),
+                                                              (1.1, 1.5))
+    ns = cli.build_parser("lambda-study").parse_args(P.study_argv(P.FULL, tmp_path / "c", "data/d", 30, 300))
+    assert ns.out == str(tmp_path / "c" / "lambda_study")
+    monkeypatch.setattr(P.distributed, "launch_local", lambda argv, n: 3)
+    with pytest.raises(RuntimeError, match="cfgdp eval --run .* over 2 processes: exit code 3"):
+        P._in_processes(P.eval_argv(tmp_path, tmp_path, 2, 0), 2, tmp_path / "metrics.json")
+    with pytest.raises(ConfigError, match="--eval-processes=0"):
+        P.run_paper("tiny", 1, str(tmp_path), eval_processes=0)
+
+
 def test_eval_spread_over_two_processes_is_the_one_process_eval(tiny_run, tmp_path):
     """`cfgdp eval --processes 2`: each process steps and renders its share of the rollouts
     (rollout 2 and 3 on process 1, which also records one), every policy call samples the whole

@@ -51,14 +51,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import shlex
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfgdp_jax import checkpoint, fileio, tracking
+from cfgdp_jax import checkpoint, distributed, fileio, tracking
 from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.dataset import load_dataset
@@ -434,6 +436,7 @@ def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int 
 STUDY_WINDOWS = 256
 ENTROPY_FRAMES = 35
 STUDY_MAX_STEPS = 300
+COMPILE_THREADS = 2  # the estimate's warm-up compiles this many training configs at once
 FILM_RENDER_S = 75.0  # rendering + encoding the three films, measured on the 2-core CPU (docs/evaluation.md)
 # the training step's warm-up (Scope.settle_steps, .warmup_steps): untimed steps after the
 # compile (the first ones run slower: the estimate read 51 ms a step where the training ran 40),
@@ -532,13 +535,27 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
     Returns {'train_s', 'eval_s', 'other_s', 'total_s', 'train_step_s': {policy: s}}."""
     step_s: dict = {}
     train_s = 0.0
+    # compile first, two configs at a time (XLA compiles on one core and lets go of the GIL:
+    # 4 training steps in 41 s instead of 56 s on the 2-core CPU), the training step and the
+    # validation (kept in train.py's cache: the trainings reuse both); then time each alone
+    distinct = {config_lib.to_json(cfg): (cfg, ds[0] if ds else dataset) for cfg, _, *ds in todo}
+
+    def compile_one(item):
+        cfg, ds = item
+        fns = make_train(cfg, ds)
+        state, m = fns.train_step(fns.init_state(), fns.data)
+        jax.block_until_ready(m)
+        if fns.eval_fn is not None:
+            jax.block_until_ready(fns.eval_fn(state["ema"], fns.data))
+        return fns  # (not its state: a large model's would stay in memory)
+
+    with ThreadPoolExecutor(COMPILE_THREADS) as pool:
+        compiled = dict(zip(distinct, pool.map(compile_one, distinct.values())))
     for cfg, steps, *ds in todo:
         key = config_lib.to_json(cfg)
         if key not in step_s:
-            fns = make_train(cfg, ds[0] if ds else dataset)
+            fns = compiled.pop(key)
             state = fns.init_state()
-            state, m = fns.train_step(state, fns.data)  # compile
-            jax.block_until_ready(m)
             times = []
             for _ in range(scope.settle_steps + scope.warmup_steps):
                 t0 = time.perf_counter()
@@ -546,7 +563,7 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
                 jax.block_until_ready(m)
                 times.append(time.perf_counter() - t0)
             step_s[key] = (cfg.policy.name, float(np.median(times[scope.settle_steps:])))
-            del state
+            del state, fns
         train_s += steps * step_s[key][1]
     cfg0 = next((t[0] for t in todo if t[0].policy.name == "cfgdp"), eval_config or (todo[0][0] if todo else None))
     if cfg0 is None:
@@ -667,16 +684,48 @@ def control_data_dir(data: str) -> str:
     return str(Path(data).with_name(f"{Path(data).name}-{CONTROL_NAME}"))
 
 
+def eval_argv(run: Path, out: Path, episodes: int, record: int, overrides=()) -> list[str]:
+    """The `cfgdp eval` command line of one of the report's test evaluations (what
+    run_eval.evaluate(load_run(run, overrides), out, episodes=..., record=...) computes)."""
+    return ["eval", "--run", str(run), "--out", str(out), "--episodes", str(episodes), "--set", "test",
+            "--record", str(record), "--no-progress", *overrides]
+
+
+def study_argv(scope: Scope, cfg_run: Path, data: str, selection_episodes: int, max_steps: int) -> list[str]:
+    """The `cfgdp lambda-study` command line of the report's study (study_command, its --out
+    always given)."""
+    argv = shlex.split(study_command(scope, cfg_run, data, selection_episodes, max_steps=max_steps))[1:]
+    if "--out" not in argv:
+        argv += ["--out", str(cfg_run / scope.sub("lambda_study"))]
+    return argv + ["--no-progress"]
+
+
+def _in_processes(argv: list[str], processes: int, result: Path) -> str:
+    """`cfgdp <argv>` over `processes` local processes (distributed.launch_local, which split
+    its rollouts); the text of the result file it wrote. A failure raises, naming the command."""
+    code = distributed.launch_local(argv, processes)
+    if code != 0 or not result.exists():
+        raise RuntimeError(f"cfgdp {' '.join(argv)} over {processes} processes: exit code {code}"
+                           + ("" if result.exists() else f", no {result}"))
+    return result.read_text()
+
+
 def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
               reports_root: str = "reports", overrides=(), progress: bool = True, estimate: bool = True,
               selection_episodes: int | None = None, control_episodes: int | None = None,
-              scope: Scope = FULL, log=_log.info) -> Path:
+              scope: Scope = FULL, eval_processes: int = 1, log=_log.info) -> Path:
     """Everything of the experiment section that `scope` holds (its policies, its TEST
     rollouts per trained run, whether it has the control, ...); see the module docstring.
     The scope is for_config(scope, config): a preset of PRESET_SCOPES runs its own scope in
     place of FULL. selection_episodes (selection rollouts per setting of the lambda study) and
-    control_episodes (test rollouts per control run) replace the scope's when given."""
+    control_episodes (test rollouts per control run) replace the scope's when given.
+    eval_processes > 1: every test evaluation and the lambda study run as their own commands
+    (`cfgdp eval`, `cfgdp lambda-study`) over that many local processes, which split the
+    rollouts (docs/distributed.md; the results are those of one process); training stays in
+    this process."""
     t_start = time.time()
+    if eval_processes < 1:
+        raise ConfigError(f"--eval-processes={eval_processes}: must be >= 1")
     scope = for_config(scope, config, selection_episodes=selection_episodes, control_episodes=control_episodes)
     episodes, selection_episodes, control_episodes = scope.episodes, scope.selection_episodes, scope.control_episodes
     root = Path(runs_root)
@@ -745,11 +794,15 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     study_dir = cfg_run / scope.sub("lambda_study")
     study_max_steps = min(STUDY_MAX_STEPS, trained(cfg_run).cfg.sim.max_steps)
     cmds.append(study_command(scope, cfg_run, data, selection_episodes, max_steps=study_max_steps))
-    study = lambda_study.run_study(trained(cfg_run), dataset, study_dir, episodes=selection_episodes,
-                                   taus=scope.study_taus, lambda_max=scope.study_lambda_max,
-                                   trials=scope.study_trials, max_steps=study_max_steps,
-                                   batch_envs=max(scope.study_batch_envs, selection_episodes),
-                                   progress=progress, log=log)
+    if eval_processes > 1:
+        argv = study_argv(scope, cfg_run, data, selection_episodes, study_max_steps)
+        study = json.loads(_in_processes(argv, eval_processes, study_dir / "study.json"))
+    else:
+        study = lambda_study.run_study(trained(cfg_run), dataset, study_dir, episodes=selection_episodes,
+                                       taus=scope.study_taus, lambda_max=scope.study_lambda_max,
+                                       trials=scope.study_trials, max_steps=study_max_steps,
+                                       batch_envs=max(scope.study_batch_envs, selection_episodes),
+                                       progress=progress, log=log)
     chosen, best = lambda_study.choose_schedule(study)
     chosen_ov = selected_overrides(chosen)
     log(f"selected on the selection set: {chosen['label']} ({chosen['schedule_class']}; "
@@ -766,6 +819,10 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                             + (f" --out {rd / sub}" if sub != "eval" else "")
                             + (f" --record {scope.record}" if scope.record != FULL.record else "")
                             + "".join(f" {o}" for o in ov))
+                if eval_processes > 1:
+                    argv = eval_argv(rd, rd / sub, n_episodes, scope.record, ov)
+                    out[label].append(json.loads(_in_processes(argv, eval_processes, rd / sub / "metrics.json")))
+                    continue
                 out[label].append(evaluate(trained(rd, ov), rd / sub, episodes=n_episodes, record=scope.record,
                                            overrides=ov, progress=progress, log=log))
         return out

@@ -320,7 +320,7 @@ def _validation(policy: Policy, gather, guidance, pc, n_rows: int, batch_size: i
 # Compiled training functions of recent (config, normaliser) pairs: a resumed or repeated run in
 # the same process (tests, sweeps) does not compile again. Data arrays are arguments, not
 # constants, so only their shapes matter (part of the key).
-_CACHE_SIZE = 8  # `cfgdp paper` warms up five policies first (evaluation/paper.py)
+_CACHE_SIZE = 12  # `cfgdp paper` warms up every config it trains first (nine in the whole paper)
 _COMPILED: dict[str, tuple] = {}
 _POLICIES: dict[str, Policy] = {}
 
