@@ -37,8 +37,7 @@ check-system:
 
 $(VENV)/.installed: pyproject.toml | check-system
 	$(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/pip install -q --upgrade pip
-	$(VENV)/bin/pip install -q -e '.[dev]'
+	$(VENV)/bin/pip install -q --no-compile -e '.[dev]'
 	touch $@
 
 # GPU=1 (CUDA 12, NVIDIA driver >= 525) or GPU=cuda13 (driver >= 580): also install JAX's CUDA

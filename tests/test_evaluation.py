@@ -767,11 +767,12 @@ def test_paper_tiny_scope_has_every_section_at_small_sizes():
     # and said so) and one closed-loop row more than before the ACT rows: act with z ~ prior
     assert T.policies == tuple(p for p in P.POLICIES if p != "act-step") and T.entropy() and T.lambda_sweep
     assert list(T.table_rows()) == list(F.table_rows())
-    assert list(T.extra_rows()) == [r for r in P.EXTRA_ROWS if r != "act + S_t (act-step)"]
-    assert "act (z ~ prior)" in T.extra_rows() and "policies not trained: act-step" in P.scope_lines(T)[0]
+    assert list(T.extra_rows()) == [r for r in P.EXTRA_ROWS if r not in ("act + S_t (act-step)", "act (z ~ prior)")]
+    assert "act (z ~ prior)" in F.extra_rows() and "policies not trained: act-step" in P.scope_lines(T)[0]
+    assert "the row(s) act (z ~ prior)" in P.scope_lines(T)[0]
     assert list(P.film_rows(T)) == list(P.film_rows(F))
     wt, wf = P.work_of(T), P.work_of(F)
-    assert wt["film_rows"] == wf["film_rows"] and wt["evals_per_seed"] == wf["evals_per_seed"] - 1 == 4 + 4
+    assert wt["film_rows"] == wf["film_rows"] and wt["evals_per_seed"] == wf["evals_per_seed"] - 2 == 4 + 3
     # the control's section, with its cfgdp row only (the report names the rows left out)
     assert T.control_policies() == ("cfgdp",) and F.control_policies() == P.TABLE_POLICIES and wt["control_evals"] == 1
     assert "the control's dp, act row(s)" in P.scope_lines(T)[0]

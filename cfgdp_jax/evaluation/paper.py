@@ -127,7 +127,8 @@ class Scope:
     (reports/<config>-<report>; "" for reports/<config>). policies: the trained policies (a
     subset of POLICIES, with cfgdp: the lambda study and the chosen schedule's row need it);
     the rows, the control, Fig. 5 and the films keep those of them they need; control_rows:
-    the policies the control trains (of TABLE_POLICIES, those in `policies`). study_taus / study_lambda_max: the lambda study's grid (lambda_study.grid,
+    the policies the control trains (of TABLE_POLICIES, those in `policies`); skip_rows: rows
+    beyond the paper (EXTRA_ROWS) left out although their run is trained. study_taus / study_lambda_max: the lambda study's grid (lambda_study.grid,
     over all five S_t0 candidates, plus the normalised reading and the constant).
     lambda_sweep: Fig. 6 (validation MSE against lambda_max). episodes: TEST rollouts per row
     (`cfgdp paper --episodes` replaces it); selection_episodes: SELECTION rollouts per setting of
@@ -147,6 +148,7 @@ class Scope:
     policies: tuple = POLICIES
     control: bool = True
     control_rows: tuple = TABLE_POLICIES
+    skip_rows: tuple = ()
     study_taus: tuple = lambda_study.TAUS
     study_lambda_max: tuple = lambda_study.LAMBDA_MAX
     lambda_sweep: bool = True
@@ -207,7 +209,7 @@ class Scope:
         directory of that value."""
         out = {}
         for label, (p, d, ov) in EXTRA_ROWS.items():
-            if p not in self.policies:
+            if p not in self.policies or label in self.skip_rows:
                 continue
             if label == CONSTANT_ROW:
                 lm = [o for o in chosen_ov if o.startswith("policy.lambda_max=")]
@@ -248,7 +250,8 @@ FULL = Scope()
 QUICK = Scope("quick", "quick", policies=("dp", "cfgdp"), control=False, study_taus=(1.0,),
               study_lambda_max=(1.1, 1.5), lambda_sweep=False, episodes=100)
 # The `tiny` preset's smoke test: every section of the whole paper (all policies but act-step,
-# a training of its own; the control with its cfgdp row; Figs. 3-6, the films) at sizes that run
+# a training of its own; the control with its cfgdp row; every row but act with z ~ prior, an
+# ACT closed loop of its own; Figs. 3-6, the films) at sizes that run
 # end to end in minutes on a 2-core CPU: QUICK's 14-setting study, a few rollouts a row, one
 # film, Figs. 5 and 6 on few samples. Compiles cost more than rollouts here, so every closed
 # loop rolls out 21 environments: a test evaluation (of a row or of the control), Fig. 3, the
@@ -257,6 +260,7 @@ QUICK = Scope("quick", "quick", policies=("dp", "cfgdp"), control=False, study_t
 # (policies/api.shared_fn). Its runs are the tiny preset's own (runs/<policy>-tiny-seed<k>),
 # its evaluations in RUN/eval_smoke, ...
 TINY = Scope("smoke", "", policies=tuple(p for p in POLICIES if p != "act-step"), control_rows=("cfgdp",),
+             skip_rows=("act (z ~ prior)",),
              study_taus=(1.0,), study_lambda_max=(1.1, 1.5), episodes=21, selection_episodes=3, control_episodes=21,
              record=1, study_trials=1, sweep_trials=2, sweep_windows=32, entropy_episodes=2, entropy_samples=16,
              fig3_inits=2, fig3_width=21, study_batch_envs=21, film_seeds=21, films=1, film_stride=4,
@@ -976,6 +980,9 @@ def scope_lines(scope: Scope) -> list[str]:
         rows = [p for p in TABLE_POLICIES if p in scope.policies and p not in scope.control_policies()]
         if rows:
             out.append(f"the control's {', '.join(rows)} row(s)")
+    skipped = [r for r in scope.skip_rows if r in EXTRA_ROWS and EXTRA_ROWS[r][0] in scope.policies]
+    if skipped:
+        out.append(f"the row(s) {', '.join(skipped)}")
     if not scope.entropy():
         out.append("Fig. 5 (needs " + ", ".join(ENTROPY_POLICIES) + ")")
     if not scope.lambda_sweep:
