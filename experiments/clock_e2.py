@@ -1,7 +1,7 @@
 """E2, a first pass: the default task's trained dp and cfgdp runs under the clock perturbations.
 
     python experiments/clock_e2.py --dp runs/dp-cpu-seed0 --cfgdp runs/cfgdp-cpu-seed0 \
-        --study runs/cfgdp-cpu-seed0/lambda_study_quick --out runs/clock_e2 --episodes 40
+        --study runs/cfgdp-cpu-seed0/lambda_study_quick --out runs/clock_e2 --episodes 30 --max-steps 300
 
 Rows: dp; cfgdp with the paper's schedule; cfgdp with the dynamic schedule the lambda study
 chose on the selection set (lambda_study.choose_schedule: the best setting whose lambda at the
@@ -36,6 +36,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="runs/clock_e2")
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--holds", type=int, nargs="+", default=[20, 40])
+    p.add_argument("--max-steps", type=int, default=None, help="the timeout (default the runs' sim.max_steps)")
     a = p.parse_args(argv)
     study = json.loads((Path(a.study) / "study.json").read_text())
     chosen, best = choose_schedule(study)
@@ -47,7 +48,8 @@ def main(argv=None) -> int:
             f"cfgdp, chosen dynamic ({chosen['label']})": load_run(a.cfgdp, overrides=dyn),
             f"cfgdp, constant lambda = {chosen['lambda_max']:g}": load_run(a.cfgdp, overrides=const)}
     conditions = (CS.Condition(), *(CS.Condition(d, k) for k in (0, 1) for d in a.holds))
-    out = CS.run_clock_study(rows, a.out, episodes=a.episodes, conditions=conditions, progress=False)
+    out = CS.run_clock_study(rows, a.out, episodes=a.episodes, conditions=conditions, max_steps=a.max_steps,
+                             progress=False)
     for label, row in out["rows"].items():
         print(label + ": " + "; ".join(f"{c} {100 * v['success_rate']['value']:.0f} % "
                                        f"[{100 * v['success_rate']['lo']:.0f}, {100 * v['success_rate']['hi']:.0f}]"
