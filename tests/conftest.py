@@ -105,3 +105,17 @@ def act_runs(tmp_path_factory, sim_dataset):
         runs[t_o] = root / f"act-to{t_o}"
         assert train_run(cfg, sim_dataset, runs[t_o], progress=False, log=lambda *a, **k: None) == 0
     return runs
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    """Six synthetic episodes as MCAP files (32x32, 30-50 frames); episode 2 is the only
+    validation one (so with two data shards only shard 0, files 0-2, has one)."""
+    from cfgdp_jax.data.mcap_io import write_episode
+    from cfgdp_jax.data.synthetic import synthetic_episode
+
+    d = tmp_path_factory.mktemp("screw")
+    for i in range(6):
+        ep = synthetic_episode(30 + 4 * i, 32, 32, seed=i, split="val" if i == 2 else "train", pattern="square")
+        write_episode(d / f"episode_{i:04d}.mcap", ep, image_format="png")
+    return d

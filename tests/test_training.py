@@ -20,8 +20,6 @@ import pytest
 from cfgdp_jax import cli
 from cfgdp_jax.config import ConfigError, get_config
 from cfgdp_jax.data.dataset import load_dataset
-from cfgdp_jax.data.mcap_io import write_episode
-from cfgdp_jax.data.synthetic import synthetic_episode
 from cfgdp_jax import checkpoint as ck
 from cfgdp_jax.data.windows import build_window_index, gather_windows
 from cfgdp_jax.policies.api import load_policy, load_run, make_batched_act
@@ -32,15 +30,6 @@ MICRO = ["image_height=32", "image_width=32", "crop_height=28", "crop_width=28",
          "diffusion_step_embed_dim=8", "step_embed_dim=4", "horizon=8", "action_horizon=4",
          "batch_size=8", "num_steps=30", "checkpoint_every=10", "val_every=0", "log_every=5",
          "warmup_steps=5", "val_batches=1", "lr=1e-3"]
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("screw")
-    for i in range(6):
-        ep = synthetic_episode(30 + 4 * i, 32, 32, seed=i, split="val" if i == 2 else "train", pattern="square")
-        write_episode(d / f"episode_{i:04d}.mcap", ep, image_format="png")
-    return d
 
 
 @pytest.fixture(scope="module")
