@@ -142,7 +142,7 @@ def figure(path: Path, study: dict, conditions: Sequence[Condition]) -> None:
     a line per row; the memoryless policy's best (metrics.memoryless_ceiling) dashed."""
     plt = pyplot()
     points = sorted({c.hold_at for c in conditions if c.hold_steps and c.arm_speed == 1.0})
-    fig, axes = plt.subplots(1, max(1, len(points)), figsize=(4.5 * max(1, len(points)), 3.6), squeeze=False,
+    fig, axes = plt.subplots(1, max(1, len(points)), figsize=(4.5 * max(1, len(points)), 4.6), squeeze=False,
                              sharey=True)
     for ax, at in zip(axes[0], points or [0]):
         cs = [c for c in conditions if c.arm_speed == 1.0 and (c.hold_steps == 0 or c.hold_at == at)]
@@ -162,7 +162,8 @@ def figure(path: Path, study: dict, conditions: Sequence[Condition]) -> None:
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("success (exactly K)")
     axes[0][0].set_ylim(-0.02, 1.02)
-    axes[0][-1].legend(fontsize=7)
-    fig.tight_layout()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.06 + 0.045 * ((len(labels) + 1) // 2), 1, 1))
     fileio.save_figure_atomic(fig, path)
     plt.close(fig)
