@@ -18,7 +18,6 @@ from __future__ import annotations
 
 from typing import Any, Mapping, NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -39,6 +38,9 @@ class Normalizer(NamedTuple):
     image_width: int
     action_fixed: np.ndarray | None = None  # bool [A]: constant in the train split (None: none)
     cameras: tuple = ()  # camera names of a batch; (): the simulator's
+    # the held dimensions' constants, float32 (device_arrays fills it for a jitted program);
+    # None: computed in float64 from action_offset and action_scale (action_constants)
+    action_const: Any = None
 
 
 def camera_names(n: Normalizer) -> tuple[str, ...]:
@@ -104,20 +106,20 @@ def action_range(n: Normalizer) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+def action_constants(n: Normalizer) -> np.ndarray:
+    """float32 [A]: what each action dimension constant in the train split is executed as, the
+    value unnormalize_action returns for it (computed in float64, then rounded once)."""
+    return (-np.asarray(n.action_offset, np.float64) / np.asarray(n.action_scale, np.float64)).astype(np.float32)
+
+
 def unnormalize_action(n: Normalizer, a):
     """Inverse of `normalize_action`: [..., 7] normalised -> joint units (dimensions constant in
-    the train split return their constant)."""
+    the train split return their constant, action_constants)."""
     out = (a - jnp.asarray(n.action_offset)) / jnp.asarray(n.action_scale)
     if n.action_fixed is None:
         return out
-    if isinstance(n.action_fixed, jax.Array) and isinstance(n.action_offset, jax.Array):
-        # an argument of a jitted program (device_arrays): traced arrays
-        const = -jnp.asarray(n.action_offset) / jnp.asarray(n.action_scale)
-        return jnp.where(n.action_fixed, const.astype(out.dtype), out)
-    if np.any(n.action_fixed):
-        const = -np.asarray(n.action_offset) / np.asarray(n.action_scale)
-        out = jnp.where(jnp.asarray(n.action_fixed), jnp.asarray(const, out.dtype), out)
-    return out
+    const = action_constants(n) if n.action_const is None else n.action_const
+    return jnp.where(jnp.asarray(n.action_fixed), jnp.asarray(const).astype(out.dtype), out)
 
 
 def normalize_image(img):
@@ -125,16 +127,16 @@ def normalize_image(img):
     return img.astype(jnp.float32) * (2.0 / 255.0) - 1.0
 
 
-ARRAY_FIELDS = ("qpos_scale", "qpos_offset", "action_scale", "action_offset", "action_fixed")
+ARRAY_FIELDS = ("qpos_scale", "qpos_offset", "action_scale", "action_offset", "action_fixed", "action_const")
 
 
 def device_arrays(n: Normalizer) -> dict:
     """The normaliser's arrays as a jitted program's argument (float32, action_fixed a bool
-    mask, all False for none), so that runs of one architecture share the program; the rest
+    mask, all False for none, the held dimensions' constants computed on the host), so that runs of one architecture share the program; the rest
     (image size, cameras) is static: the program's own normaliser's (with_arrays)."""
     fixed = np.zeros(len(n.action_scale), bool) if n.action_fixed is None else np.asarray(n.action_fixed, bool)
     out = {f: jnp.asarray(np.asarray(getattr(n, f)), jnp.float32) for f in ARRAY_FIELDS[:4]}
-    return {**out, "action_fixed": jnp.asarray(fixed)}
+    return {**out, "action_fixed": jnp.asarray(fixed), "action_const": jnp.asarray(action_constants(n))}
 
 
 def with_arrays(n: Normalizer, arrays: Mapping[str, Any]) -> Normalizer:
