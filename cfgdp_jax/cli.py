@@ -729,7 +729,10 @@ def setup_logging(level: str = "info") -> None:
     class _TqdmHandler(logging.Handler):
         def emit(self, record):
             try:
-                tqdm.write(self.format(record), file=sys.stderr)
+                # the line and its newline in one write: processes sharing a stderr pipe
+                # (multi-process training) do not splice their lines
+                tqdm.write(self.format(record) + "\n", file=sys.stderr, end="")
+                sys.stderr.flush()
             except Exception:  # noqa: BLE001 - logging must never raise
                 self.handleError(record)
 

@@ -6,6 +6,7 @@ a readable last checkpoint, which one process resumes to the uninterrupted run's
 import json
 import os
 import signal
+import re
 import subprocess
 import sys
 import time
@@ -69,7 +70,7 @@ def test_two_processes_train_the_one_process_curve(one_process, data_dir, tmp_pa
     proc = subprocess.run(_cmd(data_dir, run, "train.processes=2"), capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
     # each process read only the episode files of its data shard
-    shares = [x for x in proc.stderr.splitlines() if "data shards" in x]
+    shares = re.findall(r"process \d of 2: data shards [^)]*\)", proc.stderr)
     assert len(shares) == 2, proc.stderr[-4000:]
     p0 = next(x for x in shares if "process 0 of 2" in x)
     p1 = next(x for x in shares if "process 1 of 2" in x)
