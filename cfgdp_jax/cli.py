@@ -85,9 +85,9 @@ def _run_demos(args) -> int:
     t0 = time.perf_counter()
     s = make_demos(cfg, args.data, force=args.force, progress=not args.no_progress)
     wall = time.perf_counter() - t0
-    ce = s["cycle_end_steps"]["per_cycle"]
+    ce = s.get("cycle_end_steps", {}).get("per_cycle", {})  # the screwing task's statistics
     ends = ", ".join(f"cycle {k}: {v['mean']:.1f} [{v['min']}, {v['max']}]"
-                     for k, v in ce.items() if v["n"])
+                     for k, v in ce.items() if v["n"]) or "n/a"
     print(f"{args.data}: {s['num_episodes']} episodes ({s['num_train']} train, {s['num_val']} "
           f"val; {s['generated']} generated, {s['reused']} reused) in {wall:.1f} s; success "
           f"{100 * s['success_rate']:.1f}%; cycle ends at S_t {ends}")

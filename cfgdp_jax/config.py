@@ -28,8 +28,10 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class SimConfig:
-    """The screwing task (docs/sim.md)."""
+    """The simulated task (docs/sim.md): `task` names it (cfgdp_jax/tasks/), the rest are its
+    settings (the screwing task's by default)."""
 
+    task: str = "screw"  # the task (cfgdp_jax.tasks.names(); a name not registered fails at the first use)
     image_height: int = 64  # camera resolution; `paper` uses 240x320 like the real cameras
     image_width: int = 64
     cycles: int = 2  # K, required screwing cycles
@@ -60,6 +62,8 @@ class SimConfig:
     arm_speed: float = 1.0
 
     def validate(self) -> None:
+        if not (isinstance(self.task, str) and self.task.isidentifier()):
+            raise ConfigError(f"sim.task={self.task!r}: must be a task's name (cfgdp_jax/tasks/)")
         _positive(self, "image_height", "image_width", "cycles", "control_hz", "substeps",
                   "max_steps", "rest_steps", "solver_iterations", "ls_iterations")
         if self.hold_steps < 0:
@@ -80,7 +84,7 @@ class SimConfig:
             raise ConfigError("sim.workpiece_xy_range / sim.workpiece_yaw_range_deg: must be >= 0")
 
 
-TASK_VARIANTS = ("paper", "aliased_start", "legacy")  # sim/demonstrator.py VARIANTS
+TASK_VARIANTS = ("paper", "aliased_start", "legacy")  # tasks/screw/demonstrator.py VARIANTS
 
 
 @dataclass(frozen=True)
@@ -414,8 +418,9 @@ BOOKKEEPING_SETTINGS = ("train.num_steps", "train.log_every", "train.val_every",
                         "train.checkpoint_every", "train.keep_checkpoints", "train.devices",
                         "train.tracker", "train.tracker_project", "train.distributed",
                         "train.processes", "train.data_shards")
-# The camera size the policy was trained on: a sim.* setting that evaluation cannot change.
-TRAINED_SIM_SETTINGS = ("sim.image_height", "sim.image_width")
+# The task and the camera size the policy was trained on: sim.* settings that evaluation cannot
+# change (an evaluation runs the task of the run's data).
+TRAINED_SIM_SETTINGS = ("sim.task", "sim.image_height", "sim.image_width")
 
 
 def is_resumable_change(path: str) -> bool:
@@ -426,8 +431,8 @@ def is_resumable_change(path: str) -> bool:
 
 def is_training_setting(path: str) -> bool:
     """Whether `path` shaped what a run learned, so evaluation cannot change it: every policy.*,
-    act.* and train.* setting except the inference and bookkeeping ones, and the camera size.
-    The task (other sim.* settings) and the data format may change at evaluation."""
+    act.* and train.* setting except the inference and bookkeeping ones, the task and the camera
+    size. The task's settings (other sim.* settings) and the data format may change at evaluation."""
     if path in TRAINED_SIM_SETTINGS:
         return True
     return path.split(".", 1)[0] in ("policy", "act", "train") and not is_resumable_change(path)
@@ -664,9 +669,10 @@ def to_json(cfg: Any) -> str:
 
 # Settings added after runs and datasets were written, and the value a saved config (a run's
 # config.json or checkpoint, a dataset summary's fingerprint) without them was made with: the
-# task before the variants was `legacy`, and every cycle had its return stroke; no run was tracked;
+# task was the screwing task; before the variants it was `legacy`, and every cycle had its return
+# stroke; no run was tracked;
 # ACT had no step token and sampled with z = 0.
-ADDED_LATER = {"sim": {"task_variant": "legacy", "final_return": True},
+ADDED_LATER = {"sim": {"task": "screw", "task_variant": "legacy", "final_return": True},
                "train": {"tracker": "none", "tracker_project": "cfgdp_jax"},
                "act": {"step_token": False, "z_mode": "zero"}}
 

@@ -44,7 +44,7 @@ from cfgdp_jax import fileio  # noqa: E402
 from cfgdp_jax.data import dataset as dataset_lib  # noqa: E402
 from cfgdp_jax.policies import api  # noqa: E402
 from cfgdp_jax.policies import normalizer as nz  # noqa: E402
-from cfgdp_jax.sim import demonstrator, scene  # noqa: E402
+from cfgdp_jax.tasks.screw import demonstrator, scene  # noqa: E402
 
 # demonstrator segments (plan_demo's order for K = 2): reach, pause, descend, pause, close,
 # pause, 4 strokes, open, pause, lift, pause, move, rest

@@ -26,7 +26,7 @@ from cfgdp_jax.data.demos import (check_compatible, episode_path, episode_seeds,
                                   split_assignment)
 from cfgdp_jax.data.episode import ARRAY_FIELDS, EpisodeError
 from cfgdp_jax.data.mcap_io import EpisodeExistsError, read_episode, read_metadata, write_episode
-from cfgdp_jax.data.stats import cycle_end_steps, cycle_end_summary
+from cfgdp_jax.tasks.screw.stats import cycle_end_steps, cycle_end_summary
 from cfgdp_jax.sim.spec import JOINT_NAMES
 
 H, W = 24, 32
@@ -436,7 +436,7 @@ def test_decision_overlap_on_hand_made_cycle_ends():
     """The overlap of two decisions' S_t (where cycle 1 and cycle 2 end), by hand: disjoint
     ranges share nothing and a threshold on S_t tells them apart; the same sample is all
     overlap and S_t tells nothing; a partial overlap counts the shared mass."""
-    from cfgdp_jax.data.stats import overlap_coefficient, step_threshold_accuracy
+    from cfgdp_jax.tasks.stats import overlap_coefficient, step_threshold_accuracy
 
     assert overlap_coefficient([40, 45, 50], [70, 75]) == 0.0
     assert step_threshold_accuracy([40, 45, 50], [70, 75]) == 1.0

@@ -24,6 +24,7 @@ from cfgdp_jax.evaluation import run_eval
 from cfgdp_jax.policies import api
 from cfgdp_jax.policies.api import load_run, with_overrides
 from cfgdp_jax.sim.rollout import cached_env
+from cfgdp_jax.tasks.screw.metrics import memoryless_ceiling
 from conftest import TINY, older_run
 
 N_ENVS = 4  # every closed loop below: 4 envs (one compile of the control step)
@@ -90,7 +91,7 @@ def test_the_clock_perturbation_holds_the_arm_exactly_while_S_t_counts_on(env, s
     the task stand exactly still for hold_steps control steps while S_t counts on; before it the
     rollout is bit for bit the unperturbed one, after it the arm moves again; hold_steps 0 changes
     nothing."""
-    from cfgdp_jax.sim.env import EnvParams
+    from cfgdp_jax.tasks.screw.env import EnvParams
 
     seeds = [0, 1, 2, R.EVAL_SEED_BASE]
     ctrl = R.scripted_controller(env, exec_steps=4)
@@ -755,7 +756,7 @@ def test_paper_tiny_scope_has_every_section_at_small_sizes():
     --control-episodes, --policies and --no-control still win; its timeout is shorter than the
     whole paper's and still longer than the longest demo."""
     from cfgdp_jax.evaluation import paper as P
-    from cfgdp_jax.sim import demonstrator
+    from cfgdp_jax.tasks.screw import demonstrator
 
     T, F = P.TINY, P.FULL
     assert P.scope_of(config="tiny") is T and P.scope_of(config="cpu") is F
@@ -894,7 +895,7 @@ def test_paper_paired_rows_ceiling_and_schedule_lines():
     assert "vs dp (exactly K)" in md and "vs cfgdp-nocfg (at least K)" in md and " t [" in md
     # the ceiling beside dp
     table = {"dp": {"success_rate": {"value": 0.16, "lo": 0.127, "hi": 0.194}}}
-    line = P.ceiling_lines(M.memoryless_ceiling(2), 2, table["dp"])[0]
+    line = P.ceiling_lines(memoryless_ceiling(2), 2, table["dp"])[0]
     assert "14.8 %" in line and "dp: 16.0 % [12.7, 19.4]" in line
     assert P.ceiling_lines(None, 1, table["dp"]) == []  # the control: no look-alike states
     # the schedules at the decisions

@@ -11,7 +11,9 @@ from cfgdp_jax import cli
 from cfgdp_jax.data.mcap_io import read_episode, write_episode
 from cfgdp_jax.evaluation import film as F
 from cfgdp_jax.evaluation import rollout as R
-from cfgdp_jax.sim import present, scene
+from cfgdp_jax.sim import present
+from cfgdp_jax.tasks.screw import scene
+from cfgdp_jax.tasks.screw.film import estimate_wrench_angle
 from cfgdp_jax.sim.render import BatchRenderer
 from cfgdp_jax.sim.rollout import cached_env
 
@@ -68,7 +70,7 @@ def test_recorded_scene_replays_the_policy_view_exactly(sim_cfg2, recorded):
     assert np.array_equal(img["head"], back["head"]) and np.array_equal(img["wrist"], back["wrist"])
     # files without /scene (older rollouts, demos): the wrench angle rebuilt from the joints
     pose = [back["meta"]["workpiece_pose"][k] for k in ("x", "y", "yaw")]
-    est = present.estimate_wrench_angle(scene.load_model(sim_cfg2), back["qpos"], back["grasped"], pose)
+    est = estimate_wrench_angle(scene.load_model(sim_cfg2), back["qpos"], back["grasped"], pose)
     assert np.abs(est - w).max() < 0.1
 
 

@@ -7,16 +7,15 @@ from cfgdp_jax.evaluation.metrics import (
     bootstrap_interval,
     hierarchical_bootstrap,
     histogram_entropy,
-    memoryless_ceiling,
     paired_difference,
-    rollout_metrics,
     summarize,
     summarize_seeds,
     t_interval,
     t_quantile_975,
     wilson_interval,
 )
-from cfgdp_jax.sim.spec import PHASE_INDEX
+from cfgdp_jax.tasks.screw.metrics import memoryless_ceiling, rollout_metrics
+from cfgdp_jax.tasks.screw.spec import PHASE_INDEX
 
 K = 2
 T = 60

@@ -16,7 +16,9 @@ import pytest
 
 from cfgdp_jax.config import SimConfig
 from cfgdp_jax.data.episode import ARRAY_FIELDS, validate_episode
-from cfgdp_jax.sim import demonstrator, ik, rollout, scene, spec
+from cfgdp_jax.sim import ik, rollout, spec
+from cfgdp_jax.tasks.screw import demonstrator, scene
+from cfgdp_jax.tasks.screw.spec import PHASE_INDEX
 from cfgdp_jax.sim.render import get_renderer
 
 
@@ -60,7 +62,7 @@ def test_scripted_episodes_succeed_with_exactly_K_cycles(sim_small):
         assert np.all(np.diff(ep["bolt_angle"]) >= -1e-7)  # the ratchet never loosens
         # K strokes of ~62 deg turn the bolt; the returns do not
         assert abs(float(ep["bolt_angle"][-1]) - K * demonstrator.STROKE_ANGLE) < math.radians(8)
-        assert ep["phase"][0] == spec.PHASE_INDEX["reach"] and ep["phase"][-1] == spec.PHASE_INDEX["done"]
+        assert ep["phase"][0] == PHASE_INDEX["reach"] and ep["phase"][-1] == PHASE_INDEX["done"]
         assert np.all(np.diff(ep["phase"]) >= 0)  # reach -> screw -> retract -> rest -> done
         assert ep["in_end_zone"][-1] and not ep["grasped"][-1]
         assert ep["head"].shape == (T, cfg.image_height, cfg.image_width, 3)
@@ -102,7 +104,7 @@ def test_same_seed_same_episode_bitwise_whatever_the_batch(sim_small):
 def test_cycle_end_steps_statistic(sim_small):
     """Cycle ends on the simulator's K = 2 episodes (hand-made counters, K up to 3:
     tests/test_data.py::test_cycle_end_steps_against_loop)."""
-    from cfgdp_jax.data.stats import cycle_end_steps, cycle_end_summary
+    from cfgdp_jax.tasks.screw.stats import cycle_end_steps, cycle_end_summary
 
     ends = np.stack([cycle_end_steps(ep["cycles"], 2) for ep in sim_small[2]])
     assert ends.shape == (3, 2) and np.all(ends > 0) and np.all(np.diff(ends, axis=1) > 0)

@@ -14,7 +14,8 @@ import pytest
 
 from cfgdp_jax.config import ConfigError, SimConfig, get_config
 from cfgdp_jax.evaluation import probe
-from cfgdp_jax.sim import demonstrator, rollout, scene
+from cfgdp_jax.sim import rollout
+from cfgdp_jax.tasks.screw import demonstrator, scene
 
 # demo_action of the demonstrator before the task variants existed (commit 8abcd57), for
 # pose (0.38, -0.12, 0.2) and PRNGKey(7): `legacy` must reproduce it

@@ -37,8 +37,8 @@ from cfgdp_jax.policies import ensembling, make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
 from cfgdp_jax.policies.api import LoadedRun, inference_params, load_run, make_batched_act
 from cfgdp_jax.policies.base import spec_cameras
-from cfgdp_jax.sim import scene
-from cfgdp_jax.sim.env import make_env
+from cfgdp_jax import tasks
+from cfgdp_jax.sim import robot
 from cfgdp_jax.training.train import data_spec, make_train, resolve_config
 
 MATMUL_N = {"gpu": 8192, "cpu": 1024}  # square matrix product size per backend
@@ -85,8 +85,8 @@ def peak_rates(*, repeats: int = 20, dtypes: Sequence[str] = ("bfloat16", "float
 def sim_throughput(cfg: Config, envs: Sequence[int], *, steps: int = 20, repeats: int = 5) -> list[dict]:
     """Physics steps/s of N vmapped environments: a jitted lax.scan of `steps` control steps
     (each sim.substeps MJX steps + task logic) with moving arm targets; median of `repeats`."""
-    env = make_env(cfg.sim)
-    home = jnp.asarray(scene.HOME_QPOS, jnp.float32)
+    env = tasks.of(cfg.sim).make_env(cfg.sim)
+    home = jnp.asarray(robot.HOME_QPOS, jnp.float32)
     mask = jnp.array([1, 1, 0, 1, 1, 1, 0], jnp.float32)
 
     def run(state, phase):
@@ -258,13 +258,13 @@ def rollout_rate(cfg: Config, *, controller: str = "scripted", episodes: int = 1
     to sim.max_steps, the worst case), rendering the frames its observation windows need.
     A first 16-step loop of the same size compiles everything; it is reported apart."""
     if controller == "scripted":
-        env = make_env(cfg.sim)
+        env = tasks.of(cfg.sim).make_env(cfg.sim)
         ctrl = rollout.scripted_controller(env, obs_horizon=cfg.policy.obs_horizon)
         record = range(episodes)
     elif controller == "policy":
         run = load_run(run_dir) if run_dir else _fresh_run(cfg)
         cfg = run.cfg
-        env = make_env(cfg.sim)
+        env = tasks.of(cfg.sim).make_env(cfg.sim)
         ctrl = rollout.policy_controller(run)
         record = ()
     else:

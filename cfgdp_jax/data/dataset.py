@@ -28,7 +28,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from cfgdp_jax import fileio
-from cfgdp_jax.data.episode import FRAME_FIELDS, EpisodeError, validate_episode
+from cfgdp_jax import tasks
+from cfgdp_jax.data.episode import BASE_FIELDS, EpisodeError, frame_fields, task_of, validate_episode
 from cfgdp_jax.data.features import RobotFeatures, episode_features
 from cfgdp_jax.data.mcap_io import read_episode
 from cfgdp_jax.fileio import to_jsonable
@@ -51,8 +52,9 @@ class Dataset:
     qpos, qvel    float32 [N, J]        joint positions (features.joint_units) / velocities
     action        float32 [N, A]        commanded joint targets at each frame
     timestep      int32   [N]           S_t, restarting at 0 in every episode
-    cycles        int32   [N]; bolt_angle float32 [N] (rad); grasped, in_end_zone bool [N];
-    phase         int32   [N]           index into sim.spec.PHASES
+    trace         {name: [N]} the task's per-frame fields (tasks/base.Task.trace_fields; also
+                  readable as attributes: ds.cycles, ds.grasped, ... for the screwing task)
+    task          the episodes' task (its name)
     episode_ends  int64   [E]           cumulative frame counts (episode e ends at row ends[e])
     split         <U5     [E]           "train" or "val" per episode
     meta          tuple of E dicts      each episode's metadata (seed, workpiece_pose, ...)
@@ -65,11 +67,7 @@ class Dataset:
     qvel: np.ndarray
     action: np.ndarray
     timestep: np.ndarray
-    cycles: np.ndarray
-    bolt_angle: np.ndarray
-    grasped: np.ndarray
-    in_end_zone: np.ndarray
-    phase: np.ndarray
+    trace: dict
     episode_ends: np.ndarray
     split: np.ndarray
     meta: tuple = ()
@@ -77,13 +75,20 @@ class Dataset:
     skipped: tuple = ()  # (file, reason) of each bad file left out by load_dataset
     fingerprint: dict | None = None  # load_dataset's data_fingerprint of the directory (None in memory)
     features: RobotFeatures | None = None
+    task: str = tasks.DEFAULT
 
     def __getattr__(self, name: str):
-        """A camera's images by its name (ds.head), as the frame arrays are attributes."""
-        images = self.__dict__.get("images")
-        if images is not None and name in images:
-            return images[name]
-        raise AttributeError(f"{type(self).__name__} has no attribute or camera {name!r}")
+        """A camera's images by its name (ds.head) and a trace field by its (ds.cycles), as the
+        frame arrays are attributes."""
+        for group in ("images", "trace"):
+            arrays = self.__dict__.get(group)
+            if arrays is not None and name in arrays:
+                return arrays[name]
+        raise AttributeError(f"{type(self).__name__} has no attribute, camera or trace field {name!r}")
+
+    def frame_arrays(self) -> dict:
+        """{name: [N]} of every per-frame array but the images (qpos ... timestep, the trace)."""
+        return {**{k: getattr(self, k) for k in BASE_FIELDS}, **self.trace}
 
     @property
     def camera_names(self) -> tuple[str, ...]:
@@ -145,7 +150,7 @@ class Dataset:
     def episode(self, e: int) -> dict:
         """Episode `e` as an episode dict (views into the frame arrays, plus its meta)."""
         s = self.episode_slice(e)
-        ep = {**{c: v[s] for c, v in self.images.items()}, **{k: getattr(self, k)[s] for k in FRAME_FIELDS}}
+        ep = {**{c: v[s] for c, v in self.images.items()}, **{k: v[s] for k, v in self.frame_arrays().items()}}
         ep["meta"] = dict(self.meta[e]) if self.meta else {}
         if self.features is not None:
             ep["features"] = self.features
@@ -159,8 +164,9 @@ class Dataset:
         rows = np.concatenate([np.arange(self.episode_slice(e).start, self.episode_slice(e).stop)
                                for e in idx])
         lengths = self.episode_lengths[idx]
-        kw = {k: getattr(self, k)[rows] for k in FRAME_FIELDS}
+        kw = {k: getattr(self, k)[rows] for k in BASE_FIELDS}
         return Dataset(images={c: v[rows] for c, v in self.images.items()}, **kw,
+                       trace={k: v[rows] for k, v in self.trace.items()}, task=self.task,
                        features=self.features, episode_ends=np.cumsum(lengths).astype(np.int64),
                        split=self.split[idx].copy(),
                        meta=tuple(self.meta[e] for e in idx) if self.meta else (),
@@ -186,18 +192,25 @@ def dataset_from_episodes(episodes: Sequence[dict], files: Sequence[str] | None 
             raise EpisodeError(f"{where}: meta.split={split!r}, expected 'train' or 'val'")
         eps.append(ep)
     feats = eps[0]["features"]
+    task = task_of(eps[0])
     for i, ep in enumerate(eps):
+        if task_of(ep).name != task.name:
+            where = files[i] if files else f"episode {i}"
+            raise EpisodeError(f"{where}: an episode of task {task_of(ep).name!r} among episodes of "
+                               f"task {task.name!r}")
         diff = ep["features"].differences(feats)
         if diff:
             where = files[i] if files else f"episode {i}"
             raise EpisodeError(f"{where}: its features differ from the other episodes' "
                                f"({'; '.join(diff)})")
     kw = {k: np.concatenate([ep[k] for ep in eps]).astype(dtype, copy=False)
-          for k, dtype in FRAME_FIELDS.items()}
+          for k, dtype in frame_fields(task).items()}
+    trace = {k: kw.pop(k) for k in task.field_names}
     images = {c: np.concatenate([ep[c] for ep in eps]).astype(np.uint8, copy=False)
               for c in feats.camera_names}
     lengths = np.array([len(ep["timestep"]) for ep in eps], dtype=np.int64)
-    return Dataset(images=images, **kw, features=feats, episode_ends=np.cumsum(lengths),
+    return Dataset(images=images, **kw, trace=trace, task=task.name, features=feats,
+                   episode_ends=np.cumsum(lengths),
                    split=np.array([ep["meta"]["split"] for ep in eps], dtype="<U5"),
                    meta=tuple(to_jsonable(ep["meta"]) for ep in eps),
                    files=tuple(files) if files else ("",) * len(eps))
@@ -299,11 +312,11 @@ def _read_all(paths: list[str], workers: int) -> list[tuple[str, dict | None, st
 
 def _save_cache(path: Path, ds: Dataset, skipped: list[tuple[str, str]]) -> None:
     """Write the cache atomically (fileio.savez_atomic)."""
-    arrays = {**ds.images, **{k: getattr(ds, k) for k in FRAME_FIELDS}}
+    arrays = {**ds.images, **ds.frame_arrays()}
     arrays["episode_ends"] = ds.episode_ends
     arrays["split"] = ds.split
     side = {"version": CACHE_VERSION, "meta": list(ds.meta), "files": list(ds.files),
-            "skipped": skipped, "features": ds.features.to_json()}
+            "skipped": skipped, "features": ds.features.to_json(), "task": ds.task}
     arrays["json"] = np.array(json.dumps(side))
     fileio.savez_atomic(path, compressed=False, **arrays)
     for old in path.parent.glob("dataset-*.npz"):  # drop caches of earlier directory states
@@ -323,11 +336,14 @@ def _load_cache(path: Path) -> tuple[Dataset, list[tuple[str, str]]] | None:
             side = json.loads(str(z["json"][()]))
             if side.get("version") != CACHE_VERSION:
                 return None
-            kw = {k: z[k] for k in FRAME_FIELDS}
+            task = tasks.get(side.get("task", tasks.DEFAULT))
+            kw = {k: z[k] for k in BASE_FIELDS}
+            trace = {k: z[k] for k in task.field_names}
             # a cache from before the features: the simulator's cameras
             feats = (RobotFeatures.from_json(side["features"], str(path)) if "features" in side
                      else episode_features(z))
-            ds = Dataset(images={c: z[c] for c in feats.camera_names}, **kw, features=feats,
+            ds = Dataset(images={c: z[c] for c in feats.camera_names}, **kw, trace=trace, task=task.name,
+                         features=feats,
                          episode_ends=z["episode_ends"].astype(np.int64),
                          split=z["split"].astype("<U5"), meta=tuple(side["meta"]),
                          files=tuple(side["files"]))

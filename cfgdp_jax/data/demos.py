@@ -34,8 +34,9 @@ from cfgdp_jax.data.episode import EpisodeError
 from cfgdp_jax.data.features import config_features
 from cfgdp_jax import fileio
 from cfgdp_jax.data.mcap_io import read_episode, read_metadata, write_episode
-from cfgdp_jax.data.stats import cycle_end_summary, describe_lengths
+from cfgdp_jax import tasks
 from cfgdp_jax.sim import rollout
+from cfgdp_jax.tasks.stats import describe_lengths
 
 _log = logging.getLogger(__name__)
 
@@ -169,8 +170,9 @@ def _existing_ok(path: Path, seed: int, split: str, cfg: Config) -> tuple[dict |
 
 
 def _light(ep: dict) -> dict:
-    """What the summary needs of an episode (drop the images to keep memory flat)."""
-    return {"cycles": np.asarray(ep["cycles"]), "meta": ep["meta"]}
+    """What the summary needs of an episode: its task's trace fields and meta (drop the images
+    to keep memory flat)."""
+    return {**{k: np.asarray(ep[k]) for k in tasks.of_episode(ep).field_names}, "meta": ep["meta"]}
 
 
 def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False,
@@ -301,10 +303,11 @@ def _timed_simulator(timing: dict[str, float]) -> GenerateFn:
 
 
 def summarize(cfg: Config, episodes: Sequence[dict], split: Sequence[str]) -> dict:
-    """Counts, split, success rate, lengths and cycle-end S_t of `episodes` (JSON-ready)."""
+    """Counts, split, success rate, lengths and the task's statistics (Task.dataset_stats; the
+    screwing task's: cycle-end S_t) of `episodes` (JSON-ready)."""
     split = [str(s) for s in split]
     success = np.array([bool(ep["meta"]["success"]) for ep in episodes])
-    lengths = np.array([len(ep["cycles"]) for ep in episodes])
+    lengths = np.array([int(ep["meta"]["length"]) for ep in episodes])
     return {
         "num_episodes": len(episodes),
         "num_train": split.count("train"),
@@ -315,7 +318,7 @@ def summarize(cfg: Config, episodes: Sequence[dict], split: Sequence[str]) -> di
         "num_failed": int((~success).sum()),
         "failed_episodes": [int(i) for i in np.flatnonzero(~success)],
         "length_steps": describe_lengths(lengths),
-        "cycle_end_steps": cycle_end_summary([ep["cycles"] for ep in episodes], cfg.sim.cycles),
+        **tasks.of(cfg.sim).dataset_stats(episodes, cfg.sim),
     }
 
 

@@ -33,9 +33,10 @@ from mcap.writer import CompressionType, Writer
 from cfgdp_jax import fileio
 from cfgdp_jax.data import schemas
 from cfgdp_jax.fileio import to_jsonable
-from cfgdp_jax.data.episode import META_FIELDS, POLICY_FIELDS, SCENE_FIELDS, EpisodeError, validate_episode
+from cfgdp_jax import tasks
+from cfgdp_jax.config import ConfigError
+from cfgdp_jax.data.episode import POLICY_FIELDS, EpisodeError, meta_fields, task_of, validate_episode
 from cfgdp_jax.data.features import RobotFeatures, simulator_features
-from cfgdp_jax.sim.spec import PHASES
 
 FORMAT_VERSION = 1
 NS_PER_STEP = 100_000_000  # 10 Hz control: log time of frame t is t * NS_PER_STEP
@@ -110,22 +111,24 @@ def write_episode(path: str | os.PathLike, ep: dict, image_format: str = "jpeg",
     if path.exists() and not overwrite:
         raise EpisodeExistsError(f"{path}: exists; refusing to overwrite it")
     ep = validate_episode(ep, where=str(path))
-    for k in ("qpos", "qvel", "action", "bolt_angle"):
+    task = task_of(ep)
+    floats = [f.name for f in task.trace_fields if np.dtype(f.dtype).kind == "f"]
+    for k in ("qpos", "qvel", "action", *floats):
         if not np.all(np.isfinite(ep[k])):
             raise EpisodeError(f"{path}: field {k} has non-finite values")
-    for name, fields in (("policy", POLICY_FIELDS), ("scene", SCENE_FIELDS)):
+    for name, fields in (("policy", POLICY_FIELDS), ("scene", task.scene_names)):
         for k in fields if ep.get(name) is not None else ():
             if not np.all(np.isfinite(ep[name][k])):
                 raise EpisodeError(f"{path}: field {name}.{k} has non-finite values")
     try:  # overwrite=False never clobbers another writer's file, even one that appears meanwhile
         with fileio.atomic_file(path, suffix=".tmp", overwrite=overwrite, fsync=True) as f:
-            _write_stream(f, ep, image_format, jpeg_quality)
+            _write_stream(f, ep, image_format, jpeg_quality, task)
     except FileExistsError:
         raise EpisodeExistsError(f"{path}: exists; refusing to overwrite it") from None
     return path
 
 
-def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
+def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int, task) -> None:
     T = len(ep["timestep"])
     feats: RobotFeatures = ep["features"]
     hz = feats.control_hz
@@ -135,11 +138,12 @@ def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
     w.start(profile="", library=LIBRARY)
     schema_ids = {}
     policy = ep.get("policy")
-    topics = {**{t: schemas.CAMERA_SCHEMA for t in cams.values()}, **schemas.FRAME_TOPICS}
+    topics = {**{t: schemas.CAMERA_SCHEMA for t in cams.values()}, **schemas.task_topics(task)}
     topics.update({t: n for t, n in schemas.OPTIONAL_TOPICS.items() if ep.get(schemas.OPTIONAL_FIELDS[t]) is not None})
+    all_schemas = schemas.task_schemas(task)
     for name in sorted(set(topics.values())):
         schema_ids[name] = w.register_schema(name=name, encoding=schemas.SCHEMA_ENCODING,
-                                             data=schemas.SCHEMAS[name])
+                                             data=all_schemas[name])
     chan = {topic: w.register_channel(topic=topic, message_encoding=schemas.MESSAGE_ENCODING,
                                       schema_id=schema_ids[name])
             for topic, name in topics.items()}
@@ -150,7 +154,7 @@ def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
     w.add_metadata("cfgdp", {
         "format_version": json.dumps(FORMAT_VERSION),
         "joint_names": json.dumps(list(feats.joint_names)),
-        "phases": json.dumps(list(PHASES)),
+        **{k: json.dumps(v) for k, v in task.file_metadata.items()},
         "image_height": json.dumps(int(H)),
         "image_width": json.dumps(int(W)),
         "image_format": json.dumps(image_format),
@@ -160,17 +164,13 @@ def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
     qpos = ep["qpos"].astype(np.float64).tolist()
     qvel = ep["qvel"].astype(np.float64).tolist()
     act = ep["action"].astype(np.float64).tolist()
-    bolt = ep["bolt_angle"].astype(np.float64).tolist()
-    cycles = ep["cycles"].tolist()
-    grasped = ep["grasped"].tolist()
-    inzone = ep["in_end_zone"].tolist()
-    phase = ep["phase"].tolist()
+    trace = {f.name: f.json_value(ep[f.name]) for f in task.trace_fields}
     if policy is not None:
         lam = policy["lambda"].astype(np.float64).tolist()
         lat = policy["latency_ms"].astype(np.float64).tolist()
     scene = ep.get("scene")
     if scene is not None:
-        wrench = scene["wrench_angle"].astype(np.float64).tolist()
+        scene = {k: scene[k].astype(np.float64).tolist() for k in task.scene_names}
 
     def put(topic: str, t: int, msg: dict) -> None:
         ns = step_ns(t, hz)
@@ -189,12 +189,11 @@ def _write_stream(f, ep: dict, image_format: str, jpeg_quality: int) -> None:
         put("/action", t, {"timestamp": stamp, "joints": [
             {"name": n, "position": act[t][j]} for j, n in enumerate(feats.action_names)]})
         put("/timestep", t, {"timestamp": stamp, "count": t})
-        put("/task", t, {"timestamp": stamp, "cycles": cycles[t], "bolt_angle": bolt[t],
-                         "grasped": grasped[t], "in_end_zone": inzone[t], "phase": phase[t]})
+        put("/task", t, {"timestamp": stamp, **{k: v[t] for k, v in trace.items()}})
         if policy is not None:
             put("/policy", t, {"timestamp": stamp, "lambda": lam[t], "latency_ms": lat[t]})
         if scene is not None:
-            put("/scene", t, {"timestamp": stamp, "wrench_angle": wrench[t]})
+            put("/scene", t, {"timestamp": stamp, **{k: v[t] for k, v in scene.items()}})
     w.finish()
 
 
@@ -239,8 +238,9 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
             reader = make_reader(f, validate_crcs=True)
             metas = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
             feats = _file_features(path, dict(metas).get("cfgdp"))
+            task = _file_task(path, dict(metas).get("episode"))
             cams = {c: schemas.camera_topic(c) for c in feats.camera_names}
-            required = {**{t: schemas.CAMERA_SCHEMA for t in cams.values()}, **schemas.FRAME_TOPICS}
+            required = {**{t: schemas.CAMERA_SCHEMA for t in cams.values()}, **schemas.task_topics(task)}
             wanted = {**required, **schemas.OPTIONAL_TOPICS}
             # File order (the writer's order; log times are checked below): the log-time
             # merge of the mcap reader costs ~40% of the read time.
@@ -273,7 +273,7 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
         meta = {k: json.loads(v) for k, v in meta_rec.items()}
     except json.JSONDecodeError as e:
         raise EpisodeError(f"{path}: metadata record 'episode' holds bad JSON ({e})") from None
-    missing = [k for k in META_FIELDS if k not in meta]
+    missing = [k for k in meta_fields(task) if k not in meta]
     if missing:
         raise EpisodeError(f"{path}: metadata record 'episode' lacks {', '.join(missing)}")
     for topic in required:
@@ -342,14 +342,12 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
     ep["qpos"], ep["qvel"] = js["position"], js["velocity"]
     ep["action"] = joints("/action", ("position",), feats.action_names)["position"]
 
-    task = parse("/task")
+    task_msgs = parse("/task")
     try:
-        ep["cycles"] = np.asarray(field("/task", task, "cycles"), dtype=np.int32)
-        ep["bolt_angle"] = np.asarray(field("/task", task, "bolt_angle"), dtype=np.float64
-                                      ).astype(np.float32)
-        ep["grasped"] = np.asarray(field("/task", task, "grasped"), dtype=np.bool_)
-        ep["in_end_zone"] = np.asarray(field("/task", task, "in_end_zone"), dtype=np.bool_)
-        ep["phase"] = np.asarray(field("/task", task, "phase"), dtype=np.int32)
+        for f in task.trace_fields:
+            col = field("/task", task_msgs, f.name)
+            ep[f.name] = (np.asarray(col, dtype=np.float64).astype(f.dtype) if np.dtype(f.dtype).kind == "f"
+                          else np.asarray(col, dtype=f.dtype))
     except (TypeError, ValueError) as e:
         raise EpisodeError(f"{path}: topic /task: a field has the wrong type ({e})") from None
 
@@ -380,7 +378,7 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
             frames.append(img)
         ep[cam] = np.stack(frames)
 
-    for topic, fields in (("/policy", POLICY_FIELDS), ("/scene", SCENE_FIELDS)):
+    for topic, fields in (("/policy", POLICY_FIELDS), ("/scene", task.scene_names)):
         if topic not in raw:
             continue
         msgs = parse(topic)
@@ -396,6 +394,17 @@ def read_episode(path: str | os.PathLike, decode_images: bool = True) -> dict:
     if "features" in (dict(metas).get("cfgdp") or {}):
         ep["features"] = feats
     return validate_episode(ep, where=str(path))
+
+
+def _file_task(path: Path, record: dict | None):
+    """The task of a file's episode (its meta's "task"; a file from before tasks: tasks.DEFAULT)."""
+    try:
+        name = json.loads((record or {}).get("task", json.dumps(tasks.DEFAULT)))
+        return tasks.get(name)
+    except (json.JSONDecodeError, TypeError) as e:
+        raise EpisodeError(f"{path}: metadata record 'episode' holds a bad task ({e})") from None
+    except ConfigError as e:
+        raise EpisodeError(f"{path}: metadata record 'episode': {e}") from None
 
 
 def _file_features(path: Path, record: dict | None) -> RobotFeatures:

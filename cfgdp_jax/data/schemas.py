@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 
+from cfgdp_jax import tasks
+
 # Verbatim text of CompressedImage.json and JointStates.json (do not reformat).
 FOXGLOVE_COMPRESSED_IMAGE = r"""{
   "title": "foxglove.CompressedImage",
@@ -140,22 +142,20 @@ CFGDP_TIMESTEP = {
     "required": ["count"],
 }
 
-CFGDP_TASK_STATE = {
-    "title": "cfgdp.TaskState",
-    "description": "Ratchet-screwing task state at this control step.",
-    "type": "object",
-    "properties": {
-        "timestamp": _TIME,
-        "cycles": {"type": "integer", "minimum": 0,
-                   "description": "screwing cycles counted so far (a tighten stroke past 45 deg)"},
-        "bolt_angle": {"type": "number", "description": "bolt rotation in rad, tightening positive"},
-        "grasped": {"type": "boolean", "description": "the hand holds the wrench handle"},
-        "in_end_zone": {"type": "boolean", "description": "the hand is inside the end-zone box"},
-        "phase": {"type": "integer", "minimum": 0, "maximum": 4,
-                  "description": "0 reach, 1 screw, 2 retract, 3 rest, 4 done (cfgdp_jax.sim.spec.PHASES)"},
-    },
-    "required": ["cycles", "bolt_angle", "grasped", "in_end_zone", "phase"],
-}
+def task_state_schema(task) -> dict:
+    """The JSON Schema of a task's `/task` messages (tasks/base.Task: its trace fields)."""
+    return {"title": task.state_schema_name, "description": task.state_schema_description,
+            "type": "object",
+            "properties": {"timestamp": _TIME, **{f.name: dict(f.schema) for f in task.trace_fields}},
+            "required": list(task.field_names)}
+
+
+def scene_state_schema(task) -> dict:
+    """The JSON Schema of a task's `/scene` messages (its scene fields)."""
+    return {"title": "cfgdp.SceneState", "description": task.scene_schema_description, "type": "object",
+            "properties": {"timestamp": _TIME, **{f.name: dict(f.schema) for f in task.scene_fields}},
+            "required": list(task.scene_names)}
+
 
 CFGDP_POLICY_INFO = {
     "title": "cfgdp.PolicyInfo",
@@ -170,27 +170,25 @@ CFGDP_POLICY_INFO = {
     "required": ["lambda", "latency_ms"],
 }
 
-CFGDP_SCENE_STATE = {
-    "title": "cfgdp.SceneState",
-    "description": "Scene state beyond the joints, the workpiece pose (metadata) and the bolt angle "
-                   "(/task): with them the scene is rebuilt exactly (rollouts written by evaluation).",
-    "type": "object",
-    "properties": {
-        "timestamp": _TIME,
-        "wrench_angle": {"type": "number", "description": "wrench angle in rad (0 at reset, tightening positive)"},
-    },
-    "required": ["wrench_angle"],
-}
-
-# schema name -> schema bytes as written into the MCAP Schema record.
-SCHEMAS: dict[str, bytes] = {
+# schema name -> schema bytes as written into the MCAP Schema record, besides the task's two
+# (task_schemas; SCHEMAS below: with the default task's)
+_BASE_SCHEMAS: dict[str, bytes] = {
     "foxglove.CompressedImage": FOXGLOVE_COMPRESSED_IMAGE.encode(),
     "foxglove.JointStates": FOXGLOVE_JOINT_STATES.encode(),
     "cfgdp.Timestep": json.dumps(CFGDP_TIMESTEP, indent=2).encode(),
-    "cfgdp.TaskState": json.dumps(CFGDP_TASK_STATE, indent=2).encode(),
     "cfgdp.PolicyInfo": json.dumps(CFGDP_POLICY_INFO, indent=2).encode(),
-    "cfgdp.SceneState": json.dumps(CFGDP_SCENE_STATE, indent=2).encode(),
 }
+
+
+def task_schemas(task) -> dict[str, bytes]:
+    """Every schema of a file of `task`: the common ones, its `/task` and `/scene` schemas."""
+    return {**_BASE_SCHEMAS, task.state_schema_name: json.dumps(task_state_schema(task), indent=2).encode(),
+            "cfgdp.SceneState": json.dumps(scene_state_schema(task), indent=2).encode()}
+
+
+def task_topics(task) -> dict[str, str]:
+    """FRAME_TOPICS with the task's `/task` schema name."""
+    return {**FRAME_TOPICS, "/task": task.state_schema_name}
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 
@@ -215,6 +213,8 @@ FRAME_TOPICS: dict[str, str] = {t: n for t, n in TOPICS.items() if t not in CAME
 def camera_topic(name: str) -> str:
     """The topic of camera `name`'s images: /camera/<name>/image."""
     return f"/camera/{name}/image"
+
+SCHEMAS: dict[str, bytes] = task_schemas(tasks.get(tasks.DEFAULT))  # the default task's files' schemas
 
 for _name, _data in SCHEMAS.items():  # the schema name must equal the title exactly
     assert json.loads(_data)["title"] == _name, _name

@@ -28,10 +28,11 @@ from typing import Mapping, NamedTuple, Sequence
 import jax
 import numpy as np
 
-from cfgdp_jax import fileio
+from cfgdp_jax import fileio, tasks
 from cfgdp_jax.evaluation import metrics, rollout
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.sim.rollout import cached_env
+from cfgdp_jax.tasks.screw.metrics import memoryless_ceiling  # the study holds the arm at the screwing task's decisions
 
 _log = logging.getLogger(__name__)
 
@@ -124,7 +125,7 @@ def run_clock_study(rows: Mapping[str, object], out_dir, *, episodes: int = 100,
         per = {}
         for ci, c in enumerate(conditions):
             sl = slice(ci * episodes, (ci + 1) * episodes)
-            per[c.label] = metrics.summarize(metrics.RolloutMetrics(*[np.asarray(f)[sl] for f in m]))
+            per[c.label] = metrics.summarize(metrics.select(m, sl), tasks.of(run.cfg.sim))
         study["rows"][label] = {"settings": settings, "policy": run.policy.name,
                                 "required_cycles": int(run.cfg.sim.cycles), "conditions": per,
                                 "success": np.asarray(m.success, bool).reshape(len(conditions), episodes).tolist()}
@@ -139,7 +140,7 @@ def run_clock_study(rows: Mapping[str, object], out_dir, *, episodes: int = 100,
 
 def figure(path: Path, study: dict, conditions: Sequence[Condition]) -> None:
     """Success (exactly K, 95 % Wilson interval) against the hold d, a panel per hold point,
-    a line per row; the memoryless policy's best (metrics.memoryless_ceiling) dashed."""
+    a line per row; the memoryless policy's best (tasks/screw/metrics.memoryless_ceiling) dashed."""
     plt = pyplot()
     points = sorted({c.hold_at for c in conditions if c.hold_steps and c.arm_speed == 1.0})
     fig, axes = plt.subplots(1, max(1, len(points)), figsize=(4.5 * max(1, len(points)), 4.6), squeeze=False,
@@ -155,7 +156,7 @@ def figure(path: Path, study: dict, conditions: Sequence[Condition]) -> None:
             ax.errorbar(d, v, yerr=[v - lo, hi - v], marker="o", ms=3, capsize=2, color=f"C{i}", label=label)
         ks = {row["required_cycles"] for row in study["rows"].values()}
         for k in ks:
-            ax.axhline(metrics.memoryless_ceiling(k), ls="--", color="gray", lw=1,
+            ax.axhline(memoryless_ceiling(k), ls="--", color="gray", lw=1,
                        label=f"memoryless ceiling (K={k})")
         ax.set_title("held at the grasp" if at == 0 else f"held after cycle {at}", fontsize=9)
         ax.set_xlabel("hold d (control steps; S_t counts on)")

@@ -5,9 +5,10 @@
 Each recorded state (qpos, workpiece pose, bolt and wrench angle: the `/scene` topic of
 rollout files; older files get the wrench angle rebuilt from the joints) is set on the
 presentation model of sim/present.py and rendered from a third-person camera at 640x360
-(4x MSAA; `--shadows` for shadow maps), with an overlay: policy, S_t, cycles counted /
-required, lambda, phase, and on the last frame the outcome (success, premature stop,
-repeated cycles, timeout). Nothing is simulated again and the policy's cameras are untouched.
+(4x MSAA; `--shadows` for shadow maps), with an overlay: policy, S_t, lambda and the task's
+state (Task.film_overlay; screwing: cycles counted / required, phase), and on the last frame
+the task's outcome (Task.film_outcome; screwing: success, premature stop, repeated cycles,
+timeout). Nothing is simulated again and the policy's cameras are untouched.
 
 MP4: H.264 (libx264, yuv420p, +faststart: plays in browsers and common players) through PyAV;
 where PyAV or its libx264 is missing, OpenCV's mp4v (MPEG-4 part 2; VLC / ffmpeg play it,
@@ -29,24 +30,17 @@ import cv2
 import jax
 import numpy as np
 
-from cfgdp_jax import fileio
+from cfgdp_jax import fileio, tasks
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.mcap_io import read_episode, write_episode
 from cfgdp_jax.evaluation import rollout
-from cfgdp_jax.evaluation.metrics import rollout_metrics
 from cfgdp_jax.evaluation.video import write_mp4
-from cfgdp_jax.sim import env as sim_env
-from cfgdp_jax.sim import present, scene
 from cfgdp_jax.sim.present import PresentRenderer
 from cfgdp_jax.sim.rollout import cached_env
-from cfgdp_jax.sim.spec import PHASE_INDEX, PHASES
 
 _log = logging.getLogger(__name__)
 
 PRESENT_HEIGHT, PRESENT_WIDTH = 360, 640
-OUTCOMES = ("success", "premature stop", "repeated cycles", "timeout", "failure")
-_OUTCOME_RGB = {"success": (40, 170, 60), "premature stop": (200, 120, 20),
-                "repeated cycles": (200, 40, 40), "timeout": (120, 120, 120), "failure": (120, 40, 160)}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -61,51 +55,25 @@ def policy_label(ep: dict) -> str:
 
 
 def outcome_of(ep: dict) -> str:
-    """The rollout's outcome (metrics.rollout_metrics on its task trace): success, repeated
-    cycles (more than K counted), premature stop (rested with fewer than K), timeout, failure."""
-    phase = np.asarray(ep["phase"])
-    rested = ep["meta"].get("rested")  # rollout files: ended by resting (not by the timeout)
-    if rested is None:  # other files: resting at the end, released in the end-zone
-        rested = phase[-1] == PHASE_INDEX["done"] and ep["in_end_zone"][-1] and not ep["grasped"][-1]
-    done = np.zeros(len(phase), bool)
-    done[-1] = bool(rested)
-    m = rollout_metrics(ep["cycles"], done, ep["grasped"], ep["in_end_zone"], phase,
-                        required_cycles=int(ep["meta"]["required_cycles"]), max_steps=len(phase))
-    if m.success[0]:
-        return "success"
-    if m.repetitive[0] > 0:
-        return "repeated cycles"
-    if m.premature_stop[0]:
-        return "premature stop"
-    if m.timeout[0]:
-        return "timeout"
-    return "failure"
+    """The rollout's outcome (its task's film_outcome: for the screwing task success, repeated
+    cycles, premature stop, timeout or failure)."""
+    return tasks.of_episode(ep).film_outcome(ep)
 
 
 def overlay_lines(ep: dict, t: int, label: str | None = None) -> list[str]:
-    """The overlay text of frame t of episode `ep` (t past the end: the last frame)."""
+    """The overlay text of frame t of episode `ep` (t past the end: the last frame): the policy,
+    then its task's lines (S_t, lambda, the task's state)."""
     T = len(ep["timestep"])
     t = min(int(t), T - 1)
     lam = ep.get("policy", {}) or {}
     lam = f"{float(lam['lambda'][t]):.2f}" if "lambda" in lam else "-"
-    lines = [label or policy_label(ep),
-             f"S_t {int(ep['timestep'][t])}   cycles {int(ep['cycles'][t])}/{int(ep['meta']['required_cycles'])}",
-             f"lambda {lam}   phase {PHASES[int(ep['phase'][t])]}"]
-    return lines
+    return [label or policy_label(ep), *tasks.of_episode(ep).film_overlay(ep, t, lam)]
 
 
 def scene_states(ep: dict, sim_cfg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(qpos [T, 7], mocap_pos [T, 3, 3], mocap_quat [T, 3, 4]) of a recorded episode: the
-    exact scene of every frame (wrench angle from `/scene`, else rebuilt from the joints)."""
-    p = ep["meta"]["workpiece_pose"]
-    pose = np.asarray([p["x"], p["y"], p["yaw"]], np.float32)
-    if ep.get("scene") is not None:
-        wrench = np.asarray(ep["scene"]["wrench_angle"], np.float32)
-    else:
-        wrench = present.estimate_wrench_angle(scene.load_model(sim_cfg), ep["qpos"], ep["grasped"], pose)
-    mpos, mquat = jax.jit(jax.vmap(lambda w, b: sim_env.mocap_for(pose, w, b)))(
-        wrench, np.asarray(ep["bolt_angle"], np.float32))
-    return np.asarray(ep["qpos"], np.float64), np.asarray(mpos), np.asarray(mquat)
+    """(qpos [T, nq], mocap_pos [T, nmocap, 3], mocap_quat [T, nmocap, 4]) of a recorded episode:
+    the exact scene of every frame (its task's scene_states)."""
+    return tasks.of_episode(ep).scene_states(ep, sim_cfg)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -113,8 +81,10 @@ def scene_states(ep: dict, sim_cfg) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 # ----------------------------------------------------------------------------------------------
 
 
-def draw_overlay(frame: np.ndarray, lines: Sequence[str], outcome: str | None = None) -> np.ndarray:
-    """Draw the text box (top left) and, if given, the outcome banner (bottom) on `frame` in place."""
+def draw_overlay(frame: np.ndarray, lines: Sequence[str], outcome: str | None = None,
+                 colors: dict | None = None) -> np.ndarray:
+    """Draw the text box (top left) and, if given, the outcome banner (bottom, in its colour of
+    `colors`: a task's outcome_colors, the default task's if None) on `frame` in place."""
     H, W = frame.shape[:2]
     s = max(0.45, H / 640)
     font, lh = cv2.FONT_HERSHEY_SIMPLEX, int(26 * s / 0.56)
@@ -128,7 +98,8 @@ def draw_overlay(frame: np.ndarray, lines: Sequence[str], outcome: str | None = 
         txt = outcome.upper()
         (tw, th), _ = cv2.getTextSize(txt, font, 1.4 * s, 2)
         y0 = H - th - 24
-        frame[y0:H - 6, 6:W - 6] = _OUTCOME_RGB.get(outcome, (0, 0, 0))
+        colors = tasks.get(tasks.DEFAULT).outcome_colors if colors is None else colors
+        frame[y0:H - 6, 6:W - 6] = colors.get(outcome, (0, 0, 0))
         cv2.putText(frame, txt, ((W - tw) // 2, H - 15), font, 1.4 * s, (255, 255, 255), 2, cv2.LINE_AA)
     return frame
 
@@ -144,6 +115,7 @@ class EpisodeFilm:
         self.T = len(ep["timestep"])
         self.states = scene_states(ep, sim_cfg)
         self.outcome = outcome_of(ep)
+        self.colors = tasks.of_episode(ep).outcome_colors
         self._last: np.ndarray | None = None
         self.rendered = 0
 
@@ -155,7 +127,8 @@ class EpisodeFilm:
         views = [self.r.render_one(q, mp, mq, c) for c in self.cameras]
         self.rendered += len(views)
         img = np.concatenate(views, axis=1) if len(views) > 1 else views[0]
-        draw_overlay(img, overlay_lines(self.ep, t, self.label), self.outcome if t == self.T - 1 else None)
+        draw_overlay(img, overlay_lines(self.ep, t, self.label), self.outcome if t == self.T - 1 else None,
+                     self.colors)
         if t == self.T - 1:
             self._last = img
         return img

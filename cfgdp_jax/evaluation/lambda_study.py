@@ -49,15 +49,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfgdp_jax import distributed, fileio
+from cfgdp_jax import distributed, fileio, tasks
 from cfgdp_jax.config import ConfigError
-from cfgdp_jax.data.stats import cycle_end_steps
 from cfgdp_jax.diffusion.guidance import Guidance
 from cfgdp_jax.evaluation import metrics, rollout
 from cfgdp_jax.evaluation.ablate_lambda import validation_windows
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.base import executed_slice
 from cfgdp_jax.sim.rollout import cached_env
+from cfgdp_jax.tasks.screw.stats import cycle_end_steps  # the grid's S_t0 from the screwing task's cycle ends
 
 _log = logging.getLogger(__name__)
 
@@ -80,7 +80,7 @@ class Settings(NamedTuple):
 
 def s_t0_candidates(dataset, required_cycles: int) -> dict:
     """The five S_t0 values (steps) of the grid, from the train episodes that reach K cycles
-    (cycle ends as data/stats.cycle_end_steps: the frame the count is made)."""
+    (cycle ends as tasks/screw/stats.cycle_end_steps: the frame the count is made)."""
     tr = dataset.train_episodes()
     if len(tr) == 0:
         raise ConfigError("dataset: has no train episodes to take S_t0 candidates from")
@@ -102,7 +102,7 @@ def decision_steps(dataset, required_cycles: int) -> dict:
     """Where the task's decisions fall in S_t, from the train episodes that reach K cycles:
     {"grasp": the mean first frame with the handle held (the settled grasp, where a policy
     first chooses between a stroke and the release), "grasp_min", "grasp_max", "cycle ends":
-    the mean S_t of each cycle end k = 1..K (data/stats.cycle_end_steps), "first": the grasp}."""
+    the mean S_t of each cycle end k = 1..K (tasks/screw/stats.cycle_end_steps), "first": the grasp}."""
     grasp, ends = [], []
     for e in dataset.train_episodes():
         sl = dataset.episode_slice(int(e))
@@ -303,8 +303,7 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
             m = rollout.rollout_metrics_of(res, cfg.sim, max_steps)
             for j, i in enumerate(idx):
                 sl = slice(j * episodes, (j + 1) * episodes)
-                mi = metrics.RolloutMetrics(*[np.asarray(f)[sl] for f in m])
-                s = metrics.summarize(mi)
+                s = metrics.summarize(metrics.select(m, sl), tasks.of(cfg.sim))
                 got[settings.label[i]] = {k: s[k] for k in ("success_rate", "grasp_rate", "repetitive_actions",
                                                             "repetitive_rotation", "premature_stop_rate",
                                                             "timeout_rate", "completion_time_s")}

@@ -1,110 +1,24 @@
-"""Closed-loop metrics of the paper (docs/evaluation.md), interval estimates and the entropy
-estimator of Fig. 5.
+"""Interval estimates and summaries of closed-loop metrics (docs/evaluation.md), and the
+entropy estimator of Fig. 5.
 
-All per-rollout metrics are pure functions of a rollout's task trace, so they are tested on
-hand-built traces and applied unchanged to simulator rollouts:
+A task declares its metrics (tasks/base.Metric: key, label, rate or mean, how to read the
+per-rollout values from its outcomes; the screwing task's are tasks/screw/metrics.py);
+`summarize` gives each its mean and 95 % interval over the rollouts of one run (Wilson for
+rates, the percentile bootstrap for means), `summarize_seeds` over several training seeds.
+Beside them: paired differences between two rows on the same initial conditions
+(`paired_difference`) and over-seed t intervals (`t_interval`).
 
-- success: the episode ended by resting in the end-zone (not by timeout), released, with
-  exactly K counted cycles; also "at least K" (success_at_least: K or more cycles, then
-  released and retracted), which does not count an extra cycle as a failure;
-- repetitive actions: max(0, cycles - K), the redundant screwing cycles (paper, Table I);
-  also as extra bolt rotation: max(0, bolt_angle / 60 deg - K), so that strokes that stop
-  short of the 45 deg count threshold still show (a demonstrator stroke of the default
-  task turns the bolt 60.0 deg, so a perfect demo scores ~0; `legacy` strokes turn it ~61.8
-  deg: ~0.06);
-- premature stop: the episode ended by resting in the end-zone (the policy retracted and
-  stopped) with fewer than K cycles; a rollout that only wanders through the end-zone and
-  times out is a timeout, not a premature stop;
-- termination step: the control step at which the episode ended (done), or max_steps on
-  timeout (the paper's Fig. 4 distribution);
-- completion time: termination step / control rate, in seconds, over ALL rollouts (as the
-  paper: a timeout counts at the limit, max_steps / control rate, and the timeouts are also
-  listed apart); the mean over successful rollouts only is kept beside it.
-
-Beside them: the memoryless ceiling (`memoryless_ceiling`: the best success of a policy that
-cannot tell the K + 1 look-alike decision states apart), paired differences between two rows
-on the same initial conditions (`paired_difference`) and over-seed t intervals (`t_interval`).
+`outcomes` below is a task's per-rollout results: a dict {name: array [N]} (Task.outcomes; a
+NamedTuple with _asdict is accepted too).
 """
 
 from __future__ import annotations
-
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfgdp_jax.sim.spec import PHASE_INDEX
-
-# The tightening stroke of one screwing cycle (the task contract: the handle swings +60 deg);
-# extra bolt rotation is counted in these units.
-CYCLE_ROTATION_RAD = float(np.radians(60.0))
-
-
-class RolloutMetrics(NamedTuple):
-    cycles: np.ndarray  # int [N] cycles counted at the end
-    success: np.ndarray  # bool [N]
-    repetitive: np.ndarray  # int [N] max(0, cycles - K)
-    premature_stop: np.ndarray  # bool [N]
-    timeout: np.ndarray  # bool [N]
-    termination_step: np.ndarray  # int [N]
-    completion_time_s: np.ndarray  # float [N]
-    grasped_ever: np.ndarray  # bool [N] the handle was grasped at some step before the end
-    extra_rotation: np.ndarray  # float [N] max(0, bolt_angle / 60 deg - K) at the end (NaN: no trace)
-    success_at_least: np.ndarray  # bool [N] ended resting, released in the end-zone, >= K cycles
-
-
-def rollout_metrics(
-    cycles: np.ndarray,
-    done: np.ndarray,
-    grasped: np.ndarray,
-    in_end_zone: np.ndarray,
-    phase: np.ndarray,
-    *,
-    required_cycles: int,
-    max_steps: int,
-    control_hz: float = 10.0,
-    bolt_angle: np.ndarray | None = None,
-) -> RolloutMetrics:
-    """Metrics of N rollouts from their task traces, each an array [N, T] (or [T] for one).
-
-    `done[n, t]` is True from the step the episode ended (by resting in the end-zone); a rollout
-    whose `done` never turns True timed out. Traces may be longer than the episode: values after
-    the end are ignored. `bolt_angle` [N, T] (rad, accumulated tightening) gives the extra
-    rotation; without it that field is NaN.
-    """
-    cycles, done, grasped, in_end_zone, phase = (
-        np.atleast_2d(np.asarray(a)) for a in (cycles, done, grasped, in_end_zone, phase)
-    )
-    n, t = cycles.shape
-    ended = done.any(axis=1)
-    end = np.where(ended, done.argmax(axis=1), t - 1)
-    rows = np.arange(n)
-    final_cycles = cycles[rows, end].astype(np.int64)
-    released_in_zone = (~grasped[rows, end]) & in_end_zone[rows, end]
-    rested = ended & (phase[rows, end] == PHASE_INDEX["done"])
-    success = rested & released_in_zone & (final_cycles == required_cycles)
-    # Premature stop: ended by resting in the end-zone (released) with fewer than K cycles.
-    premature = rested & released_in_zone & (final_cycles < required_cycles)
-    termination = np.where(ended, end, max_steps).astype(np.int64)
-    grasped_ever = (grasped & (np.arange(t)[None, :] <= end[:, None])).any(axis=1)
-    if bolt_angle is None:
-        extra = np.full(n, np.nan)
-    else:
-        bolt_end = np.atleast_2d(np.asarray(bolt_angle, np.float64))[rows, end]
-        extra = np.maximum(0.0, bolt_end / CYCLE_ROTATION_RAD - required_cycles)
-    return RolloutMetrics(
-        cycles=final_cycles,
-        success=success,
-        repetitive=np.maximum(0, final_cycles - required_cycles),
-        premature_stop=premature,
-        timeout=~ended,
-        termination_step=termination,
-        completion_time_s=termination / float(control_hz),
-        grasped_ever=grasped_ever,
-        extra_rotation=extra,
-        success_at_least=rested & released_in_zone & (final_cycles >= required_cycles),
-    )
+from cfgdp_jax import tasks
 
 
 # ----------------------------------------------------------------------------------------------
@@ -188,17 +102,6 @@ def t_interval(values) -> tuple[float, float]:
     return float(x.mean() - half), float(x.mean() + half)
 
 
-def memoryless_ceiling(k: int) -> float:
-    """The best success of a policy without memory or S_t that must choose "again or stop" at
-    K + 1 states it cannot tell apart (the settled grasp before cycle 1 and after each
-    cycle's return): stopping with probability p at each, it succeeds with p (1 - p)^K,
-    largest at p = 1 / (K + 1): K^K / (K + 1)^(K + 1) (25 % for K = 1, 14.8 % for K = 2)."""
-    k = int(k)
-    if k < 0:
-        raise ValueError(f"memoryless_ceiling: K={k} must be >= 0")
-    return float(k ** k / (k + 1) ** (k + 1))
-
-
 def paired_difference(a_seeds, a_values, b_seeds, b_values, *, num_resamples: int = 10_000,
                       alpha: float = 0.05, seed: int = 0) -> dict:
     """Row A minus row B on the same initial conditions, paired by rollout seed.
@@ -245,39 +148,45 @@ def paired_difference(a_seeds, a_values, b_seeds, b_values, *, num_resamples: in
             "per_seed": [float(x) for x in per_seed], "n": int(n), "seeds": int(s_n)}
 
 
-def per_rollout_values(m: RolloutMetrics) -> dict:
-    """summary key -> (float64 values it averages, is_rate): the one list of Table I's metrics
-    (summarize over the rollouts of one run, summarize_seeds over seeds)."""
-    f = lambda x: np.asarray(x, np.float64)  # noqa: E731
-    rot = np.asarray(m.extra_rotation, np.float64)
-    return {
-        "success_rate": (f(m.success), True),
-        "success_at_least_rate": (f(m.success_at_least), True),
-        "repetitive_actions": (f(m.repetitive), False),
-        "premature_stop_rate": (f(m.premature_stop), True),
-        "timeout_rate": (f(m.timeout), True),
-        "completion_time_s": (f(m.completion_time_s), False),  # all rollouts, timeouts at the limit
-        "completion_time_success_s": (f(m.completion_time_s)[np.asarray(m.success, bool)], False),
-        "repetitive_rotation": (rot[~np.isnan(rot)], False),
-        "termination_step": (f(m.termination_step), False),
-        "grasp_rate": (f(m.grasped_ever), True),
-        "cycles": (f(m.cycles), False),
-    }
+def as_outcomes(m) -> dict:
+    """A task's per-rollout results as a dict of arrays (a NamedTuple's fields, or a mapping)."""
+    return {k: np.asarray(v) for k, v in (m._asdict() if hasattr(m, "_asdict") else dict(m)).items()}
 
 
-def summarize_seeds(per_seed: list, *, seed: int = 0) -> dict:
+def select(m, rows) -> dict:
+    """The per-rollout results of the rollouts `rows` (a slice, indices or a mask)."""
+    return {k: v[rows] for k, v in as_outcomes(m).items()}
+
+
+def declared(metrics=None) -> tuple:
+    """The metric declarations: a Task's, a sequence of Metric, or (None) the default task's."""
+    if metrics is None:
+        return tasks.get(tasks.DEFAULT).metrics
+    return tuple(metrics.metrics if isinstance(metrics, tasks.Task) else metrics)
+
+
+def per_rollout_values(m, metrics=None) -> dict:
+    """summary key -> (float64 values it averages, is_rate) of every declared metric (`metrics`:
+    a Task, its metrics, or None for the default task's): what summarize and summarize_seeds
+    average."""
+    out = as_outcomes(m)
+    return {d.key: (np.asarray(d.values(out), np.float64), d.is_rate) for d in declared(metrics)}
+
+
+def summarize_seeds(per_seed: list, metrics=None, *, seed: int = 0) -> dict:
     """Table I's cells over several training seeds: per metric the mean over seeds of the
     per-seed values (metrics.summarize of each seed's rollouts), a 95 % interval that accounts
     for seeds and rollouts (hierarchical_bootstrap; with one seed: Wilson for rates, the
     rollout bootstrap for means, as summarize), the range over seeds and the rollout count;
     with several seeds also the Student-t interval over the per-seed values (t_lo, t_hi: the
-    seeds as the only unit). per_seed: one RolloutMetrics per training seed."""
+    seeds as the only unit). per_seed: one task outcome dict per training seed; metrics: as
+    per_rollout_values."""
     if not per_seed:
         raise ValueError("summarize_seeds: no seeds")
     if len(per_seed) == 1:
-        one = summarize(per_seed[0], seed=seed)
+        one = summarize(per_seed[0], metrics, seed=seed)
         return {k: {**v, "seed_min": v["value"], "seed_max": v["value"], "seeds": 1} for k, v in one.items()}
-    tables = [per_rollout_values(m) for m in per_seed]
+    tables = [per_rollout_values(m, metrics) for m in per_seed]
     out = {}
     for k, (_, is_rate) in tables[0].items():
         groups = [t[k][0] for t in tables if t[k][0].size]  # e.g. a seed without a single success
@@ -295,10 +204,11 @@ def summarize_seeds(per_seed: list, *, seed: int = 0) -> dict:
     return out
 
 
-def summarize(m: RolloutMetrics, *, seed: int = 0) -> dict:
-    """Table-ready means with 95 % intervals (Wilson for rates, bootstrap for means)."""
+def summarize(m, metrics=None, *, seed: int = 0) -> dict:
+    """Table-ready means with 95 % intervals (Wilson for rates, bootstrap for means) of every
+    declared metric (`metrics`: as per_rollout_values) over the rollouts of `m`."""
     out = {}
-    for k, (x, is_rate) in per_rollout_values(m).items():
+    for k, (x, is_rate) in per_rollout_values(m, metrics).items():
         if is_rate:
             c, n = int(np.sum(x)), int(x.size)
             lo, hi = wilson_interval(c, n)

@@ -60,7 +60,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfgdp_jax import checkpoint, distributed, fileio, tracking
+from cfgdp_jax import checkpoint, distributed, fileio, tasks, tracking
 from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.dataset import load_dataset
@@ -275,36 +275,27 @@ def run_dir(runs_root: Path, policy: str, config: str, seed: int) -> Path:
     return runs_root / f"{policy}-{config}-seed{seed}"
 
 
-def metrics_of(e: dict) -> metrics.RolloutMetrics:
-    """The RolloutMetrics of one metrics.json dict (its per-rollout arrays)."""
-    pr = e["per_rollout"]
-    m = metrics.RolloutMetrics(*[np.asarray(pr[k]) for k in metrics.RolloutMetrics._fields])
-    return m._replace(**{k: getattr(m, k).astype(bool) for k in
-                         ("success", "premature_stop", "timeout", "grasped_ever", "success_at_least")},
-                      extra_rotation=np.asarray(pr["extra_rotation"], np.float64))
+def metrics_of(e: dict) -> dict:
+    """The task's per-rollout results of one metrics.json dict (its per-rollout arrays)."""
+    return {k: np.asarray(v, np.float64 if k == "extra_rotation" else None) for k, v in e["per_rollout"].items()}
 
 
-def pooled_table(evals: dict) -> dict:
+def pooled_table(evals: dict, task=None) -> dict:
     """label -> {metric: mean over seeds, 95 % interval over seeds and rollouts, seed range}
-    (metrics.summarize_seeds) for evals: label -> [metrics.json dict per training seed]."""
-    return {label: metrics.summarize_seeds([metrics_of(e) for e in per_seed]) for label, per_seed in evals.items()}
+    (metrics.summarize_seeds of the task's metrics; None: the default task) for evals: label ->
+    [metrics.json dict per training seed]."""
+    return {label: metrics.summarize_seeds([metrics_of(e) for e in per_seed], task)
+            for label, per_seed in evals.items()}
 
 
-def per_seed_summaries(evals: dict) -> dict:
+def per_seed_summaries(evals: dict, task=None) -> dict:
     """label -> [metrics.summarize of each training seed's evaluation] (the appendix rows)."""
-    return {label: [metrics.summarize(metrics_of(e)) for e in per_seed] for label, per_seed in evals.items()}
+    return {label: [metrics.summarize(metrics_of(e), task) for e in per_seed] for label, per_seed in evals.items()}
 
 
-def table_md(table: dict, seeds: int) -> str:
-    cols = [("success_rate", "success (exactly K)", True),
-            ("success_at_least_rate", "success (at least K, then retracted)", True),
-            ("repetitive_actions", "repetitive actions", False),
-            ("repetitive_rotation", "extra rotation / 60 deg", False),
-            ("completion_time_s", "completion time, all rollouts (s)", False),
-            ("completion_time_success_s", "completion time, successes (s)", False),
-            ("premature_stop_rate", "premature stops", True),
-            ("timeout_rate", "timeouts", True), ("grasp_rate", "grasped", True),
-            ("cycles", "cycles counted", False)]
+def table_md(table: dict, seeds: int, task=None) -> str:
+    """Table I: a column per metric the task declares for it (Metric.table)."""
+    cols = [(d.key, d.column, d.is_rate) for d in metrics.declared(task) if d.table]
     rows = []
     for pol, row in table.items():
         cells = []
@@ -841,10 +832,11 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     ctrl_evals = evaluate_rows(ctrl_rows, control_config, 1, control_episodes) if ctrl_rows else {}
     rep = scope.report_dir(reports_root, config)
     rep.mkdir(parents=True, exist_ok=True)
-    table = pooled_table(evals)
-    table_extra = pooled_table(extra)
-    table_ctrl = pooled_table(ctrl_evals)
-    per_seed = per_seed_summaries({**evals, **extra})
+    task = tasks.of(trained(cfg_run).cfg.sim)
+    table = pooled_table(evals, task)
+    table_extra = pooled_table(extra, task)
+    table_ctrl = pooled_table(ctrl_evals, task)
+    per_seed = per_seed_summaries({**evals, **extra}, task)
     paired = paired_table({**evals, **extra})
     chosen_label = "cfgdp (schedule chosen on selection)"
     # the chosen schedule against the paper's and the constant at its lambda_max, on the same poses
@@ -852,7 +844,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                                  if k in (chosen_label, "cfgdp (paper's schedule)", CONSTANT_ROW)},
                                 refs=("cfgdp (paper's schedule)", CONSTANT_ROW)).get(chosen_label, {})
     K = trained(cfg_run).cfg.sim.cycles
-    ceiling = metrics.memoryless_ceiling(K) if trained(cfg_run).cfg.sim.final_return else None
+    ceiling = task.memoryless_ceiling(trained(cfg_run).cfg.sim)
     fileio.write_json_atomic(rep / "table1.json", {"paper": table, "beyond": table_extra, "control": table_ctrl,
                                                    "per_seed": per_seed, "paired": paired,
                                                    "paired_schedules": vs_schedules,
@@ -897,13 +889,13 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
             *scope_lines(scope),
             *protocol_lines(dataset, data, episodes, selection_episodes, seeds,
                             timeout_s=max_steps / trained(cfg_run).cfg.sim.control_hz),
-            "## Table I (test set)", "", table_md(table, seeds),
+            "## Table I (test set)", "", table_md(table, seeds, task),
             *ceiling_lines(ceiling, K, table.get("dp")),
             answer_lines(table, table_extra, chosen, seeds,
                          {chosen_label: {**paired.get(chosen_label, {}), **vs_schedules}})]
     if table_extra:
         text += ["Beyond the paper (test set): " + beyond_sentence(table_extra, chosen), "",
-                 table_md(table_extra, seeds)]
+                 table_md(table_extra, seeds, task)]
     if any(paired.values()):
         text += ["### Paired differences (test set)", "",
                  "Each row minus dp and minus cfgdp-nocfg in success (points), on the same test poses (paired "
@@ -921,7 +913,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                  f"(`{control_data_dir(data)}`: one tighten stroke, released at its top), "
                  f"{control_episodes} test rollouts each. Every policy should succeed here: a policy that "
                  "fails the control has a bug or cannot do the task at all, not an aliasing problem.", "",
-                 table_md(table_ctrl, 1)]
+                 table_md(table_ctrl, 1, task)]
     text += ["## The lambda schedule on the selection set", "",
              f"The paper's formula lambda = lambda_max * sigmoid((S_t - S_t0) / tau) over S_t0 x tau x "
              f"lambda_max (tau in {{{', '.join(f'{t:g}' for t in scope.study_taus)}}}, lambda_max in "
@@ -1078,8 +1070,8 @@ def answer_lines(table: dict, extra: dict, chosen: dict, seeds: int, paired: dic
 
 
 def ceiling_lines(ceiling: float | None, k: int, dp_row: dict | None) -> list[str]:
-    """The memoryless ceiling beside DP (metrics.memoryless_ceiling; tasks with the return
-    stroke, where the K + 1 decision states look alike)."""
+    """The memoryless ceiling beside DP (Task.memoryless_ceiling; the screwing task with the
+    return stroke, where the K + 1 decision states look alike)."""
     if ceiling is None:
         return []
     line = (f"**The memoryless ceiling** (K = {k}): a policy without memory or S_t that must choose \"again or "

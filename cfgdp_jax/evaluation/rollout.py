@@ -35,11 +35,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfgdp_jax import distributed
-from cfgdp_jax.evaluation.metrics import rollout_metrics
+from cfgdp_jax import distributed, tasks
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.policies import api
-from cfgdp_jax.sim import demonstrator
 from cfgdp_jax.sim import rollout as sim_rollout
 from cfgdp_jax.sim.env import Env
 from cfgdp_jax.sim.render import get_renderer
@@ -58,9 +56,8 @@ SELECTION_SEED_BASE = 20_000_000
 DEV_SEED_BASE = 10_000_000
 SEED_RANGE = 10_000_000  # each set's seeds lie in [base, base + SEED_RANGE)
 
-# Per-frame traces kept for every environment (frame t = the observation at S_t = t).
-TRACE_FIELDS = ("qpos", "qvel", "timestep", "cycles", "bolt_angle", "grasped", "in_end_zone",
-                "phase", "done", "success", "rested", "wrench_angle")
+# Per-frame traces kept for every environment (frame t = the observation at S_t = t): every key
+# of the task's env.observe (qpos, qvel, timestep, done, success and the task's fields).
 
 
 def eval_seeds(n: int, offset: int = EVAL_SEED_BASE) -> list[int]:
@@ -127,7 +124,7 @@ class Controller(NamedTuple):
 class RolloutResult(NamedTuple):
     """Traces of N closed-loop rollouts over S frames (frame t: the observation at S_t = t).
 
-    traces: TRACE_FIELDS arrays [N, S, ...] plus action float32 [N, S, 7] (commanded after
+    traces: the env.observe arrays [N, S, ...] plus action float32 [N, S, 7] (commanded after
     observing frame t), lam float32 [N, S] (guidance factor that produced that action) and
     latency_ms float32 [N, S] (batched policy-call wall time at the steps it was called, else
     0). Values after an environment is done repeat its frozen final state.
@@ -149,10 +146,7 @@ _JIT: dict = {}
 
 
 def _snapshot(env: Env, state) -> dict:
-    obs = env.observe(state)
-    obs = {k: obs[k] for k in TRACE_FIELDS if k in obs}
-    obs["rested"] = state.task.rest_count >= state.params.rest_steps
-    return {**obs, **{"render_" + k: v for k, v in env.render_inputs(state).items()}}
+    return {**env.observe(state), **{"render_" + k: v for k, v in env.render_inputs(state).items()}}
 
 
 def _env_fns(env: Env):
@@ -235,7 +229,7 @@ def scripted_controller(env: Env, exec_steps: int = 8, obs_horizon: int = 2) -> 
     """The scripted demonstrator replayed inside the closed loop (validates the loop: from the
     same PRNGKey it must reproduce the scripted demo and succeed). Its plan comes from the
     rollout key exactly as sim/rollout.init_episode draws it; it ignores the images."""
-    demo = demonstrator.make_demo(env.sim_cfg)
+    demo = tasks.of(env.sim_cfg).make_demo(env.sim_cfg)
 
     @jax.jit
     def plans(keys):
@@ -274,7 +268,7 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
     vmapped together). Returns a RolloutResult over S = min(max_steps, last done step) + 1
     frames. `record`: rollout indices whose every frame is rendered (for MCAP / MP4).
     `key`: sampling key of the policy (call c uses fold_in(key, c)). env_params: the rollouts'
-    task settings (sim/env.EnvParams with a leading axis N, e.g. a clock perturbation that
+    task settings (the task's EnvParams, e.g. tasks/screw/env.EnvParams, with a leading axis N, e.g. a clock perturbation that
     differs across them: traced, so it compiles nothing new; default: the env's own).
     spread: with several processes (cfgdp_jax/distributed.py; every process calls this alike),
     each steps the physics and renders for a contiguous share of the rollouts, and before each
@@ -328,7 +322,8 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
         raise ValueError(f"closed_loop: env_params need a leading axis of {N} (one per seed)")
     state, snap0 = init(keys, env_params)
     snap0 = jax.device_get(snap0)
-    frames = [{k: np.asarray(snap0[k]) for k in TRACE_FIELDS}]  # one dict [N, ...] per frame
+    fields = [k for k in snap0 if not k.startswith("render_")]
+    frames = [{k: np.asarray(snap0[k]) for k in fields}]  # one dict [N, ...] per frame
     render_in = [{k: np.asarray(snap0["render_" + k]) for k in ("qpos", "mocap_pos", "mocap_quat")}]
     actions_l, lam_l, lat_l = [], [], []
     # images of the last T_o frames (all envs), and every frame of the recorded envs
@@ -395,7 +390,7 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
             actions_l.append(acts[:, j])
             lam_l.append(np.asarray(lam, np.float32))
             lat_l.append(np.full(N, lat if j == 0 else 0.0, np.float32))
-            frames.append({k: np.asarray(snap[k]) for k in TRACE_FIELDS})
+            frames.append({k: np.asarray(snap[k]) for k in fields})
             render_in.append({k: np.asarray(snap["render_" + k]) for k in ("qpos", "mocap_pos", "mocap_quat")})
         timing["physics_s"] += time.perf_counter() - t0
         # 3. render what the next window needs (live envs) and the recorded envs' frames
@@ -415,7 +410,7 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
         bar.close()
     S = min(t, max_steps) + 1
     frames = frames[:S]
-    traces = {k: np.stack([f[k] for f in frames], 1) for k in TRACE_FIELDS}
+    traces = {k: np.stack([f[k] for f in frames], 1) for k in fields}
     pad = S - len(actions_l)
     last = actions_l[-1] if actions_l else np.zeros((N, 7), np.float32)
     # the final frame has no action of its own: it repeats the last command (hold)
@@ -439,13 +434,9 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
 
 
 def rollout_metrics_of(res: RolloutResult, sim_cfg, max_steps: int | None = None):
-    """metrics.rollout_metrics of a RolloutResult: an episode ends when it rested in the end-zone
-    (the env's `done` also turns True on timeout, which the metrics count as no end)."""
-    tr = res.traces
-    return rollout_metrics(tr["cycles"], tr["rested"], tr["grasped"], tr["in_end_zone"], tr["phase"],
-                           required_cycles=int(sim_cfg.cycles),
-                           max_steps=int(max_steps or sim_cfg.max_steps),
-                           control_hz=float(sim_cfg.control_hz), bolt_angle=tr["bolt_angle"])
+    """The per-rollout results of a RolloutResult (its task's outcomes: arrays [N] by name;
+    the screwing task's: tasks/screw/metrics.RolloutMetrics)."""
+    return tasks.of(sim_cfg).outcomes(res.traces, sim_cfg, int(max_steps or sim_cfg.max_steps))
 
 
 def episode_end(res: RolloutResult, i: int) -> int:
@@ -458,13 +449,16 @@ def rollout_episodes(res: RolloutResult, sim_cfg, *, source: str, split: str = "
     first done frame like the scripted demos (sim/rollout.cut_episode)."""
     eps = []
     tr = res.traces
+    scene_fields = tasks.of(sim_cfg).scene_names
     for i, imgs in res.images.items():
         ep = sim_rollout.cut_episode(tr, i, sim_cfg, seed=int(res.seeds[i]), source=source, split=split,
                                      pose=res.pose[i])
         T = ep["meta"]["length"]
-        ep["meta"]["rested"] = bool(tr["rested"][i, T - 1])
+        if "rested" in tr:  # ended by the task's rule, not by the timeout
+            ep["meta"]["rested"] = bool(tr["rested"][i, T - 1])
         ep.update({c: imgs[c][:T] for c in CAMERA_NAMES})
         ep["policy"] = {"lambda": tr["lam"][i, :T], "latency_ms": tr["latency_ms"][i, :T]}
-        ep["scene"] = {"wrench_angle": tr["wrench_angle"][i, :T]}
+        if scene_fields:
+            ep["scene"] = {k: tr[k][i, :T] for k in scene_fields}
         eps.append(ep)
     return eps

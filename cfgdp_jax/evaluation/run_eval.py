@@ -2,9 +2,10 @@
 `cfgdp eval`, the lambda ablation's closed-loop points and `cfgdp paper`).
 
 Writes out_dir:
-    metrics.json      settings, per-rollout arrays (seed, cycles, success, repetitive,
-                      premature_stop, timeout, termination_step, completion_time_s,
-                      grasped_ever, env_success, lambda at the end, mean latency) and the summary
+    metrics.json      settings, per-rollout arrays (seed, the task's outcomes: for the
+                      screwing task cycles, success, repetitive, premature_stop, timeout,
+                      termination_step, completion_time_s, grasped_ever, ...; env_success,
+                      lambda at the end, mean latency) and the summary of the task's metrics
                       (metrics.summarize: Wilson / bootstrap 95 % intervals); written LAST, so
                       its presence marks a complete evaluation
     traces.npz        per-frame traces [N, S, ...] (qpos, action, cycles, lam, done, ...) (no pickle)
@@ -26,7 +27,7 @@ from typing import Sequence
 import jax
 import numpy as np
 
-from cfgdp_jax import distributed, tracking
+from cfgdp_jax import distributed, tasks, tracking
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.mcap_io import write_episode
 from cfgdp_jax.evaluation import metrics
@@ -56,19 +57,10 @@ def _cells(entry: dict, pct: bool = False, unit: str = "") -> list[str]:
     return [f(entry["value"]), f"[{f(entry['lo'])}, {f(entry['hi'])}]"]
 
 
-def table_markdown(summary: dict, title: str) -> str:
-    """The summary (metrics.summarize) as a markdown table with 95 % intervals."""
-    rows = [("success rate (exactly K cycles)", _cells(summary["success_rate"], pct=True)),
-            ("success rate (at least K cycles, then retracted)", _cells(summary["success_at_least_rate"], pct=True)),
-            ("repetitive actions (cycles beyond K)", _cells(summary["repetitive_actions"])),
-            ("repetitive actions (extra bolt rotation / 60 deg)", _cells(summary["repetitive_rotation"])),
-            ("premature stops", _cells(summary["premature_stop_rate"], pct=True)),
-            ("timeouts", _cells(summary["timeout_rate"], pct=True)),
-            ("handle grasped (at any step)", _cells(summary["grasp_rate"], pct=True)),
-            ("cycles counted", _cells(summary["cycles"])),
-            ("completion time, all rollouts, timeouts at the limit (s)", _cells(summary["completion_time_s"])),
-            ("completion time, successful rollouts (s)", _cells(summary["completion_time_success_s"])),
-            ("termination step", _cells(summary["termination_step"]))]
+def table_markdown(summary: dict, title: str, task=None) -> str:
+    """The summary (metrics.summarize) as a markdown table with 95 % intervals: a row per metric
+    the task declares (tasks/base.Task.metrics; None: the default task)."""
+    rows = [(d.label, _cells(summary[d.key], pct=d.is_rate, unit=d.unit)) for d in metrics.declared(task)]
     n = summary["success_rate"]["n"]
     lines = [f"# {title}", "", f"{n} closed-loop rollouts from held-out initial conditions; "
              "95 % intervals: Wilson (rates), percentile bootstrap (means).", ""]
@@ -137,11 +129,7 @@ def _metrics_json(settings, summary, res, m, tr, ends, episodes) -> dict:
     lam_end = tr["lam"][np.arange(episodes), ends - 1]
     calls = max(1, res.timing["calls"])
     return {"settings": settings, "summary": summary, "timing": res.timing,
-            "per_rollout": {"seed": res.seeds, "cycles": m.cycles, "success": m.success,
-                            "repetitive": m.repetitive, "premature_stop": m.premature_stop,
-                            "timeout": m.timeout, "termination_step": m.termination_step,
-                            "completion_time_s": m.completion_time_s, "grasped_ever": m.grasped_ever,
-                            "extra_rotation": m.extra_rotation, "success_at_least": m.success_at_least,
+            "per_rollout": {"seed": res.seeds, **metrics.as_outcomes(m),
                             "env_success": tr["success"][np.arange(episodes), ends - 1],
                             "lambda_at_end": lam_end},
             "latency_ms_per_call": res.timing["policy_s"] * 1e3 / calls}
@@ -177,23 +165,24 @@ def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offse
     res = rollout.closed_loop(env, ctrl, seeds, max_steps=max_steps, record=range(min(record, episodes)),
                         key=jax.random.PRNGKey(sample_seed), progress=progress and writer,
                         desc=f"eval {run.policy.name}", spread=True)
+    task = tasks.of(cfg.sim)
     m = rollout.rollout_metrics_of(res, cfg.sim, max_steps)
-    summary = metrics.summarize(m)
+    summary = metrics.summarize(m, task)
     tr = res.traces
     ends = np.array([rollout.episode_end(res, i) for i in range(episodes)])
     if not writer:
         return json.loads(json.dumps(to_jsonable(_metrics_json(settings, summary, res, m, tr, ends, episodes))))
     out_dir.mkdir(parents=True, exist_ok=True)
     savez_atomic(out_dir / "traces.npz", seeds=res.seeds, pose=res.pose, episode_length=ends,
-                 **{k: tr[k] for k in ("qpos", "action", "timestep", "cycles", "bolt_angle", "grasped",
-                                        "in_end_zone", "phase", "done", "rested", "lam", "latency_ms")})
+                 **{k: tr[k] for k in ("qpos", "action", "timestep", *task.field_names, "done", "rested", "lam",
+                                        "latency_ms") if k in tr})
     for ep_i, ep in enumerate(rollout.rollout_episodes(res, cfg.sim, source=f"rollout:{run.policy.name}")):
         write_episode(out_dir / f"rollout_{ep_i:03d}.mcap", ep, image_format=cfg.data.image_format,
                       jpeg_quality=cfg.data.jpeg_quality, overwrite=True)
         write_video(out_dir / f"rollout_{ep_i:03d}.mp4", ep, fps=cfg.sim.control_hz)
     title = f"{run.policy.name} ({run.path.parent.parent.name}, step {run.step})"
-    write_text_atomic(out_dir / "table.md", table_markdown(summary, title))
-    plot_termination_hist(out_dir / "termination_hist.png", {run.policy.name: m.termination_step},
+    write_text_atomic(out_dir / "table.md", table_markdown(summary, title, task))
+    plot_termination_hist(out_dir / "termination_hist.png", {run.policy.name: metrics.as_outcomes(m)["termination_step"]},
                           max_steps=max_steps, s_t0=run.guidance.s_t0 or None, title=title)
     out = _metrics_json(settings, summary, res, m, tr, ends, episodes)
     write_json_atomic(out_dir / "metrics.json", out)  # last: marks the evaluation complete

@@ -77,7 +77,7 @@ def run_sessions(env, sessions: Sequence, seeds: Sequence[int], *, obs_horizon: 
                  allow_jump: bool = False):
     """closed_loop of env with environment i driven by sessions[i], reset with seeds[i] (and
     allow_jump: the first action may jump from qpos) first. Returns (RolloutResult,
-    metrics.RolloutMetrics)."""
+    the task's outcomes, for the screwing task tasks/screw/metrics.RolloutMetrics)."""
     for s, seed in zip(sessions, seeds):
         s.reset(seed=int(seed), allow_jump=allow_jump)
     ctrl = session_controller(sessions, obs_horizon=obs_horizon, exec_steps=exec_steps, name=desc)
@@ -86,7 +86,7 @@ def run_sessions(env, sessions: Sequence, seeds: Sequence[int], *, obs_horizon: 
 
 
 def compare(a, b) -> dict:
-    """Per-seed agreement of two (RolloutResult, RolloutMetrics) pairs of the same seeds."""
+    """Per-seed agreement of two (RolloutResult, outcomes) pairs of the same seeds."""
     (ra, ma), (rb, mb) = a, b
     same_actions = ra.traces["action"].shape == rb.traces["action"].shape and bool(
         np.array_equal(ra.traces["action"], rb.traces["action"]))

@@ -1,6 +1,6 @@
 """Analytic inverse kinematics of the right arm for a hand pointing straight down.
 
-Kinematic chain (scene.py): shoulder_yaw about world z at scene.SHOULDER, then shoulder_pitch,
+Kinematic chain (sim/robot.py): shoulder_yaw about world z at robot.SHOULDER, then shoulder_pitch,
 elbow and wrist_pitch about parallel axes normal to the arm plane (positive = downwards),
 upper_arm_roll about the upper arm (held at 0 by the demonstrator, which makes the arm planar),
 wrist_roll about the hand axis. With the hand pointing down (-z) the wrist is L_HAND above the
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from cfgdp_jax.sim import scene
+from cfgdp_jax.sim import robot
 
 
 def wrap_angle(a):
@@ -32,12 +32,12 @@ def arm_ik(grip_pos, hand_yaw):
     axis (horizontal when pointing down). Pure jnp; broadcasts over leading axes.
     """
     grip_pos = jnp.asarray(grip_pos, jnp.float32)
-    d = grip_pos - jnp.asarray(scene.SHOULDER, jnp.float32)
+    d = grip_pos - jnp.asarray(robot.SHOULDER, jnp.float32)
     dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
     yaw = jnp.arctan2(dy, dx)
     r = jnp.sqrt(dx * dx + dy * dy)
-    down = -(dz + scene.L_HAND)  # wrist point below the shoulder (m, positive downwards)
-    l1, l2 = scene.L_UPPER, scene.L_FORE
+    down = -(dz + robot.L_HAND)  # wrist point below the shoulder (m, positive downwards)
+    l1, l2 = robot.L_UPPER, robot.L_FORE
     c2 = (r * r + down * down - l1 * l1 - l2 * l2) / (2 * l1 * l2)
     elbow = -jnp.arccos(jnp.clip(c2, -1.0, 1.0))  # elbow-down branch
     pitch = jnp.arctan2(down, r) - jnp.arctan2(l2 * jnp.sin(elbow), l1 + l2 * jnp.cos(elbow))
@@ -49,6 +49,6 @@ def arm_ik(grip_pos, hand_yaw):
 def reach_margin(grip_pos):
     """1 - (shoulder-to-wrist distance) / (L_UPPER + L_FORE): > 0 means reachable (numpy ok)."""
     grip_pos = jnp.asarray(grip_pos, jnp.float32)
-    d = grip_pos - jnp.asarray(scene.SHOULDER, jnp.float32)
-    d = d.at[..., 2].add(scene.L_HAND)
-    return 1.0 - jnp.linalg.norm(d, axis=-1) / (scene.L_UPPER + scene.L_FORE)
+    d = grip_pos - jnp.asarray(robot.SHOULDER, jnp.float32)
+    d = d.at[..., 2].add(robot.L_HAND)
+    return 1.0 - jnp.linalg.norm(d, axis=-1) / (robot.L_UPPER + robot.L_FORE)

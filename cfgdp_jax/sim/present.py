@@ -3,7 +3,7 @@
     pr = PresentRenderer(sim_cfg, height=360, width=640)
     frames = pr.render(qpos [T, 7], mocap_pos [T, 3, 3], mocap_quat [T, 3, 4])   # uint8 [T, H, W, 3]
 
-The presentation model is a SEPARATE MjModel compiled from the task's MJCF (scene.build_mjcf)
+The presentation model is a SEPARATE MjModel compiled from the task's MJCF (Task.build_mjcf)
 with, added only here: a world camera `present` (three-quarter view from the front-left of
 the table, the robot, the workpiece and the end-zone in frame), an offscreen buffer of the
 presentation size, 4x multisampling, 2048 px shadow maps and the key light casting shadows.
@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from cfgdp_jax.sim import scene, spec
+from cfgdp_jax import tasks
+from cfgdp_jax.sim import robot, spec
 
 PRESENT_CAMERA = "present"
 # third-person camera: in front of the robot, to its right-hand side, above the table
@@ -31,14 +32,14 @@ PRESENT_CAMERAS = (PRESENT_CAMERA,) + spec.CAMERA_NAMES  # what PresentRenderer 
 def _replace_once(xml: str, old: str, new: str) -> str:
     if xml.count(old) != 1:
         raise ValueError(f"present: the task MJCF must contain {old!r} exactly once "
-                         f"(found {xml.count(old)}); update present.py with scene.py")
+                         f"(found {xml.count(old)}); update present.py with the task's scene")
     return xml.replace(old, new)
 
 
 def build_present_mjcf(sim_cfg, height: int = 360, width: int = 640, *, shadows: bool = True,
                        samples: int = 4) -> str:
     """The task's MJCF plus the presentation camera, buffer size, multisampling and shadows."""
-    xml = scene.build_mjcf(sim_cfg)
+    xml = tasks.of(sim_cfg).build_mjcf(sim_cfg)
     offw, offh = max(320, sim_cfg.image_width), max(240, sim_cfg.image_height)
     xml = _replace_once(xml, f'<global offwidth="{offw}" offheight="{offh}"/>',
                         f'<global offwidth="{max(offw, int(width))}" offheight="{max(offh, int(height))}"/>')
@@ -47,8 +48,8 @@ def build_present_mjcf(sim_cfg, height: int = 360, width: int = 640, *, shadows:
     if shadows:
         xml = _replace_once(xml, '<light name="key" directional="true" castshadow="false"',
                             '<light name="key" directional="true" castshadow="true"')
-    axes = scene._xyaxes_look(PRESENT_CAM_POS, PRESENT_CAM_TARGET)
-    cam = (f'    <camera name="{PRESENT_CAMERA}" pos="{scene._fmt(PRESENT_CAM_POS)}" '
+    axes = robot.xyaxes_look(PRESENT_CAM_POS, PRESENT_CAM_TARGET)
+    cam = (f'    <camera name="{PRESENT_CAMERA}" pos="{robot.fmt(PRESENT_CAM_POS)}" '
            f'xyaxes="{axes}" fovy="{PRESENT_FOVY}"/>\n  </worldbody>')
     return _replace_once(xml, "  </worldbody>", cam)
 
@@ -109,29 +110,3 @@ class PresentRenderer:
 
     def close(self) -> None:
         self.renderer.close()
-
-
-def estimate_wrench_angle(model, qpos, grasped, pose) -> np.ndarray:
-    """Wrench angle float32 [T] rebuilt from the joints for files written without `/scene`
-    (an approximation): while grasped the handle follows the grip site's angle about the bolt
-    axis (offset fixed at each grasp, so the angle is continuous), else it stays where it was.
-    `model`: the task's MjModel (grip site), qpos [T, nq], grasped bool [T], pose (x, y, yaw)."""
-    import mujoco
-
-    d = mujoco.MjData(model)
-    grip = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "grip")
-    x, y, yaw = (float(v) for v in pose)
-    out = np.zeros(len(qpos), np.float32)
-    w, offset, was = 0.0, 0.0, False
-    for t in range(len(qpos)):
-        d.qpos[:] = np.asarray(qpos[t], np.float64)
-        mujoco.mj_kinematics(model, d)
-        gx, gy = d.site_xpos[grip][:2]
-        a = yaw + scene.HANDLE_PHI0 - np.arctan2(gy - y, gx - x)
-        if bool(grasped[t]):
-            if not was:
-                offset = w - a
-            w = a + offset
-        was = bool(grasped[t])
-        out[t] = w
-    return out

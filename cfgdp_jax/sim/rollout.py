@@ -4,7 +4,7 @@
                                                              # (demo=None: make_demo(env.sim_cfg))
     eps = generate_episodes(sim_cfg, seeds, render=True)    # episode dicts (data/episode.py)
 
-(The cycle-end S_t statistic of the demos is cfgdp_jax/data/stats.py.)
+(The demos' statistics are the task's: Task.dataset_stats, e.g. tasks/screw/stats.py.)
 
 Episode i's randomness comes only from PRNGKey(seed_i): split into a workpiece-pose key and a
 demonstrator key. XLA's CPU code can differ by an ulp between batch widths and lane positions
@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfgdp_jax.sim import demonstrator
-from cfgdp_jax.sim.env import Env, make_env
+from cfgdp_jax import tasks
+from cfgdp_jax.sim.env import Demo, Env
 from cfgdp_jax.sim.render import get_renderer
 
 CHUNK = 32  # control steps per scan call; Python stops once every episode is done
@@ -40,14 +40,14 @@ def episode_keys(seeds: Sequence[int]) -> jax.Array:
 _COMPILED: dict = {}
 
 
-def init_episode(env: Env, demo: demonstrator.Demo, key: jax.Array):
-    """(EnvState, DemoPlan) of the episode drawn from `key` (= PRNGKey(seed)); pure, vmappable."""
+def init_episode(env: Env, demo: Demo, key: jax.Array):
+    """(state, plan) of the episode drawn from `key` (= PRNGKey(seed)); pure, vmappable."""
     k_pose, k_demo = jax.random.split(key)
     state = env.reset(k_pose)
     return state, demo.plan(state.pose, k_demo)
 
 
-def _compiled(env: Env, demo: demonstrator.Demo):
+def _compiled(env: Env, demo: Demo):
     """(init(keys) -> (state, plan), chunk(state, plan) -> (state, traj)) jitted for env, demo."""
     hit = _COMPILED.get((id(env), id(demo)))
     if hit is not None and hit[0] is env and hit[1] is demo:
@@ -74,25 +74,26 @@ def _compiled(env: Env, demo: demonstrator.Demo):
     return fns
 
 
-def scripted_rollout(env: Env, demo: demonstrator.Demo | None = None, keys: jax.Array | None = None,
+def scripted_rollout(env: Env, demo: Demo | None = None, keys: jax.Array | None = None,
                      max_steps: int | None = None, batch_size: int | None = None,
-                     plans: demonstrator.DemoPlan | None = None) -> dict:
+                     plans=None) -> dict:
     """Roll the demonstrator out for keys [N, 2]; returns numpy arrays [N, S, ...] (S steps,
     S >= every episode's done step unless max_steps cuts it) plus 'pose' [N, 3] and
     'speed' [N]. Runs in batches of `batch_size` (default N), padding the last one.
-    `plans` (a DemoPlan batched over N, e.g. an edited plan_demo output) replaces the
+    `plans` (a demonstrator plan batched over N, e.g. an edited plan_demo output) replaces the
     demonstrator's own plans; the workpiece poses still come from the keys.
     `scripted_rollout(env, keys, ...)` (keys in the demo slot) is accepted too."""
-    if keys is None and demo is not None and not isinstance(demo, demonstrator.Demo):
+    if keys is None and demo is not None and not isinstance(demo, Demo):
         demo, keys = None, demo  # called as scripted_rollout(env, keys, ...)
     if keys is None:
         raise ValueError("scripted_rollout: keys [N, 2] are required")
     keys = jnp.asarray(keys)
     N = int(keys.shape[0])
     B = N if batch_size is None else int(batch_size)
-    limit = int(max_steps or max(env.sim_cfg.max_steps, demonstrator.max_demo_steps(env.sim_cfg)))
+    task = tasks.of(env.sim_cfg)
+    limit = int(max_steps or max(env.sim_cfg.max_steps, task.max_demo_steps(env.sim_cfg)))
     limit = min(limit, env.sim_cfg.max_steps + 1)
-    demo = demonstrator.make_demo(env.sim_cfg) if demo is None else demo
+    demo = task.make_demo(env.sim_cfg) if demo is None else demo
     init, chunk = _compiled(env, demo)
     outs = []
     for b0 in range(0, N, B):
@@ -133,10 +134,14 @@ def scripted_rollout(env: Env, demo: demonstrator.Demo | None = None, keys: jax.
     return out
 
 
-# The per-frame fields of an episode (data/episode.py) and their dtypes.
-EPISODE_FIELDS = {"qpos": np.float32, "qvel": np.float32, "action": np.float32, "timestep": np.int32,
-                  "cycles": np.int32, "bolt_angle": np.float32, "grasped": np.bool_,
-                  "in_end_zone": np.bool_, "phase": np.int32}
+# The per-frame fields of every episode (data/episode.py) and their dtypes; the task's trace
+# fields (tasks/base.Task.trace_fields) follow them.
+BASE_FIELDS = {"qpos": np.float32, "qvel": np.float32, "action": np.float32, "timestep": np.int32}
+
+
+def episode_fields(task) -> dict:
+    """{name: dtype} of the per-frame arrays of an episode of `task`."""
+    return {**BASE_FIELDS, **task.field_dtypes}
 
 
 def episode_end(done: np.ndarray) -> int:
@@ -148,15 +153,15 @@ def episode_end(done: np.ndarray) -> int:
 
 def cut_episode(traj: dict, i: int, sim_cfg, *, seed: int, source: str, split: str | None,
                 pose) -> dict:
-    """Row i of batched trajectories [N, S, ...] (EPISODE_FIELDS, done, success) as an episode
+    """Row i of batched trajectories [N, S, ...] (episode_fields, done, success) as an episode
     dict (data/episode.py, without images), cut after the first done frame. The one episode
     cutter: scripted demos here, closed-loop rollouts in evaluation/rollout.py."""
+    task = tasks.of(sim_cfg)
     T = episode_end(traj["done"][i])
-    ep = {k: np.asarray(traj[k][i, :T]).astype(dtype) for k, dtype in EPISODE_FIELDS.items()}
-    x, y, yaw = (float(v) for v in pose)
-    ep["meta"] = {"seed": int(seed), "workpiece_pose": {"x": x, "y": y, "yaw": yaw},
-                  "required_cycles": int(sim_cfg.cycles), "length": T,
-                  "success": bool(traj["success"][i, T - 1]), "split": split, "source": source}
+    ep = {k: np.asarray(traj[k][i, :T]).astype(dtype) for k, dtype in episode_fields(task).items()}
+    ep["meta"] = {"seed": int(seed), **task.pose_meta(pose), **task.episode_meta(sim_cfg), "length": T,
+                  "success": bool(traj["success"][i, T - 1]), "split": split, "source": source,
+                  "task": task.name}
     return ep
 
 
@@ -180,8 +185,9 @@ def episodes_from_rollout(traj: dict, seeds: Sequence[int], sim_cfg, env: Env | 
 
 @functools.lru_cache(maxsize=8)
 def cached_env(sim_cfg) -> Env:
-    """make_env(sim_cfg), cached on the (frozen, hashable) config."""
-    return make_env(sim_cfg)
+    """The environment of sim_cfg's task (tasks.of(sim_cfg).make_env), cached on the (frozen,
+    hashable) config."""
+    return tasks.of(sim_cfg).make_env(sim_cfg)
 
 
 def lane_batches(seeds: Sequence[int], batch_size: int) -> list[list[int | None]]:

@@ -58,13 +58,14 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from cfgdp_jax.sim import scene
+from cfgdp_jax.sim.env import Demo
 from cfgdp_jax.sim.ik import arm_ik
+from cfgdp_jax.tasks.screw import scene
 
 REACH, DESCEND, CLOSE, STROKE, OPEN, LIFT, MOVE = 18.0, 8.0, 5.0, 14.0, 4.0, 7.0, 18.0
 STROKE_ANGLE = math.radians(62.0)  # commanded stroke of `legacy` (a little over 60 deg)
@@ -236,13 +237,6 @@ def max_demo_steps(sim_cfg) -> int:
     nominal = REACH + DESCEND + CLOSE + 2 * STROKE * K + OPEN + LIFT + MOVE
     return int(math.ceil(nominal * (1 + sim_cfg.speed_spread) + NUM_PAUSES * sim_cfg.max_pause_steps
                          + (K + 1) * variant_settings(sim_cfg)[1] + sim_cfg.rest_steps + 15))
-
-
-class Demo(NamedTuple):
-    """The demonstrator as a pair of pure functions (what sim/rollout.py runs)."""
-
-    plan: Callable[[jax.Array, jax.Array], DemoPlan]  # (pose f32[3], key) -> DemoPlan
-    action: Callable[[DemoPlan, jax.Array], jax.Array]  # (plan, S_t) -> f32[7] joint targets
 
 
 @functools.lru_cache(maxsize=16)

@@ -12,6 +12,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from cfgdp_jax.tasks.stats import describe, overlap_coefficient, step_threshold_accuracy
+
 
 def cycle_end_steps(cycles: np.ndarray, num_cycles: int) -> np.ndarray:
     """int64 [num_cycles]: S_t at which cycle k = 1..num_cycles ends; -1 if never reached.
@@ -26,14 +28,6 @@ def cycle_end_steps(cycles: np.ndarray, num_cycles: int) -> np.ndarray:
     reached = c[None, :] >= k[:, None]  # [K, T]
     first = np.argmax(reached, axis=1).astype(np.int64)
     return np.where(reached.any(axis=1), first, -1)
-
-
-def _describe(x: np.ndarray) -> dict:
-    x = np.asarray(x, dtype=np.float64)
-    if x.size == 0:
-        return {"n": 0, "mean": None, "std": None, "min": None, "max": None}
-    return {"n": int(x.size), "mean": float(x.mean()), "std": float(x.std()),
-            "min": int(x.min()), "max": int(x.max())}
 
 
 def cycle_end_summary(cycles_per_episode: Iterable[np.ndarray], num_cycles: int) -> dict:
@@ -51,7 +45,7 @@ def cycle_end_summary(cycles_per_episode: Iterable[np.ndarray], num_cycles: int)
     per, missing, gaps, overlap = {}, {}, {}, {}
     for k in range(num_cycles):
         col = ends[:, k]
-        per[str(k + 1)] = _describe(col[col >= 0])
+        per[str(k + 1)] = describe(col[col >= 0])
         missing[str(k + 1)] = int((col < 0).sum())
     ovl, acc = {}, {}
     for k in range(num_cycles - 1):
@@ -68,42 +62,14 @@ def cycle_end_summary(cycles_per_episode: Iterable[np.ndarray], num_cycles: int)
             "overlap_coefficient": ovl, "step_threshold_accuracy": acc}
 
 
-def overlap_coefficient(a: Sequence[int], b: Sequence[int]) -> float:
-    """How much two samples of S_t (integer control steps; e.g. where cycle k and cycle k + 1
-    end over the demos) share: sum over t of min(p_a(t), p_b(t)) of their empirical
-    distributions. 0: disjoint ranges (S_t alone tells the two decisions apart); 1: the same
-    distribution (S_t says nothing)."""
-    a, b = np.asarray(a, np.int64).ravel(), np.asarray(b, np.int64).ravel()
-    if a.size == 0 or b.size == 0:
-        raise ValueError("overlap_coefficient: needs two non-empty samples")
-    lo = min(a.min(), b.min())
-    n = int(max(a.max(), b.max()) - lo + 1)
-    pa = np.bincount(a - lo, minlength=n) / a.size
-    pb = np.bincount(b - lo, minlength=n) / b.size
-    return float(np.minimum(pa, pb).sum())
-
-
-def step_threshold_accuracy(a: Sequence[int], b: Sequence[int]) -> float:
-    """The best balanced accuracy with which a rule on S_t alone ("before a threshold: a,
-    from it on: b") tells a sample of the earlier decision (a) from the later one (b): 1 when
-    every a < every b, 0.5 when S_t carries nothing. The cue a policy that reads only S_t has."""
-    a, b = np.asarray(a, np.int64).ravel(), np.asarray(b, np.int64).ravel()
-    if a.size == 0 or b.size == 0:
-        raise ValueError("step_threshold_accuracy: needs two non-empty samples")
-    thr = np.unique(np.concatenate([a, b, [max(a.max(), b.max()) + 1]]))
-    tpr = (a[None, :] < thr[:, None]).mean(1)  # a called a
-    tnr = (b[None, :] >= thr[:, None]).mean(1)  # b called b
-    return float(max(0.5, np.max((tpr + tnr) / 2)))
-
-
 def episode_cycles(dataset) -> list[np.ndarray]:
     """The `cycles` array of each episode of a Dataset (data/dataset.py)."""
     return [dataset.cycles[dataset.episode_slice(e)] for e in range(dataset.num_episodes)]
 
 
-def describe_lengths(lengths: Sequence[int]) -> dict:
-    """{n, mean, std, min, max} of episode lengths (control steps)."""
-    return _describe(np.asarray(lengths))
+def dataset_stats(episodes: Sequence[dict], sim_cfg) -> dict:
+    """The demos' statistics for dataset.json: the S_t at which each cycle ends."""
+    return {"cycle_end_steps": cycle_end_summary([ep["cycles"] for ep in episodes], sim_cfg.cycles)}
 
 
-__all__ = ["cycle_end_steps", "cycle_end_summary", "episode_cycles", "describe_lengths"]
+__all__ = ["cycle_end_steps", "cycle_end_summary", "episode_cycles", "dataset_stats"]
