@@ -866,7 +866,6 @@ def test_paper_paired_rows_ceiling_and_schedule_lines():
     cfgdp-nocfg on the same poses (paired by rollout seed, in any order), the t interval with
     several seeds, the memoryless ceiling beside dp, the schedules' class at the decisions."""
     from cfgdp_jax.diffusion.guidance import make_guidance
-    from cfgdp_jax.evaluation import metrics as M
     from cfgdp_jax.evaluation import paper as P
 
     rng = np.random.default_rng(0)

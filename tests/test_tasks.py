@@ -19,6 +19,7 @@ import pytest
 
 from cfgdp_jax import tasks
 from cfgdp_jax.config import ConfigError, SimConfig, get_config
+from conftest import TINY
 
 REFERENCE = Path(__file__).parent / "data" / "screw_reference.npz"
 EPISODE_KEYS = ("qpos", "qvel", "action", "timestep", "cycles", "bolt_angle", "grasped", "in_end_zone", "phase")
@@ -135,3 +136,33 @@ def test_a_task_is_its_declarations(monkeypatch, sim_small, sim_cfg2, tmp_path):
     assert list(s) == ["success_rate"] and s["success_rate"]["count"] == 2
     table = table_markdown(s, "t", other)
     assert "success rate (exactly K cycles)" in table and "premature" not in table
+    # a dataset of the other task: its trace, and training with the config's task refuses it
+    from cfgdp_jax.data.dataset import dataset_from_episodes
+    from cfgdp_jax.training.train import check_image_size
+
+    ds = dataset_from_episodes([{**lite, "meta": {**lite["meta"], "split": "train"}}])
+    assert ds.task == "screw_lite" and set(ds.trace) == {"cycles", "bolt_angle", "grasped", "in_end_zone"}
+    np.testing.assert_array_equal(ds.grasped, ep["grasped"])
+    cfg = get_config("tiny", TINY)
+    with pytest.raises(ConfigError, match="sim.task='screw'.*'screw_lite'"):
+        check_image_size(cfg, ds)
+    check_image_size(dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, task="screw_lite")), ds)
+
+
+def test_table_one_has_the_papers_columns_from_the_declarations():
+    """Table I's columns come from the screwing task's declared metrics: the columns and their
+    order of the hand-written table before the interface."""
+    from cfgdp_jax.evaluation import paper as P
+
+    m = {"success": np.array([True, False]), "success_at_least": np.array([True, True]),
+         "repetitive": np.array([0, 1]), "extra_rotation": np.array([0.0, 1.0]),
+         "completion_time_s": np.array([20.0, 60.0]), "premature_stop": np.array([False, False]),
+         "timeout": np.array([False, True]), "grasped_ever": np.array([True, True]), "cycles": np.array([2, 3]),
+         "termination_step": np.array([200, 600])}
+    from cfgdp_jax.evaluation import metrics as M
+
+    lines = P.table_md({"dp": M.summarize_seeds([m])}, 1).splitlines()
+    assert lines[0] == ("| policy | success (exactly K) | success (at least K, then retracted) | repetitive actions | "
+                        "extra rotation / 60 deg | completion time, all rollouts (s) | completion time, successes (s) | "
+                        "premature stops | timeouts | grasped | cycles counted |")
+    assert lines[2].startswith("| dp | 50.0 % [") and len(lines) == 3

@@ -67,7 +67,7 @@ from cfgdp_jax.data.dataset import load_dataset
 from cfgdp_jax.data.demos import make_demos
 from cfgdp_jax.evaluation import ablate_lambda, entropy, film, lambda_study, metrics, rollout
 from cfgdp_jax.evaluation.run_eval import EVAL_VERSION, evaluate, plot_termination_hist
-from cfgdp_jax.evaluation.tables import format_value, markdown_table
+from cfgdp_jax.evaluation.tables import markdown_table, metrics_table
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.api import LoadedRun, batched_act, inference_params, load_run, with_overrides
 from cfgdp_jax.policies.base import spec_cameras
@@ -295,24 +295,7 @@ def per_seed_summaries(evals: dict, task=None) -> dict:
 
 def table_md(table: dict, seeds: int, task=None) -> str:
     """Table I: a column per metric the task declares for it (Metric.table)."""
-    cols = [(d.key, d.column, d.is_rate) for d in metrics.declared(task) if d.table]
-    rows = []
-    for pol, row in table.items():
-        cells = []
-        for k, _, pct in cols:
-            v = row[k]
-            if v["value"] is None:
-                cells.append("n/a")
-                continue
-            f = lambda x: format_value(x, pct)  # noqa: E731
-            c = f"{f(v['value'])} [{f(v['lo'])}, {f(v['hi'])}]"
-            if seeds > 1 and v.get("t_lo") is not None:
-                c += f" t [{f(v['t_lo'])}, {f(v['t_hi'])}]"
-            if seeds > 1:
-                c += f" (seeds {f(v['seed_min'])}-{f(v['seed_max'])})"
-            cells.append(c)
-        rows.append([pol, *cells])
-    return "\n".join(markdown_table(["policy", *(c[1] for c in cols)], rows)) + "\n"
+    return "\n".join(metrics_table(table, metrics.declared(task), seeds)) + "\n"
 
 
 # the success metrics paired_table compares (per_rollout field, column name)
@@ -952,7 +935,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                  f"argmin lambda_max (executed actions): {abl['argmin_lambda_max']:.2f} "
                  f"(MSE {abl['argmin_mse_exec']:.4f}); whole horizon: {abl['argmin_lambda_max_horizon']:.2f}.", ""]
     text += [*films_section(root, config, rep, chosen_ov, scope=scope, progress=progress, log=log),
-             "## Appendix: per-seed rows (test set)", "", *per_seed_lines(per_seed),
+             "## Appendix: per-seed rows (test set)", "", *per_seed_lines(per_seed, task),
              "## Commands", "", "```", *cmds, "```", "",
              f"Total wall time of this `cfgdp paper` call: {time.time() - t_start:.0f} s.", ""]
     fileio.write_text_atomic(rep / "REPORT.md", "\n".join(text))
@@ -1100,16 +1083,14 @@ def beyond_sentence(extra: dict, chosen: dict) -> str:
     return "; ".join(parts) + "."
 
 
-def per_seed_lines(per_seed: dict) -> list[str]:
-    lines = ["| row | seed | success | success, at least K | repetitive | extra rotation | completion time (s) | "
-             "premature stops | timeouts |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+def per_seed_lines(per_seed: dict, task=None) -> list[str]:
+    """The appendix: a row per training seed of each row, a column per Table I metric."""
+    cols = [d for d in metrics.declared(task) if d.table]
+    f = lambda e, pct=False: "n/a" if e["value"] is None else (f"{100 * e['value']:.1f} %" if pct else f"{e['value']:.2f}")  # noqa: E731
+    lines = ["| row | seed | " + " | ".join(d.column for d in cols) + " |", "|" + " --- |" * (len(cols) + 2)]
     for label, rows in per_seed.items():
         for k, r in enumerate(rows):
-            f = lambda e, pct=False: "n/a" if e["value"] is None else (f"{100 * e['value']:.1f} %" if pct else f"{e['value']:.2f}")
-            lines.append(f"| {label} | {k} | {f(r['success_rate'], True)} | {f(r['success_at_least_rate'], True)} | "
-                         f"{f(r['repetitive_actions'])} | "
-                         f"{f(r['repetitive_rotation'])} | {f(r['completion_time_s'])} | "
-                         f"{f(r['premature_stop_rate'], True)} | {f(r['timeout_rate'], True)} |")
+            lines.append(f"| {label} | {k} | " + " | ".join(f(r[d.key], d.is_rate) for d in cols) + " |")
     return lines + [""]
 
 

@@ -268,8 +268,9 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
     vmapped together). Returns a RolloutResult over S = min(max_steps, last done step) + 1
     frames. `record`: rollout indices whose every frame is rendered (for MCAP / MP4).
     `key`: sampling key of the policy (call c uses fold_in(key, c)). env_params: the rollouts'
-    task settings (the task's EnvParams, e.g. tasks/screw/env.EnvParams, with a leading axis N, e.g. a clock perturbation that
-    differs across them: traced, so it compiles nothing new; default: the env's own).
+    task settings (the env's default_params type, e.g. tasks/screw/env.EnvParams, with a
+    leading axis N, e.g. a clock perturbation that differs across them: traced, so it compiles
+    nothing new; default: the env's own).
     spread: with several processes (cfgdp_jax/distributed.py; every process calls this alike),
     each steps the physics and renders for a contiguous share of the rollouts, and before each
     policy call the observation windows of all N are gathered, so every process samples the

@@ -117,9 +117,14 @@ class TrainFns(NamedTuple):
 
 def check_image_size(cfg: Config, dataset, where: str = "dataset") -> None:
     """The simulator's data must have the config's image size (sim.image_height x width: the
-    closed loop renders at it); another robot's cameras have the sizes its features declare."""
+    closed loop renders at it) and be of the config's task (sim.task: evaluation runs it);
+    another robot's cameras have the sizes its features declare."""
     if dataset.features is not None and not is_simulator(dataset.features):
         return
+    task = getattr(dataset, "task", cfg.sim.task)
+    if task != cfg.sim.task:
+        raise ConfigError(f"sim.task={cfg.sim.task!r}, but {where} holds episodes of the task {task!r} "
+                          f"(set sim.task={task}, or use matching data)")
     h, w = dataset.image_shape
     if (h, w) != (cfg.sim.image_height, cfg.sim.image_width):
         raise ConfigError(f"sim.image_height x sim.image_width = {cfg.sim.image_height}x"

@@ -34,7 +34,7 @@ Task logic (per control step; angles in rad, tightening positive):
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
