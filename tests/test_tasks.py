@@ -138,15 +138,15 @@ def test_a_task_is_its_declarations(monkeypatch, sim_small, sim_cfg2, tmp_path):
     assert "success rate (exactly K cycles)" in table and "premature" not in table
     # a dataset of the other task: its trace, and training with the config's task refuses it
     from cfgdp_jax.data.dataset import dataset_from_episodes
-    from cfgdp_jax.training.train import check_image_size
+    from cfgdp_jax.training.train import check_task
 
     ds = dataset_from_episodes([{**lite, "meta": {**lite["meta"], "split": "train"}}])
     assert ds.task == "screw_lite" and set(ds.trace) == {"cycles", "bolt_angle", "grasped", "in_end_zone"}
     np.testing.assert_array_equal(ds.grasped, ep["grasped"])
     cfg = get_config("tiny", TINY)
     with pytest.raises(ConfigError, match="sim.task='screw'.*'screw_lite'"):
-        check_image_size(cfg, ds)
-    check_image_size(dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, task="screw_lite")), ds)
+        check_task(cfg, ds)
+    check_task(dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, task="screw_lite")), ds)
 
 
 def test_table_one_has_the_papers_columns_from_the_declarations():

@@ -117,19 +117,21 @@ class TrainFns(NamedTuple):
 
 def check_image_size(cfg: Config, dataset, where: str = "dataset") -> None:
     """The simulator's data must have the config's image size (sim.image_height x width: the
-    closed loop renders at it) and be of the config's task (sim.task: evaluation runs it);
-    another robot's cameras have the sizes its features declare."""
+    closed loop renders at it); another robot's cameras have the sizes its features declare."""
     if dataset.features is not None and not is_simulator(dataset.features):
         return
-    task = getattr(dataset, "task", cfg.sim.task)
-    if task != cfg.sim.task:
-        raise ConfigError(f"sim.task={cfg.sim.task!r}, but {where} holds episodes of the task {task!r} "
-                          f"(set sim.task={task}, or use matching data)")
     h, w = dataset.image_shape
     if (h, w) != (cfg.sim.image_height, cfg.sim.image_width):
         raise ConfigError(f"sim.image_height x sim.image_width = {cfg.sim.image_height}x"
                           f"{cfg.sim.image_width}, but {where} has {h}x{w} images (set "
                           f"image_height={h} image_width={w}, or use matching data)")
+
+
+def check_task(cfg: Config, dataset, where: str = "dataset") -> None:
+    """The data must be of the config's task (sim.task: the closed loop runs it)."""
+    if dataset.task != cfg.sim.task:
+        raise ConfigError(f"sim.task={cfg.sim.task!r}, but {where} holds episodes of task {dataset.task!r} "
+                          f"(set sim.task={dataset.task}, or use matching data)")
 
 
 def data_control_hz(cfg: Config, dataset) -> float:
@@ -158,6 +160,7 @@ def resolve_config(cfg: Config, dataset, *, mean_length: float | None = None) ->
     """Fill policy.s_t0 from the train split (s_t0_fraction x mean train episode length;
     mean_length: that length, when `dataset` is one process's share of the data)."""
     check_image_size(cfg, dataset)
+    check_task(cfg, dataset)
     if cfg.policy.s_t0 is None:
         length = train_episode_length(dataset) if mean_length is None else mean_length
         cfg = config_lib.apply_overrides(cfg, {"policy.s_t0": cfg.policy.s_t0_fraction * length})
