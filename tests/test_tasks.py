@@ -166,3 +166,22 @@ def test_table_one_has_the_papers_columns_from_the_declarations():
                         "extra rotation / 60 deg | completion time, all rollouts (s) | completion time, successes (s) | "
                         "premature stops | timeouts | grasped | cycles counted |")
     assert lines[2].startswith("| dp | 50.0 % [") and len(lines) == 3
+
+
+def test_configs_and_files_from_before_the_interface_are_the_screwing_tasks(sim_small, tmp_path):
+    """A saved config without sim.task (a run's config.json, a dataset's fingerprint) and an
+    episode file without meta.task read as the screwing task; an evaluation may not change the
+    task of a run (it is a training setting)."""
+    from cfgdp_jax import config as C
+    from cfgdp_jax.data.mcap_io import read_episode, write_episode
+
+    saved = C.to_dict(get_config("tiny"))
+    del saved["sim"]["task"]
+    assert C.from_dict(C.with_settings_added_later(saved)).sim.task == "screw"
+    assert C.is_training_setting("sim.task") and not C.is_training_setting("sim.cycles")
+    ep = sim_small[2][1]
+    old = {**ep, "meta": {k: v for k, v in ep["meta"].items() if k != "task"}}
+    back = read_episode(write_episode(tmp_path / "old.mcap", old, image_format="png"))
+    assert "task" not in back["meta"] and tasks.of_episode(back).name == "screw"
+    for k in EPISODE_KEYS:
+        np.testing.assert_array_equal(back[k], ep[k], err_msg=k)
