@@ -15,8 +15,13 @@ needs it):
   returns a dict holding at least `qpos` f32[7], `qvel` f32[7], `timestep` i32, `done` bool (the
   episode is over: the task ended or timed out; `step` then leaves the state frozen) and
   `success` bool, plus one entry per `trace_fields` name and per `scene_fields` name, plus
-  whatever `outcomes` reads. The closed loop keeps every key of `observe` per frame.
-  `env.default_params` (a pytree of scalars, traced) are the per-episode settings;
+  whatever `outcomes` reads (an optional bool `rested`: the episode ended by the task's own
+  rule, not by the timeout, is kept as a rollout file's meta.rested). The closed loop keeps
+  every key of `observe` per frame. `render_inputs(state)` gives `qpos`, `mocap_pos`,
+  `mocap_quat` (what sim/render.py sets on the model). The state is a pytree with `timestep`
+  (i32, S_t), `pose` and `params`; `env.default_params` (a NamedTuple of scalars, traced) are the
+  per-episode settings, from the shared `config.SimConfig` (cycles = K, max_steps, rest_steps,
+  control_hz, substeps, the demonstrator's speed_spread / max_pause_steps, ...);
   `reset(key, params)` draws the initial condition (`sample_pose(key)`: a f32 vector the task
   defines, recorded in every episode's meta by `pose_meta`).
 - `make_demo(sim_cfg) -> sim.env.Demo` and `max_demo_steps(sim_cfg) -> int`: the scripted
@@ -38,9 +43,12 @@ needs it):
   into metrics.json's per_rollout. It must hold "success" (bool), "timeout" (bool) and
   "termination_step" (int) (the report's paired differences, histograms and film picks use
   them).
-- `metrics`: the declared metrics, in table order: `Metric(key, label, kind, values)`; kind
-  "rate" (a 0/1 value per rollout, Wilson interval) or "mean" (bootstrap interval of the mean);
-  `values(outcomes) -> float64 [n]` (n may be below N, e.g. over successful rollouts only).
+- `metrics`: the declared metrics, in table order: `Metric(key, label, kind, values, unit,
+  table, short)`; kind RATE (a 0/1 value per rollout, Wilson interval, shown in %) or MEAN
+  (bootstrap interval of the mean); `values(outcomes) -> float64 [n]` (n may be below N, e.g.
+  over successful rollouts only; `column(name, where=None)` builds the usual one); `table`:
+  a column of Table I (`short`: its header), else table.md only. One must be "success_rate"
+  (the evaluation's log and table.md's rollout count, and the report, read it).
   evaluation/metrics.summarize, table.md, Table I and the lambda / clock studies loop over them.
 - `dataset_stats(episodes, sim_cfg) -> dict`: JSON-ready statistics of the demos, merged into
   dataset.json's summary (each episode a dict of its trace fields and meta; tasks/stats.py has
@@ -56,8 +64,15 @@ needs it):
 - `memoryless_ceiling(sim_cfg) -> float | None`: the best success rate of a policy without
   memory or S_t (None where no such bound is derived).
 
+- `state_schema_name`, `state_schema_description`, `scene_schema_description`: the MCAP
+  schema name (e.g. "cfgdp.PressTaskState") and descriptions of the `/task` and `/scene`
+  messages; `file_metadata`: extra keys of the files' `cfgdp` metadata record (e.g. the names of
+  an enumerated field's values).
+
 Adding a task: a folder `tasks/<name>/` whose `__init__.py` defines `TASK = Task(...)`, and its
-name in `tasks/__init__.REGISTRY`. Nothing else changes.
+name in `tasks/__init__.REGISTRY`. Nothing else changes. Keep that `__init__.py` light to
+import (numpy; import the jax / MJX modules inside make_env / make_demo): the data layer reads
+the registry to validate episodes.
 """
 
 from __future__ import annotations
