@@ -42,7 +42,7 @@ def _same(a, b, what):
         np.testing.assert_array_equal(a, b, err_msg=what)
 
 
-def test_registry_names_and_unknown_task():
+def test_registry_names_and_unknown_task(tmp_path):
     assert "screw" in tasks.names() and tasks.DEFAULT == "screw"
     assert tasks.get("screw") is tasks.of(SimConfig()) and SimConfig().task == "screw"
     with pytest.raises(ConfigError, match="sim.task='press_twice'.*choose from"):
@@ -50,6 +50,11 @@ def test_registry_names_and_unknown_task():
     with pytest.raises(ConfigError, match="sim.task"):
         get_config("tiny", ["sim.task=not a name"])
     assert get_config("tiny", ["sim.task=screw"]).sim.task == "screw"
+    from cfgdp_jax.data.demos import make_demos
+
+    with pytest.raises(ConfigError, match="sim.task='press_twice'"):  # before anything is written
+        make_demos(get_config("tiny", ["sim.task=press_twice"]), tmp_path / "demos", progress=False)
+    assert not (tmp_path / "demos").exists()
 
 
 @pytest.mark.parametrize("name", tasks.names())

@@ -191,6 +191,7 @@ def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False
         raise ConfigError(f"sim.hold_steps={cfg.sim.hold_steps}, sim.arm_speed={cfg.sim.arm_speed}: clock "
                           "perturbations are for evaluation only (the scripted demonstrator follows the clock); "
                           "demos are recorded without them (nothing was written)")
+    tasks.of(cfg.sim)  # an unknown sim.task: ConfigError before anything is written
     if directory.exists() and not directory.is_dir():
         raise ConfigError(f"--data {directory}: exists and is not a directory")
     check_demos_directory(directory)  # with force too: never over another writer's data
