@@ -1,0 +1,90 @@
+"""E2 over training seeds: train the rows' runs, choose each cfgdp run's dynamic schedule on the
+selection set, and roll every row out under the planned clock perturbations.
+
+    python experiments/e2_grid.py --out runs/e2 --seeds 0 1 2 --parallel 6
+    python experiments/e2_grid.py --out runs/e2-tiny --seeds 0 --config tiny --data data/screw-tiny \
+        --parallel 2 --episodes 3 --max-steps 40 train.num_steps=4   # a dry run of the whole pipeline
+
+Per seed: `cfgdp train` of dp, cfgdp, cfgdp-nocfg and act-step (ACT with S_t as a token), at
+most --parallel at a time (each resumes from its checkpoints when rerun); then `cfgdp
+lambda-study` of the cfgdp run (--taus 1 --lambda-max 1.1 1.5, the selection set); then
+experiments/clock_e2.py with every row and clock_study.CONDITIONS (--grid) on the test set ->
+OUT/clock_seedS/clock_study.json. The seeds' studies run side by side. Nothing is chosen on the
+test set: the dynamic schedule comes from the selection set (lambda_study.choose_schedule) and
+the constant row takes its lambda_max. Logs: OUT/logs/*.log.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+POLICIES = {"dp": ("policy.name=dp",), "cfgdp": ("policy.name=cfgdp",),
+            "cfgdp-nocfg": ("policy.name=cfgdp-nocfg",),
+            "act-step": ("policy.name=act", "act.step_token=true")}
+
+
+def _run(cmd: list[str], log: Path) -> None:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    with open(log, "a") as f:
+        f.write("$ " + " ".join(cmd) + "\n")
+        f.flush()
+        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT).returncode
+    print(f"[{time.strftime('%H:%M:%S')}] {log.stem}: exit {rc} after {time.time() - t0:.0f} s", flush=True)
+    if rc:
+        raise RuntimeError(f"{' '.join(cmd)} failed (exit {rc}); see {log}")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", default="runs/e2")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--config", default="cpu")
+    p.add_argument("--data", default="data/screw")
+    p.add_argument("--parallel", type=int, default=4, help="trainings at a time")
+    p.add_argument("--episodes", type=int, default=30, help="test rollouts per row and condition")
+    p.add_argument("--max-steps", type=int, default=300)
+    p.add_argument("--stages", nargs="+", default=["train", "study", "clock"])
+    p.add_argument("overrides", nargs="*", help="key=value for every training (e.g. train.num_steps=4 for a dry run)")
+    a = p.parse_args(argv)
+    out = Path(a.out)
+    py = sys.executable
+    cfgdp = [py, "-m", "cfgdp_jax.cli"]
+    run = lambda pol, s: out / f"{pol}-seed{s}"  # noqa: E731
+
+    if "train" in a.stages:
+        jobs = [(pol, s) for s in a.seeds for pol in POLICIES]
+        with ThreadPoolExecutor(a.parallel) as ex:
+            list(ex.map(lambda j: _run([*cfgdp, "train", "--config", a.config, "--data", a.data, "--seed", str(j[1]),
+                                        "--run", str(run(*j)), "--no-progress", *POLICIES[j[0]], *a.overrides],
+                                       out / "logs" / f"train-{j[0]}-seed{j[1]}.log"), jobs))
+
+    def study_and_clock(s: int) -> None:
+        study = run("cfgdp", s) / "lambda_study_e2"
+        if "study" in a.stages:
+            _run([*cfgdp, "lambda-study", "--run", str(run("cfgdp", s)), "--data", a.data, "--out", str(study),
+                  "--taus", "1", "--lambda-max", "1.1", "1.5", "--episodes", str(a.episodes),
+                  "--max-steps", str(a.max_steps), "--no-progress"], out / "logs" / f"study-seed{s}.log")
+        if "clock" in a.stages:
+            _run([py, "experiments/clock_e2.py", "--dp", str(run("dp", s)), "--cfgdp", str(run("cfgdp", s)),
+                  "--nocfg", str(run("cfgdp-nocfg", s)), "--act-step", str(run("act-step", s)),
+                  "--study", str(study), "--out", str(out / f"clock_seed{s}"), "--grid",
+                  "--episodes", str(a.episodes), "--max-steps", str(a.max_steps)],
+                 out / "logs" / f"clock-seed{s}.log")
+
+    with ThreadPoolExecutor(len(a.seeds)) as ex:
+        list(ex.map(study_and_clock, a.seeds))
+    print("done", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    sys.exit(main())
