@@ -39,6 +39,17 @@ class SimConfig:
     rest_steps: int = 10  # done after resting this many control steps in the end-zone (1 s)
     speed_spread: float = 0.1  # demo speed factor drawn from U[1 - s, 1 + s]
     max_pause_steps: int = 3  # longest random pause the demonstrator inserts between phases
+    # Timing spread between cycles (docs/sim.md, "Timing spread"): each cycle's two strokes are
+    # further scaled by its own factor g_k ~ U[1 - c, 1 + c], and the settle after each return
+    # stroke but the last, and the settle before cycle 1, is lengthened by a pause drawn from
+    # 0..cycle_pause_steps control steps (every cycle starts after a pause of its own).
+    # 0 and 0 (the default): the demonstrator of before, bit for bit.
+    cycle_speed_spread: float = 0.0
+    cycle_pause_steps: int = 0
+    # how far the bolt sinks per 60 deg of tightening (one cycle of the paper's stroke), in mm: the
+    # scene's only visual trace of the count (0.4: invisible at the policy's image sizes; 2-3: a
+    # weak visual count, docs/sim.md, "A visual count")
+    bolt_sink_mm: float = 0.4
     workpiece_xy_range: float = 0.04  # m, workpiece x and y drawn from U[-r, r] around nominal
     workpiece_yaw_range_deg: float = 15.0
     solver_iterations: int = 2  # Newton iterations (MJX)
@@ -76,6 +87,12 @@ class SimConfig:
             raise ConfigError(f"sim.speed_spread={self.speed_spread}: must be in [0, 0.5)")
         if self.max_pause_steps < 0:
             raise ConfigError(f"sim.max_pause_steps={self.max_pause_steps}: must be >= 0")
+        if not 0.0 <= self.cycle_speed_spread < 0.5:
+            raise ConfigError(f"sim.cycle_speed_spread={self.cycle_speed_spread}: must be in [0, 0.5)")
+        if not 0.0 <= self.bolt_sink_mm <= 5.0:
+            raise ConfigError(f"sim.bolt_sink_mm={self.bolt_sink_mm}: must be in [0, 5] (mm per 60 deg)")
+        if self.cycle_pause_steps < 0:
+            raise ConfigError(f"sim.cycle_pause_steps={self.cycle_pause_steps}: must be >= 0")
         if self.workpiece_xy_range < 0 or self.workpiece_yaw_range_deg < 0:
             raise ConfigError("sim.workpiece_xy_range / sim.workpiece_yaw_range_deg: must be >= 0")
 

@@ -6,6 +6,7 @@ MJX compiles once per session (tests/conftest.py fixtures, one batch width)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -153,6 +154,35 @@ def test_aliasing_bolt_at_theta_and_theta_plus_60_look_the_same(sim_small):
             assert n30 >= 15 and n30 > 3 * n60, (n30, n60)
         else:  # the hex is a few pixels wide in the head camera
             assert d60.max() <= 10 and d30.max() > 100, (d60.max(), d30.max())
+
+
+def test_bolt_sink_setting_makes_the_count_weakly_visible(sim_small):
+    """sim.bolt_sink_mm: the default sinks the bolt the scene's 0.4 mm per 60 deg (invisible, the
+    test above); 3 mm a cycle shows in the wrist camera after one cycle, through the env's own
+    mocap_for (what env.step and the films use)."""
+    from cfgdp_jax.sim import env as sim_env
+
+    cfg = sim_small["cfg2"]
+    assert sim_env.sink_per_rad(cfg) == scene.SINK_PER_RAD
+    deep = dataclasses.replace(cfg, bolt_sink_mm=3.0)
+    assert sim_env.sink_per_rad(deep) == pytest.approx(0.003 / (math.pi / 3))
+    m = scene.load_model(cfg)
+    ep = sim_small[2][0]
+    t = int(np.argmax(ep["grasped"])) + 2
+    p = ep["meta"]["workpiece_pose"]
+    pose = np.asarray([p["x"], p["y"], p["yaw"]], np.float32)
+    changed = {}
+    for name, c in (("default", cfg), ("deep", deep)):
+        frames = []
+        for bolt in (0.3, 0.3 + math.pi / 3):
+            mpos, mquat = sim_env.mocap_for(pose, 0.0, bolt, m.nmocap, sink=sim_env.sink_per_rad(c))
+            frames.append({"qpos": ep["qpos"][t][None].astype(np.float64), "mocap_pos": np.asarray(mpos)[None],
+                           "mocap_quat": np.asarray(mquat)[None]})
+        bolt_z = [f["mocap_pos"][0, scene.MOCAP_BOLT, 2] for f in frames]
+        np.testing.assert_allclose(bolt_z[0] - bolt_z[1], c.bolt_sink_mm / 1000, atol=1e-6)  # float32 z
+        ims = [get_renderer(m, 64, 64).render(f)["wrist"][0].astype(np.int16) for f in frames]
+        changed[name] = int((np.abs(ims[1] - ims[0]).max(-1) > 20).sum())
+    assert changed["deep"] >= 10 and changed["deep"] > 3 * changed["default"], changed
 
 
 # ---------------------------------------------------------------------------------------------

@@ -226,3 +226,38 @@ def test_a_dataset_from_before_the_variants_is_the_legacy_task(tmp_path):
     demos.check_compatible(get_config("tiny", ["sim.task_variant=legacy"]), tmp_path)
     with pytest.raises(ConfigError, match="sim.final_return=True there, False now"):  # it had the return
         demos.check_compatible(get_config("tiny", ["sim.task_variant=legacy", "sim.final_return=false"]), tmp_path)
+
+
+def test_timing_spread_between_cycles_changes_only_the_cycles():
+    """sim.cycle_speed_spread / sim.cycle_pause_steps: each cycle's strokes get a factor of their
+    own within [1 - c, 1 + c] of the episode's, the settle before each cycle a pause in
+    0..cycle_pause_steps, and every other segment (and the episode's own draws) stays as it was."""
+    K, c, P = 4, 0.3, 12
+    pose = jnp.asarray([0.38, -0.12, 0.2], jnp.float32)
+    base_cfg = SimConfig(cycles=K)
+    cfg = dataclasses.replace(base_cfg, cycle_speed_spread=c, cycle_pause_steps=P)
+    keys = jax.random.split(jax.random.PRNGKey(3), 64)
+    plan = jax.vmap(lambda k: demonstrator.plan_demo(cfg, pose, k))(keys)
+    base = jax.vmap(lambda k: demonstrator.plan_demo(base_cfg, pose, k))(keys)
+    dur, bdur, mode = np.asarray(plan.seg_dur), np.asarray(base.seg_dur), np.asarray(plan.mode[0])
+    wa, wb = np.asarray(plan.wa[0]), np.asarray(plan.wb[0])
+    strokes = np.flatnonzero((mode == demonstrator.MODE_ARC) & (wa != wb))  # 2K: tighten, return
+    # the settle before cycle 1 and the one after each return stroke
+    settles = [int(strokes[0]) - 1] + [i + 1 for i in strokes[1::2]]
+    assert len(strokes) == 2 * K and len(settles) == K + 1
+    f = np.asarray(plan.speed)[:, None]
+    g = dur[:, strokes] / (demonstrator.STROKE * f)  # each stroke's own factor
+    np.testing.assert_allclose(g[:, 0::2], g[:, 1::2], rtol=1e-6)  # a cycle's two strokes alike
+    assert g.min() >= 1 - c - 1e-6 and g.max() <= 1 + c + 1e-6 and g.std(axis=1).min() > 0.01
+    extra = dur[:, settles] - demonstrator.SETTLE_STEPS
+    assert np.all(extra[:, -1] == 0)  # the last settle is the release's: no pause
+    assert set(np.unique(extra[:, :-1]).astype(int)) == set(range(P + 1))  # 0..P, every value seen
+    rest = np.setdiff1d(np.arange(dur.shape[1]), np.r_[strokes, settles])
+    np.testing.assert_array_equal(dur[:, rest], bdur[:, rest])  # nothing else moved
+    np.testing.assert_array_equal(np.asarray(plan.speed), np.asarray(base.speed))
+    # the episode bound covers the slowest draw (the rest segment starts before it)
+    assert float(np.asarray(plan.seg_end)[:, -2].max()) < demonstrator.max_demo_steps(cfg) - cfg.rest_steps
+    with pytest.raises(ConfigError, match="sim.cycle_speed_spread"):
+        get_config("tiny", ["sim.cycle_speed_spread=0.5"])
+    with pytest.raises(ConfigError, match="sim.cycle_pause_steps"):
+        get_config("tiny", ["sim.cycle_pause_steps=-1"])

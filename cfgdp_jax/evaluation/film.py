@@ -103,7 +103,8 @@ def scene_states(ep: dict, sim_cfg) -> tuple[np.ndarray, np.ndarray, np.ndarray]
         wrench = np.asarray(ep["scene"]["wrench_angle"], np.float32)
     else:
         wrench = present.estimate_wrench_angle(scene.load_model(sim_cfg), ep["qpos"], ep["grasped"], pose)
-    mpos, mquat = jax.jit(jax.vmap(lambda w, b: sim_env.mocap_for(pose, w, b)))(
+    sink = sim_env.sink_per_rad(sim_cfg)
+    mpos, mquat = jax.jit(jax.vmap(lambda w, b: sim_env.mocap_for(pose, w, b, sink=sink)))(
         wrench, np.asarray(ep["bolt_angle"], np.float32))
     return np.asarray(ep["qpos"], np.float64), np.asarray(mpos), np.asarray(mquat)
 

@@ -135,6 +135,13 @@ def plan_demo(sim_cfg, pose, key) -> DemoPlan:
     f = jax.random.uniform(k_speed, (), jnp.float32, 1.0 - s, 1.0 + s)
     pauses = jax.random.randint(k_pause, (NUM_PAUSES,), 0, sim_cfg.max_pause_steps + 1).astype(jnp.float32)
     u = jax.random.uniform(k_end, (2,), jnp.float32, -1.0, 1.0)
+    # the timing spread between cycles (sim.cycle_speed_spread, sim.cycle_pause_steps): from a
+    # key of its own, so the draws above are those of a plan without it
+    k_cyc_speed, k_cyc_pause = jax.random.split(jax.random.fold_in(key, 1), 2)
+    c = float(sim_cfg.cycle_speed_spread)
+    g = jax.random.uniform(k_cyc_speed, (K,), jnp.float32, 1.0 - c, 1.0 + c) if c > 0 else jnp.ones(K, jnp.float32)
+    between = (jax.random.randint(k_cyc_pause, (K,), 0, sim_cfg.cycle_pause_steps + 1).astype(jnp.float32)
+               if sim_cfg.cycle_pause_steps > 0 else jnp.zeros(K, jnp.float32))
     end = jnp.stack([scene.END_ZONE_CENTER[0] + u[0] * (scene.END_ZONE_HALF[0] - END_MARGIN),
                      scene.END_ZONE_CENTER[1] + u[1] * (scene.END_ZONE_HALF[1] - END_MARGIN),
                      jnp.float32(scene.TABLE_Z + END_HEIGHT)])
@@ -174,11 +181,14 @@ def plan_demo(sim_cfg, pose, key) -> DemoPlan:
     for k in range(K):
         if k == 0:
             segs.append((pauses[2], MODE_ARC, z6, z6, z3, z3, w0, w0, hc, hc))
-            segs.append((hold, MODE_ARC, z6, z6, z3, z3, w0, w0, hc, hc))  # settle (0: none)
-        segs.append((STROKE * f, MODE_ARC, z6, z6, z3, z3, w0, w1, hc, hc))
+            # settle (0: none), lengthened by the pause before cycle 1 of sim.cycle_pause_steps
+            segs.append((hold + between[0], MODE_ARC, z6, z6, z3, z3, w0, w0, hc, hc))
+        fk = f * g[k] if c > 0 else f  # this cycle's speed
+        segs.append((STROKE * fk, MODE_ARC, z6, z6, z3, z3, w0, w1, hc, hc))
         if k < K - 1 or sim_cfg.final_return:
-            segs.append((STROKE * f, MODE_ARC, z6, z6, z3, z3, w1, w0, hc, hc))
-            segs.append((hold, MODE_ARC, z6, z6, z3, z3, w0, w0, hc, hc))  # settle (0: none)
+            segs.append((STROKE * fk, MODE_ARC, z6, z6, z3, z3, w1, w0, hc, hc))
+            # settle (0: none), and before the next cycle the pause of sim.cycle_pause_steps
+            segs.append((hold + between[k + 1] if k < K - 1 else hold, MODE_ARC, z6, z6, z3, z3, w0, w0, hc, hc))
         else:  # no return: settle at the top of the last stroke, release there
             segs.append((hold, MODE_ARC, z6, z6, z3, z3, w1, w1, hc, hc))
     n_grasped = len(segs)  # the segments from here on are the release's and the retreat's
@@ -234,7 +244,9 @@ def max_demo_steps(sim_cfg) -> int:
     """An upper bound on a scripted episode's length (control steps) at the slowest speed."""
     K = int(sim_cfg.cycles)
     nominal = REACH + DESCEND + CLOSE + 2 * STROKE * K + OPEN + LIFT + MOVE
+    nominal += 2 * STROKE * K * sim_cfg.cycle_speed_spread  # a cycle's own factor, at its slowest
     return int(math.ceil(nominal * (1 + sim_cfg.speed_spread) + NUM_PAUSES * sim_cfg.max_pause_steps
+                         + K * sim_cfg.cycle_pause_steps
                          + (K + 1) * variant_settings(sim_cfg)[1] + sim_cfg.rest_steps + 15))
 
 

@@ -19,7 +19,8 @@ Task logic (per control step; angles in rad, tightening positive):
   wrench mocap body is set to yaw = workpiece yaw - w. The grasp slips (releases) when the grip
   site is more than SLIP_DIST from the handle site (radially or vertically).
 - ratchet: bolt_angle += max(0, w - w_prev) (the bolt turns only with tightening motion); the
-  bolt mocap body is set to yaw = workpiece yaw - bolt_angle and sunk SINK_PER_RAD * bolt_angle.
+  bolt mocap body is set to yaw = workpiece yaw - bolt_angle and sunk sink_per_rad * bolt_angle
+  (sim.bolt_sink_mm per 60 deg).
 - cycle counter: while armed, track the stroke's low point; once w - low >= 45 deg count a
   cycle and disarm, then track the high point; it re-arms once the wrench comes back 45 deg.
 - grasp: engages when the hand joint is closed (> 60 % of its range) within GRASP_DIST of the
@@ -113,18 +114,24 @@ def yaw_quat(yaw):
     return jnp.stack([jnp.cos(h), z, z, jnp.sin(h)], -1)
 
 
-def bolt_mocap(pose, bolt_angle):
-    """Bolt mocap (pos f32[3], quat f32[4]) for workpiece `pose` and accumulated `bolt_angle`."""
-    pos = jnp.stack([pose[0], pose[1], jnp.float32(scene.WORKPIECE_Z) - scene.SINK_PER_RAD * bolt_angle])
+def sink_per_rad(sim_cfg) -> float:
+    """m of bolt sink per rad of tightening (sim.bolt_sink_mm per 60 deg; scene.SINK_PER_RAD by default)."""
+    return float(sim_cfg.bolt_sink_mm) / 1000.0 / (math.pi / 3)
+
+
+def bolt_mocap(pose, bolt_angle, sink: float = scene.SINK_PER_RAD):
+    """Bolt mocap (pos f32[3], quat f32[4]) for workpiece `pose` and accumulated `bolt_angle`,
+    sunk `sink` m per rad (sink_per_rad)."""
+    pos = jnp.stack([pose[0], pose[1], jnp.float32(scene.WORKPIECE_Z) - sink * bolt_angle])
     return pos, yaw_quat(pose[2] - bolt_angle)
 
 
-def mocap_for(pose, wrench, bolt, nmocap: int = 3):
+def mocap_for(pose, wrench, bolt, nmocap: int = 3, sink: float = scene.SINK_PER_RAD):
     """mocap_pos [nmocap, 3], mocap_quat [nmocap, 4] for workpiece `pose` (x, y, yaw), wrench
     and bolt angles: the whole scene state beside qpos (also used to replay recorded states)."""
     pose = jnp.asarray(pose, jnp.float32)
     wp = jnp.stack([pose[0], pose[1], jnp.float32(scene.WORKPIECE_Z)])
-    bpos, bquat = bolt_mocap(pose, jnp.asarray(bolt, jnp.float32))
+    bpos, bquat = bolt_mocap(pose, jnp.asarray(bolt, jnp.float32), sink)
     mpos = jnp.zeros((nmocap, 3), jnp.float32).at[scene.MOCAP_WORKPIECE].set(wp)
     mpos = mpos.at[scene.MOCAP_WRENCH].set(wp).at[scene.MOCAP_BOLT].set(bpos)
     mquat = jnp.zeros((nmocap, 4), jnp.float32).at[scene.MOCAP_WORKPIECE].set(yaw_quat(pose[2]))
@@ -143,6 +150,7 @@ def make_env(sim_cfg) -> Env:
     ctrl_lo = jnp.asarray(m.actuator_ctrlrange[:, 0], jnp.float32)
     ctrl_hi = jnp.asarray(m.actuator_ctrlrange[:, 1], jnp.float32)
     home = jnp.asarray(scene.HOME_QPOS, jnp.float32)
+    sink = sink_per_rad(sim_cfg)
     zone_lo = jnp.asarray([scene.END_ZONE_CENTER[0] - scene.END_ZONE_HALF[0],
                            scene.END_ZONE_CENTER[1] - scene.END_ZONE_HALF[1], scene.TABLE_Z], jnp.float32)
     zone_hi = jnp.asarray([scene.END_ZONE_CENTER[0] + scene.END_ZONE_HALF[0],
@@ -178,7 +186,7 @@ def make_env(sim_cfg) -> Env:
         pose = jnp.asarray(pose, jnp.float32)
         d = mjx.make_data(mx, device=device)
         f0, b0, i0 = jnp.float32(0.0), jnp.bool_(False), jnp.int32(0)
-        mpos, mquat = mocap_for(pose, f0, f0, m.nmocap)
+        mpos, mquat = mocap_for(pose, f0, f0, m.nmocap, sink)
         d = d.replace(qpos=d.qpos.at[:7].set(home), ctrl=home, mocap_pos=mpos, mocap_quat=mquat)
         d = mjx.forward(mx, d)
         task = TaskState(bolt_angle=f0, wrench_angle=f0, grasp_offset=f0, stroke_low=f0, stroke_high=f0,
@@ -237,7 +245,7 @@ def make_env(sim_cfg) -> Env:
                           jnp.where(grasped, spec.PHASE_INDEX["screw"],
                                     jnp.where(ever & in_zone, spec.PHASE_INDEX["rest"],
                                               jnp.where(ever, spec.PHASE_INDEX["retract"], spec.PHASE_INDEX["reach"]))))
-        mpos, mquat = mocap_for(pose, w, bolt, m.nmocap)
+        mpos, mquat = mocap_for(pose, w, bolt, m.nmocap, sink)
         d = d.replace(mocap_pos=mpos, mocap_quat=mquat)
         # the clock perturbation starts once: at the grasp (hold_at 0, no cycle yet) or as cycle
         # hold_at is counted
