@@ -35,6 +35,7 @@ def main(argv=None) -> int:
     p.add_argument("--study", required=True, help="the cfgdp run's lambda study directory (study.json)")
     p.add_argument("--nocfg", default=None, help="a cfgdp-nocfg run (step conditioning, no guidance)")
     p.add_argument("--act-step", default=None, help="an ACT run with S_t as an input token (act.step_token=true)")
+    p.add_argument("--unperturbed", action="store_true", help="only the unperturbed condition (E1: the demos' timing varies)")
     p.add_argument("--grid", action="store_true",
                    help="the planned conditions (clock_study.CONDITIONS: d in 10/20/40 at the grasp and after "
                         "cycle 1, arm speed 0.7 and 0.5) instead of --holds")
@@ -56,7 +57,7 @@ def main(argv=None) -> int:
         rows["cfgdp-nocfg"] = load_run(a.nocfg)
     if a.act_step:
         rows["act + S_t (act-step)"] = load_run(a.act_step)
-    conditions = CS.CONDITIONS if a.grid else (CS.Condition(), *(CS.Condition(d, k) for k in (0, 1) for d in a.holds))
+    conditions = (CS.Condition(),) if a.unperturbed else CS.CONDITIONS if a.grid else (CS.Condition(), *(CS.Condition(d, k) for k in (0, 1) for d in a.holds))
     out = CS.run_clock_study(rows, a.out, episodes=a.episodes, conditions=conditions, max_steps=a.max_steps,
                              progress=False)
     for label, row in out["rows"].items():

@@ -1,5 +1,5 @@
-"""E2 over training seeds: train the rows' runs, choose each cfgdp run's dynamic schedule on the
-selection set, and roll every row out under the planned clock perturbations.
+"""E2 (and E1) over training seeds: train the rows' runs, choose each cfgdp run's dynamic
+schedule on the selection set, and roll every row out under the planned clock perturbations.
 
     python experiments/e2_grid.py --out runs/e2 --seeds 0 1 2 --parallel 6
     python experiments/e2_grid.py --out runs/e2-tiny --seeds 0 --config tiny --data data/screw-tiny \
@@ -12,6 +12,9 @@ experiments/clock_e2.py with every row and clock_study.CONDITIONS (--grid) on th
 OUT/clock_seedS/clock_study.json. The seeds' studies run side by side. Nothing is chosen on the
 test set: the dynamic schedule comes from the selection set (lambda_study.choose_schedule) and
 the constant row takes its lambda_max. Logs: OUT/logs/*.log.
+
+E1: `--level mid --cycles 4 --data data/e1-mid-k4 --stages demos train study clock` writes the
+level's demos (experiments/e1_overlap.py, LEVELS), trains on them, and rolls out unperturbed.
 """
 
 from __future__ import annotations
@@ -51,19 +54,40 @@ def main(argv=None) -> int:
     p.add_argument("--parallel", type=int, default=4, help="trainings at a time")
     p.add_argument("--episodes", type=int, default=30, help="test rollouts per row and condition")
     p.add_argument("--max-steps", type=int, default=300)
-    p.add_argument("--stages", nargs="+", default=["train", "study", "clock"])
+    p.add_argument("--stages", nargs="+", default=["train", "study", "clock"],
+                   help="of demos (E1: the --level's demos into --data), train, study, clock")
+    p.add_argument("--level", default=None,
+                   help="E1: a timing level of experiments/e1_overlap.py (LEVELS) for the demos and every "
+                        "training (sim.* settings), with --cycles; the clock stage then rolls out unperturbed")
+    p.add_argument("--cycles", type=int, default=None, help="K (sim.cycles) of --level's task")
+    p.add_argument("--demos", type=int, default=200, help="demos of --level")
     p.add_argument("overrides", nargs="*", help="key=value for every training (e.g. train.num_steps=4 for a dry run)")
     a = p.parse_args(argv)
     out = Path(a.out)
     py = sys.executable
     cfgdp = [py, "-m", "cfgdp_jax.cli"]
     run = lambda pol, s: out / f"{pol}-seed{s}"  # noqa: E731
+    sim_settings: list[str] = []
+    if a.level is not None:  # E1: the task of a timing level, for the demos and every training
+        sys.path.insert(0, str(ROOT / "experiments"))
+        from e1_overlap import level_config
+
+        from cfgdp_jax.config import get_config
+
+        base = get_config(a.config).sim
+        cfg = level_config(base, a.cycles or base.cycles, a.level)
+        sim_settings = [f"sim.{k}={getattr(cfg, k)}" for k in ("cycles", "cycle_speed_spread", "cycle_pause_steps",
+                                                                "max_steps")]
+        a.max_steps = max(a.max_steps, cfg.max_steps)  # the level's timeout: its slowest demo + 100 steps
+    if "demos" in a.stages:
+        _run([*cfgdp, "demos", "--config", a.config, "--data", a.data, "-n", str(a.demos), "--no-progress",
+              *sim_settings], out / "logs" / "demos.log")
 
     if "train" in a.stages:
         jobs = [(pol, s) for s in a.seeds for pol in POLICIES]
         with ThreadPoolExecutor(a.parallel) as ex:
             list(ex.map(lambda j: _run([*cfgdp, "train", "--config", a.config, "--data", a.data, "--seed", str(j[1]),
-                                        "--run", str(run(*j)), "--no-progress", *POLICIES[j[0]], *a.overrides],
+                                        "--run", str(run(*j)), "--no-progress", *POLICIES[j[0]], *sim_settings, *a.overrides],
                                        out / "logs" / f"train-{j[0]}-seed{j[1]}.log"), jobs))
 
     def study_and_clock(s: int) -> None:
@@ -75,7 +99,8 @@ def main(argv=None) -> int:
         if "clock" in a.stages:
             _run([py, "experiments/clock_e2.py", "--dp", str(run("dp", s)), "--cfgdp", str(run("cfgdp", s)),
                   "--nocfg", str(run("cfgdp-nocfg", s)), "--act-step", str(run("act-step", s)),
-                  "--study", str(study), "--out", str(out / f"clock_seed{s}"), "--grid",
+                  "--study", str(study), "--out", str(out / f"clock_seed{s}"),
+                  "--unperturbed" if a.level is not None else "--grid",
                   "--episodes", str(a.episodes), "--max-steps", str(a.max_steps)],
                  out / "logs" / f"clock-seed{s}.log")
 
