@@ -85,12 +85,6 @@ def atomic_file(path: str | os.PathLike, mode: str = "wb", **kw) -> Iterator[Any
         yield f
 
 
-def stale_temp_files(path: str | os.PathLike) -> list[Path]:
-    """Temp files that atomic_path left beside `path` (a process killed while writing)."""
-    p = Path(path)
-    return sorted(p.parent.glob(f".{p.name}.*")) if p.parent.is_dir() else []
-
-
 @contextlib.contextmanager
 def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a fresh hidden directory path beside `path` (not yet created, for writers that

@@ -5,7 +5,7 @@
     for e in ds.train_episodes(): frames = ds.episode_slice(e)   # a slice into the N frames
 
 Frames of all episodes are concatenated along axis 0 (N frames in total); episode e occupies
-rows `episode_starts[e]:episode_ends[e]` (`episode_ends` is cumulative, int64 [E]). Loading
+rows `episode_slice(e)` (`episode_ends` is cumulative, int64 [E]). Loading
 decodes every file once and caches the arrays as an `.npz` (no pickle) under
 `<directory>/.cache/`, keyed by a hash of the episode files' names, sizes and mtimes; a stale or
 corrupt cache is rebuilt. Bad files are skipped with one warning line each (`on_error="skip"`),
@@ -101,11 +101,6 @@ class Dataset:
     @property
     def num_frames(self) -> int:
         return int(self.episode_ends[-1]) if len(self.episode_ends) else 0
-
-    @property
-    def episode_starts(self) -> np.ndarray:
-        """int64 [E]: first row of each episode."""
-        return np.concatenate([[0], self.episode_ends[:-1]]).astype(np.int64)
 
     @property
     def episode_lengths(self) -> np.ndarray:

@@ -262,11 +262,6 @@ def scripted_controller(env: Env, exec_steps: int = 8, obs_horizon: int = 2) -> 
 # ----------------------------------------------------------------------------------------------
 
 
-def _render(renderer, snap: dict, rows: np.ndarray) -> dict:
-    inputs = {k: np.asarray(snap["render_" + k])[rows] for k in ("qpos", "mocap_pos", "mocap_quat")}
-    return renderer.render(inputs)
-
-
 def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: int | None = None,
                 record: Sequence[int] = (), key: jax.Array | None = None, env_params=None,
                 progress: bool = False, desc: str = "rollout", spread: bool = False) -> RolloutResult:

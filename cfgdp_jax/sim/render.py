@@ -79,7 +79,3 @@ def get_renderer(model: mujoco.MjModel, height: int, width: int) -> BatchRendere
         _CACHE[key] = (model, BatchRenderer(model, height, width))  # keep model alive with it
     return _CACHE[key][1]
 
-
-def render_batch(model: mujoco.MjModel, inputs: Mapping[str, np.ndarray], height: int, width: int) -> dict:
-    """{'head': uint8 [B, H, W, 3], 'wrist': uint8 [B, H, W, 3]} for batched render inputs."""
-    return get_renderer(model, height, width).render(inputs)
