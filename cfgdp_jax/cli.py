@@ -212,7 +212,7 @@ def _run_train(args) -> int:
 
 
 def _args_eval(p):
-    from cfgdp_jax.evaluation.rollout import SEED_SETS
+    from cfgdp_jax.evaluation.closed_loop import SEED_SETS
 
     p.add_argument("--run", required=True, help="run directory (with checkpoints/)")
     p.add_argument("--out", default=None, help="output directory (default RUN/eval; RUN/eval_SET for --set "
@@ -256,8 +256,8 @@ def _run_eval(args) -> int:
     if (code := _start_processes(args)) is not None:
         return code
 
-    from cfgdp_jax.evaluation.rollout import SEED_SETS
-    from cfgdp_jax.evaluation.run_eval import evaluate
+    from cfgdp_jax.evaluation.closed_loop import SEED_SETS
+    from cfgdp_jax.evaluation.evaluate import evaluate
     from cfgdp_jax.policies.api import load_run
 
     run_ = load_run(args.run, overrides=args.overrides)
@@ -388,7 +388,7 @@ def _run_entropy(args) -> int:
 
 
 def _args_clock_study(p):
-    from cfgdp_jax.evaluation.rollout import SEED_SETS
+    from cfgdp_jax.evaluation.closed_loop import SEED_SETS
 
     p.add_argument("--runs", nargs="+", required=True, help="run directories (a row each)")
     p.add_argument("--labels", nargs="+", default=None, help="the rows' names (default: the runs' names)")
@@ -408,7 +408,7 @@ def _run_clock_study(args) -> int:
 
     from cfgdp_jax.config import ConfigError
     from cfgdp_jax.evaluation import clock_study as CS
-    from cfgdp_jax.evaluation.rollout import SEED_SETS
+    from cfgdp_jax.evaluation.closed_loop import SEED_SETS
     from cfgdp_jax.policies.api import load_run
 
     labels = args.labels or [Path(r).name for r in args.runs]

@@ -18,9 +18,9 @@ from cfgdp_jax.config import ConfigError, get_config
 from cfgdp_jax.data.mcap_io import read_episode
 from cfgdp_jax.evaluation import ablate_lambda as AL
 from cfgdp_jax.evaluation import entropy as EN
-from cfgdp_jax.evaluation import rollout as R
+from cfgdp_jax.evaluation import closed_loop as R
 from cfgdp_jax.evaluation.video import read_video_frames
-from cfgdp_jax.evaluation import run_eval
+from cfgdp_jax.evaluation import evaluate as E
 from cfgdp_jax.policies import api
 from cfgdp_jax.policies.api import load_run, with_overrides
 from cfgdp_jax.sim.rollout import cached_env
@@ -506,7 +506,6 @@ def test_finished_evaluation_is_reused_refused_or_redone(tmp_path):
     """Same settings + all files: complete; other settings: refused (False); written by another
     EVAL_VERSION, or of the same settings with a file missing: redone (None), so `make paper`
     redoes it after an upgrade or a kill, and never refuses its own settings."""
-    E = run_eval
     settings = {"version": E.EVAL_VERSION, "episodes": 5, "record": 1, "overrides": []}
     assert E.is_complete(tmp_path, settings) is None
     (tmp_path / "metrics.json").write_text(json.dumps({"settings": settings}))
@@ -823,7 +822,7 @@ def test_paper_estimate_leaves_out_what_is_finished(tmp_path):
 
     def put_eval(d, n):
         d.mkdir(parents=True)
-        (d / "metrics.json").write_text(json.dumps({"settings": {"version": run_eval.EVAL_VERSION, "episodes": n}}))
+        (d / "metrics.json").write_text(json.dumps({"settings": {"version": E.EVAL_VERSION, "episodes": n}}))
 
     kw = dict(episodes=300, control_episodes=100, reports_root=reps)
     none = P.finished_work(root, "cpu", 1, P.FULL, **kw)
@@ -959,7 +958,7 @@ def test_eval_spread_over_two_processes_is_the_one_process_eval(tiny_run, tmp_pa
     import subprocess
     import sys
 
-    one = run_eval.evaluate(load_run(tiny_run), tmp_path / "one", episodes=N_ENVS, record=3,
+    one = E.evaluate(load_run(tiny_run), tmp_path / "one", episodes=N_ENVS, record=3,
                             max_steps=MAX_STEPS, progress=False)
     proc = subprocess.run([sys.executable, "-m", "cfgdp_jax.cli", "eval", "--run", str(tiny_run),
                            "--episodes", str(N_ENVS), "--record", "3", "--max-steps", str(MAX_STEPS),

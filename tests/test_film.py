@@ -10,7 +10,7 @@ import pytest
 from cfgdp_jax import cli
 from cfgdp_jax.data.mcap_io import read_episode, write_episode
 from cfgdp_jax.evaluation import film as F
-from cfgdp_jax.evaluation import rollout as R
+from cfgdp_jax.evaluation import closed_loop as R
 from cfgdp_jax.sim import present, scene
 from cfgdp_jax.sim.render import BatchRenderer
 from cfgdp_jax.sim.rollout import cached_env

@@ -221,7 +221,7 @@ def test_summarize_seeds_is_the_mean_over_seeds():
 def test_demo_selection_and_test_seed_sets_are_disjoint():
     from cfgdp_jax.config import get_config
     from cfgdp_jax.data.demos import episode_seeds
-    from cfgdp_jax.evaluation import rollout as R
+    from cfgdp_jax.evaluation import closed_loop as R
 
     demos = episode_seeds(get_config("cpu"))
     assert demos[0] == 0 and len(demos) == 200

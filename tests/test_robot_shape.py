@@ -17,7 +17,7 @@ from cfgdp_jax import cli
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.dataset import load_dataset
 from cfgdp_jax.data.features import RobotFeatures
-from cfgdp_jax.evaluation.rollout import check_simulator_features
+from cfgdp_jax.evaluation.closed_loop import check_simulator_features
 from cfgdp_jax.policies.api import load_run
 from cfgdp_jax.serving.server import BackgroundServer
 from test_import import write_bag, write_lerobot

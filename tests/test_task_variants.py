@@ -180,7 +180,7 @@ def test_control_demos_success_and_rollout_metrics(tmp_path, sim_cfg2):
     all work with a single stroke released at its top."""
     from cfgdp_jax.data import demos
     from cfgdp_jax.evaluation import paper
-    from cfgdp_jax.evaluation import rollout as R
+    from cfgdp_jax.evaluation import closed_loop as R
 
     cfg1 = dataclasses.replace(sim_cfg2, cycles=1, final_return=False)
     assert get_config("tiny", list(paper.CONTROL_OVERRIDES)).sim == dataclasses.replace(get_config("tiny").sim,

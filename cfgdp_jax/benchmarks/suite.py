@@ -31,7 +31,7 @@ from cfgdp_jax.config import Config
 from cfgdp_jax.data.dataset import dataset_from_episodes
 from cfgdp_jax.data.synthetic import synthetic_episodes
 from cfgdp_jax.diffusion.guidance import guidance_from_config
-from cfgdp_jax.evaluation import rollout
+from cfgdp_jax.evaluation import closed_loop
 from cfgdp_jax.nn.layers import count_params
 from cfgdp_jax.policies import ensembling, make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
@@ -259,20 +259,20 @@ def rollout_rate(cfg: Config, *, controller: str = "scripted", episodes: int = 1
     A first 16-step loop of the same size compiles everything; it is reported apart."""
     if controller == "scripted":
         env = make_env(cfg.sim)
-        ctrl = rollout.scripted_controller(env, obs_horizon=cfg.policy.obs_horizon)
+        ctrl = closed_loop.scripted_controller(env, obs_horizon=cfg.policy.obs_horizon)
         record = range(episodes)
     elif controller == "policy":
         run = load_run(run_dir) if run_dir else _fresh_run(cfg)
         cfg = run.cfg
         env = make_env(cfg.sim)
-        ctrl = rollout.policy_controller(run)
+        ctrl = closed_loop.policy_controller(run)
         record = ()
     else:
         raise ValueError(f"rollout_rate: controller={controller!r} must be 'scripted' or 'policy'")
     t0 = time.perf_counter()
-    rollout.closed_loop(env, ctrl, rollout.eval_seeds(episodes), record=record, max_steps=16)  # compiles, same shapes
+    closed_loop.closed_loop(env, ctrl, closed_loop.eval_seeds(episodes), record=record, max_steps=16)  # compiles, same shapes
     first = time.perf_counter() - t0
-    res = rollout.closed_loop(env, ctrl, rollout.eval_seeds(episodes), record=record)
+    res = closed_loop.closed_loop(env, ctrl, closed_loop.eval_seeds(episodes), record=record)
     tm = res.timing
     frames = int(res.traces["done"].shape[1])
     steps = int(np.sum(~res.traces["done"][:, :-1])) + episodes  # control steps actually simulated

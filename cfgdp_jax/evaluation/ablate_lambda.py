@@ -35,7 +35,7 @@ import numpy as np
 from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.windows import build_window_index, gather_windows
-from cfgdp_jax.evaluation.run_eval import evaluate
+from cfgdp_jax.evaluation.evaluate import evaluate
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.api import check_dataset, with_overrides
 from cfgdp_jax.policies.base import executed_slice

@@ -29,7 +29,7 @@ import jax
 import numpy as np
 
 from cfgdp_jax import fileio
-from cfgdp_jax.evaluation import metrics, rollout
+from cfgdp_jax.evaluation import closed_loop, metrics
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.sim.rollout import cached_env
 
@@ -84,7 +84,7 @@ def _settings(run, conditions, episodes: int, seed_offset: int, max_steps: int) 
 
 
 def run_clock_study(rows: Mapping[str, object], out_dir, *, episodes: int = 100,
-                    conditions: Sequence[Condition] = CONDITIONS, seed_offset: int = rollout.EVAL_SEED_BASE,
+                    conditions: Sequence[Condition] = CONDITIONS, seed_offset: int = closed_loop.EVAL_SEED_BASE,
                     max_steps: int | None = None, progress: bool = True, log=_log.info) -> dict:
     """Roll every row (label -> policies/api.LoadedRun, inference overrides applied) out under
     every condition from the same `episodes` initial conditions (the test set by default) and
@@ -106,7 +106,7 @@ def run_clock_study(rows: Mapping[str, object], out_dir, *, episodes: int = 100,
             and v.get("settings", {}).get("conditions") == [c._asdict() for c in conditions]
             and v["settings"].get("episodes") == int(episodes) and v["settings"].get("seed_offset") == int(seed_offset)}
     study = {"conditions": [c.label for c in conditions], "rows": dict(kept)}
-    seeds = rollout.eval_seeds(episodes, seed_offset) * len(conditions)
+    seeds = closed_loop.eval_seeds(episodes, seed_offset) * len(conditions)
     for label, run in rows.items():
         env = cached_env(run.cfg.sim)
         steps = int(max_steps or run.cfg.sim.max_steps)
@@ -117,10 +117,10 @@ def run_clock_study(rows: Mapping[str, object], out_dir, *, episodes: int = 100,
             log(f"clock study: {label} already done ({path})")
             continue
         t0 = time.perf_counter()
-        res = rollout.closed_loop(env, rollout.policy_controller(run), seeds, max_steps=steps,
+        res = closed_loop.closed_loop(env, closed_loop.policy_controller(run), seeds, max_steps=steps,
                                   env_params=condition_params(env, conditions, episodes),
                                   key=jax.random.PRNGKey(0), progress=progress, desc=f"clock study {label}")
-        m = rollout.rollout_metrics_of(res, run.cfg.sim, steps)
+        m = closed_loop.rollout_metrics_of(res, run.cfg.sim, steps)
         per = {}
         for ci, c in enumerate(conditions):
             sl = slice(ci * episodes, (ci + 1) * episodes)

@@ -12,7 +12,7 @@ repeated cycles, timeout). Nothing is simulated again and the policy's cameras a
 MP4: H.264 (libx264, yuv420p, +faststart: plays in browsers and common players) through PyAV;
 where PyAV or its libx264 is missing, OpenCV's mp4v (MPEG-4 part 2; VLC / ffmpeg play it,
 browsers mostly do not). Written atomically. `paper_films` picks three initial conditions of
-the SELECTION seeds (rollout.selection_seeds) where the policies' outcomes differ and writes
+the SELECTION seeds (closed_loop.selection_seeds) where the policies' outcomes differ and writes
 the side-by-side films DP | ACT | CFG-DP (+ the other rows), an animated WebP preview and one
 frame as PNG.
 """
@@ -32,7 +32,7 @@ import numpy as np
 from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.mcap_io import read_episode, write_episode
-from cfgdp_jax.evaluation import rollout
+from cfgdp_jax.evaluation import closed_loop
 from cfgdp_jax.evaluation.metrics import rollout_metrics
 from cfgdp_jax.evaluation.video import write_mp4
 from cfgdp_jax.sim import env as sim_env
@@ -305,16 +305,16 @@ def paper_films(runs: dict, out_dir: str | os.PathLike, *, n_select: int = 8, n_
     film) and film_frame.png. Returns {seeds, chosen, outcomes, films, timing}."""
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
-    seeds = rollout.selection_seeds(n_select)
+    seeds = closed_loop.selection_seeds(n_select)
     outcomes: dict = {}
     files: dict = {}
     for label, run in runs.items():
         env = cached_env(run.cfg.sim)
-        res = rollout.closed_loop(env, rollout.policy_controller(run), seeds, record=range(len(seeds)),
+        res = closed_loop.closed_loop(env, closed_loop.policy_controller(run), seeds, record=range(len(seeds)),
                                   key=jax.random.PRNGKey(0), progress=progress, desc=f"selection {label}")
         slug = label.replace(",", "").replace(" ", "-")
         outcomes[label], files[label] = {}, {}
-        for ep in rollout.rollout_episodes(res, run.cfg.sim, source=f"rollout:{run.policy.name}", split="selection"):
+        for ep in closed_loop.rollout_episodes(res, run.cfg.sim, source=f"rollout:{run.policy.name}", split="selection"):
             sd = int(ep["meta"]["seed"])
             f = write_episode(out_dir / slug / f"selection_{sd}.mcap", ep, overwrite=True)
             outcomes[label][sd], files[label][sd] = outcome_of(ep), f

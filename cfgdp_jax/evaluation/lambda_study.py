@@ -53,7 +53,7 @@ from cfgdp_jax import distributed, fileio
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.stats import cycle_end_steps
 from cfgdp_jax.diffusion.guidance import Guidance
-from cfgdp_jax.evaluation import metrics, rollout
+from cfgdp_jax.evaluation import closed_loop, metrics
 from cfgdp_jax.evaluation.ablate_lambda import validation_windows
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.base import executed_slice
@@ -173,12 +173,12 @@ def guidance_of(settings: Settings) -> Guidance:
                     "sigmoid")
 
 
-def grid_controller(run, per_env: Settings) -> rollout.Controller:
+def grid_controller(run, per_env: Settings) -> closed_loop.Controller:
     """The run's closed-loop Controller with environment i sampling under setting per_env[i]:
     the run's own jitted act, given a Guidance of per-environment arrays (no recompile)."""
     if run.policy.sample_lambda is None:
         raise ConfigError(f"policy.name={run.policy.name!r}: has no guidance factor to study")
-    return rollout.policy_controller(run._replace(guidance=guidance_of(per_env)))
+    return closed_loop.policy_controller(run._replace(guidance=guidance_of(per_env)))
 
 
 def validation_mse(run, dataset, settings: Settings, *, trials: int = 2, max_windows: int = 256,
@@ -238,9 +238,9 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
     decisions = decision_steps(dataset, cfg.sim.cycles)
     settings = grid(cand, lambda_max=lambda_max, taus=taus)
     P = len(settings.label)
-    seeds = rollout.seed_set("selection", episodes)
-    rollout.check_disjoint({"demos": rollout.dataset_seeds(dataset),
-                             "selection": seeds, "test": rollout.seed_set("test", 1000)})
+    seeds = closed_loop.seed_set("selection", episodes)
+    closed_loop.check_disjoint({"demos": closed_loop.dataset_seeds(dataset),
+                             "selection": seeds, "test": closed_loop.seed_set("test", 1000)})
     study_settings = {"version": STUDY_VERSION, "checkpoint": run.path.name, "step": int(run.step),
                       "episodes": int(episodes), "max_steps": int(max_steps), "sample_seed": int(sample_seed),
                       "trials": int(trials), "max_windows": int(max_windows), "s_t0_candidates": cand,
@@ -297,10 +297,10 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
         if r0 + me < len(batches):
             idx = batches[r0 + me]
             sub = _take(settings, np.repeat(idx, episodes))
-            res = rollout.closed_loop(env, grid_controller(run, sub), seeds * len(idx), max_steps=max_steps,
+            res = closed_loop.closed_loop(env, grid_controller(run, sub), seeds * len(idx), max_steps=max_steps,
                                        key=jax.random.PRNGKey(sample_seed), progress=progress and writer,
                                        desc=f"lambda study {sum(map(len, batches[:r0 + me + 1]))}/{len(todo)}")
-            m = rollout.rollout_metrics_of(res, cfg.sim, max_steps)
+            m = closed_loop.rollout_metrics_of(res, cfg.sim, max_steps)
             for j, i in enumerate(idx):
                 sl = slice(j * episodes, (j + 1) * episodes)
                 mi = metrics.RolloutMetrics(*[np.asarray(f)[sl] for f in m])

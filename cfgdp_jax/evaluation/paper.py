@@ -65,8 +65,8 @@ from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.dataset import load_dataset
 from cfgdp_jax.data.demos import make_demos
-from cfgdp_jax.evaluation import ablate_lambda, entropy, film, lambda_study, metrics, rollout
-from cfgdp_jax.evaluation.run_eval import EVAL_VERSION, evaluate, plot_termination_hist
+from cfgdp_jax.evaluation import ablate_lambda, closed_loop, entropy, film, lambda_study, metrics
+from cfgdp_jax.evaluation.evaluate import EVAL_VERSION, evaluate, plot_termination_hist
 from cfgdp_jax.evaluation.tables import format_value, markdown_table
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.api import LoadedRun, batched_act, inference_params, load_run, with_overrides
@@ -409,13 +409,13 @@ def figure3(path: Path, runs: dict, dataset, *, n_init: int = 3, max_steps: int 
     info = {}
     for j, (pol, run) in enumerate(runs.items()):
         env = cached_env(run.cfg.sim)
-        res = rollout.closed_loop(env, rollout.policy_controller(run), loop_seeds, max_steps=max_steps)
+        res = closed_loop.closed_loop(env, closed_loop.policy_controller(run), loop_seeds, max_steps=max_steps)
         info[pol] = {"seeds": seeds, "cycles": res.traces["cycles"][:, -1].tolist(),
-                     "length": [rollout.episode_end(res, i) for i in range(len(seeds))]}
+                     "length": [closed_loop.episode_end(res, i) for i in range(len(seeds))]}
         for r, d in enumerate(WRIST):
             ax = axes[r][j]
             for i, e in enumerate(val):
-                T = rollout.episode_end(res, i)
+                T = closed_loop.episode_end(res, i)
                 demo = dataset.qpos[dataset.episode_slice(int(e)), d]
                 ax.plot(np.arange(len(demo)), demo, color=f"C{i}", ls=":", lw=1)
                 ax.plot(np.arange(T), res.traces["qpos"][i, :T, d], color=f"C{i}", lw=1.2,
@@ -462,7 +462,7 @@ def work_of(scope: Scope) -> dict:
 
 def _has_eval(out_dir: Path, episodes: int) -> bool:
     """out_dir holds a finished evaluation of `episodes` rollouts by this evaluation code (for
-    the estimate only: run_eval.is_complete decides what is reused)."""
+    the estimate only: evaluate.is_complete decides what is reused)."""
     try:
         st = json.loads((out_dir / "metrics.json").read_text())["settings"]
         return st["version"] == EVAL_VERSION and st["episodes"] == episodes
@@ -573,10 +573,10 @@ def estimate_seconds(todo: list, dataset, *, episodes: int, seeds: int, selectio
     if cfg0 is None:
         return {"train_s": 0.0, "eval_s": 0.0, "other_s": 0.0, "total_s": 0.0, "train_step_s": {}}
     env = cached_env(cfg0.sim)
-    ctrl = rollout.scripted_controller(env)._replace(needs_images=True)
-    seeds_ = rollout.eval_seeds(episodes)
-    rollout.closed_loop(env, ctrl, seeds_, max_steps=2)  # compile
-    res = rollout.closed_loop(env, ctrl, seeds_, max_steps=8)
+    ctrl = closed_loop.scripted_controller(env)._replace(needs_images=True)
+    seeds_ = closed_loop.eval_seeds(episodes)
+    closed_loop.closed_loop(env, ctrl, seeds_, max_steps=2)  # compile
+    res = closed_loop.closed_loop(env, ctrl, seeds_, max_steps=8)
     per_step = (res.timing["physics_s"] + res.timing["render_s"]) / 8
     # one policy call of the closed loop: the evaluations' own shared program (api.batched_act)
     # on an observation window of their dtypes, so its compile is the evaluations' first
@@ -690,7 +690,7 @@ def control_data_dir(data: str) -> str:
 
 def eval_argv(run: Path, out: Path, episodes: int, record: int, overrides=()) -> list[str]:
     """The `cfgdp eval` command line of one of the report's test evaluations (what
-    run_eval.evaluate(load_run(run, overrides), out, episodes=..., record=...) computes)."""
+    evaluate.evaluate(load_run(run, overrides), out, episodes=..., record=...) computes)."""
     return ["eval", "--run", str(run), "--out", str(out), "--episodes", str(episodes), "--set", "test",
             "--record", str(record), "--no-progress", *overrides]
 
@@ -735,10 +735,10 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     root = Path(runs_root)
     dataset = load_dataset(data)
     # the protocol: demos, selection and test initial conditions never overlap
-    rollout.check_disjoint({"demos": rollout.dataset_seeds(dataset),
-                            "selection": rollout.seed_set("selection", max(selection_episodes, scope.film_seeds)),
-                            "test": rollout.seed_set("test", max(episodes, control_episodes)),
-                            "dev": rollout.seed_set("dev", max(episodes, control_episodes))})
+    closed_loop.check_disjoint({"demos": closed_loop.dataset_seeds(dataset),
+                            "selection": closed_loop.seed_set("selection", max(selection_episodes, scope.film_seeds)),
+                            "test": closed_loop.seed_set("test", max(episodes, control_episodes)),
+                            "dev": closed_loop.seed_set("dev", max(episodes, control_episodes))})
     cmds = []
     plan = []  # (policy, seed, config, run dir, steps already trained, dataset, its dir, overrides)
 
@@ -1008,12 +1008,12 @@ SIZES = {"episodes": "test rollouts a row", "selection_episodes": "selection rol
 
 
 def protocol(dataset, episodes: int, selection_episodes: int) -> dict:
-    seeds = rollout.dataset_seeds(dataset)
+    seeds = closed_loop.dataset_seeds(dataset)
     return {"demos": {"episodes": dataset.num_episodes, "seed_min": min(seeds) if seeds else None,
                       "seed_max": max(seeds) if seeds else None},
-            "selection": {"first_seed": rollout.SEED_SETS["selection"], "per_setting": selection_episodes},
-            "test": {"first_seed": rollout.SEED_SETS["test"], "per_run": episodes},
-            "dev": {"first_seed": rollout.SEED_SETS["dev"], "used": False}}
+            "selection": {"first_seed": closed_loop.SEED_SETS["selection"], "per_setting": selection_episodes},
+            "test": {"first_seed": closed_loop.SEED_SETS["test"], "per_run": episodes},
+            "dev": {"first_seed": closed_loop.SEED_SETS["dev"], "used": False}}
 
 
 def protocol_lines(dataset, data: str, episodes: int, selection_episodes: int, seeds: int,
@@ -1028,7 +1028,7 @@ def protocol_lines(dataset, data: str, episodes: int, selection_episodes: int, s
             "conditions) is chosen on it;",
             f"- test: PRNGKey({pr['test']['first_seed']:_} + i), {episodes} rollouts per trained run; "
             "only reported, nothing is chosen on it (a fresh range: the former test range "
-            f"PRNGKey({rollout.DEV_SEED_BASE:_} + i), looked at while the project was developed, is now the "
+            f"PRNGKey({closed_loop.DEV_SEED_BASE:_} + i), looked at while the project was developed, is now the "
             "dev set and plays no part here).", "",
             f"Table cells: the mean over {seeds} training seed(s) and a 95 % interval "
             + ("over seeds and rollouts (two-stage bootstrap: seeds, then rollouts; "

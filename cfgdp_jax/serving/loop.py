@@ -1,5 +1,5 @@
 """The closed loop through sessions (docs/serving.md): the simulator driven by PolicyClients over
-the wire, or by in-process Sessions, with evaluation's machinery (evaluation/rollout.closed_loop).
+the wire, or by in-process Sessions, with evaluation's machinery (evaluation/closed_loop.closed_loop).
 
     python -m cfgdp_jax.serving.loop --url ws://127.0.0.1:8765 --episodes 100 [--compare RUN] [--out F.json]
     python -m cfgdp_jax.serving.loop --url ws://127.0.0.1:8765 --latency 300 --compare RUN
@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 from cfgdp_jax import config as config_lib  # noqa: E402
 from cfgdp_jax.benchmarks.timing import summarize_ms  # noqa: E402
 from cfgdp_client import ChunkRunner, PolicyClient, blank_observation  # noqa: E402
-from cfgdp_jax.evaluation import rollout  # noqa: E402
+from cfgdp_jax.evaluation import closed_loop  # noqa: E402
 from cfgdp_jax.fileio import write_json_atomic  # noqa: E402
 from cfgdp_jax.policies.api import load_run  # noqa: E402
 from cfgdp_jax.serving.session import Session  # noqa: E402
@@ -69,7 +69,7 @@ def session_controller(sessions: Sequence, *, obs_horizon: int, exec_steps: int,
             st["last_t"][i] = ts[-1]
         return st, st["actions"].copy(), st["lam"].copy()
 
-    return rollout.Controller(name, T_o, n, True, init, act)
+    return closed_loop.Controller(name, T_o, n, True, init, act)
 
 
 def run_sessions(env, sessions: Sequence, seeds: Sequence[int], *, obs_horizon: int, exec_steps: int,
@@ -81,8 +81,8 @@ def run_sessions(env, sessions: Sequence, seeds: Sequence[int], *, obs_horizon: 
     for s, seed in zip(sessions, seeds):
         s.reset(seed=int(seed), allow_jump=allow_jump)
     ctrl = session_controller(sessions, obs_horizon=obs_horizon, exec_steps=exec_steps, name=desc)
-    res = rollout.closed_loop(env, ctrl, seeds, max_steps=max_steps, progress=progress, desc=desc)
-    return res, rollout.rollout_metrics_of(res, env.sim_cfg, max_steps)
+    res = closed_loop.closed_loop(env, ctrl, seeds, max_steps=max_steps, progress=progress, desc=desc)
+    return res, closed_loop.rollout_metrics_of(res, env.sim_cfg, max_steps)
 
 
 def compare(a, b) -> dict:
@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--url", default="ws://127.0.0.1:8765")
     p.add_argument("--token", default=None, help="default $CFGDP_SERVE_TOKEN")
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--seed-offset", type=int, default=rollout.DEV_SEED_BASE,
+    p.add_argument("--seed-offset", type=int, default=closed_loop.DEV_SEED_BASE,
                    help="rollout i starts from PRNGKey(offset + i) (default: the dev set, 10_000_000 + i)")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--compare", default=None, metavar="RUN", help="run in process too and compare")
@@ -182,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         out["latency"] = latency(first, local, obs, a.latency)
         print(out["latency"])
     else:
-        seeds = rollout.eval_seeds(a.episodes, a.seed_offset)
+        seeds = closed_loop.eval_seeds(a.episodes, a.seed_offset)
         env = cached_env(cfg.sim)
         kw = dict(obs_horizon=info["obs_horizon"], exec_steps=info["action_horizon"], max_steps=a.max_steps,
                   progress=True, allow_jump=a.allow_jump)

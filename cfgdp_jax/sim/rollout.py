@@ -150,7 +150,7 @@ def cut_episode(traj: dict, i: int, sim_cfg, *, seed: int, source: str, split: s
                 pose) -> dict:
     """Row i of batched trajectories [N, S, ...] (EPISODE_FIELDS, done, success) as an episode
     dict (data/episode.py, without images), cut after the first done frame. The one episode
-    cutter: scripted demos here, closed-loop rollouts in evaluation/rollout.py."""
+    cutter: scripted demos here, closed-loop rollouts in evaluation/closed_loop.py."""
     T = episode_end(traj["done"][i])
     ep = {k: np.asarray(traj[k][i, :T]).astype(dtype) for k, dtype in EPISODE_FIELDS.items()}
     x, y, yaw = (float(v) for v in pose)

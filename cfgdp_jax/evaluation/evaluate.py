@@ -1,5 +1,5 @@
-"""Closed-loop evaluation of a trained run into a directory: `evaluate(run, out_dir)` (used by
-`cfgdp eval`, the lambda ablation's closed-loop points and `cfgdp paper`).
+"""`cfgdp eval`: the closed-loop evaluation of a trained run into a directory, `evaluate(run,
+out_dir)` (also used by the lambda ablation's closed-loop points and `cfgdp paper`).
 
 Writes out_dir:
     metrics.json      settings, per-rollout arrays (seed, cycles, success, repetitive,
@@ -30,7 +30,7 @@ from cfgdp_jax import distributed, tracking
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.mcap_io import write_episode
 from cfgdp_jax.evaluation import metrics
-from cfgdp_jax.evaluation import rollout
+from cfgdp_jax.evaluation import closed_loop
 from cfgdp_jax.evaluation.tables import format_value, markdown_table
 from cfgdp_jax.evaluation.video import write_video
 from cfgdp_jax.fileio import save_figure_atomic, savez_atomic, to_jsonable, write_json_atomic, write_text_atomic
@@ -147,7 +147,7 @@ def _metrics_json(settings, summary, res, m, tr, ends, episodes) -> dict:
             "latency_ms_per_call": res.timing["policy_s"] * 1e3 / calls}
 
 
-def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offset: int = rollout.EVAL_SEED_BASE,
+def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offset: int = closed_loop.EVAL_SEED_BASE,
              record: int = 3, max_steps: int | None = None, sample_seed: int = 0, force: bool = False,
              overrides: Sequence[str] = (), progress: bool = True, log=_log.info) -> dict:
     """Closed-loop evaluation of a LoadedRun into out_dir; returns the metrics.json dict."""
@@ -155,7 +155,7 @@ def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offse
         raise ConfigError(f"--episodes={episodes}: must be >= 1")
     if record < 0:
         raise ConfigError(f"--record={record}: must be >= 0")
-    rollout.check_simulator_features(run)  # the closed loop drives the simulated robot
+    closed_loop.check_simulator_features(run)  # the closed loop drives the simulated robot
     cfg = run.cfg
     max_steps = int(max_steps or cfg.sim.max_steps)
     if max_steps < 1:
@@ -170,24 +170,24 @@ def evaluate(run, out_dir: str | os.PathLike, *, episodes: int = 100, seed_offse
         raise ConfigError(f"{out_dir}/metrics.json: holds an evaluation with other settings; "
                           f"pass --force to overwrite it (or --out for another directory)")
     env = cached_env(cfg.sim)
-    ctrl = rollout.policy_controller(run)
-    seeds = rollout.eval_seeds(episodes, seed_offset)
-    # several processes: the rollouts spread over them (rollout.closed_loop), process 0 writes
+    ctrl = closed_loop.policy_controller(run)
+    seeds = closed_loop.eval_seeds(episodes, seed_offset)
+    # several processes: the rollouts spread over them (closed_loop.closed_loop), process 0 writes
     writer = distributed.is_writer()
-    res = rollout.closed_loop(env, ctrl, seeds, max_steps=max_steps, record=range(min(record, episodes)),
+    res = closed_loop.closed_loop(env, ctrl, seeds, max_steps=max_steps, record=range(min(record, episodes)),
                         key=jax.random.PRNGKey(sample_seed), progress=progress and writer,
                         desc=f"eval {run.policy.name}", spread=True)
-    m = rollout.rollout_metrics_of(res, cfg.sim, max_steps)
+    m = closed_loop.rollout_metrics_of(res, cfg.sim, max_steps)
     summary = metrics.summarize(m)
     tr = res.traces
-    ends = np.array([rollout.episode_end(res, i) for i in range(episodes)])
+    ends = np.array([closed_loop.episode_end(res, i) for i in range(episodes)])
     if not writer:
         return json.loads(json.dumps(to_jsonable(_metrics_json(settings, summary, res, m, tr, ends, episodes))))
     out_dir.mkdir(parents=True, exist_ok=True)
     savez_atomic(out_dir / "traces.npz", seeds=res.seeds, pose=res.pose, episode_length=ends,
                  **{k: tr[k] for k in ("qpos", "action", "timestep", "cycles", "bolt_angle", "grasped",
                                         "in_end_zone", "phase", "done", "rested", "lam", "latency_ms")})
-    for ep_i, ep in enumerate(rollout.rollout_episodes(res, cfg.sim, source=f"rollout:{run.policy.name}")):
+    for ep_i, ep in enumerate(closed_loop.rollout_episodes(res, cfg.sim, source=f"rollout:{run.policy.name}")):
         write_episode(out_dir / f"rollout_{ep_i:03d}.mcap", ep, image_format=cfg.data.image_format,
                       jpeg_quality=cfg.data.jpeg_quality, overwrite=True)
         write_video(out_dir / f"rollout_{ep_i:03d}.mp4", ep, fps=cfg.sim.control_hz)
