@@ -298,7 +298,7 @@ def test_closed_loop_over_the_wire_equals_the_same_loop_in_process(server, run, 
     class Recording(Session):  # the S_t of the window each act call sampled from
         def act(self, obs):
             a = super().act(obs)
-            windows.append([float(o["timestep"]) for o in self.runner.history])
+            windows.append([float(t) for t in self.runner.window()["timestep"]])
             return a
 
     local = L.run_sessions(env, [Recording(run) for _ in seeds], seeds, allow_jump=True, **kw)

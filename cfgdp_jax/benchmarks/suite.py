@@ -33,7 +33,7 @@ from cfgdp_jax.data.synthetic import synthetic_episodes
 from cfgdp_jax.diffusion.guidance import guidance_from_config
 from cfgdp_jax.evaluation import closed_loop
 from cfgdp_jax.nn.layers import count_params
-from cfgdp_jax.policies import ensembling, make_policy
+from cfgdp_jax.policies import executor, make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
 from cfgdp_jax.policies.api import LoadedRun, inference_params, load_run, make_batched_act
 from cfgdp_jax.policies.base import spec_cameras
@@ -163,11 +163,11 @@ def policy_latency(cfg: Config, *, calls: int = 200, batch: int = 1, warmup: int
 
 
 def act_latency(cfg: Config, *, steps: int = 300, warmup: int = 20) -> list[dict]:
-    """One ACT step as the closed loop runs it (ensembling.make_batched_ensemble_step: policy
+    """One ACT step as the closed loop runs it (executor.ensemble_program: policy
     sample + temporal-ensembling update, one jitted call), batch 1, host -> host like `policy`;
     freshly initialised parameters of cfg."""
     run = _fresh_run(cfg)
-    init_fn, step_fn = ensembling.make_batched_ensemble_step(run)
+    init_fn, step_fn = executor.ensemble_program(run)
     norm = norm_lib.device_arrays(run.normalizer)
     wins = _raw_windows(run, 1)
     box = [init_fn(1)]

@@ -38,7 +38,7 @@ from cfgdp_jax.data.windows import build_window_index, gather_windows
 from cfgdp_jax.evaluation.evaluate import evaluate
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.api import check_dataset, with_overrides
-from cfgdp_jax.policies.base import executed_slice
+from cfgdp_jax.policies.executor import executed_slice
 from cfgdp_jax.policies.normalizer import normalize_batch
 
 _log = logging.getLogger(__name__)

@@ -8,7 +8,7 @@ MJX task, vmapped over N environments (docs/evaluation.md).
 The loop, per policy call (every `exec_steps` control steps: T_a for chunk execution, 1 for
 ACT's temporal ensembling):
   1. the observation window of every environment (the last T_o frames; at the start the first
-     frame is repeated, as the training windows and PolicyRunner pad) goes to the controller
+     frame is repeated: policies/executor.py, as PolicyRunner) goes to the controller
      in ONE batched call -> actions [N, n, 7] (joint units) and lambda [N];
   2. one jitted control step (vmapped over environments; MJX substeps in lax.fori_loop)
      runs n times and returns every step's observation and render inputs;
@@ -38,7 +38,7 @@ import numpy as np
 from cfgdp_jax import distributed
 from cfgdp_jax.evaluation.metrics import rollout_metrics
 from cfgdp_jax.config import ConfigError
-from cfgdp_jax.policies import api
+from cfgdp_jax.policies import api, executor
 from cfgdp_jax.sim import demonstrator
 from cfgdp_jax.sim import rollout as sim_rollout
 from cfgdp_jax.sim.env import Env
@@ -198,37 +198,24 @@ def check_simulator_features(run) -> None:
 
 
 def policy_controller(run) -> Controller:
-    """A trained policy (policies/api.LoadedRun) as a Controller.
-
-    Chunk execution: the run's batched act every T_a steps; temporal ensembling (ACT): the
-    batched ensemble step of policies/ensembling.py every step. Both sample with the run's
-    guidance (run.guidance, an argument of the shared jitted function: runs that differ only in
-    guidance values compile once) and return the lambda the sampler used (0 for DP and ACT,
-    which are unguided; 1 for cfgdp-nocfg).
+    """A trained policy (policies/api.LoadedRun) as a Controller: its execution over the N
+    environments (policies/executor.make_step, whatever the run's execution mode: T_a actions a
+    call for chunk execution, 1 for temporal ensembling), sampling with the run's guidance
+    (run.guidance, an argument of the shared jitted function: runs that differ only in guidance
+    values compile once) and returning the lambda the sampler used (0 for DP and ACT, which are
+    unguided; 1 for cfgdp-nocfg).
     A run trained on another robot's data (features other than the simulator's) is refused
     (check_simulator_features).
     """
     check_simulator_features(run)
     pol = run.policy
-    if pol.execution == "temporal_ensemble":
-        init_fn, step_fn = api.batched_ensemble_step(run)
+    step = api.batched_step(run)
 
-        def act(ens, window, t, key):
-            ens, a, lam = step_fn(run.params, window, ens, key, run.guidance)
-            return ens, np.asarray(a)[:, None, :], np.asarray(lam)
-
-        return Controller(pol.name, pol.obs_horizon, 1, True, lambda n, keys: init_fn(n), act)
-    if pol.execution != "chunk":
-        raise ValueError(f"policy {pol.name!r}: execution mode {pol.execution!r} not supported "
-                         "by closed_loop")
-    fn = api.batched_act(run)
-
-    def act_chunk(state, window, t, key):
-        actions, lam = fn(run.params, window, key, run.guidance)
+    def act(state, window, t, key):
+        state, actions, lam = step.act(run.params, window, state, key, run.guidance)
         return state, np.asarray(actions), np.asarray(lam)
 
-    return Controller(pol.name, pol.obs_horizon, pol.action_horizon, True, lambda n, keys: None,
-                      act_chunk)
+    return Controller(pol.name, pol.obs_horizon, step.exec_steps, True, lambda n, keys: step.init(n), act)
 
 
 def scripted_controller(env: Env, exec_steps: int = 8, obs_horizon: int = 2) -> Controller:
@@ -326,8 +313,6 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
     frames = [{k: np.asarray(snap0[k]) for k in TRACE_FIELDS}]  # one dict [N, ...] per frame
     render_in = [{k: np.asarray(snap0["render_" + k]) for k in ("qpos", "mocap_pos", "mocap_quat")}]
     actions_l, lam_l, lat_l = [], [], []
-    # images of the last T_o frames (all envs), and every frame of the recorded envs
-    hist: list[dict] = []
     rec_imgs = {i: {c: [] for c in CAMERA_NAMES} for i in record}
     all_rows = np.arange(N)
 
@@ -351,7 +336,7 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
         return img
 
     cur = render_frame(0, None, np.ones(N, bool))
-    hist = [cur] * T_o
+    hist = [cur]  # the rendered frames the next window needs, the last one frame t
     bar = None
     if progress:
         from cfgdp_jax.progress import Progress
@@ -363,13 +348,11 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
         done_now = gather(np.asarray(frames[t]["done"], bool))
         if done_now.all():
             break
-        # 1. the observation window: frames t - T_o + 1 .. t (clipped at 0)
-        idx = [max(0, t - T_o + 1 + j) for j in range(T_o)]
-        window = {"qpos": np.stack([frames[i]["qpos"] for i in idx], 1).astype(np.float32),
-                  "timestep": np.stack([frames[i]["timestep"] for i in idx], 1).astype(np.float32)}
+        # 1. the observation window: frames t - T_o + 1 .. t (clipped at 0; policies/executor.py)
+        window = {k: v.astype(np.float32) for k, v in
+                  executor.stack_window(frames, T_o, ("qpos", "timestep"), axis=1).items()}
         if ctrl.needs_images:
-            for c in CAMERA_NAMES:
-                window[c] = np.stack([h[c] for h in hist], 1)
+            window.update(executor.stack_window(hist, T_o, CAMERA_NAMES, axis=1))
         if spread:
             window = {k: gather(v) for k, v in window.items()}
         t0 = time.perf_counter()

@@ -45,7 +45,7 @@ from cfgdp_jax.evaluation.metrics import bootstrap_interval, histogram_entropy
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies import api
 from cfgdp_jax.policies.api import check_dataset, shared_fn
-from cfgdp_jax.policies.base import executed_slice
+from cfgdp_jax.policies.executor import executed_slice
 from cfgdp_jax.policies.normalizer import normalize_batch
 
 _log = logging.getLogger(__name__)

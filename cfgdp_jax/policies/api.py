@@ -6,15 +6,9 @@
 
 Observations are raw: one uint8 [H, W, 3] image per camera of the run's features (the
 simulator's: head, wrist); qpos float [J] (joint units); timestep int S_t. Actions [n, A] come
-back in joint units. The runner keeps the last T_o observations (at reset
-the first observation is repeated, matching the training windows' padding).
-
-Execution modes (base.Policy.execution) pick an executor from EXECUTORS:
-  "chunk"  (diffusion policies): every `act` call samples a chunk and returns the T_a actions
-           chunk[T_o-1 : T_o-1+T_a] to execute open loop before the next call.
-  "temporal_ensemble" (ACT): every call queries the policy and returns the one ensembled
-           action of this step (policies/ensembling.py).
-An executor is a factory(run, key) -> an object with reset() and act(obs_window) -> [n, 7].
+back in joint units. The runner keeps the last T_o observations; its window, the executed
+slice of a chunk and the execution mode (n = T_a for chunk execution, 1 for ACT's temporal
+ensembling) are policies/executor.py's, which the closed loop uses too.
 
 The guidance schedule (diffusion/guidance.Guidance) is resolved once from the run's config
 (`LoadedRun.guidance`) and passed to the jitted functions as an argument: `with_overrides`
@@ -38,11 +32,11 @@ from cfgdp_jax import checkpoint
 from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import Config, ConfigError
 from cfgdp_jax.diffusion.guidance import Guidance, guidance_from_config
-from cfgdp_jax.policies import ensembling, make_policy
+from cfgdp_jax.policies import executor, make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
 from cfgdp_jax.policies.observation import cast_params, compute_dtype
 from cfgdp_jax.data.features import RobotFeatures, config_features, is_simulator
-from cfgdp_jax.policies.base import DataSpec, Policy, executed_slice, spec_cameras
+from cfgdp_jax.policies.base import DataSpec, Policy, spec_cameras
 
 
 class LoadedRun(NamedTuple):
@@ -182,35 +176,7 @@ def make_batched_act(run: LoadedRun) -> Callable:
     timestep int or float [B, T_o]. guidance: a Guidance (run.guidance, or any other values:
     traced, so they compile nothing new).
     """
-    return _bind(_batched_act_program(run), run)
-
-
-def _batched_act_program(run: LoadedRun) -> Callable:
-    """The jitted fn(params, norm arrays, obs_window_batch, key, guidance) of make_batched_act:
-    the normaliser's arrays are an argument (normalizer.device_arrays), so runs of one
-    architecture share it."""
-    pol = run.policy
-    ex = executed_slice(pol.obs_horizon, pol.action_horizon)
-
-    norm0 = run.normalizer  # its static fields (cameras, image size): equal for every run of the key
-
-    def act(params, arrays, w, key, guidance):
-        norm = norm_lib.with_arrays(norm0, arrays)
-        chunk, lam = pol.sample(params, norm_lib.normalize_batch(norm, w), key, guidance)
-        return norm_lib.unnormalize_action(norm, chunk[:, ex]), lam
-
-    return jax.jit(act)
-
-
-def _bind(program: Callable, run: LoadedRun) -> Callable:
-    """program(params, norm, *rest) with the run's normaliser bound: fn(params, *rest)."""
-    norm = norm_lib.device_arrays(run.normalizer)
-
-    def fn(params, *rest):
-        return program(params, norm, *rest)
-
-    fn.program = program  # the shared jitted function (tests count its compiles)
-    return fn
+    return executor.chunk_act(run)
 
 
 def program_key(run: LoadedRun) -> str:
@@ -240,85 +206,42 @@ def shared_fn(run: LoadedRun, name: str, make: Callable[[], Any]) -> Any:
 
 def batched_act(run: LoadedRun) -> Callable:
     """make_batched_act(run), its jitted program shared (shared_fn)."""
-    return _bind(shared_fn(run, "batched_act", lambda: _batched_act_program(run)), run)
+    return executor.chunk_act(run, shared_fn)
 
 
 def batched_ensemble_step(run: LoadedRun) -> tuple[Callable, Callable]:
-    """ensembling.make_batched_ensemble_step(run), its program shared (shared_fn), the run's
-    normaliser bound: (init_fn(B), step_fn(params, obs_window_batch, ens, key, guidance))."""
-    init_fn, step_fn = shared_fn(run, "ensemble_step", lambda: ensembling.make_batched_ensemble_step(run))
-    return init_fn, _bind(step_fn, run)
+    """executor.ensemble_program(run), its program shared (shared_fn), the run's normaliser
+    bound: (init_fn(B), step_fn(params, obs_window_batch, ens, key, guidance))."""
+    return executor.ensemble_step(run, shared_fn)
 
 
-class ChunkExecutor:
-    """Diffusion-policy execution: one sampled chunk per call, T_a actions returned."""
-
-    def __init__(self, run: LoadedRun, key: jax.Array):
-        self.run = run
-        self._act = batched_act(run)
-        self._key = key
-        self._calls = 0
-        self.last_lambda: float | None = None
-
-    def reset(self) -> None:
-        self._calls = 0
-
-    def act(self, window: dict) -> np.ndarray:
-        k = jax.random.fold_in(self._key, self._calls)
-        self._calls += 1
-        batch = {n: np.asarray(v)[None] for n, v in window.items()}
-        out, lam = self._act(self.run.params, batch, k, self.run.guidance)
-        self.last_lambda = float(lam[0])
-        return np.asarray(out)[0]
-
-
-class TemporalEnsembleExecutor:
-    """ACT execution for ONE robot: act(window) queries the policy and returns [1, 7] actions
-    (joint units), the temporally ensembled action for this step; reset() empties the buffer."""
-
-    def __init__(self, run: LoadedRun, key: jax.Array):
-        self.run = run
-        self._init, self._step = batched_ensemble_step(run)
-        self._key = key
-        self.last_lambda = None
-        self.reset()
-
-    def reset(self) -> None:
-        self._ens = self._init(1)
-        self._calls = 0
-
-    def act(self, window: dict) -> np.ndarray:
-        k = jax.random.fold_in(self._key, self._calls)
-        self._calls += 1
-        batch = {n: np.asarray(v)[None] for n, v in window.items()}
-        self._ens, a, _ = self._step(self.run.params, batch, self._ens, k, self.run.guidance)
-        return np.asarray(a)  # [1, 7]
-
-
-EXECUTORS: dict[str, Callable[[LoadedRun, jax.Array], Any]] = {
-    "chunk": ChunkExecutor, "temporal_ensemble": TemporalEnsembleExecutor}
+def batched_step(run: LoadedRun) -> executor.Step:
+    """executor.make_step(run), its programs shared (shared_fn): the run's execution over B
+    environments, whatever its mode."""
+    return executor.make_step(run, shared_fn)
 
 
 class PolicyRunner:
     """Stateful wrapper for closed-loop control of ONE robot (evaluation, demos, ROS later).
 
     act(observation) returns the actions to execute now, [n, 7] joint units (n = T_a for
-    chunk execution). `info` holds the last call's latency (ms) and guidance lambda.
+    chunk execution, 1 for temporal ensembling: executor.exec_steps). `info` holds the last
+    call's latency (ms) and the guidance lambda the sampler used. Call c samples with
+    fold_in(key, c).
     """
 
     def __init__(self, run: LoadedRun, key: jax.Array | None = None):
         self.run = run
-        mode = run.policy.execution
-        if mode not in EXECUTORS:
-            raise ConfigError(f"policy {run.policy.name!r}: execution mode {mode!r} has no executor")
-        self.executor = EXECUTORS[mode](run, key if key is not None else jax.random.PRNGKey(0))
+        self.step = batched_step(run)  # ConfigError for an execution mode of no executor
+        self._key = key if key is not None else jax.random.PRNGKey(0)
         self.history: deque = deque(maxlen=run.policy.obs_horizon)
-        self.info: dict = {}
+        self.reset()
 
     def reset(self) -> None:
         self.history.clear()
-        self.executor.reset()
-        self.info = {}
+        self._state = self.step.init(1)
+        self._calls = 0
+        self.info: dict = {}
 
     def observe(self, observation: dict) -> None:
         """Add an observation to the history without acting: the frames a chunk's open-loop steps
@@ -328,20 +251,22 @@ class PolicyRunner:
         obs = {c.name: np.asarray(observation[c.name], np.uint8) for c in spec_cameras(self.run.spec)}
         obs.update(qpos=np.asarray(observation["qpos"], np.float32).reshape(-1),
                    timestep=np.float32(observation["timestep"]))
-        if not self.history:
-            for _ in range(self.history.maxlen):  # pad by repeating the first observation
-                self.history.append(obs)
-        else:
-            self.history.append(obs)
+        self.history.append(obs)
+
+    def window(self) -> dict:
+        """The observation window of the last observation (executor.stack_window: the first
+        observation repeated in front while there are fewer than T_o)."""
+        return executor.stack_window(list(self.history), self.run.policy.obs_horizon)
 
     def act(self, observation: dict) -> np.ndarray:
         self.observe(observation)
-        obs = self.history[-1]
-        window = {k: np.stack([o[k] for o in self.history]) for k in obs}
+        batch = {k: v[None] for k, v in self.window().items()}
+        key = jax.random.fold_in(self._key, self._calls)
+        self._calls += 1
         t = time.perf_counter()
-        out = self.executor.act(window)
-        self.info = {"latency_ms": (time.perf_counter() - t) * 1e3,
-                     "lambda": getattr(self.executor, "last_lambda", None)}
+        self._state, out, lam = self.step.act(self.run.params, batch, self._state, key, self.run.guidance)
+        out = np.asarray(out)[0]
+        self.info = {"latency_ms": (time.perf_counter() - t) * 1e3, "lambda": float(lam[0])}
         return out
 
 

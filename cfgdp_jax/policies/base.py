@@ -6,7 +6,7 @@ Batch (all normalised, see normalizer.py), B = batch, T_o = obs_horizon:
     timestep     float32 [B, T_o]  raw S_t (control steps since the episode start)
     action       float32 [B, horizon, A] in [-1, 1]  (training only; absent in `Obs`)
 Action index T_o - 1 of a predicted chunk is the action at the current (last observed) frame;
-the executed actions are chunk[T_o - 1 : T_o - 1 + T_a].
+the executed actions are chunk[T_o - 1 : T_o - 1 + T_a] (executor.executed_slice).
 """
 
 from __future__ import annotations
@@ -66,9 +66,9 @@ class Policy(NamedTuple):
         lam [B]): guidance is a diffusion/guidance.Guidance (the run's, passed explicitly);
         lam is the guidance factor the sampler used (CFG variants: lambda(S_t) at the last
         observed frame; cfgdp-nocfg: 1; dp and ACT, unguided: 0)
-    execution: how a runner turns chunks into executed actions: "chunk" (call every T_a
-        steps, execute chunk[T_o-1 : T_o-1+T_a]) or "temporal_ensemble" (ACT: call every step,
-        average the overlapping predictions; policies/ensembling.py)
+    execution: how chunks become executed actions, one of executor.MODES: "chunk" (call every
+        T_a steps, execute chunk[T_o-1 : T_o-1+T_a]) or "temporal_ensemble" (ACT: call every
+        step, average the overlapping predictions; policies/ensembling.py)
     Optional extras (None when a policy has no such notion):
     sample_lambda(params, obs, key, lam [B]) -> chunk: CFG sampling with an explicit lambda
     sample_branch(params, obs, key, cond: bool) -> chunk: one branch only (tests, analysis)
@@ -89,8 +89,3 @@ class Policy(NamedTuple):
     sample_branch: Optional[Callable[..., jax.Array]] = None
     eval_loss: Optional[Callable[..., jax.Array]] = None
 
-
-def executed_slice(obs_horizon: int, action_horizon: int) -> slice:
-    """The executed actions of a predicted chunk: chunk[T_o - 1 : T_o - 1 + T_a] (index T_o - 1
-    is the current frame's action). The one place the project writes it."""
-    return slice(int(obs_horizon) - 1, int(obs_horizon) - 1 + int(action_horizon))

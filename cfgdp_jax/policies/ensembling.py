@@ -19,18 +19,16 @@ Only the last `horizon` chunks can cover t, so the state is a fixed-size ring bu
                   .t      int32   []                     current step (0 at reset)
 
 All functions act on one environment; `jax.vmap` them over environments (the state is a
-pytree of arrays). `make_batched_ensemble_step` runs a loaded policy this way over many
-environments; policies/api.py's TemporalEnsembleExecutor runs it for one robot.
+pytree of arrays). policies/executor.py runs a loaded policy this way (`ensemble_program`),
+over many environments or one robot.
 """
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-
-from cfgdp_jax.policies import normalizer as norm_lib
 
 Array = jax.Array
 
@@ -96,34 +94,3 @@ def step(state: EnsembleState, chunk: Array, *, k: float = DEFAULT_K) -> tuple[E
     action = ensembled_action(state, k)
     return state._replace(t=state.t + 1), action
 
-
-def make_batched_ensemble_step(run: Any) -> tuple[Callable[[int], EnsembleState], Callable]:
-    """For a loaded run (policies/api.LoadedRun) of a policy with execution "temporal_ensemble":
-
-    init_fn(B) -> EnsembleState batched over B environments (leading axis B);
-    step_fn(params, norm arrays, obs_window_batch, ens, key, guidance) -> (ens, actions [B, 7]
-    in joint units, lam [B]), jitted; the run's normaliser's arrays are an argument
-    (normalizer.device_arrays), so runs of one architecture share the program.
-    obs_window_batch is raw, as api.make_batched_act takes it (uint8
-    images [B, T_o, H, W, 3], qpos [B, T_o, 7] joint units, timestep [B, T_o]). The policy is
-    queried every step. A chunk's index T_o - 1 is the current frame's action (base.py), so the
-    buffer holds chunk[T_o - 1:], horizon - T_o + 1 steps from the current frame on.
-    """
-    pol = run.policy
-    k = float(getattr(getattr(run.cfg, "act", None), "ensemble_k", DEFAULT_K))
-    t0 = pol.obs_horizon - 1
-    horizon, a_dim = pol.horizon - t0, run.spec.action_dim
-
-    def init_fn(batch: int) -> EnsembleState:
-        one = init(horizon, a_dim)
-        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), one)
-
-    norm0 = run.normalizer  # its static fields (cameras, image size)
-
-    def step_fn(params, arrays, window: dict, ens: EnsembleState, key: Array, guidance):
-        norm = norm_lib.with_arrays(norm0, arrays)
-        chunks, lam = pol.sample(params, norm_lib.normalize_batch(norm, window), key, guidance)
-        ens, a = jax.vmap(lambda s, c: step(s, c, k=k))(ens, chunks[:, t0:])
-        return ens, norm_lib.unnormalize_action(norm, a), lam
-
-    return init_fn, jax.jit(step_fn)

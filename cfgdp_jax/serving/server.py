@@ -29,10 +29,11 @@ from websockets.exceptions import ConnectionClosed, ConnectionClosedOK
 
 from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import ConfigError
+from cfgdp_jax.policies import executor
 from cfgdp_jax.policies.api import load_run
 from cfgdp_jax.policies.base import spec_cameras
 from cfgdp_jax.serving import protocol
-from cfgdp_jax.serving.session import JumpRefused, Session, exec_steps, run_info
+from cfgdp_jax.serving.session import JumpRefused, Session, run_info
 
 MAX_SEED = 2**31 - 1
 
@@ -260,7 +261,7 @@ def serve_run(run_dir, *, host: str = "127.0.0.1", port: int = protocol.DEFAULT_
         async with srv.serve(host, port) as s:
             bound = s.sockets[0].getsockname()[1]
             _log.info(f"serve: {run_.policy.name} ({run_dir}, step {run_.step}) on ws://{host}:{bound}; "
-                      f"T_o={srv.info['obs_horizon']}, T_a={exec_steps(run_)}, "
+                      f"T_o={srv.info['obs_horizon']}, T_a={executor.exec_steps(run_.policy)}, "
                       f"cameras {', '.join(f'{c} {v[0]}x{v[1]}' for c, v in ((c, i['size']) for c, i in srv.info['cameras_info'].items()))}, "
                       f"{srv.info['qpos_dim']} joints, {srv.info['action_dim']} actions, "
                       f"{srv.info['control_hz']:g} Hz ({srv.info['control_hz_source']}); safety "

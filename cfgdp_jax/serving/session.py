@@ -21,7 +21,7 @@ import numpy as np
 
 from cfgdp_jax import config as config_lib
 from cfgdp_jax.config import ConfigError
-from cfgdp_jax.policies import api
+from cfgdp_jax.policies import api, executor
 from cfgdp_jax.policies.base import spec_cameras
 from cfgdp_jax.policies.normalizer import action_range
 
@@ -29,11 +29,6 @@ from cfgdp_jax.policies.normalizer import action_range
 def obs_keys(run: api.LoadedRun) -> tuple[str, ...]:
     """The keys of an observation: the run's cameras, qpos, timestep."""
     return (*api.run_features(run).camera_names, "qpos", "timestep")
-
-
-def exec_steps(run: api.LoadedRun) -> int:
-    """Actions one act call returns: T_a for chunk execution, 1 for temporal ensembling."""
-    return int(run.policy.action_horizon) if run.policy.execution == "chunk" else 1
 
 
 def control_hz(run: api.LoadedRun) -> tuple[float, str]:
@@ -100,7 +95,7 @@ def run_info(run: api.LoadedRun, protocol: str) -> dict:
             "image_height": first["size"][0], "image_width": first["size"][1],
             "image_preprocessing": {k: v for k, v in first.items() if k != "encoder_input"},
             "cameras_info": cams,
-            "obs_horizon": int(run.policy.obs_horizon), "action_horizon": exec_steps(run),
+            "obs_horizon": int(run.policy.obs_horizon), "action_horizon": executor.exec_steps(run.policy),
             "prediction_horizon": int(run.policy.horizon), "execution": run.policy.execution,
             "control_hz": hz, "control_hz_source": hz_source, "qpos_dim": int(run.spec.qpos_dim),
             "action_dim": int(run.spec.action_dim),
@@ -162,7 +157,7 @@ def check_observation(run: api.LoadedRun, obs, where: str = "obs") -> dict:
 class Session:
     """reset(seed, allow_jump) starts an episode (empty history, sampling key PRNGKey(seed));
     observe(obs) adds a frame; act(obs) adds it and returns the actions [n, 7] (joint units),
-    clamped (module doc). `last` holds the last act's S_t, lambda (None without guidance),
+    clamped (module doc). `last` holds the last act's S_t, lambda (the sampler's: 0 for dp and ACT),
     policy latency (ms) and how many action values the clamps changed."""
 
     def __init__(self, run: api.LoadedRun, seed: int = 0):
@@ -201,7 +196,6 @@ class Session:
             before = prev[k] if 0 <= k < len(prev) else prev[-1]
         out, n_clamped = self.limits.clamp(a, before)
         self.sent = (float(o["timestep"]), out)
-        lam = self.runner.info.get("lambda")
-        self.last = {"timestep": o["timestep"], "lambda": None if lam is None else float(lam),
+        self.last = {"timestep": o["timestep"], "lambda": float(self.runner.info["lambda"]),
                      "policy_ms": float(self.runner.info["latency_ms"]), "clamped": n_clamped}
         return out

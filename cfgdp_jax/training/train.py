@@ -52,7 +52,8 @@ from cfgdp_jax.optim.ema import ema_decay, ema_init, ema_update
 from cfgdp_jax.optim.schedules import linear_warmup, warmup_cosine
 from cfgdp_jax.policies import make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
-from cfgdp_jax.policies.base import DataSpec, Policy, executed_slice, spec_from_features, spec_json
+from cfgdp_jax.policies.base import DataSpec, Policy, spec_from_features, spec_json
+from cfgdp_jax.policies.executor import executed_slice
 from cfgdp_jax.training.plots import plot_loss_curve
 from cfgdp_jax.training.sharding import Placement, make_placement
 
