@@ -152,9 +152,7 @@ class PolicyConfig:
                   "n_groups", "diffusion_step_embed_dim", "step_embed_dim",
                   "num_train_timesteps", "num_inference_steps", "tau", "sampler_unroll",
                   "image_downsample")
-        if self.name not in POLICY_NAMES:
-            raise ConfigError(f"policy.name={self.name!r}: unknown policy "
-                              f"(choose from {', '.join(POLICY_NAMES)})")
+        policy_entry(self.name)  # ConfigError for a name of no policy
         if self.action_horizon > self.horizon:
             raise ConfigError(f"policy.action_horizon={self.action_horizon}: must be <= "
                               f"policy.horizon={self.horizon}")
@@ -202,8 +200,88 @@ class PolicyConfig:
                               f"policy.num_train_timesteps={self.num_train_timesteps}")
 
 
-POLICY_NAMES = ("dp", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep", "act")  # the one list of policies
-DIFFUSION_POLICIES = ("dp", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep")
+# ----------------------------------------------------------------------------------------------
+# The policy registry: every policy's name, factory, config section, preset and inference settings
+# ----------------------------------------------------------------------------------------------
+
+
+class PolicyEntry(typing.NamedTuple):
+    """One policy of POLICIES. Everything that depends on which policy a run is reads it here.
+
+    factory: "module:function" of its `(cfg, spec) -> Policy` in cfgdp_jax.policies (imported
+        by policies.make_policy, so that this module imports no policy code)
+    section: the config section of its own settings besides policy.* (a field of Config), or None
+    preset: preset(base Config) -> {path: value}, what policy.name=<it> changes in a preset
+        before the user's overrides (get_config), or None
+    inference_settings: the settings of its section that only inference reads (INFERENCE_SETTINGS)
+    compute_dtype: whether it samples in policy.compute_dtype (inference casts its parameters once)
+    variants: {name: key=value settings}: named recipes of it that are no policy.name of their own
+        (the paper's act-step: ACT with the step token), for policy_settings
+    """
+
+    factory: str
+    section: str | None = None
+    preset: typing.Callable[..., dict] | None = None
+    inference_settings: tuple[str, ...] = ()
+    compute_dtype: bool = True
+    variants: Mapping[str, tuple[str, ...]] = types.MappingProxyType({})
+
+
+def _act_policy_preset(base) -> dict[str, Any]:
+    """What `policy.name=act` changes in a preset (before the user's overrides; docs/act.md):
+    ACT's own optimiser settings (paper: AdamW lr 1e-5, weight decay 1e-4; cpu and long: 8,000
+    steps at batch 32, lr 2e-4). It keeps the preset's observation window (T_o = 2): with the
+    original's single frame (`policy.obs_horizon=1`) it grasps in a third of the K = 1 control's
+    rollouts, with two frames in 97-100 %."""
+    out: dict[str, Any] = {"train.weight_decay": 1e-4}
+    if base.name == "paper":
+        out.update({"train.lr": 1e-5})
+    elif base.name in ("cpu", "long"):
+        out.update({"train.batch_size": 32, "train.num_steps": 8000, "train.lr": 2e-4,
+                    "train.warmup_steps": 100})
+    return out
+
+
+_DIFFUSION = "cfgdp_jax.policies.diffusion:make_diffusion_policy"
+POLICIES: dict[str, PolicyEntry] = {
+    "dp": PolicyEntry(_DIFFUSION),
+    "cfgdp": PolicyEntry(_DIFFUSION),
+    "cfgdp-nocfg": PolicyEntry(_DIFFUSION),
+    "cfgdp-nostep": PolicyEntry(_DIFFUSION),
+    "act": PolicyEntry("cfgdp_jax.policies.act:make_act_policy", section="act", preset=_act_policy_preset,
+                       inference_settings=("act.temporal_ensemble", "act.ensemble_k", "act.z_mode"),
+                       compute_dtype=False, variants={"act-step": ("act.step_token=true",)}),
+}
+POLICY_NAMES = tuple(POLICIES)  # the one list of policies
+
+
+def policy_entry(name: str) -> PolicyEntry:
+    """The registry entry of policy `name` (ConfigError naming policy.name if there is none)."""
+    if name not in POLICIES:
+        raise ConfigError(f"policy.name={name!r}: unknown policy (choose from {', '.join(POLICY_NAMES)})")
+    return POLICIES[name]
+
+
+def policy_sections() -> tuple[str, ...]:
+    """The config sections that belong to one policy each (PolicyEntry.section)."""
+    return tuple(dict.fromkeys(e.section for e in POLICIES.values() if e.section))
+
+
+def unused_sections(name: str) -> tuple[str, ...]:
+    """The policy sections policy `name` does not read (another policy's)."""
+    return tuple(sec for sec in policy_sections() if sec != policy_entry(name).section)
+
+
+def policy_settings(name: str) -> tuple[str, ...]:
+    """The key=value settings that make policy `name`: its policy.name, or for a variant
+    (PolicyEntry.variants, e.g. act-step) its policy's name and the variant's settings."""
+    if name in POLICIES:
+        return (f"policy.name={name}",)
+    for base, entry in POLICIES.items():
+        if name in entry.variants:
+            return (f"policy.name={base}", *entry.variants[name])
+    variants = [v for e in POLICIES.values() for v in e.variants]
+    raise ConfigError(f"policy {name!r}: unknown (choose from {', '.join(POLICY_NAMES + tuple(variants))})")
 
 
 @dataclass(frozen=True)
@@ -407,8 +485,8 @@ GUIDANCE_SETTINGS = ("policy.lambda_max", "policy.lambda_mode", "policy.s_t0", "
 # Settings only inference reads (the trained parameters do not depend on them): a resumed
 # training run and an evaluation both accept a change. The others rebuild the policy.
 INFERENCE_SETTINGS = GUIDANCE_SETTINGS + ("policy.sampler", "policy.num_inference_steps",
-                                          "policy.sampler_unroll", "policy.clip_sample",
-                                          "act.temporal_ensemble", "act.ensemble_k", "act.z_mode")
+                                          "policy.sampler_unroll", "policy.clip_sample") + tuple(
+    f for e in POLICIES.values() for f in e.inference_settings)
 # How long and how verbosely training runs, and where it is tracked: a resumed run accepts a change.
 BOOKKEEPING_SETTINGS = ("train.num_steps", "train.log_every", "train.val_every",
                         "train.checkpoint_every", "train.keep_checkpoints", "train.devices",
@@ -426,11 +504,11 @@ def is_resumable_change(path: str) -> bool:
 
 def is_training_setting(path: str) -> bool:
     """Whether `path` shaped what a run learned, so evaluation cannot change it: every policy.*,
-    act.* and train.* setting except the inference and bookkeeping ones, and the camera size.
+    train.* and policy section (act.*) setting except the inference and bookkeeping ones, and the camera size.
     The task (other sim.* settings) and the data format may change at evaluation."""
     if path in TRAINED_SIM_SETTINGS:
         return True
-    return path.split(".", 1)[0] in ("policy", "act", "train") and not is_resumable_change(path)
+    return path.split(".", 1)[0] in ("policy", "train", *policy_sections()) and not is_resumable_change(path)
 
 
 def config_diff(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> list[str]:
@@ -513,29 +591,10 @@ def _preset_long() -> Config:
 PRESETS = {"tiny": _preset_tiny, "cpu": _preset_cpu, "long": _preset_long, "paper": _preset_paper}
 
 
-def _act_policy_preset(base: Config) -> dict[str, Any]:
-    """What `policy.name=act` changes in a preset (before the user's overrides; docs/act.md):
-    ACT's own optimiser settings (paper: AdamW lr 1e-5, weight decay 1e-4; cpu and long: 8,000
-    steps at batch 32, lr 2e-4). It keeps the preset's observation window (T_o = 2): with the
-    original's single frame (`policy.obs_horizon=1`) it grasps in a third of the K = 1 control's
-    rollouts, with two frames in 97-100 %."""
-    out: dict[str, Any] = {"train.weight_decay": 1e-4}
-    if base.name == "paper":
-        out.update({"train.lr": 1e-5})
-    elif base.name in ("cpu", "long"):
-        out.update({"train.batch_size": 32, "train.num_steps": 8000, "train.lr": 2e-4,
-                    "train.warmup_steps": 100})
-    return out
-
-
-# Per-policy preset adjustments: policy name -> (preset) -> overrides applied before the user's.
-POLICY_PRESETS = {"act": _act_policy_preset}
-
-
 def get_config(name: str = "cpu", overrides: Iterable[str] | Mapping[str, Any] = ()) -> Config:
     """The preset `name` with `key=value` overrides applied, validated.
 
-    If the (overridden) policy.name has an entry in POLICY_PRESETS, its adjustments of the
+    If the (overridden) policy.name has a preset (PolicyEntry.preset), its adjustments of the
     preset (e.g. act: ACT's train settings) come first and the
     user's overrides are applied on top of them, so an explicit override always wins.
     """
@@ -545,7 +604,7 @@ def get_config(name: str = "cpu", overrides: Iterable[str] | Mapping[str, Any] =
     if not isinstance(overrides, Mapping):
         overrides = list(overrides)
     cfg = apply_overrides(base, overrides)
-    policy_preset = POLICY_PRESETS.get(cfg.policy.name)
+    policy_preset = policy_entry(cfg.policy.name).preset
     if policy_preset is not None:  # per-policy settings, then the user's overrides on top
         cfg = apply_overrides(apply_overrides(base, policy_preset(base)), overrides)
     cfg.validate()

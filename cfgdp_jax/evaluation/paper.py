@@ -80,14 +80,12 @@ _log = logging.getLogger(__name__)
 # what the paper trains, in report order (act-step beyond the paper: ACT with S_t as an input token)
 POLICIES = ("dp", "act", "act-step", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep")
 TABLE_POLICIES = ("dp", "act", "cfgdp")
-# The settings that train a paper policy whose name is not a policy.name of its own.
-POLICY_SETTINGS = {"act-step": ("policy.name=act", "act.step_token=true")}
 
 
 def policy_settings(pol: str) -> tuple[str, ...]:
-    """The key=value settings that train the paper's policy `pol` (its policy.name, and for
-    act-step the step token)."""
-    return POLICY_SETTINGS.get(pol, (f"policy.name={pol}",))
+    """The key=value settings that train the paper's policy `pol` (its policy.name, and for a
+    variant such as act-step its settings: config.policy_settings)."""
+    return config_lib.policy_settings(pol)
 
 
 def train_flags(pol: str) -> str:

@@ -129,7 +129,8 @@ def with_overrides(run: LoadedRun, overrides: Sequence[str] = ()) -> LoadedRun:
                               f"was trained with {old[sec][name]!r}); evaluation takes inference "
                               f"settings ({', '.join(config_lib.INFERENCE_SETTINGS)}) and the task's sim.*")
     policy = run.policy
-    if any(f.split(".")[0] in ("policy", "act") and f not in config_lib.GUIDANCE_SETTINGS for f in changed):
+    if any(f.split(".")[0] in ("policy", *config_lib.policy_sections()) and f not in config_lib.GUIDANCE_SETTINGS
+           for f in changed):
         policy = make_policy(cfg, run.spec)
         template = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
         same = jax.tree_util.tree_structure(template) == jax.tree_util.tree_structure(run.params) and all(
@@ -142,9 +143,10 @@ def with_overrides(run: LoadedRun, overrides: Sequence[str] = ()) -> LoadedRun:
 
 
 def inference_params(cfg, params):
-    """Parameters as the sampler uses them: cast once to policy.compute_dtype for the diffusion
-    policies (bf16 halves the weight traffic of every denoising step); unchanged otherwise."""
-    if cfg.policy.name == "act" or cfg.policy.compute_dtype == "float32":
+    """Parameters as the sampler uses them: cast once to policy.compute_dtype for the policies
+    that sample in it (PolicyEntry.compute_dtype: the diffusion policies; bf16 halves the weight
+    traffic of every denoising step); unchanged otherwise."""
+    if not config_lib.policy_entry(cfg.policy.name).compute_dtype or cfg.policy.compute_dtype == "float32":
         return params
     return cast_params(params, compute_dtype(cfg.policy))
 
@@ -181,12 +183,13 @@ def make_batched_act(run: LoadedRun) -> Callable:
 
 def program_key(run: LoadedRun) -> str:
     """What a run's compiled inference programs depend on: the policy's architecture and
-    sampler (policy.* but the guidance values, act.*) and its DataSpec. Runs with equal keys
+    sampler (policy.* but the guidance values, the policy sections: act.*) and its DataSpec. Runs with equal keys
     (the same recipe on other demos, other seeds, other guidance values) run the same
     programs with their own parameters and normalisers."""
     d = config_lib.to_dict(run.cfg)
     policy = {k: v for k, v in d["policy"].items() if f"policy.{k}" not in config_lib.GUIDANCE_SETTINGS}
-    return json.dumps([policy, d.get("act"), run.spec._asdict()], sort_keys=True, default=str)
+    sections = [d.get(sec) for sec in config_lib.policy_sections()]
+    return json.dumps([policy, *sections, run.spec._asdict()], sort_keys=True, default=str)
 
 
 _SHARED: dict = {}

@@ -24,7 +24,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from cfgdp_jax.config import DIFFUSION_POLICIES, Config
+from cfgdp_jax.config import Config
 from cfgdp_jax.diffusion.guidance import Guidance, cfg_mix, guidance_lambda
 from cfgdp_jax.diffusion.samplers import sample as diffusion_sample
 from cfgdp_jax.diffusion.schedule import add_noise, make_schedule
@@ -44,11 +44,12 @@ def global_cond_dim(cfg: Config, spec: DataSpec) -> int:
 
 
 def make_diffusion_policy(cfg: Config, spec: DataSpec) -> Policy:
-    """The Policy for cfg.policy.name in DIFFUSION_POLICIES (see the module docstring)."""
+    """The Policy for cfg.policy.name, one of dp, cfgdp, cfgdp-nocfg, cfgdp-nostep (see the
+    module docstring)."""
     pc = cfg.policy
     name = pc.name
-    if name not in DIFFUSION_POLICIES:
-        raise ValueError(f"make_diffusion_policy: {name!r} is not one of {DIFFUSION_POLICIES}")
+    if name not in _USES_STEP:
+        raise ValueError(f"make_diffusion_policy: {name!r} is not one of {tuple(_USES_STEP)}")
     uses_step, is_cfg = _USES_STEP[name], _IS_CFG[name]
     cond_source = _COND_SOURCE.get(name)
     p_uncond = pc.p_uncond if is_cfg else 0.0

@@ -196,6 +196,7 @@ class Session:
             before = prev[k] if 0 <= k < len(prev) else prev[-1]
         out, n_clamped = self.limits.clamp(a, before)
         self.sent = (float(o["timestep"]), out)
-        self.last = {"timestep": o["timestep"], "lambda": float(self.runner.info["lambda"]),
+        lam = self.runner.info.get("lambda")
+        self.last = {"timestep": o["timestep"], "lambda": None if lam is None else float(lam),
                      "policy_ms": float(self.runner.info["latency_ms"]), "clamped": n_clamped}
         return out

@@ -597,7 +597,7 @@ def check_run_settings(cfg: Config, run_dir: str | os.PathLike, dataset=None) ->
     if not saved_cfg_path.exists():
         return
     saved = config_lib.with_settings_added_later(json.loads(saved_cfg_path.read_text()))
-    ignore = ("data.",) + (("act.",) if cfg.policy.name != "act" else ())  # not used here
+    ignore = ("data.", *(f"{sec}." for sec in config_lib.unused_sections(cfg.policy.name)))  # not used here
     diff = [d for d in config_lib.config_diff(saved, config_lib.to_dict(cfg))
             if not config_lib.is_resumable_change(d) and not d.startswith(ignore)]
     if diff:
