@@ -183,9 +183,9 @@ def make_batched_act(run: LoadedRun) -> Callable:
 
 def program_key(run: LoadedRun) -> str:
     """What a run's compiled inference programs depend on: the policy's architecture and
-    sampler (policy.* but the guidance values, the policy sections: act.*) and its DataSpec. Runs with equal keys
-    (the same recipe on other demos, other seeds, other guidance values) run the same
-    programs with their own parameters and normalisers."""
+    sampler (policy.* but the guidance values, the policy sections such as act.*) and its
+    DataSpec. Runs with equal keys (the same recipe on other demos, other seeds, other guidance
+    values) run the same programs with their own parameters and normalisers."""
     d = config_lib.to_dict(run.cfg)
     policy = {k: v for k, v in d["policy"].items() if f"policy.{k}" not in config_lib.GUIDANCE_SETTINGS}
     sections = [d.get(sec) for sec in config_lib.policy_sections()]
