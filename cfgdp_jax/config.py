@@ -504,8 +504,8 @@ def is_resumable_change(path: str) -> bool:
 
 def is_training_setting(path: str) -> bool:
     """Whether `path` shaped what a run learned, so evaluation cannot change it: every policy.*,
-    train.* and policy section (act.*) setting except the inference and bookkeeping ones, and the camera size.
-    The task (other sim.* settings) and the data format may change at evaluation."""
+    train.* and policy section (act.*) setting except the inference and bookkeeping ones, and
+    the camera size. The task (other sim.* settings) and the data format may change at evaluation."""
     if path in TRAINED_SIM_SETTINGS:
         return True
     return path.split(".", 1)[0] in ("policy", "train", *policy_sections()) and not is_resumable_change(path)
