@@ -24,10 +24,10 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from cfgdp_jax.config import policy_settings  # imports neither jax nor mujoco
+
 ROOT = Path(__file__).resolve().parents[1]
-POLICIES = {"dp": ("policy.name=dp",), "cfgdp": ("policy.name=cfgdp",),
-            "cfgdp-nocfg": ("policy.name=cfgdp-nocfg",),
-            "act-step": ("policy.name=act", "act.step_token=true")}
+POLICIES = {p: policy_settings(p) for p in ("dp", "cfgdp", "cfgdp-nocfg", "act-step")}
 
 
 def _run(cmd: list[str], log: Path) -> None:
