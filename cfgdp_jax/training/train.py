@@ -52,7 +52,8 @@ from cfgdp_jax.optim.ema import ema_decay, ema_init, ema_update
 from cfgdp_jax.optim.schedules import linear_warmup, warmup_cosine
 from cfgdp_jax.policies import make_policy
 from cfgdp_jax.policies import normalizer as norm_lib
-from cfgdp_jax.policies.base import DataSpec, Policy, executed_slice, spec_from_features, spec_json
+from cfgdp_jax.policies.base import DataSpec, Policy, spec_from_features, spec_json
+from cfgdp_jax.policies.executor import executed_slice
 from cfgdp_jax.training.plots import plot_loss_curve
 from cfgdp_jax.training.sharding import Placement, make_placement
 
@@ -596,7 +597,7 @@ def check_run_settings(cfg: Config, run_dir: str | os.PathLike, dataset=None) ->
     if not saved_cfg_path.exists():
         return
     saved = config_lib.with_settings_added_later(json.loads(saved_cfg_path.read_text()))
-    ignore = ("data.",) + (("act.",) if cfg.policy.name != "act" else ())  # not used here
+    ignore = ("data.", *(f"{sec}." for sec in config_lib.unused_sections(cfg.policy.name)))  # not used here
     diff = [d for d in config_lib.config_diff(saved, config_lib.to_dict(cfg))
             if not config_lib.is_resumable_change(d) and not d.startswith(ignore)]
     if diff:
