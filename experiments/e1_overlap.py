@@ -29,7 +29,8 @@ runtime.setup_environment()
 
 from cfgdp_jax import fileio  # noqa: E402
 from cfgdp_jax.config import get_config  # noqa: E402
-from cfgdp_jax.data.stats import cycle_end_steps, overlap_coefficient, step_threshold_accuracy  # noqa: E402
+from cfgdp_jax.data.stats import (cycle_end_steps, overlap_coefficient, step_rule_ceiling,  # noqa: E402
+                                  step_threshold_accuracy)
 from cfgdp_jax.sim.rollout import generate_episodes  # noqa: E402
 
 # E1's levels: the default demonstrator (the episode's speed factor, pauses before cycle 1 only)
@@ -70,10 +71,12 @@ def level_overlap(sim_cfg, seeds) -> dict:
         pairs[f"{k}-{k + 1}"] = {"overlap": overlap_coefficient(a, b), "threshold_accuracy": step_threshold_accuracy(a, b),
                                  "range_a": [int(a.min()), int(a.max())], "range_b": [int(b.min()), int(b.max())]}
     return {"success": float(np.mean([ep["meta"]["success"] for ep in eps])),
+            "step_rule_ceiling": step_rule_ceiling(t),
             "length_mean": float(np.mean([ep["meta"]["length"] for ep in eps])),
             "decision_mean": t.mean(0).round(1).tolist(), "decision_std": t.std(0).round(1).tolist(),
             "pairs": pairs, "max_overlap": max(p["overlap"] for p in pairs.values()),
-            "min_threshold_accuracy": min(p["threshold_accuracy"] for p in pairs.values())}
+            "min_threshold_accuracy": min(p["threshold_accuracy"] for p in pairs.values()),
+            "decision_steps": t.tolist()}
 
 
 def main(argv=None) -> int:
@@ -94,7 +97,7 @@ def main(argv=None) -> int:
             r["max_steps"] = cfg.max_steps
             out["results"][f"K={K} {name}"] = r
             print(f"K={K} {name:5s}: max overlap {r['max_overlap']:.2f}, min threshold accuracy "
-                  f"{r['min_threshold_accuracy']:.2f}, demos {100 * r['success']:.0f} % success, "
+                  f"{r['min_threshold_accuracy']:.2f}, step-rule ceiling {100 * r['step_rule_ceiling']:.1f} %, demos {100 * r['success']:.0f} % success, "
                   f"decisions at {r['decision_mean']} +- {r['decision_std']} ({time.time() - t0:.0f} s)", flush=True)
             fileio.write_json_atomic(Path(a.out), out)
     return 0

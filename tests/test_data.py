@@ -452,6 +452,25 @@ def test_decision_overlap_on_hand_made_cycle_ends():
         overlap_coefficient([], [1])
 
 
+def test_step_rule_ceiling_on_hand_made_decision_steps():
+    """The best "release once S_t >= theta" rule, by hand: disjoint release ranges -> 1; a
+    brute force over every integer theta agrees on a random sample; an episode whose K-th
+    decision comes before another's (K-1)-th caps the rule."""
+    from cfgdp_jax.data.stats import step_rule_ceiling
+
+    # K = 2: decisions at the grasp, cycle 1, cycle 2
+    assert step_rule_ceiling([[30, 50, 80], [32, 52, 84]]) == 1.0
+    # episode 2's cycle-1 end (90) is after episode 1's cycle-2 end (80): one of the two fails
+    assert step_rule_ceiling([[30, 50, 80], [30, 90, 120]]) == 0.5
+    rng = np.random.default_rng(0)
+    t = np.cumsum(rng.integers(5, 60, size=(300, 4)), axis=1)
+    brute = max(np.mean((t[:, -2] < th) & (th <= t[:, -1])) for th in range(0, int(t.max()) + 2))
+    assert step_rule_ceiling(t) == pytest.approx(brute)
+    assert 0.0 < brute < 1.0
+    with pytest.raises(ValueError, match="decision steps"):
+        step_rule_ceiling([30, 50])
+
+
 # ----------------------------------------------------------------------------------------------
 # The demos command (with a stand-in simulator)
 # ----------------------------------------------------------------------------------------------

@@ -96,6 +96,21 @@ def step_threshold_accuracy(a: Sequence[int], b: Sequence[int]) -> float:
     return float(max(0.5, np.max((tpr + tnr) / 2)))
 
 
+def step_rule_ceiling(t) -> float:
+    """The best success of a policy whose only cue at the look-alike decision states is S_t and
+    which keeps the demos' timing: "release once S_t >= theta", best theta. It succeeds where
+    t_{K-1} < theta <= t_K (every earlier decision says stroke, the K-th says release); t is
+    [N, K + 1] decision steps. With disjoint ranges it is 1; it is what the overlap costs a
+    perfect step-conditioned policy (the cycle counts of decision k stand for the settle that
+    follows them, a constant offset up to the cycle's own speed)."""
+    t = np.asarray(t, np.int64)
+    if t.ndim != 2 or t.shape[1] < 2 or t.shape[0] == 0:
+        raise ValueError(f"step_rule_ceiling: decision steps [N, K + 1] with K >= 1, got shape {t.shape}")
+    a, b = t[:, -2], t[:, -1]
+    thetas = np.unique(np.r_[a + 1, b])
+    return float(max(((a < th) & (th <= b)).mean() for th in thetas))
+
+
 def episode_cycles(dataset) -> list[np.ndarray]:
     """The `cycles` array of each episode of a Dataset (data/dataset.py)."""
     return [dataset.cycles[dataset.episode_slice(e)] for e in range(dataset.num_episodes)]
