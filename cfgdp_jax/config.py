@@ -41,6 +41,17 @@ class SimConfig:
     rest_steps: int = 10  # done after resting this many control steps in the end-zone (1 s)
     speed_spread: float = 0.1  # demo speed factor drawn from U[1 - s, 1 + s]
     max_pause_steps: int = 3  # longest random pause the demonstrator inserts between phases
+    # Timing spread between cycles (docs/sim.md, "Timing spread"): each cycle's two strokes are
+    # further scaled by its own factor g_k ~ U[1 - c, 1 + c], and the settle after each return
+    # stroke but the last, and the settle before cycle 1, is lengthened by a pause drawn from
+    # 0..cycle_pause_steps control steps (every cycle starts after a pause of its own).
+    # 0 and 0 (the default): the demonstrator of before, bit for bit.
+    cycle_speed_spread: float = 0.0
+    cycle_pause_steps: int = 0
+    # how far the bolt sinks per 60 deg of tightening (one cycle of the paper's stroke), in mm: the
+    # scene's only visual trace of the count (0.4: invisible at the policy's image sizes; 2-3: a
+    # weak visual count, docs/sim.md, "A visual count")
+    bolt_sink_mm: float = 0.4
     workpiece_xy_range: float = 0.04  # m, workpiece x and y drawn from U[-r, r] around nominal
     workpiece_yaw_range_deg: float = 15.0
     solver_iterations: int = 2  # Newton iterations (MJX)
@@ -80,6 +91,12 @@ class SimConfig:
             raise ConfigError(f"sim.speed_spread={self.speed_spread}: must be in [0, 0.5)")
         if self.max_pause_steps < 0:
             raise ConfigError(f"sim.max_pause_steps={self.max_pause_steps}: must be >= 0")
+        if not 0.0 <= self.cycle_speed_spread < 0.5:
+            raise ConfigError(f"sim.cycle_speed_spread={self.cycle_speed_spread}: must be in [0, 0.5)")
+        if not 0.0 <= self.bolt_sink_mm <= 5.0:
+            raise ConfigError(f"sim.bolt_sink_mm={self.bolt_sink_mm}: must be in [0, 5] (mm per 60 deg)")
+        if self.cycle_pause_steps < 0:
+            raise ConfigError(f"sim.cycle_pause_steps={self.cycle_pause_steps}: must be >= 0")
         if self.workpiece_xy_range < 0 or self.workpiece_yaw_range_deg < 0:
             raise ConfigError("sim.workpiece_xy_range / sim.workpiece_yaw_range_deg: must be >= 0")
 
@@ -156,9 +173,7 @@ class PolicyConfig:
                   "n_groups", "diffusion_step_embed_dim", "step_embed_dim",
                   "num_train_timesteps", "num_inference_steps", "tau", "sampler_unroll",
                   "image_downsample")
-        if self.name not in POLICY_NAMES:
-            raise ConfigError(f"policy.name={self.name!r}: unknown policy "
-                              f"(choose from {', '.join(POLICY_NAMES)})")
+        policy_entry(self.name)  # ConfigError for a name of no policy
         if self.action_horizon > self.horizon:
             raise ConfigError(f"policy.action_horizon={self.action_horizon}: must be <= "
                               f"policy.horizon={self.horizon}")
@@ -206,8 +221,88 @@ class PolicyConfig:
                               f"policy.num_train_timesteps={self.num_train_timesteps}")
 
 
-POLICY_NAMES = ("dp", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep", "act")  # the one list of policies
-DIFFUSION_POLICIES = ("dp", "cfgdp", "cfgdp-nocfg", "cfgdp-nostep")
+# ----------------------------------------------------------------------------------------------
+# The policy registry: every policy's name, factory, config section, preset and inference settings
+# ----------------------------------------------------------------------------------------------
+
+
+class PolicyEntry(typing.NamedTuple):
+    """One policy of POLICIES. Everything that depends on which policy a run is reads it here.
+
+    factory: "module:function" of its `(cfg, spec) -> Policy` in cfgdp_jax.policies (imported
+        by policies.make_policy, so that this module imports no policy code)
+    section: the config section of its own settings besides policy.* (a field of Config), or None
+    preset: preset(base Config) -> {path: value}, what policy.name=<it> changes in a preset
+        before the user's overrides (get_config), or None
+    inference_settings: the settings of its section that only inference reads (INFERENCE_SETTINGS)
+    compute_dtype: whether it samples in policy.compute_dtype (inference casts its parameters once)
+    variants: {name: key=value settings}: named recipes of it that are no policy.name of their own
+        (the paper's act-step: ACT with the step token), for policy_settings
+    """
+
+    factory: str
+    section: str | None = None
+    preset: typing.Callable[..., dict] | None = None
+    inference_settings: tuple[str, ...] = ()
+    compute_dtype: bool = True
+    variants: Mapping[str, tuple[str, ...]] = types.MappingProxyType({})
+
+
+def _act_policy_preset(base) -> dict[str, Any]:
+    """What `policy.name=act` changes in a preset (before the user's overrides; docs/act.md):
+    ACT's own optimiser settings (paper: AdamW lr 1e-5, weight decay 1e-4; cpu and long: 8,000
+    steps at batch 32, lr 2e-4). It keeps the preset's observation window (T_o = 2): with the
+    original's single frame (`policy.obs_horizon=1`) it grasps in a third of the K = 1 control's
+    rollouts, with two frames in 97-100 %."""
+    out: dict[str, Any] = {"train.weight_decay": 1e-4}
+    if base.name == "paper":
+        out.update({"train.lr": 1e-5})
+    elif base.name in ("cpu", "long"):
+        out.update({"train.batch_size": 32, "train.num_steps": 8000, "train.lr": 2e-4,
+                    "train.warmup_steps": 100})
+    return out
+
+
+_DIFFUSION = "cfgdp_jax.policies.diffusion:make_diffusion_policy"
+POLICIES: dict[str, PolicyEntry] = {
+    "dp": PolicyEntry(_DIFFUSION),
+    "cfgdp": PolicyEntry(_DIFFUSION),
+    "cfgdp-nocfg": PolicyEntry(_DIFFUSION),
+    "cfgdp-nostep": PolicyEntry(_DIFFUSION),
+    "act": PolicyEntry("cfgdp_jax.policies.act:make_act_policy", section="act", preset=_act_policy_preset,
+                       inference_settings=("act.temporal_ensemble", "act.ensemble_k", "act.z_mode"),
+                       compute_dtype=False, variants={"act-step": ("act.step_token=true",)}),
+}
+POLICY_NAMES = tuple(POLICIES)  # the one list of policies
+
+
+def policy_entry(name: str) -> PolicyEntry:
+    """The registry entry of policy `name` (ConfigError naming policy.name if there is none)."""
+    if name not in POLICIES:
+        raise ConfigError(f"policy.name={name!r}: unknown policy (choose from {', '.join(POLICY_NAMES)})")
+    return POLICIES[name]
+
+
+def policy_sections() -> tuple[str, ...]:
+    """The config sections that belong to one policy each (PolicyEntry.section)."""
+    return tuple(dict.fromkeys(e.section for e in POLICIES.values() if e.section))
+
+
+def unused_sections(name: str) -> tuple[str, ...]:
+    """The policy sections policy `name` does not read (another policy's)."""
+    return tuple(sec for sec in policy_sections() if sec != policy_entry(name).section)
+
+
+def policy_settings(name: str) -> tuple[str, ...]:
+    """The key=value settings that make policy `name`: its policy.name, or for a variant
+    (PolicyEntry.variants, e.g. act-step) its policy's name and the variant's settings."""
+    if name in POLICIES:
+        return (f"policy.name={name}",)
+    for base, entry in POLICIES.items():
+        if name in entry.variants:
+            return (f"policy.name={base}", *entry.variants[name])
+    variants = [v for e in POLICIES.values() for v in e.variants]
+    raise ConfigError(f"policy {name!r}: unknown (choose from {', '.join(POLICY_NAMES + tuple(variants))})")
 
 
 @dataclass(frozen=True)
@@ -411,8 +506,8 @@ GUIDANCE_SETTINGS = ("policy.lambda_max", "policy.lambda_mode", "policy.s_t0", "
 # Settings only inference reads (the trained parameters do not depend on them): a resumed
 # training run and an evaluation both accept a change. The others rebuild the policy.
 INFERENCE_SETTINGS = GUIDANCE_SETTINGS + ("policy.sampler", "policy.num_inference_steps",
-                                          "policy.sampler_unroll", "policy.clip_sample",
-                                          "act.temporal_ensemble", "act.ensemble_k", "act.z_mode")
+                                          "policy.sampler_unroll", "policy.clip_sample") + tuple(
+    f for e in POLICIES.values() for f in e.inference_settings)
 # How long and how verbosely training runs, and where it is tracked: a resumed run accepts a change.
 BOOKKEEPING_SETTINGS = ("train.num_steps", "train.log_every", "train.val_every",
                         "train.checkpoint_every", "train.keep_checkpoints", "train.devices",
@@ -431,11 +526,12 @@ def is_resumable_change(path: str) -> bool:
 
 def is_training_setting(path: str) -> bool:
     """Whether `path` shaped what a run learned, so evaluation cannot change it: every policy.*,
-    act.* and train.* setting except the inference and bookkeeping ones, the task and the camera
-    size. The task's settings (other sim.* settings) and the data format may change at evaluation."""
+    train.* and policy section (act.*) setting except the inference and bookkeeping ones, the
+    task and the camera size. The task's settings (other sim.* settings) and the data format may
+    change at evaluation."""
     if path in TRAINED_SIM_SETTINGS:
         return True
-    return path.split(".", 1)[0] in ("policy", "act", "train") and not is_resumable_change(path)
+    return path.split(".", 1)[0] in ("policy", "train", *policy_sections()) and not is_resumable_change(path)
 
 
 def config_diff(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> list[str]:
@@ -518,29 +614,10 @@ def _preset_long() -> Config:
 PRESETS = {"tiny": _preset_tiny, "cpu": _preset_cpu, "long": _preset_long, "paper": _preset_paper}
 
 
-def _act_policy_preset(base: Config) -> dict[str, Any]:
-    """What `policy.name=act` changes in a preset (before the user's overrides; docs/act.md):
-    ACT's own optimiser settings (paper: AdamW lr 1e-5, weight decay 1e-4; cpu and long: 8,000
-    steps at batch 32, lr 2e-4). It keeps the preset's observation window (T_o = 2): with the
-    original's single frame (`policy.obs_horizon=1`) it grasps in a third of the K = 1 control's
-    rollouts, with two frames in 97-100 %."""
-    out: dict[str, Any] = {"train.weight_decay": 1e-4}
-    if base.name == "paper":
-        out.update({"train.lr": 1e-5})
-    elif base.name in ("cpu", "long"):
-        out.update({"train.batch_size": 32, "train.num_steps": 8000, "train.lr": 2e-4,
-                    "train.warmup_steps": 100})
-    return out
-
-
-# Per-policy preset adjustments: policy name -> (preset) -> overrides applied before the user's.
-POLICY_PRESETS = {"act": _act_policy_preset}
-
-
 def get_config(name: str = "cpu", overrides: Iterable[str] | Mapping[str, Any] = ()) -> Config:
     """The preset `name` with `key=value` overrides applied, validated.
 
-    If the (overridden) policy.name has an entry in POLICY_PRESETS, its adjustments of the
+    If the (overridden) policy.name has a preset (PolicyEntry.preset), its adjustments of the
     preset (e.g. act: ACT's train settings) come first and the
     user's overrides are applied on top of them, so an explicit override always wins.
     """
@@ -550,7 +627,7 @@ def get_config(name: str = "cpu", overrides: Iterable[str] | Mapping[str, Any] =
     if not isinstance(overrides, Mapping):
         overrides = list(overrides)
     cfg = apply_overrides(base, overrides)
-    policy_preset = POLICY_PRESETS.get(cfg.policy.name)
+    policy_preset = policy_entry(cfg.policy.name).preset
     if policy_preset is not None:  # per-policy settings, then the user's overrides on top
         cfg = apply_overrides(apply_overrides(base, policy_preset(base)), overrides)
     cfg.validate()

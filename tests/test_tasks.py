@@ -89,7 +89,7 @@ def test_screw_mjcf_and_demos_are_the_ones_before_the_interface(ref, sim_small, 
 
 def test_screw_closed_loops_and_metrics_are_the_ones_before_the_interface(ref, sim_cfg2):
     from cfgdp_jax.evaluation import metrics as M
-    from cfgdp_jax.evaluation import rollout as R
+    from cfgdp_jax.evaluation import closed_loop as R
     from cfgdp_jax.sim.rollout import cached_env
 
     task = tasks.of(sim_cfg2)
@@ -116,7 +116,7 @@ def test_a_task_is_its_declarations(monkeypatch, sim_small, sim_cfg2, tmp_path):
     from cfgdp_jax.data.episode import EpisodeError, validate_episode
     from cfgdp_jax.data.mcap_io import read_episode, write_episode
     from cfgdp_jax.evaluation import metrics as M
-    from cfgdp_jax.evaluation.run_eval import table_markdown
+    from cfgdp_jax.evaluation.evaluate import table_markdown
 
     screw = tasks.get("screw")
     other = dataclasses.replace(screw, name="screw_lite", trace_fields=screw.trace_fields[:4],
