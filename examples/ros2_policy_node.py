@@ -4,11 +4,12 @@
     python3 examples/ros2_policy_node.py --ros-args -p url:=ws://gpu-box:8765 \\
         -p mapping:=robot.toml -p command_topic:=/arm_controller/joint_command
 
-It subscribes to the topics of the import mapping file (docs/data.md: [cameras] head / wrist,
-[joints] state, in the recording's joint names), and at the served run's control rate
+It subscribes to the topics of the import mapping file (docs/data.md: [cameras], any number
+and names, which must be the served run's; [joints] state, in the recording's joint names,
+any number), and at the served run's control rate
 (info["control_hz"], the training data's) sends the latest frames to the server and publishes
-the joint targets (sensor_msgs/JointState with the mapping's joint names) on command_topic (the
-mapping's joints.action by default). On a server error, a timeout or a lost connection it holds
+the targets (sensor_msgs/JointState with the mapping's action names, its joint names by default)
+on command_topic (the mapping's joints.action by default). On a server error, a timeout or a lost connection it holds
 the robot where it is (publishes the measured position) and calls the policy no more until the
 episode is started again (PolicyLoop.start_episode; here: the node restarted).
 
@@ -26,8 +27,8 @@ from typing import Any, Dict, Optional, Sequence
 import numpy as np
 
 from cfgdp_client import ChunkRunner, PolicyClient, preprocess_image
+from cfgdp_client.features import robot_features
 
-CAMERAS = ("head", "wrist")
 RAW_ENCODINGS = ("rgb8", "bgr8", "mono8")
 
 _log = logging.getLogger("cfgdp_policy_node")
@@ -48,11 +49,22 @@ def load_mapping(path: str) -> dict:
     for key in ("cameras", "joints"):
         if not isinstance(m.get(key), dict):
             raise ValueError(f"{path}: [{key}] missing")
-    if sorted(m["cameras"]) != sorted(CAMERAS):
-        raise ValueError(f"{path}: [cameras] must name head and wrist")
+    cams = {}
+    for name, v in m["cameras"].items():  # cam = "topic", or a table with its topic and sizes
+        topic = v.get("topic") if isinstance(v, dict) else v
+        if not isinstance(topic, str) or not topic:
+            raise ValueError(f"{path}: cameras.{name}: needs a topic")
+        cams[name] = topic
+    if not cams:
+        raise ValueError(f"{path}: [cameras] must name at least one camera and its topic")
+    m["cameras"] = cams
     names = m["joints"].get("names")
-    if not isinstance(names, list) or len(names) != 7 or not isinstance(m["joints"].get("state"), str):
-        raise ValueError(f"{path}: [joints] needs state and the 7 names, in the project's joint order")
+    if not isinstance(names, list) or not names or not isinstance(m["joints"].get("state"), str):
+        raise ValueError(f"{path}: [joints] needs state and names (the joints in the policy's order)")
+    acts = m["joints"].get("action_names", names)
+    if not isinstance(acts, list) or not acts:
+        raise ValueError(f"{path}: joints.action_names must be a list of joint names")
+    m["joints"]["action_names"] = list(acts)
     return m
 
 
@@ -79,7 +91,7 @@ def image_from_msg(msg) -> np.ndarray:
 
 
 def joints_from_msg(msg, names: Sequence[str]) -> np.ndarray:
-    """float32 [7]: a JointState's positions of `names` (the mapping's), in that order."""
+    """float32 [len(names)]: a JointState's positions of `names` (the mapping's), in that order."""
     pos = {n: i for i, n in enumerate(msg.name)}
     missing = [n for n in names if n not in pos]
     if missing:
@@ -89,15 +101,27 @@ def joints_from_msg(msg, names: Sequence[str]) -> np.ndarray:
 
 class PolicyLoop:
     """One robot, one episode at a time. step(latest) with the newest message of each topic
-    ({"head": Image, "wrist": Image, "joint_state": JointState}) -> the command [7] for this
-    control step (joint targets in the mapping's joint order), or None while a topic has sent
-    nothing yet. On an error it holds: returns the measured position, sets `error`, and calls
-    the policy no more until start_episode()."""
+    ({camera: Image, ..., "joint_state": JointState}) -> the command [A] for this control step
+    (targets in the order of `action_names`), or None while a topic has sent nothing yet. The
+    cameras, joints and actions must be the served run's (`info`), checked at the start. On an
+    error it holds: returns the measured position of the action joints, sets `error`, and
+    calls the policy no more until start_episode()."""
 
-    def __init__(self, client, joint_names: Sequence[str], prefetch: int = 0):
+    def __init__(self, client, joint_names: Sequence[str], prefetch: int = 0,
+                 cameras: Optional[Sequence[str]] = None, action_names: Optional[Sequence[str]] = None):
         self.client = client
         self.info = client.info()
+        feats = robot_features(self.info)
         self.joint_names = list(joint_names)
+        self.action_names = list(action_names or joint_names)
+        self.cameras = list(cameras or feats["cameras"])
+        if sorted(self.cameras) != sorted(feats["cameras"]):
+            raise ValueError(f"the mapping's cameras {self.cameras} are not the served run's {list(feats['cameras'])}")
+        for what, ours, served in (("joints", self.joint_names, feats["joint_names"]),
+                                   ("actions", self.action_names, feats["action_names"])):
+            if len(ours) != len(served):
+                raise ValueError(f"the mapping names {len(ours)} {what}, the served run takes {len(served)} "
+                                 f"({', '.join(served)})")
         self.runner = ChunkRunner(client, prefetch=prefetch)
         self.t = 0
         self.running = False
@@ -109,26 +133,33 @@ class PolicyLoop:
         self.t, self.running, self.error = 0, True, None
 
     def observation(self, latest: Dict[str, Any]) -> Optional[dict]:
-        if any(latest.get(k) is None for k in (*CAMERAS, "joint_state")):
+        if any(latest.get(k) is None for k in (*self.cameras, "joint_state")):
             return None
-        obs = {cam: preprocess_image(image_from_msg(latest[cam]), self.info) for cam in CAMERAS}
+        obs = {cam: preprocess_image(image_from_msg(latest[cam]), self.info, camera=cam) for cam in self.cameras}
         obs["qpos"] = joints_from_msg(latest["joint_state"], self.joint_names)
         obs["timestep"] = self.t
         return obs
+
+    def hold(self, latest: Dict[str, Any]) -> Optional[np.ndarray]:
+        """The measured position of the action joints (None if the state does not have them all)."""
+        try:
+            return joints_from_msg(latest["joint_state"], self.action_names)
+        except ValueError:
+            return None
 
     def step(self, latest: Dict[str, Any]) -> Optional[np.ndarray]:
         obs = self.observation(latest)
         if obs is None:
             return None
         if not self.running:
-            return obs["qpos"]  # hold
+            return self.hold(latest)
         try:
             command = np.asarray(self.runner.step(obs), np.float32)
         except Exception as e:  # ServerError, TimeoutError, a lost connection: hold, whatever it is
             self.running = False
             self.error = f"{type(e).__name__}: {e}"
             _log.error(f"policy stopped, holding position: {self.error}")
-            return obs["qpos"]
+            return self.hold(latest)
         self.t += 1
         return command
 
@@ -151,11 +182,11 @@ def main(argv=None) -> None:  # pragma: no cover
                 ("timeout", 2.0), ("prefetch", 2), ("seed", 0), ("allow_jump", False))}
             mapping = load_mapping(p["mapping"])
             self.client = PolicyClient(p["url"], token=p["token"] or None, timeout=p["timeout"])
-            self.loop = PolicyLoop(self.client, mapping["joints"]["names"], prefetch=p["prefetch"])
-            self.names = list(mapping["joints"]["names"])
+            self.loop = PolicyLoop(self.client, mapping["joints"]["names"], prefetch=p["prefetch"],
+                                   cameras=list(mapping["cameras"]), action_names=mapping["joints"]["action_names"])
+            self.names = self.loop.action_names
             self.latest: Dict[str, Any] = {}
-            for cam in CAMERAS:
-                topic = mapping["cameras"][cam]
+            for cam, topic in mapping["cameras"].items():
                 typ = CompressedImage if topic.rstrip("/").endswith("compressed") else Image
                 self.create_subscription(typ, topic, lambda m, c=cam: self.latest.__setitem__(c, m), 1)
             self.create_subscription(JointState, mapping["joints"]["state"],

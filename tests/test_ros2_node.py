@@ -1,6 +1,7 @@
 """examples/ros2_policy_node.py without ROS 2: its PolicyLoop on faked messages (images in the
 three raw encodings and a CompressedImage, a JointState with other joints and another order), a fake client
-whose chunks encode their S_t, and holding position on an error or a timeout."""
+whose chunks encode their S_t, holding position on an error or a timeout, and another robot's
+shape (one camera of its own size, 5 joints and a gripper)."""
 
 from __future__ import annotations
 
@@ -38,7 +39,8 @@ class Client:
 
     def info(self):
         return {"image_height": 32, "image_width": 40, "action_horizon": 4, "control_hz": 10.0,
-                "image_preprocessing": {"size": [32, 40], "resize": "area_or_linear"}}
+                "image_preprocessing": {"size": [32, 40], "resize": "area_or_linear"},
+                "cameras": ["head", "wrist"], "joint_names": NAMES, "action_dim": 7}
 
     def reset(self, seed, allow_jump=False):
         self.sent.append(("reset", seed, allow_jump))
@@ -130,6 +132,49 @@ def test_load_mapping_reads_the_import_mapping(node, tmp_path):
                  '[joints]\nstate = "/joint_states"\naction = "/cmd"\nnames = ' + repr(NAMES).replace("'", '"') + "\n")
     m = node.load_mapping(str(p))
     assert m["cameras"]["wrist"] == "/w/compressed" and m["joints"]["names"] == NAMES
-    p.write_text('[cameras]\nhead = "/h"\n[joints]\nstate = "/j"\nnames = ["a"]\n')
-    with pytest.raises(ValueError, match="cameras"):
+    p.write_text('[cameras]\nhead = 3\n[joints]\nstate = "/j"\nnames = ["a"]\n')
+    with pytest.raises(ValueError, match="cameras.head"):
         node.load_mapping(str(p))
+    p.write_text('[cameras]\nhead = "/h"\n[joints]\nnames = ["a"]\n')
+    with pytest.raises(ValueError, match="joints"):
+        node.load_mapping(str(p))
+
+
+class OtherRobot(Client):
+    """A served run of a 5-joint arm with a gripper and one camera `front` stored at 24 x 32,
+    as `cfgdp serve`'s info reports it (features, cameras_info)."""
+
+    def info(self):
+        return {"image_height": 64, "image_width": 64, "action_horizon": 4, "control_hz": 30.0,
+                "cameras": ["front"], "joint_names": ARM, "action_dim": 6, "action_names": ARM,
+                "features": {"observation.images.front": {"shape": [24, 32, 3]}},
+                "cameras_info": {"front": {"size": [24, 32], "resize": "area_or_linear"}}}
+
+
+ARM = ["a1", "a2", "a3", "a4", "a5", "gripper"]
+
+
+def test_policy_loop_takes_another_robots_cameras_and_joints(node, tmp_path):
+    p = tmp_path / "arm.toml"
+    p.write_text('format = "rosbag2"\ncontrol_hz = 30\n[cameras.front]\ntopic = "/front/image_raw"\n'
+                 'height = 24\nwidth = 32\n[joints]\nstate = "/joint_states"\naction = "/cmd"\nnames = '
+                 + repr(ARM).replace("'", '"') + "\n")
+    m = node.load_mapping(str(p))
+    assert m["cameras"] == {"front": "/front/image_raw"} and m["joints"]["action_names"] == ARM
+    loop = node.PolicyLoop(OtherRobot(), m["joints"]["names"], cameras=list(m["cameras"]))
+    q = np.linspace(-0.2, 0.2, 6).astype(np.float32)
+    js = SimpleNamespace(name=["torso", *ARM[::-1]], position=[9.0, *q[::-1].tolist()])
+    rgb = np.random.default_rng(1).integers(0, 256, (48, 64, 3), np.uint8)
+    latest = {"front": image_msg(rgb, "rgb8"), "joint_state": js}
+    np.testing.assert_array_equal(loop.step(latest), q)  # before the episode: holds, 6 values
+    loop.start_episode(0)
+    cmd = loop.step(latest)
+    assert cmd.shape == (6,)
+    obs = loop.client.sent[1][1]
+    assert set(obs) == {"front", "qpos", "timestep"} and obs["front"].shape == (24, 32, 3)
+    np.testing.assert_array_equal(obs["front"], resize(rgb, 24, 32))
+    # the mapping must be the served robot's: other cameras, another joint count
+    with pytest.raises(ValueError, match="cameras"):
+        node.PolicyLoop(OtherRobot(), ARM, cameras=["head", "wrist"])
+    with pytest.raises(ValueError, match="5 joints"):
+        node.PolicyLoop(OtherRobot(), ARM[:5], cameras=["front"])
