@@ -148,3 +148,29 @@ def test_missing_or_corrupt_mcap_is_a_clear_error(recorded, tmp_path, capsys):
     assert str(empty) in capsys.readouterr().err
     assert cli.main(["video", str(d), "--seeds", "12345"]) == 2
     assert "12345" in capsys.readouterr().err
+
+
+def test_compose_frames_tiles_any_cameras_of_the_episode():
+    """`cfgdp eval`'s MP4 frames: every camera the episode's features declare, in their order,
+    each upscaled by the same factor and padded to the tallest; the simulator's head | wrist
+    when an episode has no features."""
+    from cfgdp_jax.data.features import CameraFeature, RobotFeatures
+    from cfgdp_jax.evaluation.video import compose_frames
+
+    T, rng = 3, np.random.default_rng(0)
+    ims = {"high": rng.integers(0, 256, (T, 24, 32, 3), np.uint8), "left": rng.integers(0, 256, (T, 12, 16, 3), np.uint8),
+           "right": rng.integers(0, 256, (T, 12, 16, 3), np.uint8)}
+    feats = RobotFeatures(("a",), ("a",), tuple(CameraFeature(c, v.shape[1], v.shape[2]) for c, v in ims.items()), 30.0)
+    ep = {**ims, "features": feats, "timestep": np.arange(T, dtype=np.int32), "qpos": np.zeros((T, 1), np.float32)}
+    out = compose_frames(ep, scale=2)
+    assert out.shape == (T, 48, 2 * (32 + 16 + 16), 3)
+    # below the text band: each camera in its place, nearest-neighbour upscaled; padding black
+    np.testing.assert_array_equal(out[1, 30:48, :64], np.repeat(np.repeat(ims["high"][1], 2, 0), 2, 1)[30:48])
+    up = lambda a: np.repeat(np.repeat(a, 2, 0), 2, 1)  # noqa: E731
+    np.testing.assert_array_equal(out[2, 16:24, 64:96], up(ims["left"][2])[16:24])
+    np.testing.assert_array_equal(out[2, 16:24, 96:128], up(ims["right"][2])[16:24])
+    assert not out[:, 24:, 64:].any()  # the shorter cameras padded below
+    sim = {"head": ims["high"], "wrist": ims["high"][:, ::-1].copy(), "timestep": np.arange(T), "cycles": np.zeros(T)}
+    assert compose_frames(sim, scale=1).shape == (T, 24, 64, 3)
+    with pytest.raises(ValueError, match="camera 'left'"):
+        compose_frames({**ep, "left": ims["left"][:2]})

@@ -128,7 +128,7 @@ class RolloutResult(NamedTuple):
     observing frame t), lam float32 [N, S] (guidance factor that produced that action) and
     latency_ms float32 [N, S] (batched policy-call wall time at the steps it was called, else
     0). Values after an environment is done repeat its frozen final state.
-    images: {i: {"head": uint8 [S, H, W, 3], "wrist": ...}} for the recorded rollouts.
+    images: {i: {camera: uint8 [S, H, W, 3]}} (the simulator's cameras) for the recorded rollouts.
     """
 
     seeds: np.ndarray  # int64 [N]
@@ -407,7 +407,7 @@ def closed_loop(env: Env, ctrl: Controller, seeds: Sequence[int], *, max_steps: 
         local = {i + int(mine[0]): v for i, v in images.items()}
         frame = (S, H, W, 3)
         images = {i: {c: distributed.allgather(local[i][c] if i in local else np.zeros(frame, np.uint8))[
-            next(p for p, sh in enumerate(shares) if i in sh)] for c in ("head", "wrist")} for i in record_all}
+            next(p for p, sh in enumerate(shares) if i in sh)] for c in CAMERA_NAMES} for i in record_all}
         seeds = seeds_all
     return RolloutResult(seeds, pose, traces, images, timing)
 

@@ -1,5 +1,5 @@
-"""MP4 of an episode: head and wrist cameras side by side, upscaled, with S_t, lambda and the
-cycle count drawn on each frame, at the control rate. `write_mp4` (also used by the films of
+"""MP4 of an episode: its cameras side by side, upscaled, with S_t, lambda and the cycle count
+drawn on each frame, at the control rate. `write_mp4` (also used by the films of
 film.py) encodes H.264 (libx264, yuv420p, +faststart: browsers and common players) through
 PyAV, or OpenCV's mp4v where PyAV or its libx264 is missing. Written atomically."""
 
@@ -18,30 +18,40 @@ from cfgdp_jax import fileio
 
 
 def compose_frames(ep: dict, *, scale: int | None = None, min_height: int = 240) -> np.ndarray:
-    """uint8 RGB frames [T, H', W', 3] of episode dict `ep`: head | wrist, each upscaled by
-    `scale` (default: the smallest integer giving >= min_height px), with a text overlay."""
-    head, wrist = np.asarray(ep["head"]), np.asarray(ep["wrist"])
-    if head.ndim != 4 or head.shape != wrist.shape or head.shape[1] == 0:
-        raise ValueError(f"compose_frames: head {head.shape} and wrist {wrist.shape} must be equal [T, H, W, 3]")
-    T, H, W, _ = head.shape
+    """uint8 RGB frames [T, H', W', 3] of episode dict `ep`: its cameras (the features' order:
+    the simulator's head | wrist) side by side, each upscaled by `scale` (default: the smallest
+    integer giving >= min_height px for the tallest) and padded to the tallest, with S_t, the
+    count (`cycles`, where the episode has one) and lambda drawn."""
+    from cfgdp_jax.data.features import episode_features
+
+    names = episode_features(ep).camera_names
+    cams = [np.asarray(ep[c]) for c in names]
+    T = int(np.asarray(ep["timestep"]).shape[0])
+    for c, im in zip(names, cams):
+        if im.ndim != 4 or im.shape[0] != T or im.shape[1] == 0 or im.shape[-1] != 3:
+            raise ValueError(f"compose_frames: camera {c!r} has shape {im.shape}: expected [T={T}, H, W, 3]")
+    H = max(im.shape[1] for im in cams)
     s = int(scale or max(1, -(-min_height // H)))
     lam = None
     if ep.get("policy") is not None:
         lam = np.asarray(ep["policy"]["lambda"], np.float32)
-    cycles = np.asarray(ep["cycles"])
+    cycles = np.asarray(ep["cycles"]) if "cycles" in ep else None
     steps = np.asarray(ep["timestep"])
-    out = np.empty((T, H * s, 2 * W * s, 3), np.uint8)
+    widths = [im.shape[2] * s for im in cams]
+    out = np.zeros((T, H * s, sum(widths), 3), np.uint8)
     font, fs, th = cv2.FONT_HERSHEY_SIMPLEX, 0.4 * max(1.0, s / 3), 1
     for t in range(T):
-        frame = np.concatenate([head[t], wrist[t]], axis=1)
-        frame = cv2.resize(frame, (2 * W * s, H * s), interpolation=cv2.INTER_NEAREST)
-        text = f"S_t={int(steps[t])}  cycles={int(cycles[t])}"
+        frame = out[t]
+        x = 0
+        for im, w in zip(cams, widths):
+            frame[:im.shape[1] * s, x:x + w] = cv2.resize(im[t], (w, im.shape[1] * s), interpolation=cv2.INTER_NEAREST)
+            x += w
+        text = f"S_t={int(steps[t])}" + (f"  cycles={int(cycles[t])}" if cycles is not None else "")
         if lam is not None:
             text += f"  lambda={float(lam[t]):.2f}"
         y = int(14 * max(1.0, s / 3))
         cv2.putText(frame, text, (5, y), font, fs, (0, 0, 0), th + 2, cv2.LINE_AA)
         cv2.putText(frame, text, (5, y), font, fs, (255, 255, 255), th, cv2.LINE_AA)
-        out[t] = frame
     return out
 
 
