@@ -9,7 +9,7 @@ from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "cfgdp_jax"
 # lower number = lower layer; a module may import its own layer's and lower layers' modules
-LAYER = {"sim": 1, "data": 2, "nn": 3, "diffusion": 3, "optim": 3, "policies": 4, "training": 5,
+LAYER = {"sim": 1, "tasks": 1, "data": 2, "nn": 3, "diffusion": 3, "optim": 3, "policies": 4, "training": 5,
          "evaluation": 5, "serving": 6, "benchmarks": 6, "client": 6, "cli": 7}
 BASE = {"config", "fileio", "checkpoint", "plotting", "runtime", "progress", "tracking", "distributed"}  # below every layer
 # evaluation/paper.py runs the whole experiment (it trains the runs it evaluates)

@@ -1,0 +1,1 @@
+"""The tasks: one package per task."""

@@ -1,0 +1,131 @@
+"""The press task (cfgdp_jax/tasks/press): scripted demos, the look-alike decision states, the
+press counter's hysteresis and the memoryless ceiling. One compiled rollout (K = 3, 4 lanes)
+serves every test: the hand-made presses are edited plans driven through the same program."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cfgdp_jax.config import SimConfig
+
+K = 3
+LANES = 4
+
+
+@pytest.fixture(scope="module")
+def press():
+    from cfgdp_jax.sim import rollout
+    from cfgdp_jax.tasks.press import demonstrator, env as press_env
+
+    cfg = SimConfig(image_height=32, image_width=40, cycles=K)
+    env = press_env.make_env(cfg)
+    demo = demonstrator.make_demo(cfg)
+    keys = rollout.episode_keys(range(LANES))
+    traj = rollout.scripted_rollout(env, demo, keys, max_steps=demonstrator.max_demo_steps(cfg))
+    init, _ = rollout._compiled(env, demo)
+    _, plans = init(keys)
+    return {"cfg": cfg, "env": env, "demo": demo, "keys": keys, "traj": traj, "plans": plans}
+
+
+def _end(traj, i):
+    from cfgdp_jax.sim.rollout import episode_end
+
+    return episode_end(traj["done"][i])
+
+
+def _decision_steps(plans, i):
+    """S_t of the K + 1 settled hovers (the end of each settle segment) of episode i."""
+    se = np.asarray(plans.seg_end[i])
+    return [int(se[2 + 5 * k]) for k in range(K + 1)]
+
+
+def test_scripted_demos_succeed_with_exactly_K_presses(press):
+    traj = press["traj"]
+    for i in range(LANES):
+        T = _end(traj, i)
+        c = traj["cycles"][i, :T]
+        assert traj["success"][i, T - 1] and traj["rested"][i, T - 1], f"demo {i} did not succeed"
+        assert c[-1] == K
+        steps = np.flatnonzero(np.diff(c))  # each count is one step of +1, during a press
+        assert len(steps) == K and np.all(np.diff(c)[steps] == 1)
+        assert np.all(traj["pressing"][i, steps + 1]), "a press counted with the presser off the cap"
+        # the cap is fully pressed once per stroke and back at exactly 0 between strokes
+        down = traj["travel"][i, :T] > 0
+        assert np.count_nonzero(np.diff(down.astype(int)) == 1) == K
+        assert traj["travel"][i, :T].max() == pytest.approx(0.010)
+        ph = traj["phase"][i, :T]
+        assert set(np.unique(ph)) == {0, 1, 2, 3, 4} and np.all(np.diff(ph[ph != 1]) >= 0)
+
+
+def test_the_K_plus_1_hover_states_look_alike(press):
+    from cfgdp_jax.sim.render import get_renderer
+
+    traj, env, cfg = press["traj"], press["env"], press["cfg"]
+    ren = get_renderer(env.mj_model, cfg.image_height, cfg.image_width)
+    for i in range(2):
+        idx = _decision_steps(press["plans"], i)
+        assert traj["cycles"][i, idx].tolist() == list(range(K + 1))
+        # the same joint targets (bit for bit), the arm settled at the same pose
+        a = traj["action"][i, [s - 1 for s in idx]]
+        assert np.array_equal(a, np.repeat(a[:1], K + 1, 0))
+        q = traj["qpos"][i, idx]
+        assert np.abs(q - q[0]).max() < 5e-4 and np.abs(traj["qvel"][i, idx]).max() < 5e-3
+        # the button: the same scene state as at reset (S_t = 0), bit for bit
+        for k in ("render_mocap_pos", "render_mocap_quat"):
+            assert np.array_equal(traj[k][i, idx], np.repeat(traj[k][i, :1], K + 1, 0))
+        imgs = ren.render({k: traj["render_" + k][i, idx] for k in ("qpos", "mocap_pos", "mocap_quat")})
+        for cam, im in imgs.items():
+            diff = np.abs(im.astype(int) - im[:1].astype(int))
+            assert diff.mean() < 0.05, f"{cam}: hover images differ (mean {diff.mean():.3f})"
+        # while the cap is pressed it does look different (the test can see a press)
+        mid = int(np.argmax(traj["travel"][i]))
+        pressed = ren.render({k: traj["render_" + k][i, [idx[0], mid]] for k in ("qpos", "mocap_pos", "mocap_quat")})
+        assert np.abs(pressed["head"][0].astype(int) - pressed["head"][1].astype(int)).sum() > 0
+
+
+def test_a_press_counts_once_per_stroke_and_a_half_press_not_at_all(press):
+    """Edited plans (hand-made presses through the same compiled rollout): lane 0 as planned;
+    lane 1 presses to 50 %, 100 %, 60 % of the travel; lane 2 lets the cap up only to 50 %
+    between the first two full strokes (no re-arm); lane 3 lets it up to 20 % there (re-arm)."""
+    from cfgdp_jax.sim import rollout
+    from cfgdp_jax.tasks.press import demonstrator, scene
+
+    plans = press["plans"]
+    pa, pb = np.array(plans.pa), np.array(plans.pb)
+    tip_z = lambda frac: scene.CAP_TOP_REST - frac * scene.TRAVEL + scene.PRESS_TIP  # noqa: E731
+    down = lambda k: 3 + 5 * k  # noqa: E731  (segments of press k: down, hold, up, pause, settle)
+
+    def set_bottom(i, k, frac):
+        d = down(k)
+        pb[i, d, 2] = pa[i, d + 1, 2] = pb[i, d + 1, 2] = pa[i, d + 2, 2] = tip_z(frac)
+
+    def set_top_after(i, k, frac):  # the cap let up only to `frac` between press k and k + 1
+        d = down(k)
+        pb[i, d + 2, 2] = pa[i, d + 3, 2] = pb[i, d + 3, 2] = pa[i, d + 4, 2] = pb[i, d + 4, 2] = tip_z(frac)
+        pa[i, down(k + 1), 2] = tip_z(frac)
+
+    for k, frac in enumerate((0.5, 1.0 + demonstrator.OVERSHOOT / scene.TRAVEL, 0.6)):
+        set_bottom(1, k, frac)
+    set_top_after(2, 0, 0.5)
+    set_top_after(3, 0, 0.2)
+    edited = plans._replace(pa=pa, pb=pb)
+    traj = rollout.scripted_rollout(press["env"], press["demo"], press["keys"], plans=edited,
+                                    max_steps=demonstrator.max_demo_steps(press["cfg"]))
+    cycles = [int(traj["cycles"][i, _end(traj, i) - 1]) for i in range(LANES)]
+    assert cycles == [3, 1, 2, 3]
+    peak = lambda i, k: traj["travel"][i, int(edited.seg_end[i, down(k) - 1]):int(edited.seg_end[i, down(k) + 2])].max()  # noqa: E731
+    assert 0.4 < peak(1, 0) / scene.TRAVEL < 0.6 and 0.5 < peak(1, 2) / scene.TRAVEL < 0.7
+    lowest = lambda i: traj["travel"][i, int(edited.seg_end[i, down(0) + 2]):int(edited.seg_end[i, down(1)])].min()  # noqa: E731
+    assert 0.4 < lowest(2) / scene.TRAVEL < 0.6 and 0.1 < lowest(3) / scene.TRAVEL < 0.3
+    assert traj["success"][0, _end(traj, 0) - 1] and not traj["success"][1, _end(traj, 1) - 1]
+
+
+def test_memoryless_ceiling_is_the_maximum_over_p():
+    from cfgdp_jax.tasks.press import memoryless_ceiling
+
+    p = np.linspace(0.0, 1.0, 200_001)
+    for k in range(1, 7):
+        brute = float(np.max(p * (1.0 - p) ** k))  # stop with probability p at each look-alike hover
+        assert memoryless_ceiling(SimConfig(cycles=k)) == pytest.approx(brute, abs=1e-9)
+    assert memoryless_ceiling(SimConfig(cycles=3)) == pytest.approx(0.10546875)  # 10.5 %
