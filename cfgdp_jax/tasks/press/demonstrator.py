@@ -1,8 +1,6 @@
 """The scripted expert of the press task: a plan of timed segments -> 7-D joint targets.
 
-The plan is a sim.demonstrator.DemoPlan (its joint-space and straight-line modes; no wrench
-arcs) and `demo_action` is sim.demonstrator's, so the Demo pair plugs into sim/rollout.py as
-the screwing demonstrator does. `plan_demo(sim_cfg, pose, key)` draws the speed factor
+`make_demo(sim_cfg)` is the Demo pair (plan, action) that sim/rollout.py runs. `plan_demo(sim_cfg, pose, key)` draws the speed factor
 f ~ U[1-s, 1+s], K + 1 pauses of 0..max_pause_steps and an end position in the end-zone, and
 lays out (nominal durations in control steps times f; holds and settles are fixed):
 
@@ -20,7 +18,8 @@ The K + 1 decision states (press again, or retract) are the settled hover: the s
 targets (bit for bit: every hover segment is the same straight-line point), the arm at rest
 after the settle, the cap back up at its rest height (the kinematic button, scene.py). The
 hand points down with its z axis at the plate's yaw + 90 deg. Progress inside a segment is
-(1 - cos(pi s)) / 2 (sim.demonstrator.demo_action).
+(1 - cos(pi s)) / 2, so every segment starts and ends at rest; straight-line segments go
+through the analytic IK (sim/ik.py, upper_arm_roll held at 0).
 """
 
 from __future__ import annotations
@@ -31,19 +30,41 @@ import math
 import jax
 import jax.numpy as jnp
 
+from typing import NamedTuple
+
 from cfgdp_jax.sim import scene as robot
-from cfgdp_jax.sim.demonstrator import (END_HEIGHT, END_MARGIN, MODE_JOINT, MODE_LINE, MOVE, REACH, SETTLE_STEPS,
-                                        Demo, DemoPlan, demo_action)
+from cfgdp_jax.sim.demonstrator import Demo
 from cfgdp_jax.sim.ik import arm_ik
 from cfgdp_jax.tasks.press import scene
 
-DOWN, UP = 6.0, 6.0  # nominal control steps of a press's down and up strokes
+REACH, DOWN, UP, MOVE = 18.0, 6.0, 6.0, 18.0  # nominal control steps of the segments
+SETTLE_STEPS = 4  # control steps of hold at every hover (not scaled by f)
 HOLD_STEPS = 2  # control steps held at the bottom of a press (not scaled by f)
+END_HEIGHT = 0.04  # m above the table for the grip site at rest
+END_MARGIN = 0.02  # m, end positions are drawn this far inside the end-zone's edges
 HOVER = 0.05  # m, finger tips above the cap's rest top at the hover point
 OVERSHOOT = 0.003  # m, the down stroke's target below the fully pressed cap top (tracking lag)
+MODE_JOINT, MODE_LINE = 0, 1
 
 
-def plan_demo(sim_cfg, pose, key) -> DemoPlan:
+class PressPlan(NamedTuple):
+    """Segments of one demo (leading axis NSEG = 5 + 5K); float32 unless noted."""
+
+    seg_end: jax.Array  # [NSEG] cumulative end time (control steps)
+    seg_dur: jax.Array  # [NSEG] duration (control steps, 0 for an empty pause)
+    mode: jax.Array  # [NSEG] int32: MODE_JOINT / MODE_LINE
+    qa: jax.Array  # [NSEG, 6] joint targets (MODE_JOINT) from ...
+    qb: jax.Array  # [NSEG, 6] ... to
+    pa: jax.Array  # [NSEG, 3] grip site position (MODE_LINE) from ...
+    pb: jax.Array  # [NSEG, 3] ... to
+    ha: jax.Array  # [NSEG] hand joint from ...
+    hb: jax.Array  # [NSEG] ... to
+    yaw: jax.Array  # [] hand yaw (rad)
+    pose: jax.Array  # [3] plate x, y, yaw
+    speed: jax.Array  # [] speed factor f
+
+
+def plan_demo(sim_cfg, pose, key) -> PressPlan:
     """The plan for plate `pose` (f32[3]) from `key`; K = sim_cfg.cycles (static)."""
     K = int(sim_cfg.cycles)
     k_speed, k_pause, k_end = jax.random.split(key, 3)
@@ -84,11 +105,22 @@ def plan_demo(sim_cfg, pose, key) -> DemoPlan:
     ]
     col = lambda i, dt=jnp.float32: jnp.stack([jnp.asarray(sg[i], dt) for sg in segs])  # noqa: E731
     dur = col(0)
-    n = len(segs)
-    zeros = jnp.zeros(n, jnp.float32)
-    return DemoPlan(seg_end=jnp.cumsum(dur), seg_dur=dur, mode=col(1, jnp.int32), qa=col(2), qb=col(3),
-                    pa=col(4), pb=col(5), yaw=jnp.full(n, yaw, jnp.float32), wa=zeros, wb=zeros,
-                    ha=col(6), hb=col(7), pose=pose, speed=f)
+    return PressPlan(seg_end=jnp.cumsum(dur), seg_dur=dur, mode=col(1, jnp.int32), qa=col(2), qb=col(3),
+                     pa=col(4), pb=col(5), ha=col(6), hb=col(7), yaw=yaw, pose=pose, speed=f)
+
+
+def demo_action(plan: PressPlan, t) -> jax.Array:
+    """The 7 absolute joint targets float32[7] at control step `t` (int or float)."""
+    t = jnp.asarray(t, jnp.float32)
+    i = jnp.minimum(jnp.searchsorted(plan.seg_end, t, side="right"), plan.seg_end.shape[0] - 1)
+    dur = plan.seg_dur[i]
+    s = jnp.clip((t - (plan.seg_end[i] - dur)) / jnp.maximum(dur, 1e-6), 0.0, 1.0)
+    u = 0.5 - 0.5 * jnp.cos(jnp.pi * s)
+    q_joint = plan.qa[i] + u * (plan.qb[i] - plan.qa[i])
+    q_line = arm_ik(plan.pa[i] + u * (plan.pb[i] - plan.pa[i]), plan.yaw)
+    q = jnp.where(plan.mode[i] == MODE_JOINT, q_joint, q_line)
+    hand = plan.ha[i] + u * (plan.hb[i] - plan.ha[i])
+    return jnp.concatenate([q, hand[None]]).astype(jnp.float32)
 
 
 def max_demo_steps(sim_cfg) -> int:

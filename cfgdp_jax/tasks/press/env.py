@@ -25,7 +25,7 @@ Task logic (per control step):
 - in_end_zone, resting (in the zone, not pressing, grip site speed < REST_SPEED), done (rested
   rest_steps consecutive steps, or S_t reached max_steps), success (done by rest with
   cycles == K) as in sim/env.py; `rested` = done by rest (not by timeout).
-- phase (spec.PHASES indices; index 1 is "press" here): done -> 4; the presser touched the
+- phase (spec.PHASES): done -> 4; the presser touched the
   button before and is within NEAR_DIST of its axis -> press (1); touched before and in the
   zone -> rest (3); touched before -> retract (2); else reach (0).
 - clock perturbation (sim.hold_steps / sim.hold_at, evaluation only): the arm and the task
@@ -44,9 +44,9 @@ import mujoco
 
 from cfgdp_jax.runtime import filtered_stdout
 from cfgdp_jax.sim import scene as robot
-from cfgdp_jax.sim import spec
-from cfgdp_jax.sim.env import REST_SPEED, Env, EnvParams, EnvState, yaw_quat
+from cfgdp_jax.sim.env import Env, yaw_quat
 from cfgdp_jax.tasks.press import scene
+from cfgdp_jax.tasks.press.spec import PHASE_INDEX
 
 with filtered_stdout():
     from mujoco import mjx
@@ -54,7 +54,19 @@ with filtered_stdout():
 COUNT_FRAC = 0.7  # a press counts once the travel passes this fraction of TRAVEL
 REARM_FRAC = 0.3  # the counter re-arms once the travel is back below this fraction
 NEAR_DIST = 0.06  # m, presser within this horizontal distance of the axis: phase "press"
-PHASE_NAMES = ("reach", "press", "retract", "rest", "done")  # spec.PHASES' indices, this task's names
+REST_SPEED = 0.10  # m/s, grip site speed under which the hand counts as resting
+
+
+class EnvParams(NamedTuple):
+    """Per-episode task settings (traced, so they can differ across vmapped envs); the fields
+    of the screwing task's, so the clock perturbations of evaluation apply unchanged."""
+
+    required_cycles: jax.Array  # int32, K presses
+    max_steps: jax.Array  # int32, timeout in control steps
+    rest_steps: jax.Array  # int32, control steps of rest in the end-zone that end the episode
+    hold_steps: jax.Array  # int32, the clock perturbation's length (0: none; sim.hold_steps)
+    hold_at: jax.Array  # int32, when it starts: 0 at the first touch, k once press k is counted
+    arm_speed: jax.Array  # f32, fraction of the way the joint targets move a step (1: as commanded)
 
 
 class TaskState(NamedTuple):
@@ -67,11 +79,19 @@ class TaskState(NamedTuple):
     rest_count: jax.Array  # int32, consecutive resting control steps
     grip_prev: jax.Array  # f32[3], grip site position at the previous control step (m)
     in_end_zone: jax.Array  # bool
-    phase: jax.Array  # int32, index into spec.PHASES (PHASE_NAMES)
+    phase: jax.Array  # int32, index into spec.PHASES
     done: jax.Array  # bool
     success: jax.Array  # bool
     hold_left: jax.Array  # int32, control steps the arm is still held for (clock perturbation)
     hold_done: jax.Array  # bool, the perturbation has started (it happens once)
+
+
+class EnvState(NamedTuple):
+    data: mjx.Data
+    task: TaskState
+    timestep: jax.Array  # int32, S_t: control steps since reset
+    pose: jax.Array  # f32[3]: plate x (m), y (m), yaw (rad)
+    params: EnvParams
 
 
 def mocap_for(pose, travel):
@@ -134,7 +154,7 @@ def make_env(sim_cfg) -> Env:
         d = mjx.forward(mx, d)
         task = TaskState(travel=f0, armed=jnp.bool_(True), cycles=i0, pressing=b0, ever_pressed=b0, near=b0,
                          rest_count=i0, grip_prev=d.site_xpos[grip_id], in_end_zone=b0,
-                         phase=jnp.int32(spec.PHASE_INDEX["reach"]), done=b0, success=b0, hold_left=i0,
+                         phase=jnp.int32(PHASE_INDEX["reach"]), done=b0, success=b0, hold_left=i0,
                          hold_done=b0)
         return EnvState(d, task, i0, pose, params)
 
@@ -173,10 +193,10 @@ def make_env(sim_cfg) -> Env:
         by_rest = rest_count >= p.rest_steps
         done = by_rest | (t >= p.max_steps)
         success = by_rest & (cycles == p.required_cycles)
-        phase = jnp.where(done, spec.PHASE_INDEX["done"],
-                          jnp.where(ever & near, 1,
-                                    jnp.where(ever & in_zone, spec.PHASE_INDEX["rest"],
-                                              jnp.where(ever, spec.PHASE_INDEX["retract"], spec.PHASE_INDEX["reach"]))))
+        phase = jnp.where(done, PHASE_INDEX["done"],
+                          jnp.where(ever & near, PHASE_INDEX["press"],
+                                    jnp.where(ever & in_zone, PHASE_INDEX["rest"],
+                                              jnp.where(ever, PHASE_INDEX["retract"], PHASE_INDEX["reach"]))))
         mpos, mquat = mocap_for(pose, travel)
         d = d.replace(mocap_pos=mpos, mocap_quat=mquat)
         start = ((p.hold_at == 0) & first_touch) | ((p.hold_at >= 1) & count & (cycles == p.hold_at))
@@ -188,7 +208,7 @@ def make_env(sim_cfg) -> Env:
         held_done = t >= p.max_steps
         held = state._replace(timestep=t, task=tk._replace(
             hold_left=tk.hold_left - 1, done=held_done,
-            phase=jnp.where(held_done, spec.PHASE_INDEX["done"], tk.phase).astype(jnp.int32)))
+            phase=jnp.where(held_done, PHASE_INDEX["done"], tk.phase).astype(jnp.int32)))
         new = jax.tree.map(lambda h, nw: jnp.where(tk.hold_left > 0, h, nw), held, new)
         frozen = state.task.done
         return jax.tree.map(lambda old, nw: jnp.where(frozen, old, nw), state, new)
