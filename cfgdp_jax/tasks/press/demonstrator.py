@@ -38,7 +38,7 @@ from cfgdp_jax.sim.ik import arm_ik
 from cfgdp_jax.tasks.press import scene
 
 REACH, DOWN, UP, MOVE = 18.0, 6.0, 6.0, 18.0  # nominal control steps of the segments
-SETTLE_STEPS = 4  # control steps of hold at every hover (not scaled by f)
+SETTLE_STEPS = 8  # control steps of hold at every hover (not scaled by f; docs/press.md says why 8)
 HOLD_STEPS = 2  # control steps held at the bottom of a press (not scaled by f)
 END_HEIGHT = 0.04  # m above the table for the grip site at rest
 END_MARGIN = 0.02  # m, end positions are drawn this far inside the end-zone's edges
