@@ -32,8 +32,8 @@ import jax.numpy as jnp
 
 from typing import NamedTuple
 
-from cfgdp_jax.sim import scene as robot
-from cfgdp_jax.sim.demonstrator import Demo
+from cfgdp_jax.sim import robot
+from cfgdp_jax.sim.env import Demo
 from cfgdp_jax.sim.ik import arm_ik
 from cfgdp_jax.tasks.press import scene
 
@@ -72,8 +72,8 @@ def plan_demo(sim_cfg, pose, key) -> PressPlan:
     f = jax.random.uniform(k_speed, (), jnp.float32, 1.0 - s, 1.0 + s)
     pauses = jax.random.randint(k_pause, (K + 1,), 0, sim_cfg.max_pause_steps + 1).astype(jnp.float32)
     u = jax.random.uniform(k_end, (2,), jnp.float32, -1.0, 1.0)
-    end = jnp.stack([robot.END_ZONE_CENTER[0] + u[0] * (robot.END_ZONE_HALF[0] - END_MARGIN),
-                     robot.END_ZONE_CENTER[1] + u[1] * (robot.END_ZONE_HALF[1] - END_MARGIN),
+    end = jnp.stack([scene.END_ZONE_CENTER[0] + u[0] * (scene.END_ZONE_HALF[0] - END_MARGIN),
+                     scene.END_ZONE_CENTER[1] + u[1] * (scene.END_ZONE_HALF[1] - END_MARGIN),
                      jnp.float32(robot.TABLE_Z + END_HEIGHT)])
     pose = jnp.asarray(pose, jnp.float32)
     yaw = pose[2] + jnp.float32(math.pi / 2)

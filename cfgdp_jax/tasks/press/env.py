@@ -1,4 +1,4 @@
-"""The button-pressing task as gymnax-style pure functions (the API of sim/env.py).
+"""The button-pressing task as gymnax-style pure functions (the contract of sim/env.py).
 
     env = make_env(sim_cfg)                      # sim.env.Env: the same NamedTuple
     state = env.reset(key)                       # or env.reset(key, params), env.reset_to(pose)
@@ -10,7 +10,7 @@
 
 The robot, its actuators, the end-zone, the 10 Hz control step (`substeps` MJX steps), the
 frozen state after `done`, the per-episode EnvParams (K, timeout, rest, clock perturbations)
-and the rest / termination rules are those of the screwing task (sim/env.py). The task:
+and the rest / termination rules are those of the screwing task (tasks/screw/env.py). The task:
 press the button K = sim.cycles times, then retract to the end-zone and rest.
 
 Task logic (per control step):
@@ -24,7 +24,7 @@ Task logic (per control step):
 - pressing: travel > 0 (the presser is on the cap; the screwing task's `grasped`).
 - in_end_zone, resting (in the zone, not pressing, grip site speed < REST_SPEED), done (rested
   rest_steps consecutive steps, or S_t reached max_steps), success (done by rest with
-  cycles == K) as in sim/env.py; `rested` = done by rest (not by timeout).
+  cycles == K) as in tasks/screw/env.py; `rested` = done by rest (not by timeout).
 - phase (spec.PHASES): done -> 4; the presser touched the
   button before and is within NEAR_DIST of its axis -> press (1); touched before and in the
   zone -> rest (3); touched before -> retract (2); else reach (0).
@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import mujoco
 
 from cfgdp_jax.runtime import filtered_stdout
-from cfgdp_jax.sim import scene as robot
+from cfgdp_jax.sim import robot
 from cfgdp_jax.sim.env import Env, yaw_quat
 from cfgdp_jax.tasks.press import scene
 from cfgdp_jax.tasks.press.spec import PHASE_INDEX
@@ -124,11 +124,11 @@ def make_env(sim_cfg) -> Env:
     ctrl_lo = jnp.asarray(m.actuator_ctrlrange[:, 0], jnp.float32)
     ctrl_hi = jnp.asarray(m.actuator_ctrlrange[:, 1], jnp.float32)
     home = jnp.asarray(robot.HOME_QPOS, jnp.float32)
-    zone_lo = jnp.asarray([robot.END_ZONE_CENTER[0] - robot.END_ZONE_HALF[0],
-                           robot.END_ZONE_CENTER[1] - robot.END_ZONE_HALF[1], robot.TABLE_Z], jnp.float32)
-    zone_hi = jnp.asarray([robot.END_ZONE_CENTER[0] + robot.END_ZONE_HALF[0],
-                           robot.END_ZONE_CENTER[1] + robot.END_ZONE_HALF[1],
-                           robot.TABLE_Z + 2 * robot.END_ZONE_HALF[2]], jnp.float32)
+    zone_lo = jnp.asarray([scene.END_ZONE_CENTER[0] - scene.END_ZONE_HALF[0],
+                           scene.END_ZONE_CENTER[1] - scene.END_ZONE_HALF[1], robot.TABLE_Z], jnp.float32)
+    zone_hi = jnp.asarray([scene.END_ZONE_CENTER[0] + scene.END_ZONE_HALF[0],
+                           scene.END_ZONE_CENTER[1] + scene.END_ZONE_HALF[1],
+                           robot.TABLE_Z + 2 * scene.END_ZONE_HALF[2]], jnp.float32)
     if m.nq != 7 or m.nmocap != scene.NMOCAP:
         raise ValueError(f"press scene: expected nq=7 and {scene.NMOCAP} mocap bodies, got nq={m.nq}, "
                          f"nmocap={m.nmocap}")
@@ -184,7 +184,7 @@ def make_env(sim_cfg) -> Env:
         count = tk.armed & (travel >= count_at)
         armed = jnp.where(tk.armed, ~count, travel <= rearm_at)
         cycles = tk.cycles + count.astype(jnp.int32)
-        # end-zone, rest, termination (as sim/env.py)
+        # end-zone, rest, termination (as tasks/screw/env.py)
         in_zone = jnp.all((grip >= zone_lo) & (grip <= zone_hi))
         speed = jnp.linalg.norm(grip - tk.grip_prev) * sim_cfg.control_hz
         resting = in_zone & ~pressing & (speed < REST_SPEED)

@@ -1,5 +1,5 @@
-"""The button-pressing scene: the screwing task's robot, table, cameras and end-zone
-(sim/scene.py, `build_mjcf`) with a push button on a plate instead of the workpiece.
+"""The button-pressing scene: the shared robot (sim/robot.py) at the table, the screwing task's
+end-zone, and a push button on a plate where the screwing task has its workpiece.
 
     plate   MOCAP body (per-environment pose x, y, yaw in d.mocap_pos / d.mocap_quat, drawn
             like the screwing task's workpiece): a plate with the button's housing at its
@@ -7,7 +7,7 @@
     cap     MOCAP body: the button's cap on the plate's axis; the task logic sets its height,
             CAP_TOP_REST minus the button's travel (0 .. TRAVEL).
 
-The button is kinematic, for the reason the screwing task's wrench is (sim/scene.py): MJX
+The button is kinematic, for the reason the screwing task's wrench is (tasks/screw/scene.py): MJX
 (3.17) writes d.mocap_pos/quat after the kinematic tree pass, so a slide joint under the
 per-environment plate would stay at the nominal pose, and a spring-loaded top-level slide
 pressed by the hand would need contacts, which the whole scene disables (MJX then runs no
@@ -24,9 +24,11 @@ from __future__ import annotations
 
 import functools
 
-from cfgdp_jax.sim import scene as robot
+from cfgdp_jax.sim import robot
 
-PLATE_NOMINAL = robot.WORKPIECE_NOMINAL  # plate (button axis) x, y at zero offset
+PLATE_NOMINAL = (0.36, -0.10)  # plate (button axis) x, y at zero offset (the screwing task's workpiece's)
+END_ZONE_CENTER = (0.33, -0.44)  # x, y on the table (the screwing task's end-zone)
+END_ZONE_HALF = (0.07, 0.05, 0.08)  # half extents; z spans [TABLE_Z, TABLE_Z + 2 * half_z]
 PLATE_Z = robot.TABLE_Z  # plate frame origin: on the table top, on the button axis
 PLATE_HALF = (0.07, 0.07, 0.01)
 HOUSING_RADIUS, HOUSING_HALF_H = 0.032, 0.004  # housing ring on the plate
@@ -34,8 +36,9 @@ CAP_RADIUS = 0.022
 CAP_HEIGHT = 0.020  # the cap's height (its lower part sinks into the housing when pressed)
 CAP_TOP_REST = robot.TABLE_Z + 2 * PLATE_HALF[2] + 2 * HOUSING_HALF_H + 0.012  # 0.84 m
 TRAVEL = 0.010  # m, full travel of the cap
-PRESS_TIP = 0.017  # m, finger tips past the grip site along the hand axis (sim/scene.py's fingers)
+PRESS_TIP = 0.017  # m, finger tips past the grip site along the hand axis (sim/robot.py's fingers)
 PRESS_RADIUS = CAP_RADIUS + 0.008  # presser within this horizontal distance of the axis presses it
+WRIST_LOOK = 0.05  # m past the finger tips along the hand: where the wrist camera looks
 
 MOCAP_PLATE = 0  # index into d.mocap_pos / d.mocap_quat (mocap bodies in MJCF order)
 MOCAP_CAP = 1
@@ -43,6 +46,8 @@ NMOCAP = 2
 
 _ASSETS = """    <material name="button" rgba="0.80 0.12 0.10 1" reflectance="0"/>
     <material name="housing" rgba="0.12 0.12 0.14 1" reflectance="0"/>
+    <material name="plate" rgba="0.45 0.45 0.48 1" reflectance="0"/>
+    <material name="zone" rgba="0.2 0.75 0.3 1" reflectance="0"/>
 """
 
 
@@ -62,13 +67,20 @@ def objects_mjcf() -> str:
 
 
 def build_mjcf(sim_cfg) -> str:
-    """The press task's MJCF: the shared robot scene (sim/scene.py) with the button's objects in
-    place of the screwing task's mocap bodies (which follow the arm in that MJCF)."""
-    xml = robot.build_mjcf(sim_cfg)
-    start, end = xml.index('    <body name="workpiece" mocap="true"'), xml.index("  </worldbody>")
-    xml = xml[:start] + objects_mjcf() + "\n" + xml[end:]
-    xml = xml.replace("  </asset>", _ASSETS + "  </asset>", 1)
-    return xml.replace('<mujoco model="cfgdp_screw">', '<mujoco model="cfgdp_press">', 1)
+    """The press task's MJCF: the robot (sim/robot.py) at the table, the end-zone, the plate and
+    the button's cap. The wrist camera looks along the hand past the finger tips, at the cap
+    when the hand hovers above it."""
+    wrist_target = (robot.L_HAND + PRESS_TIP + WRIST_LOOK, 0.0, 0.03)
+    ez = END_ZONE_CENTER
+    return f"""<mujoco model="cfgdp_press">
+{robot.compiler_xml()}{robot.option_xml(sim_cfg)}{robot.visual_xml(sim_cfg)}  <asset>
+{robot.ROBOT_MATERIALS}{_ASSETS}{robot.FLOOR_MATERIAL}  </asset>
+{robot.default_xml()}  <worldbody>
+{robot.LIGHTS_XML}{robot.table_xml()}    <geom name="end_zone" type="box" pos="{ez[0]} {ez[1]} {robot.TABLE_Z + 0.001:.6g}" size="{END_ZONE_HALF[0]} {END_ZONE_HALF[1]} 0.001" material="zone"/>
+{robot.TORSO_XML}{robot.head_camera_xml()}{robot.arm_xml(wrist_target)}{objects_mjcf()}
+  </worldbody>
+{robot.actuators_xml()}</mujoco>
+"""
 
 
 @functools.lru_cache(maxsize=8)
