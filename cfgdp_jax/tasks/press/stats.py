@@ -9,6 +9,7 @@ from cfgdp_jax.tasks.screw.stats import cycle_end_summary
 
 
 def dataset_stats(episodes: Sequence[dict], sim_cfg) -> dict:
-    """{"press_count_steps": the screwing task's cycle-end summary of the `cycles` counter (here:
-    presses), per press k = 1..K}."""
-    return {"press_count_steps": cycle_end_summary([ep["cycles"] for ep in episodes], sim_cfg.cycles)}
+    """{"cycle_end_steps": the screwing task's cycle-end summary of the `cycles` counter, here
+    the S_t at which press k = 1..K is counted (the key the screwing task's has, which
+    `cfgdp demos` prints)}."""
+    return {"cycle_end_steps": cycle_end_summary([ep["cycles"] for ep in episodes], sim_cfg.cycles)}
