@@ -1,6 +1,8 @@
 """The press task (cfgdp_jax/tasks/press): scripted demos, the look-alike decision states, the
-press counter's hysteresis and the memoryless ceiling. One compiled rollout (K = 3, 4 lanes)
-serves every test: the hand-made presses are edited plans driven through the same program."""
+press counter's hysteresis, its outcomes and metrics, its episodes through the data layer and
+the memoryless ceiling. One compiled rollout (K = 3, 4 lanes) serves every test: the hand-made
+presses are edited plans driven through the same program, and the episodes come from the same
+cached env and demonstrator."""
 
 from __future__ import annotations
 
@@ -15,12 +17,13 @@ LANES = 4
 
 @pytest.fixture(scope="module")
 def press():
+    from cfgdp_jax import tasks
     from cfgdp_jax.sim import rollout
-    from cfgdp_jax.tasks.press import demonstrator, env as press_env
+    from cfgdp_jax.tasks.press import demonstrator
 
-    cfg = SimConfig(image_height=32, image_width=40, cycles=K)
-    env = press_env.make_env(cfg)
-    demo = demonstrator.make_demo(cfg)
+    cfg = SimConfig(task="press", image_height=32, image_width=40, cycles=K)
+    env = rollout.cached_env(cfg)  # what generate_episodes runs, so its episodes share the compile
+    demo = tasks.of(cfg).make_demo(cfg)
     keys = rollout.episode_keys(range(LANES))
     traj = rollout.scripted_rollout(env, demo, keys, max_steps=demonstrator.max_demo_steps(cfg))
     init, _ = rollout._compiled(env, demo)
@@ -119,10 +122,68 @@ def test_a_press_counts_once_per_stroke_and_a_half_press_not_at_all(press):
     lowest = lambda i: traj["travel"][i, int(edited.seg_end[i, down(0) + 2]):int(edited.seg_end[i, down(1)])].min()  # noqa: E731
     assert 0.4 < lowest(2) / scene.TRAVEL < 0.6 and 0.1 < lowest(3) / scene.TRAVEL < 0.3
     assert traj["success"][0, _end(traj, 0) - 1] and not traj["success"][1, _end(traj, 1) - 1]
+    # the task's outcomes of these traces: lane 1 stopped early (a premature stop) after two
+    # partial presses; the bounce lanes touched the cap twice (the first two strokes in one touch)
+    from cfgdp_jax import tasks
+
+    out = tasks.get("press").outcomes(traj, press["cfg"], press["cfg"].max_steps)
+    assert out["success"].tolist() == [True, False, False, True]
+    assert out["premature_stop"].tolist() == [False, True, True, False]
+    assert out["touches"].tolist() == [3, 3, 2, 2] and out["partial_presses"].tolist() == [0, 2, 0, 0]
+    assert not out["timeout"].any() and out["repetitive"].tolist() == [0, 0, 0, 0]
+
+
+def test_outcomes_of_hand_built_traces():
+    from cfgdp_jax import tasks
+
+    task = tasks.get("press")
+    T = 8
+    tr = {"cycles": np.array([[0, 1, 2, 3, 4, 4, 4, 4], [0, 1, 1, 1, 1, 1, 1, 1], [0, 0, 1, 1, 1, 1, 1, 1]]),
+          "pressing": np.array([[1, 0, 1, 0, 1, 0, 0, 0], [0, 1, 0, 0, 0, 0, 0, 0], [0, 1, 1, 0, 0, 0, 0, 0]], bool),
+          "in_end_zone": np.array([[0, 0, 0, 0, 1, 1, 1, 1], [0] * T, [0, 0, 0, 1, 1, 1, 1, 1]], bool)}
+    tr["rested"] = np.zeros((3, T), bool)
+    tr["rested"][[0, 2], 5:] = True
+    tr["phase"] = np.where(tr["rested"], 4, 1)
+    out = task.outcomes(tr, SimConfig(task="press", cycles=K), 600)
+    # rollout 0: 4 presses (one repeated), ended resting off the button; 1: timed out; 2: stopped after 1
+    assert out["cycles"].tolist() == [4, 1, 1] and out["repetitive"].tolist() == [1, 0, 0]
+    assert out["success"].tolist() == [False] * 3 and out["success_at_least"].tolist() == [True, False, False]
+    assert out["timeout"].tolist() == [False, True, False] and out["premature_stop"].tolist() == [False, False, True]
+    assert out["termination_step"].tolist() == [5, 600, 5] and out["touches"].tolist() == [3, 1, 1]
+    assert [m.key for m in task.metrics][0] == "success_rate"
+
+
+def test_episodes_through_the_data_layer(press, tmp_path):
+    """generate_episodes (the `cfgdp demos` path) gives the task's trace fields and meta; an
+    MCAP round trip keeps them; the film's recorded scene is the env's."""
+    from cfgdp_jax import tasks
+    from cfgdp_jax.data.mcap_io import read_episode, write_episode
+    from cfgdp_jax.sim import rollout
+
+    cfg, task = press["cfg"], tasks.get("press")
+    eps = rollout.generate_episodes(cfg, [1, 3], render=True, batch_size=LANES)
+    for ep in eps:
+        assert ep["meta"]["task"] == "press" and ep["meta"]["success"] and ep["meta"]["required_cycles"] == K
+        assert set(task.field_names) <= set(ep) and ep["head"].shape[1:] == (32, 40, 3)
+        back = read_episode(write_episode(tmp_path / f"e{ep['meta']['seed']}.mcap", ep, "png"))
+        for k in task.field_names:
+            assert np.array_equal(back[k], ep[k]), k
+        assert back["meta"]["plate_pose"] == ep["meta"]["plate_pose"]
+        assert task.film_outcome(back) == "success"
+        assert "presses 3/3" in task.film_overlay(back, len(back["cycles"]) - 1, "1.0")[0]
+    i = 3  # lane 3 of the fixture's rollout is seed 3
+    qpos, mpos, mquat = task.scene_states(eps[1], cfg)
+    T = len(qpos)
+    np.testing.assert_allclose(mpos, press["traj"]["render_mocap_pos"][i, :T], atol=1e-6)
+    np.testing.assert_allclose(mquat, press["traj"]["render_mocap_quat"][i, :T], atol=1e-6)
+    stats = task.dataset_stats(eps, cfg)["cycle_end_steps"]
+    assert stats["missing"] == {"1": 0, "2": 0, "3": 0} and stats["gaps"]["1-2"] > 0
 
 
 def test_memoryless_ceiling_is_the_maximum_over_p():
-    from cfgdp_jax.tasks.press import memoryless_ceiling
+    from cfgdp_jax import tasks
+
+    memoryless_ceiling = tasks.get("press").memoryless_ceiling
 
     p = np.linspace(0.0, 1.0, 200_001)
     for k in range(1, 7):
