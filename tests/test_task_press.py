@@ -178,6 +178,16 @@ def test_episodes_through_the_data_layer(press, tmp_path):
     np.testing.assert_allclose(mquat, press["traj"]["render_mocap_quat"][i, :T], atol=1e-6)
     stats = task.dataset_stats(eps, cfg)["cycle_end_steps"]
     assert stats["missing"] == {"1": 0, "2": 0, "3": 0} and stats["gaps"]["1-2"] > 0
+    # a Dataset of them is the press task's; training with another sim.task refuses it
+    from cfgdp_jax.config import ConfigError, get_config
+    from cfgdp_jax.data.dataset import dataset_from_episodes
+    from cfgdp_jax.training.train import check_task
+
+    ds = dataset_from_episodes([{**ep, "meta": {**ep["meta"], "split": s}} for ep, s in zip(eps, ("train", "val"))])
+    assert ds.task == "press" and ds.cycles.max() == K
+    check_task(get_config("tiny", ["sim.task=press"]), ds)
+    with pytest.raises(ConfigError, match="sim.task='screw'.*task 'press'"):
+        check_task(get_config("tiny"), ds)
 
 
 def test_memoryless_ceiling_is_the_maximum_over_p():
