@@ -73,14 +73,14 @@ def test_the_K_plus_1_hover_states_look_alike(press):
         a = traj["action"][i, [s - 1 for s in idx]]
         assert np.array_equal(a, np.repeat(a[:1], K + 1, 0))
         q = traj["qpos"][i, idx]
-        assert np.abs(q - q[0]).max() < 5e-4 and np.abs(traj["qvel"][i, idx]).max() < 5e-3
+        assert np.abs(q - q[0]).max() < 5e-5 and np.abs(traj["qvel"][i, idx]).max() < 1e-3
         # the button: the same scene state as at reset (S_t = 0), bit for bit
         for k in ("render_mocap_pos", "render_mocap_quat"):
             assert np.array_equal(traj[k][i, idx], np.repeat(traj[k][i, :1], K + 1, 0))
         imgs = ren.render({k: traj["render_" + k][i, idx] for k in ("qpos", "mocap_pos", "mocap_quat")})
         for cam, im in imgs.items():
             diff = np.abs(im.astype(int) - im[:1].astype(int))
-            assert diff.mean() < 0.05, f"{cam}: hover images differ (mean {diff.mean():.3f})"
+            assert diff.mean() < 0.01, f"{cam}: hover images differ (mean {diff.mean():.4f})"
         # while the cap is pressed it does look different (the test can see a press)
         mid = int(np.argmax(traj["travel"][i]))
         pressed = ren.render({k: traj["render_" + k][i, [idx[0], mid]] for k in ("qpos", "mocap_pos", "mocap_quat")})
