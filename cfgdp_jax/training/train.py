@@ -132,13 +132,6 @@ def check_image_size(cfg: Config, dataset, where: str = "dataset") -> None:
                           f"image_height={h} image_width={w}, or use matching data)")
 
 
-def check_task(cfg: Config, dataset, where: str = "dataset") -> None:
-    """The data must be of the config's task (sim.task: the closed loop runs it)."""
-    if dataset.task != cfg.sim.task:
-        raise ConfigError(f"sim.task={cfg.sim.task!r}, but {where} holds episodes of task {dataset.task!r} "
-                          f"(set sim.task={dataset.task}, or use matching data)")
-
-
 def data_control_hz(cfg: Config, dataset) -> float:
     """Rows per second of the dataset's episodes: an import's resampling rate (each episode's
     meta.resample.control_hz, data/importers), else the simulator's (cfg.sim.control_hz: the
@@ -165,7 +158,6 @@ def resolve_config(cfg: Config, dataset, *, mean_length: float | None = None) ->
     """Fill policy.s_t0 from the train split (s_t0_fraction x mean train episode length;
     mean_length: that length, when `dataset` is one process's share of the data)."""
     check_image_size(cfg, dataset)
-    check_task(cfg, dataset)
     if cfg.policy.s_t0 is None:
         length = train_episode_length(dataset) if mean_length is None else mean_length
         cfg = config_lib.apply_overrides(cfg, {"policy.s_t0": cfg.policy.s_t0_fraction * length})
