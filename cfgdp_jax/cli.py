@@ -483,6 +483,9 @@ def _args_video(p):
 def _run_video(args) -> int:
     from pathlib import Path
 
+    import dataclasses
+
+    from cfgdp_jax import tasks
     from cfgdp_jax.config import get_config
     from cfgdp_jax.data.mcap_io import read_episode, read_metadata
     from cfgdp_jax.evaluation.film import find_rollouts, render_film
@@ -502,7 +505,8 @@ def _run_video(args) -> int:
     for f in files:
         ep = read_episode(f)
         name = f.stem if f.parent == root else f"{f.parent.name}_{f.stem}"  # eval/, eval_*/ apart
-        info = render_film(out / f"{name}.mp4", [ep], sim_cfg, height=args.height, width=args.width,
+        ep_sim = dataclasses.replace(sim_cfg, task=tasks.of_episode(ep).name)  # the recorded task's scene
+        info = render_film(out / f"{name}.mp4", [ep], ep_sim, height=args.height, width=args.width,
                            cameras=cams, shadows=args.shadows, stride=args.stride, cols=1,
                            progress=not args.no_progress)
         print(f"{f} -> {info['path']} ({info['frames']} frames, {info['codec']}, {info['outcomes']}, "

@@ -173,6 +173,14 @@ def test_episodes_through_the_data_layer(press, tmp_path):
         assert back["meta"]["plate_pose"] == ep["meta"]["plate_pose"]
         assert task.film_outcome(back) == "success"
         assert "presses 3/3" in task.film_overlay(back, len(back["cycles"]) - 1, "1.0")[0]
+    # `cfgdp video` films a recorded file in its own task's scene (no sim.task given)
+    from cfgdp_jax import cli
+
+    films = tmp_path / "films"
+    films.mkdir()
+    write_episode(films / "rollout_000.mcap", eps[0], "png")
+    assert cli.main(["video", str(films), "--height", "32", "--width", "48", "--stride", "50", "--no-progress"]) == 0
+    assert (films / "video" / "rollout_000.mp4").stat().st_size > 0
     i = 3  # lane 3 of the fixture's rollout is seed 3
     qpos, mpos, mquat = task.scene_states(eps[1], cfg)
     T = len(qpos)
