@@ -211,3 +211,14 @@ def test_memoryless_ceiling_is_the_maximum_over_p():
         brute = float(np.max(p * (1.0 - p) ** k))  # stop with probability p at each look-alike hover
         assert memoryless_ceiling(SimConfig(cycles=k)) == pytest.approx(brute, abs=1e-9)
     assert memoryless_ceiling(SimConfig(cycles=3)) == pytest.approx(0.10546875)  # 10.5 %
+
+
+def test_probe_refuses_press_demos(tmp_path):
+    """`cfgdp probe` asks the screwing task's questions: press demos get a clear error (exit 2)."""
+    import json
+
+    from cfgdp_jax import cli
+
+    (tmp_path / "dataset.json").write_text(json.dumps({"files": [], "split": {"val": []},
+                                                       "config": {"sim": {"task": "press"}}}))
+    assert cli.main(["probe", "--data", str(tmp_path)]) == 2

@@ -293,6 +293,10 @@ def probe_directory(data, *, question: str = "both", features: Sequence[str] = F
         split = ["val" if i in set(summary["split"]["val"]) else "train" for i in range(len(files))]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ConfigError(f"--data {directory}: no readable dataset summary {summary_path} ({e})") from None
+    task = (summary.get("config") or {}).get("sim", {}).get("task", "screw")
+    if task != "screw":
+        raise ConfigError(f"--data {directory}: demos of the task {task!r}; the probes' questions (the bolt's "
+                          "strokes, the grasp) are the screwing task's")
     images = any(f in ("images", "all") for f in features)
     eps = [read_episode(directory / f, decode_images=images) for f in files]
     questions = QUESTIONS if question == "both" else (question,)
