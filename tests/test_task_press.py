@@ -191,14 +191,14 @@ def test_episodes_through_the_data_layer(press, tmp_path):
     # a Dataset of them is the press task's; training with another sim.task refuses it
     from cfgdp_jax.config import ConfigError, get_config
     from cfgdp_jax.data.dataset import dataset_from_episodes
-    from cfgdp_jax.training.train import check_image_size
+    from cfgdp_jax.training.train import check_task
 
     ds = dataset_from_episodes([{**ep, "meta": {**ep["meta"], "split": s}} for ep, s in zip(eps, ("train", "val"))])
     assert ds.task == "press" and ds.cycles.max() == K
     tiny = get_config("tiny")
-    check_image_size(dataclasses.replace(tiny, sim=cfg), ds)
+    check_task(dataclasses.replace(tiny, sim=cfg), ds)
     with pytest.raises(ConfigError, match="sim.task='screw'.*task 'press'"):
-        check_image_size(dataclasses.replace(tiny, sim=dataclasses.replace(cfg, task="screw")), ds)
+        check_task(dataclasses.replace(tiny, sim=dataclasses.replace(cfg, task="screw")), ds)
 
 
 def test_memoryless_ceiling_is_the_maximum_over_p():
