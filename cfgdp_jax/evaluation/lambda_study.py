@@ -20,10 +20,14 @@ executed actions (the paper's Fig. 6 metric) for every setting, with the same sa
 for all settings (common random numbers). Resumable: study.json is rewritten after every
 closed-loop batch and a rerun continues with the settings not yet done.
 
+The cycle ends and decisions are the task's (Task.decision_steps: for the screwing task the
+first frame the handle is held and the strokes' counts, for the press task the first touch of
+the cap and the presses' counts).
+
 Dynamic or constant-like: each setting's lambda at the task's decisions in S_t (the train
-demos' mean grasp step, the first frame the handle is held, and their mean cycle ends;
-`decision_steps`). A schedule counts as dynamic only if lambda at the first decision (the
-grasp) is at most DYNAMIC_FRACTION x lambda_max; otherwise it is constant-like, however its
+demos' mean first decision, e.g. the grasp, and their mean cycle ends; `decision_steps`). A
+schedule counts as dynamic only if lambda at the first decision (the grasp) is at most
+DYNAMIC_FRACTION x lambda_max; otherwise it is constant-like, however its
 formula reads: the schedule S_t0 = 0, tau = 1 is lambda_max / 2 at S_t = 0 and lambda_max from a
 few steps on, so every decision is taken at lambda_max (`classify_schedule`).
 
@@ -57,7 +61,6 @@ from cfgdp_jax.evaluation.ablate_lambda import validation_windows
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.base import executed_slice
 from cfgdp_jax.sim.rollout import cached_env
-from cfgdp_jax.tasks.screw.stats import cycle_end_steps  # the grid's S_t0 from the screwing task's cycle ends
 
 _log = logging.getLogger(__name__)
 
@@ -78,19 +81,32 @@ class Settings(NamedTuple):
     constant: np.ndarray  # bool
 
 
+def task_decisions(dataset, required_cycles: int):
+    """(task, [(first, cycle_ends, length)] per train episode): the dataset's task's
+    Task.decision_steps of each train episode (ConfigError for a task that declares none)."""
+    task = tasks.get(dataset.task)
+    if task.decision_steps is None:
+        raise ConfigError(f"sim.task={task.name!r}: declares no decision_steps (Task.decision_steps), "
+                          "which the lambda study's S_t0 candidates and decisions are")
+    out = []
+    for e in dataset.train_episodes():
+        sl = dataset.episode_slice(int(e))
+        first, k = task.decision_steps({n: np.asarray(v[sl]) for n, v in dataset.trace.items()}, required_cycles)
+        out.append((int(first), np.asarray(k, np.int64), sl.stop - sl.start))
+    return task, out
+
+
 def s_t0_candidates(dataset, required_cycles: int) -> dict:
     """The five S_t0 values (steps) of the grid, from the train episodes that reach K cycles
-    (cycle ends as tasks/screw/stats.cycle_end_steps: the frame the count is made)."""
-    tr = dataset.train_episodes()
-    if len(tr) == 0:
+    (the task's cycle ends, Task.decision_steps: for the screwing task the frame the count is
+    made, tasks/screw/stats.cycle_end_steps)."""
+    if len(dataset.train_episodes()) == 0:
         raise ConfigError("dataset: has no train episodes to take S_t0 candidates from")
     ends, length = [], []
-    for e in tr:
-        sl = dataset.episode_slice(int(e))
-        k = cycle_end_steps(np.asarray(dataset.cycles[sl]), required_cycles)
+    for _, k, n in task_decisions(dataset, required_cycles)[1]:
         if (k >= 0).all():
             ends.append(k)
-            length.append(sl.stop - sl.start)
+            length.append(n)
     if not ends:
         raise ConfigError(f"dataset: no train episode reaches {required_cycles} cycles (sim.cycles?)")
     ends = np.stack(ends)
@@ -99,23 +115,44 @@ def s_t0_candidates(dataset, required_cycles: int) -> dict:
 
 
 def decision_steps(dataset, required_cycles: int) -> dict:
-    """Where the task's decisions fall in S_t, from the train episodes that reach K cycles:
-    {"grasp": the mean first frame with the handle held (the settled grasp, where a policy
-    first chooses between a stroke and the release), "grasp_min", "grasp_max", "cycle ends":
-    the mean S_t of each cycle end k = 1..K (tasks/screw/stats.cycle_end_steps), "first": the grasp}."""
+    """Where the task's decisions fall in S_t (Task.decision_steps), from the train episodes
+    that reach their first decision and K cycles: {NAME: the mean first decision (NAME the
+    task's decision_name, spaces as "_"; the screwing task's "grasp": the first frame with the
+    handle held, where a policy first chooses between a stroke and the release), NAME_min,
+    NAME_max, "cycle ends": the mean S_t of each cycle end k = 1..K, "first": the mean first
+    decision}."""
+    task, per = task_decisions(dataset, required_cycles)
     grasp, ends = [], []
-    for e in dataset.train_episodes():
-        sl = dataset.episode_slice(int(e))
-        k = cycle_end_steps(np.asarray(dataset.cycles[sl]), required_cycles)
-        held = np.flatnonzero(np.asarray(dataset.grasped[sl], bool))
-        if (k >= 0).all() and held.size:
-            grasp.append(float(held[0]))
+    for first, k, _ in per:
+        if (k >= 0).all() and first >= 0:
+            grasp.append(float(first))
             ends.append(k)
+    name = decision_key(task)
     if not grasp:
-        raise ConfigError(f"dataset: no train episode grasps and reaches {required_cycles} cycles (sim.cycles?)")
+        raise ConfigError(f"dataset: no train episode reaches its {task.decision_name} and {required_cycles} "
+                          "cycles (sim.cycles?)")
     g = np.asarray(grasp)
-    return {"grasp": float(g.mean()), "grasp_min": float(g.min()), "grasp_max": float(g.max()),
+    return {name: float(g.mean()), f"{name}_min": float(g.min()), f"{name}_max": float(g.max()),
             "cycle ends": [float(v) for v in np.stack(ends).mean(axis=0)], "first": float(g.mean())}
+
+
+def decision_key(task) -> str:
+    """The key of the task's first decision in decision_steps' dict ("grasp": the screwing task)."""
+    return task.decision_name.replace(" ", "_")
+
+
+# the closed-loop summaries a study row keeps (those the task declares; STUDY_DECISION: the task's decision_metric)
+STUDY_DECISION = "grasp_rate"
+STUDY_METRICS = ("success_rate", STUDY_DECISION, "repetitive_actions", "repetitive_rotation", "premature_stop_rate",
+                 "timeout_rate", "completion_time_s")
+
+
+def study_metric_keys(task) -> tuple[str, ...]:
+    """The summary keys a study row keeps: STUDY_METRICS with the task's decision_metric for
+    STUDY_DECISION, those the task declares."""
+    declared = {m.key for m in task.metrics}
+    keys = [task.decision_metric if k == STUDY_DECISION else k for k in STUDY_METRICS]
+    return tuple(dict.fromkeys(k for k in keys if k in declared))
 
 
 # A schedule is dynamic only if lambda at the first decision is at most this fraction of lambda_max.
@@ -137,7 +174,8 @@ def classify_schedule(lam_first: float, lambda_max: float, fraction: float = DYN
 
 
 def schedule_at_decisions(lambda_max: float, s_t0: float, tau: float, constant: bool, decisions: dict) -> dict:
-    """{"lambda_at_grasp", "lambda_at_cycle_ends": [K], "schedule_class"} of one setting."""
+    """{"lambda_at_grasp" (at the first decision, the screwing task's grasp; the key for every
+    task), "lambda_at_cycle_ends": [K], "schedule_class"} of one setting."""
     lam = schedule_lambda([decisions["first"], *decisions["cycle ends"]], lambda_max, s_t0, tau, constant)
     return {"lambda_at_grasp": float(lam[0]), "lambda_at_cycle_ends": [float(v) for v in lam[1:]],
             "schedule_class": classify_schedule(float(lam[0]), float(lambda_max))}
@@ -304,9 +342,7 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
             for j, i in enumerate(idx):
                 sl = slice(j * episodes, (j + 1) * episodes)
                 s = metrics.summarize(metrics.select(m, sl), tasks.of(cfg.sim))
-                got[settings.label[i]] = {k: s[k] for k in ("success_rate", "grasp_rate", "repetitive_actions",
-                                                            "repetitive_rotation", "premature_stop_rate",
-                                                            "timeout_rate", "completion_time_s")}
+                got[settings.label[i]] = {k: s[k] for k in study_metric_keys(tasks.of(cfg.sim))}
         for part in distributed.allgather_json(got):
             for lab, v in part.items():
                 rows[lab].update(v)
@@ -318,7 +354,7 @@ def run_study(run, dataset, out_dir, *, episodes: int = 30, batch_envs: int = 60
     if writer:
         heatmap(out_dir / "heatmap.png", out,
                 title=f"{run.policy.name} ({run.path.parent.parent.name}, step {run.step})")
-        fileio.write_text_atomic(out_dir / "table.md", table_markdown(out))
+        fileio.write_text_atomic(out_dir / "table.md", table_markdown(out, tasks.of(cfg.sim)))
     return out
 
 
@@ -339,17 +375,22 @@ def choose_schedule(study: dict) -> tuple[dict, dict]:
     return (dynamic or ranked)[0], ranked[0]
 
 
-def table_markdown(study: dict) -> str:
+def table_markdown(study: dict, task=None) -> str:
+    """The study's rows (task: whose decision metric and first decision name the columns; None:
+    the default task)."""
+    task = task or tasks.get(tasks.DEFAULT)
+    dm = task.metric(task.decision_metric)
     st = study["settings"]
     lines = [f"Closed loop: {st['episodes']} selection rollouts per setting (max {st['max_steps']} steps); "
              f"validation MSE of the executed actions, {st['trials']} trials. S_t0 candidates (steps): "
              + ", ".join(f"{k} {v:.1f}" for k, v in st["s_t0_candidates"].items()), "",
-             "| setting | success | grasped | repetitive | premature stops | val MSE | lambda at the grasp | class |",
+             f"| setting | success | {dm.column} | repetitive | premature stops | val MSE | "
+             f"lambda at the {task.decision_name} | class |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in study["rows"]:
         if "success_rate" not in r:
             continue
-        sr, g = r["success_rate"], r["grasp_rate"]
+        sr, g = r["success_rate"], r[dm.key]
         lines.append(f"| {r['label']} | {100 * sr['value']:.0f} % [{100 * sr['lo']:.0f}, {100 * sr['hi']:.0f}] | "
                      f"{100 * g['value']:.0f} % | {r['repetitive_actions']['value']:.2f} | "
                      f"{100 * r['premature_stop_rate']['value']:.0f} % | {r.get('mse_exec', float('nan')):.4f} | "

@@ -63,6 +63,13 @@ needs it):
   episode files must have them).
 - `memoryless_ceiling(sim_cfg) -> float | None`: the best success rate of a policy without
   memory or S_t (None where no such bound is derived).
+- `decision_steps(trace, K) -> (first, cycle_ends)` (optional): where one episode's decisions
+  fall in S_t, from its trace fields ({name: [T]}): `first` the step of the first decision
+  (-1 if never reached; named `decision_name`, e.g. "grasp"), `cycle_ends` int [K] the step
+  each cycle k = 1..K is counted (-1 if never). The lambda study (evaluation/lambda_study.py)
+  takes its S_t0 candidates and the schedules' lambda at the decisions from them, and reports
+  `decision_metric` (the RATE metric of reaching the first decision) beside the success;
+  `cfgdp paper` needs them.
 
 - `state_schema_name`, `state_schema_description`, `scene_schema_description`: the MCAP
   schema name (e.g. "cfgdp.PressTaskState") and descriptions of the `/task` and `/scene`
@@ -161,6 +168,10 @@ class Task:
     episode_meta: Callable[[Any], dict] = lambda sim_cfg: {}
     pose_meta: Callable[[Any], dict] = lambda pose: {"pose": [float(v) for v in pose]}
     memoryless_ceiling: Callable[[Any], float | None] = lambda sim_cfg: None
+    # the lambda study's decisions (None: the task has none declared; lambda_study refuses it)
+    decision_steps: Callable[[Mapping[str, np.ndarray], int], tuple] | None = None
+    decision_name: str = "first decision"  # what decision_steps' `first` is (e.g. "grasp")
+    decision_metric: str = "success_rate"  # the metric key of reaching the first decision
     state_schema_name: str = "cfgdp.TaskState"
     state_schema_description: str = "Task state at this control step."
     scene_schema_description: str = "Scene state beyond the joints and the task state (/task)."

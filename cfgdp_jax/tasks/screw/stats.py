@@ -30,6 +30,14 @@ def cycle_end_steps(cycles: np.ndarray, num_cycles: int) -> np.ndarray:
     return np.where(reached.any(axis=1), first, -1)
 
 
+def decision_steps(trace, num_cycles: int) -> tuple[int, np.ndarray]:
+    """(first, cycle_ends) of one episode (Task.decision_steps): the first frame with the handle
+    held (the settled grasp, where a policy first chooses between a stroke and the release; -1
+    if never) and cycle_end_steps of its `cycles`."""
+    held = np.flatnonzero(np.asarray(trace["grasped"], bool))
+    return (int(held[0]) if held.size else -1), cycle_end_steps(np.asarray(trace["cycles"]), num_cycles)
+
+
 def cycle_end_summary(cycles_per_episode: Iterable[np.ndarray], num_cycles: int) -> dict:
     """Summary of the cycle-end S_t over episodes (JSON-ready).
 
@@ -72,4 +80,4 @@ def dataset_stats(episodes: Sequence[dict], sim_cfg) -> dict:
     return {"cycle_end_steps": cycle_end_summary([ep["cycles"] for ep in episodes], sim_cfg.cycles)}
 
 
-__all__ = ["cycle_end_steps", "cycle_end_summary", "episode_cycles", "dataset_stats"]
+__all__ = ["cycle_end_steps", "decision_steps", "cycle_end_summary", "episode_cycles", "dataset_stats"]
