@@ -532,6 +532,11 @@ def _args_paper(p):
     p.add_argument("--control-episodes", type=int, default=None,
                    help="test rollouts per control run (default: the scope's)")
     p.add_argument("--no-control", action="store_true", help="skip the control")
+    p.add_argument("--task", default=None, metavar="NAME",
+                   help="the task of the demos (sim.task; their dataset.json records it and K, which the "
+                        "trainings take): refused if the data is of another; default data with it: "
+                        "data/NAME (data/NAME-tiny with --config tiny); runs and report named after "
+                        "the data directory for a task other than screw, as `cfgdp train` names them")
     p.add_argument("--eval-processes", type=int, default=1, metavar="N",
                    help="run each test evaluation and the lambda study over N local processes, which split "
                         "the rollouts (docs/distributed.md); training stays in one process (default 1)")
@@ -550,9 +555,11 @@ def _run_paper(args) -> int:
     scope = scope_of(args.quick, args.policies, episodes=args.episodes, no_control=args.no_control,
                      config=args.config, selection_episodes=args.selection_episodes,
                      control_episodes=args.control_episodes)
-    run_paper(args.config, args.seeds, args.data or default_data(args.config), runs_root=args.runs_root,
+    data = args.data or (default_data(args.config) if args.task in (None, "screw")
+                         else f"data/{args.task}" + ("-tiny" if args.config == "tiny" else ""))
+    run_paper(args.config, args.seeds, data, runs_root=args.runs_root,
               reports_root=args.reports_root, overrides=args.overrides, progress=not args.no_progress,
-              estimate=not args.no_estimate, scope=scope, eval_processes=args.eval_processes)
+              estimate=not args.no_estimate, scope=scope, eval_processes=args.eval_processes, task=args.task)
     return 0
 
 

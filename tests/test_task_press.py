@@ -199,6 +199,58 @@ def test_episodes_through_the_data_layer(press, tmp_path):
     check_task(dataclasses.replace(tiny, sim=cfg), ds)
     with pytest.raises(ConfigError, match="sim.task='screw'.*task 'press'"):
         check_task(dataclasses.replace(tiny, sim=dataclasses.replace(cfg, task="screw")), ds)
+    # ... and with another K (sim.cycles) too, naming both values
+    from cfgdp_jax.training.train import check_cycles
+
+    check_cycles(dataclasses.replace(tiny, sim=cfg), ds)
+    with pytest.raises(ConfigError, match="sim.cycles=2, but .*K = 3"):
+        check_cycles(dataclasses.replace(tiny, sim=dataclasses.replace(cfg, cycles=2)), ds)
+    # the lambda study's decisions: the first touch of the cap and the presses' counts (train episode)
+    from cfgdp_jax.evaluation import lambda_study
+
+    tr = eps[0]
+    dec = lambda_study.decision_steps(ds, K)
+    assert dec["first_touch"] == dec["first"] == float(np.argmax(tr["pressing"]))
+    assert dec["cycle ends"] == [float(np.argmax(tr["cycles"] >= k)) for k in range(1, K + 1)]
+    cand = lambda_study.s_t0_candidates(ds, K)
+    assert cand["mean last-cycle end"] == dec["cycle ends"][-1] and cand["mean episode length"] == len(tr["cycles"])
+    # `cfgdp paper`: the data's task and K are the trainings' settings; another --task is refused
+    from cfgdp_jax.evaluation.paper import data_settings
+
+    assert data_settings("tiny", ds, str(tmp_path)) == ["sim.task=press", "sim.cycles=3"]
+    assert data_settings("tiny", ds, str(tmp_path), ["sim.cycles=3"], task="press") == ["sim.task=press"]
+    with pytest.raises(ConfigError, match=f"--task screw: {tmp_path}/dataset.json .* of task 'press'"):
+        data_settings("tiny", ds, str(tmp_path), task="screw")
+
+
+def test_decision_steps_of_hand_made_episodes():
+    """Each task's decisions for the lambda study: the screwing task's first grasped frame, the
+    press task's first touch of the cap, and the frames each count k = 1..K is made (-1: never)."""
+    from cfgdp_jax import tasks
+
+    cycles = np.array([0, 0, 0, 1, 1, 1, 2, 2, 2, 2])
+    on = np.array([0, 0, 1, 1, 0, 1, 1, 0, 0, 0], bool)
+    first, ends = tasks.get("press").decision_steps({"cycles": cycles, "pressing": on, "travel": 0 * cycles}, 3)
+    assert first == 2 and ends.tolist() == [3, 6, -1]
+    first, ends = tasks.get("screw").decision_steps({"cycles": cycles, "grasped": np.roll(on, 2)}, 2)
+    assert first == 4 and ends.tolist() == [3, 6]
+    first, _ = tasks.get("press").decision_steps({"cycles": 0 * cycles, "pressing": 0 * on}, 1)
+    assert first == -1
+    assert (tasks.get("screw").decision_name, tasks.get("press").decision_name) == ("grasp", "first touch")
+    for t in ("screw", "press"):  # the study's table column is a declared rate
+        assert tasks.get(t).metric(tasks.get(t).decision_metric).is_rate
+
+
+def test_paper_names_press_runs_as_cfgdp_train_does():
+    """`cfgdp paper` on press demos uses (and so reuses) the runs `cfgdp train --data DIR` writes."""
+    from cfgdp_jax.cli import default_run_dir
+    from cfgdp_jax.evaluation.paper import run_dir, runs_name
+
+    for data in ("data/press", "data/press/", "/x/press-tiny"):
+        for config in ("cpu", "tiny"):
+            assert str(run_dir(__import__("pathlib").Path("runs"), "dp", runs_name(config, data, "press"), 0)) \
+                == default_run_dir("dp", config, 0, data)
+    assert runs_name("cpu", "data/screw", "screw") == "cpu" and runs_name("cpu", "/tmp/x", "screw") == "cpu"
 
 
 def test_memoryless_ceiling_is_the_maximum_over_p():

@@ -51,6 +51,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import shlex
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -341,15 +342,19 @@ def paired_md(paired: dict, seeds: int) -> str:
     return "\n".join(markdown_table(header, rows)) + "\n"
 
 
-def schedule_lines(runs: dict, decisions: dict, chosen: dict, best: dict) -> list[str]:
-    """Each cfgdp row's lambda at the decisions (the grasp, the cycle ends) and its class
-    (lambda_study.classify_schedule), and how the chosen schedule was picked."""
-    lines = [f"Where the decisions fall (train demos, means): the grasp at S_t = {decisions['grasp']:.1f} "
-             f"({decisions['grasp_min']:.0f}-{decisions['grasp_max']:.0f}), the cycle ends at "
+def schedule_lines(runs: dict, decisions: dict, chosen: dict, best: dict, task=None) -> list[str]:
+    """Each cfgdp row's lambda at the decisions (the task's first decision, e.g. the grasp, and
+    the cycle ends; task None: the default task) and its class (lambda_study.classify_schedule),
+    and how the chosen schedule was picked."""
+    task = task or tasks.get(tasks.DEFAULT)
+    first, g = task.decision_name, lambda_study.decision_key(task)
+    lines = [f"Where the decisions fall (train demos, means): the {first} at S_t = {decisions[g]:.1f} "
+             f"({decisions[g + '_min']:.0f}-{decisions[g + '_max']:.0f}), the cycle ends at "
              + ", ".join(f"{v:.1f}" for v in decisions["cycle ends"])
-             + f". A schedule counts as dynamic only if lambda at the first decision (the grasp) is "
+             + f". A schedule counts as dynamic only if lambda at the first decision (the {first}) is "
              f"<= {lambda_study.DYNAMIC_FRACTION:g} lambda_max; otherwise it is constant-like.", "",
-             "| row | schedule | lambda at the grasp | lambda at the cycle ends | class |", "| --- | --- | --- | --- | --- |"]
+             f"| row | schedule | lambda at the {first} | lambda at the cycle ends | class |",
+             "| --- | --- | --- | --- | --- |"]
     for label, run in runs.items():
         g = run.guidance
         const = g.mode == "constant"
@@ -362,7 +367,7 @@ def schedule_lines(runs: dict, decisions: dict, chosen: dict, best: dict) -> lis
     if chosen is not best:
         lines += [f"The best schedule on the selection set by its formula, **{best['label']}** "
                   f"({100 * best['success_rate']['value']:.0f} %), is constant-like (lambda {best['lambda_at_grasp']:.2f} "
-                  f"at the grasp): the chosen row is the best truly dynamic one.", ""]
+                  f"at the {first}): the chosen row is the best truly dynamic one.", ""]
     elif chosen.get("schedule_class") != "dynamic":
         lines += ["No schedule of the study is truly dynamic: the chosen row is constant-like.", ""]
     return lines
@@ -657,6 +662,48 @@ def study_command(scope: Scope, cfg_run: Path, data: str, selection_episodes: in
             f"{' '.join(f'{v:g}' for v in scope.study_lambda_max)}")
 
 
+# The tasks the control is defined for (CONTROL_OVERRIDES: the screwing task's stroke and return).
+CONTROL_TASKS = ("screw",)
+
+
+def control_skipped_line(task: str) -> str:
+    """The report's sentence for a task without the control."""
+    return (f"The control (one cycle, nothing to count: {' '.join(CONTROL_OVERRIDES)}) is the screwing task's; "
+            f"left out for task `{task}`.")
+
+
+def data_settings(config: str, dataset, data: str, overrides=(), task: str | None = None) -> list[str]:
+    """The settings the data implies for its trainings: sim.task=<the data's task> and
+    sim.cycles=<its K> (the episodes' required_cycles, as dataset.json's config records them)
+    where they are not the preset's and `overrides` does not set them (a training on data of
+    another task or K is refused, training/train.check_task, check_cycles). task: the task the
+    caller asks for; ConfigError naming the data's dataset.json when the data is of another."""
+    where = Path(data) / "dataset.json"
+    if task is not None:
+        tasks.get(task)  # an unknown name: ConfigError naming sim.task
+        if dataset.task != task:
+            raise ConfigError(f"--task {task}: {where} (and its episodes) are of task {dataset.task!r}; "
+                              f"pass --task {dataset.task} or the demos of task {task!r} (--data)")
+    preset = config_lib.get_config(config, list(overrides))
+    ks = sorted({int(m["required_cycles"]) for m in dataset.meta
+                 if isinstance(m, dict) and m.get("required_cycles") is not None})
+    if len(ks) > 1:
+        raise ConfigError(f"{where}: episodes of several K ({', '.join(map(str, ks))}, required_cycles)")
+    given = {o.split("=", 1)[0].strip() for o in overrides}
+    out = [f"sim.task={dataset.task}"] if dataset.task != preset.sim.task and "sim.task" not in given else []
+    if ks and ks[0] != preset.sim.cycles and "sim.cycles" not in given:
+        out.append(f"sim.cycles={ks[0]}")
+    return out
+
+
+def runs_name(config: str, data: str, task: str) -> str:
+    """The <config> part of the paper's run and report names: the preset's name for the
+    screwing task (runs/<policy>-<config>-seed<k>); for another task the preset's and the data
+    directory's, as `cfgdp train --data DIR` names its runs (runs/<policy>-<config>-<DIR's
+    name>-seed<k>), so that runs trained by hand are the paper's."""
+    return config if task == tasks.DEFAULT else f"{config}-{Path(os.path.normpath(data)).name}"
+
+
 def control_data_dir(data: str) -> str:
     """The control's demos: beside `data`, same settings plus CONTROL_OVERRIDES."""
     return str(Path(data).with_name(f"{Path(data).name}-{CONTROL_NAME}"))
@@ -691,7 +738,7 @@ def _in_processes(argv: list[str], processes: int, result: Path) -> str:
 def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
               reports_root: str = "reports", overrides=(), progress: bool = True, estimate: bool = True,
               selection_episodes: int | None = None, control_episodes: int | None = None,
-              scope: Scope = FULL, eval_processes: int = 1, log=_log.info) -> Path:
+              scope: Scope = FULL, eval_processes: int = 1, task: str | None = None, log=_log.info) -> Path:
     """Everything of the experiment section that `scope` holds (its policies, its TEST
     rollouts per trained run, whether it has the control, ...); see the module docstring.
     The scope is for_config(scope, config): a preset of PRESET_SCOPES runs its own scope in
@@ -700,7 +747,10 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     eval_processes > 1: every test evaluation and the lambda study run as their own commands
     (`cfgdp eval`, `cfgdp lambda-study`) over that many local processes, which split the
     rollouts (docs/distributed.md; the results are those of one process); training stays in
-    this process."""
+    this process. task: the task the data must be of (None: the data's); the data's task and K
+    (data_settings) are settings of every training, and a task other than the screwing task
+    names its runs and report after the data directory, as `cfgdp train` does
+    (runs/<policy>-<config>-<data dir>-seed<k>, reports/<config>-<data dir>[-<scope>])."""
     t_start = time.time()
     if eval_processes < 1:
         raise ConfigError(f"--eval-processes={eval_processes}: must be >= 1")
@@ -708,6 +758,11 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     episodes, selection_episodes, control_episodes = scope.episodes, scope.selection_episodes, scope.control_episodes
     root = Path(runs_root)
     dataset = load_dataset(data)
+    overrides = [*data_settings(config, dataset, data, overrides, task), *overrides]
+    the_task = tasks.get(dataset.task)
+    config_runs = runs_name(config, data, the_task.name)  # the <config> part of run and report names
+    if scope.control and the_task.name not in CONTROL_TASKS:
+        scope = dataclasses.replace(scope, control=False, note=f"{scope.note} {control_skipped_line(the_task.name)}")
     # the protocol: demos, selection and test initial conditions never overlap
     rollout.check_disjoint({"demos": rollout.dataset_seeds(dataset),
                             "selection": rollout.seed_set("selection", max(selection_episodes, scope.film_seeds)),
@@ -725,7 +780,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
 
     for k in range(seeds):
         for pol in scope.policies:
-            add_plan(pol, k, (), run_dir(root, pol, config, k), dataset, data)
+            add_plan(pol, k, (), run_dir(root, pol, config_runs, k), dataset, data)
     control_ds = None
     control_config = f"{config}-{CONTROL_NAME}"  # the control's runs: runs/<policy>-<config>-control-seed0
     if scope.control_policies():
@@ -741,7 +796,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                           for _, _, cfg, _, done, ds, _, _ in plan if done < cfg.train.num_steps],
                          dataset, episodes=episodes, seeds=seeds, selection_episodes=selection_episodes,
                          control_episodes=control_episodes, scope=scope,
-                         finished=finished_work(root, config, seeds, scope, episodes=episodes,
+                         finished=finished_work(root, config_runs, seeds, scope, episodes=episodes,
                                                 control_episodes=control_episodes, reports_root=reports_root),
                          eval_config=next((resolve_config(cfg, ds) for pol, _, cfg, _, _, ds, _, _ in plan
                                            if pol == "cfgdp"), None), log=log)
@@ -768,7 +823,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     # selection: the lambda study on the SELECTION set (seed 0's cfgdp run); the best truly
     # dynamic schedule (sigmoid or normalised reading whose lambda at the first decision is at
     # most 0.9 lambda_max; the best constant-like one if none is) becomes a Table I row
-    cfg_run = run_dir(root, "cfgdp", config, 0)
+    cfg_run = run_dir(root, "cfgdp", config_runs, 0)
     study_dir = cfg_run / scope.sub("lambda_study")
     study_max_steps = min(STUDY_MAX_STEPS, trained(cfg_run).cfg.sim.max_steps)
     cmds.append(study_command(scope, cfg_run, data, selection_episodes, max_steps=study_max_steps))
@@ -787,7 +842,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
         f"{100 * chosen['success_rate']['value']:.0f} % of {selection_episodes})")
     table_rows = scope.table_rows(chosen_ov)
 
-    def evaluate_rows(rows: dict, cfg_name: str = config, n_seeds: int = seeds, n_episodes: int = episodes) -> dict:
+    def evaluate_rows(rows: dict, cfg_name: str = config_runs, n_seeds: int = seeds, n_episodes: int = episodes) -> dict:
         """label -> [metrics.json dict per seed] for rows label -> (policy, eval dir, overrides)."""
         out: dict = {label: [] for label in rows}
         for k in range(n_seeds):
@@ -808,12 +863,12 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     evals = evaluate_rows(table_rows)
     for label, (pol, _, _) in table_rows.items():  # each seed's Table I row, to its run's tracker
         for k, e in enumerate(evals[label]):
-            tracking.log_run_summary(run_dir(root, pol, config, k), e["summary"], f"table1/{label}",
+            tracking.log_run_summary(run_dir(root, pol, config_runs, k), e["summary"], f"table1/{label}",
                                      step=e["settings"]["checkpoint_step"])
     extra = evaluate_rows(scope.extra_rows(chosen_ov))
     ctrl_rows = {p: (p, scope.sub("eval"), ()) for p in scope.control_policies()}
     ctrl_evals = evaluate_rows(ctrl_rows, control_config, 1, control_episodes) if ctrl_rows else {}
-    rep = scope.report_dir(reports_root, config)
+    rep = scope.report_dir(reports_root, config_runs)
     rep.mkdir(parents=True, exist_ok=True)
     task = tasks.of(trained(cfg_run).cfg.sim)
     table = pooled_table(evals, task)
@@ -841,7 +896,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                              for p in table_rows}, max_steps=max_steps,
                             s_t0=trained(cfg_run).guidance.s_t0,
                             title=f"Fig. 4: termination steps (test set, all rollouts of {seeds} seed(s))")
-    runs0 = {label: trained(run_dir(root, pol, config, 0), ov) for label, (pol, _, ov) in table_rows.items()}
+    runs0 = {label: trained(run_dir(root, pol, config_runs, 0), ov) for label, (pol, _, ov) in table_rows.items()}
     fig3 = figure3(rep / "fig3_wrist.png", runs0, dataset, n_init=scope.fig3_inits, width=scope.fig3_width)
     figures = [(study_dir / "heatmap.png", rep / "fig7_lambda_study.png")]
     abl = ent = None
@@ -854,7 +909,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                                          progress=progress, log=log)
         figures.append((cfg_run / "ablate_lambda" / "ablate_lambda.png", rep / "fig6_lambda_max.png"))
     if scope.entropy():
-        ent_runs = [run_dir(root, p, config, 0) for p in ENTROPY_POLICIES]
+        ent_runs = [run_dir(root, p, config_runs, 0) for p in ENTROPY_POLICIES]
         sizes = ("" if (scope.entropy_episodes, scope.entropy_samples) == (FULL.entropy_episodes, FULL.entropy_samples)
                  else f" --episodes {scope.entropy_episodes} --samples {scope.entropy_samples}")
         cmds.append(f"cfgdp entropy --runs {' '.join(map(str, ent_runs))} --data {data} --out {rep / 'entropy'}" + sizes)
@@ -867,11 +922,12 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
         figures.append((rep / "entropy" / "entropy.png", rep / "fig5_entropy.png"))
     for src, dst in figures:
         dst.write_bytes(src.read_bytes())
-    title = f"# CFG-DP reproduction: config `{config}`, {seeds} training seed(s)"
+    title = (f"# CFG-DP reproduction: config `{config}`" + (f", task `{task.name}`" if task.name != tasks.DEFAULT else "")
+             + f", {seeds} training seed(s)")
     text = [title + (f", the `{scope.report}` scope" if scope.report else ""), "",
             *scope_lines(scope),
             *protocol_lines(dataset, data, episodes, selection_episodes, seeds,
-                            timeout_s=max_steps / trained(cfg_run).cfg.sim.control_hz),
+                            timeout_s=max_steps / trained(cfg_run).cfg.sim.control_hz, task=task.name),
             "## Table I (test set)", "", table_md(table, seeds, task),
             *ceiling_lines(ceiling, K, table.get("dp")),
             answer_lines(table, table_extra, chosen, seeds,
@@ -886,10 +942,10 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                  "percentile bootstrap over the poses" + (" and the training seeds, then the t interval over "
                                                           "the per-seed differences" if seeds > 1 else "")
                  + " (metrics.paired_difference).", "", paired_md(paired, seeds)]
-    sched_runs = {label: trained(run_dir(root, pol, config, 0), ov)
+    sched_runs = {label: trained(run_dir(root, pol, config_runs, 0), ov)
                   for label, (pol, _, ov) in {**table_rows, **scope.extra_rows(chosen_ov)}.items() if pol == "cfgdp"}
     text += ["### The schedules at the decisions", "",
-             *schedule_lines(sched_runs, study["decisions"], chosen, best)]
+             *schedule_lines(sched_runs, study["decisions"], chosen, best, task)]
     if ctrl_evals:
         text += ["## The control (one cycle, nothing to count; test set, seed 0)", "",
                  f"The same recipe trained on demos with `{' '.join(CONTROL_OVERRIDES)}` "
@@ -904,14 +960,15 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
              f"(S_t / L against 1) and the constant; "
              f"{selection_episodes} selection rollouts per setting (max {study['settings']['max_steps']} "
              f"steps), cfgdp seed 0 (`cfgdp lambda-study`). Chosen (best selection success among the "
-             f"truly dynamic schedules, lambda at the grasp <= {lambda_study.DYNAMIC_FRACTION:g} lambda_max; "
+             f"truly dynamic schedules, lambda at the {task.decision_name} <= {lambda_study.DYNAMIC_FRACTION:g} lambda_max; "
              f"ties by validation MSE): **{chosen['label']}** ({chosen['schedule_class']}), "
              f"{100 * chosen['success_rate']['value']:.0f} % [{100 * chosen['success_rate']['lo']:.0f}, "
              f"{100 * chosen['success_rate']['hi']:.0f}] on the selection set.", "",
              "![fig7](fig7_lambda_study.png)", "", "Best five settings (selection set):", "",
-             "| setting | success | grasped | val MSE | lambda at the grasp | class |",
+             f"| setting | success | {task.metric(task.decision_metric).column} | val MSE | lambda at the "
+             f"{task.decision_name} | class |",
              "| --- | --- | --- | --- | --- | --- |",
-             *[f"| {r['label']} | {100 * r['success_rate']['value']:.0f} % | {100 * r['grasp_rate']['value']:.0f} % | "
+             *[f"| {r['label']} | {100 * r['success_rate']['value']:.0f} % | {100 * r[task.decision_metric]['value']:.0f} % | "
                f"{r.get('mse_exec', float('nan')):.4f} | {r['lambda_at_grasp']:.2f} | {r['schedule_class']} |"
                for r in lambda_study.best_rows(study)],
              "", f"The whole grid: `{study_dir / 'table.md'}`.", "",
@@ -934,7 +991,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                  "![fig6](fig6_lambda_max.png)", "",
                  f"argmin lambda_max (executed actions): {abl['argmin_lambda_max']:.2f} "
                  f"(MSE {abl['argmin_mse_exec']:.4f}); whole horizon: {abl['argmin_lambda_max_horizon']:.2f}.", ""]
-    text += [*films_section(root, config, rep, chosen_ov, scope=scope, progress=progress, log=log),
+    text += [*films_section(root, config_runs, rep, chosen_ov, scope=scope, progress=progress, log=log),
              "## Appendix: per-seed rows (test set)", "", *per_seed_lines(per_seed, task),
              "## Commands", "", "```", *cmds, "```", "",
              f"Total wall time of this `cfgdp paper` call: {time.time() - t_start:.0f} s.", ""]
@@ -992,7 +1049,7 @@ def protocol(dataset, episodes: int, selection_episodes: int) -> dict:
 
 
 def protocol_lines(dataset, data: str, episodes: int, selection_episodes: int, seeds: int,
-                   timeout_s: float = 60.0) -> list[str]:
+                   timeout_s: float = 60.0, task: str = tasks.DEFAULT) -> list[str]:
     pr = protocol(dataset, episodes, selection_episodes)
     d = pr["demos"]
     return ["Protocol: three disjoint sets of initial conditions (checked at the start of the run).", "",
@@ -1012,9 +1069,11 @@ def protocol_lines(dataset, data: str, episodes: int, selection_episodes: int, s
                "over rollouts (Wilson for rates, percentile bootstrap for means)")
             + ". Success counts exactly K cycles (the paper's), and also at least K cycles, then released "
             f"and retracted. Completion time is over ALL rollouts, a timeout counted at the limit ({timeout_s:g} s) "
-            "and the timeouts listed apart, and over the successes alone; 'extra rotation' is the bolt turned beyond K strokes / 60 deg, so "
-            "strokes that stop short of the 45 deg count show (a demo of the default task scores ~0, "
-            "of the `legacy` task ~0.06: its strokes turn the bolt ~61.8 deg).", ""]
+            "and the timeouts listed apart, and over the successes alone"
+            + ("; 'extra rotation' is the bolt turned beyond K strokes / 60 deg, so "
+               "strokes that stop short of the 45 deg count show (a demo of the default task scores ~0, "
+               "of the `legacy` task ~0.06: its strokes turn the bolt ~61.8 deg)." if task == tasks.DEFAULT else
+               f" (task `{task}`: a cycle is one counted repetition of its action, docs/{task}.md)."), ""]
 
 
 def answer_lines(table: dict, extra: dict, chosen: dict, seeds: int, paired: dict | None = None) -> str:

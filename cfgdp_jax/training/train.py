@@ -134,6 +134,20 @@ def check_task(cfg: Config, dataset, where: str = "dataset") -> None:
                           f"(set sim.task={dataset.task}, or use matching data)")
 
 
+def check_cycles(cfg: Config, dataset, where: str = "dataset") -> None:
+    """The data's K (its episodes' meta required_cycles, as `cfgdp demos` wrote them with
+    sim.cycles) must be sim.cycles: the closed loop scores against it. Episodes without it (an
+    import) pass."""
+    ks = sorted({int(m["required_cycles"]) for m in dataset.meta
+                 if isinstance(m, dict) and m.get("required_cycles") is not None})
+    if ks and ks != [int(cfg.sim.cycles)]:
+        d = (getattr(dataset, "fingerprint", None) or {}).get("directory")
+        if d and (Path(d) / "dataset.json").exists():
+            where = str(Path(d) / "dataset.json")
+        raise ConfigError(f"sim.cycles={cfg.sim.cycles}, but {where} holds episodes of K = "
+                          f"{', '.join(map(str, ks))} (required_cycles) (set sim.cycles={ks[0]}, or use matching data)")
+
+
 def data_control_hz(cfg: Config, dataset) -> float:
     """Rows per second of the dataset's episodes: an import's resampling rate (each episode's
     meta.resample.control_hz, data/importers), else the simulator's (cfg.sim.control_hz: the
@@ -161,6 +175,7 @@ def resolve_config(cfg: Config, dataset, *, mean_length: float | None = None) ->
     mean_length: that length, when `dataset` is one process's share of the data)."""
     check_image_size(cfg, dataset)
     check_task(cfg, dataset)
+    check_cycles(cfg, dataset)
     if cfg.policy.s_t0 is None:
         length = train_episode_length(dataset) if mean_length is None else mean_length
         cfg = config_lib.apply_overrides(cfg, {"policy.s_t0": cfg.policy.s_t0_fraction * length})
