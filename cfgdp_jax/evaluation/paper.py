@@ -802,7 +802,7 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                                            if pol == "cfgdp"), None), log=log)
     for pol, k, cfg, rd, done, ds, ds_dir, ov in plan:
         cmds.append(f"cfgdp train {train_flags(pol)} --config {config} --data {ds_dir} "
-                    f"--run {rd} --seed {k}" + "".join(f" {o}" for o in ov))
+                    f"--run {rd} --seed {k}" + "".join(f" {o}" for o in (*overrides, *ov)))
         if done >= cfg.train.num_steps:
             check_run_settings(resolve_config(cfg, ds), rd, dataset=ds)  # other settings or data: refused, not reused
             log(f"{rd}: trained ({done} steps); reused")
