@@ -42,7 +42,7 @@ def _same(a, b, what):
         np.testing.assert_array_equal(a, b, err_msg=what)
 
 
-def test_registry_names_and_unknown_task():
+def test_registry_names_and_unknown_task(tmp_path):
     assert "screw" in tasks.names() and tasks.DEFAULT == "screw"
     assert tasks.get("screw") is tasks.of(SimConfig()) and SimConfig().task == "screw"
     with pytest.raises(ConfigError, match="sim.task='press_twice'.*choose from"):
@@ -50,6 +50,11 @@ def test_registry_names_and_unknown_task():
     with pytest.raises(ConfigError, match="sim.task"):
         get_config("tiny", ["sim.task=not a name"])
     assert get_config("tiny", ["sim.task=screw"]).sim.task == "screw"
+    from cfgdp_jax.data.demos import make_demos
+
+    with pytest.raises(ConfigError, match="sim.task='press_twice'"):  # before anything is written
+        make_demos(get_config("tiny", ["sim.task=press_twice"]), tmp_path / "demos", progress=False)
+    assert not (tmp_path / "demos").exists()
 
 
 @pytest.mark.parametrize("name", tasks.names())
@@ -84,7 +89,7 @@ def test_screw_mjcf_and_demos_are_the_ones_before_the_interface(ref, sim_small, 
 
 def test_screw_closed_loops_and_metrics_are_the_ones_before_the_interface(ref, sim_cfg2):
     from cfgdp_jax.evaluation import metrics as M
-    from cfgdp_jax.evaluation import rollout as R
+    from cfgdp_jax.evaluation import closed_loop as R
     from cfgdp_jax.sim.rollout import cached_env
 
     task = tasks.of(sim_cfg2)
@@ -111,7 +116,7 @@ def test_a_task_is_its_declarations(monkeypatch, sim_small, sim_cfg2, tmp_path):
     from cfgdp_jax.data.episode import EpisodeError, validate_episode
     from cfgdp_jax.data.mcap_io import read_episode, write_episode
     from cfgdp_jax.evaluation import metrics as M
-    from cfgdp_jax.evaluation.run_eval import table_markdown
+    from cfgdp_jax.evaluation.evaluate import table_markdown
 
     screw = tasks.get("screw")
     other = dataclasses.replace(screw, name="screw_lite", trace_fields=screw.trace_fields[:4],
