@@ -747,9 +747,10 @@ def to_json(cfg: Any) -> str:
 # Settings added after runs and datasets were written, and the value a saved config (a run's
 # config.json or checkpoint, a dataset summary's fingerprint) without them was made with: the
 # task was the screwing task; before the variants it was `legacy`, and every cycle had its return
-# stroke; no run was tracked;
-# ACT had no step token and sampled with z = 0.
-ADDED_LATER = {"sim": {"task": "screw", "task_variant": "legacy", "final_return": True},
+# stroke, the cycles had no timing spread of their own and the bolt sank 0.4 mm a cycle; no run
+# was tracked; ACT had no step token and sampled with z = 0.
+ADDED_LATER = {"sim": {"task": "screw", "task_variant": "legacy", "final_return": True,
+                       "cycle_speed_spread": 0.0, "cycle_pause_steps": 0, "bolt_sink_mm": 0.4},
                "train": {"tracker": "none", "tracker_project": "cfgdp_jax"},
                "act": {"step_token": False, "z_mode": "zero"}}
 
