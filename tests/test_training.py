@@ -336,3 +336,19 @@ def test_inference_export_loads_like_the_checkpoint_and_cannot_resume(ref_run, d
     with pytest.raises(ConfigError, match="inference-only"):
         tr.train_run(get_config("tiny", MICRO + ["policy.name=cfgdp", "num_steps=40"]), dataset, run,
                      progress=False, log=lambda *m, **k: None)
+
+
+def test_a_run_saved_before_the_settings_added_later_is_accepted(tmp_path):
+    """A run's config.json from before the cycles' timing spread and sim.bolt_sink_mm
+    (config.ADDED_LATER) reads as the values it was made with: resumed / reused, not refused;
+    another value is refused."""
+    from cfgdp_jax import config as C
+
+    cfg = get_config("tiny", ["sim.task=press", "sim.cycles=3", "policy.s_t0=100"])
+    saved = C.to_dict(cfg)
+    for k in ("cycle_speed_spread", "cycle_pause_steps", "bolt_sink_mm"):
+        saved["sim"].pop(k)
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    tr.check_run_settings(cfg, tmp_path)
+    with pytest.raises(ConfigError, match="sim.bolt_sink_mm"):
+        tr.check_run_settings(C.apply_overrides(cfg, {"sim.bolt_sink_mm": 2.0}), tmp_path)
