@@ -483,6 +483,9 @@ def _args_video(p):
 def _run_video(args) -> int:
     from pathlib import Path
 
+    import dataclasses
+
+    from cfgdp_jax import tasks
     from cfgdp_jax.config import get_config
     from cfgdp_jax.data.mcap_io import read_episode, read_metadata
     from cfgdp_jax.evaluation.film import find_rollouts, render_film
@@ -502,7 +505,8 @@ def _run_video(args) -> int:
     for f in files:
         ep = read_episode(f)
         name = f.stem if f.parent == root else f"{f.parent.name}_{f.stem}"  # eval/, eval_*/ apart
-        info = render_film(out / f"{name}.mp4", [ep], sim_cfg, height=args.height, width=args.width,
+        ep_sim = dataclasses.replace(sim_cfg, task=tasks.of_episode(ep).name)  # the recorded task's scene
+        info = render_film(out / f"{name}.mp4", [ep], ep_sim, height=args.height, width=args.width,
                            cameras=cams, shadows=args.shadows, stride=args.stride, cols=1,
                            progress=not args.no_progress)
         print(f"{f} -> {info['path']} ({info['frames']} frames, {info['codec']}, {info['outcomes']}, "
@@ -528,6 +532,11 @@ def _args_paper(p):
     p.add_argument("--control-episodes", type=int, default=None,
                    help="test rollouts per control run (default: the scope's)")
     p.add_argument("--no-control", action="store_true", help="skip the control")
+    p.add_argument("--task", default=None, metavar="NAME",
+                   help="the task of the demos (sim.task; their dataset.json records it and K, which the "
+                        "trainings take): refused if the data is of another; default data with it: "
+                        "data/NAME (data/NAME-tiny with --config tiny); runs and report named after "
+                        "the data directory for a task other than screw, as `cfgdp train` names them")
     p.add_argument("--eval-processes", type=int, default=1, metavar="N",
                    help="run each test evaluation and the lambda study over N local processes, which split "
                         "the rollouts (docs/distributed.md); training stays in one process (default 1)")
@@ -546,9 +555,11 @@ def _run_paper(args) -> int:
     scope = scope_of(args.quick, args.policies, episodes=args.episodes, no_control=args.no_control,
                      config=args.config, selection_episodes=args.selection_episodes,
                      control_episodes=args.control_episodes)
-    run_paper(args.config, args.seeds, args.data or default_data(args.config), runs_root=args.runs_root,
+    data = args.data or (default_data(args.config) if args.task in (None, "screw")
+                         else f"data/{args.task}" + ("-tiny" if args.config == "tiny" else ""))
+    run_paper(args.config, args.seeds, data, runs_root=args.runs_root,
               reports_root=args.reports_root, overrides=args.overrides, progress=not args.no_progress,
-              estimate=not args.no_estimate, scope=scope, eval_processes=args.eval_processes)
+              estimate=not args.no_estimate, scope=scope, eval_processes=args.eval_processes, task=args.task)
     return 0
 
 

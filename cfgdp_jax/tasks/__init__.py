@@ -14,6 +14,7 @@ from cfgdp_jax.tasks.base import MEAN, RATE, Metric, Task, TraceField, column
 # task name -> the module that defines TASK (imported on first use)
 REGISTRY = {
     "screw": "cfgdp_jax.tasks.screw",
+    "press": "cfgdp_jax.tasks.press",
 }
 DEFAULT = "screw"
 
