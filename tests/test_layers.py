@@ -12,8 +12,8 @@ PKG = Path(__file__).resolve().parents[1] / "cfgdp_jax"
 LAYER = {"sim": 1, "tasks": 1, "data": 2, "nn": 3, "diffusion": 3, "optim": 3, "policies": 4, "training": 5,
          "evaluation": 5, "serving": 6, "benchmarks": 6, "client": 6, "cli": 7}
 BASE = {"config", "fileio", "checkpoint", "plotting", "runtime", "progress", "tracking", "distributed"}  # below every layer
-# evaluation/paper.py runs the whole experiment (it trains the runs it evaluates)
-SIDEWAYS_OK = {("cfgdp_jax.evaluation.paper", "cfgdp_jax.training.train")}
+# evaluation/paper/ runs the whole experiment (it trains the runs it evaluates)
+SIDEWAYS_OK = {(f"cfgdp_jax.evaluation.paper.{m}", "cfgdp_jax.training.train") for m in ("estimate", "run")}
 
 
 def _modules() -> dict[str, Path]:

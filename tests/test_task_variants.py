@@ -176,7 +176,7 @@ def test_without_the_final_return_the_release_looks_like_no_other_decision():
 
 
 def test_control_demos_success_and_rollout_metrics(tmp_path, sim_cfg2):
-    """The control (evaluation/paper.py CONTROL_OVERRIDES): one cycle, no return, nothing to
+    """The control (evaluation/paper/scope.py CONTROL_OVERRIDES): one cycle, no return, nothing to
     count. The demonstrator, the env's success check, the rollout metrics and the dataset summary
     all work with a single stroke released at its top."""
     from cfgdp_jax.data import demos
