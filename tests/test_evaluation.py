@@ -7,13 +7,14 @@ The scripted demonstrator replayed inside the same loop must reproduce its demos
 
 import dataclasses
 import json
+from pathlib import Path
 
 import cv2
 import jax
 import numpy as np
 import pytest
 
-from cfgdp_jax import cli
+from cfgdp_jax import cli, distributed
 from cfgdp_jax.config import ConfigError, get_config
 from cfgdp_jax.data.mcap_io import read_episode
 from cfgdp_jax.evaluation import ablate_lambda as AL
@@ -698,13 +699,13 @@ def test_paper_scopes_rows_directories_and_work(dataset):
     cfg = get_config("tiny", list(P.policy_settings("act-step")))
     assert cfg.policy.name == "act" and cfg.act.step_token and cfg.train.weight_decay == 1e-4  # ACT's preset
     assert P.FULL.control_policies() == P.TABLE_POLICIES and P.FULL.entropy()
-    assert P.FULL.report_dir("reports", "cpu") == P.Path("reports/cpu")
+    assert P.FULL.report_dir("reports", "cpu") == Path("reports/cpu")
     q = P.QUICK.table_rows(chosen)
     assert list(q) == ["dp", "cfgdp (paper's schedule)", "cfgdp (schedule chosen on selection)"]
     assert [d for _, d, _ in q.values()] == ["eval_quick", "eval_quick", "eval_selected_lambda_quick"]
     assert list(P.QUICK.extra_rows()) == [P.CONSTANT_ROW]
     assert P.QUICK.control_policies() == () and not P.QUICK.entropy() and not P.QUICK.lambda_sweep
-    assert P.QUICK.report_dir("reports", "cpu") == P.Path("reports/cpu-quick")
+    assert P.QUICK.report_dir("reports", "cpu") == Path("reports/cpu-quick")
     assert list(P.film_rows(P.QUICK)) == ["dp", "cfgdp, chosen schedule", "cfgdp, paper schedule"]
     # the study's grid size is the grid run_study rolls out, on this dataset's S_t0 candidates
     cand = LS.s_t0_candidates(dataset, 2)
@@ -720,10 +721,10 @@ def test_paper_scopes_rows_directories_and_work(dataset):
     # --policies: the rows follow, the report goes beside the others, a bad list is refused
     sub = P.scope_of(False, "dp,cfgdp,cfgdp-nocfg")
     assert list(sub.extra_rows()) == ["cfgdp-nocfg", P.CONSTANT_ROW] and not sub.entropy()
-    assert sub.sub("eval") == "eval" and sub.report_dir("r", "cpu") == P.Path("r/cpu-dp-cfgdp-cfgdp-nocfg")
+    assert sub.sub("eval") == "eval" and sub.report_dir("r", "cpu") == Path("r/cpu-dp-cfgdp-cfgdp-nocfg")
     assert sub.control_policies() == ("dp", "cfgdp")
     assert P.scope_of(True, "dp,cfgdp") is P.QUICK and P.scope_of(False, None) is P.FULL
-    assert P.scope_of(True, "cfgdp,act").report_dir("r", "cpu") == P.Path("r/cpu-quick-cfgdp-act")
+    assert P.scope_of(True, "cfgdp,act").report_dir("r", "cpu") == Path("r/cpu-quick-cfgdp-act")
     with pytest.raises(ConfigError, match="--policies=dp,act: must include cfgdp"):
         P.scope_of(False, "dp,act")
     with pytest.raises(ConfigError, match="--policies=dp,cfgdpp"):
@@ -731,7 +732,7 @@ def test_paper_scopes_rows_directories_and_work(dataset):
     with pytest.raises(ConfigError, match="none twice"):
         P.scope_of(True, "cfgdp,cfgdp")
     # the report's study command: the defaults' flags left out, any other grid or directory spelled out
-    rd = P.Path("runs/cfgdp-cpu-seed0")
+    rd = Path("runs/cfgdp-cpu-seed0")
     assert P.study_command(P.FULL, rd, "d", 30) == "cfgdp lambda-study --run runs/cfgdp-cpu-seed0 --data d --episodes 30"
     assert P.study_command(P.QUICK, rd, "d", 30).endswith(
         "--out runs/cfgdp-cpu-seed0/lambda_study_quick --taus 1 --lambda-max 1.1 1.5")
@@ -785,7 +786,7 @@ def test_paper_tiny_scope_has_every_section_at_small_sizes():
     assert T.study_settings() % per_loop == 0 and per_loop * T.selection_episodes == T.episodes
     assert T.episodes == T.control_episodes == T.fig3_width == T.film_seeds
     assert T.sub("eval") not in ("eval", P.QUICK.sub("eval"))
-    assert T.report_dir("reports", "tiny") == P.Path("reports/tiny")
+    assert T.report_dir("reports", "tiny") == Path("reports/tiny")
     assert P.scope_lines(T) and "21 test rollouts a row (300)" in P.scope_lines(T)[0]
     # explicit flags win, with or without the config
     for s in (P.scope_of(False, None, episodes=7, config="tiny"),
@@ -944,7 +945,7 @@ def test_paper_spreads_its_evaluations_and_study_through_the_commands(tmp_path, 
                                                               (1.1, 1.5))
     ns = cli.build_parser("lambda-study").parse_args(P.study_argv(P.FULL, tmp_path / "c", "data/d", 30, 300))
     assert ns.out == str(tmp_path / "c" / "lambda_study")
-    monkeypatch.setattr(P.distributed, "launch_local", lambda argv, n: 3)
+    monkeypatch.setattr(distributed, "launch_local", lambda argv, n: 3)
     with pytest.raises(RuntimeError, match="cfgdp eval --run .* over 2 processes: exit code 3"):
         P._in_processes(P.eval_argv(tmp_path, tmp_path, 2, 0), 2, tmp_path / "metrics.json")
     with pytest.raises(ConfigError, match="--eval-processes=0"):

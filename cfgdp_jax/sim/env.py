@@ -45,6 +45,20 @@ class Demo(NamedTuple):
     action: Callable[[Any, jax.Array], jax.Array]  # (plan, S_t) -> f32[7] joint targets
 
 
+def finish_step(state, new, done_phase: int):
+    """The task-independent end of an env step (the state's `task` has hold_left, done and
+    phase): while the clock perturbation holds (state.task.hold_left > 0) the arm, the tool and
+    the task stand still (the physics is not stepped) and only S_t counts on, to the timeout;
+    once done, the state is frozen. `new` is the state the task's rules stepped to."""
+    tk, t = state.task, new.timestep
+    held_done = t >= state.params.max_steps
+    held = state._replace(timestep=t, task=tk._replace(
+        hold_left=tk.hold_left - 1, done=held_done,
+        phase=jnp.where(held_done, done_phase, tk.phase).astype(jnp.int32)))
+    new = jax.tree.map(lambda h, nw: jnp.where(tk.hold_left > 0, h, nw), held, new)
+    return jax.tree.map(lambda old, nw: jnp.where(tk.done, old, nw), state, new)
+
+
 def yaw_quat(yaw):
     """Quaternion (w, x, y, z) [..., 4] of a rotation by `yaw` rad about +z."""
     h = 0.5 * jnp.asarray(yaw, jnp.float32)

@@ -18,6 +18,7 @@ World frame: z up, metres; the torso faces +x, the right arm is on the -y side. 
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -206,3 +207,12 @@ def actuators_xml() -> str:
         f'ctrlrange="{JOINT_RANGES[i][0]:.6g} {JOINT_RANGES[i][1]:.6g}"/>'
         for i, n in enumerate(spec.JOINT_NAMES))
     return f"  <actuator>\n{lines}\n  </actuator>\n"
+
+
+@functools.lru_cache(maxsize=8)
+def load_mjcf(xml: str):
+    """The compiled mujoco.MjModel of a scene's MJCF text, cached on the text (a task's
+    `scene.load_model`; do not mutate it)."""
+    import mujoco
+
+    return mujoco.MjModel.from_xml_string(xml)

@@ -44,7 +44,7 @@ import mujoco
 
 from cfgdp_jax.runtime import filtered_stdout
 from cfgdp_jax.sim import robot
-from cfgdp_jax.sim.env import Env, yaw_quat
+from cfgdp_jax.sim.env import Env, finish_step, yaw_quat
 from cfgdp_jax.tasks.press import scene
 from cfgdp_jax.tasks.press.spec import PHASE_INDEX
 
@@ -205,13 +205,7 @@ def make_env(sim_cfg) -> Env:
                          phase.astype(jnp.int32), done, success, jnp.where(start, p.hold_steps, 0),
                          tk.hold_done | start)
         new = EnvState(d, task, t, pose, p)
-        held_done = t >= p.max_steps
-        held = state._replace(timestep=t, task=tk._replace(
-            hold_left=tk.hold_left - 1, done=held_done,
-            phase=jnp.where(held_done, PHASE_INDEX["done"], tk.phase).astype(jnp.int32)))
-        new = jax.tree.map(lambda h, nw: jnp.where(tk.hold_left > 0, h, nw), held, new)
-        frozen = state.task.done
-        return jax.tree.map(lambda old, nw: jnp.where(frozen, old, nw), state, new)
+        return finish_step(state, new, PHASE_INDEX["done"])  # the clock perturbation's hold, done's freeze
 
     def observe(state: EnvState) -> dict:
         d, tk = state.data, state.task

@@ -22,7 +22,6 @@ cap's top pushes the cap down at once.
 
 from __future__ import annotations
 
-import functools
 
 from cfgdp_jax.sim import robot
 
@@ -83,13 +82,6 @@ def build_mjcf(sim_cfg) -> str:
 """
 
 
-@functools.lru_cache(maxsize=8)
-def _load_cached(xml: str):
-    import mujoco
-
-    return mujoco.MjModel.from_xml_string(xml)
-
-
 def load_model(sim_cfg):
     """The compiled mujoco.MjModel for `sim_cfg` (cached on the MJCF text; do not mutate it)."""
-    return _load_cached(build_mjcf(sim_cfg))
+    return robot.load_mjcf(build_mjcf(sim_cfg))

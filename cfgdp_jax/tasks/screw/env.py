@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import mujoco
 
 from cfgdp_jax.runtime import filtered_stdout
-from cfgdp_jax.sim.env import Env, yaw_quat
+from cfgdp_jax.sim.env import Env, finish_step, yaw_quat
 from cfgdp_jax.sim.ik import wrap_angle
 from cfgdp_jax.tasks.screw import scene
 from cfgdp_jax.tasks.screw.spec import PHASE_INDEX, PHASES  # noqa: F401 (PHASES: the env's names too)
@@ -240,15 +240,7 @@ def make_env(sim_cfg) -> Env:
                          phase.astype(jnp.int32), done, success, jnp.where(start, p.hold_steps, 0),
                          tk.hold_done | start)
         new = EnvState(d, task, t, pose, p)
-        # while held: the arm, the tool and the task stand still (the physics is not stepped) and
-        # only S_t counts on, to the timeout
-        held_done = t >= p.max_steps
-        held = state._replace(timestep=t, task=tk._replace(
-            hold_left=tk.hold_left - 1, done=held_done,
-            phase=jnp.where(held_done, PHASE_INDEX["done"], tk.phase).astype(jnp.int32)))
-        new = jax.tree.map(lambda h, nw: jnp.where(tk.hold_left > 0, h, nw), held, new)
-        frozen = state.task.done
-        return jax.tree.map(lambda old, nw: jnp.where(frozen, old, nw), state, new)
+        return finish_step(state, new, PHASE_INDEX["done"])  # the clock perturbation's hold, done's freeze
 
     def observe(state: EnvState) -> dict:
         d, tk = state.data, state.task

@@ -27,7 +27,6 @@ The only physical DoFs are the 7 actuated joints (nq = nv = 7), which also keeps
 
 from __future__ import annotations
 
-import functools
 import math
 
 import numpy as np
@@ -105,13 +104,6 @@ def build_mjcf(sim_cfg) -> str:
 """
 
 
-@functools.lru_cache(maxsize=8)
-def _load_cached(xml: str):
-    import mujoco
-
-    return mujoco.MjModel.from_xml_string(xml)
-
-
 def load_model(sim_cfg):
     """The compiled mujoco.MjModel for `sim_cfg` (cached on the MJCF text; do not mutate it)."""
-    return _load_cached(build_mjcf(sim_cfg))
+    return robot.load_mjcf(build_mjcf(sim_cfg))
