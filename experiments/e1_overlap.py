@@ -30,7 +30,7 @@ from cfgdp_jax import fileio  # noqa: E402
 from cfgdp_jax.config import get_config  # noqa: E402
 from cfgdp_jax.tasks.screw.stats import cycle_end_steps  # noqa: E402
 from cfgdp_jax.tasks.stats import overlap_coefficient, step_rule_ceiling, step_threshold_accuracy  # noqa: E402
-from cfgdp_jax.sim.rollout import generate_episodes  # noqa: E402
+from cfgdp_jax.sim.scripted import generate_episodes  # noqa: E402
 
 # E1's levels: the default demonstrator (the episode's speed factor, pauses before cycle 1 only)
 # and three levels of timing spread between cycles (a factor per cycle, a pause between cycles)

@@ -5,7 +5,7 @@ Stable fixture names, for every test module:
     sim_small   dict: {2: 3 rendered scripted episodes of sim_cfg2 (seeds SEEDS2),
                        "cfg2": sim_cfg2, "batch": SMALL_BATCH}
                 Episodes are data/episode.py dicts (meta.split is None). Generate more with
-                `rollout.generate_episodes(cfg, seeds, batch_size=sim_small["batch"])`: the same
+                `scripted.generate_episodes(cfg, seeds, batch_size=sim_small["batch"])`: the same
                 batch width reuses the compiled functions (another width recompiles, ~20 s).
     sim_dataset a Dataset of sim_small[2] (episode 2 the validation split)
     act_runs    {1: run dir of an ACT with one frame (T_o = 1, the original), 2: with the
@@ -75,7 +75,7 @@ def sim_cfg2():
 
 @pytest.fixture(scope="session")
 def sim_small(sim_cfg2):
-    from cfgdp_jax.sim.rollout import generate_episodes
+    from cfgdp_jax.sim.scripted import generate_episodes
 
     return {
         2: generate_episodes(sim_cfg2, SEEDS2, render=True, batch_size=SMALL_BATCH),

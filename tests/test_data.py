@@ -1,7 +1,7 @@
 """Episodes on disk (MCAP), the Dataset and its cache, the demos command, dataset statistics.
 
 Synthetic episodes (smooth images, smooth joint data) stand in for the simulator; the last tests
-run the real simulator through `make_demos` when `cfgdp_jax.sim.rollout` exists.
+run the real simulator through `make_demos` when `cfgdp_jax.sim.scripted` exists.
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ def make_episode(T=30, h=H, w=W, seed=0, split="train", K=2, policy=False):
 
 
 def fake_generate(sim_cfg, seeds, render=True, batch_size=None):
-    """Stand-in for sim.rollout.generate_episodes: lengths vary with the seed."""
+    """Stand-in for sim.scripted.generate_episodes: lengths vary with the seed."""
     return [make_episode(T=20 + s % 7, h=sim_cfg.image_height, w=sim_cfg.image_width,
                          seed=s, K=sim_cfg.cycles) for s in seeds]
 

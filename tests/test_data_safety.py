@@ -24,7 +24,7 @@ QUIET = {"progress": False, "log": lambda *a, **k: None}
 
 
 def fake_generate(sim_cfg, seeds, render=True, batch_size=None):
-    """Stand-in for sim.rollout.generate_episodes (no simulator): 20-frame synthetic episodes."""
+    """Stand-in for sim.scripted.generate_episodes (no simulator): 20-frame synthetic episodes."""
     eps = [synthetic_episode(20, sim_cfg.image_height, sim_cfg.image_width, seed=s, pattern="square")
            for s in seeds]
     for ep in eps:

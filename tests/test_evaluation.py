@@ -24,7 +24,7 @@ from cfgdp_jax.evaluation.video import read_video_frames
 from cfgdp_jax.evaluation import evaluate as E
 from cfgdp_jax.policies import api
 from cfgdp_jax.policies.api import load_run, with_overrides
-from cfgdp_jax.sim.rollout import cached_env
+from cfgdp_jax.sim.scripted import cached_env
 from cfgdp_jax.tasks.screw.metrics import memoryless_ceiling
 from conftest import TINY, older_run
 

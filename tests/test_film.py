@@ -15,7 +15,7 @@ from cfgdp_jax.sim import present
 from cfgdp_jax.tasks.screw import scene
 from cfgdp_jax.tasks.screw.film import estimate_wrench_angle
 from cfgdp_jax.sim.render import BatchRenderer
-from cfgdp_jax.sim.rollout import cached_env
+from cfgdp_jax.sim.scripted import cached_env
 
 H, W = 180, 320  # film size in these tests (the default is 640x360)
 

@@ -17,7 +17,7 @@ import pytest
 
 from cfgdp_jax.config import SimConfig
 from cfgdp_jax.data.episode import ARRAY_FIELDS, validate_episode
-from cfgdp_jax.sim import ik, rollout, spec
+from cfgdp_jax.sim import ik, scripted, spec
 from cfgdp_jax.tasks.screw import demonstrator, scene
 from cfgdp_jax.tasks.screw.spec import PHASE_INDEX
 from cfgdp_jax.sim.render import get_renderer
@@ -82,7 +82,7 @@ def test_same_seed_same_episode_bitwise_whatever_the_batch(sim_small):
     ref = sim_small[2][2]  # seed 2, generated together with seeds 0 and 1
     # alone, and after seed 6 that wants the same lane (two batches, order kept)
     timing = {}
-    eps = rollout.generate_episodes(cfg, [6, 2], render=True, batch_size=B, timing=timing)
+    eps = scripted.generate_episodes(cfg, [6, 2], render=True, batch_size=B, timing=timing)
     assert timing["simulate_s"] > 0 and timing["render_s"] > 0
     assert [e["meta"]["seed"] for e in eps] == [6, 2]
     again = eps[1]
@@ -91,12 +91,12 @@ def test_same_seed_same_episode_bitwise_whatever_the_batch(sim_small):
         assert np.array_equal(again[k], ref[k]), k
     assert again["meta"] == ref["meta"]
     # the two-stage path (env, keys) with the same lanes gives the same arrays
-    env = rollout.cached_env(cfg)
-    traj = rollout.scripted_rollout(env, rollout.episode_keys([0, 1, 2]), batch_size=B)
-    (cut,) = rollout.episodes_from_rollout({k: v[2:3] for k, v in traj.items()}, [2], cfg, env, render=False)
+    env = scripted.cached_env(cfg)
+    traj = scripted.scripted_rollout(env, scripted.episode_keys([0, 1, 2]), batch_size=B)
+    (cut,) = scripted.episodes_from_rollout({k: v[2:3] for k, v in traj.items()}, [2], cfg, env, render=False)
     for k in ("qpos", "qvel", "action", "bolt_angle", "cycles", "phase"):
         assert np.array_equal(cut[k], ref[k]), k
-    assert rollout.lane_batches([0, 1, 5, 4, 9], 4) == [[0, 1, None, None], [4, 5, None, None],
+    assert scripted.lane_batches([0, 1, 5, 4, 9], 4) == [[0, 1, None, None], [4, 5, None, None],
                                                        [None, 9, None, None]]
     # and different seeds give different episodes
     assert not np.array_equal(sim_small[2][0]["action"][:50], sim_small[2][1]["action"][:50])
@@ -234,8 +234,8 @@ def test_demonstrator_targets_reachable_over_the_pose_range(sim_cfg2):
 
 def test_ratchet_and_cycle_counter_on_a_hand_driven_wrench(sim_small):
     cfg, B = sim_small["cfg2"], sim_small["batch"]
-    env = rollout.cached_env(cfg)
-    keys = rollout.episode_keys([5] * B)
+    env = scripted.cached_env(cfg)
+    keys = scripted.episode_keys([5] * B)
     demo = demonstrator.make_demo(cfg)
     # the plans init_episode draws (pose key, demonstrator key), without the env reset's MJX ops
     plans = jax.jit(jax.vmap(lambda k: demo.plan(env.sample_pose(jax.random.split(k)[0]),
@@ -251,7 +251,7 @@ def test_ratchet_and_cycle_counter_on_a_hand_driven_wrench(sim_small):
     for seg, (a, b) in zip(arc, [(0, 40), (40, 0), (0, 55), (55, 25)]):
         wa[:, seg], wb[:, seg] = deg(a), deg(b)
     plans = plans._replace(wa=jnp.asarray(wa), wb=jnp.asarray(wb))
-    traj = rollout.scripted_rollout(env, demo, keys, batch_size=B, plans=plans)
+    traj = scripted.scripted_rollout(env, demo, keys, batch_size=B, plans=plans)
     w, bolt, cyc = traj["wrench_angle"][0], traj["bolt_angle"][0], traj["cycles"][0]
     # ratchet: the bolt turns by exactly the positive part of every wrench increment
     np.testing.assert_allclose(np.diff(bolt), np.maximum(0.0, np.diff(w)), atol=1e-5)

@@ -20,21 +20,21 @@ LANES = 4
 @pytest.fixture(scope="module")
 def press():
     from cfgdp_jax import tasks
-    from cfgdp_jax.sim import rollout
+    from cfgdp_jax.sim import scripted
     from cfgdp_jax.tasks.press import demonstrator
 
     cfg = SimConfig(task="press", image_height=32, image_width=40, cycles=K)
-    env = rollout.cached_env(cfg)  # what generate_episodes runs, so its episodes share the compile
+    env = scripted.cached_env(cfg)  # what generate_episodes runs, so its episodes share the compile
     demo = tasks.of(cfg).make_demo(cfg)
-    keys = rollout.episode_keys(range(LANES))
-    traj = rollout.scripted_rollout(env, demo, keys, max_steps=demonstrator.max_demo_steps(cfg))
-    init, _ = rollout._compiled(env, demo)
+    keys = scripted.episode_keys(range(LANES))
+    traj = scripted.scripted_rollout(env, demo, keys, max_steps=demonstrator.max_demo_steps(cfg))
+    init, _ = scripted._compiled(env, demo)
     _, plans = init(keys)
     return {"cfg": cfg, "env": env, "demo": demo, "keys": keys, "traj": traj, "plans": plans}
 
 
 def _end(traj, i):
-    from cfgdp_jax.sim.rollout import episode_end
+    from cfgdp_jax.sim.scripted import episode_end
 
     return episode_end(traj["done"][i])
 
@@ -93,7 +93,7 @@ def test_a_press_counts_once_per_stroke_and_a_half_press_not_at_all(press):
     """Edited plans (hand-made presses through the same compiled rollout): lane 0 as planned;
     lane 1 presses to 50 %, 100 %, 60 % of the travel; lane 2 lets the cap up only to 50 %
     between the first two full strokes (no re-arm); lane 3 lets it up to 20 % there (re-arm)."""
-    from cfgdp_jax.sim import rollout
+    from cfgdp_jax.sim import scripted
     from cfgdp_jax.tasks.press import demonstrator, scene
 
     plans = press["plans"]
@@ -115,7 +115,7 @@ def test_a_press_counts_once_per_stroke_and_a_half_press_not_at_all(press):
     set_top_after(2, 0, 0.5)
     set_top_after(3, 0, 0.2)
     edited = plans._replace(pa=pa, pb=pb)
-    traj = rollout.scripted_rollout(press["env"], press["demo"], press["keys"], plans=edited,
+    traj = scripted.scripted_rollout(press["env"], press["demo"], press["keys"], plans=edited,
                                     max_steps=demonstrator.max_demo_steps(press["cfg"]))
     cycles = [int(traj["cycles"][i, _end(traj, i) - 1]) for i in range(LANES)]
     assert cycles == [3, 1, 2, 3]
@@ -160,10 +160,10 @@ def test_episodes_through_the_data_layer(press, tmp_path):
     MCAP round trip keeps them; the film's recorded scene is the env's."""
     from cfgdp_jax import tasks
     from cfgdp_jax.data.mcap_io import read_episode, write_episode
-    from cfgdp_jax.sim import rollout
+    from cfgdp_jax.sim import scripted
 
     cfg, task = press["cfg"], tasks.get("press")
-    eps = rollout.generate_episodes(cfg, [1, 3], render=True, batch_size=LANES)
+    eps = scripted.generate_episodes(cfg, [1, 3], render=True, batch_size=LANES)
     for ep in eps:
         assert ep["meta"]["task"] == "press" and ep["meta"]["success"] and ep["meta"]["required_cycles"] == K
         assert set(task.field_names) <= set(ep) and ep["head"].shape[1:] == (32, 40, 3)

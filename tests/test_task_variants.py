@@ -14,7 +14,7 @@ import pytest
 
 from cfgdp_jax.config import ConfigError, SimConfig, get_config
 from cfgdp_jax.evaluation import probe
-from cfgdp_jax.sim import rollout
+from cfgdp_jax.sim import scripted
 from cfgdp_jax.tasks.screw import demonstrator, scene
 
 # demo_action of the demonstrator before the task variants existed (commit 8abcd57), for
@@ -99,13 +99,13 @@ def test_paper_variant_approaches_along_the_handle_and_settles_between_strokes()
 def _episodes(sim_small, variant, seeds):
     """qpos-only scripted episodes of `variant` on the fixture's compiled env (same width)."""
     cfg, B = sim_small["cfg2"], sim_small["batch"]
-    env = rollout.cached_env(cfg)
-    keys = rollout.episode_keys(seeds)
+    env = scripted.cached_env(cfg)
+    keys = scripted.episode_keys(seeds)
     vcfg = dataclasses.replace(cfg, task_variant=variant)
     plans = jax.jit(jax.vmap(lambda k: demonstrator.plan_demo(
         vcfg, env.sample_pose(jax.random.split(k)[0]), jax.random.split(k)[1])))(keys)
-    traj = rollout.scripted_rollout(env, None, keys, batch_size=B, plans=plans)
-    return rollout.episodes_from_rollout(traj, seeds, cfg, env, render=False)
+    traj = scripted.scripted_rollout(env, None, keys, batch_size=B, plans=plans)
+    return scripted.episodes_from_rollout(traj, seeds, cfg, env, render=False)
 
 
 def test_default_task_strokes_alike_and_approach_unlike_retreat(sim_small):
@@ -186,7 +186,7 @@ def test_control_demos_success_and_rollout_metrics(tmp_path, sim_cfg2):
     cfg1 = dataclasses.replace(sim_cfg2, cycles=1, final_return=False)
     assert get_config("tiny", list(paper.CONTROL_OVERRIDES)).sim == dataclasses.replace(get_config("tiny").sim,
                                                                                          cycles=1, final_return=False)
-    env = rollout.cached_env(cfg1)
+    env = scripted.cached_env(cfg1)
     seeds = [0, 1, 2]
     res = R.closed_loop(env, R.scripted_controller(env, exec_steps=8), seeds, record=(0, 1, 2))
     m = R.rollout_metrics_of(res, cfg1)

@@ -74,7 +74,7 @@ def test_every_registered_task_meets_the_contract(name):
 def test_screw_mjcf_and_demos_are_the_ones_before_the_interface(ref, sim_small, sim_cfg2):
     task = tasks.of(sim_cfg2)
     assert hashlib.sha256(task.build_mjcf(sim_cfg2).encode()).hexdigest() == str(ref["mjcf_sha256"])
-    eps = sim_small[2]  # seeds 0, 1, 2 at batch width 4 through sim/rollout (the task's env and demo)
+    eps = sim_small[2]  # seeds 0, 1, 2 at batch width 4 through sim/scripted (the task's env and demo)
     for i, ep in enumerate(eps):
         for k in EPISODE_KEYS:
             _same(ep[k], ref[f"ep{i}_{k}"], f"episode {i} {k}")
@@ -90,7 +90,7 @@ def test_screw_mjcf_and_demos_are_the_ones_before_the_interface(ref, sim_small, 
 def test_screw_closed_loops_and_metrics_are_the_ones_before_the_interface(ref, sim_cfg2):
     from cfgdp_jax.evaluation import metrics as M
     from cfgdp_jax.evaluation import closed_loop as R
-    from cfgdp_jax.sim.rollout import cached_env
+    from cfgdp_jax.sim.scripted import cached_env
 
     task = tasks.of(sim_cfg2)
     env = cached_env(sim_cfg2)

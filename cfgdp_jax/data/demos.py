@@ -6,7 +6,7 @@ Episode i (0 <= i < data.num_episodes) is simulated from seed `data.seed * 100_0
 written to `<data>/episode_{i:04d}.mcap`. The train/val split is by episode: a permutation of
 range(n) drawn with numpy's default_rng(data.split_seed); its first round(n * val_fraction)
 entries are "val", the rest "train"; each episode's metadata records its split. Episodes are
-simulated data.batch_envs at a time (vmapped) by `sim.rollout.generate_episodes`. A rerun
+simulated data.batch_envs at a time (vmapped) by `sim.scripted.generate_episodes`. A rerun
 skips episodes whose file exists and reads back fine, and redoes missing or corrupt ones;
 `--force` redoes all. `<data>/dataset.json` records the settings (written first, with
 "status": "incomplete") and, at the end, the summary (counts, split, success rate, S_t at
@@ -35,7 +35,7 @@ from cfgdp_jax.data.features import config_features
 from cfgdp_jax import fileio
 from cfgdp_jax.data.mcap_io import read_episode, read_metadata, write_episode
 from cfgdp_jax import tasks
-from cfgdp_jax.sim import rollout
+from cfgdp_jax.sim import scripted
 from cfgdp_jax.tasks.stats import describe_lengths
 
 _log = logging.getLogger(__name__)
@@ -48,7 +48,7 @@ WRITER = "cfgdp demos"  # dataset.json's "writer": the directories make_demos ma
 _DATA_FINGERPRINT = ("num_episodes", "seed", "split_seed", "val_fraction")
 
 # generate(sim_cfg, seeds, render=True, batch_size=B) -> [episode dict], like
-# sim.rollout.generate_episodes (B: the fixed vmapped width, data.batch_envs).
+# sim.scripted.generate_episodes (B: the fixed vmapped width, data.batch_envs).
 GenerateFn = Callable[..., list]
 
 
@@ -181,7 +181,7 @@ def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False
     """Generate (or complete) the dataset in `directory`; return the summary (dataset.json).
 
     generate: generate(sim_cfg, seeds, render=True, batch_size=B) -> list of episode dicts;
-        default: sim.rollout's rollout and render stages, timed separately.
+        default: sim.scripted's rollout and render stages, timed separately.
     Raises ConfigError for a directory holding a dataset made with other settings (unless
     force); a bad existing episode file is regenerated (atomic overwrite), a good one kept.
     """
@@ -286,15 +286,15 @@ def make_demos(cfg: Config, directory: str | os.PathLike, *, force: bool = False
 
 
 def _timed_simulator(timing: dict[str, float]) -> GenerateFn:
-    """sim.rollout.generate_episodes, in its two stages, adding their wall times (s) to
+    """sim.scripted.generate_episodes, in its two stages, adding their wall times (s) to
     timing["simulate_s"] (jitted vmapped rollout, compile included) and timing["render_s"]
     (cutting episodes + MuJoCo rendering of both cameras)."""
     def generate(sim_cfg, seeds, render=True, batch_size=None):
-        env = rollout.cached_env(sim_cfg)
+        env = scripted.cached_env(sim_cfg)
         t0 = time.perf_counter()
-        traj = rollout.scripted_rollout(env, rollout.episode_keys(seeds), batch_size=batch_size)
+        traj = scripted.scripted_rollout(env, scripted.episode_keys(seeds), batch_size=batch_size)
         t1 = time.perf_counter()
-        eps = rollout.episodes_from_rollout(traj, seeds, sim_cfg, env, render=render)
+        eps = scripted.episodes_from_rollout(traj, seeds, sim_cfg, env, render=render)
         t2 = time.perf_counter()
         timing["simulate_s"] = timing.get("simulate_s", 0.0) + (t1 - t0)
         timing["render_s"] = timing.get("render_s", 0.0) + (t2 - t1)

@@ -31,7 +31,7 @@ import numpy as np
 from cfgdp_jax import fileio, tasks
 from cfgdp_jax.evaluation import closed_loop, metrics
 from cfgdp_jax.plotting import pyplot
-from cfgdp_jax.sim.rollout import cached_env
+from cfgdp_jax.sim.scripted import cached_env
 from cfgdp_jax.tasks.screw.metrics import memoryless_ceiling  # the study holds the arm at the screwing task's decisions
 
 _log = logging.getLogger(__name__)

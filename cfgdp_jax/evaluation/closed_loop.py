@@ -17,7 +17,7 @@ ACT's temporal ensembling):
 It stops once every environment is done (rest in the end-zone, or timeout) or at max_steps.
 
 Initial conditions: rollout i starts from PRNGKey(seed_i), split exactly as the scripted demos
-split theirs (sim/rollout.init_episode: pose key, demonstrator key). Three closed-loop sets
+split theirs (sim/scripted.init_episode: pose key, demonstrator key). Three closed-loop sets
 (SEED_SETS), each a range of 10,000,000 seeds, disjoint from each other and from the demos'
 data.seed * 100000 + i for data.seed < 100 (all below 10,000,000): test (EVAL_SEED_BASE + i,
 30,000,000 on: every reported number), selection (SELECTION_SEED_BASE + i: every choice, e.g.
@@ -38,7 +38,7 @@ import numpy as np
 from cfgdp_jax import distributed, tasks
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.policies import api, executor
-from cfgdp_jax.sim import rollout as sim_rollout
+from cfgdp_jax.sim import scripted
 from cfgdp_jax.sim.env import Env
 from cfgdp_jax.sim.render import get_renderer
 from cfgdp_jax.sim.spec import CAMERA_NAMES
@@ -160,7 +160,7 @@ def _env_fns(env: Env):
         return hit[1]
 
     def init_one(k, params):
-        k_pose, _ = jax.random.split(k)  # as sim/rollout.init_episode
+        k_pose, _ = jax.random.split(k)  # as sim/scripted.init_episode
         s = env.reset(k_pose, params)
         return s, _snapshot(env, s)
 
@@ -215,7 +215,7 @@ def policy_controller(run) -> Controller:
 def scripted_controller(env: Env, exec_steps: int = 8, obs_horizon: int = 2) -> Controller:
     """The scripted demonstrator replayed inside the closed loop (validates the loop: from the
     same PRNGKey it must reproduce the scripted demo and succeed). Its plan comes from the
-    rollout key exactly as sim/rollout.init_episode draws it; it ignores the images."""
+    rollout key exactly as sim/scripted.init_episode draws it; it ignores the images."""
     demo = tasks.of(env.sim_cfg).make_demo(env.sim_cfg)
 
     @jax.jit
@@ -420,17 +420,17 @@ def rollout_metrics_of(res: RolloutResult, sim_cfg, max_steps: int | None = None
 
 def episode_end(res: RolloutResult, i: int) -> int:
     """Number of frames of rollout i: up to and including the first `done` frame."""
-    return sim_rollout.episode_end(res.traces["done"][i])
+    return scripted.episode_end(res.traces["done"][i])
 
 
 def rollout_episodes(res: RolloutResult, sim_cfg, *, source: str, split: str = "eval") -> list[dict]:
     """Episode dicts (data/episode.py, with `policy`) of the recorded rollouts, cut after the
-    first done frame like the scripted demos (sim/rollout.cut_episode)."""
+    first done frame like the scripted demos (sim/scripted.cut_episode)."""
     eps = []
     tr = res.traces
     scene_fields = tasks.of(sim_cfg).scene_names
     for i, imgs in res.images.items():
-        ep = sim_rollout.cut_episode(tr, i, sim_cfg, seed=int(res.seeds[i]), source=source, split=split,
+        ep = scripted.cut_episode(tr, i, sim_cfg, seed=int(res.seeds[i]), source=source, split=split,
                                      pose=res.pose[i])
         T = ep["meta"]["length"]
         if "rested" in tr:  # ended by the task's rule, not by the timeout

@@ -36,7 +36,7 @@ from cfgdp_jax.evaluation.tables import format_value, markdown_table
 from cfgdp_jax.evaluation.video import write_video
 from cfgdp_jax.fileio import save_figure_atomic, savez_atomic, to_jsonable, write_json_atomic, write_text_atomic
 from cfgdp_jax.plotting import pyplot
-from cfgdp_jax.sim.rollout import cached_env
+from cfgdp_jax.sim.scripted import cached_env
 
 _log = logging.getLogger(__name__)
 

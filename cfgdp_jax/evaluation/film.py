@@ -36,7 +36,7 @@ from cfgdp_jax.data.mcap_io import read_episode, write_episode
 from cfgdp_jax.evaluation import closed_loop
 from cfgdp_jax.evaluation.video import write_mp4
 from cfgdp_jax.sim.present import PresentRenderer
-from cfgdp_jax.sim.rollout import cached_env
+from cfgdp_jax.sim.scripted import cached_env
 
 _log = logging.getLogger(__name__)
 

@@ -60,7 +60,7 @@ from cfgdp_jax.evaluation import closed_loop, metrics
 from cfgdp_jax.evaluation.ablate_lambda import validation_windows
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.executor import executed_slice
-from cfgdp_jax.sim.rollout import cached_env
+from cfgdp_jax.sim.scripted import cached_env
 
 _log = logging.getLogger(__name__)
 

@@ -35,7 +35,7 @@ from cfgdp_jax.evaluation import closed_loop  # noqa: E402
 from cfgdp_jax.fileio import write_json_atomic  # noqa: E402
 from cfgdp_jax.policies.api import load_run  # noqa: E402
 from cfgdp_jax.serving.session import Session  # noqa: E402
-from cfgdp_jax.sim.rollout import cached_env  # noqa: E402
+from cfgdp_jax.sim.scripted import cached_env  # noqa: E402
 from cfgdp_jax.sim.spec import NUM_JOINTS  # noqa: E402
 
 

@@ -1,7 +1,7 @@
 """The environment contract every task implements (tasks/base.py; the screwing task's is
 tasks/screw/env.py), as gymnax-style pure functions over a pytree state (MJX physics).
 
-    env = tasks.of(sim_cfg).make_env(sim_cfg)    # or sim/rollout.cached_env(sim_cfg)
+    env = tasks.of(sim_cfg).make_env(sim_cfg)    # or sim/scripted.cached_env(sim_cfg)
     state = env.reset(key)                       # or env.reset(key, params), env.reset_to(pose)
     state = env.step(state, action)              # action: float32[7] absolute joint targets
     obs = env.observe(state)                     # dict: qpos[7], qvel[7], timestep, done,
@@ -39,7 +39,7 @@ class Env(NamedTuple):
 
 
 class Demo(NamedTuple):
-    """A scripted demonstrator as a pair of pure functions (what sim/rollout.py runs)."""
+    """A scripted demonstrator as a pair of pure functions (what sim/scripted.py runs)."""
 
     plan: Callable[[jax.Array, jax.Array], Any]  # (pose, key) -> plan (a pytree with `speed` [])
     action: Callable[[Any, jax.Array], jax.Array]  # (plan, S_t) -> f32[7] joint targets

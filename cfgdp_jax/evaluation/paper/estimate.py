@@ -19,7 +19,7 @@ from cfgdp_jax.evaluation import closed_loop, lambda_study
 from cfgdp_jax.evaluation.evaluate import EVAL_VERSION
 from cfgdp_jax.policies.api import LoadedRun, batched_act, inference_params
 from cfgdp_jax.policies.base import spec_cameras
-from cfgdp_jax.sim.rollout import cached_env
+from cfgdp_jax.sim.scripted import cached_env
 from cfgdp_jax.training.train import make_train
 from cfgdp_jax.evaluation.paper.scope import Scope, FULL, run_dir, CONTROL_NAME, selected_overrides, film_rows
 

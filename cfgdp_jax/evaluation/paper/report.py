@@ -13,7 +13,7 @@ from cfgdp_jax.evaluation import closed_loop, film, lambda_study, metrics
 from cfgdp_jax.evaluation.tables import markdown_table, metrics_table
 from cfgdp_jax.plotting import pyplot
 from cfgdp_jax.policies.api import load_run
-from cfgdp_jax.sim.rollout import cached_env
+from cfgdp_jax.sim.scripted import cached_env
 from cfgdp_jax.sim.spec import JOINT_NAMES
 from cfgdp_jax.evaluation.paper.scope import (POLICIES, CONSTANT_ROW, REFERENCE_ROWS, WRIST, Scope, FULL,
     run_dir, film_rows)

@@ -1,6 +1,6 @@
 """The scripted expert of the press task: a plan of timed segments -> 7-D joint targets.
 
-`make_demo(sim_cfg)` is the Demo pair (plan, action) that sim/rollout.py runs. `plan_demo(sim_cfg, pose, key)` draws the speed factor
+`make_demo(sim_cfg)` is the Demo pair (plan, action) that sim/scripted.py runs. `plan_demo(sim_cfg, pose, key)` draws the speed factor
 f ~ U[1-s, 1+s], K + 1 pauses of 0..max_pause_steps and an end position in the end-zone, and
 lays out (nominal durations in control steps times f; holds and settles are fixed):
 
