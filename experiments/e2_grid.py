@@ -53,6 +53,8 @@ def main(argv=None) -> int:
     p.add_argument("--data", default="data/screw")
     p.add_argument("--parallel", type=int, default=4, help="trainings at a time")
     p.add_argument("--episodes", type=int, default=30, help="test rollouts per row and condition")
+    p.add_argument("--study-episodes", type=int, default=None,
+                   help="selection rollouts per lambda setting of the study (default --episodes)")
     p.add_argument("--max-steps", type=int, default=300)
     p.add_argument("--stages", nargs="+", default=["train", "study", "clock"],
                    help="of demos (E1: the --level's demos into --data), train, study, clock")
@@ -61,6 +63,8 @@ def main(argv=None) -> int:
                         "training (sim.* settings), with --cycles; the clock stage then rolls out unperturbed")
     p.add_argument("--cycles", type=int, default=None, help="K (sim.cycles) of --level's task")
     p.add_argument("--demos", type=int, default=200, help="demos of --level")
+    p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES),
+                   help="the rows' trainings (dp and cfgdp always; the clock stage rolls out those trained)")
     p.add_argument("overrides", nargs="*", help="key=value for every training (e.g. train.num_steps=4 for a dry run)")
     a = p.parse_args(argv)
     out = Path(a.out)
@@ -84,7 +88,7 @@ def main(argv=None) -> int:
               *sim_settings], out / "logs" / "demos.log")
 
     if "train" in a.stages:
-        jobs = [(pol, s) for s in a.seeds for pol in POLICIES]
+        jobs = [(pol, s) for s in a.seeds for pol in POLICIES if pol in {"dp", "cfgdp", *a.policies}]
         with ThreadPoolExecutor(a.parallel) as ex:
             list(ex.map(lambda j: _run([*cfgdp, "train", "--config", a.config, "--data", a.data, "--seed", str(j[1]),
                                         "--run", str(run(*j)), "--no-progress", *POLICIES[j[0]], *sim_settings, *a.overrides],
@@ -94,11 +98,12 @@ def main(argv=None) -> int:
         study = run("cfgdp", s) / "lambda_study_e2"
         if "study" in a.stages:
             _run([*cfgdp, "lambda-study", "--run", str(run("cfgdp", s)), "--data", a.data, "--out", str(study),
-                  "--taus", "1", "--lambda-max", "1.1", "1.5", "--episodes", str(a.episodes),
+                  "--taus", "1", "--lambda-max", "1.1", "1.5", "--episodes", str(a.study_episodes or a.episodes),
                   "--max-steps", str(a.max_steps), "--no-progress"], out / "logs" / f"study-seed{s}.log")
         if "clock" in a.stages:
-            _run([py, "experiments/clock_e2.py", "--dp", str(run("dp", s)), "--cfgdp", str(run("cfgdp", s)),
-                  "--nocfg", str(run("cfgdp-nocfg", s)), "--act-step", str(run("act-step", s)),
+            extra = [arg for pol, flag in (("cfgdp-nocfg", "--nocfg"), ("act-step", "--act-step"))
+                     if pol in a.policies for arg in (flag, str(run(pol, s)))]
+            _run([py, "experiments/clock_e2.py", "--dp", str(run("dp", s)), "--cfgdp", str(run("cfgdp", s)), *extra,
                   "--study", str(study), "--out", str(out / f"clock_seed{s}"),
                   "--unperturbed" if a.level is not None else "--grid",
                   "--episodes", str(a.episodes), "--max-steps", str(a.max_steps)],
