@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
 from pathlib import Path
@@ -29,7 +30,8 @@ runtime.setup_environment()
 from cfgdp_jax import fileio  # noqa: E402
 from cfgdp_jax.config import get_config  # noqa: E402
 from cfgdp_jax.tasks.screw.stats import cycle_end_steps  # noqa: E402
-from cfgdp_jax.tasks.stats import overlap_coefficient, step_rule_ceiling, step_threshold_accuracy  # noqa: E402
+from cfgdp_jax.tasks.stats import (overlap_coefficient, step_imitation_success, step_rule_ceiling,  # noqa: E402
+                                   step_threshold_accuracy)
 from cfgdp_jax.sim.scripted import generate_episodes  # noqa: E402
 
 # E1's levels: the default demonstrator (the episode's speed factor, pauses before cycle 1 only)
@@ -64,14 +66,20 @@ def level_overlap(sim_cfg, seeds) -> dict:
     K = int(sim_cfg.cycles)
     eps = generate_episodes(sim_cfg, seeds, render=False)
     t = np.stack([decision_steps(ep, K) for ep in eps])  # [N, K + 1]
+    return {"success": float(np.mean([ep["meta"]["success"] for ep in eps])),
+            "length_mean": float(np.mean([ep["meta"]["length"] for ep in eps])), **decision_summary(t)}
+
+
+def decision_summary(t: np.ndarray) -> dict:
+    """What the decision steps [N, K + 1] of a level's demos give: each pair's overlap and
+    threshold accuracy, the step-rule ceiling and the step imitator's success."""
+    K = t.shape[1] - 1
     pairs = {}
     for k in range(K):
         a, b = t[:, k][t[:, k] >= 0], t[:, k + 1][t[:, k + 1] >= 0]
         pairs[f"{k}-{k + 1}"] = {"overlap": overlap_coefficient(a, b), "threshold_accuracy": step_threshold_accuracy(a, b),
                                  "range_a": [int(a.min()), int(a.max())], "range_b": [int(b.min()), int(b.max())]}
-    return {"success": float(np.mean([ep["meta"]["success"] for ep in eps])),
-            "step_rule_ceiling": step_rule_ceiling(t),
-            "length_mean": float(np.mean([ep["meta"]["length"] for ep in eps])),
+    return {"step_rule_ceiling": step_rule_ceiling(t), "step_imitation_success": step_imitation_success(t),
             "decision_mean": t.mean(0).round(1).tolist(), "decision_std": t.std(0).round(1).tolist(),
             "pairs": pairs, "max_overlap": max(p["overlap"] for p in pairs.values()),
             "min_threshold_accuracy": min(p["threshold_accuracy"] for p in pairs.values()),
@@ -85,7 +93,18 @@ def main(argv=None) -> int:
     p.add_argument("--cycles", type=int, nargs="+", default=[2, 4])
     p.add_argument("--levels", nargs="+", default=list(LEVELS))
     p.add_argument("--out", default="runs/e1_overlap.json")
+    p.add_argument("--from-json", default=None,
+                   help="recompute the summaries from the decision steps stored in this output of an earlier run "
+                        "(no demos), into --out")
     a = p.parse_args(argv)
+    if a.from_json:
+        out = json.loads(Path(a.from_json).read_text())
+        for key, r in out["results"].items():
+            r.update(decision_summary(np.asarray(r["decision_steps"], np.int64)))
+            print(f"{key}: step-rule ceiling {100 * r['step_rule_ceiling']:.1f} %, step imitator "
+                  f"{100 * r['step_imitation_success']:.1f} %", flush=True)
+        fileio.write_json_atomic(Path(a.out), out)
+        return 0
     base = get_config(a.config).sim
     out = {"config": a.config, "episodes": a.episodes, "levels": {k: LEVELS[k] for k in a.levels}, "results": {}}
     for K in a.cycles:
@@ -96,7 +115,7 @@ def main(argv=None) -> int:
             r["max_steps"] = cfg.max_steps
             out["results"][f"K={K} {name}"] = r
             print(f"K={K} {name:5s}: max overlap {r['max_overlap']:.2f}, min threshold accuracy "
-                  f"{r['min_threshold_accuracy']:.2f}, step-rule ceiling {100 * r['step_rule_ceiling']:.1f} %, demos {100 * r['success']:.0f} % success, "
+                  f"{r['min_threshold_accuracy']:.2f}, step-rule ceiling {100 * r['step_rule_ceiling']:.1f} %, step imitator {100 * r['step_imitation_success']:.1f} %, demos {100 * r['success']:.0f} % success, "
                   f"decisions at {r['decision_mean']} +- {r['decision_std']} ({time.time() - t0:.0f} s)", flush=True)
             fileio.write_json_atomic(Path(a.out), out)
     return 0

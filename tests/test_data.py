@@ -471,6 +471,37 @@ def test_step_rule_ceiling_on_hand_made_decision_steps():
         step_rule_ceiling([30, 50])
 
 
+def test_step_imitation_success_on_hand_made_decision_steps():
+    """The demos' imitator at the look-alike states: disjoint ranges -> 1; decisions of one
+    S_t distribution -> the memoryless optimum K^K / (K+1)^(K+1); a loop over episodes with
+    the kernel written out agrees; overlapping ranges put it below the best threshold."""
+    from cfgdp_jax.tasks.stats import step_imitation_success, step_rule_ceiling
+
+    rng = np.random.default_rng(1)
+    apart = np.arange(3)[None, :] * 1000 + rng.integers(0, 20, size=(50, 3))
+    assert step_imitation_success(apart) == pytest.approx(1.0, abs=1e-12)
+    for K in (1, 2, 4):
+        same = np.repeat(rng.integers(0, 40, size=(60, 1)), K + 1, axis=1)  # every decision at one S_t
+        assert step_imitation_success(same) == pytest.approx(K**K / (K + 1) ** (K + 1), rel=1e-12)
+    t = np.cumsum(rng.integers(5, 40, size=(12, 3)), axis=1).astype(float)
+    h, total = 4.0, 0.0
+    for n in range(len(t)):
+        others = [m for m in range(len(t)) if m != n]
+        p = 1.0
+        for k in range(3):
+            release = sum(np.exp(-0.5 * ((t[n, k] - t[m, 2]) / h) ** 2) for m in others)
+            every = sum(np.exp(-0.5 * ((t[n, k] - t[m, j]) / h) ** 2) for m in others for j in range(3))
+            p *= release / every if k == 2 else 1.0 - release / every
+        total += p
+    assert step_imitation_success(t, bandwidth=h) == pytest.approx(total / len(t), rel=1e-10)
+    wide = np.cumsum(rng.integers(5, 60, size=(300, 3)), axis=1)
+    assert 0.0 < step_imitation_success(wide) < step_rule_ceiling(wide) < 1.0
+    with pytest.raises(ValueError, match="reached"):
+        step_imitation_success([[30, -1, 80], [30, 50, 80]])
+    with pytest.raises(ValueError, match="bandwidth"):
+        step_imitation_success(apart, bandwidth=0.0)
+
+
 # ----------------------------------------------------------------------------------------------
 # The demos command (with a stand-in simulator)
 # ----------------------------------------------------------------------------------------------

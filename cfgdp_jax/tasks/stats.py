@@ -59,6 +59,32 @@ def step_rule_ceiling(t) -> float:
     return float(max(((a < th) & (th <= b)).mean() for th in thetas))
 
 
+def step_imitation_success(t, bandwidth: float = 3.0) -> float:
+    """The success of a policy whose only cue at the K + 1 look-alike decision states is S_t
+    and which imitates the demos there: at S_t = s it releases with the demos' probability that
+    a decision at s is the K-th, r(s) = P(k = K | S_t = s), and strokes again otherwise; it
+    keeps the demos' timing. Episode n then succeeds with prod_{k<K} (1 - r(t_nk)) * r(t_nK).
+    r is a Gaussian-kernel estimate (bandwidth in control steps) over the other episodes'
+    decisions (leave one episode out, so an episode does not vote for itself). t is [N, K + 1]
+    decision steps (the grasp, then the count of each cycle). Disjoint ranges give 1; decisions
+    whose S_t tells nothing (every k alike) give r = 1 / (K + 1), the memoryless optimum
+    K^K / (K+1)^(K+1). Below `step_rule_ceiling` wherever the ranges overlap: an imitator
+    copies the demos' spread, a threshold does not."""
+    t = np.asarray(t, np.float64)
+    if t.ndim != 2 or t.shape[1] < 2 or t.shape[0] < 2:
+        raise ValueError(f"step_imitation_success: decision steps [N, K + 1] with N >= 2, K >= 1, got shape {t.shape}")
+    if (t < 0).any():
+        raise ValueError("step_imitation_success: every decision must be reached (no -1 steps)")
+    if not bandwidth > 0:
+        raise ValueError(f"step_imitation_success: bandwidth must be > 0, got {bandwidth}")
+    n, k1 = t.shape
+    w = np.exp(-0.5 * ((t[:, :, None, None] - t[None, None, :, :]) / bandwidth) ** 2)  # [N, K+1, N, K+1]
+    w[np.arange(n), :, np.arange(n), :] = 0.0  # leave the episode itself out
+    den = w.sum(axis=(2, 3))
+    r = np.divide(w[..., -1].sum(axis=2), den, out=np.zeros((n, k1)), where=den > 0)
+    return float(np.mean(np.prod(1.0 - r[:, :-1], axis=1) * r[:, -1]))
+
+
 def describe_lengths(lengths: Sequence[int]) -> dict:
     """{n, mean, std, min, max} of episode lengths (control steps)."""
     return describe(np.asarray(lengths))
