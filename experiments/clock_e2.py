@@ -30,7 +30,7 @@ from cfgdp_jax.policies.api import load_run  # noqa: E402
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--dp", required=True)
+    p.add_argument("--dp", default=None, help="a dp run (no S_t)")
     p.add_argument("--cfgdp", required=True)
     p.add_argument("--study", required=True, help="the cfgdp run's lambda study directory (study.json)")
     p.add_argument("--nocfg", default=None, help="a cfgdp-nocfg run (step conditioning, no guidance)")
@@ -50,7 +50,8 @@ def main(argv=None) -> int:
     const = ("policy.lambda_mode=constant", f"policy.lambda_max={chosen['lambda_max']:g}")
     print(f"chosen on the selection set: {chosen['label']} ({chosen.get('schedule_class')}); best by success: "
           f"{best['label']} ({best.get('schedule_class')})", flush=True)
-    rows = {"dp": load_run(a.dp), "cfgdp, paper's schedule": load_run(a.cfgdp),
+    rows = {"dp": load_run(a.dp)} if a.dp else {}
+    rows |= {"cfgdp, paper's schedule": load_run(a.cfgdp),
             f"cfgdp, chosen dynamic ({chosen['label']})": load_run(a.cfgdp, overrides=dyn),
             f"cfgdp, constant lambda = {chosen['lambda_max']:g}": load_run(a.cfgdp, overrides=const)}
     if a.nocfg:

@@ -64,7 +64,7 @@ def main(argv=None) -> int:
     p.add_argument("--cycles", type=int, default=None, help="K (sim.cycles) of --level's task")
     p.add_argument("--demos", type=int, default=200, help="demos of --level")
     p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES),
-                   help="the rows' trainings (dp and cfgdp always; the clock stage rolls out those trained)")
+                   help="the rows' trainings (cfgdp always: its run gives three rows; the clock stage rolls out those trained)")
     p.add_argument("overrides", nargs="*", help="key=value for every training (e.g. train.num_steps=4 for a dry run)")
     a = p.parse_args(argv)
     out = Path(a.out)
@@ -88,7 +88,7 @@ def main(argv=None) -> int:
               *sim_settings], out / "logs" / "demos.log")
 
     if "train" in a.stages:
-        jobs = [(pol, s) for s in a.seeds for pol in POLICIES if pol in {"dp", "cfgdp", *a.policies}]
+        jobs = [(pol, s) for s in a.seeds for pol in POLICIES if pol in {"cfgdp", *a.policies}]
         with ThreadPoolExecutor(a.parallel) as ex:
             list(ex.map(lambda j: _run([*cfgdp, "train", "--config", a.config, "--data", a.data, "--seed", str(j[1]),
                                         "--run", str(run(*j)), "--no-progress", *POLICIES[j[0]], *sim_settings, *a.overrides],
@@ -101,9 +101,9 @@ def main(argv=None) -> int:
                   "--taus", "1", "--lambda-max", "1.1", "1.5", "--episodes", str(a.study_episodes or a.episodes),
                   "--max-steps", str(a.max_steps), "--no-progress"], out / "logs" / f"study-seed{s}.log")
         if "clock" in a.stages:
-            extra = [arg for pol, flag in (("cfgdp-nocfg", "--nocfg"), ("act-step", "--act-step"))
+            extra = [arg for pol, flag in (("dp", "--dp"), ("cfgdp-nocfg", "--nocfg"), ("act-step", "--act-step"))
                      if pol in a.policies for arg in (flag, str(run(pol, s)))]
-            _run([py, "experiments/clock_e2.py", "--dp", str(run("dp", s)), "--cfgdp", str(run("cfgdp", s)), *extra,
+            _run([py, "experiments/clock_e2.py", "--cfgdp", str(run("cfgdp", s)), *extra,
                   "--study", str(study), "--out", str(out / f"clock_seed{s}"),
                   "--unperturbed" if a.level is not None else "--grid",
                   "--episodes", str(a.episodes), "--max-steps", str(a.max_steps)],
