@@ -1,0 +1,132 @@
+"""E1's summary: success against the S_t overlap of the release decision, one line a row,
+with the floor (DP's memoryless ceiling) and the S_t-only references of each timing level.
+
+    python experiments/e1_figure.py --overlap docs/results/e1_overlap_cpu.json \
+        --cell "K=2 none:docs/results/clock_e2_grid_cpu_seed0.json" \
+        --cell "K=2 high:runs/e1-high-k2/clock_seed0/clock_study.json,runs/e1-high-k2/clock_seed1/clock_study.json" \
+        --out-json docs/results/e1_cpu.json --out-fig docs/img/e1_success_vs_overlap_cpu.png
+
+A cell is a level of experiments/e1_overlap.py (its key in --overlap) and the clock studies of
+its trainings, one per training seed (experiments/e2_grid.py --level; for the level `none`, the
+default task's, the unperturbed condition of E2). Per row and cell: each seed's success with its
+Wilson interval; over seeds the mean and its t interval; the rows paired by pose (the same test
+rollouts in every row) against cfgdp-nocfg and dp (evaluation/metrics.paired_difference).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cfgdp_jax import fileio
+from cfgdp_jax.evaluation.metrics import paired_difference, t_interval, wilson_interval
+from cfgdp_jax.tasks.screw.metrics import memoryless_ceiling
+
+ROWS = (("dp", "dp"), ("cfgdp, paper", "cfgdp, the paper's schedule"),
+        ("cfgdp, chosen dynamic", "cfgdp, dynamic (chosen on selection)"),
+        ("cfgdp, constant", "cfgdp, constant at lambda_max"), ("cfgdp-nocfg", "cfgdp-nocfg"),
+        ("act + S_t", "act + S_t (act-step)"))
+PAIRS = (("cfgdp, constant at lambda_max", "cfgdp-nocfg"), ("cfgdp, dynamic (chosen on selection)", "cfgdp-nocfg"),
+         ("cfgdp-nocfg", "dp"), ("cfgdp, constant at lambda_max", "dp"))
+
+
+def canonical(label: str) -> str:
+    for prefix, name in ROWS:
+        if label.startswith(prefix):
+            return name
+    raise ValueError(f"e1_figure: unknown row {label!r}")
+
+
+def cell_rows(paths: list[str], condition: str = "none") -> dict:
+    """{row: {"seeds": [per seed {success, lo, hi, n}], "mean", "t_lo", "t_hi", "_rollouts": ...}}"""
+    rows: dict = {}
+    for path in paths:
+        study = json.loads(Path(path).read_text())
+        ci = study["conditions"].index(condition)
+        for label, r in study["rows"].items():
+            ok = np.asarray(r["success"][ci], bool)
+            off = int(r["settings"]["seed_offset"])
+            lo, hi = wilson_interval(int(ok.sum()), ok.size)
+            row = rows.setdefault(canonical(label), {"seeds": [], "_seeds": [], "_values": []})
+            row["seeds"].append({"success": float(ok.mean()), "lo": lo, "hi": hi, "n": int(ok.size), "study": path,
+                                 "label": label})
+            row["_seeds"].append(off + np.arange(ok.size))
+            row["_values"].append(ok.astype(np.float64))
+    for row in rows.values():
+        s = [x["success"] for x in row["seeds"]]
+        row["mean"] = float(np.mean(s))
+        row["t_lo"], row["t_hi"] = (t_interval(s) if len(s) > 1 else (None, None))
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--overlap", default="docs/results/e1_overlap_cpu.json")
+    p.add_argument("--cell", action="append", required=True, help='"K=2 high:STUDY.json[,STUDY.json...]"')
+    p.add_argument("--out-json", required=True)
+    p.add_argument("--out-fig", required=True)
+    a = p.parse_args(argv)
+    levels = json.loads(Path(a.overlap).read_text())["results"]
+    cells = {}
+    for spec in a.cell:
+        key, _, paths = spec.partition(":")
+        if key not in levels:
+            raise SystemExit(f"e1_figure: --cell {key!r} is no level of {a.overlap} ({', '.join(levels)})")
+        K = int(key.split()[0].split("=")[1])
+        rows = cell_rows(paths.split(","))
+        pairs = {}
+        for x, y in PAIRS:
+            if x in rows and y in rows and len(rows[x]["_seeds"]) == len(rows[y]["_seeds"]):
+                pairs[f"{x} - {y}"] = paired_difference(rows[x]["_seeds"], rows[x]["_values"],
+                                                        rows[y]["_seeds"], rows[y]["_values"])
+        lv = levels[key]
+        cells[key] = {"K": K, "overlap_release": lv["pairs"][f"{K - 1}-{K}"]["overlap"],
+                      "memoryless_ceiling": memoryless_ceiling(K), "step_rule_ceiling": lv["step_rule_ceiling"],
+                      "step_imitation_success": lv.get("step_imitation_success"),
+                      "rows": {n: {k: v for k, v in r.items() if not k.startswith("_")} for n, r in rows.items()},
+                      "paired": pairs}
+        print(f"{key}: " + "; ".join(f"{n} {100 * r['mean']:.1f} % ({len(r['seeds'])} seeds)" for n, r in rows.items()))
+        for name, d in pairs.items():
+            print(f"    {name}: {100 * d['diff']:+.1f} points [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]")
+    fileio.write_json_atomic(Path(a.out_json), {"about": __doc__.split("\n")[0], "cells": cells})
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ks = sorted({c["K"] for c in cells.values()})
+    fig, axes = plt.subplots(1, len(ks), figsize=(5 * len(ks) + 2.6, 4.2), squeeze=False)
+    for ax, K in zip(axes[0], ks):
+        ref = sorted(((v["pairs"][f"{K - 1}-{K}"]["overlap"], v) for k, v in levels.items() if k.startswith(f"K={K} ")),
+                     key=lambda ov: (ov[0], -ov[1]["step_rule_ceiling"]))
+        xs = [o for o, _ in ref]
+        ax.plot(xs, [100 * v["step_rule_ceiling"] for _, v in ref], "k--", lw=1, label="step-rule ceiling (S_t only)")
+        if all("step_imitation_success" in v for _, v in ref):
+            ax.plot(xs, [100 * v["step_imitation_success"] for _, v in ref], "k:", lw=1, label="step imitator (S_t only)")
+        ax.axhline(100 * memoryless_ceiling(K), color="gray", lw=1, label=f"DP's ceiling {100 * memoryless_ceiling(K):.1f} %")
+        mine = sorted(((c["overlap_release"], c) for c in cells.values() if c["K"] == K), key=lambda oc: oc[0])
+        for _, name in ROWS:
+            pts = [(o, c["rows"][name]) for o, c in mine if name in c["rows"]]
+            if not pts:
+                continue
+            x = [o for o, _ in pts]
+            y = [100 * r["mean"] for _, r in pts]
+            lo = [100 * (r["t_lo"] if r["t_lo"] is not None else r["seeds"][0]["lo"]) for _, r in pts]
+            hi = [100 * (r["t_hi"] if r["t_hi"] is not None else r["seeds"][0]["hi"]) for _, r in pts]
+            ax.errorbar(x, y, yerr=[np.subtract(y, lo), np.subtract(hi, y)], marker="o", capsize=3, label=name)
+        ax.set(title=f"K = {K}", xlabel="overlap of the release decision's S_t with the one before",
+               ylabel="success, exactly K (%)", ylim=(0, 102))
+        ax.grid(alpha=0.3)
+    axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    fig.tight_layout()
+    fileio.save_figure_atomic(fig, Path(a.out_fig))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
