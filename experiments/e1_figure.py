@@ -108,7 +108,8 @@ def main(argv=None) -> int:
         ax.plot(xs, [100 * v["step_rule_ceiling"] for _, v in ref], "k--", lw=1, label="step-rule ceiling (S_t only)")
         if all("step_imitation_success" in v for _, v in ref):
             ax.plot(xs, [100 * v["step_imitation_success"] for _, v in ref], "k:", lw=1, label="step imitator (S_t only)")
-        ax.axhline(100 * memoryless_ceiling(K), color="gray", lw=1, label=f"DP's ceiling {100 * memoryless_ceiling(K):.1f} %")
+        ax.axhline(100 * memoryless_ceiling(K), color="gray", lw=1, label="DP's ceiling (memoryless)")
+        ax.text(0.0, 100 * memoryless_ceiling(K) + 1.5, f"{100 * memoryless_ceiling(K):.1f} %", color="gray", fontsize=8)
         mine = sorted(((c["overlap_release"], c) for c in cells.values() if c["K"] == K), key=lambda oc: oc[0])
         for _, name in ROWS:
             pts = [(o, c["rows"][name]) for o, c in mine if name in c["rows"]]
