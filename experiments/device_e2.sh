@@ -21,7 +21,7 @@ if [ -n "${LEVELS:-}" ]; then
         l=${lk%%:*} k=${lk##*:} o=runs/e1-$l-k$k OUTS="$OUTS $o"
         DRIVER="$DRIVER $PY experiments/e2_grid.py --out $o --seeds 0 --config $CONFIG --data data/e1-$l-k$k --level $l --cycles $k --stages demos train study clock --parallel ${PARALLEL:-4} ${GRID_ARGS:-} > $E2/logs/e1-$l-k$k.log 2>&1 &"
     done
-    DRIVER="$DRIVER wait; echo \$? > $E2/exit"
+    DRIVER="$DRIVER rc=0; for p in \$(jobs -p); do wait \$p || rc=1; done; echo \$rc > $E2/exit"  # 1: a level failed
 else
     OUTS=$E2
     DRIVER="$PY -m cfgdp_jax.cli demos --config $CONFIG --data $DATA -n ${EPISODES:-200} --no-progress > $E2/logs/demos.log 2>&1 &&

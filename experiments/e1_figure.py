@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from cfgdp_jax import fileio
-from cfgdp_jax.evaluation.metrics import paired_difference, t_interval, wilson_interval
+from cfgdp_jax.evaluation.closed_loop import eval_seeds
+from cfgdp_jax.evaluation.metrics import paired_difference, t_interval
 from cfgdp_jax.tasks.screw.metrics import memoryless_ceiling
 
 ROWS = (("dp", "dp"), ("cfgdp, paper", "cfgdp, the paper's schedule"),
@@ -49,12 +50,11 @@ def cell_rows(paths: list[str], condition: str = "none") -> dict:
         ci = study["conditions"].index(condition)
         for label, r in study["rows"].items():
             ok = np.asarray(r["success"][ci], bool)
-            off = int(r["settings"]["seed_offset"])
-            lo, hi = wilson_interval(int(ok.sum()), ok.size)
+            rate = r["conditions"][condition]["success_rate"]  # the study's summary, with its Wilson interval
             row = rows.setdefault(canonical(label), {"seeds": [], "_seeds": [], "_values": []})
-            row["seeds"].append({"success": float(ok.mean()), "lo": lo, "hi": hi, "n": int(ok.size), "study": path,
-                                 "label": label})
-            row["_seeds"].append(off + np.arange(ok.size))
+            row["seeds"].append({"success": rate["value"], "lo": rate["lo"], "hi": rate["hi"], "n": rate["n"],
+                                 "study": path, "label": label})
+            row["_seeds"].append(np.asarray(eval_seeds(ok.size, r["settings"]["seed_offset"])))
             row["_values"].append(ok.astype(np.float64))
     for row in rows.values():
         s = [x["success"] for x in row["seeds"]]
