@@ -540,6 +540,10 @@ def _args_paper(p):
     p.add_argument("--eval-processes", type=int, default=1, metavar="N",
                    help="run each test evaluation and the lambda study over N local processes, which split "
                         "the rollouts (docs/distributed.md); training stays in one process (default 1)")
+    p.add_argument("--train-parallel", type=int, default=1, metavar="N",
+                   help="train N runs at a time, each its own `cfgdp train` process with its output in "
+                        "RUN/train.log (default 1: one after another in this process); a small policy leaves "
+                        "cores or a GPU partly idle, so side by side they finish sooner, each with its memory")
     p.add_argument("--runs-root", default="runs")
     p.add_argument("--reports-root", default="reports")
     p.add_argument("--no-progress", action="store_true")
@@ -559,7 +563,8 @@ def _run_paper(args) -> int:
                          else f"data/{args.task}" + ("-tiny" if args.config == "tiny" else ""))
     run_paper(args.config, args.seeds, data, runs_root=args.runs_root,
               reports_root=args.reports_root, overrides=args.overrides, progress=not args.no_progress,
-              estimate=not args.no_estimate, scope=scope, eval_processes=args.eval_processes, task=args.task)
+              estimate=not args.no_estimate, scope=scope, eval_processes=args.eval_processes, task=args.task,
+              train_parallel=args.train_parallel)
     return 0
 
 

@@ -15,6 +15,8 @@ the constant row takes its lambda_max. Logs: OUT/logs/*.log.
 
 E1: `--level mid --cycles 4 --data data/e1-mid-k4 --stages demos train study clock` writes the
 level's demos (experiments/e1_overlap.py, LEVELS), trains on them, and rolls out unperturbed.
+E3: add `--sim sim.bolt_sink_mm=2.5` (a visual count, for the demos and every training) and
+`--demos N` (25, 50, 200) or `policy.p_uncond=0.3` (an override of every training).
 """
 
 from __future__ import annotations
@@ -63,6 +65,8 @@ def main(argv=None) -> int:
                         "training (sim.* settings), with --cycles; the clock stage then rolls out unperturbed")
     p.add_argument("--cycles", type=int, default=None, help="K (sim.cycles) of --level's task")
     p.add_argument("--demos", type=int, default=200, help="demos of --level")
+    p.add_argument("--sim", nargs="+", default=[], metavar="sim.KEY=VALUE",
+                   help="task settings for the demos and every training (E3: sim.bolt_sink_mm=2.5, a visual count)")
     p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES),
                    help="the rows' trainings (cfgdp always: its run gives three rows; the clock stage rolls out those trained)")
     p.add_argument("overrides", nargs="*", help="key=value for every training (e.g. train.num_steps=4 for a dry run)")
@@ -83,6 +87,10 @@ def main(argv=None) -> int:
         sim_settings = [f"sim.{k}={getattr(cfg, k)}" for k in ("cycles", "cycle_speed_spread", "cycle_pause_steps",
                                                                 "max_steps")]
         a.max_steps = max(a.max_steps, cfg.max_steps)  # the level's timeout: its slowest demo + 100 steps
+    bad = [kv for kv in a.sim if not kv.startswith("sim.") or "=" not in kv]
+    if bad:
+        p.error(f"--sim {' '.join(bad)}: each must be sim.KEY=VALUE")
+    sim_settings += a.sim
     if "demos" in a.stages:
         _run([*cfgdp, "demos", "--config", a.config, "--data", a.data, "-n", str(a.demos), "--no-progress",
               *sim_settings], out / "logs" / "demos.log")

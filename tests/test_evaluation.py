@@ -504,6 +504,93 @@ def test_paper_refuses_a_finished_run_of_other_settings(tiny_run, sim_small, tmp
     assert not (tmp_path / "reports").exists()
 
 
+def test_train_side_by_side_runs_at_most_n_and_stops_launching_after_a_failure(tmp_path):
+    """Each job's process runs with its output appended to its log; never more than `parallel`
+    at a time; after a failure the jobs not yet started are not started, the running one ends,
+    and SystemExit names the failed command and its log."""
+    import sys
+    import time
+
+    from cfgdp_jax.evaluation import paper as P
+
+    def job(name, seconds, rc=0):  # a stand-in for `cfgdp train`: records when it ran
+        code = (f"import time, pathlib; t0 = time.time(); print('out of {name}'); time.sleep({seconds}); "
+                f"pathlib.Path(r'{tmp_path}/{name}.t').write_text(f'{{t0}} {{time.time()}}'); raise SystemExit({rc})")
+        return [code], tmp_path / name / "train.log"
+
+    def command(argv):
+        return [sys.executable, "-c", argv[0]]
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "train.log").write_text("an earlier attempt\n")
+    P.train_side_by_side([job(n, 0.6) for n in "abcd"], 2, command=command, log=lambda *a: None)
+    spans = [tuple(map(float, (tmp_path / f"{n}.t").read_text().split())) for n in "abcd"]
+    edges = sorted([(t0, 1) for t0, _ in spans] + [(t1, -1) for _, t1 in spans])
+    running = np.cumsum([d for _, d in edges])
+    assert running.max() == 2  # two side by side, never three
+    assert (tmp_path / "a" / "train.log").read_text() == "an earlier attempt\nout of a\n"
+    assert (tmp_path / "d" / "train.log").read_text() == "out of d\n"
+
+    t = time.time()
+    with pytest.raises(SystemExit, match=r"exit 3; its output: .*f/train\.log") as e:
+        P.train_side_by_side([job("e", 1.0), job("f", 0.0, rc=3), job("g", 0.0), job("h", 0.0)], 2,
+                             command=command, log=lambda *a: None)
+    assert "e/train.log" not in str(e.value)
+    assert (tmp_path / "e.t").exists() and time.time() - t >= 1.0  # the running one finished
+    assert not (tmp_path / "g.t").exists() and not (tmp_path / "h.t").exists()  # never started
+    with pytest.raises(ConfigError, match="--train-parallel=0"):
+        P.train_side_by_side([], 0)
+
+
+def test_paper_train_parallel_launches_the_report_training_commands(sim_small, tmp_path, monkeypatch):
+    """`cfgdp paper --train-parallel N` trains each run of the plan as its own `cfgdp train`
+    process (N at a time), with the command line the report gives, its output in RUN/train.log,
+    and trains nothing in-process; N = 0 is refused."""
+    import shlex
+
+    from cfgdp_jax.data.mcap_io import write_episode
+    from cfgdp_jax.evaluation import paper as P
+    from cfgdp_jax.evaluation.paper import run as paper_run
+
+    data = tmp_path / "data"
+    data.mkdir()
+    for i, ep in enumerate(sim_small[2]):
+        write_episode(data / f"episode_{i:04d}.mcap", {**ep, "meta": {**ep["meta"], "split": "val" if i == 2 else "train"}})
+    runs = tmp_path / "runs"
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def side_by_side(jobs, parallel, log):
+        seen.update(jobs=jobs, parallel=parallel)
+        raise Stop
+
+    monkeypatch.setattr(paper_run, "train_side_by_side", side_by_side)
+    monkeypatch.setattr(paper_run, "train_run", lambda *a, **k: pytest.fail("trained in-process"))
+    scope = dataclasses.replace(P.FULL, control=False)
+    with pytest.raises(Stop):
+        P.run_paper("tiny", 1, str(data), runs_root=str(runs), reports_root=str(tmp_path / "reports"),
+                    overrides=TINY, progress=False, estimate=False, scope=scope, train_parallel=3,
+                    log=lambda *a, **k: None)
+    assert seen["parallel"] == 3
+    jobs, pols = seen["jobs"], P.TINY.policies  # the tiny preset runs its own scope
+    assert [log for _, log in jobs] == [runs / f"{p}-tiny-seed0" / "train.log" for p in pols]
+    for (argv, _), pol in zip(jobs, pols):
+        flags = shlex.split(P.train_flags(pol))
+        assert argv[:1 + len(flags)] == ["train", *flags] and argv[-1] == "--no-progress"
+        assert argv[argv.index("--run") + 1] == str(runs / f"{pol}-tiny-seed0")
+        assert argv[argv.index("--data") + 1] == str(data) and set(TINY) <= set(argv)
+    with pytest.raises(ConfigError, match="--train-parallel=0"):
+        P.run_paper("tiny", 1, str(data), runs_root=str(runs), overrides=TINY, estimate=False, scope=scope,
+                    train_parallel=0)
+    # the command line's --train-parallel reaches run_paper
+    called = {}
+    monkeypatch.setattr(P, "run_paper", lambda *a, **k: called.update(k))
+    assert cli.main(["paper", "--config", "tiny", "--data", str(data), "--train-parallel", "3"]) == 0
+    assert called["train_parallel"] == 3
+
+
 def test_finished_evaluation_is_reused_refused_or_redone(tmp_path):
     """Same settings + all files: complete; other settings: refused (False); written by another
     EVAL_VERSION, or of the same settings with a file missing: redone (None), so `make paper`

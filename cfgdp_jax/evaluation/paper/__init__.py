@@ -61,4 +61,5 @@ from cfgdp_jax.evaluation.paper.estimate import (STUDY_MAX_STEPS, COMPILE_THREAD
 from cfgdp_jax.evaluation.paper.report import (metrics_of, pooled_table, per_seed_summaries, table_md,
     PAIRED_METRICS, paired_table, paired_md, schedule_lines, figure3, films_section, protocol,
     protocol_lines, answer_lines, ceiling_lines, beyond_sentence, per_seed_lines)  # noqa: F401
-from cfgdp_jax.evaluation.paper.run import study_command, eval_argv, study_argv, _in_processes, run_paper  # noqa: F401
+from cfgdp_jax.evaluation.paper.run import (study_command, eval_argv, study_argv, _in_processes, run_paper,  # noqa: F401
+    train_side_by_side)

@@ -7,7 +7,11 @@ import dataclasses
 import json
 import logging
 import shlex
+import subprocess
+import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -77,10 +81,48 @@ def _in_processes(argv: list[str], processes: int, result: Path) -> str:
     return result.read_text()
 
 
+def train_side_by_side(jobs: list, parallel: int, *, log=_log.info, command=None) -> None:
+    """Run `jobs` ((cfgdp argv, log file) each: a `cfgdp train` command line without the
+    program) as processes, at most `parallel` at a time, each one's output appended to its log
+    file (its directory made). A small policy leaves the cores (or a GPU) partly idle,
+    so trainings side by side finish sooner than one after another. A failed one stops the
+    launch of those not yet started; the running ones finish (their checkpoints count on a
+    rerun), then SystemExit names every failed run and its log. command: argv -> the process's
+    full command line (default: this Python's `-m cfgdp_jax.cli`)."""
+    if parallel < 1:
+        raise ConfigError(f"--train-parallel={parallel}: must be >= 1")
+    command = command or (lambda argv: [sys.executable, "-m", "cfgdp_jax.cli", *argv])
+    failed: list[str] = []
+    lock = threading.Lock()
+
+    def one(job):
+        argv, log_file = job
+        with lock:
+            if failed:
+                return
+        log_file = Path(log_file)
+        log_file.parent.mkdir(parents=True, exist_ok=True)
+        t0 = time.time()
+        log(f"training: {' '.join(argv)} (output: {log_file})")
+        with open(log_file, "a") as f:  # a resumed training's output follows the first attempt's
+            rc = subprocess.run(command(argv), stdout=f, stderr=subprocess.STDOUT).returncode
+        log(f"training {log_file.parent if log_file.name == 'train.log' else log_file}: exit {rc} after "
+            f"{time.time() - t0:.0f} s")
+        if rc != 0:
+            with lock:
+                failed.append(f"{' '.join(argv)} (exit {rc}; its output: {log_file})")
+
+    with ThreadPoolExecutor(parallel) as pool:
+        list(pool.map(one, jobs))
+    if failed:
+        raise SystemExit("training failed: " + "; ".join(failed))
+
+
 def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
               reports_root: str = "reports", overrides=(), progress: bool = True, estimate: bool = True,
               selection_episodes: int | None = None, control_episodes: int | None = None,
-              scope: Scope = FULL, eval_processes: int = 1, task: str | None = None, log=_log.info) -> Path:
+              scope: Scope = FULL, eval_processes: int = 1, task: str | None = None, train_parallel: int = 1,
+              log=_log.info) -> Path:
     """Everything of the experiment section that `scope` holds (its policies, its TEST
     rollouts per trained run, whether it has the control, ...); see the module docstring.
     The scope is for_config(scope, config): a preset of PRESET_SCOPES runs its own scope in
@@ -89,13 +131,17 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
     eval_processes > 1: every test evaluation and the lambda study run as their own commands
     (`cfgdp eval`, `cfgdp lambda-study`) over that many local processes, which split the
     rollouts (docs/distributed.md; the results are those of one process); training stays in
-    this process. task: the task the data must be of (None: the data's); the data's task and K
+    this process, one run after another, unless train_parallel > 1: then the runs still to train
+    are `cfgdp train` processes, that many at a time (train_side_by_side; each one's output in
+    its run directory's train.log). task: the task the data must be of (None: the data's); the data's task and K
     (data_settings) are settings of every training, and a task other than the screwing task
     names its runs and report after the data directory, as `cfgdp train` does
     (runs/<policy>-<config>-<data dir>-seed<k>, reports/<config>-<data dir>[-<scope>])."""
     t_start = time.time()
     if eval_processes < 1:
         raise ConfigError(f"--eval-processes={eval_processes}: must be >= 1")
+    if train_parallel < 1:
+        raise ConfigError(f"--train-parallel={train_parallel}: must be >= 1")
     scope = for_config(scope, config, selection_episodes=selection_episodes, control_episodes=control_episodes)
     episodes, selection_episodes, control_episodes = scope.episodes, scope.selection_episodes, scope.control_episodes
     root = Path(runs_root)
@@ -142,6 +188,10 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
                                                 control_episodes=control_episodes, reports_root=reports_root),
                          eval_config=next((resolve_config(cfg, ds) for pol, _, cfg, _, _, ds, _, _ in plan
                                            if pol == "cfgdp"), None), log=log)
+        if train_parallel > 1:
+            log(f"the estimate's training time is for one run after another; {train_parallel} side by side "
+                f"(--train-parallel) share the machine and finish sooner")
+    pending = []  # (the training command, its config, dataset, run dir)
     for pol, k, cfg, rd, done, ds, ds_dir, ov in plan:
         cmds.append(f"cfgdp train {train_flags(pol)} --config {config} --data {ds_dir} "
                     f"--run {rd} --seed {k}" + "".join(f" {o}" for o in (*overrides, *ov)))
@@ -149,9 +199,15 @@ def run_paper(config: str, seeds: int, data: str, *, runs_root: str = "runs",
             check_run_settings(resolve_config(cfg, ds), rd, dataset=ds)  # other settings or data: refused, not reused
             log(f"{rd}: trained ({done} steps); reused")
             continue
-        code = train_run(cfg, ds, rd, progress=progress, log=log)
-        if code != 0:
-            raise SystemExit(code)
+        pending.append((cmds[-1], cfg, ds, rd))
+    if train_parallel > 1 and len(pending) > 1:
+        train_side_by_side([(shlex.split(cmd)[1:] + ["--no-progress"], rd / "train.log") for cmd, _, _, rd in pending],
+                           train_parallel, log=log)
+    else:
+        for _, cfg, ds, rd in pending:
+            code = train_run(cfg, ds, rd, progress=progress, log=log)
+            if code != 0:
+                raise SystemExit(code)
 
     loaded: dict = {}
 
