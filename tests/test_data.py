@@ -502,6 +502,63 @@ def test_step_imitation_success_on_hand_made_decision_steps():
         step_imitation_success(apart, bandwidth=0.0)
 
 
+def test_replan_imitation_success_by_hand_and_against_a_simulation():
+    """The imitator that re-decides at every replan while it waits: a two-demo case worked out
+    by hand (1/2; 1/4 when the timeout cuts the slow path), disjoint timings -> 1, and the exact
+    dynamic programme against a Monte Carlo of the process it defines."""
+    from cfgdp_jax.tasks.stats import replan_imitation_success as replan
+
+    # K = 1, replan every step. Demo A waits [0, 2), strokes, waits [4, 5), releases; demo B
+    # waits [0, 5), strokes, waits [7, 8). From t = 0 with count 0: at t = 1 copy A (stroke,
+    # count 1 at t = 4, where A's release and B's stroke are under way: 1/2) or B (wait; at
+    # t = 4 A's release, a failure at count 0, or B's stroke, then only B's release: 1/2).
+    two = np.array([[[0, 2], [4, 5]], [[0, 5], [7, 8]]])
+    assert replan(two, 1, 100, starts=[0], leave_one_out=False) == pytest.approx([0.5], abs=1e-12)
+    assert replan(two, 1, 6, starts=[0], leave_one_out=False) == pytest.approx([0.25], abs=1e-12)
+    rng = np.random.default_rng(3)
+    apart = np.array([[[k * 100 + j, k * 100 + j + 20] for k in range(3)] for j in range(5)])
+    assert replan(apart, 8, 400) == pytest.approx(np.ones(5), abs=1e-12)
+
+    # random overlapping waits: the exact value against trajectories of the process
+    n, K, ta, max_steps = 6, 2, 3, 120
+    w = []
+    for _ in range(n):
+        t, row = int(rng.integers(0, 5)), []
+        for _k in range(K + 1):
+            length = int(rng.integers(1, 25))
+            row.append([t, t + length])
+            t += length + int(rng.integers(5, 12))
+        w.append(row)
+    w = np.array(w)
+    exact = replan(w, ta, max_steps)
+    assert 0.0 < exact.mean() < 1.0
+    a, b = w[..., 0], w[..., 1]
+
+    def simulate(e):
+        t, c = int(a[e, 0]), 0
+        while t < max_steps and c <= K:
+            under = [(m, k) for m in range(n) for k in range(K + 1) if m != e and a[m, k] <= t < b[m, k]]
+            if not under:
+                gap = {(m, k): max(a[m, k] - t, t - b[m, k] + 1) for m in range(n) for k in range(K + 1) if m != e}
+                under = [mk for mk, g in gap.items() if g == min(gap.values())]
+            m, k = under[rng.integers(len(under))]
+            if b[m, k] - t > ta:
+                t += ta
+            elif k < K:
+                t, c = int(a[m, k + 1]), c + 1
+            else:
+                return float(c == K)
+        return 0.0
+
+    for e in range(n):
+        sims = np.array([simulate(e) for _ in range(3000)])
+        assert abs(sims.mean() - exact[e]) < 4 * max(sims.std(), 0.01) / np.sqrt(len(sims)) + 1e-3
+    with pytest.raises(ValueError, match="after the one before"):
+        replan([[[0, 5], [3, 8]], [[0, 2], [4, 6]]], 1, 50)
+    with pytest.raises(ValueError, match=r"\[N, K \+ 1, 2\]"):
+        replan([[0, 5]], 1, 50)
+
+
 # ----------------------------------------------------------------------------------------------
 # The demos command (with a stand-in simulator)
 # ----------------------------------------------------------------------------------------------

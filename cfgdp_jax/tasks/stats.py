@@ -85,6 +85,65 @@ def step_imitation_success(t, bandwidth: float = 3.0) -> float:
     return float(np.mean(np.prod(1.0 - r[:, :-1], axis=1) * r[:, -1]))
 
 
+def replan_imitation_success(rests, action_horizon: int, max_steps: int, starts=None,
+                             leave_one_out: bool = True) -> np.ndarray:
+    """Per episode, the success of a policy that re-decides at every replan while it waits at
+    a look-alike state, where its only cue is S_t, imitating the demos there (exact, by dynamic
+    programming over (S_t, count)). step_imitation_success lets it decide once per wait; a
+    chunked policy that waits at a look-alike state (a settle, a pause between cycles) samples
+    a new action chunk every `action_horizon` steps, and each sample is a new chance to take
+    another count's move.
+
+    rests: int [N, K + 1, 2], demo n's wait at the look-alike state with count k = 0..K, from
+    a (its first frame) to b (the first frame of the move that ends it): a stroke for k < K,
+    which brings demo n to its wait k + 1 at a_{n,k+1}, the release for k = K. The policy waits
+    at S_t = t with its own count c; at a replan it copies a demo wait (m, k) drawn uniformly
+    from those under way at t (a_{m,k} <= t < b_{m,k}: every waiting frame of the demos at t
+    weighs the same; none under way: the nearest in time), so with r = b_{m,k} - t: r >
+    action_horizon, it waits the chunk out (next replan at t + action_horizon); else it makes
+    that wait's move: for k < K the stroke of demo m (it waits again at a_{m,k+1} with count
+    c + 1), for k = K the release, which succeeds if c = K. A count past K, or S_t reaching
+    max_steps, fails. starts: the S_t at which each episode's policy first waits (default the
+    demos' own a_{n,0}); leave_one_out: episode n does not copy demo n. Disjoint ranges give 1.
+    Returns float64 [len(starts)]."""
+    rests = np.asarray(rests, np.int64)
+    if rests.ndim != 3 or rests.shape[2] != 2 or rests.shape[1] < 2 or rests.shape[0] < 2:
+        raise ValueError(f"replan_imitation_success: rests [N, K + 1, 2] with N >= 2, K >= 1, got {rests.shape}")
+    if (rests[..., 1] <= rests[..., 0]).any() or (rests[:, 1:, 0] <= rests[:, :-1, 1]).any():
+        raise ValueError("replan_imitation_success: every wait must be non-empty and after the one before")
+    if action_horizon < 1 or max_steps < 1:
+        raise ValueError(f"replan_imitation_success: action_horizon={action_horizon}, max_steps={max_steps}: must be >= 1")
+    n, k1 = rests.shape[:2]
+    K = k1 - 1
+    starts = rests[:, 0, 0] if starts is None else np.asarray(starts, np.int64)
+    a, b = rests[..., 0].ravel(), rests[..., 1].ravel()  # the waits, flat: index m * (K + 1) + k
+    k_of = np.tile(np.arange(k1), n)
+    m_of = np.repeat(np.arange(n), k1)
+    nxt = np.where(k_of < K, np.roll(a, -1), -1)  # the next wait's start of the same demo (stroke)
+    out = np.zeros(len(starts))
+    cs = np.arange(k1)
+    for e, t0 in enumerate(starts):
+        pool = (m_of != e) if leave_one_out and e < n else np.ones_like(m_of, bool)
+        # V[t, c]: the success from waiting at S_t = t with count c; every move goes to a later
+        # S_t (t + action_horizon, or the next wait's start), so it fills from max_steps down
+        V = np.zeros((max_steps + 1, k1 + 1))  # row max_steps and column K + 1: failures
+        for t in range(max_steps - 1, int(t0) - 1, -1):
+            under = pool & (a <= t) & (t < b)
+            if not under.any():  # beyond every demo's waits: the nearest in time
+                dist = np.where(pool, np.maximum(a - t, t - b + 1), np.iinfo(np.int64).max)
+                under = dist == dist.min()
+            idx = np.flatnonzero(under)
+            r = b[idx] - t
+            wait, stroke = r > action_horizon, (r <= action_horizon) & (k_of[idx] < K)
+            release = (r <= action_horizon) & (k_of[idx] == K)
+            v = wait.sum() * V[min(t + action_horizon, max_steps), :k1]
+            v = v + V[np.minimum(nxt[idx[stroke]], max_steps)][:, cs + 1].sum(0)
+            v = v + release.sum() * (cs == K)
+            V[t, :k1] = v / idx.size
+        out[e] = V[int(t0), 0]
+    return out
+
+
 def describe_lengths(lengths: Sequence[int]) -> dict:
     """{n, mean, std, min, max} of episode lengths (control steps)."""
     return describe(np.asarray(lengths))
