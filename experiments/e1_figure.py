@@ -6,11 +6,16 @@ with the floor (DP's memoryless ceiling) and the S_t-only references of each tim
         --cell "K=2 high:runs/e1-high-k2/clock_seed0/clock_study.json,runs/e1-high-k2/clock_seed1/clock_study.json" \
         --out-json docs/results/e1_cpu.json --out-fig docs/img/e1_success_vs_overlap_cpu.png
 
-A cell is a level of experiments/e1_overlap.py (its key in --overlap) and the clock studies of
+A cell is a level of experiments/e1_overlap.py (its key in --overlap), optionally the machine
+its demos and trainings ran on ("K=2 mid@H200:..."; default this CPU), and the clock studies of
 its trainings, one per training seed (experiments/e2_grid.py --level; for the level `none`, the
 default task's, the unperturbed condition of E2). Per row and cell: each seed's success with its
 Wilson interval; over seeds the mean and its t interval; the rows paired by pose (the same test
-rollouts in every row) against cfgdp-nocfg and dp (evaluation/metrics.paired_difference).
+rollouts in every row) against cfgdp-nocfg and dp (evaluation/metrics.paired_difference); and
+across the cells, each pair's mean difference with its t interval over the cells (a cell's
+value: its mean over seeds). --replan (experiments/e1_replan.py's output) adds the imitator
+that re-decides at every replan (T_a of the preset) as a reference. The x axis is the level, its
+tick the release decision's overlap.
 """
 
 from __future__ import annotations
@@ -67,13 +72,16 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--overlap", default="docs/results/e1_overlap_cpu.json")
     p.add_argument("--cell", action="append", required=True, help='"K=2 high:STUDY.json[,STUDY.json...]"')
+    p.add_argument("--replan", default=None, help="experiments/e1_replan.py's output (the replanning imitator)")
     p.add_argument("--out-json", required=True)
     p.add_argument("--out-fig", required=True)
     a = p.parse_args(argv)
     levels = json.loads(Path(a.overlap).read_text())["results"]
+    replan = json.loads(Path(a.replan).read_text()) if a.replan else None
     cells = {}
     for spec in a.cell:
         key, _, paths = spec.partition(":")
+        key, _, machine = key.partition("@")
         if key not in levels:
             raise SystemExit(f"e1_figure: --cell {key!r} is no level of {a.overlap} ({', '.join(levels)})")
         K = int(key.split()[0].split("=")[1])
@@ -87,12 +95,25 @@ def main(argv=None) -> int:
         cells[key] = {"K": K, "overlap_release": lv["pairs"][f"{K - 1}-{K}"]["overlap"],
                       "memoryless_ceiling": memoryless_ceiling(K), "step_rule_ceiling": lv["step_rule_ceiling"],
                       "step_imitation_success": lv.get("step_imitation_success"),
+                      "machine": machine or "cpu",
+                      "replan_imitation_success": (replan["results"][key]["replan_imitation_success"][
+                          str(replan["action_horizon_of_the_preset"])] if replan and key in replan["results"] else None),
                       "rows": {n: {k: v for k, v in r.items() if not k.startswith("_")} for n, r in rows.items()},
                       "paired": pairs}
         print(f"{key}: " + "; ".join(f"{n} {100 * r['mean']:.1f} % ({len(r['seeds'])} seeds)" for n, r in rows.items()))
         for name, d in pairs.items():
             print(f"    {name}: {100 * d['diff']:+.1f} points [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]")
-    fileio.write_json_atomic(Path(a.out_json), {"about": __doc__.split("\n")[0], "cells": cells})
+    across = {}
+    for x, y in PAIRS:
+        d = [c["paired"][f"{x} - {y}"]["diff"] for c in cells.values() if f"{x} - {y}" in c["paired"]]
+        if len(d) > 1:
+            lo, hi = t_interval(d)
+            across[f"{x} - {y}"] = {"cells": len(d), "mean": float(np.mean(d)), "t_lo": lo, "t_hi": hi,
+                                    "per_cell": d, "positive": int(np.sum(np.asarray(d) > 0))}
+            print(f"across {len(d)} cells, {x} - {y}: {100 * np.mean(d):+.1f} points, t interval "
+                  f"[{100 * lo:+.1f}, {100 * hi:+.1f}]; {across[f'{x} - {y}']['positive']} of {len(d)} above 0")
+    fileio.write_json_atomic(Path(a.out_json), {"about": __doc__.split("\n")[0], "cells": cells,
+                                                "across_cells": across})
 
     import matplotlib
 
@@ -101,26 +122,35 @@ def main(argv=None) -> int:
 
     ks = sorted({c["K"] for c in cells.values()})
     fig, axes = plt.subplots(1, len(ks), figsize=(5 * len(ks) + 2.6, 4.2), squeeze=False)
+    order = ("none", "low", "mid", "high")
     for ax, K in zip(axes[0], ks):
-        ref = sorted(((v["pairs"][f"{K - 1}-{K}"]["overlap"], v) for k, v in levels.items() if k.startswith(f"K={K} ")),
-                     key=lambda ov: (ov[0], -ov[1]["step_rule_ceiling"]))
-        xs = [o for o, _ in ref]
+        ref = [(i, levels[f"K={K} {lv}"]) for i, lv in enumerate(order) if f"K={K} {lv}" in levels]
+        xs = [i for i, _ in ref]
         ax.plot(xs, [100 * v["step_rule_ceiling"] for _, v in ref], "k--", lw=1, label="step-rule ceiling (S_t only)")
         if all("step_imitation_success" in v for _, v in ref):
-            ax.plot(xs, [100 * v["step_imitation_success"] for _, v in ref], "k:", lw=1, label="step imitator (S_t only)")
+            ax.plot(xs, [100 * v["step_imitation_success"] for _, v in ref], "k:", lw=1,
+                    label="step imitator, one decision a wait (S_t only)")
+        if replan:
+            h = str(replan["action_horizon_of_the_preset"])
+            pts = [(i, replan["results"][f"K={K} {lv}"]) for i, lv in enumerate(order) if f"K={K} {lv}" in replan["results"]]
+            ax.plot([i for i, _ in pts], [100 * r["replan_imitation_success"][h] for _, r in pts], "k-.", lw=1.4,
+                    label=f"imitator re-deciding every T_a = {h} steps (S_t only)")
         ax.axhline(100 * memoryless_ceiling(K), color="gray", lw=1, label="DP's ceiling (memoryless)")
         ax.text(0.0, 100 * memoryless_ceiling(K) + 1.5, f"{100 * memoryless_ceiling(K):.1f} %", color="gray", fontsize=8)
-        mine = sorted(((c["overlap_release"], c) for c in cells.values() if c["K"] == K), key=lambda oc: oc[0])
-        for _, name in ROWS:
+        mine = sorted(((order.index(k.split()[1]), c) for k, c in cells.items() if c["K"] == K), key=lambda oc: oc[0])
+        for j, (_, name) in enumerate(ROWS):
             pts = [(o, c["rows"][name]) for o, c in mine if name in c["rows"]]
             if not pts:
                 continue
-            x = [o for o, _ in pts]
+            x = [o + 0.04 * (j - 2) for o, _ in pts]  # a little apart, so that the intervals show
             y = [100 * r["mean"] for _, r in pts]
             lo = [100 * (r["t_lo"] if r["t_lo"] is not None else r["seeds"][0]["lo"]) for _, r in pts]
             hi = [100 * (r["t_hi"] if r["t_hi"] is not None else r["seeds"][0]["hi"]) for _, r in pts]
             ax.errorbar(x, y, yerr=[np.subtract(y, lo), np.subtract(hi, y)], marker="o", capsize=3, label=name)
-        ax.set(title=f"K = {K}", xlabel="overlap of the release decision's S_t with the one before",
+        machine = {o: c["machine"] for o, c in mine}
+        ax.set_xticks(xs, [f"{order[i]}\n{v['pairs'][f'{K - 1}-{K}']['overlap']:.2f}"
+                           + (f"\n({machine[i]})" if machine.get(i, "cpu") != "cpu" else "") for i, v in ref])
+        ax.set(title=f"K = {K}", xlabel="timing level; overlap of the release decision's S_t with the one before",
                ylabel="success, exactly K (%)", ylim=(0, 102))
         ax.grid(alpha=0.3)
     axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
