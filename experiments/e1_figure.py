@@ -150,7 +150,7 @@ def main(argv=None) -> int:
         machine = {o: c["machine"] for o, c in mine}
         ax.set_xticks(xs, [f"{order[i]}\n{v['pairs'][f'{K - 1}-{K}']['overlap']:.2f}"
                            + (f"\n({machine[i]})" if machine.get(i, "cpu") != "cpu" else "") for i, v in ref])
-        ax.set(title=f"K = {K}", xlabel="timing level; overlap of the release decision's S_t with the one before",
+        ax.set(title=f"K = {K}", xlabel="timing level (overlap of the release decision)",
                ylabel="success, exactly K (%)", ylim=(0, 102))
         ax.grid(alpha=0.3)
     axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))

@@ -86,12 +86,17 @@ def decision_summary(t: np.ndarray) -> dict:
             "decision_steps": t.tolist()}
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def level_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The options that pick the levels' demos: --config, --episodes, --cycles, --levels."""
     p.add_argument("--config", default="cpu")
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--cycles", type=int, nargs="+", default=[2, 4])
     p.add_argument("--levels", nargs="+", default=list(LEVELS))
+    return p
+
+
+def main(argv=None) -> int:
+    p = level_arguments(argparse.ArgumentParser(description=__doc__.split("\n")[0]))
     p.add_argument("--out", default="runs/e1_overlap.json")
     p.add_argument("--from-json", default=None,
                    help="recompute the summaries from the decision steps stored in this output of an earlier run "

@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from e1_overlap import LEVELS, level_config  # noqa: E402
+from e1_overlap import level_arguments, level_config  # noqa: E402
 
 from cfgdp_jax import fileio  # noqa: E402
 from cfgdp_jax.config import get_config  # noqa: E402
@@ -68,11 +68,7 @@ def plan_waits(sim_cfg, seeds) -> np.ndarray:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--config", default="cpu")
-    p.add_argument("--episodes", type=int, default=200)
-    p.add_argument("--cycles", type=int, nargs="+", default=[2, 4])
-    p.add_argument("--levels", nargs="+", default=list(LEVELS))
+    p = level_arguments(argparse.ArgumentParser(description=__doc__.split("\n")[0]))
     p.add_argument("--overlap", default="docs/results/e1_overlap_cpu.json",
                    help="experiments/e1_overlap.py's output: the one-decision references of the same demos")
     p.add_argument("--out", default="runs/e1_replan_imitator.json")
