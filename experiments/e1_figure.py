@@ -74,6 +74,21 @@ def cell_rows(paths: list[str], condition: str = "none") -> dict:
     return rows
 
 
+def across_cells(cells: dict, names) -> dict:
+    """Per paired difference in `names`: its mean over the cells that have it (a cell's value:
+    its mean over seeds), the t interval over cells, how many cells are above 0 (printed too)."""
+    out = {}
+    for name in names:
+        d = [c["paired"][name]["diff"] for c in cells.values() if name in c["paired"]]
+        if len(d) > 1:
+            lo, hi = t_interval(d)
+            out[name] = {"cells": len(d), "mean": float(np.mean(d)), "t_lo": lo, "t_hi": hi,
+                         "per_cell": d, "positive": int(np.sum(np.asarray(d) > 0))}
+            print(f"across {len(d)} cells, {name}: {100 * np.mean(d):+.1f} points, t interval "
+                  f"[{100 * lo:+.1f}, {100 * hi:+.1f}]; {out[name]['positive']} of {len(d)} above 0")
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--overlap", default="docs/results/e1_overlap_cpu.json")
@@ -109,15 +124,7 @@ def main(argv=None) -> int:
         print(f"{key}: " + "; ".join(f"{n} {100 * r['mean']:.1f} % ({len(r['seeds'])} seeds)" for n, r in rows.items()))
         for name, d in pairs.items():
             print(f"    {name}: {100 * d['diff']:+.1f} points [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]")
-    across = {}
-    for x, y in PAIRS:
-        d = [c["paired"][f"{x} - {y}"]["diff"] for c in cells.values() if f"{x} - {y}" in c["paired"]]
-        if len(d) > 1:
-            lo, hi = t_interval(d)
-            across[f"{x} - {y}"] = {"cells": len(d), "mean": float(np.mean(d)), "t_lo": lo, "t_hi": hi,
-                                    "per_cell": d, "positive": int(np.sum(np.asarray(d) > 0))}
-            print(f"across {len(d)} cells, {x} - {y}: {100 * np.mean(d):+.1f} points, t interval "
-                  f"[{100 * lo:+.1f}, {100 * hi:+.1f}]; {across[f'{x} - {y}']['positive']} of {len(d)} above 0")
+    across = across_cells(cells, [f"{x} - {y}" for x, y in PAIRS])
     fileio.write_json_atomic(Path(a.out_json), {"about": __doc__.split("\n")[0], "cells": cells,
                                                 "across_cells": across})
 

@@ -24,16 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
-from cfgdp_jax import fileio
-from cfgdp_jax.evaluation.closed_loop import eval_seeds
-from cfgdp_jax.evaluation.metrics import paired_difference, t_interval
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from e1_figure import across_cells, cell_rows  # noqa: E402
 
+from cfgdp_jax import fileio  # noqa: E402
+from cfgdp_jax.evaluation.metrics import paired_difference  # noqa: E402
 
-def study_row(study: dict, prefix: str):
-    label = next(k for k in study["rows"] if k.startswith(prefix))
-    r = study["rows"][label]
-    ok = np.asarray(r["success"][study["conditions"].index("none")], np.float64)
-    return label, np.asarray(eval_seeds(ok.size, r["settings"]["seed_offset"])), ok
+LAMBDA_1 = ["policy.lambda_mode=constant", "policy.lambda_max=1.0"]
 
 
 def main(argv=None) -> int:
@@ -42,38 +39,29 @@ def main(argv=None) -> int:
                    help='"K=2 high:EVAL_DIR:STUDY.json[,EVAL_DIR:STUDY.json ...]" (one pair per training seed)')
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
-    cells, across = {}, {}
+    cells = {}
     for spec in a.cell:
         key, _, rest = spec.partition(":")
-        rows = {"lambda = 1": ([], []), "constant": ([], []), "cfgdp-nocfg": ([], [])}
-        labels = set()
-        for pair in rest.split(","):
-            ev, _, st = pair.partition(":")
+        pairs_ = [pair.partition(":")[::2] for pair in rest.split(",")]
+        study = cell_rows([st for _, st in pairs_])  # the clock studies' rows, by canonical name
+        rows = {"lambda = 1": ([], []), "constant": (study["cfgdp, constant at lambda_max"]["_seeds"],
+                                                     study["cfgdp, constant at lambda_max"]["_values"]),
+                "cfgdp-nocfg": (study["cfgdp-nocfg"]["_seeds"], study["cfgdp-nocfg"]["_values"])}
+        for ev, _ in pairs_:
             m = json.loads((Path(ev) / "metrics.json").read_text())
-            if m["settings"]["overrides"] != ["policy.lambda_mode=constant", "policy.lambda_max=1.0"]:
+            if m["settings"]["overrides"] != LAMBDA_1:
                 raise SystemExit(f"{ev}: not the lambda = 1 evaluation ({m['settings']['overrides']})")
             rows["lambda = 1"][0].append(np.asarray(m["per_rollout"]["seed"], np.int64))
             rows["lambda = 1"][1].append(np.asarray(m["per_rollout"]["success"], np.float64))
-            study = json.loads(Path(st).read_text())
-            for name, prefix in (("constant", "cfgdp, constant lambda"), ("cfgdp-nocfg", "cfgdp-nocfg")):
-                label, seeds, ok = study_row(study, prefix)
-                labels.add(label)
-                rows[name][0].append(seeds)
-                rows[name][1].append(ok)
         rate = {n: float(np.mean([v.mean() for v in vals])) for n, (_, vals) in rows.items()}
         pairs = {f"{x} - {y}": paired_difference(*rows[x], *rows[y])
                  for x, y in (("constant", "lambda = 1"), ("lambda = 1", "cfgdp-nocfg"), ("constant", "cfgdp-nocfg"))}
-        cells[key] = {"seeds": len(rows["lambda = 1"][0]), "success": rate, "paired": pairs,
-                      "constant_rows": sorted(labels - {"cfgdp-nocfg"})}
+        cells[key] = {"seeds": len(pairs_), "success": rate, "paired": pairs,
+                      "constant_rows": [x["label"] for x in study["cfgdp, constant at lambda_max"]["seeds"]]}
         print(f"{key}: " + ", ".join(f"{n} {100 * v:.1f} %" for n, v in rate.items()))
         for n, d in pairs.items():
             print(f"    {n}: {100 * d['diff']:+.1f} points [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]")
-    for name in next(iter(cells.values()))["paired"]:
-        d = [c["paired"][name]["diff"] for c in cells.values()]
-        if len(d) > 1:
-            lo, hi = t_interval(d)
-            across[name] = {"cells": len(d), "mean": float(np.mean(d)), "t_lo": lo, "t_hi": hi, "per_cell": d}
-            print(f"across {len(d)} cells, {name}: {100 * np.mean(d):+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]")
+    across = across_cells(cells, next(iter(cells.values()))["paired"])
     fileio.write_json_atomic(Path(a.out), {"about": __doc__.split("\n\n")[0], "cells": cells, "across_cells": across})
     return 0
 

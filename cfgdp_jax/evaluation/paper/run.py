@@ -106,8 +106,7 @@ def train_side_by_side(jobs: list, parallel: int, *, log=_log.info, command=None
         log(f"training: {' '.join(argv)} (output: {log_file})")
         with open(log_file, "a") as f:  # a resumed training's output follows the first attempt's
             rc = subprocess.run(command(argv), stdout=f, stderr=subprocess.STDOUT).returncode
-        log(f"training {log_file.parent if log_file.name == 'train.log' else log_file}: exit {rc} after "
-            f"{time.time() - t0:.0f} s")
+        log(f"training: exit {rc} after {time.time() - t0:.0f} s (output: {log_file})")
         if rc != 0:
             with lock:
                 failed.append(f"{' '.join(argv)} (exit {rc}; its output: {log_file})")
