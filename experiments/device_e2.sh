@@ -11,11 +11,21 @@
 # GRID_ARGS="--episodes 2 --max-steps 30 train.num_steps=4".
 # LEVELS="high:2 mid:4": E1 instead, one e2_grid.py per timing level and K side by side (the
 # level's demos into data/e1-LEVEL-kK, runs into runs/e1-LEVEL-kK, training seed 0), no E2.
+# CELLS=experiments/e3_cells.txt: one e2_grid.py per line of that file (NAME, then its arguments;
+# demos into data/NAME, runs into runs/NAME), side by side, no E2.
 set -u
 source "$(dirname "$0")/device_env.sh" || exit 1
 CONFIG=${CONFIG:-cpu} DATA=${DATA:-data/e2-screw} E2=${E2:-runs/e2}
 mkdir -p "$E2/logs"
-if [ -n "${LEVELS:-}" ]; then
+if [ -n "${CELLS:-}" ]; then  # a file of cells, one a line: NAME, then e2_grid.py's arguments
+    DRIVER="" OUTS=""
+    while read -r name args; do
+        case "$name" in ''|'#'*) continue ;; esac
+        o=runs/$name OUTS="$OUTS $o"
+        DRIVER="$DRIVER $PY experiments/e2_grid.py $args --out $o --config $CONFIG --data data/$name --stages demos train study clock --parallel ${PARALLEL:-4} ${GRID_ARGS:-} > $E2/logs/$name.log 2>&1 &"
+    done < "$CELLS"
+    DRIVER="$DRIVER rc=0; for p in \$(jobs -p); do wait \$p || rc=1; done; echo \$rc > $E2/exit"  # 1: a cell failed
+elif [ -n "${LEVELS:-}" ]; then
     DRIVER="" OUTS=""
     for lk in $LEVELS; do
         l=${lk%%:*} k=${lk##*:} o=runs/e1-$l-k$k OUTS="$OUTS $o"

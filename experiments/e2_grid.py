@@ -70,7 +70,7 @@ def main(argv=None) -> int:
     p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES),
                    help="the rows' trainings (cfgdp always: its run gives three rows; the clock stage rolls out those trained)")
     p.add_argument("overrides", nargs="*", help="key=value for every training (e.g. train.num_steps=4 for a dry run)")
-    a = p.parse_args(argv)
+    a = p.parse_intermixed_args(argv)  # the positional overrides may come before or after the options
     out = Path(a.out)
     py = sys.executable
     cfgdp = [py, "-m", "cfgdp_jax.cli"]
