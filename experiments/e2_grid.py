@@ -9,7 +9,8 @@ Per seed: `cfgdp train` of dp, cfgdp, cfgdp-nocfg and act-step (ACT with S_t as 
 most --parallel at a time (each resumes from its checkpoints when rerun); then `cfgdp
 lambda-study` of the cfgdp run (--taus 1 --lambda-max 1.1 1.5, the selection set); then
 experiments/clock_e2.py with every row and clock_study.CONDITIONS (--grid) on the test set ->
-OUT/clock_seedS/clock_study.json. The seeds' studies run side by side. Nothing is chosen on the
+OUT/clock_seedS/clock_study.json. The seeds' studies run side by side. --paper-runs runs: the
+runs are `cfgdp paper`'s (runs/<policy>-<config>-seed<k>), reused when trained. Nothing is chosen on the
 test set: the dynamic schedule comes from the selection set (lambda_study.choose_schedule) and
 the constant row takes its lambda_max. Logs: OUT/logs/*.log.
 
@@ -69,12 +70,18 @@ def main(argv=None) -> int:
                    help="task settings for the demos and every training (E3: sim.bolt_sink_mm=2.5, a visual count)")
     p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES),
                    help="the rows' trainings (cfgdp always: its run gives three rows; the clock stage rolls out those trained)")
+    p.add_argument("--paper-runs", default=None, metavar="RUNS",
+                   help="train into (or reuse) `cfgdp paper`'s runs, RUNS/<policy>-<config>-seed<k>, instead of OUT/<policy>-seed<k>")
     p.add_argument("overrides", nargs="*", help="key=value for every training (e.g. train.num_steps=4 for a dry run)")
     a = p.parse_intermixed_args(argv)  # the positional overrides may come before or after the options
     out = Path(a.out)
     py = sys.executable
     cfgdp = [py, "-m", "cfgdp_jax.cli"]
     run = lambda pol, s: out / f"{pol}-seed{s}"  # noqa: E731
+    if a.paper_runs is not None:  # the runs of `cfgdp paper` (same settings: a finished one is reused)
+        from cfgdp_jax.evaluation.paper.scope import run_dir
+
+        run = lambda pol, s: run_dir(Path(a.paper_runs), pol, a.config, s)  # noqa: E731
     sim_settings: list[str] = []
     if a.level is not None:  # E1: the task of a timing level, for the demos and every training
         sys.path.insert(0, str(ROOT / "experiments"))
