@@ -19,7 +19,7 @@ from cfgdp_jax.data.dataset import load_dataset
 from cfgdp_jax.data.features import RobotFeatures
 from cfgdp_jax.evaluation.closed_loop import check_simulator_features
 from cfgdp_jax.policies.api import load_run
-from cfgdp_jax.serving.server import BackgroundServer
+from cfgdp_jax.serving.server import BackgroundServer, warm_up
 from test_import import write_bag, write_lerobot
 
 ARM = [f"arm_{j}" for j in range(5)] + ["gripper"]
@@ -94,6 +94,7 @@ def test_served_run_acts_with_the_robots_action_size(trained):
     run = load_run(run_dir)
     assert run.features == load_dataset(data, verbose=False).features  # the checkpoint stores them
     assert sorted(k for k in run.params["obs"] if k not in ("step", "null", "token")) == sorted(cams)
+    warm_up(run)  # compiled before it serves, as `cfgdp serve` does: the client's 5 s are for a reply, not a compile
     with BackgroundServer(run, log=lambda *a: None) as srv, PolicyClient(srv.url) as c:
         info = c.info()
         assert info["cameras"] == list(cams) and info["joint_names"] == joints
