@@ -25,7 +25,7 @@ from cfgdp_jax.data.importers.resample import resize as import_resize
 from cfgdp_jax.policies import api
 from cfgdp_jax.policies.normalizer import action_range
 from cfgdp_jax.serving import protocol as SP
-from cfgdp_jax.serving.server import BackgroundServer
+from cfgdp_jax.serving.server import BackgroundServer, warm_up
 from cfgdp_jax.serving.session import Limits, Session, run_info
 from cfgdp_jax.sim.spec import JOINT_NAMES
 from cfgdp_jax.training.train import check_run_settings, data_control_hz
@@ -34,7 +34,9 @@ from test_evaluation import dataset, tiny_run  # noqa: F401  (fixtures: shared c
 
 @pytest.fixture(scope="module")
 def run(tiny_run):
-    return api.load_run(tiny_run)
+    r = api.load_run(tiny_run)
+    warm_up(r)  # compiled before it is served, as `cfgdp serve` does: a client's timeout is for replies
+    return r
 
 
 def frame(run, t, seed=0, qpos=None):

@@ -22,7 +22,7 @@ from cfgdp_client import HandshakeError, PolicyClient, ServerError
 from cfgdp_jax.policies.api import load_run
 from cfgdp_jax.serving import loop as L
 from cfgdp_jax.serving import protocol as P
-from cfgdp_jax.serving.server import BackgroundServer
+from cfgdp_jax.serving.server import BackgroundServer, warm_up
 from cfgdp_jax.serving.session import Session
 from cfgdp_jax.sim.spec import JOINT_NAMES
 from test_evaluation import MAX_STEPS, N_ENVS, dataset, env, tiny_run  # noqa: F401  (fixtures: shared compiles)
@@ -30,7 +30,9 @@ from test_evaluation import MAX_STEPS, N_ENVS, dataset, env, tiny_run  # noqa: F
 
 @pytest.fixture(scope="module")
 def run(tiny_run):
-    return load_run(tiny_run)
+    r = load_run(tiny_run)
+    warm_up(r)  # compiled before it is served, as `cfgdp serve` does: a client's timeout is for replies
+    return r
 
 
 @pytest.fixture(scope="module")
