@@ -74,6 +74,20 @@ def cell_rows(paths: list[str], condition: str = "none") -> dict:
     return rows
 
 
+def paired_rows(rows_x: dict, x: str, rows_y: dict, y: str):
+    """Row x of cell_rows' rows_x minus row y of rows_y, paired by pose over their seeds
+    (metrics.paired_difference); None when either is missing or their seeds differ in number."""
+    a, b = rows_x.get(x), rows_y.get(y)
+    if a is None or b is None or len(a["_seeds"]) != len(b["_seeds"]):
+        return None
+    return paired_difference(a["_seeds"], a["_values"], b["_seeds"], b["_values"])
+
+
+def public(rows: dict) -> dict:
+    """cell_rows' rows without their per-rollout arrays (for JSON)."""
+    return {n: {k: v for k, v in r.items() if not k.startswith("_")} for n, r in rows.items()}
+
+
 def across_cells(cells: dict, names) -> dict:
     """Per paired difference in `names`: its mean over the cells that have it (a cell's value:
     its mean over seeds), the t interval over cells, how many cells are above 0 (printed too)."""
@@ -107,11 +121,7 @@ def main(argv=None) -> int:
             raise SystemExit(f"e1_figure: --cell {key!r} is no level of {a.overlap} ({', '.join(levels)})")
         K = int(key.split()[0].split("=")[1])
         rows = cell_rows(paths.split(","))
-        pairs = {}
-        for x, y in PAIRS:
-            if x in rows and y in rows and len(rows[x]["_seeds"]) == len(rows[y]["_seeds"]):
-                pairs[f"{x} - {y}"] = paired_difference(rows[x]["_seeds"], rows[x]["_values"],
-                                                        rows[y]["_seeds"], rows[y]["_values"])
+        pairs = {f"{x} - {y}": d for x, y in PAIRS if (d := paired_rows(rows, x, rows, y)) is not None}
         lv = levels[key]
         cells[key] = {"K": K, "overlap_release": lv["pairs"][f"{K - 1}-{K}"]["overlap"],
                       "memoryless_ceiling": memoryless_ceiling(K), "step_rule_ceiling": lv["step_rule_ceiling"],
@@ -119,7 +129,7 @@ def main(argv=None) -> int:
                       "machine": machine or "cpu",
                       "replan_imitation_success": (replan["results"][key]["replan_imitation_success"][
                           str(replan["action_horizon_of_the_preset"])] if replan and key in replan["results"] else None),
-                      "rows": {n: {k: v for k, v in r.items() if not k.startswith("_")} for n, r in rows.items()},
+                      "rows": public(rows),
                       "paired": pairs}
         print(f"{key}: " + "; ".join(f"{n} {100 * r['mean']:.1f} % ({len(r['seeds'])} seeds)" for n, r in rows.items()))
         for name, d in pairs.items():

@@ -30,24 +30,12 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from e1_figure import PAIRS, ROWS, cell_rows  # noqa: E402
+from e1_figure import PAIRS, ROWS, cell_rows, paired_rows, public  # noqa: E402
 
 from cfgdp_jax import fileio  # noqa: E402
-from cfgdp_jax.evaluation.metrics import paired_difference  # noqa: E402
 from cfgdp_jax.tasks.screw.metrics import memoryless_ceiling  # noqa: E402
 
 GUIDED = ("cfgdp, the paper's schedule", "cfgdp, dynamic (chosen on selection)", "cfgdp, constant at lambda_max")
-
-
-def _paired(rows_x: dict, x: str, rows_y: dict, y: str):
-    a, b = rows_x.get(x), rows_y.get(y)
-    if a is None or b is None or len(a["_seeds"]) != len(b["_seeds"]):
-        return None
-    return paired_difference(a["_seeds"], a["_values"], b["_seeds"], b["_values"])
-
-
-def _public(rows: dict) -> dict:
-    return {n: {k: v for k, v in r.items() if not k.startswith("_")} for n, r in rows.items()}
 
 
 def _interval(r: dict) -> tuple[float, float]:
@@ -81,10 +69,10 @@ def main(argv=None) -> int:
     for spec in a.cell:
         demos, machine, paths = _spec(spec, "--cell")
         rows = cell_rows(paths)
-        pairs = {f"{x} - {y}": d for x, y in PAIRS if (d := _paired(rows, x, rows, y)) is not None}
+        pairs = {f"{x} - {y}": d for x, y in PAIRS if (d := paired_rows(rows, x, rows, y)) is not None}
         key = f"{demos}@{machine}"
         raw[key] = rows
-        cells[key] = {"demos": int(demos), "machine": machine, "rows": _public(rows), "paired": pairs}
+        cells[key] = {"demos": int(demos), "machine": machine, "rows": public(rows), "paired": pairs}
         print(f"{key}: " + "; ".join(f"{n} {100 * r['mean']:.1f} % ({len(r['seeds'])} seeds)" for n, r in rows.items()))
         for name, d in pairs.items():
             print(f"    {name}: {100 * d['diff']:+.1f} points [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]")
@@ -99,10 +87,10 @@ def main(argv=None) -> int:
             pairs = {}
             for name in GUIDED:
                 for other, label in ((name, "p_uncond 0.1"), ("dp", "dp"), ("cfgdp-nocfg", "cfgdp-nocfg")):
-                    if (d := _paired(rows, name, base, other)) is not None:
+                    if (d := paired_rows(rows, name, base, other)) is not None:
                         pairs[f"{name} - {label}"] = d
             p_uncond[f"{value}@{machine}"] = {"p_uncond": float(value), "machine": machine, "base": a.p_uncond_base,
-                                              "rows": _public(rows), "paired": pairs}
+                                              "rows": public(rows), "paired": pairs}
             print(f"p_uncond {value}@{machine}: " + "; ".join(f"{n} {100 * r['mean']:.1f} %" for n, r in rows.items()))
             for name, d in pairs.items():
                 print(f"    {name}: {100 * d['diff']:+.1f} points [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]")
