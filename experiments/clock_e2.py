@@ -8,7 +8,9 @@ chose on the selection set (lambda_study.choose_schedule: the best setting whose
 grasp is <= 0.9 lambda_max); cfgdp with a constant lambda at that setting's lambda_max. The
 conditions (--holds): none, the arm held d steps at the grasp, and after cycle 1, with S_t
 counting on. Nothing is chosen here: every row's settings come from the selection set or the
-paper. Writes OUT/clock_study.json and clock_study.png (evaluation/clock_study.py).
+paper. Writes OUT/clock_study.json and clock_study.png (evaluation/clock_study.py); the rows
+already there under the same conditions, rollouts and seeds stay, so a row added later (e.g.
+`--act-step RUN` alone) joins the study without the others being rolled out again.
 """
 
 from __future__ import annotations
@@ -31,8 +33,8 @@ from cfgdp_jax.policies.api import load_run  # noqa: E402
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--dp", default=None, help="a dp run (no S_t)")
-    p.add_argument("--cfgdp", required=True)
-    p.add_argument("--study", required=True, help="the cfgdp run's lambda study directory (study.json)")
+    p.add_argument("--cfgdp", default=None, help="a cfgdp run: its paper's, dynamic and constant rows")
+    p.add_argument("--study", default=None, help="the cfgdp run's lambda study directory (study.json)")
     p.add_argument("--nocfg", default=None, help="a cfgdp-nocfg run (step conditioning, no guidance)")
     p.add_argument("--act-step", default=None, help="an ACT run with S_t as an input token (act.step_token=true)")
     p.add_argument("--unperturbed", action="store_true", help="only the unperturbed condition (E1: the demos' timing varies)")
@@ -44,20 +46,25 @@ def main(argv=None) -> int:
     p.add_argument("--holds", type=int, nargs="+", default=[20, 40])
     p.add_argument("--max-steps", type=int, default=None, help="the timeout (default the runs' sim.max_steps)")
     a = p.parse_args(argv)
-    study = json.loads((Path(a.study) / "study.json").read_text())
-    chosen, best = choose_schedule(study)
-    dyn = selected_overrides(chosen)
-    const = ("policy.lambda_mode=constant", f"policy.lambda_max={chosen['lambda_max']:g}")
-    print(f"chosen on the selection set: {chosen['label']} ({chosen.get('schedule_class')}); best by success: "
-          f"{best['label']} ({best.get('schedule_class')})", flush=True)
+    if (a.cfgdp is None) != (a.study is None):
+        p.error("--cfgdp and --study go together (the study chooses the cfgdp run's dynamic schedule)")
     rows = {"dp": load_run(a.dp)} if a.dp else {}
-    rows |= {"cfgdp, paper's schedule": load_run(a.cfgdp),
-            f"cfgdp, chosen dynamic ({chosen['label']})": load_run(a.cfgdp, overrides=dyn),
-            f"cfgdp, constant lambda = {chosen['lambda_max']:g}": load_run(a.cfgdp, overrides=const)}
+    if a.cfgdp:
+        study = json.loads((Path(a.study) / "study.json").read_text())
+        chosen, best = choose_schedule(study)
+        dyn = selected_overrides(chosen)
+        const = ("policy.lambda_mode=constant", f"policy.lambda_max={chosen['lambda_max']:g}")
+        print(f"chosen on the selection set: {chosen['label']} ({chosen.get('schedule_class')}); best by success: "
+              f"{best['label']} ({best.get('schedule_class')})", flush=True)
+        rows |= {"cfgdp, paper's schedule": load_run(a.cfgdp),
+                 f"cfgdp, chosen dynamic ({chosen['label']})": load_run(a.cfgdp, overrides=dyn),
+                 f"cfgdp, constant lambda = {chosen['lambda_max']:g}": load_run(a.cfgdp, overrides=const)}
     if a.nocfg:
         rows["cfgdp-nocfg"] = load_run(a.nocfg)
     if a.act_step:
         rows["act + S_t (act-step)"] = load_run(a.act_step)
+    if not rows:
+        p.error("no rows: give at least one of --dp, --cfgdp, --nocfg, --act-step")
     conditions = (CS.Condition(),) if a.unperturbed else CS.CONDITIONS if a.grid else (CS.Condition(), *(CS.Condition(d, k) for k in (0, 1) for d in a.holds))
     out = CS.run_clock_study(rows, a.out, episodes=a.episodes, conditions=conditions, max_steps=a.max_steps,
                              progress=False)

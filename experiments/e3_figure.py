@@ -3,18 +3,20 @@ memoryless ceiling and the S_t-only replanning imitator of the level drawn; and 
 against the default 0.1 on the same demos.
 
     python experiments/e3_figure.py --level "K=2 high" --replan docs/results/e1_replan_imitator_cpu.json \
-        --cell "25@H200:docs/results/e3_sink5_d25_h200_seed0.json" \
-        --cell "50@H200:docs/results/e3_sink5_d50_h200_seed0.json" \
-        --cell "200@H200:docs/results/e3_sink5_d200_h200_seed0.json" \
-        --cell "200@CPU:docs/results/e3_high_k2_sink50_n200_cpu_seed0.json" \
-        --p-uncond "0.3@H200:docs/results/e3_sink5_pu3_h200_seed0.json" --p-uncond-base "200@H200" \
-        --out-json docs/results/e3_sink5.json --out-fig docs/img/e3_success_vs_demos.png
+        --cell "25@H100:docs/results/e3_sink5_d25_h100_seed0.json,docs/results/e3_sink5_d25_h100_seed1.json" \
+        --cell "50@H100:docs/results/e3_sink5_d50_h100_seed0.json,docs/results/e3_sink5_d50_h100_seed1.json" \
+        --cell "200@H100:docs/results/e3_sink5_d200_h100_seed0.json,docs/results/e3_sink5_d200_h100_seed1.json" \
+        --cell "200@CPU:docs/results/e3_high_k2_sink50_n200_cpu_seed0.json,docs/results/e3_high_k2_sink50_n200_cpu_seed1.json" \
+        --p-uncond "0.3@H100:docs/results/e3_sink5_pu3_h100_seed0.json,docs/results/e3_sink5_pu3_h100_seed1.json" \
+        --p-uncond-base "200@H100" --out-json docs/results/e3_sink5.json --out-fig docs/img/e3_success_vs_demos.png
 
 A cell: the number of demos, the machine its demos, trainings and rollouts ran on, and the
 clock studies of its trainings, one per training seed (experiments/e2_grid.py with --sim
 sim.bolt_sink_mm=..., experiments/e3_cells.txt). Per row and cell: success with its Wilson
 interval (one seed) or the mean over seeds with its t interval, and the rows paired by pose
-against dp and cfgdp-nocfg (e1_figure's rows and pairs). --p-uncond: the cfgdp run trained
+against dp and cfgdp-nocfg (e1_figure's rows and pairs). In the figure a cell of one seed has
+its Wilson interval, of three or more the t interval over seeds, of two both seeds' values (a
+dash each; a t interval with one degree of freedom spans most of the axis). --p-uncond: the cfgdp run trained
 with that p_uncond (the other settings those of the --p-uncond-base cell), its rows paired by
 pose with the base cell's cfgdp rows, dp and cfgdp-nocfg: does a condition dropped more often
 in training make the guided rows read the count from the cameras, as dp does?
@@ -117,13 +119,32 @@ def main(argv=None) -> int:
                          if c["machine"] == machine and name in c["rows"])
             if not pts:
                 continue
-            x = [d * (1 + 0.025 * (j - 2)) for d, _ in pts]  # a little apart, so that the intervals show
+            shift = 1 + 0.025 * (j - 2)  # a little apart, so that the intervals show
+            x = [d * shift for d, _ in pts]
             y = [100 * r["mean"] for _, r in pts]
-            lo, hi = zip(*(_interval(r) for _, r in pts))
-            ax.errorbar(x, y, yerr=[np.subtract(y, 100 * np.asarray(lo)), np.subtract(100 * np.asarray(hi), y)],
-                        color=color, ls=styles[machine], marker="o" if machine == machines[0] else "s",
-                        mfc=color if machine == machines[0] else "none", capsize=3, label=f"{name} ({machine})")
+            filled = machine == machines[0]
+            ax.plot(x, y, color=color, ls=styles[machine], marker="o" if filled else "s",
+                    mfc=color if filled else "none", label=f"{name} ({machine})")
+            for d, r in pts:  # one seed: its Wilson interval; three or more: the t interval over
+                seeds = [100 * s["success"] for s in r["seeds"]]  # seeds; two: both seeds drawn
+                if len(seeds) == 2:
+                    ax.plot([d * shift] * 2, seeds, color=color, ls="none", marker="_", ms=9)
+                    continue
+                lo, hi = _interval(r)
+                ax.errorbar([d * shift], [100 * r["mean"]], yerr=[[100 * (r["mean"] - lo)], [100 * (hi - r["mean"])]],
+                            color=color, capsize=3, ls="none")
+    for v in p_uncond.values():  # the guided rows trained with another p_uncond, beside their base cell
+        base = cells[v["base"]]
+        for j, (_, name) in enumerate(ROWS):
+            if name not in v["rows"]:
+                continue
+            x = base["demos"] * (1 + 0.025 * (j - 2)) * 1.12
+            seeds = [100 * s["success"] for s in v["rows"][name]["seeds"]]
+            ax.plot([x], [100 * v["rows"][name]["mean"]], color=f"C{j}", marker="*", ms=11, ls="none",
+                    label=f"{name}, p_uncond {v['p_uncond']:g} ({v['machine']})")
+            ax.plot([x] * len(seeds), seeds, color=f"C{j}", ls="none", marker="_", ms=9)
     ax.set_xscale("log")
+    ax.minorticks_off()
     demos = sorted({c["demos"] for c in cells.values()})
     ax.set_xticks(demos, [str(d) for d in demos])
     ax.set(title=f"E3: the bolt sinks a visible step a cycle ({a.level})", xlabel="demos",

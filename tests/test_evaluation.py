@@ -161,9 +161,12 @@ def test_clock_study_rolls_every_condition_in_one_loop_and_reuses_finished_rows(
                               progress=False)
     assert list(both["rows"]) == ["cfgdp", "constant"] and len(calls) == 2
     assert both["rows"]["constant"]["settings"]["guidance"]["mode"] == "constant"
+    shorter = CS.run_clock_study({"constant": const}, out, episodes=2, conditions=conds, max_steps=MAX_STEPS - 1,
+                                 progress=False)
+    assert list(shorter["rows"]) == ["constant"] and len(calls) == 3  # another timeout: not the same study
     CS.run_clock_study({"cfgdp": run}, out, episodes=2, conditions=(CS.Condition(), CS.Condition(12, 1)),
                        max_steps=MAX_STEPS, progress=False)
-    assert len(calls) == 3  # other conditions: redone (and the rows of others dropped)
+    assert len(calls) == 4  # other conditions: redone (and the rows of others dropped)
     assert list(json.loads((out / "clock_study.json").read_text())["rows"]) == ["cfgdp"]
     assert CS.Condition(20, 1).label == "held 20 at cycle 1" and CS.Condition(arm_speed=0.5).label == "arm speed 0.5"
 

@@ -101,11 +101,12 @@ def run_clock_study(rows: Mapping[str, object], out_dir, *, episodes: int = 100,
         old = json.loads(path.read_text()) if path.exists() else {"rows": {}}
     except (OSError, ValueError):  # unreadable: every row is redone, the file rewritten whole
         old = {"rows": {}}
-    # rows of earlier calls under the same conditions and episodes stay (one study, built by
+    # rows of earlier calls under the same conditions, episodes and timeout stay (one study, built by
     # several calls, e.g. one per set of inference settings); the others are dropped
     kept = {k: v for k, v in old.get("rows", {}).items() if k not in rows and isinstance(v, dict)
             and v.get("settings", {}).get("conditions") == [c._asdict() for c in conditions]
-            and v["settings"].get("episodes") == int(episodes) and v["settings"].get("seed_offset") == int(seed_offset)}
+            and v["settings"].get("episodes") == int(episodes) and v["settings"].get("seed_offset") == int(seed_offset)
+            and (max_steps is None or v["settings"].get("max_steps") == int(max_steps))}
     study = {"conditions": [c.label for c in conditions], "rows": dict(kept)}
     seeds = closed_loop.eval_seeds(episodes, seed_offset) * len(conditions)
     for label, run in rows.items():
