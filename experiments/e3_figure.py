@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     p.add_argument("--level", default="K=2 high", help="the timing level of the cells (its S_t-only references)")
     p.add_argument("--replan", default=None, help="experiments/e1_replan.py's output (the replanning imitator)")
     p.add_argument("--out-json", required=True)
-    p.add_argument("--out-fig", required=True)
+    p.add_argument("--out-fig", default=None, help="the figure (none: the JSON alone)")
     a = p.parse_args(argv)
     K = int(a.level.split()[0].split("=")[1])
     replan = None
@@ -101,6 +101,8 @@ def main(argv=None) -> int:
                                                 "replan_imitation_success": replan, "cells": cells,
                                                 "p_uncond": p_uncond})
 
+    if a.out_fig is None:
+        return 0
     import matplotlib
 
     matplotlib.use("Agg")
