@@ -29,8 +29,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from e1_figure import PAIRS, ROWS, cell_rows, paired_rows, public  # noqa: E402
 
