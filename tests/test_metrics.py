@@ -104,6 +104,16 @@ def test_wilson_against_closed_form():
         wilson_interval(3, 2)
 
 
+def test_wilson_interval_holds_the_rate_exactly_at_every_count():
+    # the closed form's centre -/+ half misses 0 (or 1) by a rounding error for many n
+    # (0 of 100: 3.5e-18), which made an error bar of a 0 % row negative
+    for n in range(1, 401):
+        for k in sorted({0, 1, n // 3, n - 1, n}):
+            lo, hi = wilson_interval(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)
+        assert wilson_interval(0, n)[0] == 0.0 and wilson_interval(n, n)[1] == 1.0
+
+
 def test_bootstrap_covers_mean_and_shrinks():
     rng = np.random.default_rng(0)
     small = rng.normal(3.0, 1.0, 30)

@@ -36,7 +36,9 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     denom = 1.0 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+    # the interval holds p (exactly 0 at no success, 1 at all): centre -/+ half alone can miss it
+    # by a rounding error (e.g. 3.5e-18 above 0 at 0 of 100), which a plot's error bar refuses
+    return float(min(p, max(0.0, centre - half))), float(max(p, min(1.0, centre + half)))
 
 
 def bootstrap_interval(
