@@ -171,6 +171,17 @@ def test_clock_study_rolls_every_condition_in_one_loop_and_reuses_finished_rows(
     assert CS.Condition(20, 1).label == "held 20 at cycle 1" and CS.Condition(arm_speed=0.5).label == "arm speed 0.5"
 
 
+def test_clock_study_figure_draws_a_study_whose_interval_misses_its_rate_by_rounding(tmp_path):
+    from cfgdp_jax.evaluation import clock_study as CS
+
+    # studies written before wilson_interval held the rate exactly: lo = 3.5e-18 above a 0 % rate
+    rate = {"value": 0.0, "lo": 3.469446951953614e-18, "hi": 0.037, "count": 0, "n": 100}
+    study = {"conditions": ["none"], "rows": {"act": {"conditions": {"none": {"success_rate": rate}},
+                                                      "required_cycles": 2}}}
+    CS.figure(tmp_path / "f.png", study, (CS.Condition(),))
+    assert (tmp_path / "f.png").stat().st_size > 0
+
+
 def test_clock_study_command_checks_its_arguments(tiny_run, capsys):
     assert cli.main(["clock-study", "--runs", str(tiny_run), "--labels", "a", "b"]) == 2
     assert "--labels" in capsys.readouterr().err
