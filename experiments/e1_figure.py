@@ -36,6 +36,7 @@ import numpy as np
 from cfgdp_jax import fileio
 from cfgdp_jax.evaluation.closed_loop import eval_seeds
 from cfgdp_jax.evaluation.metrics import paired_difference, t_interval
+from cfgdp_jax.plotting import error_bars
 from cfgdp_jax.tasks.screw.metrics import memoryless_ceiling
 
 ROWS = (("dp", "dp"), ("cfgdp, paper", "cfgdp, the paper's schedule"),
@@ -169,14 +170,18 @@ def main(argv=None) -> int:
             y = [100 * r["mean"] for _, r in pts]
             lo = [100 * (r["t_lo"] if r["t_lo"] is not None else r["seeds"][0]["lo"]) for _, r in pts]
             hi = [100 * (r["t_hi"] if r["t_hi"] is not None else r["seeds"][0]["hi"]) for _, r in pts]
-            ax.errorbar(x, y, yerr=[np.subtract(y, lo), np.subtract(hi, y)], marker="o", capsize=3, label=name)
+            ax.errorbar(x, y, yerr=error_bars(y, lo, hi), marker="o", capsize=3, label=name, color=f"C{j}")
         machine = {o: c["machine"] for o, c in mine}
         ax.set_xticks(xs, [f"{order[i]}\n{v['pairs'][f'{K - 1}-{K}']['overlap']:.2f}"
                            + (f"\n({machine[i]})" if machine.get(i, "cpu") != "cpu" else "") for i, v in ref])
         ax.set(title=f"K = {K}", xlabel="timing level (overlap of the release decision)",
                ylabel="success, exactly K (%)", ylim=(0, 102))
         ax.grid(alpha=0.3)
-    axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    legend = {}  # every panel's lines (a row may be in one panel only), each label once
+    for ax in axes[0]:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            legend.setdefault(lab, h)
+    axes[0][-1].legend(legend.values(), legend.keys(), fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.tight_layout()
     fileio.save_figure_atomic(fig, Path(a.out_fig))
     return 0

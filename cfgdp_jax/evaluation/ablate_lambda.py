@@ -36,7 +36,7 @@ from cfgdp_jax import fileio
 from cfgdp_jax.config import ConfigError
 from cfgdp_jax.data.windows import build_window_index, gather_windows
 from cfgdp_jax.evaluation.evaluate import evaluate
-from cfgdp_jax.plotting import pyplot
+from cfgdp_jax.plotting import error_bars, pyplot
 from cfgdp_jax.policies.api import check_dataset, with_overrides
 from cfgdp_jax.policies.executor import executed_slice
 from cfgdp_jax.policies.normalizer import normalize_batch
@@ -152,7 +152,7 @@ def plot(path, res: dict, closed: dict | None = None, title: str = "") -> None:
         v = np.array([closed[x]["value"] for x in xs])
         lo = np.array([closed[x]["lo"] for x in xs])
         hi = np.array([closed[x]["hi"] for x in xs])
-        ax2.errorbar(xs, 100 * v, yerr=[100 * (v - lo), 100 * (hi - v)], fmt="D-", color="C3", ms=4,
+        ax2.errorbar(xs, 100 * v, yerr=error_bars(v, lo, hi, 100), fmt="D-", color="C3", ms=4,
                      capsize=3, label="closed-loop success (%)")
         ax2.set_ylabel("success rate (%)")
         ax2.set_ylim(-5, 105)

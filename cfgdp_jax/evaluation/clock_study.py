@@ -30,7 +30,7 @@ import numpy as np
 
 from cfgdp_jax import fileio, tasks
 from cfgdp_jax.evaluation import closed_loop, metrics
-from cfgdp_jax.plotting import pyplot
+from cfgdp_jax.plotting import error_bars, pyplot
 from cfgdp_jax.sim.scripted import cached_env
 from cfgdp_jax.tasks.screw.metrics import memoryless_ceiling  # the study holds the arm at the screwing task's decisions
 
@@ -154,10 +154,7 @@ def figure(path: Path, study: dict, conditions: Sequence[Condition]) -> None:
             lo = np.asarray([row["conditions"][c.label]["success_rate"]["lo"] for c in cs])
             hi = np.asarray([row["conditions"][c.label]["success_rate"]["hi"] for c in cs])
             d = [c.hold_steps for c in cs]
-            # clipped: a study written before wilson_interval held the rate exactly may have lo
-            # a rounding error above a 0 % rate
-            ax.errorbar(d, v, yerr=[np.clip(v - lo, 0, None), np.clip(hi - v, 0, None)], marker="o", ms=3,
-                        capsize=2, color=f"C{i}", label=label)
+            ax.errorbar(d, v, yerr=error_bars(v, lo, hi), marker="o", ms=3, capsize=2, color=f"C{i}", label=label)
         ks = {row["required_cycles"] for row in study["rows"].values()}
         for k in ks:
             ax.axhline(memoryless_ceiling(k), ls="--", color="gray", lw=1,
