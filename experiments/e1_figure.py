@@ -84,6 +84,11 @@ def paired_rows(rows_x: dict, x: str, rows_y: dict, y: str):
     return paired_difference(a["_seeds"], a["_values"], b["_seeds"], b["_values"])
 
 
+def row_interval(r: dict) -> tuple[float, float]:
+    """A cell_rows row's interval: the t interval over its seeds, or its one seed's Wilson."""
+    return (r["t_lo"], r["t_hi"]) if r["t_lo"] is not None else (r["seeds"][0]["lo"], r["seeds"][0]["hi"])
+
+
 def public(rows: dict) -> dict:
     """cell_rows' rows without their per-rollout arrays (for JSON)."""
     return {n: {k: v for k, v in r.items() if not k.startswith("_")} for n, r in rows.items()}
@@ -168,9 +173,9 @@ def main(argv=None) -> int:
                 continue
             x = [o + 0.04 * (j - 2) for o, _ in pts]  # a little apart, so that the intervals show
             y = [100 * r["mean"] for _, r in pts]
-            lo = [100 * (r["t_lo"] if r["t_lo"] is not None else r["seeds"][0]["lo"]) for _, r in pts]
-            hi = [100 * (r["t_hi"] if r["t_hi"] is not None else r["seeds"][0]["hi"]) for _, r in pts]
-            ax.errorbar(x, y, yerr=error_bars(y, lo, hi), marker="o", capsize=3, label=name, color=f"C{j}")
+            lo, hi = zip(*(row_interval(r) for _, r in pts))
+            ax.errorbar(x, y, yerr=error_bars([r["mean"] for _, r in pts], lo, hi, 100), marker="o", capsize=3,
+                        label=name, color=f"C{j}")
         machine = {o: c["machine"] for o, c in mine}
         ax.set_xticks(xs, [f"{order[i]}\n{v['pairs'][f'{K - 1}-{K}']['overlap']:.2f}"
                            + (f"\n({machine[i]})" if machine.get(i, "cpu") != "cpu" else "") for i, v in ref])

@@ -30,17 +30,13 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from e1_figure import PAIRS, ROWS, cell_rows, paired_rows, public  # noqa: E402
+from e1_figure import PAIRS, ROWS, cell_rows, paired_rows, public, row_interval  # noqa: E402
 
 from cfgdp_jax import fileio  # noqa: E402
 from cfgdp_jax.plotting import error_bars  # noqa: E402
 from cfgdp_jax.tasks.screw.metrics import memoryless_ceiling  # noqa: E402
 
 GUIDED = ("cfgdp, the paper's schedule", "cfgdp, dynamic (chosen on selection)", "cfgdp, constant at lambda_max")
-
-
-def _interval(r: dict) -> tuple[float, float]:
-    return ((r["t_lo"], r["t_hi"]) if r["t_lo"] is not None else (r["seeds"][0]["lo"], r["seeds"][0]["hi"]))
 
 
 def _spec(spec: str, flag: str) -> tuple[str, str, list[str]]:
@@ -131,7 +127,7 @@ def main(argv=None) -> int:
                 if len(seeds) == 2:
                     ax.plot([d * shift] * 2, seeds, color=color, ls="none", marker="_", ms=9)
                     continue
-                lo, hi = _interval(r)
+                lo, hi = row_interval(r)
                 ax.errorbar([d * shift], [100 * r["mean"]], yerr=error_bars([r["mean"]], [lo], [hi], 100),
                             color=color, capsize=3, ls="none")
     for v in p_uncond.values():  # the guided rows trained with another p_uncond, beside their base cell
