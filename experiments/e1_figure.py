@@ -3,19 +3,20 @@ with the floor (DP's memoryless ceiling) and the S_t-only references of each tim
 
     python experiments/e1_figure.py --overlap docs/results/e1_overlap_cpu.json \
         --replan docs/results/e1_replan_imitator_cpu.json \
-        --cell "K=2 none:docs/results/clock_e2_grid_cpu_seed0.json" \
-        --cell "K=2 low@H200:docs/results/e1_low_k2_h200_seed0.json" \
-        --cell "K=2 mid@H200:docs/results/e1_mid_k2_h200_seed0.json" \
+        --cell "K=2 none@H100:docs/results/clock_e2_paper_h100_seed0.json,docs/results/clock_e2_paper_h100_seed1.json,docs/results/clock_e2_paper_h100_seed2.json" \
+        --cell "K=2 low@H200:docs/results/e1_low_k2_h200_seed0.json+docs/results/e1_low_k2_actstep_h100_seed0.json" \
+        --cell "K=2 mid@H200:docs/results/e1_mid_k2_h200_seed0.json+docs/results/e1_mid_k2_actstep_h100_seed0.json" \
         --cell "K=2 high:docs/results/e1_high_k2_cpu_seed0.json,docs/results/e1_high_k2_cpu_seed1.json,docs/results/e1_high_k2_cpu_seed2.json" \
-        --cell "K=4 low@H200:docs/results/e1_low_k4_h200_seed0.json" \
-        --cell "K=4 mid:docs/results/e1_mid_k4_cpu_seed0.json" \
+        --cell "K=4 low@H200:docs/results/e1_low_k4_h200_seed0.json+docs/results/e1_low_k4_actstep_h100_seed0.json" \
+        --cell "K=4 mid:docs/results/e1_mid_k4_cpu_seed0.json,docs/results/e1_mid_k4_cpu_seed1.json" \
         --cell "K=4 high@CPU+H200:docs/results/e1_high_k4_cpu_seed0.json,docs/results/e1_high_k4_h200_seed0.json" \
         --out-json docs/results/e1_cpu.json --out-fig docs/img/e1_success_vs_overlap_cpu.png
 
 A cell is a level of experiments/e1_overlap.py (its key in --overlap), optionally the machine
 its demos and trainings ran on ("K=2 mid@H200:..."; default this CPU), and the clock studies of
 its trainings, one per training seed (experiments/e2_grid.py --level; for the level `none`, the
-default task's, the unperturbed condition of E2). Per row and cell: each seed's success with its
+default task's, the unperturbed condition of E2); a seed's rows may come from two studies of the
+same test rollouts, "A.json+B.json" (a row from the first that has it). Per row and cell: each seed's success with its
 Wilson interval; over seeds the mean and its t interval; the rows paired by pose (the same test
 rollouts in every row) against cfgdp-nocfg and dp (evaluation/metrics.paired_difference); and
 across the cells, each pair's mean difference with its t interval over the cells (a cell's
@@ -54,13 +55,34 @@ def canonical(label: str) -> str:
     raise ValueError(f"e1_figure: unknown row {label!r}")
 
 
-def cell_rows(paths: list[str], condition: str = "none") -> dict:
-    """{row: {"seeds": [per seed {success, lo, hi, n}], "mean", "t_lo", "t_hi", "_rollouts": ...}}"""
-    rows: dict = {}
-    for path in paths:
+def _seed_rows(entry: str, condition: str) -> list[tuple[str, str, dict, int]]:
+    """(path, label, row, the condition's index) of one training seed's studies: `entry` is a
+    study, or "A.json+B.json": studies of the same seed's runs under the same conditions and test
+    rollouts (e.g. its cfgdp run on one machine, its dp on another), a row taken from the first
+    study that has it."""
+    out, seen, settings = [], set(), None
+    for path in entry.split("+"):
         study = json.loads(Path(path).read_text())
+        if condition not in study["conditions"]:
+            raise SystemExit(f"e1_figure: {path} has no condition {condition!r} ({', '.join(study['conditions'])})")
         ci = study["conditions"].index(condition)
         for label, r in study["rows"].items():
+            s = {k: r["settings"][k] for k in ("conditions", "episodes", "seed_offset")}
+            if settings is not None and s != settings:
+                raise SystemExit(f"e1_figure: {entry}: the studies differ in conditions or test rollouts")
+            settings = s
+            if canonical(label) not in seen:
+                seen.add(canonical(label))
+                out.append((path, label, r, ci))
+    return out
+
+
+def cell_rows(paths: list[str], condition: str = "none") -> dict:
+    """{row: {"seeds": [per seed {success, lo, hi, n}], "mean", "t_lo", "t_hi", "_rollouts": ...}},
+    one entry of `paths` a training seed (a study, or "A+B", _seed_rows)."""
+    rows: dict = {}
+    for entry in paths:
+        for path, label, r, ci in _seed_rows(entry, condition):
             ok = np.asarray(r["success"][ci], bool)
             rate = r["conditions"][condition]["success_rate"]  # the study's summary, with its Wilson interval
             row = rows.setdefault(canonical(label), {"seeds": [], "_seeds": [], "_values": []})

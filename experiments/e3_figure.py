@@ -1,18 +1,25 @@
-"""E3's summary: success against the number of demos, one line a row and machine, with DP's
-memoryless ceiling and the S_t-only replanning imitator of the level drawn; and p_uncond 0.3
-against the default 0.1 on the same demos.
+"""E3's summary: success against the number of demos, one line a row (a hollow marker where a
+cell's machine is not the first), with DP's memoryless ceiling and the S_t-only replanning
+imitator of the level drawn; and p_uncond 0.3 against the default 0.1 on the same demos.
 
     python experiments/e3_figure.py --level "K=2 high" --replan docs/results/e1_replan_imitator_cpu.json \
-        --cell "25@H100:docs/results/e3_sink5_d25_h100_seed0.json,docs/results/e3_sink5_d25_h100_seed1.json" \
-        --cell "50@H100:docs/results/e3_sink5_d50_h100_seed0.json,docs/results/e3_sink5_d50_h100_seed1.json" \
-        --cell "200@H100:docs/results/e3_sink5_d200_h100_seed0.json,docs/results/e3_sink5_d200_h100_seed1.json" \
-        --cell "200@CPU:docs/results/e3_high_k2_sink50_n200_cpu_seed0.json,docs/results/e3_high_k2_sink50_n200_cpu_seed1.json" \
-        --p-uncond "0.3@H100:docs/results/e3_sink5_pu3_h100_seed0.json,docs/results/e3_sink5_pu3_h100_seed1.json" \
-        --p-uncond-base "200@H100" --out-json docs/results/e3_sink5.json --out-fig docs/img/e3_success_vs_demos.png
+        --cell "25@H100:docs/results/e3_sink5_d25_h100_seed0.json,docs/results/e3_sink5_d25_h100_seed1.json,docs/results/e3_sink5_d25_h100_seed2.json" \
+        --cell "50@H100:docs/results/e3_sink5_d50_h100_seed0.json,docs/results/e3_sink5_d50_h100_seed1.json,docs/results/e3_sink5_d50_h100_seed2.json" \
+        --cell "200@H100+CPU:docs/results/e3_sink5_d200_h100_seed0.json+docs/results/e3_high_k2_sink50_n200_cpu_seed0.json,\
+docs/results/e3_sink5_d200_h100_seed1.json+docs/results/e3_high_k2_sink50_n200_cpu_seed1.json,docs/results/e3_sink5_d200_h100_seed2.json" \
+        --p-uncond "0.3@H100:docs/results/e3_sink5_pu3_h100_seed0.json,docs/results/e3_sink5_pu3_h100_seed1.json,docs/results/e3_sink5_pu3_h100_seed2.json" \
+        --p-uncond-base "200@H100+CPU" --out-json docs/results/e3_sink5.json --out-fig docs/img/e3_success_vs_demos.png
+
+    the control (0.4 mm a cycle: no count in the images), the JSON alone:
+    python experiments/e3_figure.py --level "K=2 high" --replan docs/results/e1_replan_imitator_cpu.json \
+        --cell "200@CPU:docs/results/e1_high_k2_cpu_seed0.json,docs/results/e1_high_k2_cpu_seed1.json" \
+        --p-uncond "0.3@CPU:docs/results/e1_high_k2_pu3_cpu_seed0.json,docs/results/e1_high_k2_pu3_cpu_seed1.json" \
+        --p-uncond-base "200@CPU" --out-json docs/results/e1_high_k2_pu3_control_cpu.json
 
 A cell: the number of demos, the machine its demos, trainings and rollouts ran on, and the
 clock studies of its trainings, one per training seed (experiments/e2_grid.py with --sim
-sim.bolt_sink_mm=..., experiments/e3_cells.txt). Per row and cell: success with its Wilson
+sim.bolt_sink_mm=..., experiments/e3_cells.txt; a seed's rows may come from two studies of the
+same test rollouts, "A.json+B.json", e1_figure.cell_rows). Per row and cell: success with its Wilson
 interval (one seed) or the mean over seeds with its t interval, and the rows paired by pose
 against dp and cfgdp-nocfg (e1_figure's rows and pairs). In the figure a cell of one seed has
 its Wilson interval, of three or more the t interval over seeds, of two both seeds' values (a
@@ -107,29 +114,25 @@ def main(argv=None) -> int:
     ax.axhline(100 * memoryless_ceiling(K), color="gray", lw=1, label="DP's ceiling (memoryless)")
     if replan is not None:
         ax.axhline(100 * replan, color="k", ls="-.", lw=1.2, label="imitator re-deciding every T_a steps (S_t only)")
-    machines = sorted({c["machine"] for c in cells.values()})
-    styles = dict(zip(machines, ("-", "--", ":")))
-    for j, (_, name) in enumerate(ROWS):
-        color = f"C{j}"
-        for machine in machines:
-            pts = sorted((c["demos"], c["rows"][name]) for c in cells.values()
-                         if c["machine"] == machine and name in c["rows"])
-            if not pts:
+    machines = sorted({c["machine"] for c in cells.values()}, key=lambda m: (len(m), m))
+    for j, (_, name) in enumerate(ROWS):  # one line a row across the cells; a hollow marker where a
+        color = f"C{j}"  # cell's machine is not the first (e.g. rows of two machines, "H100+CPU")
+        pts = sorted((c["demos"], c["machine"], c["rows"][name]) for c in cells.values() if name in c["rows"])
+        if not pts:
+            continue
+        shift = 1 + 0.025 * (j - 2)  # a little apart, so that the intervals show
+        ax.plot([d * shift for d, _, _ in pts], [100 * r["mean"] for _, _, r in pts], color=color, label=name)
+        for d, machine, r in pts:  # one seed: its Wilson interval; three or more: the t interval over
+            filled = machine == machines[0]  # seeds; two: both seeds drawn
+            ax.plot([d * shift], [100 * r["mean"]], color=color, marker="o" if filled else "s",
+                    mfc=color if filled else "none", ls="none")
+            seeds = [100 * s["success"] for s in r["seeds"]]
+            if len(seeds) == 2:
+                ax.plot([d * shift] * 2, seeds, color=color, ls="none", marker="_", ms=9)
                 continue
-            shift = 1 + 0.025 * (j - 2)  # a little apart, so that the intervals show
-            x = [d * shift for d, _ in pts]
-            y = [100 * r["mean"] for _, r in pts]
-            filled = machine == machines[0]
-            ax.plot(x, y, color=color, ls=styles[machine], marker="o" if filled else "s",
-                    mfc=color if filled else "none", label=f"{name} ({machine})")
-            for d, r in pts:  # one seed: its Wilson interval; three or more: the t interval over
-                seeds = [100 * s["success"] for s in r["seeds"]]  # seeds; two: both seeds drawn
-                if len(seeds) == 2:
-                    ax.plot([d * shift] * 2, seeds, color=color, ls="none", marker="_", ms=9)
-                    continue
-                lo, hi = row_interval(r)
-                ax.errorbar([d * shift], [100 * r["mean"]], yerr=error_bars([r["mean"]], [lo], [hi], 100),
-                            color=color, capsize=3, ls="none")
+            lo, hi = row_interval(r)
+            ax.errorbar([d * shift], [100 * r["mean"]], yerr=error_bars([r["mean"]], [lo], [hi], 100),
+                        color=color, capsize=3, ls="none")
     for v in p_uncond.values():  # the guided rows trained with another p_uncond, beside their base cell
         base = cells[v["base"]]
         for j, (_, name) in enumerate(ROWS):
@@ -144,7 +147,8 @@ def main(argv=None) -> int:
     ax.minorticks_off()
     demos = sorted({c["demos"] for c in cells.values()})
     ax.set_xticks(demos, [str(d) for d in demos])
-    ax.set(title=f"E3: the bolt sinks a visible step a cycle ({a.level})", xlabel="demos",
+    where = ", ".join(f"{d}: {m}" for d, m in sorted({(c["demos"], c["machine"]) for c in cells.values()}))
+    ax.set(title=f"E3: the bolt sinks a visible step a cycle ({a.level})", xlabel=f"demos ({where})",
            ylabel="success, exactly K (%)", ylim=(0, 102))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
