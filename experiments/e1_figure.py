@@ -8,7 +8,7 @@ with the floor (DP's memoryless ceiling) and the S_t-only references of each tim
         --cell "K=2 mid@H200:docs/results/e1_mid_k2_h200_seed0.json+docs/results/e1_mid_k2_actstep_h100_seed0.json" \
         --cell "K=2 high:docs/results/e1_high_k2_cpu_seed0.json,docs/results/e1_high_k2_cpu_seed1.json,docs/results/e1_high_k2_cpu_seed2.json" \
         --cell "K=4 low@H200:docs/results/e1_low_k4_h200_seed0.json+docs/results/e1_low_k4_actstep_h100_seed0.json" \
-        --cell "K=4 mid:docs/results/e1_mid_k4_cpu_seed0.json,docs/results/e1_mid_k4_cpu_seed1.json" \
+        --cell "K=4 mid:docs/results/e1_mid_k4_cpu_seed0.json,docs/results/e1_mid_k4_cpu_seed1.json,docs/results/e1_mid_k4_cpu_seed2.json" \
         --cell "K=4 high@CPU+H200:docs/results/e1_high_k4_cpu_seed0.json,docs/results/e1_high_k4_h200_seed0.json" \
         --out-json docs/results/e1_cpu.json --out-fig docs/img/e1_success_vs_overlap_cpu.png
 
@@ -81,11 +81,12 @@ def cell_rows(paths: list[str], condition: str = "none") -> dict:
     """{row: {"seeds": [per seed {success, lo, hi, n}], "mean", "t_lo", "t_hi", "_rollouts": ...}},
     one entry of `paths` a training seed (a study, or "A+B", _seed_rows)."""
     rows: dict = {}
-    for entry in paths:
+    for slot, entry in enumerate(paths):
         for path, label, r, ci in _seed_rows(entry, condition):
             ok = np.asarray(r["success"][ci], bool)
             rate = r["conditions"][condition]["success_rate"]  # the study's summary, with its Wilson interval
-            row = rows.setdefault(canonical(label), {"seeds": [], "_seeds": [], "_values": []})
+            row = rows.setdefault(canonical(label), {"seeds": [], "_seeds": [], "_values": [], "_slots": []})
+            row["_slots"].append(slot)
             row["seeds"].append({"success": rate["value"], "lo": rate["lo"], "hi": rate["hi"], "n": rate["n"],
                                  "study": path, "label": label})
             row["_seeds"].append(np.asarray(eval_seeds(ok.size, r["settings"]["seed_offset"])))
@@ -98,12 +99,18 @@ def cell_rows(paths: list[str], condition: str = "none") -> dict:
 
 
 def paired_rows(rows_x: dict, x: str, rows_y: dict, y: str):
-    """Row x of cell_rows' rows_x minus row y of rows_y, paired by pose over their seeds
-    (metrics.paired_difference); None when either is missing or their seeds differ in number."""
+    """Row x of cell_rows' rows_x minus row y of rows_y, paired by pose over the training seeds
+    both have (the entries of cell_rows' `paths` in which both rows are; metrics.paired_difference);
+    None when either is missing or they share no seed. The result's "seeds" says how many."""
     a, b = rows_x.get(x), rows_y.get(y)
-    if a is None or b is None or len(a["_seeds"]) != len(b["_seeds"]):
+    if a is None or b is None:
         return None
-    return paired_difference(a["_seeds"], a["_values"], b["_seeds"], b["_values"])
+    both = [k for k in a["_slots"] if k in b["_slots"]]
+    if not both:
+        return None
+    ia, ib = [a["_slots"].index(k) for k in both], [b["_slots"].index(k) for k in both]
+    return paired_difference([a["_seeds"][i] for i in ia], [a["_values"][i] for i in ia],
+                             [b["_seeds"][i] for i in ib], [b["_values"][i] for i in ib])
 
 
 def row_interval(r: dict) -> tuple[float, float]:

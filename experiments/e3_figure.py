@@ -1,6 +1,8 @@
-"""E3's summary: success against the number of demos, one line a row (a hollow marker where a
-cell's machine is not the first), with DP's memoryless ceiling and the S_t-only replanning
-imitator of the level drawn; and p_uncond 0.3 against the default 0.1 on the same demos.
+"""E3's summary: success against the number of demos, and p_uncond 0.3 against 0.1, a line a row.
+
+One line a row (a hollow marker where a cell's machine is not the first), with DP's memoryless
+ceiling and the S_t-only replanning imitator of the level drawn; and p_uncond 0.3 against the
+default 0.1 on the same demos.
 
     python experiments/e3_figure.py --level "K=2 high" --replan docs/results/e1_replan_imitator_cpu.json \
         --cell "25@H100:docs/results/e3_sink5_d25_h100_seed0.json,docs/results/e3_sink5_d25_h100_seed1.json,docs/results/e3_sink5_d25_h100_seed2.json" \

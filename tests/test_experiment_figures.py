@@ -71,3 +71,16 @@ def test_e2_summary_pools_each_condition_over_seeds_in_the_grid_order(tmp_path):
     table = e2_figure.table(summary, ["arm speed 0.5", "none", "held 40 at cycle 1"])
     assert table.splitlines()[0] == "| row | arm speed 0.5 | none | held 40 at cycle 1 |"
     assert "| cfgdp-nocfg | 75 [" in table
+
+
+def test_rows_of_different_seed_counts_are_paired_over_the_seeds_they_share(tmp_path):
+    none = (e2_figure.Condition(),)
+    s0 = _study(tmp_path / "s0.json", {"dp": _row([[0, 0, 1, 1]], none), "cfgdp-nocfg": _row([[1, 1, 1, 1]], none)}, none)
+    s1 = _study(tmp_path / "s1.json", {"cfgdp-nocfg": _row([[0, 0, 0, 0]], none)}, none)  # seed 1: no dp
+    rows = e1_figure.cell_rows([s0, s1])
+    assert rows["cfgdp-nocfg"]["mean"] == pytest.approx(0.5)
+    d = e1_figure.paired_rows(rows, "cfgdp-nocfg", rows, "dp")
+    assert d["seeds"] == 1 and d["diff"] == pytest.approx(0.5)  # seed 0 alone: 1.0 - 0.5
+    s2 = _study(tmp_path / "s2.json", {"dp": _row([[1, 1, 1, 1]], none)}, none)
+    assert e1_figure.paired_rows(e1_figure.cell_rows([s1]), "cfgdp-nocfg", e1_figure.cell_rows([s2, s2]), "dp") is not None
+    assert e1_figure.paired_rows(rows, "cfgdp-nocfg", e1_figure.cell_rows([s1]), "dp") is None  # no dp at all
