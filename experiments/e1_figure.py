@@ -9,7 +9,7 @@ with the floor (DP's memoryless ceiling) and the S_t-only references of each tim
         --cell "K=2 high:docs/results/e1_high_k2_cpu_seed0.json,docs/results/e1_high_k2_cpu_seed1.json,docs/results/e1_high_k2_cpu_seed2.json" \
         --cell "K=4 low@H200:docs/results/e1_low_k4_h200_seed0.json+docs/results/e1_low_k4_actstep_h100_seed0.json" \
         --cell "K=4 mid:docs/results/e1_mid_k4_cpu_seed0.json,docs/results/e1_mid_k4_cpu_seed1.json,docs/results/e1_mid_k4_cpu_seed2.json" \
-        --cell "K=4 high@CPU+H200:docs/results/e1_high_k4_cpu_seed0.json,docs/results/e1_high_k4_h200_seed0.json" \
+        --cell "K=4 high@CPU+H200:docs/results/e1_high_k4_cpu_seed0.json,docs/results/e1_high_k4_h200_seed0.json,docs/results/e1_high_k4_cpu_seed1.json" \
         --out-json docs/results/e1_cpu.json --out-fig docs/img/e1_success_vs_overlap_cpu.png
 
 A cell is a level of experiments/e1_overlap.py (its key in --overlap), optionally the machine
