@@ -37,11 +37,11 @@ from cfgdp_jax.policies.api import load_run  # noqa: E402
 def sensitivity(run, dataset, shift: float, max_windows: int, seed: int = 0) -> dict:
     obs, target = validation_windows(run, dataset, max_windows=max_windows)
     key = jax.random.PRNGKey(seed)
-    sample = jax.jit(lambda o: run.policy.sample(run.params, o, key, run.guidance)[0])
+    sample = jax.jit(lambda params, o: run.policy.sample(params, o, key, run.guidance)[0])  # one compile
     t = obs["timestep"]
     perm = np.random.default_rng(seed).permutation(t.shape[0])
     variants = {"true": t, f"+{shift:g}": t + shift, f"-{shift:g}": jnp.maximum(t - shift, 0), "shuffled": t[perm]}
-    preds = {k: np.asarray(sample({**obs, "timestep": v}), np.float64) for k, v in variants.items()}
+    preds = {k: np.asarray(sample(run.params, {**obs, "timestep": v}), np.float64) for k, v in variants.items()}
     mse = {k: float(np.mean((p - target) ** 2)) for k, p in preds.items()}
     change = {k: float(np.mean((p - preds["true"]) ** 2)) for k, p in preds.items() if k != "true"}
     return {"windows": int(target.shape[0]), "s_scale": float(run.spec.s_scale), "mse_to_demos": mse,

@@ -28,6 +28,7 @@ tick the release decision's overlap.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from pathlib import Path
@@ -37,7 +38,7 @@ import numpy as np
 from cfgdp_jax import fileio
 from cfgdp_jax.evaluation.closed_loop import eval_seeds
 from cfgdp_jax.evaluation.metrics import paired_difference, t_interval
-from cfgdp_jax.plotting import error_bars
+from cfgdp_jax.plotting import error_bars, pyplot
 from cfgdp_jax.tasks.screw.metrics import memoryless_ceiling
 
 ROWS = (("dp", "dp"), ("cfgdp, paper", "cfgdp, the paper's schedule"),
@@ -55,6 +56,13 @@ def canonical(label: str) -> str:
     raise ValueError(f"e1_figure: unknown row {label!r}")
 
 
+@functools.lru_cache(maxsize=None)
+def load_study(path: str) -> dict:
+    """A clock study's JSON, read once per path (the summaries read each study per condition;
+    callers do not modify it)."""
+    return json.loads(Path(path).read_text())
+
+
 def _seed_rows(entry: str, condition: str) -> list[tuple[str, str, dict, int]]:
     """(path, label, row, the condition's index) of one training seed's studies: `entry` is a
     study, or "A.json+B.json": studies of the same seed's runs under the same conditions and test
@@ -62,7 +70,7 @@ def _seed_rows(entry: str, condition: str) -> list[tuple[str, str, dict, int]]:
     study that has it."""
     out, seen, settings = [], set(), None
     for path in entry.split("+"):
-        study = json.loads(Path(path).read_text())
+        study = load_study(path)
         if condition not in study["conditions"]:
             raise SystemExit(f"e1_figure: {path} has no condition {condition!r} ({', '.join(study['conditions'])})")
         ci = study["conditions"].index(condition)
@@ -123,6 +131,35 @@ def public(rows: dict) -> dict:
     return {n: {k: v for k, v in r.items() if not k.startswith("_")} for n, r in rows.items()}
 
 
+def markdown_table(cells: dict) -> str:
+    """docs/evaluation.md's E1 table: a line a cell (K, then the timing level), the S_t-only
+    references, then each row's success: one seed's value and Wilson interval, or the mean over
+    seeds and its t interval."""
+    order = ("none", "low", "mid", "high")
+
+    def fmt(r):
+        if r is None:
+            return "-"
+        if len(r["seeds"]) == 1:
+            s = r["seeds"][0]
+            return f"{100 * s['success']:.0f} [{100 * s['lo']:.0f}, {100 * s['hi']:.0f}]"
+        return f"{100 * r['mean']:.1f} (t [{100 * r['t_lo']:.0f}, {100 * r['t_hi']:.0f}])"
+
+    ref = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
+    lines = ["| cell | machine, seeds | overlap | floor | replanning imitator | step imitator | step rule | "
+             + " | ".join(n for _, n in ROWS) + " |", "| --- " * (7 + len(ROWS)) + "|"]
+    for key, c in sorted(cells.items(), key=lambda kc: (kc[1]["K"], order.index(kc[0].split()[1]))):
+        base = c["rows"].get("cfgdp-nocfg") or next(iter(c["rows"].values()))
+        n = {s["n"] for s in base["seeds"]}
+        where = f"{c['machine'].upper() if c['machine'] == 'cpu' else c['machine']}, {len(base['seeds'])}"
+        if n != {100}:
+            where += f" ({', '.join(map(str, sorted(n)))} rollouts a seed)"
+        lines.append(f"| {key} | {where} | {c['overlap_release']:.2f} | {100 * c['memoryless_ceiling']:.1f} | "
+                     f"{ref(c['replan_imitation_success'])} | {ref(c['step_imitation_success'])} | "
+                     f"{ref(c['step_rule_ceiling'])} | " + " | ".join(fmt(c["rows"].get(nm)) for _, nm in ROWS) + " |")
+    return "\n".join(lines)
+
+
 def across_cells(cells: dict, names) -> dict:
     """Per paired difference in `names`: its mean over the cells that have it (a cell's value:
     its mean over seeds), the t interval over cells, how many cells are above 0 (printed too)."""
@@ -170,14 +207,11 @@ def main(argv=None) -> int:
         for name, d in pairs.items():
             print(f"    {name}: {100 * d['diff']:+.1f} points [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]")
     across = across_cells(cells, [f"{x} - {y}" for x, y in PAIRS])
+    print(markdown_table(cells))
     fileio.write_json_atomic(Path(a.out_json), {"about": __doc__.split("\n")[0], "cells": cells,
                                                 "across_cells": across})
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     ks = sorted({c["K"] for c in cells.values()})
     fig, axes = plt.subplots(1, len(ks), figsize=(5 * len(ks) + 2.6, 4.2), squeeze=False)
     order = ("none", "low", "mid", "high")

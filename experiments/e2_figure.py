@@ -15,13 +15,12 @@ arm. Prints the table of means (markdown) for docs/evaluation.md.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from e1_figure import PAIRS, ROWS, cell_rows, paired_rows, public, row_interval  # noqa: E402
+from e1_figure import PAIRS, ROWS, cell_rows, load_study, paired_rows, public, row_interval  # noqa: E402
 
 from cfgdp_jax import fileio  # noqa: E402
 from cfgdp_jax.evaluation.clock_study import Condition  # noqa: E402
@@ -34,7 +33,7 @@ E2_PAIRS = (*PAIRS, ("act + S_t (act-step)", "cfgdp-nocfg"))
 def summarize(paths: list[str]) -> dict:
     """{condition label: {"condition", "rows": cell_rows without arrays, "paired": {...}}} over the
     studies (the same conditions in each, checked)."""
-    studies = [json.loads(Path(p).read_text()) for p in paths]
+    studies = [load_study(p) for p in paths]
     conds = [Condition(**c) for c in next(iter(studies[0]["rows"].values()))["settings"]["conditions"]]
     for p, s in zip(paths, studies):
         if s["conditions"] != [c.label for c in conds]:
@@ -111,7 +110,7 @@ def main(argv=None) -> int:
     p.add_argument("--out-fig", required=True)
     a = p.parse_args(argv)
     summary = summarize(a.study)
-    ks = {r["required_cycles"] for s in a.study for r in json.loads(Path(s).read_text())["rows"].values()}
+    ks = {r["required_cycles"] for s in a.study for r in load_study(s)["rows"].values()}
     if len(ks) != 1:
         raise SystemExit(f"e2_figure: the studies mix tasks of K = {sorted(ks)}")
     K = ks.pop()

@@ -42,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from e1_figure import PAIRS, ROWS, cell_rows, paired_rows, public, row_interval  # noqa: E402
 
 from cfgdp_jax import fileio  # noqa: E402
-from cfgdp_jax.plotting import error_bars  # noqa: E402
+from cfgdp_jax.plotting import error_bars, pyplot  # noqa: E402
 from cfgdp_jax.tasks.screw.metrics import memoryless_ceiling  # noqa: E402
 
 GUIDED = ("cfgdp, the paper's schedule", "cfgdp, dynamic (chosen on selection)", "cfgdp, constant at lambda_max")
@@ -107,11 +107,7 @@ def main(argv=None) -> int:
 
     if a.out_fig is None:
         return 0
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8.2, 4.4))
     ax.axhline(100 * memoryless_ceiling(K), color="gray", lw=1, label="DP's ceiling (memoryless)")
     if replan is not None:
