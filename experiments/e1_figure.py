@@ -4,10 +4,10 @@ with the floor (DP's memoryless ceiling) and the S_t-only references of each tim
     python experiments/e1_figure.py --overlap docs/results/e1_overlap_cpu.json \
         --replan docs/results/e1_replan_imitator_cpu.json \
         --cell "K=2 none@H100:docs/results/clock_e2_paper_h100_seed0.json,docs/results/clock_e2_paper_h100_seed1.json,docs/results/clock_e2_paper_h100_seed2.json" \
-        --cell "K=2 low@H200:docs/results/e1_low_k2_h200_seed0.json+docs/results/e1_low_k2_actstep_h100_seed0.json" \
-        --cell "K=2 mid@H200:docs/results/e1_mid_k2_h200_seed0.json+docs/results/e1_mid_k2_actstep_h100_seed0.json" \
+        --cell "K=2 low@H200+CPU:docs/results/e1_low_k2_h200_seed0.json+docs/results/e1_low_k2_actstep_h100_seed0.json,docs/results/e1_low_k2_h200_seed1.json,docs/results/e1_low_k2_cpu_seed2.json" \
+        --cell "K=2 mid@H200+CPU:docs/results/e1_mid_k2_h200_seed0.json+docs/results/e1_mid_k2_actstep_h100_seed0.json,docs/results/e1_mid_k2_h200_seed1.json,docs/results/e1_mid_k2_cpu_seed2.json" \
         --cell "K=2 high:docs/results/e1_high_k2_cpu_seed0.json,docs/results/e1_high_k2_cpu_seed1.json,docs/results/e1_high_k2_cpu_seed2.json" \
-        --cell "K=4 low@H200:docs/results/e1_low_k4_h200_seed0.json+docs/results/e1_low_k4_actstep_h100_seed0.json" \
+        --cell "K=4 low@H200+CPU:docs/results/e1_low_k4_h200_seed0.json+docs/results/e1_low_k4_actstep_h100_seed0.json,docs/results/e1_low_k4_h200_seed1.json,docs/results/e1_low_k4_cpu_seed2.json" \
         --cell "K=4 mid:docs/results/e1_mid_k4_cpu_seed0.json,docs/results/e1_mid_k4_cpu_seed1.json,docs/results/e1_mid_k4_cpu_seed2.json" \
         --cell "K=4 high@CPU+H200:docs/results/e1_high_k4_cpu_seed0.json,docs/results/e1_high_k4_h200_seed0.json,docs/results/e1_high_k4_cpu_seed1.json" \
         --out-json docs/results/e1_cpu.json --out-fig docs/img/e1_success_vs_overlap_cpu.png
