@@ -140,10 +140,10 @@ def markdown_table(cells: dict) -> str:
     def fmt(r):
         if r is None:
             return "-"
+        lo, hi = row_interval(r)
         if len(r["seeds"]) == 1:
-            s = r["seeds"][0]
-            return f"{100 * s['success']:.0f} [{100 * s['lo']:.0f}, {100 * s['hi']:.0f}]"
-        return f"{100 * r['mean']:.1f} (t [{100 * r['t_lo']:.0f}, {100 * r['t_hi']:.0f}])"
+            return f"{100 * r['mean']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]"
+        return f"{100 * r['mean']:.1f} (t [{100 * lo:.0f}, {100 * hi:.0f}])"
 
     ref = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
     lines = ["| cell | machine, seeds | overlap | floor | replanning imitator | step imitator | step rule | "
